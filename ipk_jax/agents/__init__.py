@@ -1,0 +1,1 @@
+"""RL agents (pure functions over explicit state): networks and SAC."""

@@ -1,0 +1,429 @@
+"""Soft Actor-Critic (Haarnoja et al. 2018, with learned temperature) as pure functions.
+
+Static things (config, sizes, network modules, optimisers) live in the frozen,
+hashable :class:`SAC` spec; everything that changes during training lives in
+the :class:`SACState` pytree. So a spec can be closed over (or passed as a
+static argument) in ``jit``, and states can be ``vmap``-ed over seeds.
+
+Actions live in [-1, 1] (tanh squashing); the caller scales them to the robot.
+Each paper equation is one small function:
+
+* :func:`soft_td_target`   y = r + γ (1 - d) (min_i Q'_i(s', a') - α log π(a'|s'))
+* :func:`critic_loss`      J_Q = Σ_i ½ E[(Q_i(s, a) - y)²]
+* :func:`actor_loss`       J_π = E[α log π(a|s) - min_i Q_i(s, a)],  a ~ π(·|s)
+* :func:`alpha_loss`       J_α = E[-log α (log π(a|s) + H̄)]
+* :func:`polyak_update`    θ' ← (1 - τ) θ' + τ θ
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any, Callable
+
+import distrax
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from ipk_jax.agents.networks import (
+    ACTIVATIONS,
+    LOG_STD_MAX,
+    LOG_STD_MIN,
+    GaussianActor,
+    TwinQ,
+)
+
+PyTree = Any
+Batch = Any  # Mapping or dataclass with obs, action, reward, next_obs, done
+Metrics = dict[str, jax.Array]
+
+BATCH_FIELDS = ("obs", "action", "reward", "next_obs", "done")
+
+
+# --------------------------------------------------------------------------- config
+
+
+def _positive_finite(name: str, value: float) -> None:
+    if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"SACConfig.{name} must be a finite number > 0, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """SAC hyperparameters; defaults are the paper's (Adam 3e-4, 2x256, γ 0.99, H̄ -2)."""
+
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    hidden: tuple[int, ...] = (256, 256)
+    activation: str = "relu"
+    gamma: float = 0.99
+    tau: float = 0.005
+    target_entropy: float = -2.0
+    init_alpha: float = 1.0
+    batch_size: int = 256
+    log_std_min: float = LOG_STD_MIN
+    log_std_max: float = LOG_STD_MAX
+
+    def __post_init__(self) -> None:
+        # Lists are not hashable; the config must be, to be a static jit argument.
+        if isinstance(self.hidden, list):
+            object.__setattr__(self, "hidden", tuple(self.hidden))
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first bad field and its allowed range."""
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha"):
+            _positive_finite(name, getattr(self, name))
+        if (
+            not isinstance(self.hidden, tuple)
+            or len(self.hidden) == 0
+            or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in self.hidden)
+        ):
+            raise ValueError(
+                f"SACConfig.hidden must be a non-empty tuple of positive ints, got {self.hidden!r}"
+            )
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(
+                f"SACConfig.activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}"
+            )
+        if not isinstance(self.gamma, (int, float)) or not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"SACConfig.gamma must be in (0, 1], got {self.gamma!r}")
+        if not isinstance(self.tau, (int, float)) or not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"SACConfig.tau must be in (0, 1], got {self.tau!r}")
+        if not isinstance(self.target_entropy, (int, float)) or not math.isfinite(self.target_entropy):
+            raise ValueError(
+                f"SACConfig.target_entropy must be a finite number, got {self.target_entropy!r}"
+            )
+        if (
+            not isinstance(self.batch_size, int)
+            or isinstance(self.batch_size, bool)
+            or self.batch_size <= 0
+        ):
+            raise ValueError(f"SACConfig.batch_size must be an int > 0, got {self.batch_size!r}")
+        if not self.log_std_min < self.log_std_max:
+            raise ValueError(
+                "SACConfig.log_std_min must be < log_std_max, "
+                f"got {self.log_std_min!r} >= {self.log_std_max!r}"
+            )
+
+
+# --------------------------------------------------------------------------- state
+
+
+@struct.dataclass
+class SACState:
+    """Everything SAC learns or accumulates; a pytree, so it can be vmapped over seeds."""
+
+    actor_params: PyTree
+    critic_params: PyTree
+    target_critic_params: PyTree
+    log_alpha: jax.Array
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    alpha_opt_state: optax.OptState
+    step: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class SAC:
+    """Static SAC spec: config and sizes; builds modules and optimisers on demand.
+
+    Frozen and hashable, so it can be closed over or passed as a static jit
+    argument. Methods are thin wrappers over the module-level pure functions.
+    """
+
+    config: SACConfig
+    obs_size: int
+    action_size: int
+
+    def __post_init__(self) -> None:
+        for name in ("obs_size", "action_size"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+                raise ValueError(f"SAC.{name} must be an int > 0, got {value!r}")
+
+    @property
+    def actor(self) -> GaussianActor:
+        c = self.config
+        return GaussianActor(c.hidden, self.action_size, c.activation, c.log_std_min, c.log_std_max)
+
+    @property
+    def critic(self) -> TwinQ:
+        return TwinQ(self.config.hidden, self.config.activation)
+
+    @property
+    def actor_optimizer(self) -> optax.GradientTransformation:
+        return optax.adam(self.config.actor_lr)
+
+    @property
+    def critic_optimizer(self) -> optax.GradientTransformation:
+        return optax.adam(self.config.critic_lr)
+
+    @property
+    def alpha_optimizer(self) -> optax.GradientTransformation:
+        return optax.adam(self.config.alpha_lr)
+
+    # Convenience: the pure functions below with this spec bound.
+    def init(self, key: jax.Array) -> SACState:
+        return init(self.config, key, self.obs_size, self.action_size)
+
+    def gaussian(self, actor_params: PyTree, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return actor_gaussian(self, actor_params, obs)
+
+    def act(self, actor_params: PyTree, obs: jax.Array, key: jax.Array):
+        return sample_action(self, actor_params, obs, key)
+
+    def deterministic_action(self, actor_params: PyTree, obs: jax.Array) -> jax.Array:
+        return deterministic_action(self, actor_params, obs)
+
+    def update(self, state: SACState, batch: Batch, key: jax.Array) -> tuple[SACState, Metrics]:
+        return update(self, state, batch, key)
+
+    def update_many(
+        self,
+        state: SACState,
+        sample_fn: Callable[[jax.Array], Batch],
+        key: jax.Array,
+        num_updates: int,
+    ) -> tuple[SACState, Metrics]:
+        return update_many(self, state, sample_fn, key, num_updates)
+
+
+def make_sac(config: SACConfig, obs_size: int, action_size: int) -> SAC:
+    """The static spec to close over in jit (``sac.init``, ``sac.act``, ``sac.update``...)."""
+    return SAC(config, obs_size, action_size)
+
+
+def init(config: SACConfig, key: jax.Array, obs_size: int, action_size: int) -> SACState:
+    """Fresh parameters and optimiser states; the target critic starts as a copy."""
+    sac = SAC(config, obs_size, action_size)
+    actor_key, critic_key = jax.random.split(key)
+    obs = jnp.zeros((1, obs_size), jnp.float32)
+    action = jnp.zeros((1, action_size), jnp.float32)
+    actor_params = sac.actor.init(actor_key, obs)
+    critic_params = sac.critic.init(critic_key, obs, action)
+    log_alpha = jnp.asarray(math.log(config.init_alpha), jnp.float32)
+    return SACState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=jax.tree_util.tree_map(jnp.copy, critic_params),
+        log_alpha=log_alpha,
+        actor_opt_state=sac.actor_optimizer.init(actor_params),
+        critic_opt_state=sac.critic_optimizer.init(critic_params),
+        alpha_opt_state=sac.alpha_optimizer.init(log_alpha),
+        step=jnp.zeros((), jnp.int32),
+    )
+
+
+# --------------------------------------------------------------------------- policy
+
+
+def actor_gaussian(sac: SAC, actor_params: PyTree, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The PRE-tanh diagonal Gaussian ``(mean, std)``; the fusion controller needs it unsquashed."""
+    return sac.actor.apply(actor_params, obs)
+
+
+def squashed_gaussian(mean: jax.Array, std: jax.Array) -> distrax.Distribution:
+    """tanh(N(mean, diag std²)); its log_prob includes the tanh Jacobian correction.
+
+    Shared with the fusion controller, which squashes a fused Gaussian the same way.
+    """
+    return distrax.Transformed(
+        distrax.MultivariateNormalDiag(mean, std), distrax.Block(distrax.Tanh(), 1)
+    )
+
+
+def sample_action(
+    sac: SAC, actor_params: PyTree, obs: jax.Array, key: jax.Array
+) -> tuple[jax.Array, jax.Array, tuple[jax.Array, jax.Array]]:
+    """Reparameterised tanh-Gaussian sample: ``(action, log_prob, (mean, std))``.
+
+    The log-prob comes from the pre-tanh sample (no atanh), so it stays
+    accurate when the action saturates near ±1.
+    """
+    mean, std = actor_gaussian(sac, actor_params, obs)
+    action, log_prob = squashed_gaussian(mean, std).sample_and_log_prob(seed=key)
+    return action, log_prob, (mean, std)
+
+
+def deterministic_action(sac: SAC, actor_params: PyTree, obs: jax.Array) -> jax.Array:
+    """tanh(mean): the evaluation action."""
+    mean, _ = actor_gaussian(sac, actor_params, obs)
+    return jnp.tanh(mean)
+
+
+# --------------------------------------------------------------------------- losses
+
+
+def _field(batch: Batch, name: str) -> jax.Array:
+    """Read a batch field from a Mapping or an attribute container."""
+    return batch[name] if isinstance(batch, Mapping) else getattr(batch, name)
+
+
+def _per_row(x: jax.Array) -> jax.Array:
+    """Reward/done as shape (B,), accepting (B,) or (B, 1)."""
+    x = jnp.asarray(x, jnp.float32)
+    return x[..., 0] if x.ndim == 2 and x.shape[-1] == 1 else x
+
+
+def soft_td_target(
+    reward: jax.Array,
+    done: jax.Array,
+    next_q: jax.Array,
+    next_log_prob: jax.Array,
+    alpha: jax.Array,
+    gamma: float,
+) -> jax.Array:
+    """y = r + γ (1 - done) (min_i Q'_i - α log π); ``done`` = terminated only, not truncated.
+
+    ``next_q`` has shape (num_critics, B).
+    """
+    soft_value = jnp.min(next_q, axis=0) - alpha * next_log_prob
+    return reward + gamma * (1.0 - done) * soft_value
+
+
+def critic_loss(
+    sac: SAC,
+    critic_params: PyTree,
+    target_critic_params: PyTree,
+    actor_params: PyTree,
+    log_alpha: jax.Array,
+    batch: Batch,
+    key: jax.Array,
+) -> tuple[jax.Array, Metrics]:
+    """J_Q = Σ_i ½ mean_B (Q_i(s, a) - y)², y from the target critics at a' ~ π(·|s').
+
+    ``key`` is used directly to draw a'. The target is a constant (stop_gradient).
+    """
+    reward = _per_row(_field(batch, "reward"))
+    done = _per_row(_field(batch, "done"))
+    next_action, next_log_prob, _ = sample_action(sac, actor_params, _field(batch, "next_obs"), key)
+    next_q = sac.critic.apply(target_critic_params, _field(batch, "next_obs"), next_action)
+    alpha = jnp.exp(log_alpha)
+    target = jax.lax.stop_gradient(
+        soft_td_target(reward, done, next_q, next_log_prob, alpha, sac.config.gamma)
+    )
+    q = sac.critic.apply(critic_params, _field(batch, "obs"), _field(batch, "action"))
+    loss = 0.5 * jnp.sum(jnp.mean((q - target[None]) ** 2, axis=-1))
+    return loss, {"q_mean": jnp.mean(q), "target_mean": jnp.mean(target)}
+
+
+def actor_loss(
+    sac: SAC,
+    actor_params: PyTree,
+    critic_params: PyTree,
+    log_alpha: jax.Array,
+    obs: jax.Array,
+    key: jax.Array,
+) -> tuple[jax.Array, Metrics]:
+    """J_π = mean_B (α log π(a|s) - min_i Q_i(s, a)), a reparameterised from ``key``.
+
+    Gradients flow through the action into the actor only (critic params and α
+    are held fixed by the caller differentiating w.r.t. ``actor_params``).
+    """
+    action, log_prob, _ = sample_action(sac, actor_params, obs, key)
+    q = jnp.min(sac.critic.apply(critic_params, obs, action), axis=0)
+    alpha = jax.lax.stop_gradient(jnp.exp(log_alpha))
+    loss = jnp.mean(alpha * log_prob - q)
+    return loss, {"log_prob": log_prob, "entropy": -jnp.mean(log_prob)}
+
+
+def alpha_loss(log_alpha: jax.Array, log_prob: jax.Array, target_entropy: float) -> jax.Array:
+    """J_α = mean(-log α (log π + H̄)): α grows when the entropy -log π is below H̄.
+
+    Parameterised by log α so α stays positive under unconstrained Adam steps.
+    """
+    return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + target_entropy))
+
+
+def polyak_update(target: PyTree, online: PyTree, tau: float) -> PyTree:
+    """θ' ← (1 - τ) θ' + τ θ: the slowly moving target critic."""
+    return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+
+
+# --------------------------------------------------------------------------- update
+
+
+def update(sac: SAC, state: SACState, batch: Batch, key: jax.Array) -> tuple[SACState, Metrics]:
+    """One SAC step: critic, then actor (on the new critic), then α, then polyak target.
+
+    The α step uses the log-probs drawn in the actor step (pre-update actor).
+    """
+    critic_key, actor_key = jax.random.split(key)
+
+    (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, argnums=1, has_aux=True)(
+        sac,
+        state.critic_params,
+        state.target_critic_params,
+        state.actor_params,
+        state.log_alpha,
+        batch,
+        critic_key,
+    )
+    c_updates, critic_opt_state = sac.critic_optimizer.update(
+        c_grads, state.critic_opt_state, state.critic_params
+    )
+    critic_params = optax.apply_updates(state.critic_params, c_updates)
+
+    (a_loss, a_aux), a_grads = jax.value_and_grad(actor_loss, argnums=1, has_aux=True)(
+        sac, state.actor_params, critic_params, state.log_alpha, _field(batch, "obs"), actor_key
+    )
+    a_updates, actor_opt_state = sac.actor_optimizer.update(
+        a_grads, state.actor_opt_state, state.actor_params
+    )
+    actor_params = optax.apply_updates(state.actor_params, a_updates)
+
+    al_loss, al_grad = jax.value_and_grad(alpha_loss)(
+        state.log_alpha, a_aux["log_prob"], sac.config.target_entropy
+    )
+    al_updates, alpha_opt_state = sac.alpha_optimizer.update(
+        al_grad, state.alpha_opt_state, state.log_alpha
+    )
+    log_alpha = optax.apply_updates(state.log_alpha, al_updates)
+
+    new_state = SACState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=polyak_update(
+            state.target_critic_params, critic_params, sac.config.tau
+        ),
+        log_alpha=log_alpha,
+        actor_opt_state=actor_opt_state,
+        critic_opt_state=critic_opt_state,
+        alpha_opt_state=alpha_opt_state,
+        step=state.step + 1,
+    )
+    metrics = {
+        "critic_loss": c_loss,
+        "actor_loss": a_loss,
+        "alpha_loss": al_loss,
+        "alpha": jnp.exp(log_alpha),
+        "entropy": a_aux["entropy"],
+        "q_mean": c_aux["q_mean"],
+    }
+    return new_state, metrics
+
+
+def update_many(
+    sac: SAC,
+    state: SACState,
+    sample_fn: Callable[[jax.Array], Batch],
+    key: jax.Array,
+    num_updates: int,
+) -> tuple[SACState, Metrics]:
+    """``num_updates`` (static G) SAC steps in one ``lax.scan``, a fresh batch each.
+
+    ``sample_fn(key) -> batch`` typically closes over the replay buffer(s), e.g.
+    ``lambda k: replay.sample_mixed(env_buf, model_buf, k, bs, ratio)[0]``.
+    Returns the final state and metrics stacked along a leading (G,) axis.
+    """
+
+    def body(carry: SACState, step_key: jax.Array):
+        sample_key, update_key = jax.random.split(step_key)
+        return update(sac, carry, sample_fn(sample_key), update_key)
+
+    return jax.lax.scan(body, state, jax.random.split(key, num_updates))

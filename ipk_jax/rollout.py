@@ -1,0 +1,74 @@
+"""Running a policy on the simulated robot, episode by episode, from the host.
+
+Used by the basic controller's main job and by evaluation; training loops run inside jit instead.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ipk_jax.envs import ContinuumEnv
+
+Policy = Callable[[jax.Array, jax.Array], jax.Array]  # (obs, key) -> action
+
+
+@dataclasses.dataclass
+class EpisodeStats:
+    episode: int
+    episode_return: float
+    task_length: int
+    waypoints: int
+    outcome: str  # "truncated", "lost", "finished" or "nonfinite"
+
+
+class EnvRunner:
+    """Runs episodes on the host with the env's shared jitted step and a jitted policy
+    (kept apart so that the expensive env step compiles once for every host loop)."""
+
+    def __init__(self, env: ContinuumEnv, policy: Policy):
+        self.env = env
+        self.policy = jax.jit(policy)
+
+    def episode(self, key: jax.Array, index: int = 0, on_step: Callable[[], None] | None = None) -> EpisodeStats:
+        reset_key, key = jax.random.split(key)
+        state = self.env.jit_reset(reset_key)
+        total, steps = 0.0, 0
+        while True:
+            key, sub = jax.random.split(key)
+            action = self.policy(state.obs, sub)
+            state, _, reward, terminated, truncated, info = self.env.jit_step(state, action)
+            total += float(reward)
+            steps += 1
+            if on_step is not None:
+                on_step()
+            if bool(terminated) or bool(truncated):
+                break
+        if bool(info["nonfinite"]):
+            outcome = "nonfinite"
+        elif bool(info["finished"]):
+            outcome = "finished"
+        elif bool(info["lost"]):
+            outcome = "lost"
+        else:
+            outcome = "truncated"
+        return EpisodeStats(index, total, steps, int(state.waypoint), outcome)
+
+
+def env_step_fn(env: ContinuumEnv, key: jax.Array):
+    """Host callables `reset() -> obs` and `step(action) -> obs` over one env, for calibration."""
+    reset, step = env.jit_reset, env.jit_step
+    holder = {}
+
+    def do_reset():
+        holder["state"] = reset(key)
+        return np.asarray(holder["state"].obs)
+
+    def do_step(action):
+        holder["state"], obs, *_ = step(holder["state"], jnp.asarray(action, jnp.float32))
+        return np.asarray(obs)
+
+    return do_reset, do_step
