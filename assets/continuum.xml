@@ -3,7 +3,7 @@
   <option timestep="0.05" integrator="implicitfast" gravity="0 0 -0.981">
     <flag contact="disable"/>
   </option>
-  <visual><global offwidth="960" offheight="720"/><quality shadowsize="1024"/></visual>
+  <visual><global offwidth="960" offheight="720"/><quality shadowsize="1024"/><headlight ambient="0.3 0.3 0.3"/></visual>
   <default>
     <default class="bend"><joint stiffness="0.5" damping="1" armature="0.002"/></default>
     <geom contype="0" conaffinity="0" density="1000"/>
@@ -13,19 +13,20 @@
     <material name="grid" texture="grid" texrepeat="6 6"/>
   </asset>
   <worldbody>
-    <light pos="0 0 7.12" dir="0 0 -1" diffuse="0.8 0.8 0.8"/>
+    <light pos="0 0 7.12" dir="0 0 -1" diffuse="0.6 0.6 0.6"/>
+    <light pos="4 -4 1" dir="-1 1 0" diffuse="0.5 0.5 0.5" castshadow="false"/>
     <geom name="floor" type="plane" pos="0 0 -0.5" size="5 5 0.1" material="grid"/>
-    <camera name="side" pos="6 -6 2.56" xyaxes="1 1 0 -0.3 0.3 1" fovy="45"/>
+    <camera name="side" pos="6 -6 2.56" xyaxes="1 1 0 0 0 1" fovy="45"/>
     <body name="base" pos="0 0 5.12">
       <geom type="capsule" fromto="0 0 0 0 0 -0.12" size="0.045" rgba="0.3 0.3 0.35 1"/>
-      <site name="m1p_0" pos="0 0.045 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
-      <site name="m1n_0" pos="0 -0.045 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
-      <site name="m2p_0" pos="0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
-      <site name="m2n_0" pos="-0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
-      <site name="m3p_0" pos="0 0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-      <site name="m3n_0" pos="0 -0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-      <site name="m4p_0" pos="0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-      <site name="m4n_0" pos="-0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+      <site name="m1p_0" pos="0 0.008 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
+      <site name="m1n_0" pos="0 -0.008 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
+      <site name="m2p_0" pos="0.008 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
+      <site name="m2n_0" pos="-0.008 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
+      <site name="m3p_0" pos="0 0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+      <site name="m3n_0" pos="0 -0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+      <site name="m4p_0" pos="0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+      <site name="m4n_0" pos="-0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
       <body name="link1" pos="0 0 -0.12">
         <joint name="hx1" type="hinge" axis="1 0 0" class="bend"/>
         <joint name="hy1" type="hinge" axis="0 1 0" class="bend"/>
@@ -34,10 +35,10 @@
         <site name="m1n_1" pos="0 -0.045 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
         <site name="m2p_1" pos="0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
         <site name="m2n_1" pos="-0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
-        <site name="m3p_1" pos="0 0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-        <site name="m3n_1" pos="0 -0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-        <site name="m4p_1" pos="0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-        <site name="m4n_1" pos="-0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+        <site name="m3p_1" pos="0 0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+        <site name="m3n_1" pos="0 -0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+        <site name="m4p_1" pos="0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+        <site name="m4n_1" pos="-0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
         <body name="link2" pos="0 0 -0.12">
           <joint name="hx2" type="hinge" axis="1 0 0" class="bend"/>
           <joint name="hy2" type="hinge" axis="0 1 0" class="bend"/>
@@ -46,10 +47,10 @@
           <site name="m1n_2" pos="0 -0.045 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
           <site name="m2p_2" pos="0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
           <site name="m2n_2" pos="-0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
-          <site name="m3p_2" pos="0 0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-          <site name="m3n_2" pos="0 -0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-          <site name="m4p_2" pos="0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-          <site name="m4n_2" pos="-0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+          <site name="m3p_2" pos="0 0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+          <site name="m3n_2" pos="0 -0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+          <site name="m4p_2" pos="0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+          <site name="m4n_2" pos="-0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
           <body name="link3" pos="0 0 -0.12">
             <joint name="hx3" type="hinge" axis="1 0 0" class="bend"/>
             <joint name="hy3" type="hinge" axis="0 1 0" class="bend"/>
@@ -58,10 +59,10 @@
             <site name="m1n_3" pos="0 -0.045 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
             <site name="m2p_3" pos="0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
             <site name="m2n_3" pos="-0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
-            <site name="m3p_3" pos="0 0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-            <site name="m3n_3" pos="0 -0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-            <site name="m4p_3" pos="0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-            <site name="m4n_3" pos="-0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+            <site name="m3p_3" pos="0 0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+            <site name="m3n_3" pos="0 -0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+            <site name="m4p_3" pos="0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+            <site name="m4n_3" pos="-0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
             <body name="link4" pos="0 0 -0.12">
               <joint name="hx4" type="hinge" axis="1 0 0" class="bend"/>
               <joint name="hy4" type="hinge" axis="0 1 0" class="bend"/>
@@ -70,10 +71,10 @@
               <site name="m1n_4" pos="0 -0.045 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
               <site name="m2p_4" pos="0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
               <site name="m2n_4" pos="-0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
-              <site name="m3p_4" pos="0 0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-              <site name="m3n_4" pos="0 -0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-              <site name="m4p_4" pos="0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-              <site name="m4n_4" pos="-0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+              <site name="m3p_4" pos="0 0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+              <site name="m3n_4" pos="0 -0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+              <site name="m4p_4" pos="0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+              <site name="m4n_4" pos="-0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
               <body name="link5" pos="0 0 -0.12">
                 <joint name="hx5" type="hinge" axis="1 0 0" class="bend"/>
                 <joint name="hy5" type="hinge" axis="0 1 0" class="bend"/>
@@ -82,10 +83,10 @@
                 <site name="m1n_5" pos="0 -0.045 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
                 <site name="m2p_5" pos="0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
                 <site name="m2n_5" pos="-0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
-                <site name="m3p_5" pos="0 0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                <site name="m3n_5" pos="0 -0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                <site name="m4p_5" pos="0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                <site name="m4n_5" pos="-0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                <site name="m3p_5" pos="0 0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                <site name="m3n_5" pos="0 -0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                <site name="m4p_5" pos="0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                <site name="m4n_5" pos="-0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
                 <body name="link6" pos="0 0 -0.12">
                   <joint name="hx6" type="hinge" axis="1 0 0" class="bend"/>
                   <joint name="hy6" type="hinge" axis="0 1 0" class="bend"/>
@@ -94,10 +95,10 @@
                   <site name="m1n_6" pos="0 -0.045 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
                   <site name="m2p_6" pos="0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
                   <site name="m2n_6" pos="-0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
-                  <site name="m3p_6" pos="0 0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                  <site name="m3n_6" pos="0 -0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                  <site name="m4p_6" pos="0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                  <site name="m4n_6" pos="-0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                  <site name="m3p_6" pos="0 0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                  <site name="m3n_6" pos="0 -0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                  <site name="m4p_6" pos="0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                  <site name="m4n_6" pos="-0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
                   <body name="link7" pos="0 0 -0.12">
                     <joint name="hx7" type="hinge" axis="1 0 0" class="bend"/>
                     <joint name="hy7" type="hinge" axis="0 1 0" class="bend"/>
@@ -106,10 +107,10 @@
                     <site name="m1n_7" pos="0 -0.045 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
                     <site name="m2p_7" pos="0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
                     <site name="m2n_7" pos="-0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
-                    <site name="m3p_7" pos="0 0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                    <site name="m3n_7" pos="0 -0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                    <site name="m4p_7" pos="0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                    <site name="m4n_7" pos="-0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                    <site name="m3p_7" pos="0 0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                    <site name="m3n_7" pos="0 -0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                    <site name="m4p_7" pos="0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                    <site name="m4n_7" pos="-0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
                     <body name="link8" pos="0 0 -0.12">
                       <joint name="hx8" type="hinge" axis="1 0 0" class="bend"/>
                       <joint name="hy8" type="hinge" axis="0 1 0" class="bend"/>
@@ -118,10 +119,10 @@
                       <site name="m1n_8" pos="0 -0.045 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
                       <site name="m2p_8" pos="0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
                       <site name="m2n_8" pos="-0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
-                      <site name="m3p_8" pos="0 0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                      <site name="m3n_8" pos="0 -0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                      <site name="m4p_8" pos="0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                      <site name="m4n_8" pos="-0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                      <site name="m3p_8" pos="0 0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                      <site name="m3n_8" pos="0 -0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                      <site name="m4p_8" pos="0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                      <site name="m4n_8" pos="-0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
                       <body name="link9" pos="0 0 -0.12">
                         <joint name="hx9" type="hinge" axis="1 0 0" class="bend"/>
                         <joint name="hy9" type="hinge" axis="0 1 0" class="bend"/>
@@ -130,10 +131,10 @@
                         <site name="m1n_9" pos="0 -0.045 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
                         <site name="m2p_9" pos="0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
                         <site name="m2n_9" pos="-0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
-                        <site name="m3p_9" pos="0 0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                        <site name="m3n_9" pos="0 -0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                        <site name="m4p_9" pos="0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                        <site name="m4n_9" pos="-0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                        <site name="m3p_9" pos="0 0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                        <site name="m3n_9" pos="0 -0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                        <site name="m4p_9" pos="0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                        <site name="m4n_9" pos="-0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
                         <body name="link10" pos="0 0 -0.12">
                           <joint name="hx10" type="hinge" axis="1 0 0" class="bend"/>
                           <joint name="hy10" type="hinge" axis="0 1 0" class="bend"/>
@@ -142,10 +143,10 @@
                           <site name="m1n_10" pos="0 -0.045 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
                           <site name="m2p_10" pos="0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
                           <site name="m2n_10" pos="-0.045 0 -0.12" size="0.008" rgba="0.9 0.6 0.1 1"/>
-                          <site name="m3p_10" pos="0 0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                          <site name="m3n_10" pos="0 -0.06 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                          <site name="m4p_10" pos="0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
-                          <site name="m4n_10" pos="-0.06 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                          <site name="m3p_10" pos="0 0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                          <site name="m3n_10" pos="0 -0.008 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                          <site name="m4p_10" pos="0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
+                          <site name="m4n_10" pos="-0.008 0 -0.12" size="0.008" rgba="0.1 0.6 0.9 1"/>
                           <body name="link11" pos="0 0 -0.12">
                             <joint name="hx11" type="hinge" axis="1 0 0" class="bend"/>
                             <joint name="hy11" type="hinge" axis="0 1 0" class="bend"/>

@@ -17,6 +17,10 @@ ARMATURE = 0.002  # a small rotor inertia keeps the light tip links well-conditi
 GRAVITY = 0.981
 TIMESTEP = 0.05  # 4 substeps per 0.2 s control step: tip within 0.7% of a 4x finer reference
 TENDON_RADIUS = (0.045, 0.06)  # routing radius of section 1 / section 2 tendons
+# Section 2 tendons cross section 1 close to its axis, so bending section 1 barely changes their
+# length: without this, section 2's held tendons bend it back and section 1's motors only shift
+# the tip sideways, with an image response that even reverses sign as the robot settles.
+PASS_THROUGH_RADIUS = 0.008
 TENDON_KP = 200.0  # servo stiffness of each tendon (N per unit of length)
 TENDON_FORCE = 60.0  # tendons only pull: force range [-TENDON_FORCE, 0]
 TARGET_RADIUS = 0.06
@@ -46,8 +50,9 @@ def tendon_sites(link: int) -> list[str]:
         last = LINKS_PER_SECTION * (section + 1)
         if link > last:
             continue
+        radius = TENDON_RADIUS[section] if link > LINKS_PER_SECTION * section else PASS_THROUGH_RADIUS
         for side, sign in SIDES.items():
-            x, y = _site_xy(axis, sign, TENDON_RADIUS[section])
+            x, y = _site_xy(axis, sign, radius)
             out.append(
                 f'<site name="m{motor}{side}_{link}" pos="{_fmt(x, y, -LINK_LENGTH)}" size="0.008" '
                 f'rgba="{"0.9 0.6 0.1 1" if section == 0 else "0.1 0.6 0.9 1"}"/>'
@@ -114,7 +119,7 @@ def continuum_xml() -> str:
             f'  <option timestep="{TIMESTEP:g}" integrator="implicitfast" gravity="0 0 {-GRAVITY:g}">',
             '    <flag contact="disable"/>',
             "  </option>",
-            '  <visual><global offwidth="960" offheight="720"/><quality shadowsize="1024"/></visual>',
+            '  <visual><global offwidth="960" offheight="720"/><quality shadowsize="1024"/><headlight ambient="0.3 0.3 0.3"/></visual>',
             "  <default>",
             f'    <default class="bend"><joint stiffness="{STIFFNESS:g}" damping="{DAMPING:g}" armature="{ARMATURE:g}"/></default>',
             '    <geom contype="0" conaffinity="0" density="1000"/>',
@@ -124,9 +129,11 @@ def continuum_xml() -> str:
             '    <material name="grid" texture="grid" texrepeat="6 6"/>',
             "  </asset>",
             "  <worldbody>",
-            f'    <light pos="0 0 {BASE_HEIGHT + 2:.6g}" dir="0 0 -1" diffuse="0.8 0.8 0.8"/>',
+            f'    <light pos="0 0 {BASE_HEIGHT + 2:.6g}" dir="0 0 -1" diffuse="0.6 0.6 0.6"/>',
+            # lit from the side too, so the target is not in the robot's shadow in the tip image
+            '    <light pos="4 -4 1" dir="-1 1 0" diffuse="0.5 0.5 0.5" castshadow="false"/>',
             '    <geom name="floor" type="plane" pos="0 0 -0.5" size="5 5 0.1" material="grid"/>',
-            f'    <camera name="side" pos="6 -6 {BASE_HEIGHT * 0.5:.6g}" xyaxes="1 1 0 -0.3 0.3 1" fovy="45"/>',
+            f'    <camera name="side" pos="6 -6 {BASE_HEIGHT * 0.5:.6g}" xyaxes="1 1 0 0 0 1" fovy="45"/>',
             *base,
             '    <body name="target" mocap="true" pos="0 0 0">',
             f'      <geom type="sphere" size="{TARGET_RADIUS:g}" rgba="1 0 0 1"/>',

@@ -58,17 +58,20 @@ class EnvRunner:
         return EpisodeStats(index, total, steps, int(state.waypoint), outcome)
 
 
-def env_step_fn(env: ContinuumEnv, key: jax.Array):
-    """Host callables `reset() -> obs` and `step(action) -> obs` over one env, for calibration."""
-    reset, step = env.jit_reset, env.jit_step
+def calibration_fns(env: ContinuumEnv, key: jax.Array):
+    """Host callables `reset() -> obs` and `step(action) -> obs` for calibrating the prior on the
+    simulator. The target is held at the route's start (under the resting tip) instead of moving on
+    when centred, so the image moves only because the robot does."""
+    hold_target = jax.jit(lambda state: env.set_waypoint(state, 0))
     holder = {}
 
     def do_reset():
-        holder["state"] = reset(key)
+        holder["state"] = env.jit_reset(key)
         return np.asarray(holder["state"].obs)
 
     def do_step(action):
-        holder["state"], obs, *_ = step(holder["state"], jnp.asarray(action, jnp.float32))
-        return np.asarray(obs)
+        state, *_ = env.jit_step(holder["state"], jnp.asarray(action, jnp.float32))
+        holder["state"] = hold_target(state)
+        return np.asarray(holder["state"].obs)
 
     return do_reset, do_step

@@ -82,7 +82,7 @@ def run_sim(cmd: SimCommand) -> pathlib.Path:
 
     from ipk_jax.envs import ContinuumEnv
     from ipk_jax.priors import basic_action, calibrate
-    from ipk_jax.rollout import EnvRunner, env_step_fn
+    from ipk_jax.rollout import EnvRunner, calibration_fns
     from ipk_jax.rundir import RunDir
 
     run = RunDir(cmd.run.dir) if cmd.run.dir else RunDir.create(cmd.run.root, f"{cmd.algo}-sim")
@@ -93,7 +93,7 @@ def run_sim(cmd: SimCommand) -> pathlib.Path:
     env = ContinuumEnv(cmd.env)
     print(f"run directory: {run.path}\ncompiling the environment step (cached after the first run)...", flush=True)
     t0 = time.perf_counter()
-    calibration = calibrate(*env_step_fn(env, calib_key), drive_steps=cmd.prior.drive_steps, threshold=cmd.prior.threshold)
+    calibration = calibrate(*calibration_fns(env, calib_key), drive_steps=cmd.prior.drive_steps, threshold=cmd.prior.threshold)
     print(f"calibrated the prior in {time.perf_counter() - t0:.1f} s:\n{calibration.table}", flush=True)
     run.write_json("prior.json", {"table": calibration.table, "response": calibration.response})
 

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import os
 
+# mujoco reads MUJOCO_GL when it is first imported (by ipk_jax.envs below): EGL, software-rendered
+# by Mesa where there is no GPU. CI may export another backend first.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from ipk_jax import compile_cache
 
 compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))

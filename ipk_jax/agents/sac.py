@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from collections.abc import Mapping
 from typing import Any, Callable
 
@@ -47,7 +48,12 @@ BATCH_FIELDS = ("obs", "action", "reward", "next_obs", "done")
 
 
 def _positive_finite(name: str, value: float) -> None:
-    if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+    if (
+        not isinstance(value, numbers.Real)
+        or isinstance(value, bool)
+        or not math.isfinite(value)
+        or value <= 0
+    ):
         raise ValueError(f"SACConfig.{name} must be a finite number > 0, got {value!r}")
 
 
@@ -69,9 +75,14 @@ class SACConfig:
     log_std_max: float = LOG_STD_MAX
 
     def __post_init__(self) -> None:
-        # Lists are not hashable; the config must be, to be a static jit argument.
-        if isinstance(self.hidden, list):
-            object.__setattr__(self, "hidden", tuple(self.hidden))
+        # Lists (and numpy ints) would make the config unhashable or odd as a
+        # static jit argument; normalise integer-like values to plain ints.
+        if isinstance(self.hidden, (list, tuple)) and all(
+            isinstance(h, numbers.Integral) and not isinstance(h, bool) for h in self.hidden
+        ):
+            object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        if isinstance(self.batch_size, numbers.Integral) and not isinstance(self.batch_size, bool):
+            object.__setattr__(self, "batch_size", int(self.batch_size))
         self.validate()
 
     def validate(self) -> None:

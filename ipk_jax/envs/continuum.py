@@ -237,6 +237,15 @@ class ContinuumEnv:
         info = dict(info, final_obs=obs)
         return state, state.obs, reward, terminated, truncated, info
 
+    def set_waypoint(self, state: EnvState, index) -> EnvState:
+        """Move the target to waypoint `index` of the state's route and observe it (used to start
+        from an off-centre target)."""
+        index = jnp.asarray(index, jnp.int32)
+        target = state.route[index]
+        data = self._place_target(state.data, target)
+        seen = self._observe(data, target, state.ref_distance)
+        return state.replace(data=data, waypoint=index, obs=self._obs_vector(seen.w, seen.l, seen.h, state.setpoint))
+
     # -------------------------------------------------------------------------------- helpers
     def camera_pose(self, data: mjx.Data):
         """World position and rotation matrix of the tip camera for the data's current qpos."""

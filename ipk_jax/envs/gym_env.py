@@ -88,7 +88,7 @@ def _jax_env(config: EnvConfig) -> ContinuumEnv:
 def _single_fns(config: EnvConfig):
     """`(reset, step)` jitted once per config; the same programs as `jax.jit(env.reset/step)`."""
     env = _jax_env(config)
-    return jax.jit(env.reset), jax.jit(env.step)
+    return env.jit_reset, env.jit_step
 
 
 @functools.lru_cache(maxsize=8)

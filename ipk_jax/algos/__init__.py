@@ -1,0 +1,10 @@
+"""Learning algorithms behind one interface, so the jitted simulator loop and the host loop
+(gymnasium envs, the real robot) run any of them with the same functions.
+
+An algorithm is a frozen object with pure methods:
+  init(key) -> state
+  act(state, obs, key, env_steps) -> action            (batched obs, actions in [-1, 1])
+  observe(state, transition, key, env_steps) -> (state, metrics)   (store, then learn)
+  eval_act(state, obs) -> action                       (deterministic)
+`transition` is a dict of batched arrays: obs, action, reward, next_obs, done (terminated).
+"""

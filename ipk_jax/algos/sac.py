@@ -1,0 +1,100 @@
+"""SAC as an algorithm of the trainer: a replay buffer plus G gradient updates per env step."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from ipk_jax import replay
+from ipk_jax.agents import sac as sac_lib
+
+
+@dataclasses.dataclass(frozen=True)
+class SACAlgoConfig:
+    """SAC's data handling around its networks."""
+
+    replay_capacity: int = 1_000_000
+    """Transitions kept in the replay buffer."""
+    initial_exploration: int = 600
+    """Env steps of uniform random actions before the policy acts."""
+    updates_per_step: int = 20
+    """G: SAC gradient updates per env step (per batch of env steps)."""
+    learning_starts: int = 600
+    """Env steps before the first gradient update."""
+
+    def __post_init__(self):
+        for name in ("replay_capacity", "updates_per_step"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"sac_algo.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("initial_exploration", "learning_starts"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"sac_algo.{name} must be >= 0, got {getattr(self, name)}")
+
+
+@struct.dataclass
+class SACAlgoState:
+    sac: sac_lib.SACState
+    buffer: replay.ReplayBuffer
+
+
+def example_transition(obs_size: int, action_size: int) -> dict:
+    return {
+        "obs": jnp.zeros(obs_size),
+        "action": jnp.zeros(action_size),
+        "reward": jnp.zeros(()),
+        "next_obs": jnp.zeros(obs_size),
+        "done": jnp.zeros(()),
+    }
+
+
+def mean_metrics(metrics: dict) -> dict:
+    """Average the (G,)-stacked metrics of one `update_many`."""
+    return jax.tree.map(jnp.mean, metrics)
+
+
+@dataclasses.dataclass(frozen=True)
+class SACAlgo:
+    sac_config: sac_lib.SACConfig
+    config: SACAlgoConfig
+    obs_size: int
+    action_size: int
+
+    @property
+    def sac(self) -> sac_lib.SAC:
+        return sac_lib.make_sac(self.sac_config, self.obs_size, self.action_size)
+
+    def init(self, key: jax.Array) -> SACAlgoState:
+        buffer = replay.init(example_transition(self.obs_size, self.action_size), self.config.replay_capacity)
+        return SACAlgoState(sac=self.sac.init(key), buffer=buffer)
+
+    def act(self, state: SACAlgoState, obs: jax.Array, key: jax.Array, env_steps) -> jax.Array:
+        explore_key, policy_key = jax.random.split(key)
+        uniform = jax.random.uniform(explore_key, obs.shape[:-1] + (self.action_size,), minval=-1.0, maxval=1.0)
+        policy, _, _ = self.sac.act(state.sac.actor_params, obs, policy_key)
+        return jnp.where(env_steps < self.config.initial_exploration, uniform, policy)
+
+    def eval_act(self, state: SACAlgoState, obs: jax.Array) -> jax.Array:
+        return self.sac.deterministic_action(state.sac.actor_params, obs)
+
+    def learn(self, sac_state, sample_fn, key, ready):
+        """G updates when `ready`, else nothing; returns the state and the mean metrics."""
+
+        def run(s):
+            s, metrics = self.sac.update_many(s, sample_fn, key, self.config.updates_per_step)
+            return s, mean_metrics(metrics)
+
+        def skip(s):
+            shapes = jax.eval_shape(run, s)[1]
+            return s, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+        sac_state, metrics = jax.lax.cond(ready, run, skip, sac_state)
+        return sac_state, dict(metrics, updated=ready.astype(jnp.float32))
+
+    def observe(self, state: SACAlgoState, transition: dict, key: jax.Array, env_steps):
+        buffer = replay.insert(state.buffer, transition)
+        batch = self.sac_config.batch_size
+        ready = (buffer.size >= batch) & (env_steps >= self.config.learning_starts)
+        sac_state, metrics = self.learn(state.sac, lambda k: replay.sample(buffer, k, batch), key, ready)
+        return SACAlgoState(sac=sac_state, buffer=buffer), metrics
