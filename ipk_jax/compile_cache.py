@@ -11,20 +11,30 @@ import pathlib
 DEFAULT_DIR = pathlib.Path(os.environ.get("IPK_JAX_CACHE", pathlib.Path.home() / ".cache" / "ipk_jax" / "xla"))
 
 
-def configure_xla_flags() -> None:
+def configure_xla_flags(fast_compile: bool = False) -> None:
     """Set XLA CPU flags before jax initialises its backend.
 
     The fusion emitters of XLA:CPU compile the MJX step far more slowly (and batched MJX
-    programs sometimes not in minutes); the classic emitters are used instead.
+    programs sometimes not in minutes); the classic emitters are used instead. `fast_compile`
+    also turns LLVM's optimisations off: the env step then compiles in about 60% of the time and
+    runs about 10% slower, the better trade for tests and short runs.
     """
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_use_fusion_emitters" not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_use_fusion_emitters=false").strip()
+        flags += " --xla_cpu_use_fusion_emitters=false"
+    if fast_compile and "xla_backend_optimization_level" not in flags:
+        flags += " --xla_backend_optimization_level=0"
+    os.environ["XLA_FLAGS"] = flags.strip()
 
 
-def enable(cache_dir: str | os.PathLike | None = None) -> pathlib.Path:
-    """Turn on the persistent compilation cache (idempotent) and return its directory."""
-    configure_xla_flags()
+def enable(cache_dir: str | os.PathLike | None = None, fast_compile: bool | None = None) -> pathlib.Path:
+    """Turn on the persistent compilation cache (idempotent) and return its directory.
+
+    `fast_compile=None` reads the environment variable IPK_JAX_FAST_COMPILE (1 to turn it on).
+    """
+    if fast_compile is None:
+        fast_compile = os.environ.get("IPK_JAX_FAST_COMPILE", "0") == "1"
+    configure_xla_flags(fast_compile)
     import jax
 
     path = pathlib.Path(cache_dir or DEFAULT_DIR)

@@ -10,6 +10,8 @@ import os
 import pathlib
 from typing import Any, Iterable, Mapping
 
+import numpy as np
+
 
 def atomic_write_text(path: pathlib.Path, text: str) -> None:
     """Write `text` to `path` so that readers see either the old file or the whole new one."""
@@ -68,3 +70,233 @@ class RunDir:
         target = self.path / name
         atomic_write_text(target, buf.getvalue())
         return target
+
+
+# --------------------------------------------------------------------------------------------
+# metrics: CSV (the record) + TensorBoard (for watching a run live)
+
+
+def _scalar(value: Any) -> Any:
+    """A Python scalar for a CSV cell: numpy/jax 0-d arrays unwrapped; anything else must be a scalar."""
+    if hasattr(value, "item") and getattr(value, "size", 1) == 1 and getattr(value, "ndim", 0) == 0:
+        value = value.item()
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise TypeError(f"metrics must be scalars or strings, got {type(value).__name__}: {value!r}")
+
+
+def _parse_cell(text: str) -> Any:
+    """Inverse of how csv writes a scalar: int, float (nan/inf included), bool, else the string."""
+    for parse in (int, float):
+        try:
+            return parse(text)
+        except ValueError:
+            pass
+    if text in ("True", "False"):
+        return text == "True"
+    return text
+
+
+def _union_keys(rows: Iterable[Mapping[str, Any]]) -> list[str]:
+    keys: dict[str, None] = {}
+    for row in rows:
+        keys.update(dict.fromkeys(row))
+    return list(keys)
+
+
+def rows_to_csv(rows: Iterable[Mapping[str, Any]]) -> str:
+    """CSV text whose header is the union of the rows' keys in first-seen order; blank where missing."""
+    rows = list(rows)
+    buf = io.StringIO()
+    if rows:
+        writer = csv.DictWriter(buf, fieldnames=_union_keys(rows), restval="")
+        writer.writeheader()
+        writer.writerows(rows)
+    return buf.getvalue()
+
+
+def read_csv_rows(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """Rows of a metrics CSV with numbers parsed back; blank cells are left out of the row."""
+    with open(path, newline="", encoding="utf-8") as f:
+        return [{k: _parse_cell(v) for k, v in row.items() if v not in ("", None)} for row in csv.DictReader(f)]
+
+
+def _dir_of(run_dir: "RunDir | str | os.PathLike") -> pathlib.Path:
+    return pathlib.Path(run_dir.path if isinstance(run_dir, RunDir) else run_dir)
+
+
+class MetricsLogger:
+    """Per-epoch scalar metrics: `<run_dir>/<name>.csv`, rewritten atomically on every `log`, and
+    TensorBoard events under `<run_dir>/tb/<name>/`, flushed on every `log`.
+
+    The CSV is the record (plots and comparisons read it); rows may gain keys over time. With
+    `resume=True` the existing CSV is read back so the resumed run continues the same file; pass
+    `resume_step` (the checkpoint's value of `step_key`) to drop rows logged after that checkpoint,
+    which TensorBoard is told to discard as well (`purge_step`), so a resumed curve has no duplicates.
+    """
+
+    def __init__(
+        self,
+        run_dir: "RunDir | str | os.PathLike",
+        name: str = "metrics",
+        *,
+        step_key: str = "env_steps",
+        resume: bool = False,
+        resume_step: int | None = None,
+        tensorboard: bool = True,
+    ):
+        self.dir = _dir_of(run_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.name = name
+        self.step_key = step_key
+        self.csv_path = self.dir / f"{name}.csv"
+        self.rows: list[dict[str, Any]] = []
+        if resume and self.csv_path.exists():
+            self.rows = read_csv_rows(self.csv_path)
+            if resume_step is not None:
+                self.rows = [r for r in self.rows if not (step_key in r and r[step_key] > resume_step)]
+                atomic_write_text(self.csv_path, rows_to_csv(self.rows))
+        self.tb_dir = self.dir / "tb" / name
+        self._writer = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter  # only loaded when a logger is made
+
+            purge = resume_step + 1 if (resume and resume_step is not None) else None
+            self._writer = SummaryWriter(logdir=str(self.tb_dir), purge_step=purge, flush_secs=10**6)
+
+    def log(self, row: Mapping[str, Any]) -> dict[str, Any]:
+        """Append one row (scalars / strings), rewrite the CSV and send the numbers to TensorBoard.
+        The TensorBoard step is row[step_key], or the row's index when the row lacks it."""
+        clean = {str(k): _scalar(v) for k, v in row.items()}
+        clean = {k: v for k, v in clean.items() if v is not None}
+        self.rows.append(clean)
+        atomic_write_text(self.csv_path, rows_to_csv(self.rows))
+        if self._writer is not None:
+            step = clean.get(self.step_key, len(self.rows) - 1)
+            for key, value in clean.items():
+                if key != self.step_key and isinstance(value, (bool, int, float)):
+                    self._writer.add_scalar(key, float(value), global_step=int(step))
+            self._writer.flush()
+        return clean
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def __enter__(self) -> "MetricsLogger":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------------------------
+# plots (Agg through matplotlib.figure.Figure: no pyplot global state, no display needed)
+
+
+def _save_figure(fig: Any, png_path: str | os.PathLike) -> pathlib.Path:
+    """Write the figure as PNG to a temporary file, then rename it over `png_path`."""
+    path = pathlib.Path(png_path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def _series(rows: Iterable[Mapping[str, Any]], x: str, y: str) -> tuple[list[float], list[float]]:
+    """(x, y) pairs of the rows where both are numbers, sorted by x."""
+    pts = sorted(
+        (float(r[x]), float(r[y]))
+        for r in rows
+        if isinstance(r.get(x), (int, float)) and isinstance(r.get(y), (int, float))
+    )
+    return [p[0] for p in pts], [p[1] for p in pts]
+
+
+def plot_curves(
+    csv_path: str | os.PathLike,
+    png_path: str | os.PathLike,
+    x: str = "env_steps",
+    ys: Iterable[str] = ("eval_return",),
+    title: str | None = None,
+) -> pathlib.Path:
+    """One panel per column of `ys` against `x` (own y scale each). Columns not logged yet are shown
+    as empty panels rather than raising, so this can run every epoch from the start of training."""
+    from matplotlib.figure import Figure
+
+    rows = read_csv_rows(csv_path)
+    ys = [ys] if isinstance(ys, str) else list(ys)
+    fig = Figure(figsize=(6.4, 2.4 * max(len(ys), 1) + 0.6))
+    axes = fig.subplots(max(len(ys), 1), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, y in zip(axes, ys):
+        xs, vs = _series(rows, x, y)
+        if xs:
+            ax.plot(xs, vs, marker="." if len(xs) < 50 else None)
+        else:
+            ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
+        ax.set_ylabel(y)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel(x)
+    if title:
+        fig.suptitle(title)
+    return _save_figure(fig, png_path)
+
+
+def mean_spread(csv_paths: Iterable[str | os.PathLike], x: str, y: str) -> dict[str, Any]:
+    """Mean, std, min and max of `y` over runs, on the union of their `x` values within the range all
+    runs cover (runs are linearly interpolated onto it). Why: seeds of one config log at the same x
+    except when a run stopped early; the common range keeps every point a mean over all runs."""
+    import numpy as np
+
+    series = [_series(read_csv_rows(p), x, y) for p in csv_paths]
+    series = [(np.asarray(a), np.asarray(b)) for a, b in series if len(a)]
+    if not series:
+        return {**{k: np.zeros(0) for k in ("x", "mean", "std", "min", "max")}, "n": 0}
+    lo = max(a[0] for a, _ in series)
+    hi = min(a[-1] for a, _ in series)
+    grid = np.unique(np.concatenate([a for a, _ in series]))
+    grid = grid[(grid >= lo) & (grid <= hi)]
+    vals = np.stack([np.interp(grid, a, b) for a, b in series])
+    return {"x": grid, "mean": vals.mean(0), "std": vals.std(0), "min": vals.min(0),
+            "max": vals.max(0), "n": len(series)}
+
+
+def plot_mean_spread(
+    runs: Mapping[str, Iterable[str | os.PathLike]],
+    png_path: str | os.PathLike,
+    x: str = "env_steps",
+    y: str = "eval_return",
+    band: str = "minmax",
+    title: str | None = None,
+) -> pathlib.Path:
+    """Compare labels (configs / algorithms), each with several runs (seeds): a mean line per label
+    with a shaded band, min-max (`band="minmax"`) or mean ± std (`band="std"`)."""
+    from matplotlib.figure import Figure
+
+    if band not in ("minmax", "std"):
+        raise ValueError(f"band must be 'minmax' or 'std', got {band!r}")
+    fig = Figure(figsize=(6.4, 4.0))
+    ax = fig.subplots()
+    for label, paths in runs.items():
+        s = mean_spread(list(paths), x, y)
+        if not s["n"]:
+            continue
+        (line,) = ax.plot(s["x"], s["mean"], label=f"{label} (n={s['n']})")
+        lo, hi = (s["min"], s["max"]) if band == "minmax" else (s["mean"] - s["std"], s["mean"] + s["std"])
+        ax.fill_between(s["x"], lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+    if ax.lines:
+        ax.legend(fontsize="small")
+    else:
+        ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
+    ax.set_xlabel(x)
+    ax.set_ylabel(y + (" (mean, min-max)" if band == "minmax" else " (mean ± std)"))
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title)
+    return _save_figure(fig, png_path)

@@ -1,20 +1,27 @@
-"""Command line: `python -m ipk_jax.train sim --algo basic` (more algorithms slot in behind `--algo`).
+"""Command line.
 
-Every component has its own config dataclass (env, prior, run); `--help` lists every field.
+  python -m ipk_jax.train sim --algo basic            the basic controller on the simulator
+  python -m ipk_jax.train sim --algo sac              SAC, trained end to end in JAX (MJX envs)
+  python -m ipk_jax.train gym --env Pendulum-v1       SAC through the host loop on a gymnasium env
+  ... --resume RUN_DIR                                continue a run from its last checkpoint
+
+Every component has its own config dataclass; `--help` on a subcommand lists every field.
 """
 from __future__ import annotations
 
 import dataclasses
+import json
 import pathlib
 import sys
 import time
-from typing import Literal
+from typing import Any, Literal
 
 import tyro
 
+from ipk_jax.agents.sac import SACConfig
+from ipk_jax.algos.sac import SACAlgoConfig
 from ipk_jax.envs.continuum import EnvConfig
-
-ALGOS = ("basic",)
+from ipk_jax.trainer import TrainConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,18 +42,18 @@ class PriorConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
-    """Where and how long a run goes."""
+    """Where a run writes and how it reports."""
 
     seed: int = 0
     """Seed of every random draw of the run."""
-    episodes: int = 3
-    """Episodes to run (basic controller)."""
     root: pathlib.Path = pathlib.Path("runs")
     """Run directories are created under this folder."""
     dir: pathlib.Path | None = None
-    """Exact run directory (default: <root>/<algo>-sim-<timestamp>)."""
+    """Exact run directory (default: <root>/<algo>-<env>-<timestamp>)."""
     progress: bool = True
     """Show a progress bar."""
+    episodes: int = 3
+    """Episodes to run (basic controller only)."""
 
     def __post_init__(self):
         if self.episodes < 1:
@@ -55,27 +62,73 @@ class RunConfig:
 
 @dataclasses.dataclass(frozen=True)
 class SimCommand:
-    """Run a controller on the simulated continuum robot (MJX)."""
+    """Train or run a controller on the simulated continuum robot (MJX)."""
 
-    algo: Literal["basic"] = "basic"
-    """Algorithm: basic (the rule-based prior controller)."""
+    algo: Literal["basic", "sac"] = "basic"
+    """Algorithm: basic (the rule-based prior controller) or sac."""
     env: EnvConfig = EnvConfig()
     prior: PriorConfig = PriorConfig()
+    sac: SACConfig = SACConfig()
+    sac_algo: SACAlgoConfig = SACAlgoConfig()
+    train: TrainConfig = TrainConfig()
     run: RunConfig = RunConfig()
-
-    def __post_init__(self):
-        if self.algo not in ALGOS:
-            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
-
-
-COMMANDS = {"sim": SimCommand}
+    resume: pathlib.Path | None = None
+    """Continue the run in this directory from its last checkpoint (its saved config is used;
+    only --train.epochs may be raised)."""
 
 
-def run_sim(cmd: SimCommand) -> pathlib.Path:
+@dataclasses.dataclass(frozen=True)
+class GymCommand:
+    """Train on a gymnasium environment through the host loop (the env is stepped in Python)."""
+
+    env: str = "Pendulum-v1"
+    """Gymnasium id of an env with Box observation and action spaces."""
+    algo: Literal["sac"] = "sac"
+    """Algorithm: sac."""
+    sac: SACConfig = SACConfig()
+    sac_algo: SACAlgoConfig = SACAlgoConfig(updates_per_step=1, initial_exploration=1000, learning_starts=1000)
+    train: TrainConfig = TrainConfig(epochs=15, steps_per_epoch=1000, eval_episodes=5)
+    run: RunConfig = RunConfig()
+    resume: pathlib.Path | None = None
+    """Continue the run in this directory from its last checkpoint."""
+
+
+COMMANDS = {"sim": SimCommand, "gym": GymCommand}
+
+
+def from_jsonable(cls, data: Any):
+    """Rebuild a (nested) config dataclass from its JSON form."""
+    if dataclasses.is_dataclass(cls) and isinstance(data, dict):
+        hints = {f.name: f for f in dataclasses.fields(cls)}
+        kwargs = {}
+        for name, value in data.items():
+            if name not in hints:
+                raise ValueError(f"saved config has an unknown field {cls.__name__}.{name}")
+            default = getattr(cls(), name) if name in hints else None
+            field_cls = type(default) if dataclasses.is_dataclass(default) else None
+            if field_cls is not None:
+                kwargs[name] = from_jsonable(field_cls, value)
+            elif isinstance(value, list):
+                kwargs[name] = tuple(value)
+            elif isinstance(default, pathlib.Path) or (name in ("root", "dir", "resume") and value is not None):
+                kwargs[name] = pathlib.Path(value)
+            else:
+                kwargs[name] = value
+        return cls(**kwargs)
+    return data
+
+
+def resumed_command(cmd):
+    """The saved command of the run being resumed, with the new epoch count."""
+    saved = json.loads((pathlib.Path(cmd.resume) / "config.json").read_text())
+    saved.pop("resume", None)
+    old = from_jsonable(type(cmd), saved)
+    train = dataclasses.replace(old.train, epochs=max(cmd.train.epochs, old.train.epochs))
+    return dataclasses.replace(old, train=train, resume=cmd.resume)
+
+
+def run_basic(cmd: SimCommand) -> pathlib.Path:
     """Calibrate the prior on the simulator, then run the basic controller; returns the run dir."""
-    from ipk_jax import compile_cache
-
-    compile_cache.enable()
     import jax
     import numpy as np
     from tqdm import tqdm
@@ -85,7 +138,7 @@ def run_sim(cmd: SimCommand) -> pathlib.Path:
     from ipk_jax.rollout import EnvRunner, calibration_fns
     from ipk_jax.rundir import RunDir
 
-    run = RunDir(cmd.run.dir) if cmd.run.dir else RunDir.create(cmd.run.root, f"{cmd.algo}-sim")
+    run = RunDir(cmd.run.dir) if cmd.run.dir else RunDir.create(cmd.run.root, f"basic-sim-{cmd.env.mode}")
     run.write_json("config.json", cmd)
     key = jax.random.key(cmd.run.seed)
     calib_key, key = jax.random.split(key)
@@ -119,13 +172,86 @@ def run_sim(cmd: SimCommand) -> pathlib.Path:
     return run.path
 
 
+def sim_epoch_runner(cmd: SimCommand):
+    """The jitted trainer for `sim --algo sac`, wrapped for the host epoch loop."""
+    import jax
+
+    from ipk_jax.algos.sac import SACAlgo
+    from ipk_jax.envs import ContinuumEnv
+    from ipk_jax.run_loop import EpochRunner
+    from ipk_jax.trainer import Trainer
+
+    env = ContinuumEnv(cmd.env)
+    algo = SACAlgo(cmd.sac, cmd.sac_algo, env.obs_size, env.action_size)
+    trainer = Trainer(env, algo, cmd.train)
+    return EpochRunner(
+        init=jax.jit(trainer.init),
+        epoch=jax.jit(trainer.epoch),
+        evaluate=jax.jit(trainer.evaluate) if cmd.train.eval_episodes else None,
+        epoch_of=lambda s: int(s.epoch),
+        steps_per_epoch=cmd.train.steps_per_epoch,
+        params_of=lambda s: s.agent.sac,
+    )
+
+
+def gym_epoch_runner(cmd: GymCommand):
+    from ipk_jax.algos.sac import SACAlgo
+    from ipk_jax.host_loop import HostTrainer, make_gym_env
+    from ipk_jax.run_loop import EpochRunner
+
+    env = make_gym_env(cmd.env, cmd.run.seed)
+    algo = SACAlgo(cmd.sac, cmd.sac_algo, env.observation_space.shape[0], env.action_space.shape[0])
+    trainer = HostTrainer(env, algo, cmd.train.steps_per_epoch, cmd.train.eval_episodes, cmd.run.seed)
+    return EpochRunner(
+        init=trainer.init,
+        epoch=trainer.epoch,
+        evaluate=trainer.evaluate if cmd.train.eval_episodes else None,
+        epoch_of=lambda s: int(s.epoch),
+        steps_per_epoch=cmd.train.steps_per_epoch,
+        params_of=lambda s: s.agent.sac,
+    )
+
+
+def run_training(cmd) -> pathlib.Path:
+    from ipk_jax.run_loop import open_run_dir, run_epochs
+
+    if cmd.resume is not None:
+        cmd = resumed_command(cmd)
+    sim = isinstance(cmd, SimCommand)
+    name = f"{cmd.algo}-sim-{cmd.env.mode}" if sim else f"{cmd.algo}-{cmd.env}"
+    run = open_run_dir(cmd.run.root, cmd.run.dir, cmd.resume, name)
+    run.write_json("config.json", cmd)
+    print(f"run directory: {run.path}", flush=True)
+    runner = sim_epoch_runner(cmd) if sim else gym_epoch_runner(cmd)
+    if sim:
+        print("compiling the training epoch (cached after the first run)...", flush=True)
+    run_epochs(runner, run, cmd.train.epochs, cmd.run.seed, resume=cmd.resume is not None,
+               progress=cmd.run.progress, desc=name)
+    print(f"wrote {run.path / 'metrics.csv'} and {run.path / 'returns.png'}")
+    return run.path
+
+
 def main(argv: list[str] | None = None) -> None:
+    from ipk_jax import compile_cache
+
     try:
         cmd = tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv)
+        if cmd.resume is not None and not (pathlib.Path(cmd.resume) / "config.json").exists():
+            raise ValueError(f"--resume {cmd.resume}: not a run directory (no config.json)")
     except ValueError as err:  # config validation: say which field is wrong, before any compiling
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
-    run_sim(cmd)
+    compile_cache.enable()
+    from ipk_jax.run_loop import TrainingDiverged
+
+    try:
+        if isinstance(cmd, SimCommand) and cmd.algo == "basic":
+            run_basic(cmd)
+        else:
+            run_training(cmd)
+    except TrainingDiverged as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(3) from None
 
 
 if __name__ == "__main__":

@@ -10,6 +10,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from ipk_jax import compile_cache
 
+# Tests run short programs: compile time dominates, so trade some speed for faster compiles
+# (the variable also reaches the CLI subprocesses of test_cli.py, which then share the cache).
+os.environ.setdefault("IPK_JAX_FAST_COMPILE", "1")
 compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
 
 import jax  # noqa: E402

@@ -1,0 +1,341 @@
+"""Checkpoints for exact resume: any JAX pytree (typed PRNG keys included) saved bit-for-bit with orbax.
+
+Layout of `directory` (one writer per directory is assumed):
+
+    <step>/            a committed checkpoint; the name is the step as a decimal integer
+        state/         orbax StandardCheckpointer output: a flat dict {"000000": array, ...}
+        manifest.json  per leaf: tree path, shape, dtype, key impl; lets restore explain mismatches
+        metadata.json  the caller's metadata (epoch, env steps, config hash, ...)
+        COMMITTED      written last; a `<step>/` without it is never used
+    tmp-<step>-<pid>/  a checkpoint being written; renamed to `<step>/` with os.replace when complete
+
+Why not hand the pytree to orbax as is: orbax cannot save typed keys (`key<fry>`) or zero-size arrays,
+and its own errors on a structure mismatch do not say which leaf differs. So the pytree is flattened
+here, keys go through `jax.random.key_data` / `jax.random.wrap_key_data`, and the manifest is checked
+against the template before orbax reads anything.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import pathlib
+import shutil
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ipk_jax.rundir import atomic_write_text, to_jsonable
+
+PyTree = Any
+
+FORMAT_VERSION = 1
+_STATE = "state"
+_MANIFEST = "manifest.json"
+_METADATA = "metadata.json"
+_COMMITTED = "COMMITTED"
+_TMP_PREFIX = "tmp-"
+
+
+class CheckpointNotFoundError(FileNotFoundError):
+    """The directory holds no (complete) checkpoint, or not the requested step."""
+
+
+class CheckpointMismatchError(ValueError):
+    """The template's tree structure, shapes or dtypes differ from the saved checkpoint's."""
+
+
+# --------------------------------------------------------------------------------------------
+# leaves <-> manifest
+
+
+def _is_key_dtype(dtype: Any) -> bool:
+    return jnp.issubdtype(dtype, jax.dtypes.prng_key)
+
+
+def _leaf_spec(leaf: Any) -> dict:
+    """Shape and dtype of a concrete or abstract leaf, as the manifest records them."""
+    dtype = getattr(leaf, "dtype", None)
+    shape = getattr(leaf, "shape", None)
+    if dtype is None or shape is None:  # a Python scalar
+        arr = np.asarray(leaf)
+        dtype, shape = arr.dtype, arr.shape
+    return {"shape": [int(s) for s in shape], "dtype": str(dtype)}
+
+
+def _to_host(leaf: Any) -> tuple[np.ndarray, str | None]:
+    """The leaf as a numpy array (raw key data for typed keys) and its key impl name, if a key."""
+    dtype = getattr(leaf, "dtype", None)
+    if dtype is not None and _is_key_dtype(dtype):
+        impl = str(jax.random.key_impl(leaf))
+        return np.asarray(jax.device_get(jax.random.key_data(leaf))), impl
+    return np.asarray(jax.device_get(leaf)), None
+
+
+def _flatten(tree: PyTree) -> tuple[list[str], list[Any], Any]:
+    paths_leaves, treedef = jax.tree_util.tree_flatten_with_path(tree)
+    paths = [jax.tree_util.keystr(p) for p, _ in paths_leaves]
+    return paths, [leaf for _, leaf in paths_leaves], treedef
+
+
+def _leaf_name(i: int) -> str:
+    return f"{i:06d}"
+
+
+def _check_template(saved: list[dict], paths: list[str], leaves: list[Any], step: int) -> None:
+    """Raise CheckpointMismatchError naming every path, shape and dtype that differs."""
+    saved_paths = [e["path"] for e in saved]
+    problems: list[str] = []
+    if saved_paths != paths:
+        have, want = set(paths), set(saved_paths)
+        missing = [p for p in saved_paths if p not in have]
+        extra = [p for p in paths if p not in want]
+        if missing:
+            problems.append(f"in checkpoint but not in template: {missing}")
+        if extra:
+            problems.append(f"in template but not in checkpoint: {extra}")
+        if not missing and not extra:
+            problems.append("same leaves in a different order (tree structure differs)")
+    else:
+        for entry, leaf in zip(saved, leaves):
+            spec = _leaf_spec(leaf)
+            if spec["shape"] != entry["shape"] or spec["dtype"] != entry["dtype"]:
+                problems.append(
+                    f"{entry['path'] or '<root>'}: checkpoint {entry['dtype']}{entry['shape']}, "
+                    f"template {spec['dtype']}{spec['shape']}"
+                )
+    if problems:
+        raise CheckpointMismatchError(
+            f"template does not match checkpoint step {step}:\n  " + "\n  ".join(problems)
+        )
+
+
+def _from_host(value: np.ndarray, entry: dict, template_leaf: Any) -> Any:
+    """Give a restored numpy array the template leaf's kind: typed key, jax array, numpy or scalar."""
+    if entry.get("key_impl") is not None:
+        data = jnp.asarray(value)
+        sharding = getattr(template_leaf, "sharding", None)
+        if sharding is not None:
+            data = jax.device_put(data, sharding)
+        return jax.random.wrap_key_data(data, impl=entry["key_impl"])
+    if isinstance(template_leaf, (jax.Array, jax.ShapeDtypeStruct)):
+        sharding = getattr(template_leaf, "sharding", None)
+        return jax.device_put(value, sharding) if sharding is not None else jnp.asarray(value)
+    if isinstance(template_leaf, (np.ndarray, np.generic)):
+        return value if isinstance(template_leaf, np.ndarray) else value[()]
+    if isinstance(template_leaf, (bool, int, float, complex)):
+        return type(template_leaf)(value.item())
+    return jnp.asarray(value)
+
+
+# --------------------------------------------------------------------------------------------
+# directory bookkeeping
+
+
+def _step_dir(directory: pathlib.Path, step: int) -> pathlib.Path:
+    return directory / str(step)
+
+
+def _fsync_path(path: pathlib.Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_tree(root: pathlib.Path) -> None:
+    """Flush every file and folder under root, so the rename commits data that is on disk."""
+    for dirpath, _, filenames in os.walk(root):
+        for name in filenames:
+            _fsync_path(pathlib.Path(dirpath) / name)
+        _fsync_path(pathlib.Path(dirpath))
+
+
+def all_steps(directory: str | os.PathLike) -> list[int]:
+    """Steps of the complete checkpoints in `directory`, oldest first (tmp and partial dirs skipped)."""
+    directory = pathlib.Path(directory)
+    if not directory.is_dir():
+        return []
+    steps = []
+    for child in directory.iterdir():
+        if child.name.isdigit() and (child / _COMMITTED).is_file():
+            steps.append(int(child.name))
+    return sorted(steps)
+
+
+def latest_step(directory: str | os.PathLike) -> int | None:
+    """Newest complete checkpoint's step, or None when there is none."""
+    steps = all_steps(directory)
+    return steps[-1] if steps else None
+
+
+def _resolve_step(directory: pathlib.Path, step: int | None) -> int:
+    steps = all_steps(directory)
+    if not steps:
+        raise CheckpointNotFoundError(f"no complete checkpoint in {directory}")
+    if step is None:
+        return steps[-1]
+    if step not in steps:
+        raise CheckpointNotFoundError(f"no checkpoint for step {step} in {directory}; have {steps}")
+    return step
+
+
+def _prune(directory: pathlib.Path, keep: int | None, just_saved: int) -> None:
+    """Delete all but the `keep` highest steps; the one just written always stays."""
+    if keep is None:
+        return
+    steps = all_steps(directory)
+    survivors = set(steps[-keep:]) | {just_saved}
+    for s in steps:
+        if s not in survivors:
+            shutil.rmtree(_step_dir(directory, s), ignore_errors=True)
+
+
+def _remove_stale_tmp(directory: pathlib.Path) -> None:
+    """Drop what a crashed save left behind (one writer per directory, so none is in progress)."""
+    for child in directory.iterdir():
+        if child.name.startswith(_TMP_PREFIX) and child.is_dir():
+            shutil.rmtree(child, ignore_errors=True)
+
+
+# --------------------------------------------------------------------------------------------
+# public API
+
+
+def save(
+    directory: str | os.PathLike,
+    step: int,
+    state: PyTree,
+    metadata: dict | None = None,
+    keep: int | None = 3,
+) -> pathlib.Path:
+    """Write `state` (and JSON `metadata`) as checkpoint `step`; return its folder.
+
+    Synchronous: when this returns the checkpoint is complete, flushed and visible to `latest_step`.
+    Atomic: everything is written to `tmp-<step>-<pid>/` and renamed into place; a crash before the
+    rename leaves only a tmp dir, which `latest_step` ignores and the next `save` deletes.
+    Saving an existing step replaces it. Afterwards only the `keep` highest steps remain
+    (None keeps all), plus the one just written.
+    """
+    import orbax.checkpoint as ocp  # slow import; only needed when a checkpoint is written
+
+    if int(step) != step or step < 0:
+        raise ValueError(f"step must be a non-negative integer, got {step!r}")
+    step = int(step)
+    if keep is not None and keep < 1:
+        raise ValueError(f"keep must be >= 1 or None, got {keep!r}")
+    directory = pathlib.Path(directory).absolute()
+    directory.mkdir(parents=True, exist_ok=True)
+    _remove_stale_tmp(directory)
+
+    paths, leaves, treedef = _flatten(state)
+    arrays: dict[str, np.ndarray] = {}
+    entries: list[dict] = []
+    for i, (path, leaf) in enumerate(zip(paths, leaves)):
+        host, impl = _to_host(leaf)
+        entries.append({
+            "path": path,
+            **_leaf_spec(leaf),
+            "key_impl": impl,
+            "stored_shape": list(host.shape),
+            "stored_dtype": str(host.dtype),
+            "stored": host.size > 0,  # orbax refuses zero-size arrays; the manifest describes them
+        })
+        if host.size > 0:
+            arrays[_leaf_name(i)] = host
+
+    manifest = {
+        "format_version": FORMAT_VERSION,
+        "step": step,
+        "saved_at": _dt.datetime.now().isoformat(timespec="seconds"),
+        "treedef": str(treedef),
+        "leaves": entries,
+    }
+    metadata_text = json.dumps(to_jsonable(metadata or {}), indent=2) + "\n"  # fail before writing
+
+    tmp = directory / f"{_TMP_PREFIX}{step}-{os.getpid()}"
+    tmp.mkdir()
+    try:
+        if arrays:
+            checkpointer = ocp.Checkpointer(ocp.StandardCheckpointHandler())
+            try:
+                checkpointer.save(tmp / _STATE, args=ocp.args.StandardSave(arrays))
+            finally:
+                checkpointer.close()
+        atomic_write_text(tmp / _MANIFEST, json.dumps(manifest, indent=1) + "\n")
+        atomic_write_text(tmp / _METADATA, metadata_text)
+        atomic_write_text(tmp / _COMMITTED, f"{step}\n")
+        _fsync_tree(tmp)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+    final = _step_dir(directory, step)
+    if final.exists():  # replacing a step: move the old one aside first (os.replace needs an empty target)
+        aside = directory / f"{_TMP_PREFIX}old-{step}-{os.getpid()}"
+        os.replace(final, aside)
+        os.replace(tmp, final)
+        shutil.rmtree(aside, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
+    _fsync_path(directory)
+    _prune(directory, keep, step)
+    return final
+
+
+def read_metadata(directory: str | os.PathLike, step: int | None = None) -> dict:
+    """The metadata saved with `step` (default: the latest), without reading any arrays."""
+    directory = pathlib.Path(directory)
+    step = _resolve_step(directory, step)
+    return json.loads((_step_dir(directory, step) / _METADATA).read_text(encoding="utf-8"))
+
+
+def restore(
+    directory: str | os.PathLike, template: PyTree, step: int | None = None
+) -> tuple[PyTree, dict]:
+    """Load checkpoint `step` (default: the latest) into the structure of `template`.
+
+    `template` is a concrete or abstract (`jax.eval_shape`) pytree of the same structure, e.g. a
+    freshly initialised state; its shapes and dtypes must match exactly (no silent casts, so the
+    result is bit-identical to what was saved). Typed keys come back as typed keys of the saved impl.
+    Returns (state, metadata). Raises CheckpointNotFoundError or CheckpointMismatchError.
+    """
+    import orbax.checkpoint as ocp
+
+    directory = pathlib.Path(directory).absolute()
+    step = _resolve_step(directory, step)
+    folder = _step_dir(directory, step)
+    manifest = json.loads((folder / _MANIFEST).read_text(encoding="utf-8"))
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise CheckpointMismatchError(
+            f"checkpoint {folder} has format {manifest.get('format_version')}, expected {FORMAT_VERSION}"
+        )
+    entries = manifest["leaves"]
+    paths, leaves, treedef = _flatten(template)
+    _check_template(entries, paths, leaves, step)
+
+    abstract = {  # what orbax stored: numpy arrays, raw key data for keys
+        _leaf_name(i): jax.ShapeDtypeStruct(tuple(e["stored_shape"]), jnp.dtype(e["stored_dtype"]))
+        for i, e in enumerate(entries)
+        if e["stored"]
+    }
+    loaded: dict[str, np.ndarray] = {}
+    if abstract:
+        checkpointer = ocp.Checkpointer(ocp.StandardCheckpointHandler())
+        try:
+            loaded = checkpointer.restore(folder / _STATE, args=ocp.args.StandardRestore(abstract))
+        finally:
+            checkpointer.close()
+
+    out = []
+    for i, (entry, leaf) in enumerate(zip(entries, leaves)):
+        if entry["stored"]:
+            value = np.asarray(loaded[_leaf_name(i)])
+        else:
+            value = np.zeros(entry["stored_shape"], dtype=jnp.dtype(entry["stored_dtype"]))
+        out.append(_from_host(value, entry, leaf))
+    metadata = json.loads((folder / _METADATA).read_text(encoding="utf-8"))
+    return jax.tree_util.tree_unflatten(treedef, out), metadata

@@ -1,0 +1,135 @@
+"""The host side of a training run: run directory, epochs, evaluation, checkpoints, resume,
+divergence checks and Ctrl-C. Shared by the simulator trainer and the gymnasium host loop."""
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+import time
+from typing import Any, Callable
+
+import jax
+import numpy as np
+
+from ipk_jax import checkpoint
+from ipk_jax.rundir import MetricsLogger, RunDir, plot_curves
+
+CHECKPOINTS = "checkpoints"
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss or a parameter became NaN/Inf; the last good checkpoint has been saved."""
+
+
+def first_nonfinite(tree: Any, prefix: str = "") -> str | None:
+    """Path of the first floating-point leaf of `tree` holding a NaN or Inf, else None."""
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        arr = np.asarray(leaf) if not jax.dtypes.issubdtype(getattr(leaf, "dtype", None), jax.dtypes.prng_key) else None
+        if arr is not None and np.issubdtype(arr.dtype, np.floating) and not np.all(np.isfinite(arr)):
+            return prefix + jax.tree_util.keystr(path)
+    return None
+
+
+def bad_metric(metrics: dict, loss_names: tuple[str, ...]) -> str | None:
+    """Name of a loss metric that is NaN/Inf although updates ran this epoch."""
+    if float(metrics.get("update_steps", 0)) <= 0:
+        return None
+    for name in loss_names:
+        if name in metrics and not math.isfinite(float(metrics[name])):
+            return name
+    return None
+
+
+def host_scalars(metrics: dict) -> dict:
+    return {k: (float(v) if np.ndim(v) == 0 else np.asarray(v).tolist()) for k, v in metrics.items()}
+
+
+@dataclasses.dataclass
+class EpochRunner:
+    """What the loop needs from a trainer: pure-ish callables over an explicit state."""
+
+    init: Callable[[jax.Array], Any]  # key -> state
+    epoch: Callable[[Any], tuple[Any, dict]]  # state -> (state, metrics), one epoch
+    evaluate: Callable[[Any, jax.Array], dict] | None  # (state, key) -> metrics
+    epoch_of: Callable[[Any], int]  # epochs completed in a state
+    steps_per_epoch: int
+    loss_names: tuple[str, ...] = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "q_mean")
+    params_of: Callable[[Any], Any] = lambda state: state  # what the NaN check inspects
+    env_steps_of: Callable[[Any], int] = lambda state: int(state.env_steps)
+
+
+def run_epochs(
+    runner: EpochRunner,
+    run_dir: RunDir,
+    epochs: int,
+    seed: int,
+    resume: bool = False,
+    progress: bool = True,
+    desc: str = "train",
+    plot_ys: tuple[str, ...] = ("train_return", "eval_return"),
+) -> Any:
+    """Run (or continue) `epochs` epochs, logging each and checkpointing after each.
+
+    Stops with `TrainingDiverged` on a NaN/Inf loss or parameter, after saving the last good
+    state; on Ctrl-C saves the last completed epoch and returns it.
+    """
+    from tqdm import tqdm
+
+    def save(state):
+        meta = {"epoch": runner.epoch_of(state), "env_steps": runner.env_steps_of(state)}
+        return checkpoint.save(ckpt_dir, runner.epoch_of(state), state, meta)
+
+    ckpt_dir = run_dir.path / CHECKPOINTS
+    # Commit the state to the device, as a restored one is: otherwise a resumed run's first epoch
+    # would compile again for differently placed arguments.
+    state = jax.device_put(runner.init(jax.random.key(seed)), jax.devices()[0])
+    if resume:
+        state, _ = checkpoint.restore(ckpt_dir, state)
+    start_epoch = runner.epoch_of(state)
+    # On resume, rows logged after the checkpoint (an epoch cut short by a crash) are dropped.
+    logger = MetricsLogger(run_dir.path, resume=resume, resume_step=runner.env_steps_of(state) if resume else None)
+    eval_key_root = jax.random.fold_in(jax.random.key(seed), 0x5EED)
+    bar = tqdm(total=epochs * runner.steps_per_epoch, initial=start_epoch * runner.steps_per_epoch,
+               disable=not progress, unit="step", desc=desc, dynamic_ncols=True)
+    good = state
+    try:
+        for epoch in range(start_epoch, epochs):
+            t0 = time.perf_counter()
+            state, metrics = runner.epoch(state)
+            metrics = host_scalars(jax.device_get(metrics))
+            elapsed = time.perf_counter() - t0
+            problem = bad_metric(metrics, runner.loss_names) or first_nonfinite(runner.params_of(state), "params")
+            if problem:
+                path = save(good)
+                raise TrainingDiverged(
+                    f"{problem} became NaN/Inf in epoch {epoch + 1}; stopped, last good state (epoch "
+                    f"{runner.epoch_of(good)}) saved at {path}"
+                )
+            if runner.evaluate is not None:
+                metrics.update(host_scalars(jax.device_get(runner.evaluate(state, jax.random.fold_in(eval_key_root, epoch)))))
+            metrics["steps_per_s"] = runner.steps_per_epoch / elapsed
+            metrics["epoch_seconds"] = elapsed
+            logger.log(metrics)
+            save(state)
+            good = state
+            bar.update(runner.steps_per_epoch)
+            shown = {k: metrics[k] for k in ("train_return", "eval_return") if k in metrics}
+            bar.set_postfix({**{k: f"{v:.1f}" for k, v in shown.items()}, "sps": f"{metrics['steps_per_s']:.0f}"})
+            plot_curves(logger.csv_path, run_dir.path / "returns.png", x="env_steps",
+                        ys=tuple(y for y in plot_ys if y in metrics), title=desc)
+    except KeyboardInterrupt:
+        path = save(good)
+        print(f"\ninterrupted: saved epoch {runner.epoch_of(good)} at {path}; continue with --resume {run_dir.path}")
+        return good
+    finally:
+        logger.close()
+        bar.close()
+    return state
+
+
+def open_run_dir(root: pathlib.Path, explicit: pathlib.Path | None, resume: pathlib.Path | None, name: str) -> RunDir:
+    if resume is not None:
+        if not (pathlib.Path(resume) / CHECKPOINTS).exists():
+            raise ValueError(f"--resume {resume}: no checkpoints found in that run directory")
+        return RunDir(resume)
+    return RunDir(explicit) if explicit else RunDir.create(root, name)

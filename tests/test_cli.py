@@ -1,0 +1,76 @@
+"""The command line as a user runs it (subprocesses; compiled programs come from the shared cache)."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+TINY_SAC = [
+    "--sac.hidden", "32", "32", "--sac.batch-size", "16",
+    "--sac-algo.replay-capacity", "256", "--sac-algo.initial-exploration", "8",
+    "--sac-algo.learning-starts", "8", "--sac-algo.updates-per-step", "2",
+    "--train.steps-per-epoch", "16", "--train.num-envs", "2", "--train.eval-episodes", "0",
+]  # the configuration of tests/test_trainer.py, so the epoch program is already cached
+
+
+def train(*args, timeout=900):
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.run([sys.executable, "-m", "ipk_jax.train", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_help_lists_every_component():
+    out = train("sim", "--help")
+    assert out.returncode == 0
+    for field in ("--env.mode", "--env.substeps", "--sac.gamma", "--sac-algo.updates-per-step",
+                  "--train.steps-per-epoch", "--prior.drive-steps", "--run.seed", "--resume"):
+        assert field in out.stdout, field
+
+
+@pytest.mark.parametrize(
+    "args,field",
+    [
+        (["sim", "--env.task-length", "0"], "env.task_length"),
+        (["sim", "--sac.gamma", "1.5"], "gamma"),
+        (["sim", "--algo", "sac", "--train.steps-per-epoch", "10", "--train.num-envs", "3"], "train.steps_per_epoch"),
+        (["gym", "--env", "NoSuchEnv-v9"], "NoSuchEnv-v9"),
+    ],
+)
+def test_bad_input_fails_fast_naming_the_field(args, field, tmp_path):
+    out = train(*args, "--run.root", str(tmp_path), timeout=120)
+    assert out.returncode != 0
+    assert field in (out.stderr + out.stdout)
+    assert "compiling" not in out.stdout
+
+
+def test_basic_controller_main_job_writes_episodes(tmp_path):
+    out = train("sim", "--algo", "basic", "--run.episodes", "2", "--run.dir", str(tmp_path / "basic"))
+    assert out.returncode == 0, out.stderr[-3000:]
+    episodes = rows(tmp_path / "basic" / "episodes.csv")
+    assert len(episodes) == 2 and all(1 <= int(r["task_length"]) <= 300 for r in episodes)
+    prior = json.loads((tmp_path / "basic" / "prior.json").read_text())
+    assert len(prior["table"]) == 4
+    assert "mean return" in out.stdout
+
+
+def test_sac_on_the_simulator_runs_an_epoch_and_resumes(tmp_path):
+    run = tmp_path / "sac"
+    out = train("sim", "--algo", "sac", *TINY_SAC, "--train.epochs", "1", "--run.dir", str(run))
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert len(rows(run / "metrics.csv")) == 1
+    for name in ("config.json", "returns.png", "checkpoints"):
+        assert (run / name).exists(), name
+    assert any(p.name.startswith("events") for p in (run / "tb").iterdir())
+    out = train("sim", "--resume", str(run), "--train.epochs", "2")
+    assert out.returncode == 0, out.stderr[-3000:]
+    metrics = rows(run / "metrics.csv")
+    assert [int(r["epoch"]) for r in metrics] == [1, 2]

@@ -1,0 +1,133 @@
+"""The jitted trainer on the simulator: vmap over seeds, exact resume, NaN stop, Ctrl-C, CLI."""
+from __future__ import annotations
+
+import csv
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ipk_jax import checkpoint
+from ipk_jax.agents.sac import SACConfig
+from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig
+from ipk_jax.run_loop import CHECKPOINTS, EpochRunner, TrainingDiverged, run_epochs
+from ipk_jax.rundir import RunDir
+from ipk_jax.trainer import TrainConfig, Trainer
+
+# One small configuration for every test here, so the epoch compiles once (single) and once (vmapped).
+SAC = SACConfig(hidden=(32, 32), batch_size=16)
+ALGO = SACAlgoConfig(replay_capacity=256, initial_exploration=8, learning_starts=8, updates_per_step=2)
+TRAIN = TrainConfig(epochs=3, steps_per_epoch=16, num_envs=2, eval_episodes=0)
+TIMING = {"steps_per_s", "epoch_seconds"}
+
+
+@pytest.fixture(scope="module")
+def trainer(env):
+    return Trainer(env, SACAlgo(SAC, ALGO, env.obs_size, env.action_size), TRAIN)
+
+
+@pytest.fixture(scope="module")
+def jitted(trainer):
+    return jax.jit(trainer.init), jax.jit(trainer.epoch)
+
+
+def runner_for(jitted, epoch=None):
+    init, jit_epoch = jitted
+    return EpochRunner(
+        init=init,
+        epoch=epoch or jit_epoch,
+        evaluate=None,
+        epoch_of=lambda s: int(s.epoch),
+        steps_per_epoch=TRAIN.steps_per_epoch,
+        params_of=lambda s: s.agent.sac,
+    )
+
+
+def test_an_epoch_acts_stores_and_learns(jitted):
+    init, epoch = jitted
+    state = init(jax.random.key(0))
+    state, m1 = epoch(state)
+    state, m2 = epoch(state)
+    assert int(state.env_steps) == 2 * TRAIN.steps_per_epoch and int(state.epoch) == 2
+    assert int(state.agent.buffer.size) == 2 * TRAIN.steps_per_epoch
+    # after the initial exploration every step of the second epoch ran G updates
+    assert int(m2["update_steps"]) == TRAIN.steps_per_epoch // TRAIN.num_envs
+    assert int(state.agent.sac.step) == ALGO.updates_per_step * (int(m1["update_steps"]) + int(m2["update_steps"]))
+    assert np.isfinite(float(m2["critic_loss"])) and np.isfinite(float(m2["mean_reward"]))
+
+
+def test_vmap_over_seeds_equals_separate_runs(jitted, trainer):
+    init, epoch = jitted
+    keys = jnp.stack([jax.random.key(1), jax.random.key(2)])
+    vinit, vepoch = jax.jit(jax.vmap(trainer.init)), jax.jit(jax.vmap(trainer.epoch))
+    batched = vinit(keys)
+    singles = [init(k) for k in keys]
+    for _ in range(2):
+        batched, bm = vepoch(batched)
+        outs = [epoch(s) for s in singles]
+        singles = [o[0] for o in outs]
+        for i, (_, sm) in enumerate(outs):
+            for name, value in sm.items():
+                np.testing.assert_allclose(np.asarray(bm[name])[i], np.asarray(value), rtol=2e-3, atol=2e-3, err_msg=name)
+    # the two seeds really differ
+    assert not np.allclose(np.asarray(batched.env_state.obs[0]), np.asarray(batched.env_state.obs[1]))
+
+
+def read_rows(path):
+    with open(path) as f:
+        return [{k: v for k, v in row.items() if k not in TIMING} for row in csv.DictReader(f)]
+
+
+def test_stopped_and_resumed_run_equals_uninterrupted_run(jitted, tmp_path):
+    full = RunDir(tmp_path / "full")
+    run_epochs(runner_for(jitted), full, epochs=3, seed=7, progress=False)
+    part = RunDir(tmp_path / "part")
+    run_epochs(runner_for(jitted), part, epochs=1, seed=7, progress=False)
+    assert checkpoint.latest_step(part.path / CHECKPOINTS) == 1
+    run_epochs(runner_for(jitted), part, epochs=3, seed=7, resume=True, progress=False)
+    assert len(read_rows(full.path / "metrics.csv")) == 3
+    assert read_rows(full.path / "metrics.csv") == read_rows(part.path / "metrics.csv")
+    assert (part.path / "returns.png").stat().st_size > 0
+
+
+def test_nan_in_parameters_stops_with_the_quantity_named(jitted, tmp_path):
+    _, epoch = jitted
+    calls = {"n": 0}
+
+    def poisoned(state):
+        state, metrics = epoch(state)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            sac = state.agent.sac
+            bad = jax.tree.map(lambda x: x * jnp.nan, sac.critic_params)
+            state = state.replace(agent=state.agent.replace(sac=sac.replace(critic_params=bad)))
+        return state, metrics
+
+    run = RunDir(tmp_path / "nan")
+    with pytest.raises(TrainingDiverged, match="critic_params"):
+        run_epochs(runner_for(jitted, poisoned), run, epochs=3, seed=0, progress=False)
+    assert checkpoint.latest_step(run.path / CHECKPOINTS) == 1  # the last good state
+
+
+def test_ctrl_c_saves_the_last_completed_epoch(jitted, tmp_path):
+    _, epoch = jitted
+    calls = {"n": 0}
+
+    def interrupted(state):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return epoch(state)
+
+    run = RunDir(tmp_path / "int")
+    state = run_epochs(runner_for(jitted, interrupted), run, epochs=3, seed=0, progress=False)
+    assert int(state.epoch) == 1 and checkpoint.latest_step(run.path / CHECKPOINTS) == 1
+
+
+def test_bad_train_config_names_the_field():
+    with pytest.raises(ValueError, match=r"train\.steps_per_epoch"):
+        TrainConfig(steps_per_epoch=10, num_envs=3)
+    with pytest.raises(ValueError, match=r"sac_algo\.replay_capacity"):
+        SACAlgoConfig(replay_capacity=0)
