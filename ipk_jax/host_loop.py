@@ -71,7 +71,8 @@ class HostTrainer:
         for _ in range(self.steps_per_epoch):
             key, act_key, learn_key = jax.random.split(key, 3)
             obs = jnp.asarray(self._obs, jnp.float32)[None]
-            action = np.asarray(self._act(agent, obs, act_key, env_steps))[0]
+            action, extras = self._act(agent, obs, act_key, env_steps)
+            action = np.asarray(action)[0]
             next_obs, reward, terminated, truncated, _ = self.env.step(self.to_env_action(action))
             env_steps += 1
             transition = {
@@ -80,6 +81,7 @@ class HostTrainer:
                 "reward": jnp.asarray([reward], jnp.float32),
                 "next_obs": jnp.asarray(next_obs, jnp.float32)[None],
                 "done": jnp.asarray([float(terminated)], jnp.float32),
+                "extras": extras,
             }
             agent, metrics = self._observe(agent, transition, learn_key, env_steps)
             updates.append(metrics)

@@ -75,7 +75,7 @@ class Trainer:
     def _env_step(self, ts: TrainState, _):
         key, act_key, learn_key = jax.random.split(ts.key, 3)
         obs = ts.env_state.obs
-        action = self.algo.act(ts.agent, obs, act_key, ts.env_steps)
+        action, extras = self.algo.act(ts.agent, obs, act_key, ts.env_steps)
         env_state, _, reward, terminated, truncated, info = jax.vmap(self.env.step_autoreset)(ts.env_state, action)
         transition = {
             "obs": obs,
@@ -83,6 +83,7 @@ class Trainer:
             "reward": reward,
             "next_obs": info["final_obs"],
             "done": terminated.astype(jnp.float32),
+            "extras": extras,
         }
         env_steps = ts.env_steps + self.config.num_envs
         agent, metrics = self.algo.observe(ts.agent, transition, learn_key, env_steps)

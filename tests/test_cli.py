@@ -69,7 +69,7 @@ def test_sac_on_the_simulator_runs_an_epoch_and_resumes(tmp_path):
     assert len(rows(run / "metrics.csv")) == 1
     for name in ("config.json", "returns.png", "checkpoints"):
         assert (run / name).exists(), name
-    assert any(p.name.startswith("events") for p in (run / "tb").iterdir())
+    assert any(p.name.startswith("events") for p in (run / "tb").rglob("*"))
     out = train("sim", "--resume", str(run), "--train.epochs", "2")
     assert out.returncode == 0, out.stderr[-3000:]
     metrics = rows(run / "metrics.csv")

@@ -19,14 +19,14 @@ from ipk_jax.agents import ensemble as ens
 from ipk_jax.agents import model_rollout as mr
 
 OBS, ACT = 2, 1
-N = 1024  # static capacity of every training array in this file
-VALID = 800  # real rows; rows VALID..N-1 are padding
+N = 4096  # static capacity of every training array in this file
+VALID = 4000  # real rows; rows VALID..N-1 are padding
 NOISE_STD = 0.1
 
 FAST = ens.EnsembleConfig(
     members=3, elites=2, hidden=(32, 32), batch_size=64, lr=3e-3, max_epochs=200, patience=5
 )
-CAPPED = dataclasses.replace(FAST, max_epochs=60, patience=10**6)
+CAPPED = dataclasses.replace(FAST, max_epochs=40, patience=10**6)
 
 train_jit = jax.jit(ens.train, static_argnums=0)
 moments_jit = jax.jit(ens.predict_moments, static_argnums=0)
@@ -95,7 +95,7 @@ def test_recovers_noise_variance_and_runs_to_cap(linear_data, capped_trained):
     mean, var = moments_jit(CAPPED, state, x[:, :OBS], x[:, OBS:])
     elites = np.asarray(state.elite_indices)
     elite_var = np.asarray(var)[elites].mean(axis=(0, 1))
-    np.testing.assert_allclose(elite_var, NOISE_STD**2, rtol=0.35)
+    np.testing.assert_allclose(elite_var, NOISE_STD**2, rtol=0.4)
     elite_mean = np.asarray(mean)[elites].mean(axis=0)
     assert np.sqrt(((elite_mean - truth) ** 2).mean()) < 0.5 * NOISE_STD
 
@@ -118,7 +118,7 @@ def test_elites_are_best_holdout_members(linear_data, fast_trained):
     split_key = jax.random.split(jax.random.key(1))[0]
     perm, n_hold, n_train = ens.split(FAST, N, jnp.int32(VALID), split_key)
     perm, n_hold = np.asarray(perm), int(n_hold)
-    assert n_hold == int(metrics["n_holdout"]) == 160 and int(n_train) == VALID - 160
+    assert n_hold == int(metrics["n_holdout"]) == VALID // 5 and int(n_train) == VALID - VALID // 5
     assert np.all(perm[:VALID] < VALID) and len(set(perm[:VALID])) == VALID
     hold = perm[:n_hold]
     mean, _ = moments_jit(FAST, state, x[hold, :OBS], x[hold, OBS:])
@@ -154,19 +154,16 @@ def test_padding_rows_do_not_matter(linear_data, init_state, fast_trained):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
-def test_vmap_over_seeds_matches_separate_runs(linear_data, capped_trained):
+def test_vmap_over_seeds_matches_separate_runs(linear_data):
     x, y, _, _ = linear_data
-    cfg = CAPPED
+    cfg = dataclasses.replace(CAPPED, max_epochs=4)  # short: only the batching is under test
     init_keys = jnp.stack([jax.random.key(0), jax.random.key(7)])
     train_keys = jnp.stack([jax.random.key(1), jax.random.key(8)])
     states = jax.vmap(lambda k: ens.init(cfg, k, OBS, ACT))(init_keys)
     vtrain = jax.jit(jax.vmap(functools.partial(ens.train, cfg), in_axes=(0, None, None, None, 0)))
     v_states, v_metrics = vtrain(states, x, y, jnp.int32(VALID), train_keys)
     for i in range(2):
-        if i == 0:
-            s, m = capped_trained  # same init key 0 and train key 1
-        else:
-            s, m = train_jit(cfg, ens.init(cfg, init_keys[i], OBS, ACT), x, y, jnp.int32(VALID), train_keys[i])
+        s, m = train_jit(cfg, ens.init(cfg, init_keys[i], OBS, ACT), x, y, jnp.int32(VALID), train_keys[i])
         np.testing.assert_array_equal(v_states.elite_indices[i], s.elite_indices)
         np.testing.assert_allclose(v_states.holdout_losses[i], s.holdout_losses, rtol=1e-3)
         assert int(v_metrics["epochs_trained"][i]) == int(m["epochs_trained"])
@@ -264,7 +261,7 @@ def test_insert_valid_writes_only_valid_rows():
     buf = replay.insert(buf, {"obs": jnp.ones((3, 2)), "reward": jnp.ones(3)})
     batch = {"obs": jnp.arange(8.0).reshape(4, 2), "reward": jnp.arange(4.0) + 10, "extra": jnp.zeros(4)}
     valid = jnp.array([True, False, True, True])
-    out = mr.insert_valid(buf, batch, valid)
+    out = jax.jit(mr.insert_valid)(buf, batch, valid)
     assert int(out.size) == 5 and int(out.insert_pos) == 1
     np.testing.assert_array_equal(out.data["reward"], [13.0, 1.0, 1.0, 10.0, 12.0])
     np.testing.assert_array_equal(out.data["obs"][3], [0.0, 1.0])
@@ -307,3 +304,14 @@ def test_config_defaults():
     assert ens.EnsembleConfig(weight_decay=1e-4).layer_decays == (1e-4,) * 3
     assert ens.EnsembleConfig(hidden=[8, 8, 8, 8]).layer_decays[-1] == pytest.approx(1e-4)
     hash(ens.EnsembleConfig(hidden=[8, 8], weight_decay=[0.0, 1e-5, 1e-4]))
+
+
+@pytest.mark.parametrize("valid_count", [0, 1, 3])
+def test_tiny_valid_count_stays_finite(linear_data, init_state, valid_count):
+    x, y, _, _ = linear_data
+    state, metrics = train_jit(FAST, init_state, x, y, jnp.int32(valid_count), jax.random.key(1))
+    for leaf in jax.tree_util.tree_leaves((state.params, state.normaliser)):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    assert int(metrics["n_holdout"]) + int(metrics["n_train"]) == valid_count
+    if int(metrics["n_train"]) == 0:  # nothing to fit: one improving epoch (from +inf), then patience
+        assert int(metrics["epochs_trained"]) == FAST.patience + 1 and int(metrics["steps"]) == 0

@@ -3,8 +3,10 @@
 
 An algorithm is a frozen object with pure methods:
   init(key) -> state
-  act(state, obs, key, env_steps) -> action            (batched obs, actions in [-1, 1])
+  act(state, obs, key, env_steps) -> (action, extras)  (batched obs, actions in [-1, 1])
   observe(state, transition, key, env_steps) -> (state, metrics)   (store, then learn)
   eval_act(state, obs) -> action                       (deterministic)
-`transition` is a dict of batched arrays: obs, action, reward, next_obs, done (terminated).
+`transition` is a dict of batched arrays: obs, action, reward, next_obs, done (terminated), and
+`extras`, whatever `act` returned beside the action (e.g. the basic and uniform actions of IPK's
+exploration). `metrics` holds scalars and an `updated` flag (1.0 where gradient updates ran).
 """

@@ -69,11 +69,11 @@ class SACAlgo:
         buffer = replay.init(example_transition(self.obs_size, self.action_size), self.config.replay_capacity)
         return SACAlgoState(sac=self.sac.init(key), buffer=buffer)
 
-    def act(self, state: SACAlgoState, obs: jax.Array, key: jax.Array, env_steps) -> jax.Array:
+    def act(self, state: SACAlgoState, obs: jax.Array, key: jax.Array, env_steps):
         explore_key, policy_key = jax.random.split(key)
         uniform = jax.random.uniform(explore_key, obs.shape[:-1] + (self.action_size,), minval=-1.0, maxval=1.0)
         policy, _, _ = self.sac.act(state.sac.actor_params, obs, policy_key)
-        return jnp.where(env_steps < self.config.initial_exploration, uniform, policy)
+        return jnp.where(env_steps < self.config.initial_exploration, uniform, policy), {}
 
     def eval_act(self, state: SACAlgoState, obs: jax.Array) -> jax.Array:
         return self.sac.deterministic_action(state.sac.actor_params, obs)
@@ -93,6 +93,7 @@ class SACAlgo:
         return sac_state, dict(metrics, updated=ready.astype(jnp.float32))
 
     def observe(self, state: SACAlgoState, transition: dict, key: jax.Array, env_steps):
+        transition = {k: v for k, v in transition.items() if k != "extras"}
         buffer = replay.insert(state.buffer, transition)
         batch = self.sac_config.batch_size
         ready = (buffer.size >= batch) & (env_steps >= self.config.learning_starts)

@@ -144,7 +144,7 @@ def estimate_accuracy(
     e, ok = deviation(wl, wl_next, eps)
     along = e @ _unit_rows(table).T  # (T, 4): deviation along each motor's image direction
     used = (
-        valid[:, None]
+        jnp.asarray(valid, bool)[:, None]
         & ok[:, None]
         & (jnp.abs(actions) > min_action)
         & (jnp.any(table != 0, axis=-1))[None, :]
