@@ -106,6 +106,8 @@ class HostTrainer:
         metrics["update_steps"] = float(updated.sum())
         for name, values in stacked.items():
             metrics[name] = float((values * updated).sum() / updated.sum()) if updated.sum() else float("nan")
+        if hasattr(self.algo, "summary"):
+            metrics.update(jax.device_get(self.algo.summary(agent)))
         return state, metrics
 
     def evaluate(self, state: HostState, key: jax.Array) -> dict:

@@ -41,7 +41,9 @@ def bad_metric(metrics: dict, loss_names: tuple[str, ...]) -> str | None:
 
 
 def host_scalars(metrics: dict) -> dict:
-    return {k: (float(v) if np.ndim(v) == 0 else np.asarray(v).tolist()) for k, v in metrics.items()}
+    """Scalars as floats; small arrays (e.g. the elite indices) as space-separated text."""
+    return {k: (float(v) if np.ndim(v) == 0 else " ".join(str(x) for x in np.asarray(v).ravel().tolist()))
+            for k, v in metrics.items()}
 
 
 @dataclasses.dataclass

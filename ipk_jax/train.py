@@ -1,7 +1,8 @@
 """Command line.
 
+  python -m ipk_jax.train sim                         IPK-MBPO (the paper's method) on the simulator
   python -m ipk_jax.train sim --algo basic            the basic controller on the simulator
-  python -m ipk_jax.train sim --algo sac              SAC, trained end to end in JAX (MJX envs)
+  python -m ipk_jax.train sim --algo sac|mbpo         the baselines, trained end to end in JAX (MJX envs)
   python -m ipk_jax.train gym --env Pendulum-v1       SAC through the host loop on a gymnasium env
   ... --resume RUN_DIR                                continue a run from its last checkpoint
 
@@ -18,7 +19,10 @@ from typing import Any, Literal
 
 import tyro
 
+from ipk_jax.agents.ensemble import EnsembleConfig
 from ipk_jax.agents.sac import SACConfig
+from ipk_jax.algos.ipk import IPKConfig
+from ipk_jax.algos.mbpo import MBPOConfig
 from ipk_jax.algos.sac import SACAlgoConfig
 from ipk_jax.envs.continuum import EnvConfig
 from ipk_jax.trainer import TrainConfig
@@ -64,12 +68,15 @@ class RunConfig:
 class SimCommand:
     """Train or run a controller on the simulated continuum robot (MJX)."""
 
-    algo: Literal["basic", "sac"] = "basic"
-    """Algorithm: basic (the rule-based prior controller) or sac."""
+    algo: Literal["ipk", "basic", "sac", "mbpo"] = "ipk"
+    """Algorithm: ipk (IPK-MBPO, the paper's method), basic (the rule-based prior controller), sac or mbpo."""
     env: EnvConfig = EnvConfig()
     prior: PriorConfig = PriorConfig()
     sac: SACConfig = SACConfig()
     sac_algo: SACAlgoConfig = SACAlgoConfig()
+    ensemble: EnsembleConfig = EnsembleConfig()
+    mbpo: MBPOConfig = MBPOConfig()
+    ipk: IPKConfig = IPKConfig()
     train: TrainConfig = TrainConfig()
     run: RunConfig = RunConfig()
     resume: pathlib.Path | None = None
@@ -83,10 +90,12 @@ class GymCommand:
 
     env: str = "Pendulum-v1"
     """Gymnasium id of an env with Box observation and action spaces."""
-    algo: Literal["sac"] = "sac"
-    """Algorithm: sac."""
+    algo: Literal["sac", "mbpo"] = "sac"
+    """Algorithm: sac or mbpo."""
     sac: SACConfig = SACConfig()
     sac_algo: SACAlgoConfig = SACAlgoConfig(updates_per_step=1, initial_exploration=1000, learning_starts=1000)
+    ensemble: EnsembleConfig = EnsembleConfig()
+    mbpo: MBPOConfig = MBPOConfig()
     train: TrainConfig = TrainConfig(epochs=15, steps_per_epoch=1000, eval_episodes=5)
     run: RunConfig = RunConfig()
     resume: pathlib.Path | None = None
@@ -172,18 +181,53 @@ def run_basic(cmd: SimCommand) -> pathlib.Path:
     return run.path
 
 
-def sim_epoch_runner(cmd: SimCommand):
-    """The jitted trainer for `sim --algo sac`, wrapped for the host epoch loop."""
+def make_algo(cmd, obs_size: int, action_size: int, table=None):
+    """The algorithm object a command asks for (`table`: the calibrated prior, for ipk)."""
+    from ipk_jax.algos.ipk import IPKAlgo
+    from ipk_jax.algos.mbpo import MBPOAlgo
+    from ipk_jax.algos.sac import SACAlgo
+
+    if cmd.algo == "ipk":
+        ipk = dataclasses.replace(cmd.ipk, action_scale=cmd.env.action_scale, motor_travel=cmd.env.motor_travel)
+        table = tuple(tuple(float(x) for x in row) for row in table)
+        return IPKAlgo(cmd.sac, cmd.sac_algo, cmd.ensemble, cmd.mbpo, ipk, table, obs_size, action_size)
+    if cmd.algo == "sac":
+        return SACAlgo(cmd.sac, cmd.sac_algo, obs_size, action_size)
+    if cmd.algo == "mbpo":
+        return MBPOAlgo(cmd.sac, cmd.sac_algo, cmd.ensemble, cmd.mbpo, obs_size, action_size)
+    raise ValueError(f"algo {cmd.algo!r} has no trainer")
+
+
+def calibrated_prior(cmd: SimCommand, env, run) -> "np.ndarray":
+    """The prior table: calibrated on the simulator (saved to prior.json), or read back on resume."""
+    import jax
+    import numpy as np
+
+    from ipk_jax.priors import calibrate
+    from ipk_jax.rollout import calibration_fns
+
+    path = run.path / "prior.json"
+    if cmd.resume is not None and path.exists():
+        return np.asarray(json.loads(path.read_text())["table"], np.float32)
+    print("calibrating the prior (compiles the env step, cached after the first run)...", flush=True)
+    key = jax.random.fold_in(jax.random.key(cmd.run.seed), 1)
+    calibration = calibrate(*calibration_fns(env, key), drive_steps=cmd.prior.drive_steps, threshold=cmd.prior.threshold)
+    run.write_json("prior.json", {"table": calibration.table, "response": calibration.response})
+    print(f"prior (motor image directions, w l):\n{calibration.table}", flush=True)
+    return calibration.table
+
+
+def sim_epoch_runner(cmd: SimCommand, run=None):
+    """The jitted trainer for `sim --algo ipk|sac|mbpo`, wrapped for the host epoch loop."""
     import jax
 
-    from ipk_jax.algos.sac import SACAlgo
     from ipk_jax.envs import ContinuumEnv
     from ipk_jax.run_loop import EpochRunner
     from ipk_jax.trainer import Trainer
 
     env = ContinuumEnv(cmd.env)
-    algo = SACAlgo(cmd.sac, cmd.sac_algo, env.obs_size, env.action_size)
-    trainer = Trainer(env, algo, cmd.train)
+    table = calibrated_prior(cmd, env, run) if cmd.algo == "ipk" else None
+    trainer = Trainer(env, make_algo(cmd, env.obs_size, env.action_size, table), cmd.train)
     return EpochRunner(
         init=jax.jit(trainer.init),
         epoch=jax.jit(trainer.epoch),
@@ -195,12 +239,11 @@ def sim_epoch_runner(cmd: SimCommand):
 
 
 def gym_epoch_runner(cmd: GymCommand):
-    from ipk_jax.algos.sac import SACAlgo
     from ipk_jax.host_loop import HostTrainer, make_gym_env
     from ipk_jax.run_loop import EpochRunner
 
     env = make_gym_env(cmd.env, cmd.run.seed)
-    algo = SACAlgo(cmd.sac, cmd.sac_algo, env.observation_space.shape[0], env.action_space.shape[0])
+    algo = make_algo(cmd, env.observation_space.shape[0], env.action_space.shape[0])
     trainer = HostTrainer(env, algo, cmd.train.steps_per_epoch, cmd.train.eval_episodes, cmd.run.seed)
     return EpochRunner(
         init=trainer.init,
@@ -222,7 +265,7 @@ def run_training(cmd) -> pathlib.Path:
     run = open_run_dir(cmd.run.root, cmd.run.dir, cmd.resume, name)
     run.write_json("config.json", cmd)
     print(f"run directory: {run.path}", flush=True)
-    runner = sim_epoch_runner(cmd) if sim else gym_epoch_runner(cmd)
+    runner = sim_epoch_runner(cmd, run) if sim else gym_epoch_runner(cmd)
     if sim:
         print("compiling the training epoch (cached after the first run)...", flush=True)
     run_epochs(runner, run, cmd.train.epochs, cmd.run.seed, resume=cmd.resume is not None,

@@ -59,11 +59,14 @@ class Trainer:
     algo: Any
     config: TrainConfig
 
-    def init(self, key: jax.Array) -> TrainState:
+    def init(self, key: jax.Array, hparams: Any = None) -> TrainState:
+        """A fresh run. `hparams` are the algorithm's traced hyperparameters (e.g. IPK's D0 and
+        ζ), which a sweep vmaps over; None takes the config's values."""
         agent_key, env_key, key = jax.random.split(key, 3)
         n = self.config.num_envs
+        agent = self.algo.init(agent_key) if hparams is None else self.algo.init(agent_key, hparams)
         return TrainState(
-            agent=self.algo.init(agent_key),
+            agent=agent,
             env_state=jax.vmap(self.env.reset)(jax.random.split(env_key, n)),
             key=key,
             env_steps=jnp.int32(0),
@@ -83,6 +86,7 @@ class Trainer:
             "reward": reward,
             "next_obs": info["final_obs"],
             "done": terminated.astype(jnp.float32),
+            "moved_on": info["centred"].astype(jnp.float32),  # the target jumped to its next waypoint
             "extras": extras,
         }
         env_steps = ts.env_steps + self.config.num_envs
@@ -130,6 +134,8 @@ class Trainer:
         metrics["update_steps"] = n_updated
         for name, values in agent.items():
             metrics[name] = jnp.where(n_updated > 0, jnp.sum(values * updated) / jnp.maximum(n_updated, 1), nan)
+        if hasattr(self.algo, "summary"):  # state-like figures (model loss, elites, ...)
+            metrics.update(self.algo.summary(ts.agent))
         return ts.replace(epoch=ts.epoch + 1), metrics
 
     def evaluate(self, ts: TrainState, key: jax.Array) -> dict:

@@ -93,7 +93,7 @@ class SACAlgo:
         return sac_state, dict(metrics, updated=ready.astype(jnp.float32))
 
     def observe(self, state: SACAlgoState, transition: dict, key: jax.Array, env_steps):
-        transition = {k: v for k, v in transition.items() if k != "extras"}
+        transition = {k: transition[k] for k in ("obs", "action", "reward", "next_obs", "done")}
         buffer = replay.insert(state.buffer, transition)
         batch = self.sac_config.batch_size
         ready = (buffer.size >= batch) & (env_steps >= self.config.learning_starts)

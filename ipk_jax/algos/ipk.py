@@ -1,0 +1,244 @@
+"""IPK-MBPO, the paper's method (SPEC §6): MBPO guided by the basic controller.
+
+- Initial exploration: the robot runs the basic controller (a_bas); a uniform action a_uni is
+  drawn too and its outcome estimated by local linearity, so each step stores the 7-tuple
+  (o, a_mbpo, r_mbpo, o'_mbpo, a_real, r_real, o'_real).
+- At the end of exploration the basic controller's accuracy (μ̂, Σ̂) is estimated from that data,
+  making G_bas = N(a_bas(1+μ̂), a_bas²Σ̂).
+- Then the robot runs the fusion controller: G_gau (the actor's pre-tanh Gaussian) and G_bas fused
+  by the weighted Kalman rule with ζ_bas, sampled, squashed. The MBPO half of the tuple is the
+  actor's own sample a_gau, its shaped reward r_gau and the model's prediction of o'_gau.
+- ζ_bas follows the KL(G_bas‖G_gau) of the visited states (dual, tanh or fixed rule); SAC batches
+  mix the MBPO and real halves by ζ, and env and model data by MBPO's real ratio.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from ipk_jax import replay
+from ipk_jax.agents import ensemble
+from ipk_jax.agents import ipk as ipk_lib
+from ipk_jax.agents import sac as sac_lib
+from ipk_jax.algos.mbpo import MBPOConfig, ModelBranch, crossed, model_metrics_template
+from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition
+from ipk_jax.priors import accuracy
+from ipk_jax.priors.basic import basic_action
+
+
+@dataclasses.dataclass(frozen=True)
+class IPKConfig:
+    """The prior-guided parts of IPK-MBPO (SPEC §6 items 1, 2, 5-8)."""
+
+    zeta: ipk_lib.ZetaConfig = ipk_lib.ZetaConfig()
+    var_floor: float = 1e-2
+    """Floor of G_bas's variance (it is a_bas² Σ̂, zero where a_bas = 0)."""
+    eps: float = 1e-3
+    """Guard for small basic actions and image displacements in augmentation and estimation."""
+    action_scale: float = 0.1
+    """Set-point change per unit action (the env's), for the augmented accumulated actions."""
+    motor_travel: float = 1.5
+    """Set-point limit (the env's), for the augmented accumulated actions."""
+
+    def __post_init__(self):
+        if self.var_floor <= 0:
+            raise ValueError(f"ipk.var_floor must be > 0, got {self.var_floor}")
+        if self.eps <= 0:
+            raise ValueError(f"ipk.eps must be > 0, got {self.eps}")
+
+
+def example_ipk_transition(obs_size: int, action_size: int) -> dict:
+    """One row of D_env: the 7-tuple plus the episode-end flag."""
+    o, a, r = jnp.zeros(obs_size), jnp.zeros(action_size), jnp.zeros(())
+    return {"obs": o, "a_mbpo": a, "r_mbpo": r, "next_mbpo": o, "a_real": a, "r_real": r, "next_real": o,
+            "done": r, "moved_on": r}
+
+
+@struct.dataclass
+class IPKState:
+    sac: sac_lib.SACState
+    env_buffer: replay.ReplayBuffer  # 7-tuples
+    model_buffer: replay.ReplayBuffer  # model rollouts (o, a, r, o', done)
+    model: ensemble.EnsembleState
+    model_metrics: dict
+    zeta: ipk_lib.ZetaState
+    zeta_params: ipk_lib.ZetaParams  # traced, so sweeps vmap over D0 and ζ
+    table: jax.Array  # (4, 2) the prior: motor image directions
+    mu_hat: jax.Array  # (4,) basic controller accuracy, set at the end of exploration
+    sigma2_hat: jax.Array  # (4,)
+
+
+def real_part(rows: dict) -> dict:
+    return {"obs": rows["obs"], "action": rows["a_real"], "reward": rows["r_real"], "next_obs": rows["next_real"],
+            "done": rows["done"]}
+
+
+def mbpo_part(rows: dict) -> dict:
+    return {"obs": rows["obs"], "action": rows["a_mbpo"], "reward": rows["r_mbpo"], "next_obs": rows["next_mbpo"],
+            "done": rows["done"]}
+
+
+def select_rows(mask, a: dict, b: dict) -> dict:
+    """Row-wise choice between two batches of the same structure."""
+    def pick(x, y):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y)
+
+    return jax.tree.map(pick, a, b)
+
+
+@dataclasses.dataclass(frozen=True)
+class IPKAlgo:
+    sac_config: sac_lib.SACConfig
+    sac_algo: SACAlgoConfig
+    ens_config: ensemble.EnsembleConfig
+    mbpo: MBPOConfig
+    config: IPKConfig
+    table: tuple  # the calibrated 4x2 prior, as nested tuples (static, hashable)
+    obs_size: int
+    action_size: int
+
+    @property
+    def base(self) -> SACAlgo:
+        return SACAlgo(self.sac_config, self.sac_algo, self.obs_size, self.action_size)
+
+    @property
+    def branch(self) -> ModelBranch:
+        return ModelBranch(self.ens_config, self.mbpo)
+
+    def init(self, key: jax.Array, zeta_params: ipk_lib.ZetaParams | None = None) -> IPKState:
+        sac_key, model_key = jax.random.split(key)
+        params = zeta_params if zeta_params is not None else ipk_lib.ZetaParams.from_config(self.config.zeta)
+        return IPKState(
+            sac=self.base.sac.init(sac_key),
+            env_buffer=replay.init(example_ipk_transition(self.obs_size, self.action_size), self.sac_algo.replay_capacity),
+            model_buffer=replay.init(example_transition(self.obs_size, self.action_size), self.mbpo.model_capacity),
+            model=ensemble.init(self.ens_config, model_key, self.obs_size, self.action_size),
+            model_metrics=model_metrics_template(self.ens_config),
+            zeta=ipk_lib.zeta_init(self.config.zeta, params),
+            zeta_params=params,
+            table=jnp.asarray(np.asarray(self.table, np.float32)),
+            mu_hat=jnp.zeros(self.action_size),
+            sigma2_hat=jnp.zeros(self.action_size),
+        )
+
+    # ------------------------------------------------------------------------------- acting
+    def _controllers(self, state: IPKState, obs, key):
+        """Everything both controllers say about a batch of observations."""
+        bas_key, uni_key, gau_key, fus_key = jax.random.split(key, 4)
+        n = obs.shape[0]
+        a_bas = jax.vmap(basic_action, in_axes=(None, 0, 0))(state.table, obs, jax.random.split(bas_key, n))
+        mu_gau, std_gau = self.base.sac.gaussian(state.sac.actor_params, obs)
+        mu_bas, var_bas = accuracy.basic_gaussian(a_bas, state.mu_hat, state.sigma2_hat, self.config.var_floor)
+        a_fus, _ = ipk_lib.fused_action(mu_gau, std_gau, mu_bas, var_bas, state.zeta.zeta, fus_key)
+        a_gau = jnp.tanh(mu_gau + std_gau * jax.random.normal(gau_key, mu_gau.shape))
+        a_uni = jax.random.uniform(uni_key, a_bas.shape, minval=-1.0, maxval=1.0)
+        kl = jax.vmap(ipk_lib.prior_kl, in_axes=(0, 0, 0, 0, None))(mu_bas, var_bas, mu_gau, std_gau**2, state.table)
+        return a_bas, a_uni, a_fus, a_gau, kl
+
+    def act(self, state: IPKState, obs, key, env_steps):
+        a_bas, a_uni, a_fus, a_gau, kl = self._controllers(state, obs, key)
+        exploring = env_steps < self.sac_algo.initial_exploration
+        action = jnp.where(exploring, a_bas, a_fus)
+        extras = {"a_bas": a_bas, "a_mbpo": jnp.where(exploring, a_uni, a_gau), "kl": kl}
+        return action, extras
+
+    def eval_act(self, state: IPKState, obs):
+        """The fusion controller's deterministic action: tanh of the fused mean."""
+        a_bas = jax.vmap(basic_action, in_axes=(None, 0, 0))(state.table, obs, jax.random.split(jax.random.key(0), obs.shape[0]))
+        mu_gau, std_gau = self.base.sac.gaussian(state.sac.actor_params, obs)
+        mu_bas, var_bas = accuracy.basic_gaussian(a_bas, state.mu_hat, state.sigma2_hat, self.config.var_floor)
+        mu_fus, _ = ipk_lib.weighted_kalman_fusion(mu_gau, std_gau**2, mu_bas, var_bas, state.zeta.zeta)
+        return jnp.tanh(mu_fus)
+
+    # ------------------------------------------------------------------------------ learning
+    def _tuples(self, state: IPKState, transition: dict, key, exploring):
+        """The 7-tuples of a batch of env steps (SPEC §6.1, §6.7)."""
+        obs, a_real, r_real, next_real = (transition[k] for k in ("obs", "action", "reward", "next_obs"))
+        extras = transition["extras"]
+        next_uni, r_uni = accuracy.local_linear_augmentation(
+            obs, next_real, extras["a_bas"], extras["a_mbpo"], r_real, state.table, self.config.eps,
+            action_scale=self.config.action_scale, travel=self.config.motor_travel,
+        )
+        next_gau, _, _ = ensemble.predict(self.ens_config, state.model, obs, extras["a_mbpo"], key)
+        r_gau = ipk_lib.shaped_reward(r_real, extras["kl"], state.zeta.zeta, state.zeta_params.d0)
+        return {
+            "obs": obs,
+            "a_mbpo": extras["a_mbpo"],
+            "r_mbpo": jnp.where(exploring, r_uni, r_gau),
+            "next_mbpo": jnp.where(exploring, next_uni, next_gau),
+            "a_real": a_real,
+            "r_real": r_real,
+            "next_real": next_real,
+            "done": transition["done"],
+            "moved_on": transition.get("moved_on", jnp.zeros_like(r_real)),
+        }
+
+    def _estimate_accuracy(self, buffer: replay.ReplayBuffer, table):
+        """μ̂, Σ̂ of the basic controller from the exploration rows (SPEC §6.2). Steps where the
+        target jumped to its next waypoint or the episode ended are left out."""
+        d = buffer.data
+        rows = jnp.arange(buffer.capacity)
+        valid = (rows < buffer.size) & (d["done"] < 0.5) & (d["moved_on"] < 0.5)
+        return accuracy.estimate_accuracy(d["obs"][:, :2], d["next_real"][:, :2], d["a_real"], valid,
+                                          self.config.eps, table=table)
+
+    def observe(self, state: IPKState, transition: dict, key, env_steps):
+        tuple_key, model_key, learn_key = jax.random.split(key, 3)
+        n = transition["reward"].shape[0]
+        explore_steps = self.sac_algo.initial_exploration
+        exploring = (env_steps - n) < explore_steps  # these steps were taken by the basic controller
+        env_buffer = replay.insert(state.env_buffer, self._tuples(state, transition, tuple_key, exploring))
+
+        # End of exploration: estimate the basic controller's accuracy, once.
+        ends_exploration = crossed(env_steps, n, max(explore_steps, 1)) & (env_steps >= explore_steps)
+        mu_hat, sigma2_hat = jax.lax.cond(
+            ends_exploration, lambda: self._estimate_accuracy(env_buffer, state.table), lambda: (state.mu_hat, state.sigma2_hat)
+        )
+
+        # ζ follows the KL of the states the fusion controller visits.
+        kl_mean = jnp.mean(transition["extras"]["kl"])
+        zeta, _ = ipk_lib.zeta_update(self.config.zeta, state.zeta, kl_mean, state.zeta_params)
+        zeta = jax.tree.map(lambda new, old: jnp.where(exploring, old, new), zeta, state.zeta)
+
+        # Model on the real halves; rollouts of the actor from env-buffer states.
+        train_model = (env_steps >= explore_steps) & (crossed(env_steps, n, self.mbpo.model_train_freq) | ends_exploration)
+
+        def fit(args):
+            model, model_buffer, metrics = args
+            policy = lambda obs, k: self.base.sac.act(state.sac.actor_params, obs, k)[0]
+            return self.branch.train_and_rollout(
+                model, model_buffer, real_part(env_buffer.data), env_buffer.size,
+                lambda k, b: replay.sample(env_buffer, k, b)["obs"], policy, model_key, env_steps, metrics,
+            )
+
+        model, model_buffer, model_metrics = jax.lax.cond(
+            train_model, fit, lambda args: args, (state.model, state.model_buffer, state.model_metrics)
+        )
+
+        # SAC on ζ-weighted env batches mixed with model rollouts.
+        batch = self.sac_config.batch_size
+        share = ipk_lib.mbpo_share(zeta.zeta, self.config.zeta.sampling_rule, self.config.zeta.share_min,
+                                   self.config.zeta.share_max)
+
+        def sample(k):
+            env_key, model_key = jax.random.split(k)
+            rows = replay.sample(env_buffer, env_key, batch)
+            env_batch = select_rows(replay.mixed_mask(batch, share), mbpo_part(rows), real_part(rows))
+            model_batch = replay.sample(model_buffer, model_key, batch)
+            return select_rows(replay.mixed_mask(batch, self.mbpo.real_ratio), env_batch, model_batch)
+
+        ready = (model_buffer.size > 0) & (env_steps >= self.sac_algo.learning_starts)
+        sac_state, metrics = self.base.learn(state.sac, sample, learn_key, ready)
+        metrics = dict(metrics, kl=kl_mean, zeta_bas=zeta.zeta, mbpo_share=share)
+        new = state.replace(sac=sac_state, env_buffer=env_buffer, model_buffer=model_buffer, model=model,
+                            model_metrics=model_metrics, zeta=zeta, mu_hat=mu_hat, sigma2_hat=sigma2_hat)
+        return new, metrics
+
+    def summary(self, state: IPKState) -> dict:
+        return dict(state.model_metrics, model_buffer_size=state.model_buffer.size, zeta_bas_end=state.zeta.zeta,
+                    mu_hat=state.mu_hat, sigma2_hat=state.sigma2_hat)
+

@@ -1,0 +1,188 @@
+"""MBPO (Janner et al. 2019) as an algorithm of the trainer (SPEC §6.3).
+
+Uniform random initial exploration, an ensemble trained on the env buffer every
+`model_train_freq` env steps, k-step model rollouts from env-buffer states into a model buffer,
+and G SAC updates per env step on a `real_ratio` mix of the two buffers.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from ipk_jax import replay
+from ipk_jax.agents import ensemble, model_rollout
+from ipk_jax.agents import sac as sac_lib
+from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition
+
+
+@dataclasses.dataclass(frozen=True)
+class MBPOConfig:
+    """Model usage of MBPO; the paper's values where it gives them."""
+
+    model_train_freq: int = 250
+    """Env steps between model trainings (each followed by model rollouts)."""
+    rollout_length: int = 20
+    """k: model steps per rollout (the maximum, when a schedule is set)."""
+    rollout_schedule: tuple[float, float, float, float] | None = None
+    """MBPO's linear schedule (min_epoch, max_epoch, min_length, max_length); None: fixed k."""
+    rollout_batch: int = 2_000
+    """Start states per model training (MBPO's 100k is sized for GPUs; 2k suits a laptop CPU)."""
+    model_retain_epochs: int = 1
+    """Epochs of model rollouts the model buffer keeps."""
+    real_ratio: float = 0.05
+    """Share of env-buffer transitions in each SAC batch."""
+    epoch_length: int = 1000
+    """Env steps per epoch, for the schedule and the model-buffer size."""
+
+    def __post_init__(self):
+        for name in ("model_train_freq", "rollout_length", "rollout_batch", "model_retain_epochs", "epoch_length"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"mbpo.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.real_ratio <= 1.0:
+            raise ValueError(f"mbpo.real_ratio must be in [0, 1], got {self.real_ratio}")
+        if self.rollout_schedule is not None:
+            if len(self.rollout_schedule) != 4 or self.rollout_schedule[3] > self.rollout_length:
+                raise ValueError(
+                    "mbpo.rollout_schedule must be (min_epoch, max_epoch, min_length, max_length) "
+                    f"with max_length <= mbpo.rollout_length={self.rollout_length}, got {self.rollout_schedule}"
+                )
+
+    @property
+    def model_capacity(self) -> int:
+        trainings = max(1, self.epoch_length // self.model_train_freq)
+        return self.rollout_batch * self.rollout_length * trainings * self.model_retain_epochs
+
+
+@struct.dataclass
+class MBPOState:
+    sac: sac_lib.SACState
+    env_buffer: replay.ReplayBuffer
+    model_buffer: replay.ReplayBuffer
+    model: ensemble.EnsembleState
+    model_metrics: dict  # of the last model training
+
+
+def crossed(env_steps, batch: int, every: int):
+    """True on the env step (batch of env steps) that passes a multiple of `every`."""
+    return (env_steps // every) > ((env_steps - batch) // every)
+
+
+def model_metrics_template(ens_config: ensemble.EnsembleConfig) -> dict:
+    return {
+        "model_holdout_loss": jnp.float32(jnp.nan),
+        "model_train_loss": jnp.float32(jnp.nan),
+        "model_epochs": jnp.int32(0),
+        "model_trainings": jnp.int32(0),
+        "elites": jnp.zeros(ens_config.elites, jnp.int32),
+        "rollout_length": jnp.int32(0),
+    }
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelBranch:
+    """Model training plus rollouts into the model buffer: the part MBPO and IPK share."""
+
+    ens_config: ensemble.EnsembleConfig
+    config: MBPOConfig
+
+    def rollout_length(self, env_steps):
+        if self.config.rollout_schedule is None:
+            return jnp.int32(self.config.rollout_length)
+        return model_rollout.rollout_length(self.config.rollout_schedule, env_steps // self.config.epoch_length)
+
+    def train_and_rollout(self, model, model_buffer, data: dict, valid_count, start_obs_fn, policy_fn, key, env_steps, metrics):
+        """Fit the ensemble on `data` (obs, action, reward, next_obs; rows < valid_count real),
+        then roll `rollout_batch` model trajectories of the policy into the model buffer."""
+        train_key, start_key, roll_key = jax.random.split(key, 3)
+        inputs, targets = ensemble.make_inputs_targets(data["obs"], data["action"], data["reward"], data["next_obs"])
+        model, fit = ensemble.train(self.ens_config, model, inputs, targets, valid_count, train_key)
+        length = self.rollout_length(env_steps)
+        rollout = model_rollout.rollout(
+            self.ens_config, model, policy_fn, start_obs_fn(start_key, self.config.rollout_batch), roll_key,
+            length=self.config.rollout_length, valid_length=length,
+        )
+        rows = {k: rollout[k] for k in ("obs", "action", "reward", "next_obs", "done")}
+        model_buffer = model_rollout.insert_valid(model_buffer, rows, rollout["valid"])
+        metrics = {
+            "model_holdout_loss": fit["holdout_loss"],
+            "model_train_loss": fit["train_loss"],
+            "model_epochs": fit["epochs_trained"].astype(jnp.int32),
+            "model_trainings": metrics["model_trainings"] + 1,
+            "elites": fit["elite_indices"].astype(jnp.int32),
+            "rollout_length": length,
+        }
+        return model, model_buffer, metrics
+
+
+@dataclasses.dataclass(frozen=True)
+class MBPOAlgo:
+    sac_config: sac_lib.SACConfig
+    sac_algo: SACAlgoConfig
+    ens_config: ensemble.EnsembleConfig
+    config: MBPOConfig
+    obs_size: int
+    action_size: int
+
+    @property
+    def base(self) -> SACAlgo:
+        return SACAlgo(self.sac_config, self.sac_algo, self.obs_size, self.action_size)
+
+    @property
+    def branch(self) -> ModelBranch:
+        return ModelBranch(self.ens_config, self.config)
+
+    def init(self, key: jax.Array) -> MBPOState:
+        sac_key, model_key = jax.random.split(key)
+        example = example_transition(self.obs_size, self.action_size)
+        return MBPOState(
+            sac=self.base.sac.init(sac_key),
+            env_buffer=replay.init(example, self.sac_algo.replay_capacity),
+            model_buffer=replay.init(example, self.config.model_capacity),
+            model=ensemble.init(self.ens_config, model_key, self.obs_size, self.action_size),
+            model_metrics=model_metrics_template(self.ens_config),
+        )
+
+    def act(self, state: MBPOState, obs, key, env_steps):
+        return self.base.act(state, obs, key, env_steps)  # uniform, then the SAC policy
+
+    def eval_act(self, state: MBPOState, obs):
+        return self.base.eval_act(state, obs)
+
+    def policy_fn(self, sac_state) -> Callable:
+        return lambda obs, key: self.base.sac.act(sac_state.actor_params, obs, key)[0]
+
+    def observe(self, state: MBPOState, transition: dict, key, env_steps):
+        model_key, learn_key = jax.random.split(key)
+        rows = {k: transition[k] for k in ("obs", "action", "reward", "next_obs", "done")}
+        env_buffer = replay.insert(state.env_buffer, rows)
+        n = rows["reward"].shape[0]
+        explored = env_steps >= self.sac_algo.initial_exploration
+        train_model = explored & (crossed(env_steps, n, self.config.model_train_freq)
+                                  | crossed(env_steps, n, max(self.sac_algo.initial_exploration, 1)))
+
+        def fit(args):
+            model, model_buffer, metrics = args
+            return self.branch.train_and_rollout(
+                model, model_buffer, env_buffer.data, env_buffer.size,
+                lambda k, b: replay.sample(env_buffer, k, b)["obs"], self.policy_fn(state.sac), model_key,
+                env_steps, metrics,
+            )
+
+        model, model_buffer, model_metrics = jax.lax.cond(
+            train_model, fit, lambda args: args, (state.model, state.model_buffer, state.model_metrics)
+        )
+        batch = self.sac_config.batch_size
+        ready = (model_buffer.size > 0) & (env_steps >= self.sac_algo.learning_starts)
+        sample = lambda k: replay.sample_mixed(env_buffer, model_buffer, k, batch, self.config.real_ratio)[0]
+        sac_state, metrics = self.base.learn(state.sac, sample, learn_key, ready)
+        new = MBPOState(sac=sac_state, env_buffer=env_buffer, model_buffer=model_buffer, model=model,
+                        model_metrics=model_metrics)
+        return new, metrics
+
+    def summary(self, state: MBPOState) -> dict:
+        """Per-epoch figures that are state, not per-step averages."""
+        return dict(state.model_metrics, model_buffer_size=state.model_buffer.size)
