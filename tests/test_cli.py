@@ -74,3 +74,26 @@ def test_sac_on_the_simulator_runs_an_epoch_and_resumes(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     metrics = rows(run / "metrics.csv")
     assert [int(r["epoch"]) for r in metrics] == [1, 2]
+
+
+TINY_IPK = TINY_SAC + [
+    "--ensemble.members", "3", "--ensemble.elites", "2", "--ensemble.hidden", "32", "32",
+    "--ensemble.max-epochs", "3", "--mbpo.model-train-freq", "8", "--mbpo.rollout-length", "2",
+    "--mbpo.rollout-batch", "8", "--mbpo.epoch-length", "16",
+]
+
+
+def test_default_main_job_trains_ipk_on_the_simulator(tmp_path):
+    run = tmp_path / "ipk"
+    out = train("sim", *TINY_IPK, "--train.epochs", "2", "--run.dir", str(run))
+    assert out.returncode == 0, out.stderr[-3000:]
+    config = json.loads((run / "config.json").read_text())
+    assert config["algo"] == "ipk"
+    prior = json.loads((run / "prior.json").read_text())
+    assert len(prior["table"]) == 4
+    metrics = rows(run / "metrics.csv")
+    assert [int(float(r["epoch"])) for r in metrics] == [1, 2]
+    last = metrics[-1]
+    for name in ("kl", "zeta_bas", "mbpo_share", "model_holdout_loss", "train_task_length", "mu_hat"):
+        assert last[name] != "", name
+    assert 0.0 <= float(last["zeta_bas"]) <= 1.0

@@ -10,7 +10,7 @@ import pytest
 
 from ipk_jax.agents.ensemble import EnsembleConfig
 from ipk_jax.agents.sac import SACConfig
-from ipk_jax.algos.mbpo import MBPOAlgo, MBPOConfig, crossed
+from ipk_jax.algos.mbpo import MBPOAlgo, MBPOConfig, crossed, reached
 from ipk_jax.algos.sac import SACAlgoConfig
 from ipk_jax.host_loop import HostTrainer, make_gym_env
 from ipk_jax.run_loop import EpochRunner, run_epochs
@@ -60,6 +60,7 @@ def test_crossed_fires_once_per_multiple():
     steps = jnp.arange(1, 101)
     assert int(jnp.sum(crossed(steps, 1, 25))) == 4
     assert int(jnp.sum(crossed(jnp.arange(4, 101, 4), 4, 25))) == 4  # batches of 4 envs
+    assert int(jnp.sum(reached(steps, 1, 40))) == 1 and int(jnp.argmax(reached(steps, 1, 40))) == 39
 
 
 def test_model_trains_on_schedule_and_fills_the_model_buffer(ran):

@@ -24,7 +24,7 @@ from ipk_jax import replay
 from ipk_jax.agents import ensemble
 from ipk_jax.agents import ipk as ipk_lib
 from ipk_jax.agents import sac as sac_lib
-from ipk_jax.algos.mbpo import MBPOConfig, ModelBranch, crossed, model_metrics_template
+from ipk_jax.algos.mbpo import MBPOConfig, ModelBranch, crossed, model_metrics_template, reached
 from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition
 from ipk_jax.priors import accuracy
 from ipk_jax.priors.basic import basic_action
@@ -194,7 +194,7 @@ class IPKAlgo:
         env_buffer = replay.insert(state.env_buffer, self._tuples(state, transition, tuple_key, exploring))
 
         # End of exploration: estimate the basic controller's accuracy, once.
-        ends_exploration = crossed(env_steps, n, max(explore_steps, 1)) & (env_steps >= explore_steps)
+        ends_exploration = reached(env_steps, n, explore_steps)
         mu_hat, sigma2_hat = jax.lax.cond(
             ends_exploration, lambda: self._estimate_accuracy(env_buffer, state.table), lambda: (state.mu_hat, state.sigma2_hat)
         )

@@ -71,6 +71,11 @@ def crossed(env_steps, batch: int, every: int):
     return (env_steps // every) > ((env_steps - batch) // every)
 
 
+def reached(env_steps, batch: int, threshold: int):
+    """True on the one env step (batch of env steps) that reaches `threshold` steps."""
+    return (env_steps >= threshold) & (env_steps - batch < threshold)
+
+
 def model_metrics_template(ens_config: ensemble.EnsembleConfig) -> dict:
     return {
         "model_holdout_loss": jnp.float32(jnp.nan),
@@ -162,7 +167,7 @@ class MBPOAlgo:
         n = rows["reward"].shape[0]
         explored = env_steps >= self.sac_algo.initial_exploration
         train_model = explored & (crossed(env_steps, n, self.config.model_train_freq)
-                                  | crossed(env_steps, n, max(self.sac_algo.initial_exploration, 1)))
+                                  | reached(env_steps, n, self.sac_algo.initial_exploration))
 
         def fit(args):
             model, model_buffer, metrics = args

@@ -1,0 +1,98 @@
+"""Env steps per second of a full IPK-MBPO training epoch (G SAC updates per step, model training
+and rollouts included), for one configuration and for a vmapped sweep of many, on the default
+JAX device. Prints the sweep's cost over one run; the ratio is measured in the same process.
+
+  python benchmarks/train_sps.py [--sweep 16] [--steps 500] [--updates 20] [--out train_sps.json]
+
+The timed epoch is the second one: the first includes the basic controller's exploration
+(--explore steps, no updates) and is excluded with the compile.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+from ipk_jax import compile_cache
+
+compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
+from ipk_jax.agents.ipk import ZetaParams  # noqa: E402
+from ipk_jax.agents.sac import SACConfig  # noqa: E402
+from ipk_jax.algos.ipk import IPKAlgo, IPKConfig  # noqa: E402
+from ipk_jax.algos.mbpo import MBPOConfig  # noqa: E402
+from ipk_jax.algos.sac import SACAlgoConfig  # noqa: E402
+from ipk_jax.envs import ContinuumEnv, EnvConfig  # noqa: E402
+from ipk_jax.trainer import TrainConfig, Trainer  # noqa: E402
+
+TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))  # the simulator's calibrated prior
+
+
+def make_trainer(args) -> Trainer:
+    env = ContinuumEnv(EnvConfig())
+    algo = IPKAlgo(
+        SACConfig(),
+        SACAlgoConfig(replay_capacity=100_000, initial_exploration=args.explore, learning_starts=args.explore,
+                      updates_per_step=args.updates),
+        EnsembleConfig(max_epochs=args.model_epochs),
+        MBPOConfig(model_train_freq=250, rollout_batch=args.rollout_batch, epoch_length=args.steps),
+        IPKConfig(), TABLE, env.obs_size, env.action_size,
+    )
+    return Trainer(env, algo, TrainConfig(steps_per_epoch=args.steps, num_envs=1, eval_episodes=0))
+
+
+def time_epochs(init, epoch, args_init) -> dict:
+    t0 = time.perf_counter()
+    state = init(*args_init)
+    state, m = epoch(state)  # compile + exploration epoch
+    jax.block_until_ready(m)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    state, m = epoch(state)
+    jax.block_until_ready(m)
+    return {"first_epoch_s": first, "timed_epoch_s": time.perf_counter() - t0,
+            "updates_in_timed_epoch": float(np.mean(np.asarray(m["update_steps"])))}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sweep", type=int, default=16, help="configurations in the vmapped sweep")
+    p.add_argument("--steps", type=int, default=500, help="env steps per epoch")
+    p.add_argument("--explore", type=int, default=250, help="basic-controller exploration steps")
+    p.add_argument("--updates", type=int, default=20, help="G: SAC updates per env step")
+    p.add_argument("--rollout-batch", type=int, default=2000)
+    p.add_argument("--model-epochs", type=int, default=20)
+    p.add_argument("--out", default="train_sps.json")
+    args = p.parse_args()
+
+    trainer = make_trainer(args)
+    base = ZetaParams.from_config(trainer.algo.config.zeta)
+    one = time_epochs(jax.jit(trainer.init), jax.jit(trainer.epoch), (jax.random.key(0),))
+    keys = jax.random.split(jax.random.key(1), args.sweep)
+    params = jax.tree.map(lambda x: jnp.full((args.sweep,), x), base).replace(d0=jnp.linspace(-3.0, -1.0, args.sweep))
+    many = time_epochs(jax.jit(jax.vmap(trainer.init)), jax.jit(jax.vmap(trainer.epoch)), (keys, params))
+    rows = [dict(one, configs=1), dict(many, configs=args.sweep)]
+    for r in rows:
+        r["env_steps_per_s"] = r["configs"] * args.steps / r["timed_epoch_s"]
+    ratio = rows[1]["timed_epoch_s"] / rows[0]["timed_epoch_s"]
+    device = jax.devices()[0].device_kind
+    print(f"\ndevice: {device}   epoch: {args.steps} env steps, G={args.updates}, model training every 250 steps")
+    print(f"{'configs':>8s} {'epoch s':>9s} {'env steps/s (all configs)':>26s} {'first epoch s (compile)':>24s}")
+    for r in rows:
+        print(f"{r['configs']:8d} {r['timed_epoch_s']:9.2f} {r['env_steps_per_s']:26.1f} {r['first_epoch_s']:24.1f}")
+    print(f"sweep of {args.sweep} costs {ratio:.2f}x the time of one run ({args.sweep / ratio:.1f}x the throughput)")
+    meta = {"device": device, "platform": platform.platform(), "jax": jax.__version__, "args": vars(args)}
+    with open(args.out, "w") as f:
+        json.dump({"meta": meta, "rows": rows, "sweep_cost_ratio": ratio}, f, indent=2)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

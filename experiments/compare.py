@@ -1,0 +1,100 @@
+"""The paper's comparison on the simulator (Mode I): basic controller, SAC, MBPO and IPK-MBPO with
+the same env-step budget, several seeds each (vmapped), figures drawn from the raw logs.
+
+  python experiments/compare.py [--epochs 10] [--steps 1000] [--seeds 3] [--algos basic sac mbpo ipk]
+                                [--prior runs/.../prior.json] [--out experiments/results]
+
+Writes <out>/<algo>/seed<k>.csv per run, and <out>/return.png, kl_zeta.png, task_length.png with
+mean and min-max band over seeds. No rescaling: the curves are the logged per-epoch means.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import time
+
+from ipk_jax import compile_cache
+
+compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
+from ipk_jax.agents.sac import SACConfig  # noqa: E402
+from ipk_jax.algos.basic import BasicAlgo  # noqa: E402
+from ipk_jax.algos.ipk import IPKAlgo, IPKConfig  # noqa: E402
+from ipk_jax.algos.mbpo import MBPOAlgo, MBPOConfig  # noqa: E402
+from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig  # noqa: E402
+from ipk_jax.envs import ContinuumEnv, EnvConfig  # noqa: E402
+from ipk_jax.priors import calibrate  # noqa: E402
+from ipk_jax.rollout import calibration_fns  # noqa: E402
+from ipk_jax.run_loop import host_scalars  # noqa: E402
+from ipk_jax.rundir import MetricsLogger, plot_mean_spread  # noqa: E402
+from ipk_jax.trainer import TrainConfig, Trainer  # noqa: E402
+
+ALGOS = ("basic", "sac", "mbpo", "ipk")
+
+
+def make_algo(name, table, env, args):
+    sac, base = SACConfig(), SACAlgoConfig(updates_per_step=args.updates, replay_capacity=args.epochs * args.steps)
+    mbpo = MBPOConfig(rollout_batch=args.rollout_batch, epoch_length=args.steps)
+    if name == "basic":
+        return BasicAlgo(table, env.obs_size, env.action_size)
+    if name == "sac":
+        return SACAlgo(sac, base, env.obs_size, env.action_size)
+    if name == "mbpo":
+        return MBPOAlgo(sac, base, EnsembleConfig(), mbpo, env.obs_size, env.action_size)
+    return IPKAlgo(sac, base, EnsembleConfig(), mbpo, IPKConfig(), table, env.obs_size, env.action_size)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--epochs", type=int, default=10)
+    p.add_argument("--steps", type=int, default=1000, help="env steps per epoch")
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--updates", type=int, default=20, help="G: SAC updates per env step")
+    p.add_argument("--rollout-batch", type=int, default=2000)
+    p.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
+    p.add_argument("--prior", type=pathlib.Path, default=None, help="prior.json of a calibration (default: calibrate)")
+    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("experiments/results"))
+    args = p.parse_args()
+
+    env = ContinuumEnv(EnvConfig())
+    if args.prior is not None:
+        table = np.asarray(json.loads(args.prior.read_text())["table"], np.float32)
+    else:
+        table = calibrate(*calibration_fns(env, jax.random.key(0))).table
+    table = tuple(tuple(float(x) for x in row) for row in table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "setup.json").write_text(json.dumps({**{k: str(v) for k, v in vars(args).items()}, "table": table,
+                                                     "device": jax.devices()[0].device_kind}, indent=2))
+    for name in args.algos:
+        trainer = Trainer(env, make_algo(name, table, env, args), TrainConfig(steps_per_epoch=args.steps, eval_episodes=0))
+        init, epoch = jax.jit(jax.vmap(trainer.init)), jax.jit(jax.vmap(trainer.epoch))
+        state = init(jax.random.split(jax.random.key(2026), args.seeds))
+        loggers = [MetricsLogger(args.out / name, name=f"seed{s}", tensorboard=False) for s in range(args.seeds)]
+        t0 = time.perf_counter()
+        for e in range(args.epochs):
+            state, metrics = epoch(state)
+            metrics = jax.device_get(metrics)
+            for s, logger in enumerate(loggers):
+                logger.log(host_scalars(jax.tree.map(lambda x: x[s], metrics)))
+            ret = np.asarray(metrics["train_return"])
+            print(f"{name:6s} epoch {e + 1:2d}  return {np.nanmean(ret):8.2f} (seeds {np.round(ret, 1).tolist()})  "
+                  f"{time.perf_counter() - t0:6.0f} s", flush=True)
+        for logger in loggers:
+            logger.close()
+    runs = {name: sorted((args.out / name).glob("seed*.csv")) for name in ALGOS if (args.out / name).exists()}
+    plot_mean_spread(runs, args.out / "return.png", x="epoch", y="train_return", title="return per epoch (Mode I)")
+    plot_mean_spread(runs, args.out / "task_length.png", x="epoch", y="train_task_length", title="task length per epoch")
+    if "ipk" in runs:
+        plot_mean_spread({"KL": runs["ipk"]}, args.out / "kl.png", x="epoch", y="kl", title="IPK: mean KL per epoch")
+        plot_mean_spread({"zeta_bas": runs["ipk"]}, args.out / "zeta.png", x="epoch", y="zeta_bas", title="IPK: zeta_bas per epoch")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,223 @@
+"""A simulated motor controller: speaks `ipk_jax.robot.protocol` on a pseudo-terminal and drives
+the simulated robot, so the real `MotorDriver` is tested over a real serial device.
+
+    world = SimWorld(env)
+    with SimFirmware(world) as fw:          # opens the pty, starts the firmware thread
+        driver = MotorDriver(fw.port)       # fw.port is the pty's slave path, e.g. /dev/pts/5
+
+Timing is lock-step: a SET runs one control step of physics (the env's jitted step, motors
+moving towards the set-points) before its reply; ZERO ramps the motors to 0 and lets the robot
+settle (`settle_steps` control steps) before replying. A real controller replies at once and
+reports MOVING while it moves; the host polls either way. Encoders report the set-points
+actually reached. With `watchdog_s > 0` the firmware latches a stop (flags STOPPED|WATCHDOG)
+when no command arrives for that long, as a real one should.
+
+Fault injection (`firmware.faults`, may be changed while running) for the host's safety tests:
+corrupt replies (one byte changed), dropped replies, and encoders reading over range.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import select
+import threading
+import time
+import tty
+
+import numpy as np
+
+from ipk_jax.robot import protocol
+from ipk_jax.robot.sim_world import SimWorld
+
+
+@dataclasses.dataclass
+class FirmwareFaults:
+    """Faults to inject into replies. Counters count down as they are used."""
+
+    corrupt_replies: int = 0
+    """The next this-many replies have one byte changed (the CRC no longer matches)."""
+    drop_replies: int = 0
+    """The next this-many replies are not sent."""
+    corrupt_prob: float = 0.0
+    """Each reply is corrupted with this probability."""
+    drop_prob: float = 0.0
+    """Each reply is dropped with this probability."""
+    overrange_after_sets: int | None = None
+    """Once this many SETs have been served, encoder `overrange_motor` reads `overrange_value`..."""
+    overrange_replies: int = 1
+    """...in this many replies (a large number makes it persist)."""
+    overrange_motor: int = 0
+    overrange_value: float = 2.5
+    seed: int = 0
+
+
+class SimFirmware:
+    """The controller's firmware, in a thread, on the master side of a pty."""
+
+    def __init__(self, world: SimWorld, travel: float | None = None, settle_steps: int = 10,
+                 watchdog_s: float = 0.0, faults: FirmwareFaults | None = None):
+        self.world = world
+        self.travel = float(world.env.config.motor_travel if travel is None else travel)
+        self.settle_steps = settle_steps
+        self.watchdog_s = watchdog_s
+        self.faults = faults or FirmwareFaults()
+        self.stopped = False
+        self.watchdog_tripped = False
+        self.sets = 0
+        self.log: list[str] = []  # names of the commands received, in order ("?" for corrupt ones)
+        self._rng = np.random.default_rng(self.faults.seed)
+        self._last: tuple[str, bytes] | None = None  # (command line, reply) for retransmissions
+        self._master = self._slave = None
+        self._thread: threading.Thread | None = None
+        self._halt = threading.Event()
+        self.port: str | None = None
+        self.error: BaseException | None = None
+
+    # ------------------------------------------------------------------------------ lifecycle
+    def start(self) -> str:
+        master, slave = os.openpty()
+        tty.setraw(slave)  # no echo, no line editing, before anyone opens it
+        self._master, self._slave = master, slave
+        self.port = os.ttyname(slave)
+        self._halt.clear()
+        self._thread = threading.Thread(target=self._serve, name="sim-firmware", daemon=True)
+        self._thread.start()
+        return self.port
+
+    def close(self) -> None:
+        self._halt.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        for fd in (self._master, self._slave):
+            if fd is not None:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self._master = self._slave = None
+
+    def __enter__(self) -> "SimFirmware":
+        if self._thread is None:
+            self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------------------ serving
+    def _serve(self) -> None:
+        buffer = b""
+        last_command = time.monotonic()
+        try:
+            while not self._halt.is_set():
+                ready, _, _ = select.select([self._master], [], [], 0.02)
+                if self.watchdog_s > 0 and not self.stopped and time.monotonic() - last_command > self.watchdog_s:
+                    self.stopped = self.watchdog_tripped = True
+                if not ready:
+                    continue
+                try:
+                    chunk = os.read(self._master, 4096)
+                except OSError:  # the host side closed; wait for it to reopen
+                    time.sleep(0.02)
+                    continue
+                buffer += chunk
+                while b"\n" in buffer:
+                    line, buffer = buffer.split(b"\n", 1)
+                    last_command = time.monotonic()
+                    reply = self._handle(line)
+                    if reply is not None:
+                        self._send(reply)
+                if len(buffer) > 16 * protocol.MAX_LINE:
+                    buffer = b""
+        except BaseException as err:  # noqa: BLE001  report, do not die silently
+            self.error = err
+
+    def _send(self, reply: bytes) -> None:
+        f = self.faults
+        if f.drop_replies > 0 or (f.drop_prob and self._rng.random() < f.drop_prob):
+            f.drop_replies = max(0, f.drop_replies - 1)
+            return
+        if f.corrupt_replies > 0 or (f.corrupt_prob and self._rng.random() < f.corrupt_prob):
+            f.corrupt_replies = max(0, f.corrupt_replies - 1)
+            reply = corrupt_byte(reply, self._rng)
+        os.write(self._master, reply)
+
+    def _flags(self, positions) -> int:
+        flags = 0
+        if self.stopped:
+            flags |= protocol.FLAG_STOPPED
+        if self.watchdog_tripped:
+            flags |= protocol.FLAG_WATCHDOG
+        if np.any(np.abs(positions) >= self.travel - 1e-9):
+            flags |= protocol.FLAG_LIMIT
+        return flags
+
+    def _encoders(self, seq: int) -> bytes:
+        positions = self.world.setpoint.copy()
+        f = self.faults
+        if f.overrange_after_sets is not None and self.sets >= f.overrange_after_sets and f.overrange_replies > 0:
+            f.overrange_replies -= 1
+            positions[f.overrange_motor] = f.overrange_value
+        return protocol.enc_reply(seq, positions, self._flags(positions)).encode()
+
+    def _handle(self, line: bytes) -> bytes | None:
+        try:
+            payload = protocol.decode(line)
+        except protocol.FrameError:
+            self.log.append("?")
+            return protocol.err_reply(None, "CRC").encode()
+        if self._last is not None and self._last[0] == payload:
+            self.log.append("resend")
+            return self._last[1]  # a retransmission: same reply, not executed twice
+        try:
+            command = protocol.parse_command(payload)
+        except KeyError:
+            self.log.append("?")
+            return protocol.err_reply(_seq_of(payload), "UNKNOWN", payload.split(" ")[0]).encode()
+        except ValueError as err:
+            self.log.append("?")
+            return protocol.err_reply(_seq_of(payload), "SYNTAX", str(err)).encode()
+        self.log.append(command.name)
+        reply = self._execute(command)
+        self._last = (payload, reply)
+        return reply
+
+    def _execute(self, command: protocol.Command) -> bytes:
+        seq = command.seq
+        if command.name == "HELLO":
+            return protocol.hello_reply(seq, self.travel).encode()
+        if command.name == "ENC":
+            return self._encoders(seq)
+        if command.name == "STOP":
+            self.stopped = True
+            return self._encoders(seq)
+        if command.name == "ZERO":
+            self.stopped = self.watchdog_tripped = False
+            self.world.home(self.settle_steps)
+            return self._encoders(seq)
+        # SET
+        if self.stopped:
+            return protocol.err_reply(seq, "STOPPED", "send ZERO to clear the stop").encode()
+        targets = np.asarray(command.setpoints)
+        if np.any(np.abs(targets) > self.travel + 1e-9):
+            return protocol.err_reply(seq, "RANGE", f"set-points beyond ±{self.travel:g}").encode()
+        self.world.drive(targets)
+        self.sets += 1
+        return self._encoders(seq)
+
+
+def _seq_of(payload: str) -> int | None:
+    fields = payload.split(" ")
+    return int(fields[1]) if len(fields) > 1 and fields[1].isdigit() and int(fields[1]) <= 0xFFFF else None
+
+
+def corrupt_byte(line: bytes, rng: np.random.Generator) -> bytes:
+    """`line` with one byte before its line break changed to another byte that is not a line break."""
+    data = bytearray(line)
+    i = int(rng.integers(0, len(data) - 1))
+    new = data[i]
+    while new == data[i] or new in (0x0A, 0x0D):
+        new = int(rng.integers(0, 256))
+    data[i] = new
+    return bytes(data)

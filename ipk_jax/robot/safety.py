@@ -1,0 +1,76 @@
+"""Safety rules of the real-robot loop (SPEC §3, §7) and the actions that carry them out.
+
+| event                                   | behaviour                                              |
+| --------------------------------------- | ------------------------------------------------------ |
+| target lost / out of view (SPEC §3)     | reward - 10, episode ends, return to zero, go on       |
+| encoder over range                      | STOP, episode ends ("overrange"), return to zero, go on |
+| still over range after return to zero   | fatal (below)                                          |
+| lost frame (camera timeout)             | fatal: STOP, save state, exit with a message           |
+| serial timeout / corrupt replies        | fatal (after `driver.retries` resends)                 |
+| controller refuses a command (ERR)      | fatal                                                  |
+| return to zero does not complete        | fatal                                                  |
+| target not found at an episode's start  | fatal                                                  |
+| Ctrl-C                                  | fatal (exit code 130 instead of 4)                     |
+
+"Save state" is a checkpoint of everything learned (networks, optimiser, replay buffers, keys,
+counters) through `ipk_jax.checkpoint`, the same as at every episode end, so `--resume` goes on
+from the aborted episode's end.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+
+from ipk_jax.robot.errors import EncoderOverRange, RobotFault
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyConfig:
+    """Timeouts and waits of the host loop."""
+
+    frame_timeout_s: float = 2.0
+    """A frame that does not arrive within this is a fault."""
+    start_timeout_s: float = 10.0
+    """At an episode's start the target must be found within this (frames are read until then)."""
+    settle_s: float = 0.0
+    """Wait after a return to zero before the next episode (hardware: let the robot stop swinging;
+    the simulated firmware settles the robot itself before it replies)."""
+
+    def __post_init__(self):
+        for name in ("frame_timeout_s", "start_timeout_s"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"safety.{name} must be > 0, got {getattr(self, name)}")
+        if self.settle_s < 0:
+            raise ValueError(f"safety.settle_s must be >= 0, got {self.settle_s}")
+
+
+def return_to_zero(driver, config: SafetyConfig):
+    """ZERO, wait until the encoders read 0 and the motors are idle, then settle. Raises
+    EncoderOverRange (still over range: fatal here), ReturnToZeroFailed or a SerialFault."""
+    reading = driver.zero(wait=True)
+    if config.settle_s:
+        time.sleep(config.settle_s)
+    return reading
+
+
+def emergency_stop(driver) -> str:
+    """Best effort STOP; returns a line for the exit message (never raises)."""
+    if driver is None:
+        return "no motor link was open"
+    try:
+        driver.stop()
+        return "motors stopped (STOP acknowledged)"
+    except Exception as err:  # noqa: BLE001  the link may be what failed
+        return f"STOP not acknowledged ({err}); the controller's watchdog must stop the motors"
+
+
+def recoverable(err: BaseException) -> bool:
+    """Faults that end the episode (after a stop and a return to zero) instead of the run."""
+    return isinstance(err, EncoderOverRange)
+
+
+def describe(err: BaseException) -> str:
+    if isinstance(err, KeyboardInterrupt):
+        return "interrupted (Ctrl-C)"
+    kind = type(err).__name__
+    return f"{kind}: {err}" if isinstance(err, RobotFault) else f"unexpected {kind}: {err}"
