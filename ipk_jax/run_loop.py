@@ -40,10 +40,15 @@ def bad_metric(metrics: dict, loss_names: tuple[str, ...]) -> str | None:
     return None
 
 
+FIRST_COLUMNS = ("epoch", "env_steps", "episodes", "train_return", "train_task_length")
+
+
 def host_scalars(metrics: dict) -> dict:
-    """Scalars as floats; small arrays (e.g. the elite indices) as space-separated text."""
-    return {k: (float(v) if np.ndim(v) == 0 else " ".join(str(x) for x in np.asarray(v).ravel().tolist()))
-            for k, v in metrics.items()}
+    """Scalars as floats; small arrays (e.g. the elite indices) as space-separated text. The
+    columns a reader looks for first come first (pytrees come back with sorted keys)."""
+    order = [k for k in FIRST_COLUMNS if k in metrics] + [k for k in metrics if k not in FIRST_COLUMNS]
+    return {k: (float(metrics[k]) if np.ndim(metrics[k]) == 0
+                else " ".join(str(x) for x in np.asarray(metrics[k]).ravel().tolist())) for k in order}
 
 
 @dataclasses.dataclass

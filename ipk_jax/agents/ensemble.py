@@ -105,22 +105,39 @@ class EnsembleConfig:
     """
 
     members: int = 7
+    """Ensemble members."""
     elites: int = 5
+    """Members with the lowest hold-out loss, used for rollouts."""
     hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer sizes of each member."""
     activation: str = "swish"
+    """Hidden activation (swish = silu, relu, tanh, elu, gelu)."""
     lr: float = 1e-3
+    """Adam learning rate."""
     weight_decay: Union[None, float, tuple[float, ...]] = None
+    """L2 decay of the kernels: None ramps 2.5e-5 to 1e-4 over the layers (MBPO), a float or one per layer."""
     batch_size: int = 256
+    """Rows per member per gradient step."""
     holdout_ratio: float = 0.2
+    """Share of the data held out for early stopping and elite choice."""
     max_holdout: int = 5000
+    """Cap on the hold-out rows."""
     max_epochs: int = 50
+    """Cap on the epochs of one training call."""
     patience: int = 5
+    """Epochs without improvement before stopping."""
     improvement: float = 0.01
+    """Relative hold-out gain that counts as an improvement."""
     max_steps_per_epoch: Optional[int] = None
+    """Cap on gradient steps per epoch (None: one pass over the training rows)."""
     init_max_logvar: float = 0.5
+    """Initial upper soft bound of the log-variance."""
     init_min_logvar: float = -10.0
+    """Initial lower soft bound of the log-variance."""
     logvar_bound_coef: float = 0.01
+    """Weight of the bound regulariser (sum max_logvar - sum min_logvar)."""
     min_std: float = 1e-6
+    """Normaliser: a std below this is replaced by 1."""
 
     def __post_init__(self) -> None:
         # Lists and numpy scalars would make the config unhashable or odd as a static argument.

@@ -24,7 +24,8 @@ the kernel matrix, zero targets), so every shape is static and one compile serve
 Two methods:
   * ``exact``: the full GP on at most ``max_points`` rows (a uniformly random subset of the valid
     rows once there are more: "subset of data").
-  * ``fitc``: the FITC sparse GP (Snelson & Ghahramani 2006) on all rows, with ``num_inducing``
+  * ``fitc``: the FITC sparse GP (Snelson & Ghahramani 2006) on at most ``fitc_max_points`` rows
+    (a random subset beyond), with ``num_inducing``
     pseudo-inputs shared by the output GPs, initialised at a uniformly random subset of the data
     (no k-means) and optimised jointly with the hyperparameters.
   * ``auto`` (default): ``exact`` while the data fit in ``max_points`` rows, ``fitc`` after.
@@ -63,10 +64,12 @@ class GPConfig:
     method: Literal["auto", "exact", "fitc"] = "auto"
     """exact (full GP on at most max_points rows), fitc (sparse, num_inducing pseudo-inputs), or
     auto (exact while the data fit in max_points rows, fitc after)."""
-    max_points: int = 300
+    max_points: int = 200
     """Rows of the exact GP; a random subset of the data once there are more."""
-    num_inducing: int = 150
+    num_inducing: int = 100
     """FITC pseudo-inputs (shared by the output GPs)."""
+    fitc_max_points: int = 2000
+    """Rows FITC is trained on; a random subset of the data once there are more."""
     fit_steps: int = 300
     """Adam steps on the negative log marginal likelihood per model fit (warm-started)."""
     learning_rate: float = 0.05
@@ -85,7 +88,7 @@ class GPConfig:
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"pilco.gp.method must be one of {METHODS}, got {self.method!r}")
-        for name in ("max_points", "num_inducing", "fit_steps"):
+        for name in ("max_points", "num_inducing", "fitc_max_points", "fit_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"pilco.gp.{name} must be >= 1, got {getattr(self, name)}")
         if self.curb_power < 2 or self.curb_power % 2:
@@ -254,12 +257,10 @@ def select_rows(key: jax.Array, mask: jax.Array, size: int) -> jax.Array:
 
 
 def training_set(key, x, y, mask, method: str, cfg: GPConfig):
-    """The rows a method trains on: exact -> `max_points` rows (a random subset when more are
-    valid), fitc -> all rows."""
-    if method == "exact":
-        rows = select_rows(key, mask, cfg.max_points)
-        return x[rows], y[rows], mask[rows]
-    return x, y, mask
+    """The rows a method trains on: `max_points` (exact) or `fitc_max_points` (fitc) rows, a
+    uniformly random subset of the valid rows when there are more."""
+    rows = select_rows(key, mask, cfg.max_points if method == "exact" else cfg.fitc_max_points)
+    return x[rows], y[rows], mask[rows]
 
 
 def objective(params: GPParams, xn, yn, mask, method: str, cfg: GPConfig) -> jax.Array:

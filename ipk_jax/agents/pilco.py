@@ -47,6 +47,7 @@ from ipk_jax.agents.gp import GPConfig, GPModel
 POLICIES = ("rbf", "linear")
 OPTIMIZERS = ("lbfgs", "adam")
 PRECISIONS = ("float64", "float32")
+_CHUNK_ELEMENTS = 2**19  # N x N kernel entries per vmapped chunk of start distributions
 
 
 @dataclasses.dataclass(frozen=True)
@@ -271,6 +272,9 @@ def saturating_cost(x, target, weights):
 def rollout(model: GPModel, params, m0, s0, horizon: int, target, weights):
     """Analytic rollout of `horizon` steps: expected costs (T,), means (T, Ds), covariances (T, Ds, Ds)."""
 
+    # Rematerialised: the backward pass recomputes each step's (pairs x N x N) intermediates instead
+    # of keeping them for all T steps (several GB at N = 300), which is faster as well as smaller.
+    @jax.checkpoint
     def step(carry, _):
         m, s = propagate(model, params, *carry)
         return (m, s), (expected_saturating_cost(m, s, target, weights), m, s)
@@ -282,7 +286,12 @@ def rollout(model: GPModel, params, m0, s0, horizon: int, target, weights):
 def expected_cost(model: GPModel, params, starts_m, starts_s, horizon: int, target, weights):
     """The policy objective: expected cost averaged over the T steps and the start Gaussians
     (`starts_m` (K, Ds), `starts_s` (K, Ds, Ds))."""
-    costs = jax.vmap(lambda m, s: rollout(model, params, m, s, horizon, target, weights)[0])(starts_m, starts_s)
+    # Starts in chunks (lax.map over vmapped batches) small enough that a step's (pairs x N x N)
+    # intermediates stay in cache: all at once for small models, one at a time for big ones.
+    e, n = model.beta.shape
+    batch = max(1, min(starts_m.shape[0], _CHUNK_ELEMENTS // (e * (e + 1) // 2 * n * n)))
+    costs = jax.lax.map(lambda ms: rollout(model, params, ms[0], ms[1], horizon, target, weights)[0],
+                        (starts_m, starts_s), batch_size=batch)
     return jnp.mean(costs)
 
 

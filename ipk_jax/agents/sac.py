@@ -62,17 +62,29 @@ class SACConfig:
     """SAC hyperparameters; defaults are the paper's (Adam 3e-4, 2x256, γ 0.99, H̄ -2)."""
 
     actor_lr: float = 3e-4
+    """Adam learning rate of the actor."""
     critic_lr: float = 3e-4
+    """Adam learning rate of the twin critics."""
     alpha_lr: float = 3e-4
+    """Adam learning rate of the temperature."""
     hidden: tuple[int, ...] = (256, 256)
+    """Hidden layer sizes of the actor and the critics."""
     activation: str = "relu"
+    """Hidden activation: relu, tanh, elu, gelu or silu."""
     gamma: float = 0.99
+    """Discount factor."""
     tau: float = 0.005
+    """Polyak rate of the target critics."""
     target_entropy: float = -2.0
+    """Entropy the temperature steers the policy towards."""
     init_alpha: float = 1.0
+    """Initial temperature."""
     batch_size: int = 256
+    """Transitions per gradient update."""
     log_std_min: float = LOG_STD_MIN
+    """Lower clip of the actor's log standard deviation."""
     log_std_max: float = LOG_STD_MAX
+    """Upper clip of the actor's log standard deviation."""
 
     def __post_init__(self) -> None:
         # Lists (and numpy ints) would make the config unhashable or odd as a

@@ -6,9 +6,13 @@ the simulated robot, so the real `MotorDriver` is tested over a real serial devi
         driver = MotorDriver(fw.port)       # fw.port is the pty's slave path, e.g. /dev/pts/5
 
 Timing is lock-step: a SET runs one control step of physics (the env's jitted step, motors
-moving towards the set-points) before its reply; ZERO ramps the motors to 0 and lets the robot
-settle (`settle_steps` control steps) before replying. A real controller replies at once and
-reports MOVING while it moves; the host polls either way. Encoders report the set-points
+moving towards the set-points) before its reply, so the host needs no wait. ZERO is answered at
+once, as a real controller does; the motors then ramp to 0 at full speed and the robot settles
+for `settle_steps` control steps, one control step whenever no command is waiting, and replies
+carry MOVING until that is over (the host polls ENC). With `rest_after_zero` (the default) the
+robot is then put at rest: the simulated chain has a lightly damped swing that takes minutes to
+die out after a large motion, where a real robot is waited for (`--safety.settle-s`); episodes
+then start from rest, as the simulator's do. Encoders report the set-points
 actually reached. With `watchdog_s > 0` the firmware latches a stop (flags STOPPED|WATCHDOG)
 when no command arrives for that long, as a real one should.
 
@@ -42,8 +46,14 @@ class FirmwareFaults:
     """Each reply is corrupted with this probability."""
     drop_prob: float = 0.0
     """Each reply is dropped with this probability."""
+    corrupt_after_sets: int | None = None
+    """Once this many SETs have been served (the one being answered included), every reply is
+    corrupted (a noisy line)."""
+    drop_after_sets: int | None = None
+    """Likewise, from then on no reply is sent (a dead line)."""
     overrange_after_sets: int | None = None
-    """Once this many SETs have been served, encoder `overrange_motor` reads `overrange_value`..."""
+    """Once this many SETs have been served (the one being answered included), encoder
+    `overrange_motor` reads `overrange_value`..."""
     overrange_replies: int = 1
     """...in this many replies (a large number makes it persist)."""
     overrange_motor: int = 0
@@ -55,15 +65,20 @@ class SimFirmware:
     """The controller's firmware, in a thread, on the master side of a pty."""
 
     def __init__(self, world: SimWorld, travel: float | None = None, settle_steps: int = 10,
-                 watchdog_s: float = 0.0, faults: FirmwareFaults | None = None):
+                 watchdog_s: float = 0.0, faults: FirmwareFaults | None = None, rest_after_zero: bool = True):
         self.world = world
         self.travel = float(world.env.config.motor_travel if travel is None else travel)
         self.settle_steps = settle_steps
+        self.rest_after_zero = rest_after_zero
+        self.zeros_completed = 0
         self.watchdog_s = watchdog_s
         self.faults = faults or FirmwareFaults()
         self.stopped = False
         self.watchdog_tripped = False
         self.sets = 0
+        self._goal: np.ndarray | None = None  # set-points of a motion under way
+        self._zeroing = False
+        self._settle_left = 0
         self.log: list[str] = []  # names of the commands received, in order ("?" for corrupt ones)
         self._rng = np.random.default_rng(self.faults.seed)
         self._last: tuple[str, bytes] | None = None  # (command line, reply) for retransmissions
@@ -111,10 +126,13 @@ class SimFirmware:
         last_command = time.monotonic()
         try:
             while not self._halt.is_set():
-                ready, _, _ = select.select([self._master], [], [], 0.02)
+                ready, _, _ = select.select([self._master], [], [], 0.0 if self._moving() else 0.02)
                 if self.watchdog_s > 0 and not self.stopped and time.monotonic() - last_command > self.watchdog_s:
                     self.stopped = self.watchdog_tripped = True
+                    self._goal, self._zeroing = None, False
                 if not ready:
+                    if self._moving():
+                        self._motion_step()
                     continue
                 try:
                     chunk = os.read(self._master, 4096)
@@ -135,16 +153,36 @@ class SimFirmware:
 
     def _send(self, reply: bytes) -> None:
         f = self.faults
+        if f.drop_after_sets is not None and self.sets >= f.drop_after_sets:
+            return
         if f.drop_replies > 0 or (f.drop_prob and self._rng.random() < f.drop_prob):
             f.drop_replies = max(0, f.drop_replies - 1)
             return
-        if f.corrupt_replies > 0 or (f.corrupt_prob and self._rng.random() < f.corrupt_prob):
+        persistent = f.corrupt_after_sets is not None and self.sets >= f.corrupt_after_sets
+        if persistent or f.corrupt_replies > 0 or (f.corrupt_prob and self._rng.random() < f.corrupt_prob):
             f.corrupt_replies = max(0, f.corrupt_replies - 1)
             reply = corrupt_byte(reply, self._rng)
         os.write(self._master, reply)
 
+    def _moving(self) -> bool:
+        return self._goal is not None
+
+    def _motion_step(self) -> None:
+        """One control step of an unfinished motion (a far SET, a return to zero, settling)."""
+        if np.max(np.abs(self.world.setpoint - self._goal)) > 1e-6:
+            self.world.drive(self._goal)
+        elif self._settle_left > 0:
+            self.world.drive(self._goal)
+            self._settle_left -= 1
+        else:
+            if self._zeroing:
+                if self.rest_after_zero:
+                    self.world.to_rest()
+                self.zeros_completed += 1
+            self._goal, self._zeroing = None, False
+
     def _flags(self, positions) -> int:
-        flags = 0
+        flags = protocol.FLAG_MOVING if self._moving() else 0
         if self.stopped:
             flags |= protocol.FLAG_STOPPED
         if self.watchdog_tripped:
@@ -179,7 +217,11 @@ class SimFirmware:
             self.log.append("?")
             return protocol.err_reply(_seq_of(payload), "SYNTAX", str(err)).encode()
         self.log.append(command.name)
-        reply = self._execute(command)
+        try:
+            reply = self._execute(command)
+        except Exception as err:  # noqa: BLE001  a firmware bug must not kill the link
+            self.error = err
+            return protocol.err_reply(command.seq, "UNKNOWN", type(err).__name__).encode()
         self._last = (payload, reply)
         return reply
 
@@ -191,19 +233,25 @@ class SimFirmware:
             return self._encoders(seq)
         if command.name == "STOP":
             self.stopped = True
+            self._goal, self._zeroing = None, False
             return self._encoders(seq)
         if command.name == "ZERO":
             self.stopped = self.watchdog_tripped = False
-            self.world.home(self.settle_steps)
+            self._goal, self._zeroing, self._settle_left = np.zeros(protocol.NUM_MOTORS), True, self.settle_steps
             return self._encoders(seq)
         # SET
         if self.stopped:
             return protocol.err_reply(seq, "STOPPED", "send ZERO to clear the stop").encode()
         targets = np.asarray(command.setpoints)
         if np.any(np.abs(targets) > self.travel + 1e-9):
-            return protocol.err_reply(seq, "RANGE", f"set-points beyond ±{self.travel:g}").encode()
+            return protocol.err_reply(seq, "RANGE", f"set-points beyond +-{self.travel:g}").encode()
+        # A new set-point overrides any motion under way. One control step now (lock-step); a
+        # set-point beyond one step's reach goes on while idle, with MOVING set.
+        self._goal, self._zeroing, self._settle_left = targets.astype(np.float64), False, 0
         self.world.drive(targets)
         self.sets += 1
+        if np.max(np.abs(self.world.setpoint - self._goal)) <= 1e-6:
+            self._goal = None
         return self._encoders(seq)
 
 

@@ -3,6 +3,7 @@ simulated firmware moves (motor set-points -> the env's jitted step) and the sim
 renders. Thread-safe: the firmware runs in its own thread."""
 from __future__ import annotations
 
+import functools
 import threading
 
 import jax
@@ -10,6 +11,22 @@ import jax.numpy as jnp
 import numpy as np
 
 from ipk_jax.envs import ContinuumEnv, project
+
+
+@functools.lru_cache(maxsize=8)
+def _programs(env: ContinuumEnv):
+    """Jitted helpers, once per env (worlds on the same env share their compiled programs)."""
+
+    def truth(state):
+        pos, mat = env.camera_pose(state.data)
+        target = state.data.mocap_pos[env.robot.target_mocap]
+        return project(env.config.camera, pos, mat, target)
+
+    def place(state, position):
+        data = state.data
+        return state.replace(data=data.replace(mocap_pos=data.mocap_pos.at[env.robot.target_mocap].set(position)))
+
+    return jax.jit(env.set_waypoint), jax.jit(truth), jax.jit(place)
 
 
 class SimWorld:
@@ -25,12 +42,14 @@ class SimWorld:
         self.env = env
         self.lock = threading.RLock()
         self._key = jax.random.key(seed)
-        self._pin = jax.jit(env.set_waypoint)
-        self._truth = jax.jit(self._truth_fn)
+        self._pin, self._truth, self._place = _programs(env)
         self._held: int | None = None
         self.physics_steps = 0
         self.routes = 0
         self.state = env.jit_reset(self._next_key())
+        # Compile (or load) the programs here, not in the firmware thread on its first command.
+        jax.block_until_ready(env.jit_step(self.state, jnp.zeros(4, jnp.float32)))
+        jax.block_until_ready(self._pin(self.state, 0))
 
     def _next_key(self) -> jax.Array:
         self._key, key = jax.random.split(self._key)
@@ -67,6 +86,13 @@ class SimWorld:
             self.drive(np.zeros(4))
         return self.setpoint
 
+    def to_rest(self) -> None:
+        """Put the robot at rest (straight, still, motors at 0); the target stays where it is."""
+        with self.lock:
+            rest = self.env.jit_reset(self._key).data
+            data = rest.replace(mocap_pos=self.state.data.mocap_pos, mocap_quat=self.state.data.mocap_quat)
+            self.state = self.state.replace(data=data, setpoint=jnp.zeros_like(self.state.setpoint))
+
     def new_route(self) -> None:
         """A fresh target route; the target goes to its start (under the resting tip). The robot
         stays as it is."""
@@ -82,11 +108,17 @@ class SimWorld:
         with self.lock:
             self._held = int(self.state.waypoint) if hold else None
 
-    def _truth_fn(self, state):
-        pos, mat = self.env.camera_pose(state.data)
-        target = state.data.mocap_pos[self.env.robot.target_mocap]
-        w, l, distance, visible = project(self.env.config.camera, pos, mat, target)
-        return w, l, distance, visible
+    def move_target(self, waypoint: int) -> None:
+        """Put the target at waypoint `waypoint` of its route."""
+        with self.lock:
+            self.state = self._pin(self.state, int(waypoint))
+            if self._held is not None:
+                self._held = int(waypoint)
+
+    def place_target(self, position) -> None:
+        """Put the target at a world position (off its route; tests)."""
+        with self.lock:
+            self.state = self._place(self.state, jnp.asarray(position, jnp.float32))
 
     def truth(self) -> dict:
         """The JAX pinhole projection of the target in the current state (unclipped)."""

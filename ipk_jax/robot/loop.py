@@ -1,0 +1,766 @@
+"""The real robot's host loop (SPEC §7): camera frame -> target detection -> observation
+`[w, l, h, acc_1..4]` -> an algorithm's jitted `act` -> motor set-points over the serial link ->
+the algorithm's jitted `observe` (store, learn), episode after episode, with the safety rules of
+`ipk_jax.robot.safety`.
+
+    python -m ipk_jax.train real --camera 0 --port /dev/ttyUSB0 --algo sac --episodes 50
+    python -m ipk_jax.train real --camera sim --port sim         # the whole path on the simulator
+    python -m ipk_jax.train real --resume runs/real-sac-tracking-...   # go on after a stop
+    python -m ipk_jax.train real --env.mode distance --init-from RUN   # Mode II from a Mode I run
+
+(`python -m ipk_jax.robot.loop ...` takes the same arguments.) `--camera sim --port sim` renders
+the simulator's tip camera as the camera and runs the simulated firmware on a pseudo-terminal as
+the motor controller, so the same driver, detector and loop code run as on hardware.
+
+Any algorithm with the interface of `ipk_jax.algos` (init / act / observe / eval_act) runs here
+unchanged: `ALGOS` maps `--algo` names to factories `(cmd, table) -> algorithm`, where `table` is
+the calibrated 4x2 prior. A new algorithm needs one `register_algo` call (or an entry in `ALGOS`).
+
+Episodes follow SPEC §3 on detections: the raw reward and its special cases come from
+`ipk_jax.envs.continuum.reward_and_events`, with "not visible" meaning "no valid blob in the
+frame", `h` relative to the distance detected at the episode's start (the simulator's reset
+reference), and the last transition of a lost target stored as terminal. Every episode ends with
+a return to zero and a checkpoint (networks and buffers included); each run directory holds
+`config.json`, `prior.json` (the calibrated table), `episodes.csv` (+ TensorBoard) and
+`checkpoints/`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import pathlib
+import shutil
+import sys
+import time
+from typing import Any, Callable
+
+import numpy as np
+
+from ipk_jax.agents.sac import SACConfig
+from ipk_jax.algos.sac import SACAlgoConfig
+from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, EnvConfig
+from ipk_jax.robot.detection import DetectorConfig
+from ipk_jax.robot.driver import DriverConfig
+from ipk_jax.robot.errors import EncoderOverRange, RobotFault, TargetNotFound
+from ipk_jax.robot.safety import SafetyConfig, describe, emergency_stop, return_to_zero
+
+SIM = "sim"
+CHECKPOINTS = "checkpoints"
+EXIT_FAULT = 4
+EXIT_INTERRUPTED = 130
+
+
+# ------------------------------------------------------------------------------------ configs
+@dataclasses.dataclass(frozen=True)
+class CalibrationConfig:
+    """The prior's motor-direction calibration, run through the camera and the motors."""
+
+    drive_steps: int = 5
+    """Control steps each motor is driven '+' during calibration."""
+    threshold: float = 0.3
+    """An image axis counts for a motor if it carries this fraction of the motor's largest response."""
+    magnitude: float = 1.0
+    """Action magnitude of the calibration drive."""
+    table: pathlib.Path | None = None
+    """Use the 4x2 table of this prior.json instead of calibrating."""
+
+    def __post_init__(self):
+        if self.drive_steps < 1:
+            raise ValueError(f"prior.drive_steps must be >= 1, got {self.drive_steps}")
+        if not 0.0 < self.threshold < 1.0:
+            raise ValueError(f"prior.threshold must be in (0, 1), got {self.threshold}")
+        if not 0.0 < self.magnitude <= 1.0:
+            raise ValueError(f"prior.magnitude must be in (0, 1], got {self.magnitude}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RealRunConfig:
+    """Where the run writes and how it reports."""
+
+    seed: int = 0
+    """Seed of the algorithm's random draws (and of the simulated target routes)."""
+    root: pathlib.Path = pathlib.Path("runs")
+    """Run directories are created under this folder."""
+    dir: pathlib.Path | None = None
+    """Exact run directory (default: <root>/real-<algo>-<mode>-<timestamp>)."""
+    progress: bool = True
+    """Print a line per episode."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept (the newest)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SimBackendConfig:
+    """The simulated hardware of `--camera sim --port sim`."""
+
+    settle_steps: int = 10
+    """Control steps the simulated firmware lets the robot settle after a return to zero."""
+    watchdog_s: float = 0.0
+    """Simulated firmware watchdog (0: off)."""
+
+
+def _algo_names() -> tuple[str, ...]:
+    return tuple(ALGOS)
+
+
+@dataclasses.dataclass(frozen=True)
+class RealCommand:
+    """Run a controller on the real robot: camera + serial motor controller (or their simulated
+    stand-ins with --camera sim --port sim)."""
+
+    camera: str = SIM
+    """'sim' (the simulator's tip camera), a device index ('0') or a video file / stream URL."""
+    port: str = SIM
+    """'sim' (the simulated firmware on a pseudo-terminal) or a serial device / pyserial URL."""
+    algo: str = "basic"
+    """Algorithm: basic (the prior's rule), sac, or any registered in ipk_jax.robot.loop.ALGOS."""
+    episodes: int = 3
+    """Episodes to run (in total, counting those of a resumed run)."""
+    control_period_s: float = 0.2
+    """Hardware: wall-clock time from a SET to the frame read after it (the paper's 0.2 s step).
+    The simulated firmware is lock-step (one control step of physics per SET), so 'sim' skips the wait."""
+    size_distance: float | None = None
+    """Measure the detector's size calibration at the start, with the robot at zero and the
+    target at this known distance (default: use --detector.calib-radius-px/calib-distance)."""
+    calibrate_only: bool = False
+    """Only run the prior's calibration (writes prior.json) and stop."""
+    env: EnvConfig = EnvConfig()
+    """Task: mode, task length, reward constants, action scale and motor travel (also the
+    simulated robot's, with 'sim')."""
+    detector: DetectorConfig = DetectorConfig()
+    driver: DriverConfig = DriverConfig()
+    safety: SafetyConfig = SafetyConfig()
+    prior: CalibrationConfig = CalibrationConfig()
+    sac: SACConfig = SACConfig()
+    sac_algo: SACAlgoConfig = SACAlgoConfig()
+    sim: SimBackendConfig = SimBackendConfig()
+    run: RealRunConfig = RealRunConfig()
+    resume: pathlib.Path | None = None
+    """Continue the run in this directory from its last checkpoint (its saved config is used,
+    except --camera, --port and a larger --episodes)."""
+    init_from: pathlib.Path | None = None
+    """Start a new run from the learned state (networks, buffers, env steps) and the prior of
+    this run directory, e.g. Mode II (--env.mode distance) from a Mode I run, as the paper did."""
+
+    def __post_init__(self):
+        if (self.camera == SIM) != (self.port == SIM):
+            raise ValueError("--camera sim and --port sim go together (the simulated camera shows the "
+                             "robot that the simulated firmware moves)")
+        if not self.camera or not self.port:
+            raise ValueError("--camera and --port must not be empty")
+        if self.algo not in ALGOS:
+            raise ValueError(f"--algo {self.algo!r}: unknown, choose one of {_algo_names()}")
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.control_period_s < 0:
+            raise ValueError(f"control_period_s must be >= 0, got {self.control_period_s}")
+        if self.size_distance is not None and self.size_distance <= 0:
+            raise ValueError(f"size_distance must be > 0, got {self.size_distance}")
+        if self.resume is not None and self.init_from is not None:
+            raise ValueError("--resume and --init-from exclude each other")
+
+    @property
+    def simulated(self) -> bool:
+        return self.camera == SIM
+
+
+# --------------------------------------------------------------------------------- algorithms
+from flax import struct  # noqa: E402  (after the configs: tyro only needs those)
+
+
+@struct.dataclass
+class BasicState:
+    table: Any  # (4, 2) float32
+
+
+@dataclasses.dataclass(frozen=True)
+class BasicAlgo:
+    """The basic controller (SPEC §5) behind the algorithm interface: acts, learns nothing."""
+
+    table: tuple
+
+    def init(self, key):
+        import jax.numpy as jnp
+
+        return BasicState(table=jnp.asarray(self.table, jnp.float32))
+
+    def act(self, state, obs, key, env_steps):
+        import jax
+
+        from ipk_jax.priors import basic_action
+
+        keys = jax.random.split(key, obs.shape[0])
+        return jax.vmap(basic_action, in_axes=(None, 0, 0))(state.table, obs, keys), {}
+
+    def eval_act(self, state, obs):
+        import jax
+
+        return self.act(state, obs, jax.random.key(0), 0)[0]
+
+    def observe(self, state, transition, key, env_steps):
+        import jax.numpy as jnp
+
+        return state, {"updated": jnp.float32(0.0)}
+
+
+def _make_basic(cmd: RealCommand, table: np.ndarray):
+    return BasicAlgo(table=tuple(tuple(float(x) for x in row) for row in np.asarray(table)))
+
+
+def _make_sac(cmd: RealCommand, table: np.ndarray):
+    from ipk_jax.algos.sac import SACAlgo
+
+    return SACAlgo(cmd.sac, cmd.sac_algo, OBS_SIZE, ACTION_SIZE)
+
+
+AlgoFactory = Callable[[RealCommand, np.ndarray], Any]
+ALGOS: dict[str, AlgoFactory] = {"basic": _make_basic, "sac": _make_sac}
+
+
+def register_algo(name: str, factory: AlgoFactory) -> None:
+    """Make `--algo name` build its algorithm with `factory(cmd, table)`."""
+    ALGOS[name] = factory
+
+
+@struct.dataclass
+class RealState:
+    """Everything a checkpoint holds: the algorithm's state (networks, optimisers, buffers), the
+    key, and the counters."""
+
+    agent: Any
+    key: Any
+    env_steps: Any  # int32
+    episodes: Any  # int32, episodes completed (aborted ones included)
+
+
+# ---------------------------------------------------------------------------------- backends
+class StaticRig:
+    """Hardware: the target is placed (or moved along its route) by the operator or its own
+    mover; the loop waits up to --safety.start-timeout-s for it at each episode's start."""
+
+    def start_episode(self) -> None:
+        pass
+
+    def hold_target(self, hold: bool) -> None:
+        pass
+
+
+class SimRig:
+    """The simulator's target: a new route per episode; pinned during calibration."""
+
+    def __init__(self, world):
+        self.world = world
+
+    def start_episode(self) -> None:
+        self.world.new_route()
+
+    def hold_target(self, hold: bool) -> None:
+        self.world.hold_target(hold)
+
+
+@dataclasses.dataclass
+class Backends:
+    """The hardware (or its simulated stand-ins) the loop talks to."""
+
+    camera: Any  # FrameSource
+    driver: Any  # MotorDriver
+    rig: Any
+    world: Any = None  # SimWorld with 'sim'
+    firmware: Any = None  # SimFirmware with 'sim'
+
+    def close(self) -> None:
+        for part in (self.driver, self.camera, self.firmware):
+            if part is not None:
+                try:
+                    part.close()
+                except Exception:  # noqa: BLE001
+                    pass
+
+    def __enter__(self) -> "Backends":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def sim_env_config(env: EnvConfig) -> EnvConfig:
+    """The simulated robot's config: the task's, with the mode and task length (which only
+    change the env's reward and truncation, unused by the firmware) at their defaults, so every
+    mode shares one compiled env step."""
+    return dataclasses.replace(env, mode=EnvConfig.mode, task_length=EnvConfig.task_length)
+
+
+def open_backends(cmd: RealCommand, sim_env=None) -> Backends:
+    """Camera, motor driver and target rig for `cmd`: the simulated ones for 'sim' (built on
+    `sim_env`, a ContinuumEnv, if given, to reuse its compiled step)."""
+    from ipk_jax.robot.camera import OpenCVCamera, SimCamera
+    from ipk_jax.robot.driver import MotorDriver
+
+    if cmd.simulated:
+        from ipk_jax.envs import ContinuumEnv
+        from ipk_jax.robot.firmware_sim import SimFirmware
+        from ipk_jax.robot.sim_world import SimWorld
+
+        env = sim_env if sim_env is not None else ContinuumEnv(sim_env_config(cmd.env))
+        world = SimWorld(env, seed=cmd.run.seed)
+        firmware = SimFirmware(world, travel=cmd.env.motor_travel, settle_steps=cmd.sim.settle_steps,
+                               watchdog_s=cmd.sim.watchdog_s)
+        port = firmware.start()
+        try:
+            driver = MotorDriver(port, cmd.driver)
+        except BaseException:
+            firmware.close()
+            raise
+        return Backends(SimCamera(world), driver, SimRig(world), world, firmware)
+    camera = OpenCVCamera(cmd.camera)
+    try:
+        driver = MotorDriver(cmd.port, cmd.driver)
+    except BaseException:
+        camera.close()
+        raise
+    return Backends(camera, driver, StaticRig())
+
+
+# ------------------------------------------------------------------------------ observation
+def find_target(camera, detector: DetectorConfig, safety: SafetyConfig, reference: float | None = None):
+    """Read frames until the target is detected (start of an episode, calibration)."""
+    from ipk_jax.robot.detection import detect
+
+    deadline = time.monotonic() + safety.start_timeout_s
+    while True:
+        found = detect(camera.read(safety.frame_timeout_s), detector, reference)
+        if found is not None:
+            return found
+        if time.monotonic() > deadline:
+            raise TargetNotFound(f"no target in view within {safety.start_timeout_s:g} s with the robot at zero")
+
+
+def _pace(cmd: RealCommand, since: float) -> None:
+    if cmd.simulated or cmd.control_period_s <= 0:
+        return
+    wait = since + cmd.control_period_s - time.monotonic()
+    if wait > 0:
+        time.sleep(wait)
+
+
+def calibrate_prior(cmd: RealCommand, backends: Backends, detector: DetectorConfig | None = None):
+    """The prior's motor-direction calibration (`ipk_jax.priors.calibrate`) through the real
+    path: reset = return to zero + a fresh target start + detection; step = one set-point
+    command + detection. The target is held still meanwhile. Returns the `Calibration`."""
+    from ipk_jax.priors import calibrate
+    from ipk_jax.robot.detection import detect
+
+    detector = detector or cmd.detector
+    driver, camera, rig = backends.driver, backends.camera, backends.rig
+    held = {"setpoint": np.zeros(ACTION_SIZE), "ref": None, "motor": -1}
+
+    def observation(found):
+        return np.array([found.w, found.l, found.h, *held["setpoint"]], np.float32)
+
+    def reset():
+        return_to_zero(driver, cmd.safety)
+        rig.start_episode()
+        held["setpoint"] = np.zeros(ACTION_SIZE)
+        held["motor"] += 1
+        found = find_target(camera, detector, cmd.safety)
+        held["ref"] = found.distance
+        return observation(found)
+
+    def step(action):
+        held["setpoint"] = driver.clip(held["setpoint"] + cmd.env.action_scale * np.asarray(action, np.float64))
+        since = time.monotonic()
+        driver.set(held["setpoint"])
+        _pace(cmd, since)
+        found = detect(camera.read(cmd.safety.frame_timeout_s), detector, held["ref"])
+        if found is None:
+            raise TargetNotFound(
+                f"target lost while calibrating motor {held['motor'] + 1}; lower --prior.drive-steps "
+                "or --prior.magnitude"
+            )
+        return observation(found)
+
+    rig.hold_target(True)
+    try:
+        return calibrate(reset, step, num_motors=ACTION_SIZE, drive_steps=cmd.prior.drive_steps,
+                         magnitude=cmd.prior.magnitude, threshold=cmd.prior.threshold)
+    finally:
+        rig.hold_target(False)
+
+
+def _events_fn(cfg: EnvConfig, num_waypoints: int, w_prev, l_prev, w, l, h, visible, waypoint):
+    from ipk_jax.envs.continuum import CameraReading, reward_and_events
+
+    out = reward_and_events(cfg, w_prev, l_prev, CameraReading(w=w, l=l, h=h, visible=visible), waypoint,
+                            num_waypoints)
+    return out.reward, out.terminated, out.advance, out.finished
+
+
+def route_length(env: EnvConfig) -> int:
+    """Waypoints of a target route of the env's route config (the final bonus comes at the last)."""
+    import jax
+
+    from ipk_jax.envs.routes import sample_route
+
+    return int(jax.eval_shape(lambda k: sample_route(env.route, k), jax.random.key(0)).shape[0])
+
+
+# -------------------------------------------------------------------------------------- loop
+class RealRunAborted(RuntimeError):
+    """A fatal fault (or Ctrl-C): the motors were stopped and the state saved."""
+
+    def __init__(self, message: str, checkpoint: pathlib.Path | None, interrupted: bool, cause: BaseException):
+        super().__init__(message)
+        self.checkpoint = checkpoint
+        self.interrupted = interrupted
+        self.cause = cause
+
+
+@dataclasses.dataclass
+class SessionResult:
+    run_dir: pathlib.Path
+    state: Any
+    rows: list[dict]  # the episodes of this session
+    calibration: Any = None
+
+
+class HostLoop:
+    """Episodes on the robot with the algorithm's jitted act/observe; `self.state` is always
+    the latest state (what a fault saves)."""
+
+    def __init__(self, cmd: RealCommand, backends: Backends, algo, detector: DetectorConfig, run_dir, logger):
+        import jax
+
+        self.cmd, self.backends, self.algo, self.detector = cmd, backends, algo, detector
+        self.run_dir = pathlib.Path(run_dir)
+        self.logger = logger
+        self._act = jax.jit(algo.act)
+        self._observe = jax.jit(algo.observe)
+        self._events = jax.jit(functools.partial(_events_fn, cmd.env, route_length(cmd.env)))
+        self.state = None
+        self.pending: dict | None = None  # the row of an episode not yet logged
+        self.rows: list[dict] = []
+
+    def init_state(self, seed: int):
+        import jax
+        import jax.numpy as jnp
+
+        agent_key, key = jax.random.split(jax.random.key(seed))
+        state = RealState(agent=self.algo.init(agent_key), key=key, env_steps=jnp.int32(0), episodes=jnp.int32(0))
+        return jax.device_put(state, jax.devices()[0])
+
+    def warm_up(self, state) -> None:
+        """Compile act/observe/events before the motors move (no compile pause mid-episode)."""
+        import jax
+        import jax.numpy as jnp
+
+        obs = jnp.zeros((1, OBS_SIZE), jnp.float32)
+        action, extras = self._act(state.agent, obs, state.key, int(state.env_steps))
+        transition = {"obs": obs, "action": jnp.asarray(action), "reward": jnp.zeros((1,), jnp.float32),
+                      "next_obs": obs, "done": jnp.zeros((1,), jnp.float32), "extras": extras}
+        jax.block_until_ready(self._observe(state.agent, transition, state.key, int(state.env_steps) + 1))
+        jax.block_until_ready(self._events(0.0, 0.0, 0.0, 0.0, 0.0, True, 0))
+
+    # ------------------------------------------------------------------------------ episodes
+    def episode(self, state) -> tuple[Any, dict]:
+        import jax
+        import jax.numpy as jnp
+
+        from ipk_jax.robot.detection import detect
+
+        cmd, driver, camera = self.cmd, self.backends.driver, self.backends.camera
+        index = int(state.episodes)
+        row = {"episode": index, "env_steps": int(state.env_steps), "episode_return": 0.0, "task_length": 0,
+               "waypoints": 0, "outcome": "aborted"}
+        self.pending = row
+        t_start = time.perf_counter()
+        found = find_target(camera, self.detector, cmd.safety)
+        reference = found.distance
+        obs = np.array([found.w, found.l, 0.0, 0.0, 0.0, 0.0, 0.0], np.float32)
+        setpoint = np.zeros(ACTION_SIZE)
+        agent, key, env_steps = state.agent, state.key, int(state.env_steps)
+        waypoint, errors, updates = 0, [], []
+        outcome = "truncated"
+        for _ in range(cmd.env.task_length):
+            key, act_key, learn_key = jax.random.split(key, 3)
+            action, extras = self._act(agent, jnp.asarray(obs)[None], act_key, env_steps)
+            a = np.clip(np.asarray(action, np.float64)[0], -1.0, 1.0)
+            target = driver.clip(np.clip(setpoint + cmd.env.action_scale * a, -cmd.env.motor_travel,
+                                         cmd.env.motor_travel))
+            since = time.monotonic()
+            try:
+                driver.set(target)
+            except EncoderOverRange as err:
+                row["note"] = str(err)
+                outcome = "overrange"
+                emergency_stop(driver)
+                break
+            setpoint = target
+            _pace(cmd, since)
+            found = detect(camera.read(cmd.safety.frame_timeout_s), self.detector, reference)
+            visible = found is not None
+            w, l, h = (found.w, found.l, found.h) if visible else (float(obs[0]), float(obs[1]), float(obs[2]))
+            reward, terminated, advance, finished = jax.device_get(
+                self._events(float(obs[0]), float(obs[1]), w, l, h, visible, waypoint))
+            next_obs = np.array([w, l, h, *setpoint], np.float32)
+            transition = {
+                "obs": jnp.asarray(obs)[None],
+                "action": jnp.asarray(a, jnp.float32)[None],
+                "reward": jnp.asarray([reward], jnp.float32),
+                "next_obs": jnp.asarray(next_obs)[None],
+                "done": jnp.asarray([float(terminated)], jnp.float32),
+                "extras": extras,
+            }
+            env_steps += 1
+            agent, metrics = self._observe(agent, transition, learn_key, env_steps)
+            self.state = state = state.replace(agent=agent, key=key, env_steps=jnp.int32(env_steps))
+            updates.append(metrics)
+            row["episode_return"] += float(reward)
+            row["last_reward"] = float(reward)
+            row["task_length"] += 1
+            row["env_steps"] = env_steps
+            errors.append((abs(w), abs(l), abs(h)))
+            if advance:
+                waypoint += 1
+            obs = next_obs
+            if terminated:
+                outcome = "finished" if finished else "lost"
+                break
+        row.update(outcome=outcome, waypoints=waypoint)
+        if errors:
+            e = np.asarray(errors)
+            row.update(mean_abs_w=float(e[:, 0].mean()), mean_abs_l=float(e[:, 1].mean()),
+                       mean_abs_h=float(e[:, 2].mean()))
+        row["episode_seconds"] = time.perf_counter() - t_start
+        row.update(_learner_metrics(updates))
+        self.state = state = state.replace(episodes=jnp.int32(index + 1))
+        return state, row
+
+    def run(self, state, episodes: int):
+        """Episodes until `episodes` are done; each ends with a return to zero, a checkpoint and
+        a row of episodes.csv. The robot must be at zero with the target in place."""
+        cmd, backends = self.cmd, self.backends
+        self.state = state
+        while int(state.episodes) < episodes:
+            state, row = self.episode(state)
+            t0 = time.perf_counter()
+            return_to_zero(backends.driver, cmd.safety)
+            row["zero_seconds"] = time.perf_counter() - t0
+            stats = backends.driver.stats
+            row.update(serial_retries=stats.retries, corrupt_replies=stats.corrupt_replies)
+            self.save(state, row["outcome"])
+            self.log(row)
+            if int(state.episodes) < episodes:
+                backends.rig.start_episode()
+        return state
+
+    def save(self, state, outcome: str) -> pathlib.Path:
+        from ipk_jax import checkpoint
+
+        meta = {"episodes": int(state.episodes), "env_steps": int(state.env_steps), "outcome": outcome}
+        return checkpoint.save(self.run_dir / CHECKPOINTS, int(state.episodes), state, meta,
+                               keep=self.cmd.run.keep_checkpoints)
+
+    def log(self, row: dict) -> None:
+        self.pending = None
+        self.rows.append(row)
+        self.logger.log(row)
+        if self.cmd.run.progress:
+            print(f"episode {row['episode']}: return {row['episode_return']:8.2f}  task length "
+                  f"{row['task_length']:3d}  waypoints {row['waypoints']:2d}  ({row['outcome']})", flush=True)
+
+
+def _learner_metrics(updates: list[dict]) -> dict:
+    import jax
+
+    if not updates:
+        return {}
+    stacked = jax.device_get(jax.tree.map(lambda *xs: np.stack(xs), *updates))
+    updated = np.asarray(stacked.pop("updated"), np.float64)
+    out = {"update_steps": float(updated.sum())}
+    for name, values in stacked.items():
+        values = np.asarray(values, np.float64).reshape(len(updated), -1).mean(axis=1)
+        out[name] = float((values * updated).sum() / updated.sum()) if updated.sum() else float("nan")
+    return out
+
+
+# ---------------------------------------------------------------------------------- session
+def resolve_command(cmd: RealCommand) -> RealCommand:
+    """With --resume: the saved command of that run, with this one's camera, port and episodes."""
+    if cmd.resume is None:
+        return cmd
+    path = pathlib.Path(cmd.resume)
+    config = path / "config.json"
+    if not config.exists():
+        raise ValueError(f"--resume {path}: not a run directory (no config.json)")
+    if not (path / CHECKPOINTS).exists():
+        raise ValueError(f"--resume {path}: no checkpoints found in that run directory")
+    from ipk_jax.train import from_jsonable
+
+    saved = json.loads(config.read_text())
+    saved.pop("resume", None)
+    old = from_jsonable(RealCommand, saved)
+    return dataclasses.replace(old, camera=cmd.camera, port=cmd.port, episodes=max(cmd.episodes, old.episodes),
+                               resume=path, init_from=None, run=dataclasses.replace(old.run, dir=path))
+
+
+def _open_run_dir(cmd: RealCommand):
+    from ipk_jax.rundir import RunDir
+
+    if cmd.resume is not None:
+        return RunDir(cmd.resume)
+    if cmd.run.dir is not None:
+        return RunDir(cmd.run.dir)
+    return RunDir.create(cmd.run.root, f"real-{cmd.algo}-{cmd.env.mode}")
+
+
+def _load_table(path: pathlib.Path) -> np.ndarray:
+    table = np.asarray(json.loads(pathlib.Path(path).read_text())["table"], np.float32)
+    if table.shape != (ACTION_SIZE, 2):
+        raise ValueError(f"{path}: the prior table must be 4x2, got shape {table.shape}")
+    return table
+
+
+def run_session(cmd: RealCommand, backends: Backends) -> SessionResult:
+    """Calibrate (or load) the prior, then run the episodes of `cmd` on `backends`.
+
+    Raises RealRunAborted after a fatal fault or Ctrl-C, with the motors stopped and the state
+    saved (if any was learned yet)."""
+    import jax
+
+    from ipk_jax import checkpoint
+    from ipk_jax.rundir import MetricsLogger
+    from ipk_jax.robot.detection import calibrate_size
+
+    run = _open_run_dir(cmd)
+    run.write_json("config.json", cmd)
+    driver = backends.driver
+    loop: HostLoop | None = None
+    logger = None
+    calibration = None
+    try:
+        info = driver.hello()
+        if cmd.run.progress:
+            print(f"run directory: {run.path}\nmotor controller on {driver.port}: firmware {info.version}, "
+                  f"travel ±{info.travel:g}", flush=True)
+        return_to_zero(driver, cmd.safety)
+        backends.rig.start_episode()
+
+        detector = cmd.detector
+        if cmd.size_distance is not None:
+            frame = backends.camera.read(cmd.safety.frame_timeout_s)
+            try:
+                detector = calibrate_size(frame, cmd.size_distance, detector)
+            except ValueError as err:
+                raise TargetNotFound(f"size calibration: {err}") from None
+            run.write_json("detector.json", detector)
+
+        prior_file = run.path / "prior.json"
+        source = cmd.prior.table or (pathlib.Path(cmd.init_from) / "prior.json" if cmd.init_from else None)
+        if cmd.resume is not None and prior_file.exists():
+            table = _load_table(prior_file)
+        elif source is not None:
+            table = _load_table(source)
+            if pathlib.Path(source).resolve() != prior_file.resolve():
+                shutil.copyfile(source, prior_file)
+        else:
+            t0 = time.perf_counter()
+            calibration = calibrate_prior(cmd, backends, detector)
+            table = calibration.table
+            run.write_json("prior.json", {"table": calibration.table, "response": calibration.response,
+                                          "source": f"camera {cmd.camera}, port {cmd.port}"})
+            if cmd.run.progress:
+                print(f"calibrated the prior in {time.perf_counter() - t0:.1f} s:\n{calibration.table}", flush=True)
+            backends.rig.start_episode()
+        if cmd.calibrate_only:
+            return SessionResult(run.path, None, [], calibration)
+
+        algo = ALGOS[cmd.algo](cmd, table)
+        loop = HostLoop(cmd, backends, algo, detector, run.path, None)
+        state = loop.init_state(cmd.run.seed)
+        if cmd.resume is not None:
+            state, _ = checkpoint.restore(run.path / CHECKPOINTS, state)
+        elif cmd.init_from is not None:
+            other, _ = checkpoint.restore(pathlib.Path(cmd.init_from) / CHECKPOINTS, state)
+            state = state.replace(agent=other.agent, env_steps=other.env_steps)
+        loop.state = state
+        logger = MetricsLogger(run.path, name="episodes", resume=cmd.resume is not None,
+                               resume_step=int(state.env_steps) if cmd.resume is not None else None)
+        loop.logger = logger
+        if cmd.run.progress:
+            print(f"compiling {cmd.algo}'s act/observe...", flush=True)
+        loop.warm_up(state)
+        state = loop.run(state, cmd.episodes)
+        if cmd.run.progress:
+            returns = [r["episode_return"] for r in loop.rows]
+            if returns:
+                print(f"mean return {np.mean(returns):.2f} over {len(returns)} episodes; wrote {logger.csv_path}")
+        return SessionResult(run.path, state, loop.rows, calibration)
+    except (RobotFault, KeyboardInterrupt) as err:
+        note = emergency_stop(driver)
+        saved = None
+        if loop is not None and loop.state is not None:
+            try:
+                state = loop.state
+                if loop.pending is not None:
+                    row = loop.pending
+                    if row["outcome"] == "aborted":  # cut short: it counts as an episode
+                        state = state.replace(episodes=jax.numpy.int32(row["episode"] + 1))
+                    row["note"] = describe(err)
+                    if loop.logger is not None:
+                        loop.log(row)
+                saved = loop.save(state, "aborted")
+            except BaseException as save_err:  # noqa: BLE001
+                note += f"; saving the state FAILED: {save_err}"
+        where = f"state saved at {saved}" if saved else "nothing learned yet, nothing saved"
+        hint = f"; continue with --resume {run.path}" if saved else ""
+        message = f"stopped: {describe(err)}. {note}; {where}{hint}"
+        raise RealRunAborted(message, saved, isinstance(err, KeyboardInterrupt), err) from err
+    finally:
+        if logger is not None:
+            logger.close()
+
+
+def run_real(cmd: RealCommand, sim_env=None, setup: Callable[[Backends], None] | None = None) -> pathlib.Path:
+    """`python -m ipk_jax.train real`: open the camera and the motor controller (or the
+    simulated ones), run the session, and exit with a clear message on a fault (exit code 4,
+    130 after Ctrl-C). Returns the run directory.
+
+    `sim_env` (a ContinuumEnv) is the simulated robot of 'sim', to reuse its compiled step;
+    `setup(backends)` runs once they are open (fault injection in tests)."""
+    try:
+        cmd = resolve_command(cmd)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
+    try:
+        with open_backends(cmd, sim_env) as backends:
+            if setup is not None:
+                setup(backends)
+            result = run_session(cmd, backends)
+    except RealRunAborted as err:
+        print(f"error: {err}", file=sys.stderr, flush=True)
+        raise SystemExit(EXIT_INTERRUPTED if err.interrupted else EXIT_FAULT) from None
+    except RobotFault as err:  # opening the camera or the port
+        print(f"error: {describe(err)}", file=sys.stderr, flush=True)
+        raise SystemExit(EXIT_FAULT) from None
+    return result.run_dir
+
+
+def main(argv: list[str] | None = None) -> None:
+    import tyro
+
+    from ipk_jax import compile_cache
+
+    try:
+        cmd = tyro.cli(RealCommand, args=argv)
+        cmd = resolve_command(cmd)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    compile_cache.enable()
+    run_real(cmd)
+
+
+if __name__ == "__main__":
+    main()

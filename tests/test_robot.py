@@ -1,0 +1,508 @@
+"""The real-robot path on the simulator (SPEC §7): detection on rendered frames, the serial
+protocol and driver against the simulated firmware over a pseudo-terminal, the safety rules under
+injected faults, calibration through the loop, and short sim-backed real runs.
+
+Compiled programs: only the session's `env.jit_step` / `jit_reset` (shared with tests/test_env.py
+through the persistent cache) plus small helpers; SAC's act/observe in a tiny configuration.
+
+Detection tolerance (stated, checked below): over random robot poses with the target in view
+(|w|, |l| < 30), every detection agrees with the JAX projection within |Δw|, |Δl| ≤ 0.1 (1 px)
+and |Δh| ≤ 3.0 (0.03 model units of distance, 1.2% at the reference distance 2.6), mean |Δh| ≤ 1.5.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+
+import cv2
+import jax
+import numpy as np
+import pytest
+
+from ipk_jax import checkpoint
+from ipk_jax.envs import EnvConfig
+from ipk_jax.priors import calibrate
+from ipk_jax.robot import protocol
+from ipk_jax.robot.camera import FaultInjectingCamera, OpenCVCamera, SimCamera
+from ipk_jax.robot.detection import DetectorConfig, blobs, calibrate_size, detect
+from ipk_jax.robot.driver import DriverConfig, MotorDriver
+from ipk_jax.robot.errors import (
+    CorruptReply, EncoderOverRange, FirmwareError, FrameTimeout, SerialTimeout,
+)
+from ipk_jax.robot.firmware_sim import FirmwareFaults, SimFirmware, corrupt_byte
+from ipk_jax.robot.loop import (
+    CHECKPOINTS, EXIT_FAULT, EXIT_INTERRUPTED, RealCommand, RealRunAborted, RealRunConfig, open_backends,
+    run_real, run_session,
+)
+from ipk_jax.robot.sim_world import SimWorld
+from ipk_jax.rollout import calibration_fns
+from ipk_jax.rundir import read_csv_rows
+
+TABLE = [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]  # the simulator's calibrated prior
+FAST_DRIVER = DriverConfig(timeout_s=0.3, min_interval_s=0.0)
+
+
+@pytest.fixture(scope="module")
+def world(env):
+    return SimWorld(env, seed=3)
+
+
+@pytest.fixture(scope="module")
+def camera(world):
+    cam = SimCamera(world)
+    yield cam
+    cam.close()
+
+
+@pytest.fixture
+def firmware(world):
+    world.to_rest()
+    world.new_route()
+    with SimFirmware(world) as fw:
+        yield fw
+
+
+@pytest.fixture
+def driver(firmware):
+    with MotorDriver(firmware.port, FAST_DRIVER) as d:
+        yield d
+
+
+# ---------------------------------------------------------------------------------- detection
+def random_poses(world, count, seed=0):
+    """Random robot shapes (random set-points driven with the env step) with the target at a
+    random waypoint; yields (truth, frame) for poses whose target is in view."""
+    rng = np.random.default_rng(seed)
+    found = 0
+    while found < count:
+        world.new_route()
+        world.to_rest()
+        goal = rng.uniform(-1.0, 1.0, 4)
+        for _ in range(int(rng.integers(3, 12))):
+            world.drive(goal)
+        for _ in range(3):
+            world.move_target(int(rng.integers(0, 40)))
+            truth = world.truth()
+            if truth["visible"] and abs(truth["w"]) < 30 and abs(truth["l"]) < 30:
+                found += 1
+                yield truth
+
+
+def test_detection_agrees_with_the_projection_over_random_poses(world, camera):
+    errors = []
+    for truth in random_poses(world, 40):
+        found = detect(camera.read(1.0))
+        assert found is not None, f"target in view at w={truth['w']:.1f}, l={truth['l']:.1f} not detected"
+        errors.append((found.w - truth["w"], found.l - truth["l"], 100 * (found.distance - truth["distance"])))
+    e = np.abs(np.asarray(errors))
+    print(f"\ndetection error over {len(e)} poses: mean |dw| {e[:, 0].mean():.3f} max {e[:, 0].max():.3f}; "
+          f"mean |dl| {e[:, 1].mean():.3f} max {e[:, 1].max():.3f}; mean |dh| {e[:, 2].mean():.2f} max {e[:, 2].max():.2f}")
+    assert e[:, 0].max() <= 0.1 and e[:, 1].max() <= 0.1
+    assert e[:, 2].max() <= 3.0 and e[:, 2].mean() <= 1.5
+
+
+def test_size_calibration_and_h_at_rest(world, camera):
+    world.new_route()
+    world.to_rest()
+    frame = camera.read(1.0)
+    truth = world.truth()
+    config = calibrate_size(frame, truth["distance"], DetectorConfig(calib_radius_px=10.0))
+    assert config.calib_radius_px == pytest.approx(DetectorConfig().calib_radius_px, abs=0.05)
+    found = detect(frame, config)
+    assert abs(found.w) < 0.05 and abs(found.l) < 0.05 and abs(found.h) < 0.1
+    # The reference distance of h can be given per call (the loop: each episode's start).
+    assert detect(frame, config, reference_distance=truth["distance"] - 0.1).h == pytest.approx(10.0, abs=0.1)
+
+
+def test_no_target_means_none(world, camera):
+    world.new_route()
+    world.to_rest()
+    assert detect(camera.read(1.0)) is not None
+    tip = world.env.robot.rest_camera_pos
+    world.place_target(tip + np.array([0.0, 0.0, 0.5]))  # behind the camera
+    assert not world.truth()["visible"]
+    assert detect(camera.read(1.0)) is None
+    world.place_target(tip + np.array([2.0, 0.0, -1.0]))  # in front, far outside the image
+    assert world.truth()["visible"] and abs(world.truth()["w"]) > 48
+    assert detect(camera.read(1.0)) is None
+    assert detect(np.full((720, 960, 3), 128, np.uint8)) is None
+    world.new_route()
+
+
+def test_two_blobs_give_the_valid_one(world, camera):
+    world.new_route()
+    world.to_rest()
+    frame = camera.read(1.0)
+    target = detect(frame)
+    assert target is not None and abs(target.w) < 0.1
+
+    red = (0, 0, 255)
+    decoys = frame.copy()
+    cv2.rectangle(decoys, (60, 60), (260, 130), red, thickness=-1)  # larger, 3:1 rectangle
+    cv2.rectangle(decoys, (700, 500), (780, 580), red, thickness=-1)  # a square (circularity 0.79)
+    cv2.line(decoys, (100, 600), (300, 650), red, thickness=9)  # a thick line
+    cv2.circle(decoys, (800, 120), 2, red, thickness=-1)  # a speck below min_area
+    cv2.circle(decoys, (150, 400), 12, red, thickness=-1)  # a smaller disc: valid, but not the largest
+    found = detect(decoys)
+    assert found is not None
+    assert found.w == pytest.approx(target.w, abs=0.02) and found.l == pytest.approx(target.l, abs=0.02)
+    assert len(blobs(decoys, DetectorConfig())) == 5  # the speck does not survive the opening
+    valid = [b for b in blobs(decoys, DetectorConfig()) if b.valid(DetectorConfig())]
+    assert len(valid) == 2  # the target and the smaller disc
+
+    # Only decoys: the irregular ones are never taken for the target.
+    only = np.full_like(frame, 128)
+    cv2.rectangle(only, (60, 60), (260, 130), red, thickness=-1)
+    cv2.rectangle(only, (700, 500), (780, 580), red, thickness=-1)
+    cv2.line(only, (100, 600), (300, 650), red, thickness=9)
+    assert detect(only) is None
+
+
+def test_opencv_camera_reads_a_video_file_then_times_out(tmp_path, world, camera):
+    world.new_route()
+    world.to_rest()
+    frame = camera.read(1.0)
+    path = str(tmp_path / "tip.avi")
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 5, (960, 720))
+    for _ in range(3):
+        writer.write(frame)
+    writer.release()
+    with OpenCVCamera(path) as cam:
+        for _ in range(3):
+            got = cam.read(2.0)
+            assert got.shape == (720, 960, 3)
+            found = detect(got)  # through JPEG compression
+            assert found is not None and abs(found.w) < 0.3 and abs(found.l) < 0.3
+        with pytest.raises(FrameTimeout):
+            cam.read(0.3)
+
+
+def test_opencv_camera_that_cannot_open_is_an_error():
+    from ipk_jax.robot.errors import CameraError
+
+    with pytest.raises(CameraError):
+        OpenCVCamera("/nonexistent/video.avi")
+
+
+# ---------------------------------------------------------------------------------- protocol
+def test_protocol_round_trip():
+    assert protocol.crc8(b"123456789") == 0xF4  # CRC-8/SMBUS check value
+    cmd = protocol.set_command(7, [0.1, -1.5, 0.00004, 1.23456])
+    line = cmd.encode()
+    assert line.startswith(b"SET 7 0.1000 -1.5000 0.0000 1.2346*") and line.endswith(b"\n")
+    back = protocol.parse_command(protocol.decode(line))
+    assert back.name == "SET" and back.seq == 7 and back.setpoints == (0.1, -1.5, 0.0, 1.2346)
+    for name in ("HELLO", "ENC", "ZERO", "STOP"):
+        assert protocol.parse_command(protocol.decode(protocol.Command(name, 65535).encode())) == protocol.Command(name, 65535)
+    reply = protocol.enc_reply(9, [0.5, -0.25, 0.0, 1.5], protocol.FLAG_MOVING | protocol.FLAG_LIMIT)
+    got = protocol.parse_reply(protocol.decode(reply.encode()))
+    assert got.kind == "ENC" and got.seq == 9 and got.encoders == (0.5, -0.25, 0.0, 1.5) and got.flags == 5
+    err = protocol.parse_reply(protocol.decode(protocol.err_reply(3, "RANGE", "beyond  travel").encode()))
+    assert (err.kind, err.seq, err.code, err.text) == ("ERR", 3, "RANGE", "beyond travel")
+    hello = protocol.parse_reply(protocol.decode(protocol.hello_reply(1, 1.5).encode()))
+    assert hello.info == ("IPKFW", protocol.VERSION, "4", "1.5000")
+    with pytest.raises(ValueError):
+        protocol.set_command(1, [0.0, 0.0, float("nan"), 0.0])
+
+
+def test_every_single_byte_corruption_of_a_reply_is_rejected():
+    rng = np.random.default_rng(0)
+    lines = [protocol.enc_reply(s, rng.uniform(-1.5, 1.5, 4), s % 16).encode() for s in range(20)]
+    lines.append(protocol.hello_reply(4, 1.5).encode())
+    rejected = 0
+    for line in lines:
+        for i in range(len(line) - 1):
+            for _ in range(8):
+                bad = bytearray(line)
+                bad[i] = (bad[i] + int(rng.integers(1, 256))) % 256
+                if bad[i] in (0x0A, 0x0D):
+                    continue
+                with pytest.raises(protocol.FrameError):
+                    protocol.parse_reply(protocol.decode(bytes(bad)))
+                rejected += 1
+    assert rejected > 5000
+    for line in lines[:3]:  # the firmware's fault injector too
+        with pytest.raises(protocol.FrameError):
+            protocol.decode(corrupt_byte(line, rng))
+    for junk in (b"", b"*", b"ENC 1 0 0 0 0 0", b"ENC 1 0 0 0 0*00", b"\xff\xfe*12", b"OK*" + b"0" * 200):
+        with pytest.raises(protocol.FrameError):
+            protocol.decode(junk)
+
+
+# ------------------------------------------------------------------------ driver <-> firmware
+def test_driver_and_firmware_over_a_pty(firmware, driver, world):
+    assert firmware.port.startswith("/dev/")
+    info = driver.hello()
+    assert (info.motors, info.travel) == (4, 1.5)
+    steps = world.physics_steps
+    reading = driver.set([0.1, -0.1, 0.05, 0.0])
+    np.testing.assert_allclose(reading.positions, [0.1, -0.1, 0.05, 0.0], atol=1e-4)
+    assert world.physics_steps == steps + 1 and not reading.moving  # lock-step: one control step
+    np.testing.assert_allclose(driver.read_encoders().positions, reading.positions)
+    assert world.physics_steps == steps + 1  # reading the encoders moves nothing
+
+    # Travel limit: a far set-point is clipped by the driver and reached at the motors' speed.
+    reading = driver.set([5.0, 0.0, 0.0, -9.0])
+    assert reading.moving
+    deadline = time.monotonic() + 5
+    while reading.moving and time.monotonic() < deadline:
+        reading = driver.read_encoders()
+    np.testing.assert_allclose(reading.positions, [1.5, 0.0, 0.0, -1.5], atol=1e-4)
+    assert reading.flags & protocol.FLAG_LIMIT
+    # The firmware refuses set-points beyond its travel on its own.
+    with pytest.raises(FirmwareError) as err:
+        driver.transact(protocol.set_command(999, [2.0, 0.0, 0.0, 0.0]))
+    assert err.value.code == "RANGE"
+
+    # STOP is latched until ZERO; ZERO returns to 0 (polling while MOVING).
+    assert driver.stop().stopped
+    with pytest.raises(FirmwareError) as err:
+        driver.set([0.0, 0.0, 0.0, 0.0])
+    assert err.value.code == "STOPPED"
+    zeros = firmware.zeros_completed
+    reading = driver.zero()
+    assert not reading.stopped and not reading.moving
+    np.testing.assert_allclose(reading.positions, 0.0, atol=1e-6)
+    assert firmware.zeros_completed == zeros + 1
+    # A corrupt command is answered ERR CRC and the driver resends it.
+    assert protocol.decode(firmware._handle(b"ENC 5*00")).startswith("ERR - CRC")
+    assert firmware.error is None
+
+
+def test_rate_limit(firmware):
+    with MotorDriver(firmware.port, DriverConfig(min_interval_s=0.05)) as d:
+        d.read_encoders()
+        t0 = time.monotonic()
+        for _ in range(5):
+            d.read_encoders()
+        assert time.monotonic() - t0 >= 5 * 0.05 - 1e-3
+        assert d.stats.commands == 6
+
+
+def test_corrupt_and_dropped_replies_are_retried_then_fail(firmware, driver, world):
+    driver.hello()
+    steps = world.physics_steps
+    firmware.faults.corrupt_replies = 1
+    reading = driver.set([0.1, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(reading.positions, [0.1, 0, 0, 0], atol=1e-4)
+    assert driver.stats.corrupt_replies == 1 and driver.stats.retries == 1
+    assert world.physics_steps == steps + 1  # the resent SET was not executed twice
+    assert firmware.log[-2:] == ["SET", "resend"]
+
+    firmware.faults.drop_replies = 1
+    driver.read_encoders()
+    assert driver.stats.timeouts == 1 and driver.stats.retries == 2
+
+    firmware.faults.corrupt_replies = 2  # more than driver.retries = 1
+    with pytest.raises(CorruptReply):
+        driver.read_encoders()
+    firmware.faults.drop_replies = 2
+    with pytest.raises(SerialTimeout):
+        driver.read_encoders()
+    firmware.faults = FirmwareFaults()
+    np.testing.assert_allclose(driver.read_encoders().positions, [0.1, 0, 0, 0], atol=1e-4)
+
+
+def test_encoder_over_range_raises_but_stop_gets_through(firmware, driver):
+    driver.hello()
+    firmware.faults.overrange_after_sets = 2  # the reply to the 2nd SET and the next one
+    firmware.faults.overrange_replies = 2
+    driver.set([0.1, 0.0, 0.0, 0.0])
+    with pytest.raises(EncoderOverRange) as err:
+        driver.set([0.2, 0.0, 0.0, 0.0])
+    assert "motor 1" in str(err.value) and err.value.positions[0] == 2.5
+    assert driver.stop().positions[0] == 2.5  # reported, not raised
+    assert np.max(np.abs(driver.zero().positions)) < 1e-6
+
+
+def test_watchdog_stops_the_motors(world):
+    world.to_rest()
+    with SimFirmware(world, watchdog_s=0.2) as fw, MotorDriver(fw.port, FAST_DRIVER) as d:
+        d.set([0.1, 0, 0, 0])
+        time.sleep(0.5)
+        reading = d.read_encoders()
+        assert reading.stopped and reading.flags & protocol.FLAG_WATCHDOG
+        with pytest.raises(FirmwareError):
+            d.set([0.2, 0, 0, 0])
+        assert not d.zero().stopped
+
+
+# -------------------------------------------------------------------------------- host loop
+@pytest.fixture(scope="module")
+def table_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("prior") / "prior.json"
+    path.write_text(json.dumps({"table": TABLE}))
+    return path
+
+
+def real_cmd(tmp_path, table_file=None, episodes=2, task_length=10, name="run", **overrides):
+    from ipk_jax.robot.loop import CalibrationConfig
+
+    return RealCommand(
+        episodes=episodes,
+        env=EnvConfig(task_length=task_length),
+        driver=FAST_DRIVER,
+        prior=CalibrationConfig(table=table_file),
+        run=RealRunConfig(dir=tmp_path / name, seed=1),
+        **overrides,
+    )
+
+
+def zero_positions(log):
+    return [i for i, name in enumerate(log) if name == "ZERO"]
+
+
+def test_basic_real_run_returns_to_zero_between_episodes_and_resumes(tmp_path, env, table_file):
+    cmd = real_cmd(tmp_path, table_file, episodes=2)
+    seen = {}
+    run = run_real(cmd, sim_env=env, setup=lambda b: seen.update(b=b))
+    fw, world = seen["b"].firmware, seen["b"].world
+    rows = read_csv_rows(run / "episodes.csv")
+    assert [r["episode"] for r in rows] == [0, 1]
+    assert all(1 <= r["task_length"] <= 10 for r in rows)
+    assert all(r["outcome"] in ("truncated", "lost", "finished") for r in rows)
+    # A return to zero before the first episode, after every episode: SETs of two episodes apart.
+    zeros = zero_positions(fw.log)
+    sets = [i for i, name in enumerate(fw.log) if name == "SET"]
+    assert len(zeros) >= 3 and zeros[0] < sets[0] and zeros[-1] > sets[-1]
+    assert any(sets[0] < z < sets[-1] for z in zeros)
+    assert fw.zeros_completed >= 3 and np.max(np.abs(world.setpoint)) < 1e-6
+    assert checkpoint.latest_step(run / CHECKPOINTS) == 2
+    assert json.loads((run / "prior.json").read_text())["table"] == TABLE
+    assert json.loads((run / "config.json").read_text())["camera"] == "sim"
+
+    resumed = run_real(dataclasses.replace(RealCommand(), resume=run, episodes=3), sim_env=env)
+    assert resumed == run
+    rows = read_csv_rows(run / "episodes.csv")
+    assert [r["episode"] for r in rows] == [0, 1, 2]
+    assert rows[2]["env_steps"] == rows[1]["env_steps"] + rows[2]["task_length"]
+    assert checkpoint.read_metadata(run / CHECKPOINTS)["episodes"] == 3
+
+    # Mode II from the saved run (the paper's order): its learned state, env steps and prior.
+    mode2 = dataclasses.replace(real_cmd(tmp_path, None, episodes=1, name="mode2"), init_from=run,
+                                env=EnvConfig(mode="distance", task_length=5))
+    run2 = run_real(mode2, sim_env=env)
+    rows2 = read_csv_rows(run2 / "episodes.csv")
+    assert [r["episode"] for r in rows2] == [0] and rows2[0]["env_steps"] == rows[2]["env_steps"] + rows2[0]["task_length"]
+    assert json.loads((run2 / "prior.json").read_text())["table"] == TABLE
+
+
+def test_sac_real_run(tmp_path, env, table_file):
+    from ipk_jax.agents.sac import SACConfig
+    from ipk_jax.algos.sac import SACAlgoConfig
+
+    cmd = real_cmd(tmp_path, table_file, episodes=2, task_length=8, algo="sac",
+                   sac=SACConfig(hidden=(16, 16), batch_size=4),
+                   sac_algo=SACAlgoConfig(replay_capacity=64, initial_exploration=4, learning_starts=4,
+                                          updates_per_step=1))
+    run = run_real(cmd, sim_env=env)
+    rows = read_csv_rows(run / "episodes.csv")
+    assert len(rows) == 2 and rows[-1]["update_steps"] > 0
+    assert math.isfinite(rows[-1]["critic_loss"])
+    meta = checkpoint.read_metadata(run / CHECKPOINTS)
+    assert meta["env_steps"] == sum(r["task_length"] for r in rows)
+
+
+def test_calibration_through_the_loop_writes_the_simulators_table(tmp_path, env):
+    cmd = real_cmd(tmp_path, None, calibrate_only=True)
+    with open_backends(cmd, sim_env=env) as b:
+        result = run_session(cmd, b)
+    expected = calibrate(*calibration_fns(env, jax.random.key(0))).table
+    np.testing.assert_array_equal(result.calibration.table, expected)
+    saved = json.loads((result.run_dir / "prior.json").read_text())
+    np.testing.assert_array_equal(saved["table"], expected)
+    assert np.asarray(saved["response"]).shape == (4, 2)
+    assert not (result.run_dir / CHECKPOINTS).exists()
+
+
+def test_target_lost_ends_the_episode_and_returns_to_zero(tmp_path, env, table_file):
+    cmd = real_cmd(tmp_path, table_file, episodes=2, task_length=10)
+    with open_backends(cmd, sim_env=env) as b:
+        b.camera = FaultInjectingCamera(b.camera, hide={3})  # frame 0: episode start; 3: the 3rd step
+        result = run_session(cmd, b)
+        log = b.firmware.log
+    first, second = result.rows
+    assert first["outcome"] == "lost" and first["task_length"] == 3
+    assert first["last_reward"] == pytest.approx(-10.0)  # no image motion seen, and the -10 of a lost target
+    assert second["task_length"] > 0
+    sets = [i for i, name in enumerate(log) if name == "SET"]
+    assert any(sets[2] < z < sets[3] for z in zero_positions(log))  # right after the 3rd SET
+
+
+def test_encoder_over_range_stops_returns_to_zero_and_goes_on(tmp_path, env, table_file):
+    cmd = real_cmd(tmp_path, table_file, episodes=2, task_length=10)
+    with open_backends(cmd, sim_env=env) as b:
+        b.firmware.faults.overrange_after_sets = 2
+        result = run_session(cmd, b)
+        log = b.firmware.log
+    first, second = result.rows
+    assert first["outcome"] == "overrange" and "motor 1" in first["note"]
+    assert first["task_length"] == 1  # the 2nd SET's reply was over range: not stored
+    stop = log.index("STOP")
+    assert log[stop + 1] == "ZERO" and second["outcome"] != "overrange"
+
+
+def test_persistent_over_range_is_fatal(tmp_path, env, table_file):
+    cmd = real_cmd(tmp_path, table_file, episodes=2, task_length=10)
+    with open_backends(cmd, sim_env=env) as b:
+        b.firmware.faults.overrange_after_sets = 2
+        b.firmware.faults.overrange_replies = 10**6
+        with pytest.raises(RealRunAborted) as err:
+            run_session(cmd, b)
+    assert "EncoderOverRange" in str(err.value) and err.value.checkpoint is not None
+    rows = read_csv_rows(cmd.run.dir / "episodes.csv")
+    assert rows[-1]["outcome"] == "overrange"  # the episode ended; its return to zero failed
+
+
+@pytest.mark.parametrize("fault", ["dropped_frame", "corrupt_serial", "serial_timeout", "ctrl_c"])
+def test_fatal_faults_stop_the_motors_save_and_exit(tmp_path, env, table_file, fault, capsys):
+    cmd = real_cmd(tmp_path, table_file, episodes=3, task_length=6)
+
+    def setup(b):
+        if fault == "dropped_frame":
+            b.camera = FaultInjectingCamera(b.camera, drop={9})  # in episode 1 (frames 0-6 are episode 0)
+        elif fault == "ctrl_c":
+            b.camera = FaultInjectingCamera(b.camera, interrupt={9})
+        elif fault == "corrupt_serial":
+            b.firmware.faults.corrupt_after_sets = 8
+        else:
+            b.firmware.faults.drop_after_sets = 8
+        seen["b"] = b
+
+    seen = {}
+    with pytest.raises(SystemExit) as exit_:
+        run_real(cmd, sim_env=env, setup=setup)
+    assert exit_.value.code == (EXIT_INTERRUPTED if fault == "ctrl_c" else EXIT_FAULT)
+    message = capsys.readouterr().err
+    expected = {"dropped_frame": "FrameTimeout", "corrupt_serial": "CorruptReply", "serial_timeout": "SerialTimeout",
+                "ctrl_c": "interrupted (Ctrl-C)"}[fault]
+    assert expected in message and "--resume" in message, message
+    fw = seen["b"].firmware
+    assert fw.log[-1] in ("STOP", "resend") and fw.stopped  # the STOP reached the firmware
+    if fault in ("corrupt_serial", "serial_timeout"):
+        assert "STOP not acknowledged" in message
+    else:
+        assert "motors stopped" in message
+    # The state is saved with the aborted episode counted, and the run resumes from there.
+    meta = checkpoint.read_metadata(cmd.run.dir / CHECKPOINTS)
+    rows = read_csv_rows(cmd.run.dir / "episodes.csv")
+    assert meta["episodes"] == 2 and meta["outcome"] == "aborted"
+    assert [r["outcome"] for r in rows][-1] == "aborted" and rows[-1]["env_steps"] == meta["env_steps"]
+    if fault == "dropped_frame":
+        run_real(dataclasses.replace(RealCommand(), resume=cmd.run.dir, episodes=3), sim_env=env)
+        rows = read_csv_rows(cmd.run.dir / "episodes.csv")
+        assert [r["episode"] for r in rows] == [0, 1, 2] and rows[2]["outcome"] != "aborted"
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="go together"):
+        RealCommand(camera="0", port="sim")
+    with pytest.raises(ValueError, match="unknown"):
+        RealCommand(algo="nope")
+    with pytest.raises(ValueError, match="hue_ranges"):
+        DetectorConfig(hue_ranges=(0, 10, 170))
+    with pytest.raises(ValueError, match="driver.timeout_s"):
+        DriverConfig(timeout_s=0)
