@@ -11,14 +11,17 @@ import pathlib
 DEFAULT_DIR = pathlib.Path(os.environ.get("IPK_JAX_CACHE", pathlib.Path.home() / ".cache" / "ipk_jax" / "xla"))
 
 
-def configure_xla_flags(fast_compile: bool = False) -> None:
+def configure_xla_flags(fast_compile: bool | None = None) -> None:
     """Set XLA CPU flags before jax initialises its backend.
 
     The fusion emitters of XLA:CPU compile the MJX step far more slowly (and batched MJX
     programs sometimes not in minutes); the classic emitters are used instead. `fast_compile`
     also turns LLVM's optimisations off: the env step then compiles in about 60% of the time and
-    runs about 10% slower, the better trade for tests and short runs.
+    runs about 10% slower, the better trade for tests and short runs. None reads the environment
+    variable IPK_JAX_FAST_COMPILE (1 to turn it on).
     """
+    if fast_compile is None:
+        fast_compile = os.environ.get("IPK_JAX_FAST_COMPILE", "0") == "1"
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_cpu_use_fusion_emitters" not in flags:
         flags += " --xla_cpu_use_fusion_emitters=false"
@@ -32,8 +35,6 @@ def enable(cache_dir: str | os.PathLike | None = None, fast_compile: bool | None
 
     `fast_compile=None` reads the environment variable IPK_JAX_FAST_COMPILE (1 to turn it on).
     """
-    if fast_compile is None:
-        fast_compile = os.environ.get("IPK_JAX_FAST_COMPILE", "0") == "1"
     configure_xla_flags(fast_compile)
     import jax
 

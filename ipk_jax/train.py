@@ -19,13 +19,18 @@ from typing import Any, Literal
 
 import tyro
 
-from ipk_jax.agents.ensemble import EnsembleConfig
+from ipk_jax import compile_cache
+
+compile_cache.configure_xla_flags()  # before anything starts the JAX backend
+
+from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
 from ipk_jax.agents.sac import SACConfig
 from ipk_jax.algos.ipk import IPKConfig
 from ipk_jax.algos.mbpo import MBPOConfig
 from ipk_jax.algos.sac import SACAlgoConfig
 from ipk_jax.envs.continuum import EnvConfig
-from ipk_jax.trainer import TrainConfig
+from ipk_jax.robot.loop import RealCommand  # noqa: E402
+from ipk_jax.trainer import TrainConfig  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,7 +107,7 @@ class GymCommand:
     """Continue the run in this directory from its last checkpoint."""
 
 
-COMMANDS = {"sim": SimCommand, "gym": GymCommand}
+COMMANDS = {"sim": SimCommand, "gym": GymCommand, "real": RealCommand}
 
 
 def from_jsonable(cls, data: Any):
@@ -275,8 +280,6 @@ def run_training(cmd) -> pathlib.Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from ipk_jax import compile_cache
-
     try:
         cmd = tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv)
         if cmd.resume is not None and not (pathlib.Path(cmd.resume) / "config.json").exists():
@@ -288,7 +291,11 @@ def main(argv: list[str] | None = None) -> None:
     from ipk_jax.run_loop import TrainingDiverged
 
     try:
-        if isinstance(cmd, SimCommand) and cmd.algo == "basic":
+        if isinstance(cmd, RealCommand):
+            from ipk_jax.robot.loop import run_real
+
+            run_real(cmd)
+        elif isinstance(cmd, SimCommand) and cmd.algo == "basic":
             run_basic(cmd)
         else:
             run_training(cmd)

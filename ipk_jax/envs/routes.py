@@ -6,9 +6,10 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 # Uniform cubic B-spline basis: point(t) = [t^3, t^2, t, 1] @ _BSPLINE @ [p0, p1, p2, p3].
-_BSPLINE = jnp.array(
+_BSPLINE = np.array(
     [[-1.0, 3.0, -3.0, 1.0], [3.0, -6.0, 3.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [1.0, 4.0, 1.0, 0.0]]
 ) / 6.0
 

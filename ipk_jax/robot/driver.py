@@ -109,6 +109,9 @@ class MotorDriver:
             except (serial.SerialException, ValueError, OSError) as err:
                 raise SerialFault(f"cannot open serial port {port!r}: {err}") from None
         self._link = link
+        # Short reads in a loop up to each reply's deadline (setting a pyserial timeout per read
+        # would reconfigure the port every time).
+        self._link.timeout = min(0.05, config.timeout_s)
         self._seq = 0
         self._buffer = b""
         self._last_send = -np.inf
@@ -136,10 +139,8 @@ class MotorDriver:
 
     def _readline(self, deadline: float) -> bytes | None:
         while b"\n" not in self._buffer:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            if time.monotonic() >= deadline:
                 return None
-            self._link.timeout = remaining
             try:
                 chunk = self._link.read(max(1, getattr(self._link, "in_waiting", 0) or 1))
             except Exception as err:  # noqa: BLE001  pyserial raises SerialException / OSError

@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import os
 import pathlib
 import shutil
 import sys
@@ -37,13 +38,21 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ipk_jax.agents.sac import SACConfig
-from ipk_jax.algos.sac import SACAlgoConfig
-from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, EnvConfig
-from ipk_jax.robot.detection import DetectorConfig
-from ipk_jax.robot.driver import DriverConfig
-from ipk_jax.robot.errors import EncoderOverRange, RobotFault, TargetNotFound
-from ipk_jax.robot.safety import SafetyConfig, describe, emergency_stop, return_to_zero
+from ipk_jax import compile_cache
+
+# XLA reads its flags when jax first initialises its backend, which importing ipk_jax.envs does.
+compile_cache.configure_xla_flags(os.environ.get("IPK_JAX_FAST_COMPILE", "0") == "1")
+
+from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
+from ipk_jax.agents.sac import SACConfig  # noqa: E402
+from ipk_jax.algos.ipk import IPKConfig  # noqa: E402
+from ipk_jax.algos.mbpo import MBPOConfig  # noqa: E402
+from ipk_jax.algos.sac import SACAlgoConfig  # noqa: E402
+from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, EnvConfig  # noqa: E402
+from ipk_jax.robot.detection import DetectorConfig  # noqa: E402
+from ipk_jax.robot.driver import DriverConfig  # noqa: E402
+from ipk_jax.robot.errors import EncoderOverRange, RobotFault, TargetNotFound  # noqa: E402
+from ipk_jax.robot.safety import SafetyConfig, describe, emergency_stop, return_to_zero  # noqa: E402
 
 SIM = "sim"
 CHECKPOINTS = "checkpoints"
@@ -114,7 +123,8 @@ class RealCommand:
     port: str = SIM
     """'sim' (the simulated firmware on a pseudo-terminal) or a serial device / pyserial URL."""
     algo: str = "basic"
-    """Algorithm: basic (the prior's rule), sac, or any registered in ipk_jax.robot.loop.ALGOS."""
+    """Algorithm: basic (the prior's rule), sac, ipk (IPK-MBPO), or any registered in
+    ipk_jax.robot.loop.ALGOS."""
     episodes: int = 3
     """Episodes to run (in total, counting those of a resumed run)."""
     control_period_s: float = 0.2
@@ -134,6 +144,9 @@ class RealCommand:
     prior: CalibrationConfig = CalibrationConfig()
     sac: SACConfig = SACConfig()
     sac_algo: SACAlgoConfig = SACAlgoConfig()
+    ensemble: EnsembleConfig = EnsembleConfig()
+    mbpo: MBPOConfig = MBPOConfig()
+    ipk: IPKConfig = IPKConfig()
     sim: SimBackendConfig = SimBackendConfig()
     run: RealRunConfig = RealRunConfig()
     resume: pathlib.Path | None = None
@@ -166,46 +179,17 @@ class RealCommand:
 
 
 # --------------------------------------------------------------------------------- algorithms
-from flax import struct  # noqa: E402  (after the configs: tyro only needs those)
+from flax import struct  # noqa: E402
 
 
-@struct.dataclass
-class BasicState:
-    table: Any  # (4, 2) float32
-
-
-@dataclasses.dataclass(frozen=True)
-class BasicAlgo:
-    """The basic controller (SPEC §5) behind the algorithm interface: acts, learns nothing."""
-
-    table: tuple
-
-    def init(self, key):
-        import jax.numpy as jnp
-
-        return BasicState(table=jnp.asarray(self.table, jnp.float32))
-
-    def act(self, state, obs, key, env_steps):
-        import jax
-
-        from ipk_jax.priors import basic_action
-
-        keys = jax.random.split(key, obs.shape[0])
-        return jax.vmap(basic_action, in_axes=(None, 0, 0))(state.table, obs, keys), {}
-
-    def eval_act(self, state, obs):
-        import jax
-
-        return self.act(state, obs, jax.random.key(0), 0)[0]
-
-    def observe(self, state, transition, key, env_steps):
-        import jax.numpy as jnp
-
-        return state, {"updated": jnp.float32(0.0)}
+def _table_tuple(table: np.ndarray) -> tuple:
+    return tuple(tuple(float(x) for x in row) for row in np.asarray(table))
 
 
 def _make_basic(cmd: RealCommand, table: np.ndarray):
-    return BasicAlgo(table=tuple(tuple(float(x) for x in row) for row in np.asarray(table)))
+    from ipk_jax.algos.basic import BasicAlgo
+
+    return BasicAlgo(_table_tuple(table), OBS_SIZE, ACTION_SIZE)
 
 
 def _make_sac(cmd: RealCommand, table: np.ndarray):
@@ -214,8 +198,16 @@ def _make_sac(cmd: RealCommand, table: np.ndarray):
     return SACAlgo(cmd.sac, cmd.sac_algo, OBS_SIZE, ACTION_SIZE)
 
 
+def _make_ipk(cmd: RealCommand, table: np.ndarray):
+    """IPK-MBPO with the command's configs and the calibrated prior."""
+    from ipk_jax.algos.ipk import IPKAlgo
+
+    ipk = dataclasses.replace(cmd.ipk, action_scale=cmd.env.action_scale, motor_travel=cmd.env.motor_travel)
+    return IPKAlgo(cmd.sac, cmd.sac_algo, cmd.ensemble, cmd.mbpo, ipk, _table_tuple(table), OBS_SIZE, ACTION_SIZE)
+
+
 AlgoFactory = Callable[[RealCommand, np.ndarray], Any]
-ALGOS: dict[str, AlgoFactory] = {"basic": _make_basic, "sac": _make_sac}
+ALGOS: dict[str, AlgoFactory] = {"basic": _make_basic, "sac": _make_sac, "ipk": _make_ipk}
 
 
 def register_algo(name: str, factory: AlgoFactory) -> None:
@@ -624,8 +616,8 @@ def _load_table(path: pathlib.Path) -> np.ndarray:
 def run_session(cmd: RealCommand, backends: Backends) -> SessionResult:
     """Calibrate (or load) the prior, then run the episodes of `cmd` on `backends`.
 
-    Raises RealRunAborted after a fatal fault or Ctrl-C, with the motors stopped and the state
-    saved (if any was learned yet)."""
+    Raises RealRunAborted after a fatal fault, Ctrl-C or any other error, with the motors
+    stopped and the state saved (if any was learned yet)."""
     import jax
 
     from ipk_jax import checkpoint
@@ -696,7 +688,7 @@ def run_session(cmd: RealCommand, backends: Backends) -> SessionResult:
             if returns:
                 print(f"mean return {np.mean(returns):.2f} over {len(returns)} episodes; wrote {logger.csv_path}")
         return SessionResult(run.path, state, loop.rows, calibration)
-    except (RobotFault, KeyboardInterrupt) as err:
+    except (Exception, KeyboardInterrupt) as err:  # noqa: BLE001  any failure: stop, save, say why
         note = emergency_stop(driver)
         saved = None
         if loop is not None and loop.state is not None:

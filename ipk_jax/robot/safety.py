@@ -11,6 +11,7 @@
 | return to zero does not complete        | fatal                                                  |
 | target not found at an episode's start  | fatal                                                  |
 | Ctrl-C                                  | fatal (exit code 130 instead of 4)                     |
+| any other error (a bug, a bad checkpoint)| fatal                                                  |
 
 "Save state" is a checkpoint of everything learned (networks, optimiser, replay buffers, keys,
 counters) through `ipk_jax.checkpoint`, the same as at every episode end, so `--resume` goes on
