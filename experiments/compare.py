@@ -60,7 +60,10 @@ def main():
     p.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
     p.add_argument("--prior", type=pathlib.Path, default=None, help="prior.json of a calibration (default: calibrate)")
     p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("experiments/results"))
+    p.add_argument("--plot-only", action="store_true", help="redraw the figures from the CSVs in --out")
     args = p.parse_args()
+    if args.plot_only:
+        return plot(args.out)
 
     env = ContinuumEnv(EnvConfig())
     if args.prior is not None:
@@ -87,13 +90,18 @@ def main():
                   f"{time.perf_counter() - t0:6.0f} s", flush=True)
         for logger in loggers:
             logger.close()
-    runs = {name: sorted((args.out / name).glob("seed*.csv")) for name in ALGOS if (args.out / name).exists()}
-    plot_mean_spread(runs, args.out / "return.png", x="epoch", y="train_return", title="return per epoch (Mode I)")
-    plot_mean_spread(runs, args.out / "task_length.png", x="epoch", y="train_task_length", title="task length per epoch")
+    plot(args.out)
+
+
+def plot(out: pathlib.Path) -> None:
+    """The paper's three figures from the raw per-seed CSVs: mean line, min-max band."""
+    runs = {name: sorted((out / name).glob("seed*.csv")) for name in ALGOS if (out / name).exists()}
+    plot_mean_spread(runs, out / "return.png", x="epoch", y="train_return", title="return per epoch (Mode I)")
+    plot_mean_spread(runs, out / "task_length.png", x="epoch", y="train_task_length", title="task length per epoch")
     if "ipk" in runs:
-        plot_mean_spread({"KL": runs["ipk"]}, args.out / "kl.png", x="epoch", y="kl", title="IPK: mean KL per epoch")
-        plot_mean_spread({"zeta_bas": runs["ipk"]}, args.out / "zeta.png", x="epoch", y="zeta_bas", title="IPK: zeta_bas per epoch")
-    print(f"wrote {args.out}")
+        plot_mean_spread({"KL": runs["ipk"]}, out / "kl.png", x="epoch", y="kl", title="IPK: mean KL per epoch")
+        plot_mean_spread({"zeta_bas": runs["ipk"]}, out / "zeta.png", x="epoch", y="zeta_bas", title="IPK: zeta_bas per epoch")
+    print(f"wrote the figures in {out}")
 
 
 if __name__ == "__main__":

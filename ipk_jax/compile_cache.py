@@ -11,6 +11,13 @@ import pathlib
 DEFAULT_DIR = pathlib.Path(os.environ.get("IPK_JAX_CACHE", pathlib.Path.home() / ".cache" / "ipk_jax" / "xla"))
 
 
+def _jaxlib_version() -> tuple[int, int]:
+    from importlib.metadata import version
+
+    major, minor = version("jaxlib").split(".")[:2]
+    return int(major), int(minor)
+
+
 def configure_xla_flags(fast_compile: bool | None = None) -> None:
     """Set XLA CPU flags before jax initialises its backend.
 
@@ -23,7 +30,7 @@ def configure_xla_flags(fast_compile: bool | None = None) -> None:
     if fast_compile is None:
         fast_compile = os.environ.get("IPK_JAX_FAST_COMPILE", "0") == "1"
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_use_fusion_emitters" not in flags:
+    if "xla_cpu_use_fusion_emitters" not in flags and _jaxlib_version() < (0, 11):  # flag gone in 0.11
         flags += " --xla_cpu_use_fusion_emitters=false"
     if fast_compile and "xla_backend_optimization_level" not in flags:
         flags += " --xla_backend_optimization_level=0"

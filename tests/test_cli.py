@@ -62,6 +62,7 @@ def test_basic_controller_main_job_writes_episodes(tmp_path):
     assert "mean return" in out.stdout
 
 
+@pytest.mark.slow  # resume equality itself is tested in-process in test_trainer.py
 def test_sac_on_the_simulator_runs_an_epoch_and_resumes(tmp_path):
     run = tmp_path / "sac"
     out = train("sim", "--algo", "sac", *TINY_SAC, "--train.epochs", "1", "--run.dir", str(run))
@@ -73,7 +74,7 @@ def test_sac_on_the_simulator_runs_an_epoch_and_resumes(tmp_path):
     out = train("sim", "--resume", str(run), "--train.epochs", "2")
     assert out.returncode == 0, out.stderr[-3000:]
     metrics = rows(run / "metrics.csv")
-    assert [int(r["epoch"]) for r in metrics] == [1, 2]
+    assert [int(float(r["epoch"])) for r in metrics] == [1, 2]
 
 
 TINY_IPK = TINY_SAC + [
@@ -83,6 +84,7 @@ TINY_IPK = TINY_SAC + [
 ]
 
 
+@pytest.mark.slow  # compiles the whole IPK epoch (about 2 minutes on 2 cores)
 def test_default_main_job_trains_ipk_on_the_simulator(tmp_path):
     run = tmp_path / "ipk"
     out = train("sim", *TINY_IPK, "--train.epochs", "2", "--run.dir", str(run))

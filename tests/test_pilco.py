@@ -248,11 +248,14 @@ def test_policy_gradient_matches_finite_differences(models, policy):
         grad = jax.grad(lambda p: pilco_lib.expected_cost(one, p, starts_m, starts_s, cfg.horizon, target, weights))(params)
         flat, unravel = jax.flatten_util.ravel_pytree(params)
         g = jax.flatten_util.ravel_pytree(grad)[0]
-        eps = 1e-6
+        # The GP's variance term sf2 - tr(iK Q) cancels (|iK| ~ 500 here), which leaves the objective
+        # with ~1e-9 of float64 rounding noise; a step of 1e-3 keeps the difference quotient's
+        # rounding error ~1e-9/1e-3 and its truncation error ~eps² below the tolerance.
+        eps = 1e-3
         fd = np.array([(loss(unravel(flat.at[i].add(eps))) - loss(unravel(flat.at[i].add(-eps)))) / (2 * eps)
                        for i in range(flat.size)])
-    assert np.abs(g).max() > 1e-4  # the check is not vacuous
-    np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-5, atol=1e-8)
+    assert np.abs(g).max() > 1e-3  # the check is not vacuous
+    np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-4, atol=2e-6)
 
 
 # ------------------------------------------------------------------------------ the loop

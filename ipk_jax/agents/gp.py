@@ -198,7 +198,14 @@ def exact_nll(params: GPParams, xn, yn, mask, cfg: GPConfig) -> jax.Array:
         alpha = cho_solve((chol, True), y)
         return 0.5 * y @ alpha + jnp.sum(jnp.log(jnp.diag(chol))) + 0.5 * n * LOG_2PI
 
-    return jnp.sum(jax.vmap(one)(params.log_ell, params.log_sf2, _noise(params, cfg), yn.T))
+    return jnp.sum(_per_output(one, params.log_ell, params.log_sf2, _noise(params, cfg), yn.T))
+
+
+def _per_output(fn, *args):
+    """fn over the output GPs one after another (lax.map, not vmap): each LAPACK call then has a
+    batch of one. jaxlib 0.10.2 splits batched CPU LAPACK calls over XLA's thread pool and blocks
+    on them, which deadlocks when two run at once on a small pool (seen on 2 cores)."""
+    return jax.lax.map(lambda a: fn(*a), args)
 
 
 def _fitc_parts(log_ell, log_sf2, sn2, z, xn, mask, jitter):
@@ -230,7 +237,7 @@ def fitc_nll(params: GPParams, xn, yn, mask, cfg: GPConfig) -> jax.Array:
         logdet = jnp.sum(mask * jnp.log(lam)) + 2.0 * jnp.sum(jnp.log(jnp.diag(la)))
         return 0.5 * quad + 0.5 * logdet + 0.5 * n * LOG_2PI
 
-    return jnp.sum(jax.vmap(one)(params.log_ell, params.log_sf2, _noise(params, cfg), yn.T))
+    return jnp.sum(_per_output(one, params.log_ell, params.log_sf2, _noise(params, cfg), yn.T))
 
 
 def curb_penalty(params: GPParams, cfg: GPConfig) -> jax.Array:
@@ -313,7 +320,7 @@ def posterior(params: GPParams, norm: Normaliser, xn, yn, mask, method: str, cfg
             chol = jnp.linalg.cholesky(k)
             return cho_solve((chol, True), y), mm * cho_solve((chol, True), eye)
 
-        beta, ik = jax.vmap(one)(params.log_ell, params.log_sf2, noise, yn.T)
+        beta, ik = _per_output(one, params.log_ell, params.log_sf2, noise, yn.T)
         inputs = xn
     else:
         m = params.inducing.shape[0]
@@ -327,7 +334,7 @@ def posterior(params: GPParams, norm: Normaliser, xn, yn, mask, method: str, cfg
             ik = lm_inv.T @ (eye - inv_a) @ lm_inv
             return beta, 0.5 * (ik + ik.T)
 
-        beta, ik = jax.vmap(one)(params.log_ell, params.log_sf2, noise, yn.T)
+        beta, ik = _per_output(one, params.log_ell, params.log_sf2, noise, yn.T)
         inputs = params.inducing
     return GPModel(inputs=inputs, beta=beta, iK=ik, log_ell=params.log_ell, log_sf2=params.log_sf2,
                    log_sn2=jnp.log(noise), norm=norm)

@@ -39,7 +39,6 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
-from jax.scipy.linalg import cho_solve, solve_triangular
 
 from ipk_jax.agents import gp as gp_lib
 from ipk_jax.agents.gp import GPConfig, GPModel
@@ -94,6 +93,58 @@ class PilcoConfig:
     @property
     def dtype(self):
         return jnp.float64 if self.precision == "float64" else jnp.float32
+
+
+# ------------------------------------------------------------------------------- small linear algebra
+# The D x D systems of moment matching (D = state + action dims, about 3 to 11) are factored by
+# unrolled pure-JAX code instead of LAPACK: jaxlib 0.10.2's CPU LAPACK kernels split a *batched*
+# call (what vmap makes of one) over XLA's intra-op thread pool and block on it, which deadlocks
+# as soon as two such calls run concurrently on a 2-thread pool (observed here; fixed upstream in
+# jaxlib 0.11). The matrices are all I + (PSD), so no pivoting is needed; for these sizes the
+# unrolled code is also faster than a LAPACK call per matrix.
+
+
+def _chol(a: jax.Array) -> jax.Array:
+    """Lower Cholesky factor of a small SPD matrix (D, D), column by column."""
+    d = a.shape[-1]
+    rows = jnp.arange(d)
+    cols = []
+    for j in range(d):
+        v = a[:, j]
+        if j:
+            prev = jnp.stack(cols, 1)  # (D, j)
+            v = v - prev @ prev[j]
+        ljj = jnp.sqrt(v[j])
+        cols.append(jnp.where(rows >= j, v / ljj, 0.0))
+    return jnp.stack(cols, 1)
+
+
+def _solve_lower(l: jax.Array, b: jax.Array) -> jax.Array:
+    """x with L x = b (L lower triangular (D, D), b (D,) or (D, K)), forward substitution."""
+    xs = []
+    for i in range(l.shape[0]):
+        r = b[i]
+        if i:
+            r = r - l[i, :i] @ jnp.stack(xs)
+        xs.append(r / l[i, i])
+    return jnp.stack(xs)
+
+
+def _solve_upper(u: jax.Array, b: jax.Array) -> jax.Array:
+    """x with U x = b (U upper triangular), back substitution."""
+    d = u.shape[0]
+    xs = [None] * d
+    for i in reversed(range(d)):
+        r = b[i]
+        if i < d - 1:
+            r = r - u[i, i + 1:] @ jnp.stack(xs[i + 1:])
+        xs[i] = r / u[i, i]
+    return jnp.stack(xs)
+
+
+def _cho_solve(l: jax.Array, b: jax.Array) -> jax.Array:
+    """x with (L Lᵀ) x = b."""
+    return _solve_upper(l.T, _solve_lower(l, b))
 
 
 # ------------------------------------------------------------------------------- controllers
@@ -165,8 +216,8 @@ def se_moments(inputs, beta, log_ell, log_sf2, m, S, iK=None, sn2=None):
     def mean_part(log_ell_a, log_sf2_a, beta_a):
         il = jnp.exp(-log_ell_a)
         scaled = inp * il
-        lb_chol = jnp.linalg.cholesky(il[:, None] * S * il[None, :] + eye)  # B = Λ^-½ S Λ^-½ + I
-        t = cho_solve((lb_chol, True), scaled.T).T  # rows B⁻¹ Λ^-½ (x_n - m)
+        lb_chol = _chol(il[:, None] * S * il[None, :] + eye)  # B = Λ^-½ S Λ^-½ + I
+        t = _cho_solve(lb_chol, scaled.T).T  # rows B⁻¹ Λ^-½ (x_n - m)
         q = jnp.exp(log_sf2_a - jnp.sum(jnp.log(jnp.diag(lb_chol))) - 0.5 * jnp.sum(scaled * t, 1))
         lb = q * beta_a
         cross = S @ ((t * il).T @ lb)  # S (S + Λ)⁻¹ Σ_n beta_n q_n (x_n - m)
@@ -180,8 +231,8 @@ def se_moments(inputs, beta, log_ell, log_sf2, m, S, iK=None, sn2=None):
 
     def pair(a, b):
         dd = jnp.sqrt(il2[a] + il2[b])
-        p_chol = jnp.linalg.cholesky(dd[:, None] * S * dd[None, :] + eye)  # P = I + D S D = R
-        p_inv = cho_solve((p_chol, True), eye)
+        p_chol = _chol(dd[:, None] * S * dd[None, :] + eye)  # P = I + D S D = R
+        p_inv = _cho_solve(p_chol, eye)
         qm = 0.5 * (eye - p_inv) / (dd[:, None] * dd[None, :])  # ½ (Λa⁻¹ + Λb⁻¹ + S⁻¹)⁻¹
         ii = inp * il2[a]
         ij = inp * il2[b]
@@ -258,8 +309,8 @@ def propagate(model: GPModel, params, m, S):
 def expected_saturating_cost(m, S, target, weights):
     """E[1 - exp(-½ (x - z)ᵀ diag(weights) (x - z))] under x ~ N(m, S)."""
     w = jnp.sqrt(weights)
-    a_chol = jnp.linalg.cholesky(jnp.eye(m.shape[0], dtype=m.dtype) + w[:, None] * S * w[None, :])
-    z = solve_triangular(a_chol, w * (m - target), lower=True)
+    a_chol = _chol(jnp.eye(m.shape[0], dtype=m.dtype) + w[:, None] * S * w[None, :])
+    z = _solve_lower(a_chol, w * (m - target))
     return 1.0 - jnp.exp(-0.5 * jnp.sum(z * z) - jnp.sum(jnp.log(jnp.diag(a_chol))))
 
 

@@ -31,7 +31,7 @@ the mean of the random episodes in iteration 0), and the model/policy diagnostic
 (per row, normalised units), ``expected_cost_before``/``_after`` (the objective before and after
 the policy improvement), ``real_cost`` (the real episode's saturating cost averaged over its first
 ``horizon`` PILCO steps, the quantity ``expected_cost_after`` predicts), ``model_rows``,
-``gp_method``, ``fit_and_optimise_seconds``.
+``gp_method``, ``fit_seconds``, ``optimise_seconds`` (compiles included the first time).
 """
 from __future__ import annotations
 
@@ -156,7 +156,8 @@ class PilcoLearner:
         if self.target.shape != (state_dim,) or self.weights.shape != (state_dim,):
             raise ValueError(f"the cost needs {state_dim} target and weight entries (one per state dim), got "
                              f"{self.target.shape[0]} and {self.weights.shape[0]}")
-        self._improve = {}
+        self._fit: dict[str, Callable] = {}
+        self._optimise_fn = None
         self.act = jax.jit(pilco_lib.policy_action)
         gp_lib.limit_blas_threads(1)
 
@@ -206,39 +207,58 @@ class PilcoLearner:
         policy = pilco_lib.init_policy(self.config, key, jnp.asarray(states), self.action_dim)
         return state.replace(policy=_cast(policy, jnp.float32))
 
-    def _improve_fn(self, method: str) -> Callable:
-        if method not in self._improve:
-            cfg = self.config
+    def _fit_fn(self, method: str) -> Callable:
+        """Jitted GP fit + posterior for a method (retraced per row bucket, see `model_rows`)."""
+        if method not in self._fit:
+            gp_cfg = self.config.gp
 
-            def improve(gp_params, x, y, mask, key, policy, starts_m, starts_s, target, weights):
-                gp_params, norm, info = gp_lib.fit(gp_params, x, y, mask, key, method, cfg.gp)
-                model = gp_lib.posterior(gp_params, norm, info["x"], info["y"], info["mask"], method, cfg.gp)
-                policy, pinfo = pilco_lib.optimise_policy(cfg, model, policy, starts_m, starts_s, target, weights)
-                metrics = {"gp_nll": info["nll"], "gp_nll_start": info["nll_start"],
-                           "expected_cost_before": pinfo["expected_cost_before"],
-                           "expected_cost_after": pinfo["expected_cost_after"]}
-                return gp_params, policy, metrics
+            def fit(gp_params, x, y, mask, key):
+                gp_params, norm, info = gp_lib.fit(gp_params, x, y, mask, key, method, gp_cfg)
+                model = gp_lib.posterior(gp_params, norm, info["x"], info["y"], info["mask"], method, gp_cfg)
+                return gp_params, model, {"gp_nll": info["nll"], "gp_nll_start": info["nll_start"]}
 
-            self._improve[method] = jax.jit(improve)
-        return self._improve[method]
+            self._fit[method] = jax.jit(fit)
+        return self._fit[method]
+
+    def _optimise(self, model, policy, starts_m, starts_s, target, weights):
+        if self._optimise_fn is None:
+            self._optimise_fn = jax.jit(functools.partial(pilco_lib.optimise_policy, self.config))
+        return self._optimise_fn(model, policy, starts_m, starts_s, target, weights)
+
+    def model_rows(self, n: int, method: str) -> int:
+        """Rows handed to the fit. Exact: the whole ring (the fit picks `max_points` of them). FITC:
+        the valid rows padded to a bucket `max_points * 2^k` (capped by the capacity), so that
+        padding costs at most 2x and a run compiles the fit a few times, not once per iteration."""
+        if method == "exact" or n >= self.capacity:
+            return self.capacity
+        rows = self.config.gp.max_points
+        while rows < n:
+            rows *= 2
+        return min(rows, self.capacity)
 
     def improve(self, state: PilcoState, key: jax.Array, start_samples: np.ndarray) -> tuple[PilcoState, dict]:
         """Fit the GP to all data and optimise the policy from the start samples (K, Ds)."""
         cfg = self.config
         n = self.valid(state)
         method = cfg.gp.method_for(n)
-        mask = (np.arange(self.capacity) < n).astype(np.float64)
+        rows = self.model_rows(n, method)
+        mask = (np.arange(rows) < n).astype(np.float64)
         t0 = time.perf_counter()
         with jax.enable_x64(cfg.precision == "float64"):
             dt = cfg.dtype
-            x = jnp.concatenate([state.x, state.u], 1).astype(dt)
+            x = jnp.concatenate([state.x[:rows], state.u[:rows]], 1).astype(dt)
+            gp_params, model, metrics = self._fit_fn(method)(
+                _cast(state.gp, dt), x, state.dx[:rows].astype(dt), jnp.asarray(mask, dt), key)
+            jax.block_until_ready(model)
+            t1 = time.perf_counter()
             starts_m, starts_s = pilco_lib.start_distribution(cfg, jnp.asarray(start_samples, dt))
-            gp_params, policy, metrics = self._improve_fn(method)(
-                _cast(state.gp, dt), x, state.dx.astype(dt), jnp.asarray(mask, dt), key, _cast(state.policy, dt),
-                starts_m, starts_s, jnp.asarray(self.target, dt), jnp.asarray(self.weights, dt))
+            policy, info = self._optimise(model, _cast(state.policy, dt), starts_m, starts_s,
+                                          jnp.asarray(self.target, dt), jnp.asarray(self.weights, dt))
+            metrics.update(expected_cost_before=info["expected_cost_before"], expected_cost_after=info["expected_cost_after"])
             metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
             gp_params, policy = _cast(gp_params, jnp.float32), _cast(policy, jnp.float32)
-        metrics.update(model_rows=n, gp_method=method, fit_and_optimise_seconds=time.perf_counter() - t0)
+        t2 = time.perf_counter()
+        metrics.update(model_rows=n, gp_method=method, fit_seconds=t1 - t0, optimise_seconds=t2 - t1)
         return state.replace(gp=gp_params, policy=policy), metrics
 
     def real_cost(self, states: np.ndarray) -> float:
