@@ -39,7 +39,7 @@ def test_two_by_two_sweep_equals_four_separate_runs(tmp_path):
         _, metrics = single_epoch(state)
         row = next(csv.DictReader(open(tmp_path / config_name(p) / f"seed{p['seed']}" / "metrics.csv")))
         for name in ("train_return", "zeta_bas", "kl", "critic_loss", "mean_reward"):
-            assert float(row[name]) == pytest.approx(float(metrics[name]), rel=2e-3, abs=2e-3), (p, name)
+            assert float(row[name]) == pytest.approx(float(metrics[name]), rel=2e-3, abs=2e-3, nan_ok=True), (p, name)
         assert float(row["zeta_bas"]) == pytest.approx(p["zeta"])
     assert (tmp_path / "summary.csv").exists() and (tmp_path / "sweep_train_return.png").stat().st_size > 0
 

@@ -60,7 +60,7 @@ class PilcoConfig:
     num_basis: int = 30
     """Centres of the RBF network."""
     optimizer: Literal["lbfgs", "adam"] = "lbfgs"
-    """Policy optimiser (optax): lbfgs (with zoom line search) or adam."""
+    """Policy optimiser (optax): lbfgs (zoom line search) or adam."""
     policy_steps: int = 60
     """Optimiser iterations per policy improvement."""
     policy_lr: float = 0.02
@@ -359,41 +359,43 @@ def start_distribution(cfg: PilcoConfig, samples: jax.Array):
 
 
 def optimise_policy(cfg: PilcoConfig, model: GPModel, params, starts_m, starts_s, target, weights):
-    """Policy improvement: minimise `expected_cost` by `cfg.policy_steps` iterations of L-BFGS (zoom
-    line search) or Adam, gradients by `jax.grad` through the analytic rollout. Returns the best
-    parameters seen (a non-finite step never replaces them) and info (costs before / after).
-    Jittable with `cfg` static."""
+    """Policy improvement: minimise `expected_cost` by `cfg.policy_steps` iterations of L-BFGS
+    (optax, zoom line search; the value and gradient it finds are reused) or Adam, gradients by
+    `jax.grad` through the analytic rollout. Returns the best parameters evaluated (a non-finite
+    value or gradient ends the optimisation and never replaces them) and info (costs before /
+    after, values per iteration). Jittable with `cfg` static."""
     loss = lambda p: expected_cost(model, p, starts_m, starts_s, cfg.horizon, target, weights)  # noqa: E731
-    if cfg.optimizer == "lbfgs":
+    lbfgs = cfg.optimizer == "lbfgs"
+    if lbfgs:
         opt = optax.lbfgs()
         value_and_grad = optax.value_and_grad_from_state(loss)
     else:
         opt = optax.adam(cfg.policy_lr)
         value_and_grad = lambda p, state: jax.value_and_grad(loss)(p)  # noqa: E731
 
-    start = loss(params)
-
     def update(carry):
         p, s, best_p, best_v, _ = carry
         value, grad = value_and_grad(p, state=s)
-        finite = jnp.isfinite(value) & jnp.all(jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grad)]))
-        better = finite & (value < best_v)
+        ok = jnp.isfinite(value) & jnp.all(jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grad)]))
+        better = ok & (value < best_v)
         best_p = jax.tree.map(lambda new, old: jnp.where(better, new, old), p, best_p)
         best_v = jnp.where(better, value, best_v)
-        if cfg.optimizer == "lbfgs":
-            updates, s_new = opt.update(grad, s, p, value=value, grad=grad, value_fn=loss)
+        if lbfgs:
+            updates, s = opt.update(grad, s, p, value=value, grad=grad, value_fn=loss)
         else:
-            updates, s_new = opt.update(grad, s, p)
-        return (optax.apply_updates(p, updates), s_new, best_p, best_v, finite), value
+            updates, s = opt.update(grad, s, p)
+        return (optax.apply_updates(p, updates), s, best_p, best_v, ok), value
 
     def step(carry, _):
         # after a non-finite value or gradient the remaining iterations do nothing
-        return jax.lax.cond(carry[4], update, lambda c: (c, jnp.asarray(jnp.nan, start.dtype)), carry)
+        return jax.lax.cond(carry[-1], update, lambda c: (c, jnp.full((), jnp.nan, c[3].dtype)), carry)
 
-    carry = (params, opt.init(params), params, jnp.where(jnp.isfinite(start), start, jnp.inf), jnp.isfinite(start))
-    (last_p, _, best_p, best_v, _), values = jax.lax.scan(step, carry, None, length=cfg.policy_steps)
+    inf = jnp.full((), jnp.inf, starts_m.dtype)
+    carry = (params, opt.init(params), params, inf, jnp.asarray(True))
+    (last_p, _, best_p, best_v, ok), values = jax.lax.scan(step, carry, None, length=cfg.policy_steps)
+    # the last update's parameters have not been evaluated yet
     last_v = loss(last_p)
-    use_last = jnp.isfinite(last_v) & (last_v < best_v)
+    use_last = ok & jnp.isfinite(last_v) & (last_v < best_v)
     best_p = jax.tree.map(lambda a, b: jnp.where(use_last, a, b), last_p, best_p)
     best_v = jnp.where(use_last, last_v, best_v)
-    return best_p, {"expected_cost_before": start, "expected_cost_after": best_v, "values": values}
+    return best_p, {"expected_cost_before": values[0], "expected_cost_after": best_v, "values": values}
