@@ -45,6 +45,11 @@ class SweepCommand:
         if self.zeta_rule not in ZETA_RULES:
             raise ValueError(f"zeta_rule must be one of {list(ZETA_RULES)}, got {self.zeta_rule!r}")
 
+    def effective_sim(self) -> SimCommand:
+        """The run config every configuration shares: IPK, with this sweep's ζ rule."""
+        zeta = dataclasses.replace(self.sim.ipk.zeta, zeta_rule=self.zeta_rule)
+        return dataclasses.replace(self.sim, algo="ipk", ipk=dataclasses.replace(self.sim.ipk, zeta=zeta))
+
     def grid(self) -> list[dict]:
         zetas = self.zeta if self.zeta_rule == "fixed" else (None,)
         return [{"d0": d0, "zeta": z, "seed": s} for d0, z, s in itertools.product(self.d0, zetas, range(self.seeds))]
@@ -77,9 +82,10 @@ def make_sweep(cmd: SweepCommand, table):
     from ipk_jax.train import make_algo
     from ipk_jax.trainer import Trainer
 
-    env = ContinuumEnv(cmd.sim.env)
-    algo = make_algo(cmd.sim, env.obs_size, env.action_size, table)
-    trainer = Trainer(env, algo, cmd.sim.train)
+    sim = cmd.effective_sim()
+    env = ContinuumEnv(sim.env)
+    algo = make_algo(sim, env.obs_size, env.action_size, table)
+    trainer = Trainer(env, algo, sim.train)
     mesh = Mesh(jax.devices(), ("runs",))
     sharding = NamedSharding(mesh, PartitionSpec("runs"))
     init = jax.jit(jax.vmap(trainer.init), out_shardings=sharding)
@@ -98,9 +104,7 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     from ipk_jax.rundir import MetricsLogger, RunDir, plot_mean_spread
     from ipk_jax.train import calibrated_prior
 
-    sim = dataclasses.replace(cmd.sim, algo="ipk",
-                              ipk=dataclasses.replace(cmd.sim.ipk, zeta=dataclasses.replace(cmd.sim.ipk.zeta, zeta_rule=cmd.zeta_rule)))
-    cmd = dataclasses.replace(cmd, sim=sim)
+    sim = cmd.effective_sim()
     run = RunDir(sim.run.dir) if sim.run.dir else RunDir.create(sim.run.root, "sweep")
     run.write_json("config.json", cmd)
     points = cmd.grid()
