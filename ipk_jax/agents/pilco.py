@@ -97,49 +97,43 @@ class PilcoConfig:
 
 # ------------------------------------------------------------------------------- small linear algebra
 # The D x D systems of moment matching (D = state + action dims, about 3 to 11) are factored by
-# unrolled pure-JAX code instead of LAPACK: jaxlib 0.10.2's CPU LAPACK kernels split a *batched*
+# pure-JAX loops instead of LAPACK: jaxlib 0.10.2's CPU LAPACK kernels split a *batched*
 # call (what vmap makes of one) over XLA's intra-op thread pool and block on it, which deadlocks
 # as soon as two such calls run concurrently on a 2-thread pool (observed here; fixed upstream in
-# jaxlib 0.11). The matrices are all I + (PSD), so no pivoting is needed; for these sizes the
-# unrolled code is also faster than a LAPACK call per matrix.
+# jaxlib 0.11). The matrices are all I + (PSD), so no pivoting is needed. Rolled loops (one step
+# per row / column) keep the compiled program small.
 
 
 def _chol(a: jax.Array) -> jax.Array:
-    """Lower Cholesky factor of a small SPD matrix (D, D), column by column."""
+    """Lower Cholesky factor of a small SPD matrix (D, D), one column per loop step."""
     d = a.shape[-1]
     rows = jnp.arange(d)
-    cols = []
-    for j in range(d):
-        v = a[:, j]
-        if j:
-            prev = jnp.stack(cols, 1)  # (D, j)
-            v = v - prev @ prev[j]
-        ljj = jnp.sqrt(v[j])
-        cols.append(jnp.where(rows >= j, v / ljj, 0.0))
-    return jnp.stack(cols, 1)
+
+    def column(j, low):
+        v = a[:, j] - low @ low[j]  # columns >= j of `low` are still zero
+        return low.at[:, j].set(jnp.where(rows >= j, v / jnp.sqrt(v[j]), 0.0))
+
+    return jax.lax.fori_loop(0, d, column, jnp.zeros_like(a))
 
 
 def _solve_lower(l: jax.Array, b: jax.Array) -> jax.Array:
     """x with L x = b (L lower triangular (D, D), b (D,) or (D, K)), forward substitution."""
-    xs = []
-    for i in range(l.shape[0]):
-        r = b[i]
-        if i:
-            r = r - l[i, :i] @ jnp.stack(xs)
-        xs.append(r / l[i, i])
-    return jnp.stack(xs)
+
+    def row(i, x):
+        return x.at[i].set((b[i] - l[i] @ x) / l[i, i])  # rows >= i of x are still zero
+
+    return jax.lax.fori_loop(0, l.shape[0], row, jnp.zeros_like(b))
 
 
 def _solve_upper(u: jax.Array, b: jax.Array) -> jax.Array:
     """x with U x = b (U upper triangular), back substitution."""
     d = u.shape[0]
-    xs = [None] * d
-    for i in reversed(range(d)):
-        r = b[i]
-        if i < d - 1:
-            r = r - u[i, i + 1:] @ jnp.stack(xs[i + 1:])
-        xs[i] = r / u[i, i]
-    return jnp.stack(xs)
+
+    def row(k, x):
+        i = d - 1 - k
+        return x.at[i].set((b[i] - u[i] @ x) / u[i, i])  # rows <= i of x are still zero
+
+    return jax.lax.fori_loop(0, d, row, jnp.zeros_like(b))
 
 
 def _cho_solve(l: jax.Array, b: jax.Array) -> jax.Array:
