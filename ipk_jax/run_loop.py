@@ -47,8 +47,12 @@ def host_scalars(metrics: dict) -> dict:
     """Scalars as floats; small arrays (e.g. the elite indices) as space-separated text. The
     columns a reader looks for first come first (pytrees come back with sorted keys)."""
     order = [k for k in FIRST_COLUMNS if k in metrics] + [k for k in metrics if k not in FIRST_COLUMNS]
-    return {k: (float(metrics[k]) if np.ndim(metrics[k]) == 0
-                else " ".join(str(x) for x in np.asarray(metrics[k]).ravel().tolist())) for k in order}
+    def cell(v):
+        if isinstance(v, str):
+            return v
+        return float(v) if np.ndim(v) == 0 else " ".join(str(x) for x in np.asarray(v).ravel().tolist())
+
+    return {k: cell(metrics[k]) for k in order}
 
 
 @dataclasses.dataclass

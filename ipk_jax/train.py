@@ -26,7 +26,9 @@ compile_cache.configure_xla_flags()  # before anything starts the JAX backend
 from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
 from ipk_jax.agents.sac import SACConfig
 from ipk_jax.algos.ipk import IPKConfig
+from ipk_jax.agents.pilco import PilcoConfig  # noqa: E402
 from ipk_jax.algos.mbpo import MBPOConfig
+from ipk_jax.algos.pilco import PilcoAlgoConfig  # noqa: E402
 from ipk_jax.algos.sac import SACAlgoConfig
 from ipk_jax.envs.continuum import EnvConfig
 from ipk_jax.robot.loop import RealCommand  # noqa: E402
@@ -73,8 +75,9 @@ class RunConfig:
 class SimCommand:
     """Train or run a controller on the simulated continuum robot (MJX)."""
 
-    algo: Literal["ipk", "basic", "sac", "mbpo"] = "ipk"
-    """Algorithm: ipk (IPK-MBPO, the paper's method), basic (the rule-based prior controller), sac or mbpo."""
+    algo: Literal["ipk", "basic", "sac", "mbpo", "pilco"] = "ipk"
+    """Algorithm: ipk (IPK-MBPO, the paper's method), basic (the rule-based prior controller), sac,
+    mbpo or pilco."""
     env: EnvConfig = EnvConfig()
     prior: PriorConfig = PriorConfig()
     sac: SACConfig = SACConfig()
@@ -82,6 +85,8 @@ class SimCommand:
     ensemble: EnsembleConfig = EnsembleConfig()
     mbpo: MBPOConfig = MBPOConfig()
     ipk: IPKConfig = IPKConfig()
+    pilco: PilcoConfig = PilcoConfig()
+    pilco_algo: PilcoAlgoConfig = PilcoAlgoConfig()
     train: TrainConfig = TrainConfig()
     run: RunConfig = RunConfig()
     resume: pathlib.Path | None = None
@@ -95,12 +100,14 @@ class GymCommand:
 
     env: str = "Pendulum-v1"
     """Gymnasium id of an env with Box observation and action spaces."""
-    algo: Literal["sac", "mbpo"] = "sac"
-    """Algorithm: sac or mbpo."""
+    algo: Literal["sac", "mbpo", "pilco"] = "sac"
+    """Algorithm: sac, mbpo or pilco."""
     sac: SACConfig = SACConfig()
     sac_algo: SACAlgoConfig = SACAlgoConfig(updates_per_step=1, initial_exploration=1000, learning_starts=1000)
     ensemble: EnsembleConfig = EnsembleConfig()
     mbpo: MBPOConfig = MBPOConfig()
+    pilco: PilcoConfig = PilcoConfig()
+    pilco_algo: PilcoAlgoConfig = PilcoAlgoConfig()
     train: TrainConfig = TrainConfig(epochs=15, steps_per_epoch=1000, eval_episodes=5)
     run: RunConfig = RunConfig()
     resume: pathlib.Path | None = None
@@ -231,6 +238,10 @@ def sim_epoch_runner(cmd: SimCommand, run=None):
     from ipk_jax.trainer import Trainer
 
     env = ContinuumEnv(cmd.env)
+    if cmd.algo == "pilco":  # host-side iterations (fit, optimise, one episode), not a jitted epoch
+        from ipk_jax.algos.pilco import sim_runner
+
+        return sim_runner(env, cmd.pilco, cmd.pilco_algo, cmd.train.eval_episodes)
     table = calibrated_prior(cmd, env, run) if cmd.algo == "ipk" else None
     trainer = Trainer(env, make_algo(cmd, env.obs_size, env.action_size, table), cmd.train)
     return EpochRunner(
@@ -247,6 +258,11 @@ def gym_epoch_runner(cmd: GymCommand):
     from ipk_jax.host_loop import HostTrainer, make_gym_env
     from ipk_jax.run_loop import EpochRunner
 
+    if cmd.algo == "pilco":
+        from ipk_jax.algos.pilco import gym_runner
+
+        make_gym_env(cmd.env, cmd.run.seed)  # checks the id and spaces up front
+        return gym_runner(cmd.env, cmd.pilco, cmd.pilco_algo, cmd.run.seed, cmd.train.eval_episodes)
     env = make_gym_env(cmd.env, cmd.run.seed)
     algo = make_algo(cmd, env.observation_space.shape[0], env.action_space.shape[0])
     trainer = HostTrainer(env, algo, cmd.train.steps_per_epoch, cmd.train.eval_episodes, cmd.run.seed)

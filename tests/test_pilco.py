@@ -19,7 +19,7 @@ from ipk_jax.agents import gp as gp_lib
 from ipk_jax.agents import pilco as pilco_lib
 from ipk_jax.agents.gp import GPConfig
 from ipk_jax.agents.pilco import PilcoConfig
-from ipk_jax.algos.pilco import GymPilco, PilcoAlgoConfig, PilcoState
+from ipk_jax.algos.pilco import GymPilco, PilcoAlgoConfig, PilcoLearner, PilcoState, SimPilco
 
 gp_lib.limit_blas_threads(1)
 
@@ -93,6 +93,38 @@ def test_auto_method_switches_to_fitc():
     assert GPConfig(max_points=50).method_for(50) == "exact"
     assert GPConfig(max_points=50).method_for(51) == "fitc"
     assert GPConfig(method="exact", max_points=50).method_for(500) == "exact"
+
+
+def test_fitc_rows_are_bucketed():
+    learner = PilcoLearner(PilcoConfig(gp=GPConfig(max_points=100)), 2, 1, 1000, (0.0, 0.0), (1.0, 1.0))
+    assert learner.model_rows(80, "exact") == 1000  # the exact fit draws its 100 rows from the ring
+    assert [learner.model_rows(n, "fitc") for n in (101, 200, 201, 799, 999, 1000)] == [200, 200, 400, 800, 1000, 1000]
+
+
+def test_sim_driver_state_and_cost(env):
+    """Mode I keeps [w, l, acc] and costs (w, l); Mode II keeps h too and costs it."""
+    driver = SimPilco(env, PilcoConfig(), PilcoAlgoConfig(cost_width=10.0))
+    assert tuple(driver.dims) == (0, 1, 3, 4, 5, 6) and driver.episode_length == env.config.task_length
+    np.testing.assert_allclose(driver.learner.weights, [0.01, 0.01, 0, 0, 0, 0])
+    assert driver.learner.input_dim == 10
+    from ipk_jax.algos.pilco import sim_state_dims
+    assert sim_state_dims("distance") == (0, 1, 2, 3, 4, 5, 6)
+
+
+def test_moment_matching_has_no_lapack_calls(models):
+    """The small D x D factorisations are pure JAX (jaxlib 0.10.2's batched CPU LAPACK kernels
+    can deadlock XLA's thread pool when two run at once): the policy gradient lowers to a program
+    without any LAPACK custom call."""
+    model, _ = models["exact"]
+    with jax.enable_x64(True):
+        cfg = PilcoConfig(num_basis=4, horizon=3)
+        params = pilco_lib.init_policy(cfg, jax.random.key(0), jnp.zeros((5, 1), F64), 1)
+        one = model.replace(beta=model.beta[:1], iK=model.iK[:1], log_ell=model.log_ell[:1], log_sf2=model.log_sf2[:1],
+                            log_sn2=model.log_sn2[:1], norm=model.norm.replace(y_scale=model.norm.y_scale[:1]))
+        grad = jax.jit(jax.grad(lambda p: pilco_lib.expected_cost(
+            one, p, jnp.zeros((2, 1), F64), jnp.zeros((2, 1, 1), F64), 3, jnp.ones(1, F64), jnp.ones(1, F64))))
+        text = grad.lower(params).as_text()
+    assert "lapack" not in text.lower()
 
 
 # ------------------------------------------------------------------------------ GP
@@ -259,7 +291,7 @@ def test_policy_gradient_matches_finite_differences(models, policy):
 
 
 # ------------------------------------------------------------------------------ the loop
-FAST = PilcoConfig(horizon=15, num_basis=10, policy_steps=12, start_samples=3,
+FAST = PilcoConfig(horizon=15, num_basis=10, policy_steps=12, start_samples=3, start_mixture=True,
                    gp=GPConfig(max_points=64, fit_steps=150))
 
 
@@ -281,7 +313,7 @@ def test_pendulum_iteration_improves_expected_cost_and_state_is_checkpointable(t
     assert (m0["epoch"], m0["env_steps"], m0["episodes"], m0["train_task_length"]) == (1, 200, 1, 200.0)
     assert int(state.count) == 100 and runner.epoch_of(state) == 1  # 200 env steps, action repeat 2
     state, m1 = runner.epoch(state)
-    assert m1["gp_method"] == "exact" and m1["model_rows"] == 64
+    assert m1["gp_sparse"] == 0.0 and m1["model_rows"] == 64
     assert m1["expected_cost_after"] < m1["expected_cost_before"] - 0.02, m1
     assert np.isfinite(m1["gp_nll"]) and m1["env_steps"] == 400 and runner.env_steps_of(state) == 400
     for key in ("epoch", "env_steps", "episodes", "train_return", "train_task_length"):
@@ -303,7 +335,8 @@ def test_pendulum_swing_up_beats_random_episodes():
     """A short real run: 2 random episodes, then PILCO episodes; the best of the later returns
     beats the random ones by a wide margin (Pendulum-v1 returns: random about -1200 to -1600,
     swung up and balanced about -100 to -400)."""
-    cfg = PilcoConfig(horizon=30, num_basis=30, policy_steps=40, start_samples=8, gp=GPConfig(max_points=200))
+    cfg = PilcoConfig(horizon=30, num_basis=30, policy_steps=40, start_samples=8, start_mixture=True,
+                      gp=GPConfig(max_points=200))
     driver = _pendulum(cfg, PilcoAlgoConfig(initial_episodes=2, capacity=1200))
     runner = driver.runner()
     state = runner.init(jax.random.key(0))
@@ -313,3 +346,21 @@ def test_pendulum_swing_up_beats_random_episodes():
         state, m = runner.epoch(state)
         returns.append(m["train_return"])
     assert max(returns[-4:]) > m0["train_return"] + 600, (m0["train_return"], returns)
+
+
+@pytest.mark.slow
+def test_sim_pilco_iterations(env):
+    """Two PILCO iterations on the simulator (Mode I, 20-step episodes): the loop runs through the
+    env's shared jitted step, the model and policy stay finite, the counters add up."""
+    cfg = PilcoConfig(horizon=8, num_basis=10, policy_steps=6, start_samples=2, gp=GPConfig(max_points=64, fit_steps=100))
+    driver = SimPilco(env, cfg, PilcoAlgoConfig(episode_steps=20, capacity=128))
+    runner = driver.runner(eval_episodes=1)
+    state = runner.init(jax.random.key(0))
+    steps = 0
+    for _ in range(3):
+        state, m = runner.epoch(state)
+        steps += m["train_task_length"]
+        assert 1 <= m["train_task_length"] <= 20 and np.isfinite(m["train_return"])
+    assert runner.env_steps_of(state) == steps and runner.epoch_of(state) == 3
+    assert np.isfinite(m["expected_cost_after"]) and m["expected_cost_after"] <= m["expected_cost_before"]
+    assert np.isfinite(runner.evaluate(state, jax.random.key(1))["eval_return"])

@@ -67,9 +67,10 @@ class PilcoConfig:
     """Adam learning rate (optimizer=adam only)."""
     start_samples: int = 8
     """Start states drawn from the env's reset distribution at each policy improvement."""
-    start_mixture: bool = True
-    """True: the objective averages over one Gaussian per start sample (covariance start_var I);
-    False: one Gaussian fitted to the samples (classic PILCO's p(x0))."""
+    start_mixture: bool = False
+    """False: one Gaussian fitted to the start samples (classic PILCO's p(x0); right for the
+    simulator, whose resets all start centred); True: the objective averages over one Gaussian per
+    sample (covariance start_var I), for broad start distributions such as Pendulum-v1's."""
     start_var: float = 1e-3
     """Variance added to the start covariance(s), raw state units."""
     precision: Literal["float64", "float32"] = "float64"

@@ -31,7 +31,9 @@ the mean of the random episodes in iteration 0), and the model/policy diagnostic
 (per row, normalised units), ``expected_cost_before``/``_after`` (the objective before and after
 the policy improvement), ``real_cost`` (the real episode's saturating cost averaged over its first
 ``horizon`` PILCO steps, the quantity ``expected_cost_after`` predicts), ``model_rows``,
-``gp_method``, ``fit_seconds``, ``optimise_seconds`` (compiles included the first time).
+``gp_sparse`` (1 when the model is FITC, 0 for the exact GP), ``fit_seconds``,
+``optimise_seconds`` (compiles included the first time). All metrics are numbers (the run loop
+casts every one to float).
 """
 from __future__ import annotations
 
@@ -258,7 +260,7 @@ class PilcoLearner:
             metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
             gp_params, policy = _cast(gp_params, jnp.float32), _cast(policy, jnp.float32)
         t2 = time.perf_counter()
-        metrics.update(model_rows=n, gp_method=method, fit_seconds=t1 - t0, optimise_seconds=t2 - t1)
+        metrics.update(model_rows=n, gp_sparse=float(method == "fitc"), fit_seconds=t1 - t0, optimise_seconds=t2 - t1)
         return state.replace(gp=gp_params, policy=policy), metrics
 
     def real_cost(self, states: np.ndarray) -> float:
