@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+
+import pytest
 import sys
 
 from ipk_jax.rundir import read_csv_rows
@@ -39,6 +41,7 @@ def test_bad_input_fails_fast_with_a_clear_message(tmp_path):
     assert out.returncode == 2 and "not a run directory" in out.stderr
 
 
+@pytest.mark.slow  # a subprocess run of what tests/test_robot.py covers in-process
 def test_sim_backed_real_run_from_the_command_line(tmp_path):
     prior = tmp_path / "prior.json"
     prior.write_text(json.dumps({"table": [[0, 1], [-1, 0], [0, 1], [-1, 0]]}))
