@@ -66,6 +66,21 @@ def init(example_transition: PyTree, capacity: int) -> ReplayBuffer:
     )
 
 
+def check_insert_batch(buffer: ReplayBuffer, batch: PyTree) -> int:
+    """Rows in an insert batch, after checking (at trace time) that it fits the buffer."""
+    n = _leading_dim(batch, "insert batch")
+    if n > buffer.capacity:
+        raise ValueError(
+            f"insert batch of {n} transitions is larger than the buffer capacity {buffer.capacity}"
+        )
+    if jax.tree_util.tree_structure(batch) != jax.tree_util.tree_structure(buffer.data):
+        raise ValueError(
+            "insert batch structure differs from the buffer's: "
+            f"{jax.tree_util.tree_structure(batch)} vs {jax.tree_util.tree_structure(buffer.data)}"
+        )
+    return n
+
+
 def insert(buffer: ReplayBuffer, batch: PyTree) -> ReplayBuffer:
     """Write a batch (leading batch axis) at ``insert_pos``, wrapping around.
 
@@ -74,16 +89,7 @@ def insert(buffer: ReplayBuffer, batch: PyTree) -> ReplayBuffer:
     the capacity would overwrite itself, so it is rejected at trace time.
     """
     capacity = buffer.capacity
-    n = _leading_dim(batch, "insert batch")
-    if n > capacity:
-        raise ValueError(
-            f"insert batch of {n} transitions is larger than the buffer capacity {capacity}"
-        )
-    if jax.tree_util.tree_structure(batch) != jax.tree_util.tree_structure(buffer.data):
-        raise ValueError(
-            "insert batch structure differs from the buffer's: "
-            f"{jax.tree_util.tree_structure(batch)} vs {jax.tree_util.tree_structure(buffer.data)}"
-        )
+    n = check_insert_batch(buffer, batch)
     slots = (buffer.insert_pos + jnp.arange(n, dtype=jnp.int32)) % capacity
     data = jax.tree_util.tree_map(
         lambda d, b: d.at[slots].set(jnp.asarray(b, d.dtype)), buffer.data, batch

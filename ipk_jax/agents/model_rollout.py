@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from ipk_jax.agents import ensemble
 from ipk_jax.agents.ensemble import EnsembleConfig, EnsembleState
-from ipk_jax.replay import ReplayBuffer, _leading_dim
+from ipk_jax.replay import ReplayBuffer, check_insert_batch
 
 PyTree = Any
 PolicyFn = Callable[[jax.Array, jax.Array], jax.Array]
@@ -106,16 +106,7 @@ def insert_valid(buffer: ReplayBuffer, batch: PyTree, valid: jax.Array) -> Repla
     capacity = buffer.capacity
     if isinstance(batch, Mapping) and isinstance(buffer.data, Mapping):
         batch = {k: batch[k] for k in buffer.data}
-    n = _leading_dim(batch, "insert batch")
-    if n > capacity:
-        raise ValueError(
-            f"insert batch of {n} transitions is larger than the buffer capacity {capacity}"
-        )
-    if jax.tree_util.tree_structure(batch) != jax.tree_util.tree_structure(buffer.data):
-        raise ValueError(
-            "insert batch structure differs from the buffer's: "
-            f"{jax.tree_util.tree_structure(batch)} vs {jax.tree_util.tree_structure(buffer.data)}"
-        )
+    n = check_insert_batch(buffer, batch)
     valid = jnp.asarray(valid, bool).reshape((n,))
     offset = jnp.cumsum(valid.astype(jnp.int32)) - 1
     slots = jnp.where(valid, (buffer.insert_pos + offset) % capacity, capacity)
