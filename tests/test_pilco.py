@@ -300,9 +300,10 @@ def _pendulum(cfg=FAST, algo=PilcoAlgoConfig(capacity=400), seed=0):
 
 
 def test_pendulum_iteration_improves_expected_cost_and_state_is_checkpointable(tmp_path):
-    """Iteration 0 (random episode) then one PILCO iteration, on 64 model rows (the random
-    episode's first 64 PILCO steps: exact GP): the optimiser lowers the expected cost, the state
-    keeps its shapes, and it round-trips through a checkpoint."""
+    """Iteration 0 (a random episode: 100 PILCO steps, of which a 64-row ring keeps the last 64)
+    then one PILCO iteration on the exact GP: the optimiser lowers the expected cost, the state
+    keeps its shapes and dtypes, it round-trips through a checkpoint, and an iteration from the
+    restored state repeats the original's exactly (resume)."""
     from ipk_jax import checkpoint
 
     driver = _pendulum(algo=PilcoAlgoConfig(capacity=64))
@@ -324,10 +325,14 @@ def test_pendulum_iteration_improves_expected_cost_and_state_is_checkpointable(t
     checkpoint.save(tmp_path, 2, state, {"epoch": 2})
     restored, _ = checkpoint.restore(tmp_path, runner.init(jax.random.key(1)))
     assert isinstance(restored, PilcoState)
-    for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x, state)), jax.tree.leaves(restored)):
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
         if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
             a, b = jax.random.key_data(a), jax.random.key_data(b)
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    _, again = runner.epoch(restored)
+    _, m2 = runner.epoch(state)
+    for key in ("train_return", "expected_cost_after", "gp_nll", "env_steps"):
+        assert again[key] == m2[key], key
 
 
 @pytest.mark.slow

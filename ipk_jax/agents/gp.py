@@ -36,9 +36,14 @@ with ``Z`` the training inputs (exact; ``beta = (K + sn2 I)⁻¹ y``, ``iK = (K 
 inducing inputs (FITC; ``beta = (Kmm + Kmn Λ⁻¹ Knm)⁻¹ Kmn Λ⁻¹ y``, ``iK = Kmm⁻¹ - (Kmm + Kmn Λ⁻¹ Knm)⁻¹``).
 
 Precision: the functions follow the dtype of their arguments. PILCO's driver runs them in float64
-(inside ``jax.enable_x64(True)``), which Cholesky factors of kernel matrices with a few hundred
-rows and signal-to-noise ratios of hundreds need; float32 works with the default jitter for small
-problems (the tests check both).
+(inside ``jax.enable_x64(True)``, never the global flag): kernel matrices of a few hundred rows with
+signal-to-noise ratios up to ``max_snr`` have condition numbers near 1e7-1e8, and the moment
+matching's variance term cancels (see ``ipk_jax.agents.pilco``).
+
+CPU notes: every LAPACK call here has a batch of one (the output GPs are mapped with ``lax.map``,
+not ``vmap``), because jaxlib 0.10.2 splits batched CPU LAPACK calls over XLA's intra-op thread
+pool and blocks on them, which deadlocks when two run at once on a small pool (seen on 2 cores);
+and :func:`limit_blas_threads` stops OpenBLAS's own threads from fighting XLA's.
 """
 from __future__ import annotations
 

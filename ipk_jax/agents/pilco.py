@@ -27,8 +27,14 @@ such as Pendulum-v1's uniform angle). Its gradient is ``jax.grad`` through the w
 
 No inverse of a state covariance is ever formed (the forms below use ``I + D S D`` matrices,
 positive definite for any positive semi-definite ``S``), so deterministic start states
-(``S = 0``) are fine. Functions follow their arguments' dtype; the PILCO driver runs the fit and
-the policy optimisation in float64 (see ``ipk_jax.algos.pilco``).
+(``S = 0``) are fine.
+
+Precision: functions follow their arguments' dtype, and the PILCO driver runs the fit and the
+policy optimisation in float64 inside ``jax.enable_x64(True)`` (the global flag is never set; the
+run state stays float32). float64 is needed: the GP variance term ``sf2 - tr(iK Q)`` cancels
+(``|iK|`` is in the hundreds for a GP with a few dozen rows and noise at 5% of the signal), which
+leaves ~1e-9 of rounding noise in float64 and swamps float32 -- on the tests' toy GP the first
+predicted variance is 0.28 in float64 and -0.87 in float32, and the float32 rollout turns NaN.
 """
 from __future__ import annotations
 
@@ -74,7 +80,8 @@ class PilcoConfig:
     start_var: float = 1e-3
     """Variance added to the start covariance(s), raw state units."""
     precision: Literal["float64", "float32"] = "float64"
-    """dtype of the model fit and the policy optimisation (the run state is float32 either way)."""
+    """dtype of the model fit and the policy optimisation (the run state is float32 either way);
+    float32 is faster but the GP's variance terms lose all precision (module doc)."""
     gp: GPConfig = GPConfig()
 
     def __post_init__(self):
