@@ -77,7 +77,7 @@ def main():
     one = time_epochs(jax.jit(trainer.init), jax.jit(trainer.epoch), (jax.random.key(0),))
     keys = jax.random.split(jax.random.key(1), args.sweep)
     params = jax.tree.map(lambda x: jnp.full((args.sweep,), x), base).replace(d0=jnp.linspace(-3.0, -1.0, args.sweep))
-    many = time_epochs(jax.jit(jax.vmap(trainer.init)), jax.jit(jax.vmap(trainer.epoch)), (keys, params))
+    many = time_epochs(jax.jit(jax.vmap(trainer.init)), jax.jit(trainer.batched_epoch), (keys, params))
     rows = [dict(one, configs=1), dict(many, configs=args.sweep)]
     for r in rows:
         r["env_steps_per_s"] = r["configs"] * args.steps / r["timed_epoch_s"]

@@ -1,11 +1,17 @@
-"""The paper's comparison on the simulator (Mode I): basic controller, SAC, MBPO and IPK-MBPO with
-the same env-step budget, several seeds each (vmapped), figures drawn from the raw logs.
+"""The paper's comparison on the simulator (Mode I): basic controller, SAC, MBPO, PILCO and IPK-MBPO
+with the same env-step budget, several seeds each, figures drawn from the raw logs.
 
-  python experiments/compare.py [--epochs 10] [--steps 1000] [--seeds 3] [--algos basic sac mbpo ipk]
-                                [--prior runs/.../prior.json] [--out experiments/results]
+  python experiments/compare.py [--epochs 10] [--steps 1000] [--seeds 3]
+                                [--algos basic sac mbpo pilco ipk] [--prior runs/.../prior.json]
+                                [--out experiments/results]
 
-Writes <out>/<algo>/seed<k>.csv per run, and <out>/return.png, kl_zeta.png, task_length.png with
-mean and min-max band over seeds. No rescaling: the curves are the logged per-epoch means.
+The jitted trainers (basic, SAC, MBPO, IPK-MBPO) run their seeds vmapped in one program. PILCO
+runs host-side iterations (fit the GP, optimise the policy, one real episode) one seed after
+another until the budget is spent; its per-iteration log is kept in <out>/pilco/iterations/ and
+binned into the same 1000-step epochs (episodes that ended in each) for the figures.
+
+Writes <out>/<algo>/seed<k>.csv per run, and <out>/return.png, task_length.png, kl.png, zeta.png
+with mean and min-max band over seeds. No rescaling: the curves are the logged per-epoch means.
 """
 from __future__ import annotations
 
@@ -23,19 +29,21 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
+from ipk_jax.agents.pilco import PilcoConfig  # noqa: E402
 from ipk_jax.agents.sac import SACConfig  # noqa: E402
 from ipk_jax.algos.basic import BasicAlgo  # noqa: E402
 from ipk_jax.algos.ipk import IPKAlgo, IPKConfig  # noqa: E402
 from ipk_jax.algos.mbpo import MBPOAlgo, MBPOConfig  # noqa: E402
+from ipk_jax.algos.pilco import PilcoAlgoConfig, SimPilco, per_epoch  # noqa: E402
 from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig  # noqa: E402
 from ipk_jax.envs import ContinuumEnv, EnvConfig  # noqa: E402
 from ipk_jax.priors import calibrate  # noqa: E402
 from ipk_jax.rollout import calibration_fns  # noqa: E402
 from ipk_jax.run_loop import host_scalars  # noqa: E402
-from ipk_jax.rundir import MetricsLogger, plot_mean_spread  # noqa: E402
+from ipk_jax.rundir import MetricsLogger, atomic_write_text, plot_mean_spread, rows_to_csv  # noqa: E402
 from ipk_jax.trainer import TrainConfig, Trainer  # noqa: E402
 
-ALGOS = ("basic", "sac", "mbpo", "ipk")
+ALGOS = ("basic", "sac", "mbpo", "pilco", "ipk")
 
 
 def make_algo(name, table, env, args):
@@ -61,9 +69,13 @@ def main():
     p.add_argument("--prior", type=pathlib.Path, default=None, help="prior.json of a calibration (default: calibrate)")
     p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("experiments/results"))
     p.add_argument("--plot-only", action="store_true", help="redraw the figures from the CSVs in --out")
+    p.add_argument("--only-seed", type=int, default=None,
+                   help="PILCO: run only this seed index (to run PILCO's seeds in parallel processes)")
     args = p.parse_args()
     if args.plot_only:
         return plot(args.out)
+    if args.only_seed is not None and not 0 <= args.only_seed < args.seeds:
+        p.error(f"--only-seed must be in [0, {args.seeds - 1}] (--seeds {args.seeds}), got {args.only_seed}")
 
     env = ContinuumEnv(EnvConfig())
     if args.prior is not None:
@@ -75,8 +87,11 @@ def main():
     (args.out / "setup.json").write_text(json.dumps({**{k: str(v) for k, v in vars(args).items()}, "table": table,
                                                      "device": jax.devices()[0].device_kind}, indent=2))
     for name in args.algos:
+        if name == "pilco":
+            run_pilco(env, args)
+            continue
         trainer = Trainer(env, make_algo(name, table, env, args), TrainConfig(steps_per_epoch=args.steps, eval_episodes=0))
-        init, epoch = jax.jit(jax.vmap(trainer.init)), jax.jit(jax.vmap(trainer.epoch))
+        init, epoch = jax.jit(jax.vmap(trainer.init)), jax.jit(trainer.batched_epoch)
         state = init(jax.random.split(jax.random.key(2026), args.seeds))
         loggers = [MetricsLogger(args.out / name, name=f"seed{s}", tensorboard=False) for s in range(args.seeds)]
         t0 = time.perf_counter()
@@ -91,6 +106,27 @@ def main():
         for logger in loggers:
             logger.close()
     plot(args.out)
+
+
+def run_pilco(env, args) -> None:
+    """PILCO's seeds one after another (or only --only-seed), each until the env-step budget is
+    spent. The binned CSV is rewritten after every iteration with the epochs completed so far."""
+    budget = args.epochs * args.steps
+    for s, key in enumerate(jax.random.split(jax.random.key(2026), args.seeds)):
+        if args.only_seed is not None and s != args.only_seed:
+            continue
+        runner = SimPilco(env, PilcoConfig(), PilcoAlgoConfig()).runner(0)
+        state, iterations, t0 = runner.init(key), [], time.perf_counter()
+        raw = MetricsLogger(args.out / "pilco" / "iterations", name=f"seed{s}", tensorboard=False)
+        while runner.env_steps_of(state) < budget:
+            state, metrics = runner.epoch(state)
+            iterations.append(metrics)
+            raw.log(metrics)
+            done = min(metrics["env_steps"] // args.steps, args.epochs)
+            atomic_write_text(args.out / "pilco" / f"seed{s}.csv", rows_to_csv(per_epoch(iterations, args.steps, done)))
+            print(f"pilco  seed {s} iteration {metrics['epoch']:3d}  env steps {metrics['env_steps']:6d}  "
+                  f"return {metrics['train_return']:8.2f}  {time.perf_counter() - t0:6.0f} s", flush=True)
+        raw.close()
 
 
 def plot(out: pathlib.Path) -> None:

@@ -89,7 +89,7 @@ def make_sweep(cmd: SweepCommand, table):
     mesh = Mesh(jax.devices(), ("runs",))
     sharding = NamedSharding(mesh, PartitionSpec("runs"))
     init = jax.jit(jax.vmap(trainer.init), out_shardings=sharding)
-    epoch = jax.jit(jax.vmap(trainer.epoch), out_shardings=(sharding, sharding))
+    epoch = jax.jit(trainer.batched_epoch, out_shardings=(sharding, sharding))
     return trainer, init, epoch, sharding
 
 

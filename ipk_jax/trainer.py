@@ -138,6 +138,20 @@ class Trainer:
             metrics.update(self.algo.summary(ts.agent))
         return ts.replace(epoch=ts.epoch + 1), metrics
 
+    def batched_epoch(self, ts: TrainState) -> tuple[TrainState, dict]:
+        """`epoch` over a leading batch of runs (seeds, sweep points) that step in lockstep.
+
+        A plain `jax.vmap(epoch)` batches the step counter too, and under `vmap` a `lax.cond` on a
+        batched predicate becomes a select that runs both branches: model training, rollouts and
+        the accuracy estimate would then run at every env step of every run. All runs of a batch
+        share `env_steps` and `epoch` (same schedule), so they are passed unbatched; conditions on
+        the step count stay real branches. Results equal a plain vmap's.
+        """
+        def one(run: TrainState, env_steps, epoch):
+            return self.epoch(run.replace(env_steps=env_steps, epoch=epoch))
+
+        return jax.vmap(one, in_axes=(0, None, None))(ts, ts.env_steps[0], ts.epoch[0])
+
     def evaluate(self, ts: TrainState, key: jax.Array) -> dict:
         """Deterministic policy on `eval_episodes` fresh envs, one full episode each."""
         n = self.config.eval_episodes

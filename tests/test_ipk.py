@@ -97,7 +97,8 @@ def test_accuracy_is_estimated_once_at_the_end_of_exploration(ran):
     rows = np.arange(d["obs"].shape[0])
     valid = (rows < EXPLORE) & (np.asarray(d["done"]) < 0.5)
     mu_ref, s2_ref = accuracy.estimate_accuracy(d["obs"][:, :2], d["next_real"][:, :2], d["a_real"], jnp.asarray(valid),
-                                               algo.config.eps, table=jnp.asarray(TABLE))
+                                               algo.config.eps, table=jnp.asarray(TABLE),
+                                               min_action=algo.config.accuracy_min_action)
     np.testing.assert_allclose(mu, np.asarray(mu_ref), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(state.sigma2_hat), np.asarray(s2_ref), rtol=1e-5, atol=1e-6)
 

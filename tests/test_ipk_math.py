@@ -145,6 +145,22 @@ def test_estimator_recovers_a_planted_per_motor_deviation_and_spread():
     np.testing.assert_allclose(var_f, var_hat, rtol=1e-4, atol=1e-9)
 
 
+def test_estimator_leaves_out_motor_steps_below_min_action():
+    b, b_next, actions = planted_steps(4, 2000, np.full(4, 0.1), np.full(4, 0.02))
+    # 300 steps whose motion the motor's tiny command did not cause: e / a blows up there
+    actions[:300] = 0.01 * np.sign(actions[:300])
+    valid = np.ones(len(b), bool)
+    mu_g, var_g = accuracy.estimate_accuracy(b, b_next, actions, valid, 1e-6, table=TABLE, min_action=0.1)
+    rest = valid.copy()
+    rest[:300] = False
+    mu_r, var_r = accuracy.estimate_accuracy(b, b_next, actions, rest, 1e-6, table=TABLE)
+    np.testing.assert_allclose(mu_g, mu_r, rtol=1e-6)
+    np.testing.assert_allclose(var_g, var_r, rtol=1e-5)
+    np.testing.assert_allclose(mu_g, 0.1, atol=0.01)
+    _, var_all = accuracy.estimate_accuracy(b, b_next, actions, valid, 1e-6, table=TABLE, min_action=1e-3)
+    assert np.all(var_all > 100 * var_g)
+
+
 def test_estimator_matches_a_per_row_reference_and_sees_direction_only():
     rng = np.random.default_rng(3)
     n = 60

@@ -19,7 +19,7 @@ from ipk_jax.agents import gp as gp_lib
 from ipk_jax.agents import pilco as pilco_lib
 from ipk_jax.agents.gp import GPConfig
 from ipk_jax.agents.pilco import PilcoConfig
-from ipk_jax.algos.pilco import GymPilco, PilcoAlgoConfig, PilcoLearner, PilcoState, SimPilco
+from ipk_jax.algos.pilco import GymPilco, PilcoAlgoConfig, PilcoLearner, PilcoState, SimPilco, per_epoch
 
 gp_lib.limit_blas_threads(1)
 
@@ -99,6 +99,22 @@ def test_fitc_rows_are_bucketed():
     learner = PilcoLearner(PilcoConfig(gp=GPConfig(max_points=100)), 2, 1, 1000, (0.0, 0.0), (1.0, 1.0))
     assert learner.model_rows(80, "exact") == 1000  # the exact fit draws its 100 rows from the ring
     assert [learner.model_rows(n, "fitc") for n in (101, 200, 201, 799, 999, 1000)] == [200, 200, 400, 800, 1000, 1000]
+
+
+def test_per_epoch_bins_iterations_by_env_steps():
+    iterations = [  # (env_steps at the end, episodes, mean return, mean length)
+        dict(env_steps=600, episodes=2, train_return=1.0, train_task_length=300.0),
+        dict(env_steps=900, episodes=1, train_return=4.0, train_task_length=300.0),
+        dict(env_steps=1000, episodes=1, train_return=2.0, train_task_length=100.0),
+        dict(env_steps=1300, episodes=1, train_return=5.0, train_task_length=300.0),
+        dict(env_steps=3100, episodes=1, train_return=9.0, train_task_length=300.0),
+    ]
+    rows = per_epoch(iterations, 1000, 3)
+    assert [r["episodes"] for r in rows] == [4, 1, 0]
+    assert rows[0]["train_return"] == pytest.approx((2 * 1.0 + 4.0 + 2.0) / 4)
+    assert rows[0]["train_task_length"] == pytest.approx(250.0)
+    assert rows[1]["train_return"] == 5.0 and np.isnan(rows[2]["train_return"])  # 3100 is past the budget
+    assert [r["env_steps"] for r in rows] == [1000, 2000, 3000]
 
 
 def test_sim_driver_state_and_cost(env):

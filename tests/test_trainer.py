@@ -58,10 +58,10 @@ def test_an_epoch_acts_stores_and_learns(jitted):
     assert np.isfinite(float(m2["critic_loss"])) and np.isfinite(float(m2["mean_reward"]))
 
 
-def test_vmap_over_seeds_equals_separate_runs(jitted, trainer):
+def test_batched_epoch_over_seeds_equals_separate_runs(jitted, trainer):
     init, epoch = jitted
     keys = jnp.stack([jax.random.key(1), jax.random.key(2)])
-    vinit, vepoch = jax.jit(jax.vmap(trainer.init)), jax.jit(jax.vmap(trainer.epoch))
+    vinit, vepoch = jax.jit(jax.vmap(trainer.init)), jax.jit(trainer.batched_epoch)
     batched = vinit(keys)
     singles = [init(k) for k in keys]
     for _ in range(2):

@@ -39,6 +39,12 @@ class IPKConfig:
     """Floor of G_bas's variance (it is a_bas² Σ̂, zero where a_bas = 0)."""
     eps: float = 1e-3
     """Guard for small basic actions and image displacements in augmentation and estimation."""
+    accuracy_min_action: float = 0.5
+    """A motor's step counts in the accuracy estimate (μ̂, Σ̂ per unit action) only where its basic
+    action is at least this large. The estimate divides the image deviation by the action; the basic
+    controller's small commands (2|w|/(|w|+|l|) on the minor axis) do not cause the image motion seen
+    along their axis, and dividing by them made Σ̂ 10-1500 on the simulator (G_bas then a random
+    walk); from 0.3 up Σ̂ is 0.3-0.6 and G_bas tracks as well as the basic controller."""
     action_scale: float = 0.1
     """Set-point change per unit action (the env's), for the augmented accumulated actions."""
     motor_travel: float = 1.5
@@ -49,6 +55,8 @@ class IPKConfig:
             raise ValueError(f"ipk.var_floor must be > 0, got {self.var_floor}")
         if self.eps <= 0:
             raise ValueError(f"ipk.eps must be > 0, got {self.eps}")
+        if not 0 < self.accuracy_min_action < 1:
+            raise ValueError(f"ipk.accuracy_min_action must be in (0, 1), got {self.accuracy_min_action}")
 
 
 def example_ipk_transition(obs_size: int, action_size: int) -> dict:
@@ -184,7 +192,7 @@ class IPKAlgo:
         rows = jnp.arange(buffer.capacity)
         valid = (rows < buffer.size) & (d["done"] < 0.5) & (d["moved_on"] < 0.5)
         return accuracy.estimate_accuracy(d["obs"][:, :2], d["next_real"][:, :2], d["a_real"], valid,
-                                          self.config.eps, table=table)
+                                          self.config.eps, table=table, min_action=self.config.accuracy_min_action)
 
     def observe(self, state: IPKState, transition: dict, key, env_steps):
         tuple_key, model_key, learn_key = jax.random.split(key, 3)

@@ -490,6 +490,22 @@ class GymPilco(_PilcoDriver):
         return _episode(xs, us, xns, total, steps, ds, du)
 
 
+def per_epoch(iterations: list[dict], steps_per_epoch: int, epochs: int) -> list[dict]:
+    """PILCO's per-iteration log as the trainers' fixed-length epochs, for comparisons at the same
+    env-step budget: the episodes that ended within epoch e's `steps_per_epoch` env steps give its
+    row (episodes, mean train_return and train_task_length weighted by episodes; NaN where none
+    ended). Episodes that ended past `epochs * steps_per_epoch` are left out."""
+    rows = []
+    for e in range(1, epochs + 1):
+        low, high = (e - 1) * steps_per_epoch, e * steps_per_epoch
+        inside = [r for r in iterations if low < r["env_steps"] <= high]
+        n = sum(r["episodes"] for r in inside)
+        mean = (lambda k: sum(r[k] * r["episodes"] for r in inside) / n) if n else (lambda k: float("nan"))
+        rows.append({"epoch": e, "env_steps": high, "episodes": n, "train_return": mean("train_return"),
+                     "train_task_length": mean("train_task_length")})
+    return rows
+
+
 def sim_runner(env, config: PilcoConfig = PilcoConfig(), algo_config: PilcoAlgoConfig = PilcoAlgoConfig(),
                eval_episodes: int = 0):
     """EpochRunner for `train sim --algo pilco`."""
