@@ -43,7 +43,7 @@ class IPKConfig:
     """A motor's step counts in the accuracy estimate (μ̂, Σ̂ per unit action) only where its basic
     action is at least this large. The estimate divides the image deviation by the action; the basic
     controller's small commands (2|w|/(|w|+|l|) on the minor axis) do not cause the image motion seen
-    along their axis, and dividing by them made Σ̂ 10-1500 on the simulator (G_bas then a random
+    along their axis, and dividing by them made Σ̂ 3-1500 on the simulator (G_bas then a random
     walk); from 0.3 up Σ̂ is 0.3-0.6 and G_bas tracks as well as the basic controller."""
     action_scale: float = 0.1
     """Set-point change per unit action (the env's), for the augmented accumulated actions."""
