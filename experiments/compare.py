@@ -10,8 +10,8 @@ runs host-side iterations (fit the GP, optimise the policy, one real episode) on
 another until the budget is spent; its per-iteration log is kept in <out>/pilco/iterations/ and
 binned into the same 1000-step epochs (episodes that ended in each) for the figures.
 
-Writes <out>/<algo>/seed<k>.csv per run, and <out>/return.png, task_length.png, kl.png, zeta.png
-with mean and min-max band over seeds. No rescaling: the curves are the logged per-epoch means.
+Writes <out>/<algo>/seed<k>.csv per run, <out>/return.png, task_length.png, kl.png, zeta.png
+with mean and min-max band over seeds, and <out>/return_table.md (mean and min-max per epoch). No rescaling: the curves are the logged per-epoch means.
 """
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ from ipk_jax.envs import ContinuumEnv, EnvConfig  # noqa: E402
 from ipk_jax.priors import calibrate  # noqa: E402
 from ipk_jax.rollout import calibration_fns  # noqa: E402
 from ipk_jax.run_loop import host_scalars  # noqa: E402
-from ipk_jax.rundir import MetricsLogger, atomic_write_text, plot_mean_spread, rows_to_csv  # noqa: E402
+from ipk_jax.rundir import MetricsLogger, atomic_write_text, mean_spread, plot_mean_spread, rows_to_csv  # noqa: E402
 from ipk_jax.trainer import TrainConfig, Trainer  # noqa: E402
 
 ALGOS = ("basic", "sac", "mbpo", "pilco", "ipk")
@@ -137,7 +137,26 @@ def plot(out: pathlib.Path) -> None:
     if "ipk" in runs:
         plot_mean_spread({"KL": runs["ipk"]}, out / "kl.png", x="epoch", y="kl", title="IPK: mean KL per epoch")
         plot_mean_spread({"zeta_bas": runs["ipk"]}, out / "zeta.png", x="epoch", y="zeta_bas", title="IPK: zeta_bas per epoch")
-    print(f"wrote the figures in {out}")
+    atomic_write_text(out / "return_table.md", return_table(runs))
+    print((out / "return_table.md").read_text(), end="")
+    print(f"wrote the figures and return_table.md in {out}")
+
+
+def return_table(runs: dict) -> str:
+    """Markdown table of the training return per epoch: mean over seeds (min-max), one column an algo."""
+    stats = {name: mean_spread(paths, "epoch", "train_return") for name, paths in runs.items()}
+    stats = {name: s for name, s in stats.items() if s["n"]}
+    epochs = sorted({int(x) for s in stats.values() for x in s["x"]})
+    lines = ["| epoch | " + " | ".join(f"{n} (n={s['n']})" for n, s in stats.items()) + " |",
+             "|---:|" + "---:|" * len(stats)]
+    for e in epochs:
+        cells = []
+        for s in stats.values():
+            i = np.flatnonzero(s["x"] == e)
+            cells.append(f"{s['mean'][i[0]]:.0f} ({s['min'][i[0]]:.0f} to {s['max'][i[0]]:.0f})" if len(i) else "")
+        lines.append(f"| {e} | " + " | ".join(cells) + " |")
+    lines.append("| mean | " + " | ".join(f"{np.nanmean(s['mean']):.0f}" for s in stats.values()) + " |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
