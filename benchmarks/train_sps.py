@@ -42,7 +42,7 @@ def make_trainer(args) -> Trainer:
         SACAlgoConfig(replay_capacity=100_000, initial_exploration=args.explore, learning_starts=args.explore,
                       updates_per_step=args.updates),
         EnsembleConfig(max_epochs=args.model_epochs),
-        MBPOConfig(model_train_freq=250, rollout_batch=args.rollout_batch, epoch_length=args.steps),
+        MBPOConfig(model_train_freq=args.model_freq, rollout_batch=args.rollout_batch, epoch_length=args.steps),
         IPKConfig(), TABLE, env.obs_size, env.action_size,
     )
     return Trainer(env, algo, TrainConfig(steps_per_epoch=args.steps, num_envs=1, eval_episodes=0))
@@ -69,8 +69,11 @@ def main():
     p.add_argument("--updates", type=int, default=20, help="G: SAC updates per env step")
     p.add_argument("--rollout-batch", type=int, default=2000)
     p.add_argument("--model-epochs", type=int, default=20)
+    p.add_argument("--model-freq", type=int, default=250, help="env steps between model trainings")
     p.add_argument("--out", default="train_sps.json")
     args = p.parse_args()
+    if args.model_freq < 1 or args.steps % args.model_freq:  # else the timed epoch may train no model
+        p.error(f"--model-freq must be a divisor of --steps ({args.steps}), got {args.model_freq}")
 
     trainer = make_trainer(args)
     base = ZetaParams.from_config(trainer.algo.config.zeta)
@@ -83,7 +86,7 @@ def main():
         r["env_steps_per_s"] = r["configs"] * args.steps / r["timed_epoch_s"]
     ratio = rows[1]["timed_epoch_s"] / rows[0]["timed_epoch_s"]
     device = jax.devices()[0].device_kind
-    print(f"\ndevice: {device}   epoch: {args.steps} env steps, G={args.updates}, model training every 250 steps")
+    print(f"\ndevice: {device}   epoch: {args.steps} env steps, G={args.updates}, model training every {args.model_freq} steps")
     print(f"{'configs':>8s} {'epoch s':>9s} {'env steps/s (all configs)':>26s} {'first epoch s (compile)':>24s}")
     for r in rows:
         print(f"{r['configs']:8d} {r['timed_epoch_s']:9.2f} {r['env_steps_per_s']:26.1f} {r['first_epoch_s']:24.1f}")
