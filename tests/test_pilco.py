@@ -351,6 +351,22 @@ def test_pendulum_iteration_improves_expected_cost_and_state_is_checkpointable(t
         assert again[key] == m2[key], key
 
 
+def test_policy_restarts_keep_the_lowest_expected_cost():
+    """Fresh-controller restarts only ever replace the warm-started policy by a better one: same data,
+    same fit, so the expected cost with restarts is at most the one without."""
+    costs = {}
+    for restarts in (0, 2):
+        runner = _pendulum(dataclasses.replace(FAST, policy_restarts=restarts), PilcoAlgoConfig(capacity=64)).runner()
+        state, _ = runner.epoch(runner.init(jax.random.key(0)))
+        _, m = runner.epoch(state)
+        costs[restarts] = m
+    assert costs[0]["restarts_won"] == 0.0 and costs[2]["restarts_won"] in (0.0, 1.0, 2.0)
+    assert costs[0]["expected_cost_before"] == costs[2]["expected_cost_before"]
+    assert costs[2]["expected_cost_after"] <= costs[0]["expected_cost_after"]
+    with pytest.raises(ValueError, match="policy_restarts"):
+        PilcoConfig(policy_restarts=-1)
+
+
 @pytest.mark.slow
 def test_pendulum_swing_up_beats_random_episodes():
     """A short real run: 2 random episodes, then PILCO episodes; the best of the later returns

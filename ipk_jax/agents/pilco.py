@@ -69,6 +69,10 @@ class PilcoConfig:
     """Policy optimiser (optax): lbfgs (zoom line search) or adam."""
     policy_steps: int = 60
     """Optimiser iterations per policy improvement."""
+    policy_restarts: int = 0
+    """Extra optimisations per improvement, each from a fresh random controller; the lowest expected
+    cost wins. Why: the RBF controller can settle on a saturated constant action (sin squash at ±1,
+    length-scales grown huge), a plateau whose gradient is ~0, so warm starts never leave it."""
     policy_lr: float = 0.02
     """Adam learning rate (optimizer=adam only)."""
     start_samples: int = 8
@@ -94,6 +98,8 @@ class PilcoConfig:
         for name in ("horizon", "num_basis", "policy_steps", "start_samples"):
             if getattr(self, name) < 1:
                 raise ValueError(f"pilco.{name} must be >= 1, got {getattr(self, name)}")
+        if self.policy_restarts < 0:
+            raise ValueError(f"pilco.policy_restarts must be >= 0, got {self.policy_restarts}")
         for name in ("policy_lr", "start_var"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"pilco.{name} must be > 0, got {getattr(self, name)}")

@@ -29,7 +29,8 @@ Two drivers expose ``runner(eval_episodes)``, an ``ipk_jax.run_loop.EpochRunner`
 Logged per epoch: epoch, env_steps, episodes, train_return, train_task_length (the real episode;
 the mean of the random episodes in iteration 0), and the model/policy diagnostics ``gp_nll``
 (per row, normalised units), ``expected_cost_before``/``_after`` (the objective before and after
-the policy improvement), ``real_cost`` (the real episode's saturating cost averaged over its first
+the policy improvement), ``restarts_won`` (how many of the ``policy_restarts`` fresh controllers
+beat the warm-started one), ``real_cost`` (the real episode's saturating cost averaged over its first
 ``horizon`` PILCO steps, the quantity ``expected_cost_after`` predicts), ``model_rows``,
 ``gp_sparse`` (1 when the model is FITC, 0 for the exact GP), ``fit_seconds``,
 ``optimise_seconds`` (compiles included the first time). All metrics are numbers (the run loop
@@ -254,9 +255,17 @@ class PilcoLearner:
             jax.block_until_ready(model)
             t1 = time.perf_counter()
             starts_m, starts_s = pilco_lib.start_distribution(cfg, jnp.asarray(start_samples, dt))
-            policy, info = self._optimise(model, _cast(state.policy, dt), starts_m, starts_s,
-                                          jnp.asarray(self.target, dt), jnp.asarray(self.weights, dt))
-            metrics.update(expected_cost_before=info["expected_cost_before"], expected_cost_after=info["expected_cost_after"])
+            target, weights = jnp.asarray(self.target, dt), jnp.asarray(self.weights, dt)
+            policy, info = self._optimise(model, _cast(state.policy, dt), starts_m, starts_s, target, weights)
+            metrics.update(expected_cost_before=info["expected_cost_before"], restarts_won=0.0)
+            states = jnp.asarray(np.asarray(state.x)[:n], dt)
+            for k in jax.random.split(jax.random.fold_in(key, 1), cfg.policy_restarts):
+                fresh = pilco_lib.init_policy(cfg, k, states, self.action_dim)
+                candidate, candidate_info = self._optimise(model, fresh, starts_m, starts_s, target, weights)
+                if candidate_info["expected_cost_after"] < info["expected_cost_after"]:
+                    policy, info = candidate, candidate_info
+                    metrics["restarts_won"] += 1.0
+            metrics["expected_cost_after"] = info["expected_cost_after"]
             metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
             gp_params, policy = _cast(gp_params, jnp.float32), _cast(policy, jnp.float32)
         t2 = time.perf_counter()
