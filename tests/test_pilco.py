@@ -368,21 +368,18 @@ def test_policy_restarts_keep_the_lowest_expected_cost():
 
 
 @pytest.mark.slow
-def test_pendulum_swing_up_beats_random_episodes():
-    """A short real run: 2 random episodes, then PILCO episodes; the best of the later returns
-    beats the random ones by a wide margin (Pendulum-v1 returns: random about -1200 to -1600,
-    swung up and balanced about -100 to -400)."""
-    cfg = PilcoConfig(horizon=30, num_basis=30, policy_steps=40, start_samples=8, start_mixture=True,
-                      gp=GPConfig(max_points=200))
-    driver = _pendulum(cfg, PilcoAlgoConfig(initial_episodes=2, capacity=1200))
-    runner = driver.runner()
-    state = runner.init(jax.random.key(0))
-    state, m0 = runner.epoch(state)
+def test_pendulum_swings_up_and_balances():
+    """The README's Pendulum-v1 run (3 s horizon, start mixture, one restart): 2 random episodes, then
+    12 PILCO episodes; one of the last four swings up and balances (Pendulum-v1 returns: random about
+    -1200 to -1600, swung up and balanced about -100 to -400, a start already upright near 0)."""
+    cfg = PilcoConfig(horizon=30, policy_steps=60, policy_restarts=1, start_mixture=True, gp=GPConfig(max_points=300))
+    runner = _pendulum(cfg, PilcoAlgoConfig(initial_episodes=2, capacity=2400)).runner()
+    state, m0 = runner.epoch(runner.init(jax.random.key(0)))
     returns = []
-    for _ in range(8):
+    for _ in range(12):
         state, m = runner.epoch(state)
         returns.append(m["train_return"])
-    assert max(returns[-4:]) > m0["train_return"] + 600, (m0["train_return"], returns)
+    assert max(returns[-4:]) > -400 and max(returns[-4:]) > m0["train_return"] + 600, (m0["train_return"], returns)
 
 
 @pytest.mark.slow
