@@ -1,21 +1,26 @@
-"""The paper's comparison on the simulator (Mode I): basic controller, SAC, MBPO, PILCO and IPK-MBPO
-with the same env-step budget, several seeds each, figures drawn from the raw logs.
+"""The paper's comparison on the simulator: the basic controller, SAC, MBPO, PILCO and IPK-MBPO (and
+ablations) with the same env-step budget, several seeds each, figures drawn from the raw logs.
 
-  python experiments/compare.py [--epochs 10] [--steps 1000] [--seeds 3]
-                                [--algos basic sac mbpo pilco ipk] [--prior runs/.../prior.json]
-                                [--out experiments/results]
+  python experiments/compare.py --mode distance --variants basic sac mbpo ipk [--epochs 10]
+                                [--steps 1000] [--seeds 5] [--prior experiments/results/prior.json]
+                                [--out experiments/results/DIR]
+  python experiments/compare.py --plot-only --out experiments/results/DIR
 
-The jitted trainers (basic, SAC, MBPO, IPK-MBPO) run their seeds vmapped in one program. PILCO
-runs host-side iterations (fit the GP, optimise the policy, one real episode) one seed after
-another until the budget is spent; its per-iteration log is kept in <out>/pilco/iterations/ and
-binned into the same 1000-step epochs (episodes that ended in each) for the figures.
+Every variant is built by the one factory (`ipk_jax.algos.factory.make_algo`) from a `sim` command
+with the variant's overrides (VARIANTS below), so it is what `python -m ipk_jax.train sim` with the
+same flags trains. The jitted trainers run their seeds vmapped in one program; after every epoch
+each seed's policies are evaluated deterministically (4 episodes; IPK: the fused controller and the
+actor alone). Training returns leave out the episodes begun during the initial exploration. PILCO
+runs host-side iterations one seed after another; its log is binned into the same epochs.
 
-Writes <out>/<algo>/seed<k>.csv per run, <out>/return.png, task_length.png, kl.png, zeta.png
-with mean and min-max band over seeds, and <out>/return_table.md (mean and min-max per epoch). No rescaling: the curves are the logged per-epoch means.
+Writes <out>/<variant>/seed<k>.csv per run and, from all CSVs in <out>: eval_return.png (evaluation
+return against env steps, every seed's raw curve, mean and 95% CI), train_return.png,
+task_length.png, kl.png and zeta.png (IPK variants), q_vs_mc.png, and return_table.md.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pathlib
@@ -28,84 +33,113 @@ compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
 from ipk_jax.agents.pilco import PilcoConfig  # noqa: E402
-from ipk_jax.agents.sac import SACConfig  # noqa: E402
-from ipk_jax.algos.basic import BasicAlgo  # noqa: E402
-from ipk_jax.algos.ipk import IPKAlgo, IPKConfig  # noqa: E402
-from ipk_jax.algos.mbpo import MBPOAlgo, MBPOConfig  # noqa: E402
+from ipk_jax.algos.factory import make_algo  # noqa: E402
 from ipk_jax.algos.pilco import PilcoAlgoConfig, SimPilco, per_epoch  # noqa: E402
-from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig  # noqa: E402
 from ipk_jax.envs import ContinuumEnv, EnvConfig  # noqa: E402
 from ipk_jax.priors import calibrate  # noqa: E402
 from ipk_jax.rollout import calibration_fns  # noqa: E402
 from ipk_jax.run_loop import host_scalars  # noqa: E402
 from ipk_jax.rundir import MetricsLogger, atomic_write_text, mean_spread, plot_mean_spread, rows_to_csv  # noqa: E402
+from ipk_jax.train import SimCommand  # noqa: E402
 from ipk_jax.trainer import TrainConfig, Trainer  # noqa: E402
 
-ALGOS = ("basic", "sac", "mbpo", "pilco", "ipk")
+# name -> (algo, {"section.field": value}) on top of the `sim` defaults.
+VARIANTS = {
+    "basic": ("basic", {}),
+    "sac": ("sac", {}),
+    "sac_g20": ("sac", {"sac_algo.updates_per_step": 20}),
+    "sac_g20_ln": ("sac", {"sac_algo.updates_per_step": 20, "sac.critic_layer_norm": True}),
+    "sac_ln": ("sac", {"sac.critic_layer_norm": True}),
+    "mbpo": ("mbpo", {}),
+    "mbpo_ln": ("mbpo", {"sac.critic_layer_norm": True}),
+    "mbpo_g5_ln": ("mbpo", {"sac_algo.updates_per_step": 5, "sac.critic_layer_norm": True}),
+    "mbpo_g20": ("mbpo", {"sac_algo.updates_per_step": 20, "sac.critic_layer_norm": False}),
+    "ipk": ("ipk", {}),
+    "ipk_stored": ("ipk", {"ipk.kl_mode": "stored"}),
+    "ipk_zeta1": ("ipk", {"ipk.zeta.zeta_rule": "fixed", "ipk.zeta.zeta_fixed": 1.0}),
+    "pilco": ("pilco", {}),
+}
 
 
-def make_algo(name, table, env, args):
-    sac, base = SACConfig(), SACAlgoConfig(updates_per_step=args.updates, replay_capacity=args.epochs * args.steps)
-    mbpo = MBPOConfig(rollout_batch=args.rollout_batch, epoch_length=args.steps)
-    if name == "basic":
-        return BasicAlgo(table, env.obs_size, env.action_size)
-    if name == "sac":
-        return SACAlgo(sac, base, env.obs_size, env.action_size)
-    if name == "mbpo":
-        return MBPOAlgo(sac, base, EnsembleConfig(), mbpo, env.obs_size, env.action_size)
-    return IPKAlgo(sac, base, EnsembleConfig(), mbpo, IPKConfig(), table, env.obs_size, env.action_size)
+def with_overrides(obj, overrides: dict):
+    """`obj` (nested frozen dataclasses) with dotted fields replaced."""
+    for dotted, value in overrides.items():
+        head, _, rest = dotted.partition(".")
+        part = with_overrides(getattr(obj, head), {rest: value}) if rest else value
+        obj = dataclasses.replace(obj, **{head: part})
+    return obj
+
+
+def variant_command(name: str, args) -> SimCommand:
+    """The `sim` command of a variant at the comparison's budget."""
+    algo, overrides = VARIANTS[name]
+    cmd = SimCommand(algo=algo, env=EnvConfig(mode=args.mode),
+                     train=TrainConfig(epochs=args.epochs, steps_per_epoch=args.steps, eval_episodes=args.eval_episodes))
+    cmd = with_overrides(cmd, {"sac_algo.replay_capacity": args.epochs * args.steps})
+    return with_overrides(cmd, overrides)
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--mode", default="tracking", choices=("tracking", "distance"), help="Mode I or Mode II")
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--steps", type=int, default=1000, help="env steps per epoch")
-    p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--updates", type=int, default=20, help="G: SAC updates per env step")
-    p.add_argument("--rollout-batch", type=int, default=2000)
-    p.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
+    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument("--eval-episodes", type=int, default=4, help="deterministic episodes per seed and epoch")
+    p.add_argument("--variants", nargs="+", default=["basic", "sac", "mbpo", "ipk"], choices=list(VARIANTS))
     p.add_argument("--prior", type=pathlib.Path, default=None, help="prior.json of a calibration (default: calibrate)")
-    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("experiments/results"))
+    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("experiments/results/compare"))
     p.add_argument("--plot-only", action="store_true", help="redraw the figures from the CSVs in --out")
     p.add_argument("--only-seed", type=int, default=None,
                    help="PILCO: run only this seed index (to run PILCO's seeds in parallel processes)")
     args = p.parse_args()
     if args.plot_only:
-        return plot(args.out)
+        return plot(args.out, args.mode)
     if args.only_seed is not None and not 0 <= args.only_seed < args.seeds:
         p.error(f"--only-seed must be in [0, {args.seeds - 1}] (--seeds {args.seeds}), got {args.only_seed}")
+    commands = {name: variant_command(name, args) for name in args.variants}  # bad values stop here
 
-    env = ContinuumEnv(EnvConfig())
+    env = ContinuumEnv(EnvConfig(mode=args.mode))
     if args.prior is not None:
         table = np.asarray(json.loads(args.prior.read_text())["table"], np.float32)
     else:
         table = calibrate(*calibration_fns(env, jax.random.key(0))).table
-    table = tuple(tuple(float(x) for x in row) for row in table)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "setup.json").write_text(json.dumps({**{k: str(v) for k, v in vars(args).items()}, "table": table,
-                                                     "device": jax.devices()[0].device_kind}, indent=2))
-    for name in args.algos:
-        if name == "pilco":
+    setup = {**{k: str(v) for k, v in vars(args).items()}, "table": np.asarray(table).tolist(),
+             "device": jax.devices()[0].device_kind}
+    atomic_write_text(args.out / f"setup-{'-'.join(args.variants)}.json", json.dumps(setup, indent=2))
+    for name, cmd in commands.items():
+        if cmd.algo == "pilco":
             run_pilco(env, args)
-            continue
-        trainer = Trainer(env, make_algo(name, table, env, args), TrainConfig(steps_per_epoch=args.steps, eval_episodes=0))
-        init, epoch = jax.jit(jax.vmap(trainer.init)), jax.jit(trainer.batched_epoch)
-        state = init(jax.random.split(jax.random.key(2026), args.seeds))
-        loggers = [MetricsLogger(args.out / name, name=f"seed{s}", tensorboard=False) for s in range(args.seeds)]
-        t0 = time.perf_counter()
-        for e in range(args.epochs):
-            state, metrics = epoch(state)
-            metrics = jax.device_get(metrics)
-            for s, logger in enumerate(loggers):
-                logger.log(host_scalars(jax.tree.map(lambda x: x[s], metrics)))
-            ret = np.asarray(metrics["train_return"])
-            print(f"{name:6s} epoch {e + 1:2d}  return {np.nanmean(ret):8.2f} (seeds {np.round(ret, 1).tolist()})  "
-                  f"{time.perf_counter() - t0:6.0f} s", flush=True)
-        for logger in loggers:
-            logger.close()
-    plot(args.out)
+        else:
+            run_variant(name, cmd, env, table, args)
+    plot(args.out, args.mode)
+
+
+def run_variant(name: str, cmd: SimCommand, env, table, args) -> None:
+    """All seeds of one variant, vmapped in one program; each epoch logged and evaluated per seed."""
+    trainer = Trainer(env, make_algo(cmd, env.obs_size, env.action_size, table), cmd.train)
+    init, epoch = jax.jit(jax.vmap(trainer.init)), jax.jit(trainer.batched_epoch)
+    evaluate = jax.jit(jax.vmap(trainer.evaluate))
+    state = init(jax.random.split(jax.random.key(2026), args.seeds))
+    eval_root = jax.random.key(5005)
+    loggers = [MetricsLogger(args.out / name, name=f"seed{s}", tensorboard=False) for s in range(args.seeds)]
+    t0 = time.perf_counter()
+    for e in range(args.epochs):
+        state, metrics = epoch(state)
+        if args.eval_episodes:
+            keys = jax.random.split(jax.random.fold_in(eval_root, e), args.seeds)
+            metrics = {**metrics, **evaluate(state, keys)}
+        metrics = jax.device_get(metrics)
+        for s, logger in enumerate(loggers):
+            logger.log(host_scalars(jax.tree.map(lambda x: x[s], metrics)))
+        shown = {k: np.nanmean(np.asarray(metrics[k])) for k in ("train_return", "eval_return", "eval_actor_return",
+                                                                 "q_mean", "zeta_bas") if k in metrics}
+        print(f"{name:10s} epoch {e + 1:2d}  " + "  ".join(f"{k} {v:8.2f}" for k, v in shown.items())
+              + f"  {time.perf_counter() - t0:6.0f} s", flush=True)
+    for logger in loggers:
+        logger.close()
 
 
 def run_pilco(env, args) -> None:
@@ -129,25 +163,38 @@ def run_pilco(env, args) -> None:
         raw.close()
 
 
-def plot(out: pathlib.Path) -> None:
-    """The paper's three figures from the raw per-seed CSVs: mean line, min-max band."""
-    runs = {name: sorted((out / name).glob("seed*.csv")) for name in ALGOS if (out / name).exists()}
-    plot_mean_spread(runs, out / "return.png", x="epoch", y="train_return", title="return per epoch (Mode I)")
-    plot_mean_spread(runs, out / "task_length.png", x="epoch", y="train_task_length", title="task length per epoch")
-    if "ipk" in runs:
-        plot_mean_spread({"KL": runs["ipk"]}, out / "kl.png", x="epoch", y="kl", title="IPK: mean KL per epoch")
-        plot_mean_spread({"zeta_bas": runs["ipk"]}, out / "zeta.png", x="epoch", y="zeta_bas", title="IPK: zeta_bas per epoch")
-    atomic_write_text(out / "return_table.md", return_table(runs))
+def plot(out: pathlib.Path, mode: str = "tracking") -> None:
+    """The paper's figures from the raw per-seed CSVs: every seed's curve, mean and 95% CI."""
+    runs = {p.name: sorted(p.glob("seed*.csv")) for p in sorted(out.iterdir()) if p.is_dir() and list(p.glob("seed*.csv"))}
+    label = {"tracking": "Mode I", "distance": "Mode II"}[mode]
+    ipk = {name: paths for name, paths in runs.items() if name.startswith("ipk")}
+    figure = dict(x="env_steps", band="ci95", show_runs=True)
+    plot_mean_spread(runs, out / "eval_return.png", y="eval_return", title=f"evaluation return ({label})", **figure)
+    plot_mean_spread(runs, out / "train_return.png", y="train_return", title=f"training return ({label})", **figure)
+    plot_mean_spread(runs, out / "task_length.png", y="train_task_length", title=f"task length ({label})", **figure)
+    if ipk:
+        plot_mean_spread(ipk, out / "eval_actor_return.png", y="eval_actor_return",
+                         title=f"IPK: the actor alone, evaluation return ({label})", **figure)
+        plot_mean_spread(ipk, out / "kl.png", y="kl", title=f"IPK: mean KL per epoch ({label})", **figure)
+        plot_mean_spread(ipk, out / "zeta.png", y="zeta_bas", title=f"IPK: zeta_bas per epoch ({label})", **figure)
+    learners = {name: paths for name, paths in runs.items() if name not in ("basic", "pilco")}
+    if learners:
+        q = {f"{name} Q": paths for name, paths in learners.items()}
+        plot_mean_spread(q, out / "q_vs_mc.png", y="eval_q0", title=f"Q(s0, a0) at evaluation starts ({label})", **figure)
+        plot_mean_spread({f"{name} MC": paths for name, paths in learners.items()}, out / "mc_return.png",
+                         y="eval_mc_return0", title=f"discounted MC return from s0 ({label})", **figure)
+    atomic_write_text(out / "return_table.md", return_table(runs, "eval_return") + "\n" + return_table(runs, "train_return"))
     print((out / "return_table.md").read_text(), end="")
     print(f"wrote the figures and return_table.md in {out}")
 
 
-def return_table(runs: dict) -> str:
-    """Markdown table of the training return per epoch: mean over seeds (min-max), one column an algo."""
-    stats = {name: mean_spread(paths, "epoch", "train_return") for name, paths in runs.items()}
+def return_table(runs: dict, y: str) -> str:
+    """Markdown table of `y` per epoch: mean over seeds (min-max), one column a variant."""
+    stats = {name: mean_spread(paths, "epoch", y) for name, paths in runs.items()}
     stats = {name: s for name, s in stats.items() if s["n"]}
     epochs = sorted({int(x) for s in stats.values() for x in s["x"]})
-    lines = ["| epoch | " + " | ".join(f"{n} (n={s['n']})" for n, s in stats.items()) + " |",
+    lines = [f"{y}, mean over seeds (min to max):", "",
+             "| epoch | " + " | ".join(f"{n} (n={s['n']})" for n, s in stats.items()) + " |",
              "|---:|" + "---:|" * len(stats)]
     for e in epochs:
         cells = []

@@ -118,8 +118,10 @@ class HostTrainer:
         for i in range(self.eval_episodes):
             obs, _ = env.reset(seed=seed + i)
             total, steps, done = 0.0, 0, False
+            episode_key = jax.random.fold_in(key, i)
             while not done:
-                action = np.asarray(self._eval_act(state.agent, jnp.asarray(obs, jnp.float32)[None]))[0]
+                step_key = jax.random.fold_in(episode_key, steps)
+                action = np.asarray(self._eval_act(state.agent, jnp.asarray(obs, jnp.float32)[None], step_key))[0]
                 obs, reward, terminated, truncated, _ = env.step(self.to_env_action(action))
                 total += float(reward)
                 steps += 1

@@ -210,11 +210,12 @@ def _save_figure(fig: Any, png_path: str | os.PathLike) -> pathlib.Path:
 
 
 def _series(rows: Iterable[Mapping[str, Any]], x: str, y: str) -> tuple[list[float], list[float]]:
-    """(x, y) pairs of the rows where both are numbers, sorted by x."""
+    """(x, y) pairs of the rows where both are finite numbers, sorted by x (an epoch without a
+    value, e.g. no episode ended in it, is left out rather than drawn as a gap)."""
     pts = sorted(
         (float(r[x]), float(r[y]))
         for r in rows
-        if isinstance(r.get(x), (int, float)) and isinstance(r.get(y), (int, float))
+        if isinstance(r.get(x), (int, float)) and isinstance(r.get(y), (int, float)) and np.isfinite(r[y])
     )
     return [p[0] for p in pts], [p[1] for p in pts]
 
@@ -267,6 +268,29 @@ def mean_spread(csv_paths: Iterable[str | os.PathLike], x: str, y: str) -> dict[
             "max": vals.max(0), "n": len(series)}
 
 
+# Two-sided 95% Student t quantiles by degrees of freedom (n - 1 runs), for the mean's band.
+T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
+       15: 2.131, 20: 2.086, 30: 2.042}
+BANDS = ("minmax", "std", "ci95")
+
+
+def t95(dof: int) -> float:
+    """The 95% t quantile for `dof` degrees of freedom (the nearest tabulated one at or below)."""
+    return T95[max(k for k in T95 if k <= max(dof, 1))] if dof <= 30 else 1.96
+
+
+def band_of(s: Mapping[str, Any], band: str):
+    """The (low, high) band of a `mean_spread` result: min-max, mean ± std, or the mean's 95%
+    confidence interval (mean ± t·std/√(n−1), std being the population std over the n runs)."""
+    if band == "minmax":
+        return s["min"], s["max"]
+    if band == "std":
+        return s["mean"] - s["std"], s["mean"] + s["std"]
+    n = s["n"]
+    half = t95(n - 1) * s["std"] / np.sqrt(max(n - 1, 1))
+    return s["mean"] - half, s["mean"] + half
+
+
 def plot_mean_spread(
     runs: Mapping[str, Iterable[str | os.PathLike]],
     png_path: str | os.PathLike,
@@ -274,28 +298,35 @@ def plot_mean_spread(
     y: str = "eval_return",
     band: str = "minmax",
     title: str | None = None,
+    show_runs: bool = False,
 ) -> pathlib.Path:
     """Compare labels (configs / algorithms), each with several runs (seeds): a mean line per label
-    with a shaded band, min-max (`band="minmax"`) or mean ± std (`band="std"`)."""
+    with a shaded band, min-max (`band="minmax"`), mean ± std (`"std"`) or the mean's 95% confidence
+    interval (`"ci95"`); `show_runs` also draws every run's raw curve, thin."""
     from matplotlib.figure import Figure
 
-    if band not in ("minmax", "std"):
-        raise ValueError(f"band must be 'minmax' or 'std', got {band!r}")
+    if band not in BANDS:
+        raise ValueError(f"band must be one of {list(BANDS)}, got {band!r}")
     fig = Figure(figsize=(6.4, 4.0))
     ax = fig.subplots()
     for label, paths in runs.items():
-        s = mean_spread(list(paths), x, y)
+        paths = list(paths)
+        s = mean_spread(paths, x, y)
         if not s["n"]:
             continue
         (line,) = ax.plot(s["x"], s["mean"], label=f"{label} (n={s['n']})")
-        lo, hi = (s["min"], s["max"]) if band == "minmax" else (s["mean"] - s["std"], s["mean"] + s["std"])
+        lo, hi = band_of(s, band)
         ax.fill_between(s["x"], lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+        if show_runs:
+            for path in paths:
+                xs, ys = _series(read_csv_rows(path), x, y)
+                ax.plot(xs, ys, color=line.get_color(), alpha=0.35, linewidth=0.6)
     if ax.lines:
         ax.legend(fontsize="small")
     else:
         ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
     ax.set_xlabel(x)
-    ax.set_ylabel(y + (" (mean, min-max)" if band == "minmax" else " (mean ± std)"))
+    ax.set_ylabel(y + {"minmax": " (mean, min-max)", "std": " (mean ± std)", "ci95": " (mean, 95% CI)"}[band])
     ax.grid(alpha=0.3)
     if title:
         ax.set_title(title)

@@ -79,7 +79,7 @@ def make_sweep(cmd: SweepCommand, table):
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     from ipk_jax.envs import ContinuumEnv
-    from ipk_jax.train import make_algo
+    from ipk_jax.algos.factory import make_algo
     from ipk_jax.trainer import Trainer
 
     sim = cmd.effective_sim()

@@ -194,20 +194,10 @@ def run_basic(cmd: SimCommand) -> pathlib.Path:
 
 
 def make_algo(cmd, obs_size: int, action_size: int, table=None):
-    """The algorithm object a command asks for (`table`: the calibrated prior, for ipk)."""
-    from ipk_jax.algos.ipk import IPKAlgo
-    from ipk_jax.algos.mbpo import MBPOAlgo
-    from ipk_jax.algos.sac import SACAlgo
+    """The algorithm a command asks for (`table`: the calibrated prior, for ipk)."""
+    from ipk_jax.algos import factory
 
-    if cmd.algo == "ipk":
-        ipk = dataclasses.replace(cmd.ipk, action_scale=cmd.env.action_scale, motor_travel=cmd.env.motor_travel)
-        table = tuple(tuple(float(x) for x in row) for row in table)
-        return IPKAlgo(cmd.sac, cmd.sac_algo, cmd.ensemble, cmd.mbpo, ipk, table, obs_size, action_size)
-    if cmd.algo == "sac":
-        return SACAlgo(cmd.sac, cmd.sac_algo, obs_size, action_size)
-    if cmd.algo == "mbpo":
-        return MBPOAlgo(cmd.sac, cmd.sac_algo, cmd.ensemble, cmd.mbpo, obs_size, action_size)
-    raise ValueError(f"algo {cmd.algo!r} has no trainer")
+    return factory.make_algo(cmd, obs_size, action_size, table)
 
 
 def calibrated_prior(cmd: SimCommand, env, run) -> "np.ndarray":
@@ -300,6 +290,9 @@ def main(argv: list[str] | None = None) -> None:
         cmd = tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv)
         if cmd.resume is not None and not (pathlib.Path(cmd.resume) / "config.json").exists():
             raise ValueError(f"--resume {cmd.resume}: not a run directory (no config.json)")
+        from ipk_jax.algos.factory import derive
+
+        cmd = derive(cmd)  # values that follow others, checked before anything compiles
     except ValueError as err:  # config validation: say which field is wrong, before any compiling
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -51,6 +51,7 @@ class TrainState:
     epoch: jax.Array  # int32, epochs completed
     episode_return: jax.Array  # (num_envs,) return of the running episodes
     episode_length: jax.Array  # (num_envs,) int32
+    episode_start: jax.Array  # (num_envs,) int32, env_steps when each running episode began
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,6 +74,7 @@ class Trainer:
             epoch=jnp.int32(0),
             episode_return=jnp.zeros(n),
             episode_length=jnp.zeros(n, jnp.int32),
+            episode_start=jnp.zeros(n, jnp.int32),
         )
 
     def _env_step(self, ts: TrainState, _):
@@ -94,8 +96,14 @@ class Trainer:
         done = terminated | truncated
         episode_return = ts.episode_return + reward
         episode_length = ts.episode_length + 1
+        # Episodes begun during the initial exploration are left out of the training return, as
+        # the paper's comparison leaves the exploration steps out.
+        counted = done & (ts.episode_start >= getattr(self.algo, "exploration_steps", 0))
         out = {
             "done": done,
+            "counted": counted,
+            "counted_return": jnp.where(counted, episode_return, 0.0),
+            "counted_length": jnp.where(counted, episode_length, 0),
             "return": jnp.where(done, episode_return, 0.0),
             "length": jnp.where(done, episode_length, 0),
             "reward": reward,
@@ -109,6 +117,7 @@ class Trainer:
             env_steps=env_steps,
             episode_return=jnp.where(done, 0.0, episode_return),
             episode_length=jnp.where(done, 0, episode_length),
+            episode_start=jnp.where(done, env_steps, ts.episode_start),
         )
         return ts, out
 
@@ -117,15 +126,21 @@ class Trainer:
         length = self.config.steps_per_epoch // self.config.num_envs
         ts, out = jax.lax.scan(self._env_step, ts, None, length=length)
         episodes = jnp.sum(out["done"])
-        safe = jnp.maximum(episodes, 1)
+        counted = jnp.sum(out["counted"])
         nan = jnp.float32(jnp.nan)
+
+        def mean_over(total, n):
+            return jnp.where(n > 0, total / jnp.maximum(n, 1), nan)
+
         metrics = {
             "epoch": ts.epoch + 1,
             "env_steps": ts.env_steps,
             "episodes": episodes,
-            "train_return": jnp.where(episodes > 0, jnp.sum(out["return"]) / safe, nan),
-            "train_task_length": jnp.where(episodes > 0, jnp.sum(out["length"]) / safe, nan),
-            "train_waypoints": jnp.where(episodes > 0, jnp.sum(out["waypoints"]) / safe, nan),
+            "train_return": mean_over(jnp.sum(out["counted_return"]), counted),
+            "train_task_length": mean_over(jnp.sum(out["counted_length"]), counted),
+            "train_episodes_counted": counted,
+            "train_return_all": mean_over(jnp.sum(out["return"]), episodes),
+            "train_waypoints": mean_over(jnp.sum(out["waypoints"]), episodes),
             "mean_reward": jnp.mean(out["reward"]),
         }
         agent = out["agent"]
@@ -153,25 +168,59 @@ class Trainer:
         return jax.vmap(one, in_axes=(0, None, None))(ts, ts.env_steps[0], ts.epoch[0])
 
     def evaluate(self, ts: TrainState, key: jax.Array) -> dict:
-        """Deterministic policy on `eval_episodes` fresh envs, one full episode each."""
-        n = self.config.eval_episodes
-        states = jax.vmap(self.env.reset)(jax.random.split(key, n))
+        """Deterministic policies on `eval_episodes` fresh envs, one full episode each.
 
-        def body(carry, _):
-            states, alive, ret, length, waypoints = carry
-            action = self.algo.eval_act(ts.agent, states.obs)
+        Every policy of the algorithm's `eval_policies` (IPK: the fused controller and the actor
+        alone) runs from the same start states; a random draw inside a deterministic policy (the
+        basic controller's motor choice) gets a fresh key per episode and step. Where the algorithm
+        has critics, `eval_q0` is min_i Q_i at each episode's first state and action and
+        `eval_mc_return0` the discounted return that followed, so over-estimation shows.
+        """
+        n = self.config.eval_episodes
+        reset_key, policy_key = jax.random.split(key)
+        starts = jax.vmap(self.env.reset)(jax.random.split(reset_key, n))
+        policies = getattr(self.algo, "eval_policies", {"": self.algo.eval_act})
+        gamma = self.algo.sac_config.gamma if hasattr(self.algo, "q_value") else 1.0
+        metrics = {}
+        for index, (prefix, policy) in enumerate(policies.items()):
+            ret, length, waypoints, discounted, q0 = self._eval_episodes(
+                ts, starts, policy, jax.random.fold_in(policy_key, index), gamma)
+            metrics.update({
+                f"eval_{prefix}return": jnp.mean(ret),
+                f"eval_{prefix}return_std": jnp.std(ret),
+                f"eval_{prefix}task_length": jnp.mean(length),
+                f"eval_{prefix}waypoints": jnp.mean(waypoints),
+            })
+            if q0 is not None:
+                metrics[f"eval_{prefix}q0"] = jnp.mean(q0)
+                metrics[f"eval_{prefix}mc_return0"] = jnp.mean(discounted)
+        return metrics
+
+    def _eval_episodes(self, ts: TrainState, states, policy, key, gamma):
+        n = self.config.eval_episodes
+        episode_keys = jax.random.split(key, n)
+
+        def act(states, t):
+            step_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(episode_keys, t)
+            # One key per episode: the policy sees a batch of one row per call.
+            return jax.vmap(lambda o, k: policy(ts.agent, o[None], k)[0])(states.obs, step_keys)
+
+        first_action = act(states, 0)
+        q0 = self.algo.q_value(ts.agent, states.obs, first_action) if hasattr(self.algo, "q_value") else None
+
+        def body(carry, t):
+            states, alive, ret, length, waypoints, discounted = carry
+            action = act(states, t)
             states, _, reward, terminated, truncated, info = jax.vmap(self.env.step)(states, action)
             ret = ret + jnp.where(alive, reward, 0.0)
+            discounted = discounted + jnp.where(alive, gamma**t * reward, 0.0)
             length = length + alive
             waypoints = jnp.where(alive, info["waypoint"], waypoints)
             alive = alive & ~(terminated | truncated)
-            return (states, alive, ret, length, waypoints), None
+            return (states, alive, ret, length, waypoints, discounted), None
 
-        init = (states, jnp.ones(n, bool), jnp.zeros(n), jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.int32))
-        (_, _, ret, length, waypoints), _ = jax.lax.scan(body, init, None, length=self.env.config.task_length)
-        return {
-            "eval_return": jnp.mean(ret),
-            "eval_return_std": jnp.std(ret),
-            "eval_task_length": jnp.mean(length),
-            "eval_waypoints": jnp.mean(waypoints),
-        }
+        zeros = jnp.zeros(n)
+        init = (states, jnp.ones(n, bool), zeros, jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.int32), zeros)
+        steps = jnp.arange(self.env.config.task_length)
+        (_, _, ret, length, waypoints, discounted), _ = jax.lax.scan(body, init, steps)
+        return ret, length, waypoints, discounted, q0

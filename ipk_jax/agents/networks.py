@@ -39,12 +39,16 @@ class MLP(nn.Module):
     hidden: Sequence[int]
     out_size: int
     activation: str = "relu"
+    layer_norm: bool = False  # LayerNorm before each hidden activation (DroQ, RLPD critics)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = get_activation(self.activation)
         for i, width in enumerate(self.hidden):
-            x = act(nn.Dense(width, name=f"hidden_{i}")(x))
+            x = nn.Dense(width, name=f"hidden_{i}")(x)
+            if self.layer_norm:
+                x = nn.LayerNorm(name=f"norm_{i}")(x)
+            x = act(x)
         return nn.Dense(self.out_size, name="out")(x)
 
 
@@ -75,11 +79,12 @@ class QNetwork(nn.Module):
 
     hidden: Sequence[int]
     activation: str = "relu"
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
-        return MLP(self.hidden, 1, self.activation, name="mlp")(x)[..., 0]
+        return MLP(self.hidden, 1, self.activation, self.layer_norm, name="mlp")(x)[..., 0]
 
 
 class TwinQ(nn.Module):
@@ -92,6 +97,7 @@ class TwinQ(nn.Module):
     hidden: Sequence[int]
     activation: str = "relu"
     num_critics: int = 2
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -103,4 +109,4 @@ class TwinQ(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        return ensemble(self.hidden, self.activation, name="critics")(obs, action)
+        return ensemble(self.hidden, self.activation, self.layer_norm, name="critics")(obs, action)

@@ -85,6 +85,9 @@ class SACConfig:
     """Lower clip of the actor's log standard deviation."""
     log_std_max: float = LOG_STD_MAX
     """Upper clip of the actor's log standard deviation."""
+    critic_layer_norm: bool = False
+    """LayerNorm in the critics' hidden layers (as DroQ and RLPD): keeps Q bounded at high
+    update-to-data ratios."""
 
     def __post_init__(self) -> None:
         # Lists (and numpy ints) would make the config unhashable or odd as a
@@ -134,6 +137,24 @@ class SACConfig:
             )
 
 
+# --------------------------------------------------------------------------- penalty
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyPenalty:
+    """A per-state penalty on the current policy for KL-regularised SAC (IPK-MBPO, SPEC §6.7).
+
+    ``fn(actor_params, obs) -> (B,)``, e.g. KL(G_bas(s) ‖ π(s)), is differentiable in the actor's
+    parameters. With weight ζ and offset D0 the critic learns the shaped reward
+    ``r − ζ (fn(s) + D0)`` on every row (fn at the row's state, current actor, no gradient), and
+    the actor's loss gains ``ζ fn(s)`` beside ``α log π``. ``weight = 0`` gives plain SAC.
+    """
+
+    fn: Callable[[PyTree, jax.Array], jax.Array]
+    weight: jax.Array
+    offset: jax.Array
+
+
 # --------------------------------------------------------------------------- state
 
 
@@ -176,7 +197,7 @@ class SAC:
 
     @property
     def critic(self) -> TwinQ:
-        return TwinQ(self.config.hidden, self.config.activation)
+        return TwinQ(self.config.hidden, self.config.activation, layer_norm=self.config.critic_layer_norm)
 
     @property
     def actor_optimizer(self) -> optax.GradientTransformation:
@@ -203,8 +224,8 @@ class SAC:
     def deterministic_action(self, actor_params: PyTree, obs: jax.Array) -> jax.Array:
         return deterministic_action(self, actor_params, obs)
 
-    def update(self, state: SACState, batch: Batch, key: jax.Array) -> tuple[SACState, Metrics]:
-        return update(self, state, batch, key)
+    def update(self, state: SACState, batch: Batch, key: jax.Array, penalty=None) -> tuple[SACState, Metrics]:
+        return update(self, state, batch, key, penalty)
 
     def update_many(
         self,
@@ -212,8 +233,9 @@ class SAC:
         sample_fn: Callable[[jax.Array], Batch],
         key: jax.Array,
         num_updates: int,
+        penalty: PolicyPenalty | None = None,
     ) -> tuple[SACState, Metrics]:
-        return update_many(self, state, sample_fn, key, num_updates)
+        return update_many(self, state, sample_fn, key, num_updates, penalty)
 
 
 def make_sac(config: SACConfig, obs_size: int, action_size: int) -> SAC:
@@ -317,12 +339,19 @@ def critic_loss(
     log_alpha: jax.Array,
     batch: Batch,
     key: jax.Array,
+    penalty: PolicyPenalty | None = None,
 ) -> tuple[jax.Array, Metrics]:
     """J_Q = Σ_i ½ mean_B (Q_i(s, a) - y)², y from the target critics at a' ~ π(·|s').
 
-    ``key`` is used directly to draw a'. The target is a constant (stop_gradient).
+    ``key`` is used directly to draw a'. The target is a constant (stop_gradient). A ``penalty``
+    shapes the reward: r − weight (fn(s) + offset).
     """
     reward = _per_row(_field(batch, "reward"))
+    metrics = {}
+    if penalty is not None:
+        value = penalty.fn(actor_params, _field(batch, "obs"))
+        reward = reward - penalty.weight * (value + penalty.offset)
+        metrics["penalty_critic"] = jnp.mean(value)
     done = _per_row(_field(batch, "done"))
     next_action, next_log_prob, _ = sample_action(sac, actor_params, _field(batch, "next_obs"), key)
     next_q = sac.critic.apply(target_critic_params, _field(batch, "next_obs"), next_action)
@@ -332,7 +361,7 @@ def critic_loss(
     )
     q = sac.critic.apply(critic_params, _field(batch, "obs"), _field(batch, "action"))
     loss = 0.5 * jnp.sum(jnp.mean((q - target[None]) ** 2, axis=-1))
-    return loss, {"q_mean": jnp.mean(q), "target_mean": jnp.mean(target)}
+    return loss, {"q_mean": jnp.mean(q), "target_mean": jnp.mean(target), **metrics}
 
 
 def actor_loss(
@@ -342,17 +371,23 @@ def actor_loss(
     log_alpha: jax.Array,
     obs: jax.Array,
     key: jax.Array,
+    penalty: PolicyPenalty | None = None,
 ) -> tuple[jax.Array, Metrics]:
-    """J_π = mean_B (α log π(a|s) - min_i Q_i(s, a)), a reparameterised from ``key``.
+    """J_π = mean_B (α log π(a|s) - min_i Q_i(s, a) [+ weight fn(s)]), a reparameterised from ``key``.
 
-    Gradients flow through the action into the actor only (critic params and α
+    Gradients flow through the action (and the penalty) into the actor only (critic params and α
     are held fixed by the caller differentiating w.r.t. ``actor_params``).
     """
     action, log_prob, _ = sample_action(sac, actor_params, obs, key)
     q = jnp.min(sac.critic.apply(critic_params, obs, action), axis=0)
     alpha = jax.lax.stop_gradient(jnp.exp(log_alpha))
-    loss = jnp.mean(alpha * log_prob - q)
-    return loss, {"log_prob": log_prob, "entropy": -jnp.mean(log_prob)}
+    per_row = alpha * log_prob - q
+    metrics = {"log_prob": log_prob, "entropy": -jnp.mean(log_prob)}
+    if penalty is not None:
+        value = penalty.fn(actor_params, obs)
+        per_row = per_row + jax.lax.stop_gradient(penalty.weight) * value
+        metrics["penalty"] = jnp.mean(value)
+    return jnp.mean(per_row), metrics
 
 
 def alpha_loss(log_alpha: jax.Array, log_prob: jax.Array, target_entropy: float) -> jax.Array:
@@ -371,10 +406,13 @@ def polyak_update(target: PyTree, online: PyTree, tau: float) -> PyTree:
 # --------------------------------------------------------------------------- update
 
 
-def update(sac: SAC, state: SACState, batch: Batch, key: jax.Array) -> tuple[SACState, Metrics]:
+def update(
+    sac: SAC, state: SACState, batch: Batch, key: jax.Array, penalty: PolicyPenalty | None = None
+) -> tuple[SACState, Metrics]:
     """One SAC step: critic, then actor (on the new critic), then α, then polyak target.
 
-    The α step uses the log-probs drawn in the actor step (pre-update actor).
+    The α step uses the log-probs drawn in the actor step (pre-update actor). ``penalty``: see
+    :class:`PolicyPenalty` (None: plain SAC).
     """
     critic_key, actor_key = jax.random.split(key)
 
@@ -386,6 +424,7 @@ def update(sac: SAC, state: SACState, batch: Batch, key: jax.Array) -> tuple[SAC
         state.log_alpha,
         batch,
         critic_key,
+        penalty,
     )
     c_updates, critic_opt_state = sac.critic_optimizer.update(
         c_grads, state.critic_opt_state, state.critic_params
@@ -393,7 +432,7 @@ def update(sac: SAC, state: SACState, batch: Batch, key: jax.Array) -> tuple[SAC
     critic_params = optax.apply_updates(state.critic_params, c_updates)
 
     (a_loss, a_aux), a_grads = jax.value_and_grad(actor_loss, argnums=1, has_aux=True)(
-        sac, state.actor_params, critic_params, state.log_alpha, _field(batch, "obs"), actor_key
+        sac, state.actor_params, critic_params, state.log_alpha, _field(batch, "obs"), actor_key, penalty
     )
     a_updates, actor_opt_state = sac.actor_optimizer.update(
         a_grads, state.actor_opt_state, state.actor_params
@@ -428,6 +467,8 @@ def update(sac: SAC, state: SACState, batch: Batch, key: jax.Array) -> tuple[SAC
         "entropy": a_aux["entropy"],
         "q_mean": c_aux["q_mean"],
     }
+    if penalty is not None:
+        metrics["penalty"] = a_aux["penalty"]
     return new_state, metrics
 
 
@@ -437,6 +478,7 @@ def update_many(
     sample_fn: Callable[[jax.Array], Batch],
     key: jax.Array,
     num_updates: int,
+    penalty: PolicyPenalty | None = None,
 ) -> tuple[SACState, Metrics]:
     """``num_updates`` (static G) SAC steps in one ``lax.scan``, a fresh batch each.
 
@@ -447,6 +489,6 @@ def update_many(
 
     def body(carry: SACState, step_key: jax.Array):
         sample_key, update_key = jax.random.split(step_key)
-        return update(sac, carry, sample_fn(sample_key), update_key)
+        return update(sac, carry, sample_fn(sample_key), update_key, penalty)
 
     return jax.lax.scan(body, state, jax.random.split(key, num_updates))

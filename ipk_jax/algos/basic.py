@@ -24,8 +24,8 @@ class BasicAlgo:
         keys = jax.random.split(key, obs.shape[0])
         return jax.vmap(basic_action, in_axes=(None, 0, 0))(state["table"], obs, keys), {}
 
-    def eval_act(self, state, obs):
-        return self.act(state, obs, jax.random.key(0), 0)[0]
+    def eval_act(self, state, obs, key):
+        return self.act(state, obs, key, 0)[0]
 
     def observe(self, state, transition, key, env_steps):
         return state, {"updated": jnp.float32(0.0)}

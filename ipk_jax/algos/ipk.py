@@ -24,10 +24,14 @@ from ipk_jax import replay
 from ipk_jax.agents import ensemble
 from ipk_jax.agents import ipk as ipk_lib
 from ipk_jax.agents import sac as sac_lib
-from ipk_jax.algos.mbpo import MBPOConfig, ModelBranch, crossed, model_metrics_template, reached
-from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition
+from ipk_jax.algos.mbpo import (MODEL_BASED_UPDATES, MBPOConfig, ModelBranch, crossed, model_metrics_template,
+                                reached)
+from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition, with_default_updates
 from ipk_jax.priors import accuracy
-from ipk_jax.priors.basic import basic_action
+from ipk_jax.priors.basic import basic_action, basic_action_with, motor_choices
+
+KL_MODES = ("update", "stored")
+ROLLOUT_POLICIES = ("fused", "actor")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,12 +49,26 @@ class IPKConfig:
     controller's small commands (2|w|/(|w|+|l|) on the minor axis) do not cause the image motion seen
     along their axis, and dividing by them made Σ̂ 3-1500 on the simulator (G_bas then a random
     walk); from 0.3 up Σ̂ is 0.3-0.6 and G_bas tracks as well as the basic controller."""
-    action_scale: float = 0.1
-    """Set-point change per unit action (the env's), for the augmented accumulated actions."""
-    motor_travel: float = 1.5
-    """Set-point limit (the env's), for the augmented accumulated actions."""
+    action_scale: float | None = None
+    """Set-point change per unit action, for the augmented accumulated actions; None: the env's
+    env.action_scale (set by `ipk_jax.algos.factory.derive`; a different value is refused there)."""
+    motor_travel: float | None = None
+    """Set-point limit, for the augmented accumulated actions; None: the env's env.motor_travel
+    (set by `ipk_jax.algos.factory.derive`)."""
+
+    kl_mode: str = "update"
+    """update (SPEC §6.7): KL(G_bas‖G_gau) computed at update time on the batch's states with the
+    current actor; the critic learns r − ζ_bas (KL + D0) on every row and the actor's loss gains
+    ζ_bas·KL. stored (ablation, the earlier behaviour): the MBPO half's reward r_gau is computed
+    once at acting time with the acting actor and stored; the actor gets no KL gradient."""
+    rollout_policy: str = "fused"
+    """Controller of the model rollouts: fused (the one the robot executes, SPEC §6.3) or actor."""
 
     def __post_init__(self):
+        if self.kl_mode not in KL_MODES:
+            raise ValueError(f"ipk.kl_mode must be one of {list(KL_MODES)}, got {self.kl_mode!r}")
+        if self.rollout_policy not in ROLLOUT_POLICIES:
+            raise ValueError(f"ipk.rollout_policy must be one of {list(ROLLOUT_POLICIES)}, got {self.rollout_policy!r}")
         if self.var_floor <= 0:
             raise ValueError(f"ipk.var_floor must be > 0, got {self.var_floor}")
         if self.eps <= 0:
@@ -98,6 +116,24 @@ def select_rows(mask, a: dict, b: dict) -> dict:
     return jax.tree.map(pick, a, b)
 
 
+SOURCE_REAL, SOURCE_MBPO, SOURCE_MODEL = 0, 1, 2
+
+
+def compose_batch(env_rows: dict, model_rows: dict, real_ratio: float, mbpo_share) -> tuple[dict, jax.Array]:
+    """One SAC batch (SPEC §6.8): its leading round(real_ratio·B) rows are env rows, of which the
+    leading round(mbpo_share·n_env) are MBPO halves (o, a_mbpo, r_mbpo, o'_mbpo) and the rest real
+    halves (o, a_real, r_real, o'_real); the remaining rows are model rows. `env_rows` (7-tuples)
+    and `model_rows` are B rows each. Returns the batch and each row's source (SOURCE_*)."""
+    batch_size = model_rows["reward"].shape[0]
+    row = jnp.arange(batch_size)
+    n_env = int(round(real_ratio * batch_size))  # static: the ratio is a config value
+    n_mbpo = jnp.round(jnp.clip(mbpo_share, 0.0, 1.0) * n_env).astype(jnp.int32)
+    env_batch = select_rows(row < n_mbpo, mbpo_part(env_rows), real_part(env_rows))
+    batch = select_rows(row < n_env, env_batch, model_rows)
+    source = jnp.where(row < n_mbpo, SOURCE_MBPO, jnp.where(row < n_env, SOURCE_REAL, SOURCE_MODEL))
+    return batch, source
+
+
 @dataclasses.dataclass(frozen=True)
 class IPKAlgo:
     sac_config: sac_lib.SACConfig
@@ -109,6 +145,13 @@ class IPKAlgo:
     obs_size: int
     action_size: int
 
+    def __post_init__(self):
+        object.__setattr__(self, "sac_algo", with_default_updates(self.sac_algo, MODEL_BASED_UPDATES))
+        for name in ("action_scale", "motor_travel"):
+            if getattr(self.config, name) is None:
+                raise ValueError(f"ipk.{name} is unset: build the algorithm with ipk_jax.algos.factory.make_algo, "
+                                 f"which sets it to env.{name}")
+
     @property
     def base(self) -> SACAlgo:
         return SACAlgo(self.sac_config, self.sac_algo, self.obs_size, self.action_size)
@@ -116,6 +159,11 @@ class IPKAlgo:
     @property
     def branch(self) -> ModelBranch:
         return ModelBranch(self.ens_config, self.mbpo)
+
+    @property
+    def exploration_steps(self) -> int:
+        """Env steps the basic controller runs first (left out of the comparison's returns)."""
+        return self.sac_algo.initial_exploration
 
     def init(self, key: jax.Array, zeta_params: ipk_lib.ZetaParams | None = None) -> IPKState:
         sac_key, model_key = jax.random.split(key)
@@ -134,17 +182,39 @@ class IPKAlgo:
         )
 
     # ------------------------------------------------------------------------------- acting
+    def _basic_gaussian(self, state: IPKState, a_bas):
+        return accuracy.basic_gaussian(a_bas, state.mu_hat, state.sigma2_hat, self.config.var_floor)
+
+    def prior_kl(self, state: IPKState, obs, mu_gau, var_gau):
+        """KL(G_bas(s) ‖ G_gau(s)) per row, G_bas in expectation over the basic controller's random
+        motor choice: Σ_c p_c KL(G_bas^c ‖ G_gau) over every choice c of one motor per image axis."""
+        choices, probability = motor_choices(self.table)
+        kl = jnp.zeros(obs.shape[:-1])
+        for motors, p in zip(choices, probability):
+            a_bas = jax.vmap(lambda o: basic_action_with(state.table, o, motors))(obs)
+            mu_bas, var_bas = self._basic_gaussian(state, a_bas)
+            kl = kl + p * ipk_lib.prior_kl(mu_bas, var_bas, mu_gau, var_gau, state.table)
+        return kl
+
+    def fused_policy(self, state: IPKState, obs, key):
+        """The fusion controller's sampled action (SPEC §6.5) for a batch of observations."""
+        bas_key, fus_key = jax.random.split(key)
+        a_bas = jax.vmap(basic_action, in_axes=(None, 0, 0))(state.table, obs, jax.random.split(bas_key, obs.shape[0]))
+        mu_gau, std_gau = self.base.sac.gaussian(state.sac.actor_params, obs)
+        mu_bas, var_bas = self._basic_gaussian(state, a_bas)
+        return ipk_lib.fused_action(mu_gau, std_gau, mu_bas, var_bas, state.zeta.zeta, fus_key)[0]
+
     def _controllers(self, state: IPKState, obs, key):
         """Everything both controllers say about a batch of observations."""
         bas_key, uni_key, gau_key, fus_key = jax.random.split(key, 4)
         n = obs.shape[0]
         a_bas = jax.vmap(basic_action, in_axes=(None, 0, 0))(state.table, obs, jax.random.split(bas_key, n))
         mu_gau, std_gau = self.base.sac.gaussian(state.sac.actor_params, obs)
-        mu_bas, var_bas = accuracy.basic_gaussian(a_bas, state.mu_hat, state.sigma2_hat, self.config.var_floor)
+        mu_bas, var_bas = self._basic_gaussian(state, a_bas)
         a_fus, _ = ipk_lib.fused_action(mu_gau, std_gau, mu_bas, var_bas, state.zeta.zeta, fus_key)
         a_gau = jnp.tanh(mu_gau + std_gau * jax.random.normal(gau_key, mu_gau.shape))
         a_uni = jax.random.uniform(uni_key, a_bas.shape, minval=-1.0, maxval=1.0)
-        kl = jax.vmap(ipk_lib.prior_kl, in_axes=(0, 0, 0, 0, None))(mu_bas, var_bas, mu_gau, std_gau**2, state.table)
+        kl = self.prior_kl(state, obs, mu_gau, std_gau**2)
         return a_bas, a_uni, a_fus, a_gau, kl
 
     def act(self, state: IPKState, obs, key, env_steps):
@@ -154,13 +224,26 @@ class IPKAlgo:
         extras = {"a_bas": a_bas, "a_mbpo": jnp.where(exploring, a_uni, a_gau), "kl": kl}
         return action, extras
 
-    def eval_act(self, state: IPKState, obs):
-        """The fusion controller's deterministic action: tanh of the fused mean."""
-        a_bas = jax.vmap(basic_action, in_axes=(None, 0, 0))(state.table, obs, jax.random.split(jax.random.key(0), obs.shape[0]))
+    def eval_act(self, state: IPKState, obs, key):
+        """The fusion controller's deterministic action: tanh of the fused mean (the basic
+        controller's motor choice drawn from `key`)."""
+        a_bas = jax.vmap(basic_action, in_axes=(None, 0, 0))(state.table, obs, jax.random.split(key, obs.shape[0]))
         mu_gau, std_gau = self.base.sac.gaussian(state.sac.actor_params, obs)
-        mu_bas, var_bas = accuracy.basic_gaussian(a_bas, state.mu_hat, state.sigma2_hat, self.config.var_floor)
+        mu_bas, var_bas = self._basic_gaussian(state, a_bas)
         mu_fus, _ = ipk_lib.weighted_kalman_fusion(mu_gau, std_gau**2, mu_bas, var_bas, state.zeta.zeta)
         return jnp.tanh(mu_fus)
+
+    def eval_actor(self, state: IPKState, obs, key):
+        """The learned actor alone, tanh(μ_gau): whether learning overtook the prior (SPEC §6.9)."""
+        return self.base.eval_act(state, obs, key)
+
+    @property
+    def eval_policies(self) -> dict:
+        """Deterministic policies the trainer evaluates each epoch, by metric prefix."""
+        return {"": self.eval_act, "actor_": self.eval_actor}
+
+    def q_value(self, state: IPKState, obs, action):
+        return self.base.q_value(state, obs, action)
 
     # ------------------------------------------------------------------------------ learning
     def _tuples(self, state: IPKState, transition: dict, key, exploring):
@@ -169,10 +252,13 @@ class IPKAlgo:
         extras = transition["extras"]
         next_uni, r_uni = accuracy.local_linear_augmentation(
             obs, next_real, extras["a_bas"], extras["a_mbpo"], r_real, state.table, self.config.eps,
-            action_scale=self.config.action_scale, travel=self.config.motor_travel,
+            action_scale=self.config.action_scale, travel=self.config.motor_travel, d0=state.zeta_params.d0,
         )
         next_gau, _, _ = ensemble.predict(self.ens_config, state.model, obs, extras["a_mbpo"], key)
-        r_gau = ipk_lib.shaped_reward(r_real, extras["kl"], state.zeta.zeta, state.zeta_params.d0)
+        if self.config.kl_mode == "stored":  # ablation: the acting-time KL, frozen into the reward
+            r_gau = ipk_lib.shaped_reward(r_real, extras["kl"], state.zeta.zeta, state.zeta_params.d0)
+        else:  # the KL is applied at update time, on every row
+            r_gau = r_real
         return {
             "obs": obs,
             "a_mbpo": extras["a_mbpo"],
@@ -217,7 +303,11 @@ class IPKAlgo:
 
         def fit(args):
             model, model_buffer, metrics = args
-            policy = lambda obs, k: self.base.sac.act(state.sac.actor_params, obs, k)[0]
+            if self.config.rollout_policy == "fused":
+                rollout_state = state.replace(zeta=zeta, mu_hat=mu_hat, sigma2_hat=sigma2_hat)
+                policy = lambda obs, k: self.fused_policy(rollout_state, obs, k)
+            else:
+                policy = lambda obs, k: self.base.sac.act(state.sac.actor_params, obs, k)[0]
             return self.branch.train_and_rollout(
                 model, model_buffer, real_part(env_buffer.data), env_buffer.size,
                 lambda k, b: replay.sample(env_buffer, k, b)["obs"], policy, model_key, env_steps, metrics,
@@ -235,12 +325,19 @@ class IPKAlgo:
         def sample(k):
             env_key, model_key = jax.random.split(k)
             rows = replay.sample(env_buffer, env_key, batch)
-            env_batch = select_rows(replay.mixed_mask(batch, share), mbpo_part(rows), real_part(rows))
-            model_batch = replay.sample(model_buffer, model_key, batch)
-            return select_rows(replay.mixed_mask(batch, self.mbpo.real_ratio), env_batch, model_batch)
+            return compose_batch(rows, replay.sample(model_buffer, model_key, batch), self.mbpo.real_ratio, share)[0]
 
+        penalty = None
+        if self.config.kl_mode == "update":
+            learn_state = state.replace(mu_hat=mu_hat, sigma2_hat=sigma2_hat)
+
+            def kl_of(actor_params, obs):
+                mu_gau, std_gau = self.base.sac.gaussian(actor_params, obs)
+                return self.prior_kl(learn_state, obs, mu_gau, std_gau**2)
+
+            penalty = sac_lib.PolicyPenalty(kl_of, zeta.zeta, state.zeta_params.d0)
         ready = (model_buffer.size > 0) & (env_steps >= self.sac_algo.learning_starts)
-        sac_state, metrics = self.base.learn(state.sac, sample, learn_key, ready)
+        sac_state, metrics = self.base.learn(state.sac, sample, learn_key, ready, penalty)
         metrics = dict(metrics, kl=kl_mean, zeta_bas=zeta.zeta, mbpo_share=share)
         new = state.replace(sac=sac_state, env_buffer=env_buffer, model_buffer=model_buffer, model=model,
                             model_metrics=model_metrics, zeta=zeta, mu_hat=mu_hat, sigma2_hat=sigma2_hat)

@@ -16,7 +16,10 @@ from flax import struct
 from ipk_jax import replay
 from ipk_jax.agents import ensemble, model_rollout
 from ipk_jax.agents import sac as sac_lib
-from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition
+from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition, with_default_updates
+
+MODEL_BASED_UPDATES = 20
+"""G of MBPO and IPK-MBPO when sac_algo.updates_per_step is None (the paper's table)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,13 +38,22 @@ class MBPOConfig:
     """Epochs of model rollouts the model buffer keeps."""
     real_ratio: float = 0.05
     """Share of env-buffer transitions in each SAC batch."""
-    epoch_length: int = 1000
-    """Env steps per epoch, for the schedule and the model-buffer size."""
+    epoch_length: int | None = None
+    """Env steps per epoch, for the schedule and the model-buffer size; None: train.steps_per_epoch
+    (set by `ipk_jax.algos.factory.derive`; a different explicit value is refused there)."""
+    view_limit: float | None = None
+    """A model rollout ends (done = 1, not continued) where the predicted |w| or |l| reaches this,
+    as the task ends when the target leaves the view; None: the simulator's
+    env.reward.out_of_view (set by `ipk_jax.algos.factory.derive`), no termination on gym envs."""
 
     def __post_init__(self):
-        for name in ("model_train_freq", "rollout_length", "rollout_batch", "model_retain_epochs", "epoch_length"):
+        for name in ("model_train_freq", "rollout_length", "rollout_batch", "model_retain_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"mbpo.{name} must be >= 1, got {getattr(self, name)}")
+        if self.epoch_length is not None and self.epoch_length < 1:
+            raise ValueError(f"mbpo.epoch_length must be >= 1 or None, got {self.epoch_length}")
+        if self.view_limit is not None and not self.view_limit > 0:
+            raise ValueError(f"mbpo.view_limit must be > 0 or None, got {self.view_limit}")
         if not 0.0 <= self.real_ratio <= 1.0:
             raise ValueError(f"mbpo.real_ratio must be in [0, 1], got {self.real_ratio}")
         if self.rollout_schedule is not None:
@@ -53,6 +65,9 @@ class MBPOConfig:
 
     @property
     def model_capacity(self) -> int:
+        if self.epoch_length is None:
+            raise ValueError("mbpo.epoch_length is unset: build the algorithm with "
+                             "ipk_jax.algos.factory.make_algo, which sets it to train.steps_per_epoch")
         trainings = max(1, self.epoch_length // self.model_train_freq)
         return self.rollout_batch * self.rollout_length * trainings * self.model_retain_epochs
 
@@ -87,12 +102,23 @@ def model_metrics_template(ens_config: ensemble.EnsembleConfig) -> dict:
     }
 
 
+def view_lost(obs, limit):
+    """The target out of view in an observation [w, l, ...]: |w| or |l| at the limit."""
+    return jnp.any(jnp.abs(obs[..., :2]) >= limit, axis=-1)
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelBranch:
     """Model training plus rollouts into the model buffer: the part MBPO and IPK share."""
 
     ens_config: ensemble.EnsembleConfig
     config: MBPOConfig
+
+    def termination(self):
+        """The task's end as a model-rollout termination function, or None (never ends early)."""
+        if self.config.view_limit is None:
+            return None
+        return lambda obs, action, next_obs: view_lost(next_obs, self.config.view_limit)
 
     def rollout_length(self, env_steps):
         if self.config.rollout_schedule is None:
@@ -108,7 +134,7 @@ class ModelBranch:
         length = self.rollout_length(env_steps)
         rollout = model_rollout.rollout(
             self.ens_config, model, policy_fn, start_obs_fn(start_key, self.config.rollout_batch), roll_key,
-            length=self.config.rollout_length, valid_length=length,
+            length=self.config.rollout_length, termination_fn=self.termination(), valid_length=length,
         )
         rows = {k: rollout[k] for k in ("obs", "action", "reward", "next_obs", "done")}
         model_buffer = model_rollout.insert_valid(model_buffer, rows, rollout["valid"])
@@ -132,6 +158,9 @@ class MBPOAlgo:
     obs_size: int
     action_size: int
 
+    def __post_init__(self):
+        object.__setattr__(self, "sac_algo", with_default_updates(self.sac_algo, MODEL_BASED_UPDATES))
+
     @property
     def base(self) -> SACAlgo:
         return SACAlgo(self.sac_config, self.sac_algo, self.obs_size, self.action_size)
@@ -139,6 +168,10 @@ class MBPOAlgo:
     @property
     def branch(self) -> ModelBranch:
         return ModelBranch(self.ens_config, self.config)
+
+    @property
+    def exploration_steps(self) -> int:
+        return self.sac_algo.initial_exploration
 
     def init(self, key: jax.Array) -> MBPOState:
         sac_key, model_key = jax.random.split(key)
@@ -154,8 +187,11 @@ class MBPOAlgo:
     def act(self, state: MBPOState, obs, key, env_steps):
         return self.base.act(state, obs, key, env_steps)  # uniform, then the SAC policy
 
-    def eval_act(self, state: MBPOState, obs):
-        return self.base.eval_act(state, obs)
+    def eval_act(self, state: MBPOState, obs, key):
+        return self.base.eval_act(state, obs, key)
+
+    def q_value(self, state: MBPOState, obs, action):
+        return self.base.q_value(state, obs, action)
 
     def policy_fn(self, sac_state) -> Callable:
         return lambda obs, key: self.base.sac.act(sac_state.actor_params, obs, key)[0]

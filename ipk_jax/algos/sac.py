@@ -19,18 +19,27 @@ class SACAlgoConfig:
     """Transitions kept in the replay buffer."""
     initial_exploration: int = 600
     """Env steps of uniform random actions before the policy acts."""
-    updates_per_step: int = 20
-    """G: SAC gradient updates per env step (per batch of env steps)."""
+    updates_per_step: int | None = None
+    """G: SAC gradient updates per env step (per batch of env steps); None takes the algorithm's
+    default: 1 for SAC (a standard SAC's), MODEL_BASED_UPDATES for MBPO and IPK-MBPO."""
     learning_starts: int = 600
     """Env steps before the first gradient update."""
 
     def __post_init__(self):
-        for name in ("replay_capacity", "updates_per_step"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"sac_algo.{name} must be >= 1, got {getattr(self, name)}")
+        if self.replay_capacity < 1:
+            raise ValueError(f"sac_algo.replay_capacity must be >= 1, got {self.replay_capacity}")
+        if self.updates_per_step is not None and self.updates_per_step < 1:
+            raise ValueError(f"sac_algo.updates_per_step must be >= 1 or None, got {self.updates_per_step}")
         for name in ("initial_exploration", "learning_starts"):
             if getattr(self, name) < 0:
                 raise ValueError(f"sac_algo.{name} must be >= 0, got {getattr(self, name)}")
+
+
+def with_default_updates(config: SACAlgoConfig, default: int) -> SACAlgoConfig:
+    """`config` with G set to the algorithm's `default` where it was left None."""
+    if config.updates_per_step is not None:
+        return config
+    return dataclasses.replace(config, updates_per_step=default)
 
 
 @struct.dataclass
@@ -61,6 +70,14 @@ class SACAlgo:
     obs_size: int
     action_size: int
 
+    def __post_init__(self):
+        object.__setattr__(self, "config", with_default_updates(self.config, 1))
+
+    @property
+    def exploration_steps(self) -> int:
+        """Env steps of uniform actions first (left out of the comparison's returns)."""
+        return self.config.initial_exploration
+
     @property
     def sac(self) -> sac_lib.SAC:
         return sac_lib.make_sac(self.sac_config, self.obs_size, self.action_size)
@@ -75,14 +92,18 @@ class SACAlgo:
         policy, _, _ = self.sac.act(state.sac.actor_params, obs, policy_key)
         return jnp.where(env_steps < self.config.initial_exploration, uniform, policy), {}
 
-    def eval_act(self, state: SACAlgoState, obs: jax.Array) -> jax.Array:
+    def eval_act(self, state: SACAlgoState, obs: jax.Array, key: jax.Array) -> jax.Array:
         return self.sac.deterministic_action(state.sac.actor_params, obs)
 
-    def learn(self, sac_state, sample_fn, key, ready):
+    def q_value(self, state, obs: jax.Array, action: jax.Array) -> jax.Array:
+        """min_i Q_i(s, a) of the critics (for the evaluation's over-estimation check)."""
+        return jnp.min(self.sac.critic.apply(state.sac.critic_params, obs, action), axis=0)
+
+    def learn(self, sac_state, sample_fn, key, ready, penalty=None):
         """G updates when `ready`, else nothing; returns the state and the mean metrics."""
 
         def run(s):
-            s, metrics = self.sac.update_many(s, sample_fn, key, self.config.updates_per_step)
+            s, metrics = self.sac.update_many(s, sample_fn, key, self.config.updates_per_step, penalty)
             return s, mean_metrics(metrics)
 
         def skip(s):

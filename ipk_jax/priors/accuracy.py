@@ -41,6 +41,7 @@ def local_linear_augmentation(
     *,
     action_scale: float,
     travel: float,
+    d0: jax.Array,
 ) -> tuple[jax.Array, jax.Array]:
     """What the uniform action ``a_uni`` would have given, by local linearity (SPEC §6.1,
     paper eq. r_uni). Returns ``(o'_uni, r_uni)``; works on one transition or a batch (``...``).
@@ -69,7 +70,11 @@ def local_linear_augmentation(
     ``clip(acc + action_scale · a_uni, ±travel)``; per motor where ``a_uni_i == a_bas_i`` the
     value of ``o'_bas`` is kept (identical up to rounding), so the exactness above holds for acc too.
 
-    Reward, exactly as SPEC §6.1 (and the paper) writes it: ``r_uni = Σ_i (a_uni_i − a_bas_i) + r_real``.
+    Reward, the reference's imitation form (SPEC §6.1, amended):
+    ``r_uni = r_real − (Σ_k |s(a_uni)_k − s(a_bas)_k| + D0)``: the real reward less how far the
+    uniform action's image command strays from the basic one, against the target divergence D0.
+    (The paper prints the signed sum ``Σ_i (a_uni_i − a_bas_i) + r_real``, which would reward
+    driving every motor to +1 whatever the target's direction.)
     """
     o_img, next_img = obs[..., IMAGE], next_obs[..., IMAGE]
     s_bas = axis_command(a_bas, table)
@@ -82,7 +87,7 @@ def local_linear_augmentation(
     acc = jnp.where(a_uni == a_bas, next_obs[..., ACC], acc_uni)
 
     next_uni = jnp.concatenate([img, next_obs[..., 2:3], acc, next_obs[..., 7:]], axis=-1)
-    r_uni = jnp.sum(a_uni - a_bas, axis=-1) + r_real
+    r_uni = r_real - (jnp.sum(jnp.abs(ds), axis=-1) + d0)
     return next_uni, r_uni
 
 

@@ -145,7 +145,7 @@ class RealCommand:
     sac: SACConfig = SACConfig()
     sac_algo: SACAlgoConfig = SACAlgoConfig()
     ensemble: EnsembleConfig = EnsembleConfig()
-    mbpo: MBPOConfig = MBPOConfig()
+    mbpo: MBPOConfig = MBPOConfig(epoch_length=1000)
     ipk: IPKConfig = IPKConfig()
     sim: SimBackendConfig = SimBackendConfig()
     run: RealRunConfig = RealRunConfig()
@@ -192,22 +192,15 @@ def _make_basic(cmd: RealCommand, table: np.ndarray):
     return BasicAlgo(_table_tuple(table), OBS_SIZE, ACTION_SIZE)
 
 
-def _make_sac(cmd: RealCommand, table: np.ndarray):
-    from ipk_jax.algos.sac import SACAlgo
+def _make_learner(cmd: RealCommand, table: np.ndarray):
+    """SAC or IPK-MBPO with the command's configs (derived as for the simulator) and the prior."""
+    from ipk_jax.algos import factory
 
-    return SACAlgo(cmd.sac, cmd.sac_algo, OBS_SIZE, ACTION_SIZE)
-
-
-def _make_ipk(cmd: RealCommand, table: np.ndarray):
-    """IPK-MBPO with the command's configs and the calibrated prior."""
-    from ipk_jax.algos.ipk import IPKAlgo
-
-    ipk = dataclasses.replace(cmd.ipk, action_scale=cmd.env.action_scale, motor_travel=cmd.env.motor_travel)
-    return IPKAlgo(cmd.sac, cmd.sac_algo, cmd.ensemble, cmd.mbpo, ipk, _table_tuple(table), OBS_SIZE, ACTION_SIZE)
+    return factory.make_algo(cmd, OBS_SIZE, ACTION_SIZE, table)
 
 
 AlgoFactory = Callable[[RealCommand, np.ndarray], Any]
-ALGOS: dict[str, AlgoFactory] = {"basic": _make_basic, "sac": _make_sac, "ipk": _make_ipk}
+ALGOS: dict[str, AlgoFactory] = {"basic": _make_basic, "sac": _make_learner, "ipk": _make_learner}
 
 
 def register_algo(name: str, factory: AlgoFactory) -> None:
