@@ -85,9 +85,9 @@ class SACConfig:
     """Lower clip of the actor's log standard deviation."""
     log_std_max: float = LOG_STD_MAX
     """Upper clip of the actor's log standard deviation."""
-    critic_layer_norm: bool = False
+    critic_layer_norm: bool | None = None
     """LayerNorm in the critics' hidden layers (as DroQ and RLPD): keeps Q bounded at high
-    update-to-data ratios."""
+    update-to-data ratios. None takes the algorithm's default (SAC off; MBPO and IPK-MBPO on)."""
 
     def __post_init__(self) -> None:
         # Lists (and numpy ints) would make the config unhashable or odd as a
@@ -197,7 +197,7 @@ class SAC:
 
     @property
     def critic(self) -> TwinQ:
-        return TwinQ(self.config.hidden, self.config.activation, layer_norm=self.config.critic_layer_norm)
+        return TwinQ(self.config.hidden, self.config.activation, layer_norm=bool(self.config.critic_layer_norm))
 
     @property
     def actor_optimizer(self) -> optax.GradientTransformation:

@@ -16,10 +16,12 @@ from flax import struct
 from ipk_jax import replay
 from ipk_jax.agents import ensemble, model_rollout
 from ipk_jax.agents import sac as sac_lib
-from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition, with_default_updates
+from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition, with_default_layer_norm, with_default_updates
 
-MODEL_BASED_UPDATES = 20
-"""G of MBPO and IPK-MBPO when sac_algo.updates_per_step is None (the paper's table)."""
+MODEL_BASED_UPDATES = 5
+"""G of MBPO and IPK-MBPO when sac_algo.updates_per_step is None. The paper's table says 20; on
+this robot G = 20 made the critics diverge (q_mean 1e4-1e6) with or without the model, and G = 5
+with LayerNorm critics learned best of the settings measured (README, "Choosing MBPO's settings")."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,6 +162,7 @@ class MBPOAlgo:
 
     def __post_init__(self):
         object.__setattr__(self, "sac_algo", with_default_updates(self.sac_algo, MODEL_BASED_UPDATES))
+        object.__setattr__(self, "sac_config", with_default_layer_norm(self.sac_config, True))
 
     @property
     def base(self) -> SACAlgo:

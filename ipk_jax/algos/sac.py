@@ -42,6 +42,13 @@ def with_default_updates(config: SACAlgoConfig, default: int) -> SACAlgoConfig:
     return dataclasses.replace(config, updates_per_step=default)
 
 
+def with_default_layer_norm(config: sac_lib.SACConfig, default: bool) -> sac_lib.SACConfig:
+    """`config` with the critics' LayerNorm set to the algorithm's `default` where it was left None."""
+    if config.critic_layer_norm is not None:
+        return config
+    return dataclasses.replace(config, critic_layer_norm=default)
+
+
 @struct.dataclass
 class SACAlgoState:
     sac: sac_lib.SACState
@@ -72,6 +79,7 @@ class SACAlgo:
 
     def __post_init__(self):
         object.__setattr__(self, "config", with_default_updates(self.config, 1))
+        object.__setattr__(self, "sac_config", with_default_layer_norm(self.sac_config, False))
 
     @property
     def exploration_steps(self) -> int:
