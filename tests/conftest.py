@@ -25,7 +25,14 @@ BATCH = 8  # the one batch size the tests compile the batched env step for
 
 @pytest.fixture(scope="session")
 def env() -> ContinuumEnv:
-    return ContinuumEnv(EnvConfig())
+    """The default (Mode I) env. Taken from the gymnasium wrapper, which keeps one ContinuumEnv per
+    config and process, so tests/test_gym.py's single env runs the same jitted reset/step objects:
+    each MJX program is traced and compiled (or loaded from the cache) once per run."""
+    from ipk_jax.envs.gym_env import ContinuumGymEnv
+
+    shared = ContinuumGymEnv().jax_env
+    assert shared.config == EnvConfig()
+    return shared
 
 
 @pytest.fixture(scope="session")

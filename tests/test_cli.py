@@ -1,4 +1,6 @@
-"""The command line as a user runs it (subprocesses; compiled programs come from the shared cache)."""
+"""The command line as a user runs it: subprocesses (compiled programs come from the shared cache),
+and the same entry point called in-process, where it can share the session's compiled env step.
+Subprocess runs that compile something are slow tests; each has an in-process twin here."""
 from __future__ import annotations
 
 import csv
@@ -36,14 +38,17 @@ def test_help_lists_every_component():
         assert field in out.stdout, field
 
 
+BAD_INPUT = [
+    (["sim", "--env.task-length", "0"], "env.task_length"),
+    (["sim", "--sac.gamma", "1.5"], "gamma"),
+    (["sim", "--algo", "sac", "--train.steps-per-epoch", "10", "--train.num-envs", "3"], "train.steps_per_epoch"),
+    (["gym", "--env", "NoSuchEnv-v9"], "NoSuchEnv-v9"),
+]
+
+
+# One subprocess case by default (a process start costs seconds); the in-process test below runs all.
 @pytest.mark.parametrize(
-    "args,field",
-    [
-        (["sim", "--env.task-length", "0"], "env.task_length"),
-        (["sim", "--sac.gamma", "1.5"], "gamma"),
-        (["sim", "--algo", "sac", "--train.steps-per-epoch", "10", "--train.num-envs", "3"], "train.steps_per_epoch"),
-        (["gym", "--env", "NoSuchEnv-v9"], "NoSuchEnv-v9"),
-    ],
+    "args,field", [pytest.param(*case, marks=() if i == 0 else pytest.mark.slow) for i, case in enumerate(BAD_INPUT)]
 )
 def test_bad_input_fails_fast_naming_the_field(args, field, tmp_path):
     out = train(*args, "--run.root", str(tmp_path), timeout=120)
@@ -52,14 +57,53 @@ def test_bad_input_fails_fast_naming_the_field(args, field, tmp_path):
     assert "compiling" not in out.stdout
 
 
+@pytest.mark.parametrize("args,field", BAD_INPUT)
+def test_bad_input_fails_fast_naming_the_field_in_process(args, field, tmp_path, capsys):
+    from ipk_jax.train import main
+
+    # A process fails either through SystemExit with a non-zero code or through an exception
+    # (its traceback, exit status 1), as the subprocess test above sees it.
+    with pytest.raises((SystemExit, Exception)) as failure:
+        main([*args, "--run.root", str(tmp_path)])
+    if isinstance(failure.value, SystemExit):
+        assert failure.value.code not in (0, None)
+    out = capsys.readouterr()
+    assert field in (out.err + out.out + ("" if isinstance(failure.value, SystemExit) else str(failure.value)))
+    assert "compiling" not in out.out
+
+
+def check_basic_run(run, stdout):
+    episodes = rows(run / "episodes.csv")
+    assert len(episodes) == 2 and all(1 <= int(r["task_length"]) <= 300 for r in episodes)
+    prior = json.loads((run / "prior.json").read_text())
+    assert len(prior["table"]) == 4
+    assert "mean return" in stdout
+
+
+@pytest.mark.slow  # the same job in-process below
 def test_basic_controller_main_job_writes_episodes(tmp_path):
     out = train("sim", "--algo", "basic", "--run.episodes", "2", "--run.dir", str(tmp_path / "basic"))
     assert out.returncode == 0, out.stderr[-3000:]
-    episodes = rows(tmp_path / "basic" / "episodes.csv")
-    assert len(episodes) == 2 and all(1 <= int(r["task_length"]) <= 300 for r in episodes)
-    prior = json.loads((tmp_path / "basic" / "prior.json").read_text())
-    assert len(prior["table"]) == 4
-    assert "mean return" in out.stdout
+    check_basic_run(tmp_path / "basic", out.stdout)
+
+
+def test_basic_controller_main_job_writes_episodes_in_process(tmp_path, env, capsys, monkeypatch):
+    """`main` as the command line calls it; the job's env is the session's (same config), so its
+    step is the program the other tests compile."""
+    import ipk_jax.envs
+    from ipk_jax.train import main
+
+    made = []
+
+    def shared_env(config):
+        assert config == env.config
+        made.append(config)
+        return env
+
+    monkeypatch.setattr(ipk_jax.envs, "ContinuumEnv", shared_env)
+    main(["sim", "--algo", "basic", "--run.episodes", "2", "--run.dir", str(tmp_path / "basic")])
+    assert made, "the job did not build its env through ipk_jax.envs.ContinuumEnv"
+    check_basic_run(tmp_path / "basic", capsys.readouterr().out)
 
 
 @pytest.mark.slow  # resume equality itself is tested in-process in test_trainer.py

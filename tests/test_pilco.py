@@ -315,21 +315,28 @@ def _pendulum(cfg=FAST, algo=PilcoAlgoConfig(capacity=400), seed=0):
     return GymPilco("Pendulum-v1", cfg, algo, seed=seed)
 
 
-def test_pendulum_iteration_improves_expected_cost_and_state_is_checkpointable(tmp_path):
+@pytest.fixture(scope="module")
+def pendulum_two_iterations():
+    """Iterations 0 and 1 of FAST on Pendulum-v1 with a 64-row ring (no restarts), run once for the
+    two tests below: (runner, shapes and dtypes of the initial state, state and metrics after
+    iteration 0, state and metrics after iteration 1)."""
+    runner = _pendulum(algo=PilcoAlgoConfig(capacity=64)).runner()
+    state = runner.init(jax.random.key(0))
+    shapes = jax.tree.map(lambda a: (a.shape, a.dtype), state)
+    state0, m0 = runner.epoch(state)
+    return runner, shapes, state0, m0, *runner.epoch(state0)
+
+
+def test_pendulum_iteration_improves_expected_cost_and_state_is_checkpointable(tmp_path, pendulum_two_iterations):
     """Iteration 0 (a random episode: 100 PILCO steps, of which a 64-row ring keeps the last 64)
     then one PILCO iteration on the exact GP: the optimiser lowers the expected cost, the state
     keeps its shapes and dtypes, it round-trips through a checkpoint, and an iteration from the
     restored state repeats the original's exactly (resume)."""
     from ipk_jax import checkpoint
 
-    driver = _pendulum(algo=PilcoAlgoConfig(capacity=64))
-    runner = driver.runner()
-    state = runner.init(jax.random.key(0))
-    shapes = jax.tree.map(lambda a: (a.shape, a.dtype), state)
-    state, m0 = runner.epoch(state)
+    runner, shapes, state0, m0, state, m1 = pendulum_two_iterations
     assert (m0["epoch"], m0["env_steps"], m0["episodes"], m0["train_task_length"]) == (1, 200, 1, 200.0)
-    assert int(state.count) == 100 and runner.epoch_of(state) == 1  # 200 env steps, action repeat 2
-    state, m1 = runner.epoch(state)
+    assert int(state0.count) == 100 and runner.epoch_of(state0) == 1  # 200 env steps, action repeat 2
     assert m1["gp_sparse"] == 0.0 and m1["model_rows"] == 64
     assert m1["expected_cost_after"] < m1["expected_cost_before"] - 0.02, m1
     assert np.isfinite(m1["gp_nll"]) and m1["env_steps"] == 400 and runner.env_steps_of(state) == 400
@@ -351,11 +358,12 @@ def test_pendulum_iteration_improves_expected_cost_and_state_is_checkpointable(t
         assert again[key] == m2[key], key
 
 
-def test_policy_restarts_keep_the_lowest_expected_cost():
+def test_policy_restarts_keep_the_lowest_expected_cost(pendulum_two_iterations):
     """Fresh-controller restarts only ever replace the warm-started policy by a better one: same data,
     same fit, so the expected cost with restarts is at most the one without."""
-    costs = {}
-    for restarts in (0, 2):
+    assert FAST.policy_restarts == 0  # the shared run is the one without restarts
+    costs = {0: pendulum_two_iterations[-1]}
+    for restarts in (2,):
         runner = _pendulum(dataclasses.replace(FAST, policy_restarts=restarts), PilcoAlgoConfig(capacity=64)).runner()
         state, _ = runner.epoch(runner.init(jax.random.key(0)))
         _, m = runner.epoch(state)

@@ -32,6 +32,7 @@ def test_help_lists_every_component():
         assert field in out.stdout, field
 
 
+@pytest.mark.slow  # three process starts; the same cases through `main` in-process below
 def test_bad_input_fails_fast_with_a_clear_message(tmp_path):
     out = real("--camera", "0", "--port", "sim", timeout=120)
     assert out.returncode == 2 and "go together" in out.stderr
@@ -39,6 +40,22 @@ def test_bad_input_fails_fast_with_a_clear_message(tmp_path):
     assert out.returncode == 4 and "cannot open camera" in out.stderr
     out = real("--resume", str(tmp_path), timeout=120)
     assert out.returncode == 2 and "not a run directory" in out.stderr
+
+
+def test_bad_input_fails_fast_with_a_clear_message_in_process(tmp_path, capsys):
+    from ipk_jax.robot.loop import main
+
+    def code_and_stderr(*args):
+        with pytest.raises(SystemExit) as exit_:
+            main(list(args))
+        return exit_.value.code, capsys.readouterr().err
+
+    code, err = code_and_stderr("--camera", "0", "--port", "sim")
+    assert code == 2 and "go together" in err
+    code, err = code_and_stderr("--camera", str(tmp_path / "none.avi"), "--port", "/dev/null")
+    assert code == 4 and "cannot open camera" in err
+    code, err = code_and_stderr("--resume", str(tmp_path))
+    assert code == 2 and "not a run directory" in err
 
 
 @pytest.mark.slow  # a subprocess run of what tests/test_robot.py covers in-process

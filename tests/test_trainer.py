@@ -30,7 +30,11 @@ def trainer(env):
 
 @pytest.fixture(scope="module")
 def jitted(trainer):
-    return jax.jit(trainer.init), jax.jit(trainer.epoch)
+    """`init` commits its state to the device, as `run_epochs` does (and a restored state is), so
+    every test here runs the one compiled epoch: committed and uncommitted arguments compile apart."""
+    jit_init = jax.jit(trainer.init)
+    device = jax.devices()[0]
+    return (lambda key: jax.device_put(jit_init(key), device)), jax.jit(trainer.epoch)
 
 
 def runner_for(jitted, epoch=None):
