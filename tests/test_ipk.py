@@ -25,7 +25,7 @@ EXPLORE = BASE.initial_exploration
 
 
 def make(zeta=ipk_lib.ZetaConfig(zeta_lr=0.05)):
-    return IPKAlgo(SAC, BASE, ENS, MBPO, IPKConfig(zeta=zeta), TABLE, 7, 4)
+    return IPKAlgo(SAC, BASE, ENS, MBPO, IPKConfig(zeta=zeta, action_scale=0.1, motor_travel=1.5), TABLE, 7, 4)
 
 
 def toy_step(obs, action, key):
@@ -80,7 +80,9 @@ def test_exploration_runs_the_basic_controller_and_stores_the_seven_tuple(ran):
     a_uni = np.asarray(data["a_mbpo"][:EXPLORE])
     assert not np.allclose(a_uni, explore) and np.all(np.abs(a_uni) <= 1)
     r_uni = np.asarray(data["r_mbpo"][:EXPLORE])
-    np.testing.assert_allclose(r_uni, (a_uni - explore).sum(1) + np.asarray(data["r_real"][:EXPLORE]), rtol=1e-5, atol=1e-5)
+    deviation = np.abs(np.asarray(accuracy.axis_command(jnp.asarray(a_uni - explore), jnp.asarray(TABLE)))).sum(1)
+    expected = np.asarray(data["r_real"][:EXPLORE]) - (deviation + float(state.zeta_params.d0))
+    np.testing.assert_allclose(r_uni, expected, rtol=1e-5, atol=1e-5)
     # after exploration the fusion controller acts; the MBPO half is the actor's own sample
     after = np.asarray(data["a_real"][EXPLORE:100])
     assert np.mean((after != 0).sum(axis=1)) > 3.5  # fused actions move all motors
@@ -132,10 +134,11 @@ def test_fixed_zeta_sweep_vmaps_over_d0_and_zeta(ran):
         np.testing.assert_allclose(np.asarray(bm["zeta_bas"][i]), np.asarray(sm["zeta_bas"]), atol=1e-6)
         np.testing.assert_allclose(np.asarray(bm["critic_loss"][i]), np.asarray(sm["critic_loss"]), rtol=2e-3, atol=2e-3)
     assert float(bm["zeta_bas"][0, -1]) == pytest.approx(0.2) and float(bm["zeta_bas"][1, -1]) == pytest.approx(0.8)
-    # the shaped reward of the MBPO half uses each configuration's own D0
-    r_gau = np.asarray(batched.env_buffer.data["r_mbpo"][:, EXPLORE:60])
-    r_real = np.asarray(batched.env_buffer.data["r_real"][:, EXPLORE:60])
-    assert not np.allclose(r_gau[0] - r_real[0], r_gau[1] - r_real[1])
+    # the imitation reward of the exploration rows uses each configuration's own D0 (same actions,
+    # so the two differ by exactly D0_1 − D0_0 = 2)
+    r_uni = np.asarray(batched.env_buffer.data["r_mbpo"][:, :EXPLORE])
+    r_real = np.asarray(batched.env_buffer.data["r_real"][:, :EXPLORE])
+    np.testing.assert_allclose((r_uni[0] - r_real[0]) - (r_uni[1] - r_real[1]), 2.0, rtol=1e-5)
 
 
 def test_bad_ipk_config_names_the_field():

@@ -15,12 +15,12 @@ from ipk_jax.priors import accuracy
 TABLE = jnp.array([[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])
 # The paper's robot: the two motors of a direction have opposite '+' ("a_4+ or a_2-").
 OPPOSED = jnp.array([[0.0, 1.0], [-1.0, 0.0], [0.0, -1.0], [1.0, 0.0]])
-SCALE, TRAVEL = 0.1, 1.5
+SCALE, TRAVEL, D0 = 0.1, 1.5, -1.5
 
 
 def augment(obs, next_obs, a_bas, a_uni, r, table=TABLE, eps=0.05):
     return accuracy.local_linear_augmentation(
-        obs, next_obs, a_bas, a_uni, r, table, eps, action_scale=SCALE, travel=TRAVEL
+        obs, next_obs, a_bas, a_uni, r, table, eps, action_scale=SCALE, travel=TRAVEL, d0=D0
     )
 
 
@@ -47,7 +47,8 @@ def test_augmentation_with_the_basic_action_returns_the_real_transition_exactly(
         obs, next_obs, a_bas, a_bas, r, table
     )
     np.testing.assert_array_equal(np.asarray(next_uni), np.asarray(next_obs))
-    np.testing.assert_array_equal(np.asarray(r_uni), np.asarray(r))
+    # imitation form: no deviation from the basic command, so only the target divergence remains
+    np.testing.assert_allclose(np.asarray(r_uni), np.asarray(r) - D0, rtol=1e-6, atol=1e-6)
 
 
 def test_augmentation_is_linear_in_the_uniform_action_per_axis():
@@ -76,7 +77,8 @@ def test_augmentation_hand_case_signs_acc_h_and_reward():
     np.testing.assert_allclose(next_uni[1], -4.0 + 1.0, rtol=1e-6)
     assert next_uni[2] == next_obs[2]  # h kept
     np.testing.assert_allclose(next_uni[3:], [-0.1, 1.45, 0.0, -0.1], atol=1e-7)
-    np.testing.assert_allclose(r_uni, (-1.5 - 0.6 + 0.0 + 1.0) + 0.25, rtol=1e-6)
+    # r_uni = r − (Σ_axes |s(a_uni) − s(a_bas)| + D0): w: |−1.0 − (−0.6)| = 0.4, l: |−1 − 0.5| = 1.5
+    np.testing.assert_allclose(r_uni, 0.25 - (0.4 + 1.5 + D0), rtol=1e-6)
     # At the travel limit the set-point clips.
     next_uni, _ = augment(obs, next_obs, a_bas, jnp.array([0.0, 1.0, 0.0, 0.0]), jnp.float32(0.0))
     assert next_uni[4] == TRAVEL

@@ -272,6 +272,13 @@ class IPKAlgo:
             "moved_on": transition.get("moved_on", jnp.zeros_like(r_real)),
         }
 
+    def sample_batch(self, env_buffer, model_buffer, key, mbpo_share):
+        """One SAC batch from D_env's 7-tuples and D_model (see `compose_batch`), with its rows' sources."""
+        env_key, model_key = jax.random.split(key)
+        batch = self.sac_config.batch_size
+        return compose_batch(replay.sample(env_buffer, env_key, batch), replay.sample(model_buffer, model_key, batch),
+                             self.mbpo.real_ratio, mbpo_share)
+
     def _estimate_accuracy(self, buffer: replay.ReplayBuffer, table):
         """μ̂, Σ̂ of the basic controller from the exploration rows (SPEC §6.2). Steps where the
         target jumped to its next waypoint or the episode ended are left out."""
@@ -319,14 +326,10 @@ class IPKAlgo:
         )
 
         # SAC on ζ-weighted env batches mixed with model rollouts.
-        batch = self.sac_config.batch_size
         share = ipk_lib.mbpo_share(zeta.zeta, self.config.zeta.sampling_rule, self.config.zeta.share_min,
                                    self.config.zeta.share_max)
 
-        def sample(k):
-            env_key, model_key = jax.random.split(k)
-            rows = replay.sample(env_buffer, env_key, batch)
-            return compose_batch(rows, replay.sample(model_buffer, model_key, batch), self.mbpo.real_ratio, share)[0]
+        sample = lambda k: self.sample_batch(env_buffer, model_buffer, k, share)[0]
 
         penalty = None
         if self.config.kl_mode == "update":

@@ -219,13 +219,16 @@ class MBPOAlgo:
         model, model_buffer, model_metrics = jax.lax.cond(
             train_model, fit, lambda args: args, (state.model, state.model_buffer, state.model_metrics)
         )
-        batch = self.sac_config.batch_size
         ready = (model_buffer.size > 0) & (env_steps >= self.sac_algo.learning_starts)
-        sample = lambda k: replay.sample_mixed(env_buffer, model_buffer, k, batch, self.config.real_ratio)[0]
+        sample = lambda k: self.sample_batch(env_buffer, model_buffer, k)[0]
         sac_state, metrics = self.base.learn(state.sac, sample, learn_key, ready)
         new = MBPOState(sac=sac_state, env_buffer=env_buffer, model_buffer=model_buffer, model=model,
                         model_metrics=model_metrics)
         return new, metrics
+
+    def sample_batch(self, env_buffer, model_buffer, key):
+        """One SAC batch: round(real_ratio·B) env rows, the rest model rows; and the env-row mask."""
+        return replay.sample_mixed(env_buffer, model_buffer, key, self.sac_config.batch_size, self.config.real_ratio)
 
     def summary(self, state: MBPOState) -> dict:
         """Per-epoch figures that are state, not per-step averages."""

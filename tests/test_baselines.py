@@ -1,0 +1,111 @@
+"""The baselines' plumbing: derived config values, algorithm defaults, MBPO's rollout termination and
+the provenance of its SAC batches (issue: baselines that learn like their standard implementations)."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ipk_jax import replay
+from ipk_jax.agents import ensemble, model_rollout
+from ipk_jax.agents.ensemble import EnsembleConfig
+from ipk_jax.agents.sac import SACConfig
+from ipk_jax.algos import factory
+from ipk_jax.algos.mbpo import MODEL_BASED_UPDATES, MBPOAlgo, MBPOConfig, ModelBranch
+from ipk_jax.algos.sac import SACAlgoConfig, example_transition
+from ipk_jax.envs.continuum import EnvConfig, RewardConfig
+from ipk_jax.train import SimCommand, main
+from ipk_jax.trainer import TrainConfig
+
+TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))
+
+
+def build(algo, **changes):
+    return factory.make_algo(dataclasses.replace(SimCommand(algo=algo), **changes), 7, 4, TABLE)
+
+
+def test_derived_values_follow_their_source_for_every_algorithm():
+    env = EnvConfig(action_scale=0.2, motor_travel=1.2, reward=RewardConfig(out_of_view=25.0))
+    algo = build("ipk", env=env, train=TrainConfig(steps_per_epoch=500))
+    assert algo.mbpo.epoch_length == 500 and algo.mbpo.view_limit == 25.0
+    assert (algo.config.action_scale, algo.config.motor_travel) == (0.2, 1.2)
+    mbpo = build("mbpo", train=TrainConfig(steps_per_epoch=500))
+    # the model buffer holds one epoch of rollouts: trainings per epoch x batch x length
+    assert mbpo.config.model_capacity == (500 // 250) * 2000 * 20
+    # an explicit value that disagrees is refused, naming both fields
+    with pytest.raises(ValueError, match=r"mbpo\.epoch_length=1000 disagrees with train\.steps_per_epoch=500"):
+        build("mbpo", mbpo=MBPOConfig(epoch_length=1000), train=TrainConfig(steps_per_epoch=500))
+    with pytest.raises(ValueError, match=r"ipk\.action_scale.*env\.action_scale"):
+        factory.derive(dataclasses.replace(SimCommand(), env=env, ipk=dataclasses.replace(SimCommand().ipk, action_scale=0.1)))
+
+
+def test_the_cli_refuses_a_disagreeing_value_before_compiling(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["sim", "--train.steps-per-epoch", "500", "--mbpo.epoch-length", "1000", "--run.root", "/nonexistent"])
+    assert exit_info.value.code == 2
+    assert "mbpo.epoch_length" in capsys.readouterr().err
+
+
+def test_algorithm_defaults_sac_is_standard_model_based_use_layer_norm():
+    sac = build("sac")
+    assert sac.config.updates_per_step == 1 and sac.sac_config.critic_layer_norm is False
+    for name in ("mbpo", "ipk"):
+        algo = build(name)
+        assert algo.sac_algo.updates_per_step == MODEL_BASED_UPDATES and algo.sac_config.critic_layer_norm is True
+    g20 = build("sac", sac_algo=SACAlgoConfig(updates_per_step=20), sac=SACConfig(critic_layer_norm=True))
+    assert g20.config.updates_per_step == 20 and g20.sac_config.critic_layer_norm is True
+    params = g20.sac.init(jax.random.key(0)).critic_params["params"]["critics"]["mlp"]
+    assert "norm_0" in params and "norm_0" not in sac.sac.init(jax.random.key(0)).critic_params["params"]["critics"]["mlp"]
+
+
+def drifting_model(delta_w: float) -> tuple[EnsembleConfig, ensemble.EnsembleState]:
+    """An ensemble whose every prediction is Δw = delta_w (target std ~0: the network's output
+    does not matter), so rollouts walk towards the view limit."""
+    config = EnsembleConfig(members=3, elites=2, hidden=(8,), batch_size=8, max_epochs=1)
+    state = ensemble.init(config, jax.random.key(0), 7, 4)
+    norm = state.normaliser
+    mean = jnp.zeros_like(norm.target_mean).at[1].set(delta_w)  # [r, Δw, Δl, ...]
+    return config, state.replace(normaliser=norm.replace(target_mean=mean, target_std=jnp.full_like(norm.target_std, 1e-6)))
+
+
+def test_a_rollout_crossing_the_view_limit_is_done_and_not_extended():
+    config, model = drifting_model(4.0)
+    branch = ModelBranch(config, MBPOConfig(rollout_length=6, epoch_length=1000, view_limit=30.0))
+    start = jnp.array([[20.0, 0, 0, 0, 0, 0, 0], [-10.0, 0, 0, 0, 0, 0, 0]])
+    out = model_rollout.rollout(config, model, lambda o, k: jnp.zeros((o.shape[0], 4)), start, jax.random.key(1),
+                                length=6, termination_fn=branch.termination())
+    w_next = np.asarray(out["next_obs"][:, 0]).reshape(6, 2)
+    done = np.asarray(out["done"]).reshape(6, 2)
+    valid = np.asarray(out["valid"]).reshape(6, 2)
+    np.testing.assert_allclose(w_next[:, 0][:3], [24.0, 28.0, 32.0], atol=1e-3)
+    # row 0 crosses 30 at its third step: done there, nothing after it is kept
+    np.testing.assert_array_equal(done[:3, 0], [0, 0, 1])
+    np.testing.assert_array_equal(valid[:, 0], [True, True, True, False, False, False])
+    # row 1 (from -10: -6, -2, 2, 6, 10, 14) never reaches the limit
+    assert valid[:, 1].all() and not done[:, 1].any()
+    # inserted into a buffer, the rollout keeps exactly the valid rows
+    buf = model_rollout.insert_valid(replay.init(example_transition(7, 4), 64), out, out["valid"])
+    assert int(buf.size) == 3 + 6
+    # without a view limit (gymnasium envs) nothing ends early
+    assert ModelBranch(config, MBPOConfig(epoch_length=1000)).termination() is None
+
+
+def marked_buffer(reward: float, capacity: int = 64) -> replay.ReplayBuffer:
+    rows = jax.tree.map(lambda x: jnp.zeros((capacity,) + x.shape), example_transition(7, 4))
+    rows["reward"] = jnp.full(capacity, reward)
+    return replay.insert(replay.init(example_transition(7, 4), capacity), rows)
+
+
+@pytest.mark.parametrize("real_ratio", [0.05, 0.3, 0.5])
+def test_mbpo_batches_hold_the_intended_share_of_env_rows(real_ratio):
+    algo = build("mbpo", mbpo=MBPOConfig(real_ratio=real_ratio))
+    env_buf, model_buf = marked_buffer(1.0), marked_buffer(2.0)
+    for seed in range(3):
+        batch, from_env = algo.sample_batch(env_buf, model_buf, jax.random.key(seed))
+        reward = np.asarray(batch["reward"])
+        n_env = (reward == 1.0).sum()
+        assert abs(n_env - real_ratio * 256) <= 1 and n_env + (reward == 2.0).sum() == 256
+        np.testing.assert_array_equal(np.asarray(from_env), reward == 1.0)

@@ -1,0 +1,57 @@
+"""A linear stand-in for the robot with the simulator's interface (reset / step / step_autoreset,
+config.task_length): trainer and evaluation tests compile in seconds instead of minutes."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+# image motion per unit action, motors 0/2 move l, 1/3 move w (the simulator's prior table)
+TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))
+RESPONSE = jnp.array([[0.0, 3.0], [-3.0, 0.0], [0.0, 6.0], [-6.0, 0.0]])
+
+
+@dataclasses.dataclass(frozen=True)
+class ToyConfig:
+    task_length: int = 12
+
+
+@struct.dataclass
+class ToyState:
+    obs: jax.Array
+    t: jax.Array
+    key: jax.Array
+
+
+class ToyEnv:
+    """obs [w, l, h, acc1..4]; the image moves by RESPONSE^T a; reward is the reduction of |w| + |l|;
+    the episode ends when the target leaves the view (|w| or |l| >= 30)."""
+
+    obs_size, action_size = 7, 4
+
+    def __init__(self, config: ToyConfig = ToyConfig()):
+        self.config = config
+
+    def reset(self, key):
+        wl_key, key = jax.random.split(key)
+        wl = jax.random.uniform(wl_key, (2,), minval=-15.0, maxval=15.0)
+        return ToyState(obs=jnp.concatenate([wl, jnp.zeros(5)]), t=jnp.int32(0), key=key)
+
+    def step(self, state, action):
+        action = jnp.clip(action, -1.0, 1.0)
+        wl = state.obs[:2] + action @ RESPONSE
+        obs = jnp.concatenate([wl, state.obs[2:3], jnp.clip(state.obs[3:] + 0.1 * action, -1.5, 1.5)])
+        reward = jnp.sum(jnp.abs(state.obs[:2]) - jnp.abs(wl))
+        terminated = jnp.any(jnp.abs(wl) >= 30.0)
+        t = state.t + 1
+        truncated = (t >= self.config.task_length) & ~terminated
+        info = {"centred": jnp.zeros((), bool), "waypoint": jnp.int32(0)}
+        return state.replace(obs=obs, t=t), obs, reward, terminated, truncated, info
+
+    def step_autoreset(self, state, action):
+        state, obs, reward, terminated, truncated, info = self.step(state, action)
+        fresh = self.reset(state.key)
+        state = jax.tree.map(lambda new, old: jnp.where(terminated | truncated, new, old), fresh, state)
+        return state, state.obs, reward, terminated, truncated, dict(info, final_obs=obs)
