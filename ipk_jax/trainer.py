@@ -197,7 +197,7 @@ class Trainer:
         return metrics
 
     def _eval_episodes(self, ts: TrainState, states, policy, key, gamma):
-        n = self.config.eval_episodes
+        n = states.obs.shape[0]
         episode_keys = jax.random.split(key, n)
 
         def act(states, t):

@@ -16,6 +16,7 @@ RESPONSE = jnp.array([[0.0, 3.0], [-3.0, 0.0], [0.0, 6.0], [-6.0, 0.0]])
 @dataclasses.dataclass(frozen=True)
 class ToyConfig:
     task_length: int = 12
+    view: float = 30.0  # the episode ends where |w| or |l| reaches this
 
 
 @struct.dataclass
@@ -27,7 +28,7 @@ class ToyState:
 
 class ToyEnv:
     """obs [w, l, h, acc1..4]; the image moves by RESPONSE^T a; reward is the reduction of |w| + |l|;
-    the episode ends when the target leaves the view (|w| or |l| >= 30)."""
+    the episode ends when the target leaves the view (|w| or |l| >= config.view)."""
 
     obs_size, action_size = 7, 4
 
@@ -44,7 +45,7 @@ class ToyEnv:
         wl = state.obs[:2] + action @ RESPONSE
         obs = jnp.concatenate([wl, state.obs[2:3], jnp.clip(state.obs[3:] + 0.1 * action, -1.5, 1.5)])
         reward = jnp.sum(jnp.abs(state.obs[:2]) - jnp.abs(wl))
-        terminated = jnp.any(jnp.abs(wl) >= 30.0)
+        terminated = jnp.any(jnp.abs(wl) >= self.config.view)
         t = state.t + 1
         truncated = (t >= self.config.task_length) & ~terminated
         info = {"centred": jnp.zeros((), bool), "waypoint": jnp.int32(0)}

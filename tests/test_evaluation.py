@@ -1,0 +1,86 @@
+"""Evaluation that tells the actor from the prior (SPEC §6.9) and training returns without the
+exploration steps, on a toy env with the simulator's interface (compiles in seconds)."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ipk_jax.agents.ensemble import EnsembleConfig
+from ipk_jax.agents.sac import SACConfig
+from ipk_jax.algos import factory
+from ipk_jax.algos.mbpo import MBPOConfig
+from ipk_jax.algos.sac import SACAlgoConfig
+from ipk_jax.train import SimCommand
+from ipk_jax.trainer import TrainConfig, Trainer
+
+from toy import TABLE, ToyConfig, ToyEnv
+
+SMALL = dict(sac=SACConfig(hidden=(16, 16), batch_size=8),
+             sac_algo=SACAlgoConfig(replay_capacity=128, initial_exploration=36, learning_starts=10_000),
+             ensemble=EnsembleConfig(members=3, elites=2, hidden=(8,), batch_size=8, max_epochs=1),
+             mbpo=MBPOConfig(rollout_batch=4, rollout_length=2, model_train_freq=30),
+             train=TrainConfig(steps_per_epoch=60, eval_episodes=3))
+
+
+def trainer_for(algo_name, env=ToyEnv()):
+    cmd = dataclasses.replace(SimCommand(algo=algo_name), **SMALL)
+    return Trainer(env, factory.make_algo(cmd, 7, 4, TABLE), cmd.train)
+
+
+def rollout(env, policy, state, gamma):
+    """(return, discounted return, first action) of one deterministic episode, stepped by hand."""
+    total, discounted, first = 0.0, 0.0, None
+    for t in range(env.config.task_length):
+        action = policy(state.obs[None])[0]
+        first = action if first is None else first
+        state, _, reward, terminated, truncated, _ = env.step(state, action)
+        total, discounted = total + float(reward), discounted + gamma**t * float(reward)
+        if terminated or truncated:
+            break
+    return total, discounted, first
+
+
+def test_ipk_evaluation_reports_the_fused_controller_and_the_actor_alone():
+    trainer = trainer_for("ipk")
+    algo, env = trainer.algo, trainer.env
+    ts = trainer.init(jax.random.key(0))
+    key = jax.random.key(7)
+    metrics = jax.jit(trainer.evaluate)(ts, key)
+    for name in ("eval_return", "eval_actor_return", "eval_q0", "eval_mc_return0", "eval_actor_q0",
+                 "eval_actor_mc_return0", "eval_task_length", "eval_actor_task_length"):
+        assert np.isfinite(float(metrics[name])), name
+    # the actor alone, tanh(μ_gau), re-run by hand from the same start states
+    starts = jax.vmap(env.reset)(jax.random.split(jax.random.split(key)[0], 3))
+    gamma = algo.sac_config.gamma
+    runs = [rollout(env, lambda o: algo.eval_actor(ts.agent, o, None), jax.tree.map(lambda x: x[i], starts), gamma)
+            for i in range(3)]
+    np.testing.assert_allclose(float(metrics["eval_actor_return"]), np.mean([r[0] for r in runs]), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(float(metrics["eval_actor_mc_return0"]), np.mean([r[1] for r in runs]), rtol=1e-4, atol=1e-4)
+    q0 = algo.q_value(ts.agent, starts.obs, jnp.stack([r[2] for r in runs]))
+    np.testing.assert_allclose(float(metrics["eval_actor_q0"]), float(jnp.mean(q0)), rtol=1e-4, atol=1e-5)
+    # at ζ_bas = 1 the fused controller is G_bas: it differs from the untrained actor
+    assert float(ts.agent.zeta.zeta) == 1.0
+    assert abs(float(metrics["eval_return"]) - float(metrics["eval_actor_return"])) > 1e-3
+
+
+def test_each_evaluation_episode_draws_its_own_keys():
+    trainer = trainer_for("basic")
+    env = trainer.env
+    same = jax.vmap(env.reset)(jnp.stack([jax.random.key(3)] * 4))  # four identical start states
+    ts = trainer.init(jax.random.key(0))
+    ret, *_ = jax.jit(lambda k: trainer._eval_episodes(ts, same, trainer.algo.eval_act, k, 1.0))(jax.random.key(0))
+    # the basic controller picks one of two motors per axis at random (responses 3 and 6): with a
+    # fresh key per episode and step, identical starts give different episodes
+    assert len(np.unique(np.round(np.asarray(ret), 4))) > 1
+
+
+def test_training_return_leaves_out_episodes_begun_during_exploration():
+    env = ToyEnv(ToyConfig(task_length=12, view=1e9))  # no early ends: episodes of exactly 12 steps
+    trainer = trainer_for("sac", env)
+    _, metrics = jax.jit(trainer.epoch)(trainer.init(jax.random.key(0)))
+    # 60 steps: episodes begin at 0, 12, 24, 36, 48; exploration is 36 steps, so 2 are counted
+    assert int(metrics["episodes"]) == 5 and int(metrics["train_episodes_counted"]) == 2
+    assert np.isfinite(float(metrics["train_return"])) and np.isfinite(float(metrics["train_return_all"]))
