@@ -4,9 +4,7 @@ the project's own SAC at the same env, seeds and env-step budget.
 The results in experiments/results/standard_sac/ came from
 
   python experiments/standard_sac.py --seeds 5 --epochs 10 --steps 1000
-  python experiments/standard_sac.py --env-id ipk_jax/ContinuumDistance-v0 --seeds 5 --epochs E
-
-(E as given in experiments/results/standard_sac/README.md).
+  python experiments/standard_sac.py --env-id ipk_jax/ContinuumDistance-v0 --seeds 5 --epochs 6
 
 `SAC("MlpPolicy", env)` with SB3's defaults (one gradient step per env step, batch 256, lr 3e-4,
 buffer 1e6, tau 0.005, gamma 0.99, ent_coef "auto", target entropy -dim(A) = -4), except
