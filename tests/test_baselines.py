@@ -52,9 +52,11 @@ def test_the_cli_refuses_a_disagreeing_value_before_compiling(capsys):
 def test_algorithm_defaults_sac_is_standard_model_based_use_layer_norm():
     sac = build("sac")
     assert sac.config.updates_per_step == 1 and sac.sac_config.critic_layer_norm is False
-    for name in ("mbpo", "ipk"):
+    assert sac.sac_config.target_entropy == -4.0 and sac.sac.target_entropy == -4.0  # −dim(A), as SB3
+    for name, entropy in (("mbpo", -4.0), ("ipk", -2.0)):  # IPK: the paper's table
         algo = build(name)
         assert algo.sac_algo.updates_per_step == MODEL_BASED_UPDATES and algo.sac_config.critic_layer_norm is True
+        assert algo.base.sac.target_entropy == entropy
     g20 = build("sac", sac_algo=SACAlgoConfig(updates_per_step=20), sac=SACConfig(critic_layer_norm=True))
     assert g20.config.updates_per_step == 20 and g20.sac_config.critic_layer_norm is True
     params = g20.sac.init(jax.random.key(0)).critic_params["params"]["critics"]["mlp"]

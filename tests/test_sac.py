@@ -99,9 +99,9 @@ def test_config_defaults_are_paper_values_and_hashable():
     c = sac_lib.SACConfig()
     assert (c.actor_lr, c.critic_lr, c.alpha_lr) == (3e-4, 3e-4, 3e-4)
     assert c.hidden == (256, 256) and c.activation == "relu"
-    assert (c.gamma, c.tau, c.target_entropy, c.init_alpha, c.batch_size) == (
-        0.99, 0.005, -2.0, 1.0, 256,
-    )
+    assert (c.gamma, c.tau, c.init_alpha, c.batch_size) == (0.99, 0.005, 1.0, 256)
+    # None: the algorithm's choice; the spec alone falls back to the standard −dim(A)
+    assert c.target_entropy is None and sac_lib.make_sac(c, OBS, ACT).target_entropy == -ACT
     assert sac_lib.SACConfig(hidden=[8, 8]).hidden == (8, 8)
     hash(sac_lib.make_sac(c, OBS, ACT))  # static-arg / closure friendly
     with pytest.raises(dataclasses.FrozenInstanceError):

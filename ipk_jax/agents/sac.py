@@ -75,8 +75,9 @@ class SACConfig:
     """Discount factor."""
     tau: float = 0.005
     """Polyak rate of the target critics."""
-    target_entropy: float = -2.0
-    """Entropy the temperature steers the policy towards."""
+    target_entropy: float | None = None
+    """Entropy the temperature steers the policy towards; None: the algorithm's default (SAC and
+    MBPO: −dim(A), the standard heuristic; IPK-MBPO: the paper's −2)."""
     init_alpha: float = 1.0
     """Initial temperature."""
     batch_size: int = 256
@@ -120,7 +121,9 @@ class SACConfig:
             raise ValueError(f"SACConfig.gamma must be in (0, 1], got {self.gamma!r}")
         if not isinstance(self.tau, (int, float)) or not 0.0 < self.tau <= 1.0:
             raise ValueError(f"SACConfig.tau must be in (0, 1], got {self.tau!r}")
-        if not isinstance(self.target_entropy, (int, float)) or not math.isfinite(self.target_entropy):
+        if self.target_entropy is not None and (
+            not isinstance(self.target_entropy, (int, float)) or not math.isfinite(self.target_entropy)
+        ):
             raise ValueError(
                 f"SACConfig.target_entropy must be a finite number, got {self.target_entropy!r}"
             )
@@ -189,6 +192,12 @@ class SAC:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"SAC.{name} must be an int > 0, got {value!r}")
+
+    @property
+    def target_entropy(self) -> float:
+        """The configured target entropy, or −dim(A) where it is None."""
+        c = self.config.target_entropy
+        return -float(self.action_size) if c is None else float(c)
 
     @property
     def actor(self) -> GaussianActor:
@@ -440,7 +449,7 @@ def update(
     actor_params = optax.apply_updates(state.actor_params, a_updates)
 
     al_loss, al_grad = jax.value_and_grad(alpha_loss)(
-        state.log_alpha, a_aux["log_prob"], sac.config.target_entropy
+        state.log_alpha, a_aux["log_prob"], sac.target_entropy
     )
     al_updates, alpha_opt_state = sac.alpha_optimizer.update(
         al_grad, state.alpha_opt_state, state.log_alpha

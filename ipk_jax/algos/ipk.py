@@ -26,10 +26,11 @@ from ipk_jax.agents import ipk as ipk_lib
 from ipk_jax.agents import sac as sac_lib
 from ipk_jax.algos.mbpo import (MODEL_BASED_UPDATES, MBPOConfig, ModelBranch, crossed, model_metrics_template,
                                 reached)
-from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition, with_default_layer_norm, with_default_updates
+from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition, with_defaults
 from ipk_jax.priors import accuracy
 from ipk_jax.priors.basic import basic_action, basic_action_with, motor_choices
 
+IPK_TARGET_ENTROPY = -2.0  # the paper's table
 KL_MODES = ("update", "stored")
 ROLLOUT_POLICIES = ("fused", "actor")
 
@@ -146,8 +147,9 @@ class IPKAlgo:
     action_size: int
 
     def __post_init__(self):
-        object.__setattr__(self, "sac_algo", with_default_updates(self.sac_algo, MODEL_BASED_UPDATES))
-        object.__setattr__(self, "sac_config", with_default_layer_norm(self.sac_config, True))
+        object.__setattr__(self, "sac_algo", with_defaults(self.sac_algo, updates_per_step=MODEL_BASED_UPDATES))
+        object.__setattr__(self, "sac_config", with_defaults(self.sac_config, critic_layer_norm=True,
+                                                             target_entropy=IPK_TARGET_ENTROPY))
         for name in ("action_scale", "motor_travel"):
             if getattr(self.config, name) is None:
                 raise ValueError(f"ipk.{name} is unset: build the algorithm with ipk_jax.algos.factory.make_algo, "

@@ -16,7 +16,7 @@ from flax import struct
 from ipk_jax import replay
 from ipk_jax.agents import ensemble, model_rollout
 from ipk_jax.agents import sac as sac_lib
-from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition, with_default_layer_norm, with_default_updates
+from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition, with_defaults
 
 MODEL_BASED_UPDATES = 5
 """G of MBPO and IPK-MBPO when sac_algo.updates_per_step is None. The paper's table says 20; on
@@ -161,8 +161,9 @@ class MBPOAlgo:
     action_size: int
 
     def __post_init__(self):
-        object.__setattr__(self, "sac_algo", with_default_updates(self.sac_algo, MODEL_BASED_UPDATES))
-        object.__setattr__(self, "sac_config", with_default_layer_norm(self.sac_config, True))
+        object.__setattr__(self, "sac_algo", with_defaults(self.sac_algo, updates_per_step=MODEL_BASED_UPDATES))
+        object.__setattr__(self, "sac_config", with_defaults(self.sac_config, critic_layer_norm=True,
+                                                             target_entropy=-float(self.action_size)))
 
     @property
     def base(self) -> SACAlgo:

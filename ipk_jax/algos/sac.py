@@ -35,18 +35,9 @@ class SACAlgoConfig:
                 raise ValueError(f"sac_algo.{name} must be >= 0, got {getattr(self, name)}")
 
 
-def with_default_updates(config: SACAlgoConfig, default: int) -> SACAlgoConfig:
-    """`config` with G set to the algorithm's `default` where it was left None."""
-    if config.updates_per_step is not None:
-        return config
-    return dataclasses.replace(config, updates_per_step=default)
-
-
-def with_default_layer_norm(config: sac_lib.SACConfig, default: bool) -> sac_lib.SACConfig:
-    """`config` with the critics' LayerNorm set to the algorithm's `default` where it was left None."""
-    if config.critic_layer_norm is not None:
-        return config
-    return dataclasses.replace(config, critic_layer_norm=default)
+def with_defaults(config, **defaults):
+    """`config` (a dataclass) with the fields left None set to the algorithm's `defaults`."""
+    return dataclasses.replace(config, **{k: v for k, v in defaults.items() if getattr(config, k) is None})
 
 
 @struct.dataclass
@@ -78,8 +69,10 @@ class SACAlgo:
     action_size: int
 
     def __post_init__(self):
-        object.__setattr__(self, "config", with_default_updates(self.config, 1))
-        object.__setattr__(self, "sac_config", with_default_layer_norm(self.sac_config, False))
+        object.__setattr__(self, "config", with_defaults(self.config, updates_per_step=1))
+        # A standard SAC (as Stable-Baselines3's): no LayerNorm, target entropy −dim(A).
+        object.__setattr__(self, "sac_config", with_defaults(self.sac_config, critic_layer_norm=False,
+                                                             target_entropy=-float(self.action_size)))
 
     @property
     def exploration_steps(self) -> int:
