@@ -25,8 +25,8 @@ SMALL = dict(sac=SACConfig(hidden=(16, 16), batch_size=8),
              train=TrainConfig(steps_per_epoch=60, eval_episodes=3))
 
 
-def trainer_for(algo_name, env=ToyEnv()):
-    cmd = dataclasses.replace(SimCommand(algo=algo_name), **SMALL)
+def trainer_for(algo_name, env=ToyEnv(), **changes):
+    cmd = dataclasses.replace(SimCommand(algo=algo_name), **{**SMALL, **changes})
     return Trainer(env, factory.make_algo(cmd, 7, 4, TABLE), cmd.train)
 
 
@@ -84,3 +84,22 @@ def test_training_return_leaves_out_episodes_begun_during_exploration():
     # 60 steps: episodes begin at 0, 12, 24, 36, 48; exploration is 36 steps, so 2 are counted
     assert int(metrics["episodes"]) == 5 and int(metrics["train_episodes_counted"]) == 2
     assert np.isfinite(float(metrics["train_return"])) and np.isfinite(float(metrics["train_return_all"]))
+
+
+def test_batched_epoch_over_seeds_equals_separate_runs_with_model_training():
+    """`batched_epoch` keeps the step-count conditions (model training, rollouts) real branches;
+    its results equal separate runs' (the MJX version of this test is marked slow)."""
+    trainer = trainer_for("mbpo", sac_algo=dataclasses.replace(SMALL["sac_algo"], learning_starts=36))
+    keys = jnp.stack([jax.random.key(1), jax.random.key(2)])
+    batched = jax.jit(jax.vmap(trainer.init))(keys)
+    single_init, single_epoch = jax.jit(trainer.init), jax.jit(trainer.epoch)
+    singles = [single_init(k) for k in keys]
+    vepoch = jax.jit(trainer.batched_epoch)
+    for _ in range(2):
+        batched, bm = vepoch(batched)
+        outs = [single_epoch(s) for s in singles]
+        singles = [o[0] for o in outs]
+        for i, (_, sm) in enumerate(outs):
+            for name, value in sm.items():
+                np.testing.assert_allclose(np.asarray(bm[name])[i], np.asarray(value), rtol=2e-3, atol=2e-3, err_msg=name)
+    assert int(bm["model_trainings"][0]) >= 2 and int(bm["update_steps"][0]) == 60  # every step of epoch 2 learned

@@ -62,6 +62,7 @@ def test_an_epoch_acts_stores_and_learns(jitted):
     assert np.isfinite(float(m2["critic_loss"])) and np.isfinite(float(m2["mean_reward"]))
 
 
+@pytest.mark.slow  # covered in the default run on the toy env (test_evaluation.py)
 def test_batched_epoch_over_seeds_equals_separate_runs(jitted, trainer):
     init, epoch = jitted
     keys = jnp.stack([jax.random.key(1), jax.random.key(2)])
