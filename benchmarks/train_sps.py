@@ -25,27 +25,28 @@ import numpy as np  # noqa: E402
 
 from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
 from ipk_jax.agents.ipk import ZetaParams  # noqa: E402
-from ipk_jax.agents.sac import SACConfig  # noqa: E402
-from ipk_jax.algos.ipk import IPKAlgo, IPKConfig  # noqa: E402
+from ipk_jax.algos.factory import make_algo  # noqa: E402
 from ipk_jax.algos.mbpo import MBPOConfig  # noqa: E402
 from ipk_jax.algos.sac import SACAlgoConfig  # noqa: E402
-from ipk_jax.envs import ContinuumEnv, EnvConfig  # noqa: E402
+from ipk_jax.envs import ContinuumEnv  # noqa: E402
+from ipk_jax.train import SimCommand  # noqa: E402
 from ipk_jax.trainer import TrainConfig, Trainer  # noqa: E402
 
 TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))  # the simulator's calibrated prior
 
 
 def make_trainer(args) -> Trainer:
-    env = ContinuumEnv(EnvConfig())
-    algo = IPKAlgo(
-        SACConfig(),
-        SACAlgoConfig(replay_capacity=100_000, initial_exploration=args.explore, learning_starts=args.explore,
-                      updates_per_step=args.updates),
-        EnsembleConfig(max_epochs=args.model_epochs),
-        MBPOConfig(model_train_freq=args.model_freq, rollout_batch=args.rollout_batch, epoch_length=args.steps),
-        IPKConfig(), TABLE, env.obs_size, env.action_size,
+    """IPK-MBPO through the one factory, as `train sim` builds it, at the benchmark's sizes."""
+    cmd = SimCommand(
+        algo="ipk",
+        sac_algo=SACAlgoConfig(replay_capacity=100_000, initial_exploration=args.explore,
+                               learning_starts=args.explore, updates_per_step=args.updates),
+        ensemble=EnsembleConfig(max_epochs=args.model_epochs),
+        mbpo=MBPOConfig(model_train_freq=args.model_freq, rollout_batch=args.rollout_batch),
+        train=TrainConfig(steps_per_epoch=args.steps, num_envs=1, eval_episodes=0),
     )
-    return Trainer(env, algo, TrainConfig(steps_per_epoch=args.steps, num_envs=1, eval_episodes=0))
+    env = ContinuumEnv(cmd.env)
+    return Trainer(env, make_algo(cmd, env.obs_size, env.action_size, TABLE), cmd.train)
 
 
 def time_epochs(init, epoch, args_init) -> dict:
