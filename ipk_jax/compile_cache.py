@@ -24,8 +24,11 @@ def configure_xla_flags(fast_compile: bool | None = None) -> None:
     The fusion emitters of XLA:CPU compile the MJX step far more slowly (and batched MJX
     programs sometimes not in minutes); the classic emitters are used instead. `fast_compile`
     also turns LLVM's optimisations off: the env step then compiles in about 60% of the time and
-    runs about 10% slower, the better trade for tests and short runs. None reads the environment
-    variable IPK_JAX_FAST_COMPILE (1 to turn it on).
+    runs about 10% slower, the better trade for tests. Not for training runs: a SAC run on the
+    CPU compiled this way went NaN within its first 400 updates where the same run compiled
+    normally learned (`IPK_JAX_FAST_COMPILE=1 python experiments/compare.py --variants sac
+    --epochs 1 --seeds 1 --prior experiments/results/prior.json --out /tmp/x`). None reads the
+    environment variable IPK_JAX_FAST_COMPILE (1 to turn it on).
     """
     if fast_compile is None:
         fast_compile = os.environ.get("IPK_JAX_FAST_COMPILE", "0") == "1"
