@@ -137,3 +137,37 @@ def test_with_a_flat_critic_the_actor_moves_towards_g_bas():
     for i in range(20):
         plain, _ = sac_lib.update(SAC, plain, batch, jax.random.key(10 + i))
     assert distance(moved) < 0.5 * start and distance(moved) < 0.5 * distance(plain)
+
+
+def test_rollouts_follow_the_fused_controller():
+    """IPK's model rollouts act with the controller the robot executes (SPEC §6.3): at ζ_bas = 0 it
+    is the actor's own sample, at ζ_bas = 1 a draw from G_bas."""
+    algo = ipk_algo(ipk=dataclasses.replace(SimCommand().ipk, var_floor=1e-8))
+    state = algo.init(jax.random.key(0)).replace(mu_hat=jnp.array([0.1, -0.2, 0.05, 0.3]))
+    obs = jnp.array([[10.0, -4.0, 0, 0, 0, 0, 0], [-3.0, 20.0, 1, 0.2, 0, 0, 0]])
+    key = jax.random.key(5)
+    actor_only = state.replace(zeta=state.zeta.replace(zeta=jnp.float32(0.0)))
+    np.testing.assert_array_equal(np.asarray(algo.fused_policy(actor_only, obs, key)),
+                                  np.asarray(algo.base.sac.act(state.sac.actor_params, obs, jax.random.split(key)[1])[0]))
+    prior_only = state.replace(zeta=state.zeta.replace(zeta=jnp.float32(1.0)))
+    action = np.asarray(algo.fused_policy(prior_only, obs, key))
+    for row in range(2):  # one of the basic controller's motor choices, corrected by μ̂, squashed
+        options = [np.tanh(np.asarray(basic_action_with(state.table, obs[row], m)) * (1 + np.asarray(state.mu_hat)))
+                   for m in motor_choices(TABLE)[0]]
+        assert min(np.abs(action[row] - o).max() for o in options) < 1e-3
+    assert algo.config.rollout_policy == "fused"
+
+
+def test_stored_kl_is_an_ablation_and_update_mode_stores_the_real_reward():
+    obs = jnp.array([[10.0, -4.0, 0, 0, 0, 0, 0], [-3.0, 20.0, 1, 0.2, 0, 0, 0]])
+    transition = {"obs": obs, "action": jnp.zeros((2, 4)), "reward": jnp.array([1.0, -2.0]), "next_obs": obs,
+                  "done": jnp.zeros(2), "moved_on": jnp.zeros(2),
+                  "extras": {"a_bas": jnp.zeros((2, 4)), "a_mbpo": jnp.full((2, 4), 0.3), "kl": jnp.array([4.0, 0.5])}}
+    for mode in ("update", "stored"):
+        algo = ipk_algo(ipk=dataclasses.replace(SimCommand().ipk, kl_mode=mode))
+        state = algo.init(jax.random.key(0))
+        rows = algo._tuples(state, transition, jax.random.key(1), jnp.bool_(False))  # after exploration
+        expected = (transition["reward"] if mode == "update" else
+                    ipk_lib.shaped_reward(transition["reward"], transition["extras"]["kl"], state.zeta.zeta,
+                                          state.zeta_params.d0))
+        np.testing.assert_allclose(np.asarray(rows["r_mbpo"]), np.asarray(expected), rtol=1e-6)
