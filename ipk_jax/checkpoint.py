@@ -4,10 +4,19 @@ Layout of `directory` (one writer per directory is assumed):
 
     <step>/            a committed checkpoint; the name is the step as a decimal integer
         state/         orbax StandardCheckpointer output: a flat dict {"000000": array, ...}
-        manifest.json  per leaf: tree path, shape, dtype, key impl; lets restore explain mismatches
+        manifest.json  per leaf: tree path, shape, dtype, key impl and the SHA-256 of its bytes;
+                       lets restore explain mismatches and verify every array it reads
         metadata.json  the caller's metadata (epoch, env steps, config hash, ...)
-        COMMITTED      written last; a `<step>/` without it is never used
+        COMMITTED      written last: JSON with the step and the SHA-256 of manifest.json and
+                       metadata.json; a `<step>/` without it is never used
     tmp-<step>-<pid>/  a checkpoint being written; renamed to `<step>/` with os.replace when complete
+
+Verified restore: a step whose COMMITTED, manifest or metadata does not match its checksum, whose
+files are missing or unreadable, or whose arrays do not hash to the manifest's checksums is damaged.
+`restore` without an explicit step skips damaged steps (printing one line naming each, on stderr)
+and uses the newest intact one; when none is intact it raises CheckpointCorruptError listing why.
+Checkpoints of format 1 (written before checksums existed) are restored with a warning that they
+cannot be verified.
 
 Why not hand the pytree to orbax as is: orbax cannot save typed keys (`key<fry>`) or zero-size arrays,
 and its own errors on a structure mismatch do not say which leaf differs. So the pytree is flattened
@@ -17,10 +26,12 @@ against the template before orbax reads anything.
 from __future__ import annotations
 
 import datetime as _dt
+import hashlib
 import json
 import os
 import pathlib
 import shutil
+import sys
 from typing import Any
 
 import jax
@@ -31,7 +42,8 @@ from ipk_jax.rundir import atomic_write_text, to_jsonable
 
 PyTree = Any
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+_UNVERIFIED_FORMATS = (1,)  # no checksums: restored with a warning
 _STATE = "state"
 _MANIFEST = "manifest.json"
 _METADATA = "metadata.json"
@@ -45,6 +57,21 @@ class CheckpointNotFoundError(FileNotFoundError):
 
 class CheckpointMismatchError(ValueError):
     """The template's tree structure, shapes or dtypes differ from the saved checkpoint's."""
+
+
+class CheckpointCorruptError(RuntimeError):
+    """A checkpoint step is damaged (a checksum differs, a file is missing, truncated or unreadable),
+    or, from `restore` without a step, no step in the directory is intact."""
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def array_sha256(value: np.ndarray) -> str:
+    """SHA-256 of an array's bytes in C order (shape and dtype are checked separately)."""
+    flat = np.ascontiguousarray(value).reshape(-1)
+    return hashlib.sha256(flat.view(np.uint8).data).hexdigest()
 
 
 # --------------------------------------------------------------------------------------------
@@ -243,6 +270,7 @@ def save(
             "stored_shape": list(host.shape),
             "stored_dtype": str(host.dtype),
             "stored": host.size > 0,  # orbax refuses zero-size arrays; the manifest describes them
+            "sha256": array_sha256(host),
         })
         if host.size > 0:
             arrays[_leaf_name(i)] = host
@@ -265,9 +293,12 @@ def save(
                 checkpointer.save(tmp / _STATE, args=ocp.args.StandardSave(arrays))
             finally:
                 checkpointer.close()
-        atomic_write_text(tmp / _MANIFEST, json.dumps(manifest, indent=1) + "\n")
+        manifest_text = json.dumps(manifest, indent=1) + "\n"
+        atomic_write_text(tmp / _MANIFEST, manifest_text)
         atomic_write_text(tmp / _METADATA, metadata_text)
-        atomic_write_text(tmp / _COMMITTED, f"{step}\n")
+        committed = {"step": step, "manifest_sha256": _sha256(manifest_text.encode("utf-8")),
+                     "metadata_sha256": _sha256(metadata_text.encode("utf-8"))}
+        atomic_write_text(tmp / _COMMITTED, json.dumps(committed) + "\n")
         _fsync_tree(tmp)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -286,56 +317,188 @@ def save(
     return final
 
 
-def read_metadata(directory: str | os.PathLike, step: int | None = None) -> dict:
-    """The metadata saved with `step` (default: the latest), without reading any arrays."""
-    directory = pathlib.Path(directory)
+# --------------------------------------------------------------------------------------------
+# verification
+
+
+def _damaged(directory: pathlib.Path, step: int, reason: str) -> CheckpointCorruptError:
+    return CheckpointCorruptError(f"checkpoint step {step} in {directory} is damaged: {reason}")
+
+
+def _read_file(folder: pathlib.Path, name: str, directory: pathlib.Path, step: int) -> bytes:
+    try:
+        return (folder / name).read_bytes()
+    except OSError as err:
+        raise _damaged(directory, step, f"{name} unreadable ({type(err).__name__}: {err.strerror or err})") from None
+
+
+def _parse_json(data: bytes, name: str, directory: pathlib.Path, step: int) -> Any:
+    try:
+        return json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as err:
+        raise _damaged(directory, step, f"{name} is not valid JSON ({err})") from None
+
+
+def _read_step_files(directory: pathlib.Path, step: int) -> tuple[dict, dict, bool]:
+    """(manifest, metadata, verified) of a committed step, their checksums checked.
+
+    `verified` is False for a format-1 checkpoint (no checksums). Raises CheckpointCorruptError."""
+    folder = _step_dir(directory, step)
+    committed_bytes = _read_file(folder, _COMMITTED, directory, step)
+    manifest_bytes = _read_file(folder, _MANIFEST, directory, step)
+    metadata_bytes = _read_file(folder, _METADATA, directory, step)
+    committed_text = committed_bytes.decode("utf-8", errors="replace").strip()
+    if committed_text == str(step):  # format 1: COMMITTED held the step only
+        committed = None
+    else:
+        committed = _parse_json(committed_bytes, _COMMITTED, directory, step)
+        if not isinstance(committed, dict) or committed.get("step") != step:
+            raise _damaged(directory, step, f"{_COMMITTED} does not name step {step}")
+        for name, data, key in ((_MANIFEST, manifest_bytes, "manifest_sha256"),
+                                (_METADATA, metadata_bytes, "metadata_sha256")):
+            if committed.get(key) != _sha256(data):
+                raise _damaged(directory, step, f"{name} does not match its checksum in {_COMMITTED}")
+    manifest = _parse_json(manifest_bytes, _MANIFEST, directory, step)
+    metadata = _parse_json(metadata_bytes, _METADATA, directory, step)
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("leaves"), list):
+        raise _damaged(directory, step, f"{_MANIFEST} has no leaf list")
+    version = manifest.get("format_version")
+    if committed is None:
+        if version not in _UNVERIFIED_FORMATS:
+            raise _damaged(directory, step, f"{_COMMITTED} holds no checksums but {_MANIFEST} says format {version}")
+        return manifest, metadata, False
+    if version != FORMAT_VERSION:  # the checksum matched: a real format difference, not damage
+        raise CheckpointMismatchError(
+            f"checkpoint {folder} has format {version}, expected {FORMAT_VERSION}"
+        )
+    return manifest, metadata, True
+
+
+def _load_arrays(directory: pathlib.Path, step: int, entries: list[dict], verified: bool) -> list[np.ndarray]:
+    """The stored arrays of a step as numpy (zeros for zero-size leaves), each checked against its
+    checksum when `verified`. Raises CheckpointCorruptError naming the leaf or the failure."""
+    import orbax.checkpoint as ocp
+
+    folder = _step_dir(directory, step)
+    try:
+        abstract = {  # what orbax stored: numpy arrays, raw key data for keys
+            _leaf_name(i): jax.ShapeDtypeStruct(tuple(e["stored_shape"]), jnp.dtype(e["stored_dtype"]))
+            for i, e in enumerate(entries)
+            if e["stored"]
+        }
+    except (KeyError, TypeError) as err:
+        raise _damaged(directory, step, f"{_MANIFEST} entry lacks a field ({err})") from None
+    loaded: dict[str, Any] = {}
+    if abstract:
+        if not (folder / _STATE).is_dir():
+            raise _damaged(directory, step, f"{_STATE}/ is missing")
+        checkpointer = ocp.Checkpointer(ocp.StandardCheckpointHandler())
+        try:
+            loaded = checkpointer.restore(folder / _STATE, args=ocp.args.StandardRestore(abstract))
+        except Exception as err:  # noqa: BLE001  truncated or garbled files fail in many ways inside orbax
+            text = " ".join(str(err).split())
+            raise _damaged(directory, step, f"{_STATE}/ unreadable ({type(err).__name__}: {text[:300]})") from None
+        finally:
+            checkpointer.close()
+    values = []
+    for i, entry in enumerate(entries):
+        if entry["stored"]:
+            if _leaf_name(i) not in loaded:
+                raise _damaged(directory, step, f"{_STATE}/ lacks leaf {entry['path'] or '<root>'}")
+            value = np.asarray(loaded[_leaf_name(i)])
+        else:
+            value = np.zeros(entry["stored_shape"], dtype=jnp.dtype(entry["stored_dtype"]))
+        if list(value.shape) != list(entry["stored_shape"]) or str(value.dtype) != entry["stored_dtype"]:
+            raise _damaged(directory, step, f"leaf {entry['path'] or '<root>'} came back as {value.dtype}{list(value.shape)}")
+        if verified and array_sha256(value) != entry.get("sha256"):
+            raise _damaged(directory, step, f"leaf {entry['path'] or '<root>'} does not match its checksum")
+        values.append(value)
+    return values
+
+
+def verify(directory: str | os.PathLike, step: int | None = None) -> dict:
+    """Check one step (default: the latest) completely, arrays included, without a template;
+    return its metadata. Raises CheckpointNotFoundError, or CheckpointCorruptError naming the
+    damage (a format-1 step, which has no checksums, is refused as unverifiable)."""
+    directory = pathlib.Path(directory).absolute()
     step = _resolve_step(directory, step)
-    return json.loads((_step_dir(directory, step) / _METADATA).read_text(encoding="utf-8"))
+    manifest, metadata, verified = _read_step_files(directory, step)
+    if not verified:
+        raise _damaged(directory, step, "format 1 has no checksums; it cannot be verified")
+    _load_arrays(directory, step, manifest["leaves"], verified)
+    return metadata
+
+
+def intact_steps(directory: str | os.PathLike) -> list[int]:
+    """Committed steps that pass `verify`, oldest first (reads every array: for tests and tools)."""
+    out = []
+    for step in all_steps(directory):
+        try:
+            verify(directory, step)
+        except CheckpointCorruptError:
+            continue
+        out.append(step)
+    return out
+
+
+def _newest_first(directory: pathlib.Path, step: int | None, attempt):
+    """`attempt(step)` for `step`, or (step None) for each committed step from the newest down
+    until one is not damaged; damaged steps are reported on stderr. Raises CheckpointNotFoundError
+    when there is no committed step, CheckpointCorruptError when every one is damaged."""
+    if step is not None:
+        return attempt(_resolve_step(directory, step))
+    steps = all_steps(directory)
+    if not steps:
+        raise CheckpointNotFoundError(f"no complete checkpoint in {directory}")
+    damaged = []
+    for candidate in reversed(steps):
+        try:
+            result = attempt(candidate)
+        except CheckpointCorruptError as err:
+            damaged.append(str(err))
+            print(f"warning: {err}; skipped", file=sys.stderr, flush=True)
+            continue
+        if damaged:
+            print(f"warning: using checkpoint step {candidate}, the newest intact one in {directory}",
+                  file=sys.stderr, flush=True)
+        return result
+    raise CheckpointCorruptError(
+        f"no intact checkpoint in {directory}; every step is damaged:\n  " + "\n  ".join(damaged)
+    )
+
+
+def read_metadata(directory: str | os.PathLike, step: int | None = None) -> dict:
+    """The metadata saved with `step` (default: the latest whose files are intact), its checksum
+    checked, without reading any arrays."""
+    directory = pathlib.Path(directory).absolute()
+    return _newest_first(directory, step, lambda s: _read_step_files(directory, s)[1])
 
 
 def restore(
     directory: str | os.PathLike, template: PyTree, step: int | None = None
 ) -> tuple[PyTree, dict]:
-    """Load checkpoint `step` (default: the latest) into the structure of `template`.
+    """Load checkpoint `step` (default: the newest intact one) into the structure of `template`.
 
     `template` is a concrete or abstract (`jax.eval_shape`) pytree of the same structure, e.g. a
     freshly initialised state; its shapes and dtypes must match exactly (no silent casts, so the
     result is bit-identical to what was saved). Typed keys come back as typed keys of the saved impl.
-    Returns (state, metadata). Raises CheckpointNotFoundError or CheckpointMismatchError.
+    Every array is checked against the checksum saved with it. Without `step`, a damaged step is
+    skipped with a warning on stderr naming it, and the next older one is tried.
+    Returns (state, metadata). Raises CheckpointNotFoundError, CheckpointMismatchError, or
+    CheckpointCorruptError (the requested step, or every step, is damaged).
     """
-    import orbax.checkpoint as ocp
-
     directory = pathlib.Path(directory).absolute()
-    step = _resolve_step(directory, step)
-    folder = _step_dir(directory, step)
-    manifest = json.loads((folder / _MANIFEST).read_text(encoding="utf-8"))
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise CheckpointMismatchError(
-            f"checkpoint {folder} has format {manifest.get('format_version')}, expected {FORMAT_VERSION}"
-        )
-    entries = manifest["leaves"]
     paths, leaves, treedef = _flatten(template)
-    _check_template(entries, paths, leaves, step)
 
-    abstract = {  # what orbax stored: numpy arrays, raw key data for keys
-        _leaf_name(i): jax.ShapeDtypeStruct(tuple(e["stored_shape"]), jnp.dtype(e["stored_dtype"]))
-        for i, e in enumerate(entries)
-        if e["stored"]
-    }
-    loaded: dict[str, np.ndarray] = {}
-    if abstract:
-        checkpointer = ocp.Checkpointer(ocp.StandardCheckpointHandler())
-        try:
-            loaded = checkpointer.restore(folder / _STATE, args=ocp.args.StandardRestore(abstract))
-        finally:
-            checkpointer.close()
+    def attempt(step: int):
+        manifest, metadata, verified = _read_step_files(directory, step)
+        if not verified:
+            print(f"warning: checkpoint step {step} in {directory} is format 1 (no checksums); "
+                  "restored without verification", file=sys.stderr, flush=True)
+        entries = manifest["leaves"]
+        _check_template(entries, paths, leaves, step)
+        values = _load_arrays(directory, step, entries, verified)
+        out = [_from_host(value, entry, leaf) for value, entry, leaf in zip(values, entries, leaves)]
+        return jax.tree_util.tree_unflatten(treedef, out), metadata
 
-    out = []
-    for i, (entry, leaf) in enumerate(zip(entries, leaves)):
-        if entry["stored"]:
-            value = np.asarray(loaded[_leaf_name(i)])
-        else:
-            value = np.zeros(entry["stored_shape"], dtype=jnp.dtype(entry["stored_dtype"]))
-        out.append(_from_host(value, entry, leaf))
-    metadata = json.loads((folder / _METADATA).read_text(encoding="utf-8"))
-    return jax.tree_util.tree_unflatten(treedef, out), metadata
+    return _newest_first(directory, step, attempt)

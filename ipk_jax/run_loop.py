@@ -18,7 +18,7 @@ CHECKPOINTS = "checkpoints"
 
 
 class TrainingDiverged(RuntimeError):
-    """A loss or a parameter became NaN/Inf; the last good checkpoint has been saved."""
+    """A loss or a parameter became NaN/Inf; the last good checkpoint is the newest one on disk."""
 
 
 def first_nonfinite(tree: Any, prefix: str = "") -> str | None:
@@ -81,8 +81,10 @@ def run_epochs(
 ) -> Any:
     """Run (or continue) `epochs` epochs, logging each and checkpointing after each.
 
-    Stops with `TrainingDiverged` on a NaN/Inf loss or parameter, after saving the last good
-    state; on Ctrl-C saves the last completed epoch and returns it.
+    Stops with `TrainingDiverged` on a NaN/Inf loss or parameter; the last good state is the
+    checkpoint already on disk (every finished epoch is saved, a resumed state was verified on
+    restore), so nothing is saved then and that checkpoint is never overwritten. On Ctrl-C returns
+    the last completed epoch (saved already; only a fresh state with no epoch yet is saved).
     """
     from tqdm import tqdm
 
@@ -96,6 +98,10 @@ def run_epochs(
     state = jax.device_put(runner.init(jax.random.key(seed)), jax.devices()[0])
     if resume:
         state, _ = checkpoint.restore(ckpt_dir, state)
+        problem = first_nonfinite(runner.params_of(state), "params")
+        if problem:  # saved so by an older version; resuming would only stop again
+            raise TrainingDiverged(f"{problem} is NaN/Inf in the checkpoint of epoch {runner.epoch_of(state)} "
+                                   f"restored from {ckpt_dir}; not resuming from it")
     start_epoch = runner.epoch_of(state)
     # On resume, rows logged after the checkpoint (an epoch cut short by a crash) are dropped.
     logger = MetricsLogger(run_dir.path, resume=resume, resume_step=runner.env_steps_of(state) if resume else None)
@@ -103,6 +109,10 @@ def run_epochs(
     bar = tqdm(total=epochs * runner.steps_per_epoch, initial=start_epoch * runner.steps_per_epoch,
                disable=not progress, unit="step", desc=desc, dynamic_ncols=True)
     good = state
+    # Whether `good` is a checkpoint on disk: a restored state was verified against its checksums,
+    # and every finished epoch is saved before it becomes `good`. Such a state is never re-saved
+    # (re-saving would replace the verified files with a copy of what is in memory).
+    good_on_disk = resume
     try:
         for epoch in range(start_epoch, epochs):
             t0 = time.perf_counter()
@@ -111,25 +121,24 @@ def run_epochs(
             elapsed = time.perf_counter() - t0
             problem = bad_metric(metrics, runner.loss_names) or first_nonfinite(runner.params_of(state), "params")
             if problem:
-                path = save(good)
-                raise TrainingDiverged(
-                    f"{problem} became NaN/Inf in epoch {epoch + 1}; stopped, last good state (epoch "
-                    f"{runner.epoch_of(good)}) saved at {path}"
-                )
+                where = (f"last good state (epoch {runner.epoch_of(good)}) is the checkpoint "
+                         f"{ckpt_dir / str(runner.epoch_of(good))}" if good_on_disk
+                         else "no epoch finished before it, nothing saved")
+                raise TrainingDiverged(f"{problem} became NaN/Inf in epoch {epoch + 1}; stopped, {where}")
             if runner.evaluate is not None:
                 metrics.update(host_scalars(jax.device_get(runner.evaluate(state, jax.random.fold_in(eval_key_root, epoch)))))
             metrics["steps_per_s"] = runner.steps_per_epoch / elapsed
             metrics["epoch_seconds"] = elapsed
             logger.log(metrics)
             save(state)
-            good = state
+            good, good_on_disk = state, True
             bar.update(runner.steps_per_epoch)
             shown = {k: metrics[k] for k in ("train_return", "eval_return") if k in metrics}
             bar.set_postfix({**{k: f"{v:.1f}" for k, v in shown.items()}, "sps": f"{metrics['steps_per_s']:.0f}"})
             plot_curves(logger.csv_path, run_dir.path / "returns.png", x="env_steps",
                         ys=tuple(y for y in plot_ys if y in metrics), title=desc)
     except KeyboardInterrupt:
-        path = save(good)
+        path = ckpt_dir / str(runner.epoch_of(good)) if good_on_disk else save(good)
         print(f"\ninterrupted: saved epoch {runner.epoch_of(good)} at {path}; continue with --resume {run_dir.path}")
         return good
     finally:

@@ -26,11 +26,61 @@ def _agree(section: str, field: str, value, source: str, expected):
     return value
 
 
+LEARNED = ("sac", "mbpo", "ipk")  # the algorithms with a SAC learner and a replay buffer
+
+
+class SettingsWarning(UserWarning):
+    """Settings that are allowed but make part of a run do nothing."""
+
+
+def total_env_steps(cmd: Any) -> int | None:
+    """Env steps a run of `cmd` takes at most: epochs x steps per epoch, or (the robot) episodes x
+    task length; None where the command has neither."""
+    train = getattr(cmd, "train", None)
+    if train is not None and hasattr(train, "epochs") and hasattr(train, "steps_per_epoch"):
+        return int(train.epochs) * int(train.steps_per_epoch)
+    env = getattr(cmd, "env", None)
+    if hasattr(cmd, "episodes") and isinstance(env, EnvConfig):
+        return int(cmd.episodes) * int(env.task_length)
+    return None
+
+
+def check(cmd: Any) -> None:
+    """The rules that join fields of different configs (each config checks its own fields).
+
+    Raises ValueError naming the fields and what is allowed; warns (SettingsWarning) where a
+    setting is allowed but makes part of the run do nothing."""
+    algo = getattr(cmd, "algo", None)
+    sac, sac_algo = getattr(cmd, "sac", None), getattr(cmd, "sac_algo", None)
+    if algo in LEARNED and sac is not None and sac_algo is not None:
+        if sac_algo.replay_capacity < sac.batch_size:
+            raise ValueError(
+                f"sac_algo.replay_capacity={sac_algo.replay_capacity} is below sac.batch_size={sac.batch_size}: "
+                f"the buffer never holds a batch, so no update would run; sac_algo.replay_capacity must be "
+                f">= sac.batch_size")
+        total = total_env_steps(cmd)
+        if total is not None and sac_algo.learning_starts >= total:
+            import warnings
+
+            warnings.warn(
+                f"sac_algo.learning_starts={sac_algo.learning_starts} >= the run's {total} env steps: "
+                f"no gradient update will run (lower sac_algo.learning_starts or train longer)",
+                SettingsWarning, stacklevel=3)
+    ipk = getattr(cmd, "ipk", None)
+    zeta = getattr(ipk, "zeta", None)
+    if algo == "ipk" and zeta is not None and not zeta.d0 < 0:
+        raise ValueError(
+            f"ipk.zeta.d0={zeta.d0!r} must be < 0: the KL is >= 0, so with D0 >= 0 the dual step "
+            f"zeta_lr*(KL + D0) is never negative and zeta_bas can only grow (the paper uses -1.5)")
+
+
 def derive(cmd: Any) -> Any:
-    """`cmd` with every derived value filled from its source (idempotent).
+    """`cmd` with every derived value filled from its source (idempotent), its cross-field rules
+    checked (`check`).
 
     `cmd` is any command dataclass with some of the fields env (an EnvConfig, or a gymnasium id),
     train, mbpo, ipk; the others are left as they are."""
+    check(cmd)
     changes = {}
     sim_env = getattr(cmd, "env", None) if isinstance(getattr(cmd, "env", None), EnvConfig) else None
     mbpo = getattr(cmd, "mbpo", None)

@@ -1,0 +1,279 @@
+"""Fault injection: damaged checkpoints, the NaN stop on a resumed run, settings that would do
+nothing, two writers on one run directory, names that would leave --run.root, the firmware and
+the detector on bad input. Everything here is cheap: small pytrees, a fake epoch runner, CLI
+validation that stops before anything compiles."""
+from __future__ import annotations
+
+import hashlib
+import json
+import pathlib
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ipk_jax import checkpoint as ckpt
+from ipk_jax.run_loop import CHECKPOINTS, EpochRunner, TrainingDiverged, run_epochs
+from ipk_jax.rundir import RunDir
+
+
+# ------------------------------------------------------------------------------ checkpoints
+
+
+def small_state(seed: int = 0) -> dict:
+    k1, k2 = jax.random.split(jax.random.key(seed))
+    return {
+        "w": jax.random.normal(k1, (32, 32), jnp.float32),  # incompressible: a flipped bit stays a value
+        "key": k2,
+        "count": jnp.int32(seed),
+        "empty": jnp.zeros((0, 2), jnp.float32),
+    }
+
+
+def two_steps(directory: pathlib.Path) -> None:
+    ckpt.save(directory, 1, small_state(1), {"epoch": 1})
+    ckpt.save(directory, 2, small_state(2), {"epoch": 2})
+
+
+def data_file(step_dir: pathlib.Path) -> pathlib.Path:
+    """The largest file under state/: the one that holds the array bytes."""
+    files = [p for p in (step_dir / "state").rglob("*") if p.is_file()]
+    return max(files, key=lambda p: p.stat().st_size)
+
+
+def flip_bit(path: pathlib.Path, at: float = 0.5) -> None:
+    data = bytearray(path.read_bytes())
+    data[int(len(data) * at)] ^= 0x08
+    path.write_bytes(bytes(data))
+
+
+def truncate(path: pathlib.Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 3])
+
+
+FAULTS = {
+    # name: (damage, words the message must contain)
+    "bit flip in the data file": (lambda d: flip_bit(data_file(d)), "does not match its checksum"),
+    "truncated data file": (lambda d: truncate(data_file(d)), "state/ unreadable"),
+    "bit flip in manifest.json": (lambda d: flip_bit(d / "manifest.json"), "manifest.json"),
+    "truncated manifest.json": (lambda d: truncate(d / "manifest.json"), "manifest.json"),
+    "bit flip in metadata.json": (lambda d: flip_bit(d / "metadata.json", 0.1), "metadata.json"),
+    "deleted metadata.json": (lambda d: (d / "metadata.json").unlink(), "metadata.json unreadable"),
+    "deleted state/": (lambda d: shutil.rmtree(d / "state"), "state/ is missing"),
+    "garbled COMMITTED": (lambda d: flip_bit(d / "COMMITTED", 0.6), "COMMITTED"),
+}
+
+
+@pytest.mark.parametrize("fault", list(FAULTS))
+def test_damaged_newest_step_falls_back_to_the_previous_one(tmp_path, capsys, fault):
+    two_steps(tmp_path)
+    damage, words = FAULTS[fault]
+    damage(tmp_path / "2")
+    state, meta = ckpt.restore(tmp_path, small_state(9))
+    assert meta == {"epoch": 1}
+    assert np.array_equal(np.asarray(state["w"]), np.asarray(small_state(1)["w"]))
+    err = capsys.readouterr().err
+    assert f"checkpoint step 2 in {tmp_path} is damaged" in err and words in err, err
+    assert "using checkpoint step 1" in err
+    with pytest.raises(ckpt.CheckpointCorruptError, match="step 2"):
+        ckpt.verify(tmp_path, 2)
+    assert ckpt.intact_steps(tmp_path) == [1]
+
+
+def test_flipped_data_bit_is_caught_by_the_checksum_not_by_luck(tmp_path):
+    """Without checksums the flipped file reads back as a different, plausible array."""
+    two_steps(tmp_path)
+    flip_bit(data_file(tmp_path / "2"))
+    manifest = json.loads((tmp_path / "2" / "manifest.json").read_text())
+    values = ckpt._load_arrays(tmp_path, 2, manifest["leaves"], verified=False)  # orbax alone
+    assert not np.array_equal(values[0], np.asarray(small_state(2)["w"]))  # silently wrong
+    with pytest.raises(ckpt.CheckpointCorruptError, match=r"leaf \['w'\] does not match its checksum"):
+        ckpt._load_arrays(tmp_path, 2, manifest["leaves"], verified=True)
+
+
+def test_every_step_damaged_is_a_clear_error(tmp_path, capsys):
+    two_steps(tmp_path)
+    flip_bit(data_file(tmp_path / "2"))
+    (tmp_path / "1" / "metadata.json").unlink()
+    with pytest.raises(ckpt.CheckpointCorruptError, match="no intact checkpoint") as info:
+        ckpt.restore(tmp_path, small_state())
+    assert "step 2" in str(info.value) and "step 1" in str(info.value)
+
+
+def test_a_requested_damaged_step_is_refused_not_replaced(tmp_path):
+    two_steps(tmp_path)
+    truncate(data_file(tmp_path / "1"))
+    with pytest.raises(ckpt.CheckpointCorruptError, match="step 1"):
+        ckpt.restore(tmp_path, small_state(), step=1)
+    assert ckpt.restore(tmp_path, small_state(), step=2)[1] == {"epoch": 2}
+
+
+def test_read_metadata_checks_its_checksum(tmp_path, capsys):
+    two_steps(tmp_path)
+    meta = tmp_path / "2" / "metadata.json"
+    meta.write_text(meta.read_text().replace("2", "7"))  # a plausible edit, still valid JSON
+    assert ckpt.read_metadata(tmp_path) == {"epoch": 1}
+    assert "step 2" in capsys.readouterr().err
+    with pytest.raises(ckpt.CheckpointCorruptError, match="metadata.json does not match"):
+        ckpt.read_metadata(tmp_path, 2)
+
+
+def test_template_mismatch_is_not_mistaken_for_damage(tmp_path):
+    two_steps(tmp_path)
+    with pytest.raises(ckpt.CheckpointMismatchError, match=r"\['w'\]"):
+        ckpt.restore(tmp_path, {**small_state(), "w": jnp.zeros((2, 2))})
+
+
+def test_format_1_checkpoint_restores_with_a_warning(tmp_path, capsys):
+    ckpt.save(tmp_path, 3, small_state(3), {"epoch": 3})
+    folder = tmp_path / "3"
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["format_version"] = 1
+    for entry in manifest["leaves"]:
+        del entry["sha256"]
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    (folder / "COMMITTED").write_text("3\n")
+    state, meta = ckpt.restore(tmp_path, small_state())
+    assert meta == {"epoch": 3} and int(state["count"]) == 3
+    assert "no checksums" in capsys.readouterr().err
+    with pytest.raises(ckpt.CheckpointCorruptError, match="cannot be verified"):
+        ckpt.verify(tmp_path, 3)
+
+
+# ------------------------------------------------------------------ the epoch loop around it
+
+
+def fake_runner(nan_at: int | None = None, interrupt_at: int | None = None) -> EpochRunner:
+    """An epoch runner over a tiny pytree; epoch `nan_at` (1-based) poisons the parameters,
+    epoch `interrupt_at` raises KeyboardInterrupt."""
+
+    def init(key):
+        return {"w": jax.random.normal(key, (8,)), "epoch": jnp.int32(0), "env_steps": jnp.int32(0)}
+
+    def epoch(state):
+        n = int(state["epoch"]) + 1
+        if n == interrupt_at:
+            raise KeyboardInterrupt
+        w = state["w"] * jnp.nan if n == nan_at else state["w"] + 1.0
+        new = {"w": w, "epoch": jnp.int32(n), "env_steps": state["env_steps"] + 10}
+        return new, {"epoch": n, "env_steps": n * 10, "critic_loss": 0.5, "update_steps": 1.0}
+
+    return EpochRunner(init=init, epoch=epoch, evaluate=None, epoch_of=lambda s: int(s["epoch"]),
+                       steps_per_epoch=10, params_of=lambda s: s["w"],
+                       env_steps_of=lambda s: int(s["env_steps"]))
+
+
+def digest(folder: pathlib.Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_nan_stop_does_not_rewrite_the_last_good_checkpoint(tmp_path):
+    run = RunDir(tmp_path / "run")
+    run_epochs(fake_runner(), run, epochs=2, seed=0, progress=False)
+    before = digest(run.path / CHECKPOINTS)
+    with pytest.raises(TrainingDiverged, match=r"params.*epoch 3.*checkpoint .*checkpoints/2"):
+        run_epochs(fake_runner(nan_at=3), run, epochs=4, seed=0, resume=True, progress=False)
+    assert digest(run.path / CHECKPOINTS) == before
+    assert ckpt.intact_steps(run.path / CHECKPOINTS) == [1, 2]
+
+
+def test_resume_past_a_damaged_step_then_nan_leaves_the_intact_step_alone(tmp_path, capsys):
+    run = RunDir(tmp_path / "run")
+    run_epochs(fake_runner(), run, epochs=2, seed=0, progress=False)
+    flip_bit(data_file(run.path / CHECKPOINTS / "2"))
+    intact = digest(run.path / CHECKPOINTS / "1")
+    with pytest.raises(TrainingDiverged, match=r"epoch 2; stopped, last good state \(epoch 1\)"):
+        run_epochs(fake_runner(nan_at=2), run, epochs=3, seed=0, resume=True, progress=False)
+    assert "checkpoint step 2" in capsys.readouterr().err
+    assert digest(run.path / CHECKPOINTS / "1") == intact
+    assert ckpt.intact_steps(run.path / CHECKPOINTS) == [1]
+
+
+def test_resume_past_a_damaged_step_rewrites_it_from_the_intact_one(tmp_path):
+    run = RunDir(tmp_path / "run")
+    run_epochs(fake_runner(), run, epochs=2, seed=0, progress=False)
+    (run.path / CHECKPOINTS / "2" / "metadata.json").unlink()
+    state = run_epochs(fake_runner(), run, epochs=3, seed=0, resume=True, progress=False)
+    assert int(state["epoch"]) == 3 and ckpt.intact_steps(run.path / CHECKPOINTS) == [1, 2, 3]
+    clean = RunDir(tmp_path / "clean")
+    same = run_epochs(fake_runner(), clean, epochs=3, seed=0, progress=False)
+    assert np.array_equal(np.asarray(state["w"]), np.asarray(same["w"]))
+
+
+def test_a_checkpoint_holding_nan_is_not_resumed(tmp_path):
+    run = RunDir(tmp_path / "run")
+    bad = {"w": jnp.full((8,), jnp.nan), "epoch": jnp.int32(1), "env_steps": jnp.int32(10)}
+    ckpt.save(run.path / CHECKPOINTS, 1, bad, {"epoch": 1})  # as an older version's NaN stop saved it
+    with pytest.raises(TrainingDiverged, match=r"params.*NaN/Inf in the checkpoint of epoch 1"):
+        run_epochs(fake_runner(), run, epochs=3, seed=0, resume=True, progress=False)
+
+
+def test_ctrl_c_after_resume_does_not_resave_the_restored_step(tmp_path, capsys):
+    run = RunDir(tmp_path / "run")
+    run_epochs(fake_runner(), run, epochs=2, seed=0, progress=False)
+    before = digest(run.path / CHECKPOINTS)
+    state = run_epochs(fake_runner(interrupt_at=3), run, epochs=4, seed=0, resume=True, progress=False)
+    assert int(state["epoch"]) == 2 and digest(run.path / CHECKPOINTS) == before
+    assert "interrupted: saved epoch 2" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------ settings checked for meaning
+
+
+def cli_error(capsys, *argv) -> str:
+    from ipk_jax.train import main
+
+    with pytest.raises(SystemExit) as info:
+        main(list(argv))
+    assert info.value.code == 2
+    return capsys.readouterr().err
+
+
+def test_replay_capacity_below_batch_size_is_refused(capsys):
+    err = cli_error(capsys, "sim", "--algo", "sac", "--sac.batch-size", "512", "--sac-algo.replay-capacity", "100")
+    assert "sac_algo.replay_capacity=100" in err and "sac.batch_size=512" in err and ">= sac.batch_size" in err
+    err = cli_error(capsys, "gym", "--sac-algo.replay-capacity", "10")
+    assert "sac_algo.replay_capacity=10" in err
+
+
+def test_nonnegative_d0_is_refused(capsys):
+    for d0 in ("0", "0.5"):
+        err = cli_error(capsys, "sim", "--ipk.zeta.d0", d0)
+        assert f"ipk.zeta.d0={float(d0)!r} must be < 0" in err
+
+
+def test_settings_checks_follow_the_algorithm():
+    from ipk_jax.agents.ipk import ZetaConfig
+    from ipk_jax.algos.factory import derive
+    from ipk_jax.algos.ipk import IPKConfig
+    from ipk_jax.algos.sac import SACAlgoConfig
+    from ipk_jax.train import SimCommand
+
+    tiny = SACAlgoConfig(replay_capacity=8)
+    derive(SimCommand(algo="basic", sac_algo=tiny))  # no learner: nothing to refuse
+    with pytest.raises(ValueError, match="replay_capacity"):
+        derive(SimCommand(algo="mbpo", sac_algo=tiny))
+    derive(SimCommand(algo="sac", ipk=IPKConfig(zeta=ZetaConfig(d0=1.0))))  # ipk's settings unused
+    with pytest.raises(ValueError, match="ipk.zeta.d0"):
+        derive(SimCommand(algo="ipk", ipk=IPKConfig(zeta=ZetaConfig(d0=1.0))))
+
+
+def test_learning_starts_beyond_the_run_warns():
+    from ipk_jax.algos.factory import SettingsWarning, derive
+    from ipk_jax.algos.sac import SACAlgoConfig
+    from ipk_jax.robot.loop import RealCommand
+    from ipk_jax.train import SimCommand, TrainConfig
+
+    late = SACAlgoConfig(learning_starts=2000)
+    with pytest.warns(SettingsWarning, match=r"learning_starts=2000 >= the run's 2000 env steps"):
+        derive(SimCommand(algo="sac", sac_algo=late, train=TrainConfig(epochs=2, steps_per_epoch=1000)))
+    with pytest.warns(SettingsWarning, match="900 env steps"):  # the robot: 3 episodes x 300 steps
+        derive(RealCommand(algo="sac", episodes=3, sac_algo=late))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        derive(SimCommand(algo="sac", sac_algo=late, train=TrainConfig(epochs=3, steps_per_epoch=1000)))
