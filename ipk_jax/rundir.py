@@ -8,6 +8,8 @@ import io
 import json
 import os
 import pathlib
+import re
+import shutil
 from typing import Any, Iterable, Mapping
 
 import numpy as np
@@ -38,22 +40,115 @@ def to_jsonable(obj: Any) -> Any:
     return obj
 
 
+LOCK_FILE = ".lock"
+# What a run writes into its directory; `--run.overwrite` removes these (and nothing else).
+RUN_ARTEFACTS = ("config.json", "prior.json", "detector.json", "metrics.csv", "episodes.csv",
+                 "returns.png", "tb", "checkpoints")
+
+
+class RunDirBusy(ValueError):
+    """Another process holds the run directory's lock."""
+
+
+class RunDirNotEmpty(ValueError):
+    """A fresh run was pointed at a directory that already holds files."""
+
+
+def safe_name(name: str) -> str:
+    """`name` as one path component: anything but letters, digits and ._+=- becomes '_', leading
+    and trailing dots and underscores go (so '..' or 'a/../../b' cannot leave the root)."""
+    clean = re.sub(r"[^A-Za-z0-9._+=-]+", "_", str(name)).strip("._")
+    return clean or "run"
+
+
 class RunDir:
-    """One run's output folder."""
+    """One run's output folder.
+
+    `lock()` makes this process its one writer: an exclusive `flock` on `<dir>/.lock` (which
+    names the holder), held until `unlock()`, until this object is garbage-collected, or until
+    the process ends (the kernel drops it then, so a crashed run leaves no stale lock)."""
 
     def __init__(self, path: str | os.PathLike):
         self.path = pathlib.Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
+        self._lock_fd: int | None = None
+        self._finalizer = None
 
     @classmethod
     def create(cls, root: str | os.PathLike, name: str) -> "RunDir":
-        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-        path = pathlib.Path(root) / f"{name}-{stamp}"
+        """A new directory `<root>/<name>-<timestamp>[-n]` (name made safe; never an existing one)."""
+        root = pathlib.Path(root)
+        stem = f"{safe_name(name)}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+        root.mkdir(parents=True, exist_ok=True)
         suffix = 1
-        while path.exists():
-            suffix += 1
-            path = pathlib.Path(root) / f"{name}-{stamp}-{suffix}"
-        return cls(path)
+        while True:
+            path = root / (stem if suffix == 1 else f"{stem}-{suffix}")
+            if path.resolve().parent != root.resolve():  # safe_name makes this impossible; be sure
+                raise ValueError(f"run directory name {name!r} would leave {root}")
+            try:
+                path.mkdir()  # atomic: two processes starting at once get different directories
+            except FileExistsError:
+                suffix += 1
+                continue
+            return cls(path)
+
+    # ---------------------------------------------------------------------------- ownership
+
+    @property
+    def locked(self) -> bool:
+        return self._lock_fd is not None
+
+    def lock(self) -> "RunDir":
+        """Become the directory's one writer, or raise RunDirBusy naming the process that is."""
+        if self._lock_fd is not None:
+            return self
+        import fcntl
+        import socket
+        import weakref
+
+        fd = os.open(self.path / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.pread(fd, 4096, 0).decode("utf-8", errors="replace").strip() or "a process"
+            os.close(fd)
+            raise RunDirBusy(
+                f"run directory {self.path} is in use: {holder} holds {self.path / LOCK_FILE}; "
+                f"wait for it to finish (or stop it), or choose another --run.dir"
+            ) from None
+        os.ftruncate(fd, 0)
+        stamp = _dt.datetime.now().isoformat(timespec="seconds")
+        os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()} since {stamp}\n".encode(), 0)
+        os.fsync(fd)
+        self._lock_fd = fd
+        self._finalizer = weakref.finalize(self, os.close, fd)
+        return self
+
+    def unlock(self) -> None:
+        if self._finalizer is not None:
+            self._finalizer()  # closes the descriptor, which releases the lock
+        self._lock_fd = self._finalizer = None
+
+    def __enter__(self) -> "RunDir":
+        return self.lock()
+
+    def __exit__(self, *exc) -> None:
+        self.unlock()
+
+    def contents(self) -> list[str]:
+        """Names in the directory other than the lock file."""
+        return sorted(p.name for p in self.path.iterdir() if p.name != LOCK_FILE)
+
+    def clear_run(self) -> None:
+        """Remove what an earlier run wrote (RUN_ARTEFACTS); other files are left. Needs the lock."""
+        if not self.locked:
+            raise RuntimeError(f"clearing {self.path} needs its lock")
+        for name in RUN_ARTEFACTS:
+            target = self.path / name
+            if target.is_dir() and not target.is_symlink():
+                shutil.rmtree(target)
+            elif target.exists() or target.is_symlink():
+                target.unlink()
 
     def write_json(self, name: str, obj: Any) -> pathlib.Path:
         target = self.path / name

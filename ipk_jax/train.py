@@ -65,6 +65,9 @@ class RunConfig:
     """Show a progress bar."""
     episodes: int = 3
     """Episodes to run (basic controller only)."""
+    overwrite: bool = False
+    """Let a fresh run use a --run.dir that already holds a run, removing that run's files
+    (config, metrics, TensorBoard events, checkpoints) first. Without it such a directory is refused."""
 
     def __post_init__(self):
         if self.episodes < 1:
@@ -157,9 +160,8 @@ def run_basic(cmd: SimCommand) -> pathlib.Path:
     from ipk_jax.envs import ContinuumEnv
     from ipk_jax.priors import basic_action, calibrate
     from ipk_jax.rollout import EnvRunner, calibration_fns
-    from ipk_jax.rundir import RunDir
 
-    run = RunDir(cmd.run.dir) if cmd.run.dir else RunDir.create(cmd.run.root, f"basic-sim-{cmd.env.mode}")
+    run = opened_run_dir(cmd, f"basic-sim-{cmd.env.mode}")
     run.write_json("config.json", cmd)
     key = jax.random.key(cmd.run.seed)
     calib_key, key = jax.random.split(key)
@@ -191,6 +193,19 @@ def run_basic(cmd: SimCommand) -> pathlib.Path:
     print(f"mean return {returns.mean():.2f} ± {returns.std():.2f}, mean task length {lengths.mean():.1f}")
     print(f"wrote {run.path / 'episodes.csv'}")
     return run.path
+
+
+def opened_run_dir(cmd, name: str):
+    """The command's run directory, locked by this process (see `ipk_jax.run_loop.open_run_dir`);
+    a directory that is busy or (for a fresh run) not empty stops with exit 2 and the reason."""
+    from ipk_jax.run_loop import open_run_dir
+
+    try:
+        return open_run_dir(cmd.run.root, cmd.run.dir, getattr(cmd, "resume", None), name,
+                            overwrite=cmd.run.overwrite)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def make_algo(cmd, obs_size: int, action_size: int, table=None):
@@ -267,13 +282,13 @@ def gym_epoch_runner(cmd: GymCommand):
 
 
 def run_training(cmd) -> pathlib.Path:
-    from ipk_jax.run_loop import open_run_dir, run_epochs
+    from ipk_jax.run_loop import run_epochs
 
     if cmd.resume is not None:
         cmd = resumed_command(cmd)
     sim = isinstance(cmd, SimCommand)
     name = f"{cmd.algo}-sim-{cmd.env.mode}" if sim else f"{cmd.algo}-{cmd.env}"
-    run = open_run_dir(cmd.run.root, cmd.run.dir, cmd.resume, name)
+    run = opened_run_dir(cmd, name)
     run.write_json("config.json", cmd)
     print(f"run directory: {run.path}", flush=True)
     runner = sim_epoch_runner(cmd, run) if sim else gym_epoch_runner(cmd)

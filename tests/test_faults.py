@@ -277,3 +277,111 @@ def test_learning_starts_beyond_the_run_warns():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         derive(SimCommand(algo="sac", sac_algo=late, train=TrainConfig(epochs=3, steps_per_epoch=1000)))
+
+
+# ------------------------------------------------------------------ one owner per run directory
+
+
+HOLD_LOCK = """
+import sys, time
+from ipk_jax.rundir import RunDir
+run = RunDir(sys.argv[1]).lock()  # kept: the lock lives as long as the object
+print("locked", flush=True)
+time.sleep(float(sys.argv[2]))
+"""
+
+
+def hold_in_subprocess(path: pathlib.Path, seconds: float):
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(path), str(seconds)],
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "locked"
+    return proc
+
+
+def test_a_second_process_is_refused_naming_the_holder(tmp_path):
+    from ipk_jax.rundir import RunDirBusy
+
+    run = tmp_path / "run"
+    proc = hold_in_subprocess(run, 30)
+    try:
+        with pytest.raises(RunDirBusy, match=rf"in use: pid {proc.pid} on "):
+            RunDir(run).lock()
+    finally:
+        proc.kill()
+        proc.wait()
+    RunDir(run).lock().unlock()  # the dead holder's lock went with it: no stale lock
+
+
+def test_the_lock_is_held_until_released_or_collected(tmp_path):
+    import gc
+    import os
+
+    from ipk_jax.rundir import RunDirBusy
+
+    first = RunDir(tmp_path).lock()
+    with pytest.raises(RunDirBusy, match=rf"pid {os.getpid()}"):
+        RunDir(tmp_path).lock()
+    first.unlock()
+    second = RunDir(tmp_path).lock()
+    del second
+    gc.collect()
+    with RunDir(tmp_path):
+        pass
+
+
+def old_run(path: pathlib.Path) -> pathlib.Path:
+    run = RunDir(path)
+    run.write_json("config.json", {"algo": "sac"})
+    ckpt.save(path / CHECKPOINTS, 4, small_state(4), {"epoch": 4})
+    (path / "metrics.csv").write_text("epoch,env_steps\n4,40\n")
+    (path / "notes.txt").write_text("mine")
+    return path
+
+
+def test_a_fresh_run_into_a_used_directory_is_refused_or_replaced(tmp_path):
+    from ipk_jax.run_loop import open_run_dir
+    from ipk_jax.rundir import RunDirNotEmpty
+
+    path = old_run(tmp_path / "run")
+    with pytest.raises(RunDirNotEmpty, match=r"not empty \(checkpoints, config.json.*--resume .*--run.overwrite"):
+        open_run_dir(tmp_path, path, None, "sac")
+    assert ckpt.all_steps(path / CHECKPOINTS) == [4]  # refused: nothing touched
+    run = open_run_dir(tmp_path, path, None, "sac", overwrite=True)
+    assert run.locked and run.contents() == ["notes.txt"]  # the old run's files went, others stay
+    run.unlock()
+    resumed = open_run_dir(tmp_path, None, old_run(tmp_path / "other"), "sac")  # --resume is allowed
+    assert resumed.locked and ckpt.all_steps(resumed.path / CHECKPOINTS) == [4]
+    from ipk_jax.rundir import RunDirBusy
+
+    with pytest.raises(RunDirBusy):  # and owned, as a fresh run is
+        open_run_dir(tmp_path, None, resumed.path, "sac")
+
+
+def test_the_cli_refuses_a_used_or_busy_run_dir_before_compiling(tmp_path, capsys):
+    path = old_run(tmp_path / "used")
+    for argv in (["gym", "--run.dir", str(path)], ["sim", "--algo", "basic", "--run.dir", str(path)]):
+        err = cli_error(capsys, *argv)
+        assert f"--run.dir {path} is not empty" in err and "--run.overwrite" in err
+    assert (path / "config.json").read_text() == '{\n  "algo": "sac"\n}\n'  # not rewritten
+    busy = tmp_path / "busy"
+    holder = RunDir(busy).lock()
+    err = cli_error(capsys, "gym", "--run.dir", str(busy))
+    assert "is in use: pid" in err and not (busy / "config.json").exists()
+    holder.unlock()
+
+
+@pytest.mark.parametrize("name", ["sac-../../escaped", "..", "sac-ipk_jax/ContinuumTracking-v0", "/abs/path", "a\\..\\b"])
+def test_run_directory_names_stay_under_the_root(tmp_path, name):
+    root = tmp_path / "runs"
+    run = RunDir.create(root, name)
+    assert run.path.parent == root and run.path.resolve().parent == root.resolve()
+    assert "/" not in run.path.name and not run.path.name.startswith(".")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"]
+
+
+def test_run_directories_created_in_the_same_second_differ(tmp_path):
+    paths = {RunDir.create(tmp_path, "sac-Pendulum-v1").path for _ in range(3)}
+    assert len(paths) == 3
