@@ -385,3 +385,98 @@ def test_run_directory_names_stay_under_the_root(tmp_path, name):
 def test_run_directories_created_in_the_same_second_differ(tmp_path):
     paths = {RunDir.create(tmp_path, "sac-Pendulum-v1").path for _ in range(3)}
     assert len(paths) == 3
+
+
+# ------------------------------------------------------------------ firmware and detection
+
+
+class StubWorld:
+    """What SimFirmware needs of the simulator, without MJX: set-points reached at once."""
+
+    def __init__(self, travel: float = 1.5):
+        from types import SimpleNamespace
+
+        self.env = SimpleNamespace(config=SimpleNamespace(motor_travel=travel))
+        self.setpoint = np.zeros(4)
+        self.drives = 0
+
+    def drive(self, targets):
+        self.setpoint = np.asarray(targets, np.float64).copy()
+        self.drives += 1
+
+    def to_rest(self):
+        pass
+
+
+@pytest.fixture
+def stub_link():
+    from ipk_jax.robot.driver import DriverConfig, MotorDriver
+    from ipk_jax.robot.firmware_sim import SimFirmware
+
+    world = StubWorld()
+    with SimFirmware(world, settle_steps=0) as firmware:
+        with MotorDriver(firmware.port, DriverConfig(min_interval_s=0.0)) as driver:
+            driver.hello()
+            yield world, firmware, driver
+
+
+def test_firmware_refuses_a_replayed_older_set(stub_link):
+    from ipk_jax.robot import protocol
+    from ipk_jax.robot.errors import FirmwareError
+
+    world, firmware, driver = stub_link
+    driver.set([0.1, 0.0, 0.0, 0.0])
+    old = protocol.set_command(driver._seq, [0.1, 0.0, 0.0, 0.0])
+    driver.set([0.2, 0.0, 0.0, 0.0])
+    drives = world.drives
+    with pytest.raises(FirmwareError, match=rf"stale seq {old.seq}: not newer than the last executed {driver._seq}") as err:
+        driver.transact(old)  # the line of two commands ago, sent again
+    assert err.value.code == "SYNTAX"
+    assert world.drives == drives and world.setpoint[0] == pytest.approx(0.2)  # not executed
+    assert firmware.stale_refused == 1 and firmware.log[-1] == "stale"
+    with pytest.raises(FirmwareError, match="stale"):  # ZERO moves the motors too
+        driver.transact(protocol.Command("ZERO", old.seq))
+    # a retransmission of the last command is still answered from the cache, not refused
+    last = protocol.set_command(driver._seq, [0.2, 0.0, 0.0, 0.0])
+    assert driver.transact(last).kind == "ENC" and firmware.log[-1] == "resend"
+    # STOP is always obeyed, whatever its number; ENC only reads
+    assert driver.transact(protocol.Command("STOP", old.seq)).flags & protocol.FLAG_STOPPED
+    assert firmware.stopped
+    driver.zero()
+    assert driver.set([0.3, 0.0, 0.0, 0.0]).positions[0] == pytest.approx(0.3)
+
+
+def test_sequence_numbers_wrap_and_hello_starts_over(stub_link):
+    from ipk_jax.robot.driver import DriverConfig, MotorDriver
+    from ipk_jax.robot.firmware_sim import seq_newer
+
+    assert seq_newer(0, 0xFFFF) and seq_newer(1, 0) and seq_newer(0x7FFF, 0)
+    assert not seq_newer(5, 5) and not seq_newer(0xFFFF, 0) and not seq_newer(0x8000, 0)
+    world, firmware, driver = stub_link
+    driver._seq = 0xFFFC
+    with pytest.raises(Exception, match="stale seq 65533"):  # serially 65533 is before the last (2)
+        driver.set([0.1, 0.0, 0.0, 0.0])
+    assert firmware.stale_refused == 1
+    driver.hello()  # seq 65534: a handshake starts the count over
+    for x in (0.1, 0.2, 0.3, 0.4):  # seq 65535, 0, 1, 2
+        assert driver.set([x, 0.0, 0.0, 0.0]).positions[0] == pytest.approx(x)
+    assert firmware.stale_refused == 1
+    with MotorDriver(firmware.port, DriverConfig(min_interval_s=0.0)) as again:  # a restarted host
+        again._seq = 0x4000  # a count far from the firmware's: its HELLO starts over
+        again.hello()
+        assert again.set([0.5, 0.0, 0.0, 0.0]).positions[0] == pytest.approx(0.5)
+    assert firmware.stale_refused == 1
+
+
+@pytest.mark.parametrize("dtype,words", [(np.float32, r"float32 \(scale 0..1 floats by 255"),
+                                         (np.float64, "float64"), (np.uint16, "uint16"), (bool, "bool")])
+def test_detection_refuses_frames_that_are_not_uint8(dtype, words):
+    from ipk_jax.robot.detection import DetectorConfig, detect
+
+    frame = np.zeros((48, 64, 3), np.uint8)
+    frame[20:30, 30:40] = (0, 0, 255)  # a red square: found as uint8
+    assert detect(frame, DetectorConfig(min_area=10, circularity=0.0, fill=0.0)) is not None
+    converted = frame.astype(dtype) / (255 if np.issubdtype(dtype, np.floating) else 1)
+    converted = converted.astype(dtype)
+    with pytest.raises(ValueError, match=rf"uint8 BGR frame.*got dtype {words}"):
+        detect(converted, DetectorConfig(min_area=10, circularity=0.0, fill=0.0))

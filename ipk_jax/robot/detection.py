@@ -106,10 +106,18 @@ class Detection:
 
 
 def colour_mask(frame_bgr: np.ndarray, config: DetectorConfig) -> np.ndarray:
-    """uint8 mask (255 = target colour) after the opening and closing."""
+    """uint8 mask (255 = target colour) after the opening and closing.
+
+    The frame must be HxWx3 uint8 BGR (0..255): any other dtype is refused, naming it, rather than
+    cast (a float image in 0..1 would become all black, a uint16 one wrap around: the target would
+    silently be "lost")."""
+    frame_bgr = np.asarray(frame_bgr)
+    if frame_bgr.dtype != np.uint8:
+        hint = " (scale 0..1 floats by 255 first)" if np.issubdtype(frame_bgr.dtype, np.floating) else ""
+        raise ValueError(f"expected a uint8 BGR frame (0..255), got dtype {frame_bgr.dtype}{hint}")
     if frame_bgr.ndim != 3 or frame_bgr.shape[2] != 3:
         raise ValueError(f"expected an HxWx3 BGR frame, got shape {frame_bgr.shape}")
-    hsv = cv2.cvtColor(np.ascontiguousarray(frame_bgr, dtype=np.uint8), cv2.COLOR_BGR2HSV)
+    hsv = cv2.cvtColor(np.ascontiguousarray(frame_bgr), cv2.COLOR_BGR2HSV)
     (s_lo, s_hi), (v_lo, v_hi) = config.saturation, config.value
     mask = np.zeros(hsv.shape[:2], np.uint8)
     for lo, hi in zip(config.hue_ranges[::2], config.hue_ranges[1::2]):
@@ -171,8 +179,10 @@ def detect(frame_bgr: np.ndarray, config: DetectorConfig = DetectorConfig(),
            reference_distance: float | None = None) -> Detection | None:
     """The target in a BGR frame, or None when no blob passes the tests.
 
-    `reference_distance` (default `config.reference`) is the distance of h = 0.
+    `reference_distance` (default `config.reference`) is the distance of h = 0. A frame that is
+    not HxWx3 uint8 raises ValueError naming its dtype or shape (see `colour_mask`).
     """
+    frame_bgr = np.asarray(frame_bgr)
     height, width = frame_bgr.shape[:2]
     cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
     for blob in blobs(frame_bgr, config):  # largest first: the first valid one is the largest valid

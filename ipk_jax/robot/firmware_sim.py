@@ -82,6 +82,8 @@ class SimFirmware:
         self.log: list[str] = []  # names of the commands received, in order ("?" for corrupt ones)
         self._rng = np.random.default_rng(self.faults.seed)
         self._last: tuple[str, bytes] | None = None  # (command line, reply) for retransmissions
+        self._last_seq: int | None = None  # sequence number of the last executed command
+        self.stale_refused = 0  # SET/ZERO refused for a sequence number not newer than the last
         self._master = self._slave = None
         self._thread: threading.Thread | None = None
         self._halt = threading.Event()
@@ -216,7 +218,16 @@ class SimFirmware:
         except ValueError as err:
             self.log.append("?")
             return protocol.err_reply(_seq_of(payload), "SYNTAX", str(err)).encode()
+        if command.name in STALE_CHECKED and self._last_seq is not None and not seq_newer(command.seq, self._last_seq):
+            # A replayed or reordered motion command: executing it would move to an old set-point.
+            self.log.append("stale")
+            self.stale_refused += 1
+            return protocol.err_reply(
+                command.seq, "SYNTAX",
+                f"stale seq {command.seq}: not newer than the last executed {self._last_seq}; HELLO starts over",
+            ).encode()
         self.log.append(command.name)
+        self._last_seq = command.seq
         try:
             reply = self._execute(command)
         except Exception as err:  # noqa: BLE001  a firmware bug must not kill the link
@@ -253,6 +264,18 @@ class SimFirmware:
         if np.max(np.abs(self.world.setpoint - self._goal)) <= 1e-6:
             self._goal = None
         return self._encoders(seq)
+
+
+# Commands refused when their sequence number is not newer than the last executed one (modulo
+# the 16-bit wrap): the ones that move the motors. HELLO starts a new session (a host restarts its
+# count), STOP is always obeyed (safety) and ENC changes nothing; each still sets the last number.
+STALE_CHECKED = ("SET", "ZERO")
+
+
+def seq_newer(seq: int, last: int) -> bool:
+    """Whether `seq` comes after `last` in 16-bit serial-number arithmetic (RFC 1982): up to
+    32767 ahead, across the wrap from 65535 to 0."""
+    return 0 < (seq - last) % 0x10000 < 0x8000
 
 
 def _seq_of(payload: str) -> int | None:
