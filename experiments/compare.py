@@ -51,6 +51,7 @@ VARIANTS = {
     "sac_g20": ("sac", {"sac_algo.updates_per_step": 20}),
     "sac_g20_ln": ("sac", {"sac_algo.updates_per_step": 20, "sac.critic_layer_norm": True}),
     "sac_ln": ("sac", {"sac.critic_layer_norm": True}),
+    "sac_torch_init": ("sac", {"sac.weight_init": "torch"}),
     "mbpo": ("mbpo", {}),
     "mbpo_ln": ("mbpo", {"sac.critic_layer_norm": True}),
     "mbpo_g5_ln": ("mbpo", {"sac_algo.updates_per_step": 5, "sac.critic_layer_norm": True}),

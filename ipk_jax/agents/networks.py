@@ -19,8 +19,21 @@ ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
     "silu": nn.silu,
 }
 
+INITS = ("lecun", "torch")
+
 LOG_STD_MIN = -20.0
 LOG_STD_MAX = 2.0
+
+
+def dense(width: int, init: str, fan_in: int, name: str) -> nn.Dense:
+    """A dense layer initialised as flax does ("lecun": normal kernels of variance 1/fan_in, zero
+    bias) or as PyTorch's nn.Linear ("torch": kernel and bias uniform in ±1/√fan_in, a third of the
+    variance), which Stable-Baselines3's SAC uses."""
+    if init == "lecun":
+        return nn.Dense(width, name=name)
+    bound = 1.0 / fan_in**0.5
+    return nn.Dense(width, name=name, kernel_init=nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform"),
+                    bias_init=lambda key, shape, dtype=jnp.float32: jax.random.uniform(key, shape, dtype, -bound, bound))
 
 
 def get_activation(name: str, field: str = "activation") -> Callable[[jax.Array], jax.Array]:
@@ -40,16 +53,17 @@ class MLP(nn.Module):
     out_size: int
     activation: str = "relu"
     layer_norm: bool = False  # LayerNorm before each hidden activation (DroQ, RLPD critics)
+    weight_init: str = "lecun"  # see `dense`
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         act = get_activation(self.activation)
         for i, width in enumerate(self.hidden):
-            x = nn.Dense(width, name=f"hidden_{i}")(x)
+            x = dense(width, self.weight_init, x.shape[-1], f"hidden_{i}")(x)
             if self.layer_norm:
                 x = nn.LayerNorm(name=f"norm_{i}")(x)
             x = act(x)
-        return nn.Dense(self.out_size, name="out")(x)
+        return dense(self.out_size, self.weight_init, x.shape[-1], "out")(x)
 
 
 class GaussianActor(nn.Module):
@@ -65,10 +79,11 @@ class GaussianActor(nn.Module):
     activation: str = "relu"
     log_std_min: float = LOG_STD_MIN
     log_std_max: float = LOG_STD_MAX
+    weight_init: str = "lecun"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        out = MLP(self.hidden, 2 * self.action_size, self.activation, name="trunk")(obs)
+        out = MLP(self.hidden, 2 * self.action_size, self.activation, weight_init=self.weight_init, name="trunk")(obs)
         mean, log_std = jnp.split(out, 2, axis=-1)
         log_std = jnp.clip(log_std, self.log_std_min, self.log_std_max)
         return mean, jnp.exp(log_std)
@@ -80,11 +95,12 @@ class QNetwork(nn.Module):
     hidden: Sequence[int]
     activation: str = "relu"
     layer_norm: bool = False
+    weight_init: str = "lecun"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
-        return MLP(self.hidden, 1, self.activation, self.layer_norm, name="mlp")(x)[..., 0]
+        return MLP(self.hidden, 1, self.activation, self.layer_norm, self.weight_init, name="mlp")(x)[..., 0]
 
 
 class TwinQ(nn.Module):
@@ -98,6 +114,7 @@ class TwinQ(nn.Module):
     activation: str = "relu"
     num_critics: int = 2
     layer_norm: bool = False
+    weight_init: str = "lecun"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -109,4 +126,4 @@ class TwinQ(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        return ensemble(self.hidden, self.activation, self.layer_norm, name="critics")(obs, action)
+        return ensemble(self.hidden, self.activation, self.layer_norm, self.weight_init, name="critics")(obs, action)

@@ -31,6 +31,7 @@ from flax import struct
 
 from ipk_jax.agents.networks import (
     ACTIVATIONS,
+    INITS,
     LOG_STD_MAX,
     LOG_STD_MIN,
     GaussianActor,
@@ -86,6 +87,9 @@ class SACConfig:
     """Lower clip of the actor's log standard deviation."""
     log_std_max: float = LOG_STD_MAX
     """Upper clip of the actor's log standard deviation."""
+    weight_init: str = "lecun"
+    """Initialisation of every layer: lecun (flax's default) or torch (PyTorch's nn.Linear, as
+    Stable-Baselines3's SAC has)."""
     critic_layer_norm: bool | None = None
     """LayerNorm in the critics' hidden layers (as DroQ and RLPD): keeps Q bounded at high
     update-to-data ratios. None takes the algorithm's default (SAC off; MBPO and IPK-MBPO on)."""
@@ -113,6 +117,8 @@ class SACConfig:
             raise ValueError(
                 f"SACConfig.hidden must be a non-empty tuple of positive ints, got {self.hidden!r}"
             )
+        if self.weight_init not in INITS:
+            raise ValueError(f"SACConfig.weight_init must be one of {list(INITS)}, got {self.weight_init!r}")
         if self.activation not in ACTIVATIONS:
             raise ValueError(
                 f"SACConfig.activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}"
@@ -202,11 +208,12 @@ class SAC:
     @property
     def actor(self) -> GaussianActor:
         c = self.config
-        return GaussianActor(c.hidden, self.action_size, c.activation, c.log_std_min, c.log_std_max)
+        return GaussianActor(c.hidden, self.action_size, c.activation, c.log_std_min, c.log_std_max, c.weight_init)
 
     @property
     def critic(self) -> TwinQ:
-        return TwinQ(self.config.hidden, self.config.activation, layer_norm=bool(self.config.critic_layer_norm))
+        return TwinQ(self.config.hidden, self.config.activation, layer_norm=bool(self.config.critic_layer_norm),
+                     weight_init=self.config.weight_init)
 
     @property
     def actor_optimizer(self) -> optax.GradientTransformation:
