@@ -12,7 +12,7 @@ import pytest
 from ipk_jax import replay
 from ipk_jax.agents import ensemble, model_rollout
 from ipk_jax.agents.ensemble import EnsembleConfig
-from ipk_jax.agents.sac import SACConfig
+from ipk_jax.agents.sac import SACConfig, make_sac
 from ipk_jax.algos import factory
 from ipk_jax.algos.mbpo import MODEL_BASED_UPDATES, MBPOAlgo, MBPOConfig, ModelBranch
 from ipk_jax.algos.sac import SACAlgoConfig, example_transition
@@ -61,6 +61,21 @@ def test_algorithm_defaults_sac_is_standard_model_based_use_layer_norm():
     assert g20.config.updates_per_step == 20 and g20.sac_config.critic_layer_norm is True
     params = g20.sac.init(jax.random.key(0)).critic_params["params"]["critics"]["mlp"]
     assert "norm_0" in params and "norm_0" not in sac.sac.init(jax.random.key(0)).critic_params["params"]["critics"]["mlp"]
+
+
+def test_default_initialisation_is_pytorchs_and_keeps_the_fresh_actor_unsaturated():
+    sac = build("sac").sac
+    params = sac.init(jax.random.key(0)).actor_params["params"]["trunk"]
+    for name, fan_in in (("hidden_0", 7), ("hidden_1", 256), ("out", 256)):
+        bound = 1.0 / np.sqrt(fan_in)
+        for leaf in ("kernel", "bias"):
+            values = np.asarray(params[name][leaf])
+            assert 0.5 * bound < np.abs(values).max() <= bound, (name, leaf)
+    obs = jnp.tile(jnp.array([[20.0, -15.0, 0.0, 0.5, -0.3, 0.0, 0.0]]), (64, 1))
+    _, log_prob, _ = sac.act(sac.init(jax.random.key(0)).actor_params, obs, jax.random.key(1))
+    lecun_sac = make_sac(dataclasses.replace(build("sac").sac_config, weight_init="lecun"), 7, 4)
+    _, lecun_log_prob, _ = lecun_sac.act(lecun_sac.init(jax.random.key(0)).actor_params, obs, jax.random.key(1))
+    assert float(log_prob.mean()) < 2.0 < float(lecun_log_prob.mean())  # a wide policy, vs a saturated one
 
 
 def drifting_model(delta_w: float) -> tuple[EnsembleConfig, ensemble.EnsembleState]:

@@ -87,9 +87,12 @@ class SACConfig:
     """Lower clip of the actor's log standard deviation."""
     log_std_max: float = LOG_STD_MAX
     """Upper clip of the actor's log standard deviation."""
-    weight_init: str = "lecun"
-    """Initialisation of every layer: lecun (flax's default) or torch (PyTorch's nn.Linear, as
-    Stable-Baselines3's SAC has)."""
+    weight_init: str = "torch"
+    """Initialisation of every layer: torch (PyTorch's nn.Linear, as Stable-Baselines3's SAC has:
+    uniform in ±1/√fan_in) or lecun (flax's default, 3x the variance). On this robot's unnormalised
+    observations (|w|, |l| up to 48) lecun's actor starts saturated and nearly deterministic
+    (log π ≈ 19 at a typical state, against −0.7 with torch's), and SAC learned 150–250 return
+    per epoch slower (README, "The baselines against a standard SAC")."""
     critic_layer_norm: bool | None = None
     """LayerNorm in the critics' hidden layers (as DroQ and RLPD): keeps Q bounded at high
     update-to-data ratios. None takes the algorithm's default (SAC off; MBPO and IPK-MBPO on)."""
