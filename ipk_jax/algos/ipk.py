@@ -308,7 +308,7 @@ class IPKAlgo:
         zeta, _ = ipk_lib.zeta_update(self.config.zeta, state.zeta, kl_mean, state.zeta_params)
         zeta = jax.tree.map(lambda new, old: jnp.where(exploring, old, new), zeta, state.zeta)
 
-        # Model on the real halves; rollouts of the actor from env-buffer states.
+        # Model on the real halves; rollouts of the executed (fused) controller from env-buffer states.
         train_model = (env_steps >= explore_steps) & (crossed(env_steps, n, self.mbpo.model_train_freq) | ends_exploration)
 
         def fit(args):
