@@ -16,7 +16,7 @@ from ipk_jax.algos.sac import SACAlgoConfig
 from ipk_jax.train import SimCommand
 from ipk_jax.trainer import TrainConfig, Trainer
 
-from toy import TABLE, ToyConfig, ToyEnv
+from toy import TABLE, ToyConfig, ToyEnv, assert_batched_epochs_equal_separate_runs
 
 SMALL = dict(sac=SACConfig(hidden=(16, 16), batch_size=8),
              sac_algo=SACAlgoConfig(replay_capacity=128, initial_exploration=36, learning_starts=10_000),
@@ -92,14 +92,7 @@ def test_batched_epoch_over_seeds_equals_separate_runs_with_model_training():
     trainer = trainer_for("mbpo", sac_algo=dataclasses.replace(SMALL["sac_algo"], learning_starts=36))
     keys = jnp.stack([jax.random.key(1), jax.random.key(2)])
     batched = jax.jit(jax.vmap(trainer.init))(keys)
-    single_init, single_epoch = jax.jit(trainer.init), jax.jit(trainer.epoch)
-    singles = [single_init(k) for k in keys]
-    vepoch = jax.jit(trainer.batched_epoch)
-    for _ in range(2):
-        batched, bm = vepoch(batched)
-        outs = [single_epoch(s) for s in singles]
-        singles = [o[0] for o in outs]
-        for i, (_, sm) in enumerate(outs):
-            for name, value in sm.items():
-                np.testing.assert_allclose(np.asarray(bm[name])[i], np.asarray(value), rtol=2e-3, atol=2e-3, err_msg=name)
+    single_init = jax.jit(trainer.init)
+    _, bm = assert_batched_epochs_equal_separate_runs(batched, jax.jit(trainer.batched_epoch),
+                                                      [single_init(k) for k in keys], jax.jit(trainer.epoch))
     assert int(bm["model_trainings"][0]) >= 2 and int(bm["update_steps"][0]) == 60  # every step of epoch 2 learned

@@ -15,6 +15,7 @@ from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig
 from ipk_jax.run_loop import CHECKPOINTS, EpochRunner, TrainingDiverged, run_epochs
 from ipk_jax.rundir import RunDir
 from ipk_jax.trainer import TrainConfig, Trainer
+from toy import assert_batched_epochs_equal_separate_runs
 
 # One small configuration for every test here, so the epoch compiles once (single) and once (vmapped).
 SAC = SACConfig(hidden=(32, 32), batch_size=16)
@@ -67,15 +68,7 @@ def test_batched_epoch_over_seeds_equals_separate_runs(jitted, trainer):
     init, epoch = jitted
     keys = jnp.stack([jax.random.key(1), jax.random.key(2)])
     vinit, vepoch = jax.jit(jax.vmap(trainer.init)), jax.jit(trainer.batched_epoch)
-    batched = vinit(keys)
-    singles = [init(k) for k in keys]
-    for _ in range(2):
-        batched, bm = vepoch(batched)
-        outs = [epoch(s) for s in singles]
-        singles = [o[0] for o in outs]
-        for i, (_, sm) in enumerate(outs):
-            for name, value in sm.items():
-                np.testing.assert_allclose(np.asarray(bm[name])[i], np.asarray(value), rtol=2e-3, atol=2e-3, err_msg=name)
+    batched, _ = assert_batched_epochs_equal_separate_runs(vinit(keys), vepoch, [init(k) for k in keys], epoch)
     # the two seeds really differ
     assert not np.allclose(np.asarray(batched.env_state.obs[0]), np.asarray(batched.env_state.obs[1]))
 

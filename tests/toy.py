@@ -6,6 +6,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 # image motion per unit action, motors 0/2 move l, 1/3 move w (the simulator's prior table)
@@ -56,3 +57,16 @@ class ToyEnv:
         fresh = self.reset(state.key)
         state = jax.tree.map(lambda new, old: jnp.where(terminated | truncated, new, old), fresh, state)
         return state, state.obs, reward, terminated, truncated, dict(info, final_obs=obs)
+
+
+def assert_batched_epochs_equal_separate_runs(batched, vepoch, singles, epoch, epochs=2):
+    """`epochs` batched epochs from `batched` give, run by run, the metrics of separate epochs from
+    `singles`. Returns the last batched state and metrics."""
+    for _ in range(epochs):
+        batched, bm = vepoch(batched)
+        outs = [epoch(s) for s in singles]
+        singles = [o[0] for o in outs]
+        for i, (_, sm) in enumerate(outs):
+            for name, value in sm.items():
+                np.testing.assert_allclose(np.asarray(bm[name])[i], np.asarray(value), rtol=2e-3, atol=2e-3, err_msg=name)
+    return batched, bm

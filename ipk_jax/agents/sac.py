@@ -366,11 +366,8 @@ def critic_loss(
     shapes the reward: r − weight (fn(s) + offset).
     """
     reward = _per_row(_field(batch, "reward"))
-    metrics = {}
     if penalty is not None:
-        value = penalty.fn(actor_params, _field(batch, "obs"))
-        reward = reward - penalty.weight * (value + penalty.offset)
-        metrics["penalty_critic"] = jnp.mean(value)
+        reward = reward - penalty.weight * (penalty.fn(actor_params, _field(batch, "obs")) + penalty.offset)
     done = _per_row(_field(batch, "done"))
     next_action, next_log_prob, _ = sample_action(sac, actor_params, _field(batch, "next_obs"), key)
     next_q = sac.critic.apply(target_critic_params, _field(batch, "next_obs"), next_action)
@@ -380,7 +377,7 @@ def critic_loss(
     )
     q = sac.critic.apply(critic_params, _field(batch, "obs"), _field(batch, "action"))
     loss = 0.5 * jnp.sum(jnp.mean((q - target[None]) ** 2, axis=-1))
-    return loss, {"q_mean": jnp.mean(q), "target_mean": jnp.mean(target), **metrics}
+    return loss, {"q_mean": jnp.mean(q), "target_mean": jnp.mean(target)}
 
 
 def actor_loss(

@@ -185,6 +185,10 @@ class IPKAlgo:
         )
 
     # ------------------------------------------------------------------------------- acting
+    def _basic_actions(self, state: IPKState, obs, key):
+        """The basic controller's action for each row, its motor choices drawn from `key`."""
+        return jax.vmap(basic_action, in_axes=(None, 0, 0))(state.table, obs, jax.random.split(key, obs.shape[0]))
+
     def _basic_gaussian(self, state: IPKState, a_bas):
         return accuracy.basic_gaussian(a_bas, state.mu_hat, state.sigma2_hat, self.config.var_floor)
 
@@ -202,7 +206,7 @@ class IPKAlgo:
     def fused_policy(self, state: IPKState, obs, key):
         """The fusion controller's sampled action (SPEC §6.5) for a batch of observations."""
         bas_key, fus_key = jax.random.split(key)
-        a_bas = jax.vmap(basic_action, in_axes=(None, 0, 0))(state.table, obs, jax.random.split(bas_key, obs.shape[0]))
+        a_bas = self._basic_actions(state, obs, bas_key)
         mu_gau, std_gau = self.base.sac.gaussian(state.sac.actor_params, obs)
         mu_bas, var_bas = self._basic_gaussian(state, a_bas)
         return ipk_lib.fused_action(mu_gau, std_gau, mu_bas, var_bas, state.zeta.zeta, fus_key)[0]
@@ -210,8 +214,7 @@ class IPKAlgo:
     def _controllers(self, state: IPKState, obs, key):
         """Everything both controllers say about a batch of observations."""
         bas_key, uni_key, gau_key, fus_key = jax.random.split(key, 4)
-        n = obs.shape[0]
-        a_bas = jax.vmap(basic_action, in_axes=(None, 0, 0))(state.table, obs, jax.random.split(bas_key, n))
+        a_bas = self._basic_actions(state, obs, bas_key)
         mu_gau, std_gau = self.base.sac.gaussian(state.sac.actor_params, obs)
         mu_bas, var_bas = self._basic_gaussian(state, a_bas)
         a_fus, _ = ipk_lib.fused_action(mu_gau, std_gau, mu_bas, var_bas, state.zeta.zeta, fus_key)
@@ -230,7 +233,7 @@ class IPKAlgo:
     def eval_act(self, state: IPKState, obs, key):
         """The fusion controller's deterministic action: tanh of the fused mean (the basic
         controller's motor choice drawn from `key`)."""
-        a_bas = jax.vmap(basic_action, in_axes=(None, 0, 0))(state.table, obs, jax.random.split(key, obs.shape[0]))
+        a_bas = self._basic_actions(state, obs, key)
         mu_gau, std_gau = self.base.sac.gaussian(state.sac.actor_params, obs)
         mu_bas, var_bas = self._basic_gaussian(state, a_bas)
         mu_fus, _ = ipk_lib.weighted_kalman_fusion(mu_gau, std_gau**2, mu_bas, var_bas, state.zeta.zeta)
