@@ -52,8 +52,8 @@ BAD_INPUT = [
 )
 def test_bad_input_fails_fast_naming_the_field(args, field, tmp_path):
     out = train(*args, "--run.root", str(tmp_path), timeout=120)
-    assert out.returncode != 0
-    assert field in (out.stderr + out.stdout)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert field in out.stderr
     assert "compiling" not in out.stdout
 
 
@@ -61,14 +61,13 @@ def test_bad_input_fails_fast_naming_the_field(args, field, tmp_path):
 def test_bad_input_fails_fast_naming_the_field_in_process(args, field, tmp_path, capsys):
     from ipk_jax.train import main
 
-    # A process fails either through SystemExit with a non-zero code or through an exception
-    # (its traceback, exit status 1), as the subprocess test above sees it.
-    with pytest.raises((SystemExit, Exception)) as failure:
+    # Every one is a clear message and exit status 2, never an exception's traceback.
+    with pytest.raises(SystemExit) as failure:
         main([*args, "--run.root", str(tmp_path)])
-    if isinstance(failure.value, SystemExit):
-        assert failure.value.code not in (0, None)
+    assert failure.value.code == 2
     out = capsys.readouterr()
-    assert field in (out.err + out.out + ("" if isinstance(failure.value, SystemExit) else str(failure.value)))
+    assert field in out.err and "Traceback" not in out.err
+    assert not any(tmp_path.iterdir())  # nothing written
     assert "compiling" not in out.out
 
 

@@ -480,3 +480,187 @@ def test_detection_refuses_frames_that_are_not_uint8(dtype, words):
     converted = converted.astype(dtype)
     with pytest.raises(ValueError, match=rf"uint8 BGR frame.*got dtype {words}"):
         detect(converted, DetectorConfig(min_area=10, circularity=0.0, fill=0.0))
+
+
+# ------------------------------------------------------------------ the command line: clear errors
+
+
+def main_exit(capsys, *argv) -> tuple[int, str, str]:
+    """(exit status, stdout, stderr) of `python -m ipk_jax.train ARGV`, run in-process."""
+    from ipk_jax.train import main
+
+    with pytest.raises(SystemExit) as info:
+        main([str(a) for a in argv])
+    out = capsys.readouterr()
+    return info.value.code, out.out, out.err
+
+
+@pytest.mark.parametrize("env_id,words", [
+    ("NoSuchEnv-v9", "not a registered gymnasium id"),
+    ("CartPole-v1", "action space must be a 1-D Box, got Discrete(2)"),
+    ("nomodule:Foo-v0", "cannot be made (ModuleNotFoundError"),
+    ("../../Pendulum-v1", "not a registered gymnasium id"),
+])
+def test_a_bad_env_id_stops_before_the_run_directory_is_made(tmp_path, capsys, env_id, words):
+    code, out, err = main_exit(capsys, "gym", "--env", env_id, "--run.root", tmp_path / "runs")
+    assert code == 2 and f"--env {env_id!r}" in err and words in err, err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert not (tmp_path / "runs").exists() and sorted(tmp_path.iterdir()) == []
+
+
+def gym_run(path: pathlib.Path, epochs_done: int = 2, epochs: int = 5, **changes) -> pathlib.Path:
+    """A gym run directory as `train gym` leaves it after `epochs_done` of `epochs` epochs (the
+    fake runner's epochs; no env is stepped)."""
+    from ipk_jax.algos.factory import derive
+    from ipk_jax.algos.sac import SACAlgoConfig
+    from ipk_jax.train import GymCommand, RunConfig, TrainConfig
+
+    cmd = derive(GymCommand(train=TrainConfig(epochs=epochs, steps_per_epoch=10, eval_episodes=0),
+                            sac_algo=SACAlgoConfig(initial_exploration=5, learning_starts=5),
+                            run=RunConfig(dir=path, progress=False), **changes))
+    run = RunDir(path)
+    run.write_json("config.json", cmd)
+    run_epochs(fake_runner(), run, epochs=epochs_done, seed=0, progress=False)
+    return path
+
+
+def command_run(path: pathlib.Path, name: str) -> pathlib.Path:
+    """A run directory holding only the config of command `name` (defaults)."""
+    from ipk_jax.train import COMMANDS
+
+    RunDir(path).write_json("config.json", COMMANDS[name]())
+    return path
+
+
+@pytest.mark.parametrize("made_by,resumed_as", [("gym", "sim"), ("sim", "gym"), ("sim", "real"), ("real", "gym")])
+def test_resuming_another_commands_run_is_refused_naming_both(tmp_path, capsys, made_by, resumed_as):
+    path = command_run(tmp_path / "run", made_by)
+    before = digest(path)
+    code, _, err = main_exit(capsys, resumed_as, "--resume", path)
+    assert code == 2, err
+    assert f"that is a `{made_by}` run, not a `{resumed_as}` one" in err
+    assert f"python -m ipk_jax.train {made_by} --resume {path}" in err
+    assert digest(path) == before and "Traceback" not in err
+
+
+@pytest.mark.parametrize("state", ["no checkpoints/", "empty checkpoints/", "only a partial step"])
+def test_a_run_with_a_config_but_no_checkpoint_says_so(tmp_path, capsys, state):
+    path = command_run(tmp_path / "run", "gym")
+    if state != "no checkpoints/":
+        (path / CHECKPOINTS).mkdir()
+    if state == "only a partial step":  # a save cut off before it was committed
+        (path / CHECKPOINTS / "1").mkdir()
+    before = digest(path)
+    code, _, err = main_exit(capsys, "gym", "--resume", path)
+    assert code == 2 and "no checkpoint in that run directory" in err, err
+    assert digest(path) == before
+
+
+def test_a_run_whose_every_checkpoint_is_damaged_is_refused_before_anything_runs(tmp_path, capsys):
+    path = gym_run(tmp_path / "run")
+    for step in (1, 2):
+        (path / CHECKPOINTS / str(step) / "metadata.json").unlink()
+    code, _, err = main_exit(capsys, "gym", "--resume", path)
+    assert code == 2 and "no intact checkpoint" in err and "step 1" in err and "step 2" in err
+
+
+def test_resume_refuses_flags_it_would_ignore(tmp_path, capsys):
+    path = gym_run(tmp_path / "run")
+    before = digest(path)
+    for argv, words in [
+        (["--sac.gamma", "0.9"], "--sac.gamma 0.9 (the run has 0.99)"),
+        (["--env", "MountainCarContinuous-v0"], "--env 'MountainCarContinuous-v0' (the run has 'Pendulum-v1')"),
+        (["--run.seed", "3", "--sac.hidden", "8", "8"], "--run.seed 3 (the run has 0)"),
+        (["--run.dir", tmp_path / "elsewhere"], "--run.dir"),
+        (["--run.overwrite"], "--run.overwrite True (the run has False)"),
+    ]:
+        code, _, err = main_exit(capsys, "gym", "--resume", path, *argv)
+        assert code == 2 and words in err, err
+        assert "only --train.epochs, --run.progress may be given" in err
+    assert digest(path) == before and not (tmp_path / "elsewhere").exists()
+
+
+def test_resume_applies_the_safe_flags_and_keeps_the_saved_epoch_count(tmp_path):
+    from ipk_jax.train import GymCommand, RunConfig, resumed_command
+
+    path = gym_run(tmp_path / "run", epochs_done=2, epochs=5)
+    plain = GymCommand(resume=path)
+    assert resumed_command(plain, ["--resume", str(path)]).train.epochs == 5  # not the default 15
+    # given explicitly, even at its default value, the epoch count applies
+    assert resumed_command(GymCommand(resume=path), ["--resume", str(path), "--train.epochs", "15"]).train.epochs == 15
+    quiet = resumed_command(GymCommand(resume=path, run=RunConfig(progress=False)), ["--run.no-progress"])
+    assert quiet.run.progress is False and quiet.train.epochs == 5
+    same = resumed_command(GymCommand(resume=path), ["--sac.gamma", "0.99"])  # agrees with the run: fine
+    assert same.sac.gamma == 0.99 and same.resume == path
+
+
+def test_resume_with_nothing_left_to_run_is_refused(tmp_path, capsys):
+    path = gym_run(tmp_path / "run", epochs_done=3, epochs=3)
+    code, _, err = main_exit(capsys, "gym", "--resume", path)
+    assert code == 2 and "has done 3 of its 3 epochs; pass --train.epochs N with N > 3" in err, err
+    code, _, err = main_exit(capsys, "gym", "--resume", path, "--train.epochs", "2")
+    assert code == 2 and "has done 3 of its 2 epochs" in err
+
+
+@pytest.mark.parametrize("damage,words", [
+    ("delete", "metrics.csv is missing"),
+    ("empty", "metrics.csv is empty"),
+    ("drop the last row", "metrics.csv ends at env step 10"),
+])
+def test_a_missing_history_on_resume_is_refused(tmp_path, capsys, damage, words):
+    path = gym_run(tmp_path / "run")
+    csv = path / "metrics.csv"
+    if damage == "delete":
+        csv.unlink()
+    else:
+        lines = csv.read_text().splitlines(keepends=True)
+        csv.write_text("" if damage == "empty" else "".join(lines[:-1]))
+    before = digest(path)
+    code, _, err = main_exit(capsys, "gym", "--resume", path)
+    assert code == 2 and words in err and "checkpoint is at env step 20 (after 2 epochs)" in err, err
+    assert digest(path) == before
+
+
+def fake_gym(monkeypatch, **kwargs):
+    """`train gym` with the fake epoch runner in place of the host loop (Pendulum is still made)."""
+    import ipk_jax.train
+
+    monkeypatch.setattr(ipk_jax.train, "gym_epoch_runner", lambda cmd, env: fake_runner(**kwargs))
+
+
+def test_ctrl_c_exits_130_with_the_resume_command_and_the_run_resumes(tmp_path, capsys, monkeypatch):
+    from ipk_jax.rundir import read_csv_rows
+
+    path = tmp_path / "run"
+    fake_gym(monkeypatch, interrupt_at=3)
+    code, out, err = main_exit(capsys, "gym", "--run.dir", path, "--train.epochs", "4",
+                               "--train.steps-per-epoch", "10", "--run.no-progress",
+                               "--sac-algo.initial-exploration", "5", "--sac-algo.learning-starts", "5")
+    assert code == 130
+    assert f"interrupted; continue with: python -m ipk_jax.train gym --resume {path}" in err
+    assert "wrote" not in out and "interrupted: saved epoch 2" in out
+    assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2]
+    fake_gym(monkeypatch)
+    from ipk_jax.train import main
+
+    main(["gym", "--resume", str(path)])  # the command it printed: goes on to the saved 4 epochs
+    assert "wrote" in capsys.readouterr().out
+    assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2, 3, 4]
+    assert ckpt.latest_step(path / CHECKPOINTS) == 4
+
+
+def test_ctrl_c_before_the_first_checkpoint_says_there_is_nothing_to_resume(tmp_path, capsys, monkeypatch):
+    import ipk_jax.train
+
+    def compiling(cmd, env):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ipk_jax.train, "gym_epoch_runner", compiling)
+    path = tmp_path / "run"
+    code, out, err = main_exit(capsys, "gym", "--run.dir", path, "--run.no-progress")
+    assert code == 130 and "interrupted; no checkpoint was saved" in err and "wrote" not in out
+
+
+def test_gym_help_says_a_resume_starts_a_fresh_episode(capsys):
+    code, out, _ = main_exit(capsys, "gym", "--help")
+    assert code == 0 and "episode boundary" in out and "internal state is not saved" in " ".join(out.split())
