@@ -8,6 +8,7 @@ import hashlib
 import json
 import pathlib
 import shutil
+import time
 
 import jax
 import jax.numpy as jnp
@@ -393,14 +394,17 @@ def test_run_directories_created_in_the_same_second_differ(tmp_path):
 class StubWorld:
     """What SimFirmware needs of the simulator, without MJX: set-points reached at once."""
 
-    def __init__(self, travel: float = 1.5):
+    def __init__(self, travel: float = 1.5, drive_s: float = 0.0):
         from types import SimpleNamespace
 
         self.env = SimpleNamespace(config=SimpleNamespace(motor_travel=travel))
         self.setpoint = np.zeros(4)
         self.drives = 0
+        self.drive_s = drive_s  # wall time of one control step (a return to zero then takes a while)
 
     def drive(self, targets):
+        if self.drive_s:
+            time.sleep(self.drive_s)
         self.setpoint = np.asarray(targets, np.float64).copy()
         self.drives += 1
 
@@ -664,3 +668,229 @@ def test_ctrl_c_before_the_first_checkpoint_says_there_is_nothing_to_resume(tmp_
 def test_gym_help_says_a_resume_starts_a_fresh_episode(capsys):
     code, out, _ = main_exit(capsys, "gym", "--help")
     assert code == 0 and "episode boundary" in out and "internal state is not saved" in " ".join(out.split())
+
+
+# ------------------------------------------------------------------ the robot loop recovers
+
+
+def test_zero_brings_back_a_motor_reported_over_range_while_it_moves():
+    """ZERO and its polling are not range-checked: the over-range motor is what they recover."""
+    from ipk_jax.robot.driver import DriverConfig, MotorDriver
+    from ipk_jax.robot.errors import EncoderOverRange
+    from ipk_jax.robot.firmware_sim import SimFirmware
+
+    world = StubWorld(drive_s=0.02)  # settling 10 steps: the return takes ~0.2 s, polled every 0.02 s
+    with SimFirmware(world, settle_steps=10) as firmware, \
+            MotorDriver(firmware.port, DriverConfig(min_interval_s=0.0, poll_interval_s=0.02)) as driver:
+        driver.hello()
+        firmware.faults.overrange_after_sets = 1
+        firmware.faults.overrange_replies = 5  # the SET's, STOP's and ZERO's replies and two polls
+        with pytest.raises(EncoderOverRange):
+            driver.set([0.3, 0.0, 0.0, 0.0])
+        assert driver.stop().positions[0] == 2.5
+        reading = driver.zero()
+        assert firmware.faults.overrange_replies == 0  # the polls did see it over range, while moving
+        assert not reading.moving and np.max(np.abs(reading.positions)) < 1e-6
+        assert firmware.log.count("ENC") >= 2 and firmware.error is None
+
+
+def test_still_over_range_once_the_return_is_done_is_fatal_at_once():
+    from ipk_jax.robot.driver import DriverConfig, MotorDriver
+    from ipk_jax.robot.errors import EncoderOverRange
+    from ipk_jax.robot.firmware_sim import SimFirmware
+
+    with SimFirmware(StubWorld(), settle_steps=2) as firmware, \
+            MotorDriver(firmware.port, DriverConfig(min_interval_s=0.0, poll_interval_s=0.02)) as driver:
+        driver.hello()
+        driver.set([0.3, 0.0, 0.0, 0.0])
+        firmware.faults.overrange_after_sets = 0
+        firmware.faults.overrange_replies = 10**6  # a broken encoder
+        t0 = time.monotonic()
+        with pytest.raises(EncoderOverRange, match="still over range after a return to zero: .*motor 1 at \\+2.5"):
+            driver.zero()
+        assert time.monotonic() - t0 < 2.0  # not only after zero_timeout_s (15 s)
+
+
+class StubCamera:
+    """A fixed frame with a red disc slightly off centre: the target always in view (no rendering)."""
+
+    def __init__(self):
+        import cv2
+
+        self.frame = np.zeros((240, 320, 3), np.uint8)
+        cv2.circle(self.frame, (170, 125), 20, (0, 0, 255), -1)
+        self.reads = 0
+
+    def read(self, timeout_s: float) -> np.ndarray:
+        self.reads += 1
+        return self.frame
+
+    def close(self):
+        pass
+
+
+def stub_session(tmp_path, firmware_kwargs=None, episodes=2, task_length=5, setup=None):
+    """A basic-controller session through the real loop and the pty firmware, on the stub world
+    and camera (small jitted functions only, no MJX). Returns (result or the abort, firmware)."""
+    from ipk_jax.envs import EnvConfig
+    from ipk_jax.robot.driver import DriverConfig, MotorDriver
+    from ipk_jax.robot.firmware_sim import SimFirmware
+    from ipk_jax.robot.loop import (
+        Backends, CalibrationConfig, RealCommand, RealRunAborted, RealRunConfig, StaticRig, run_session,
+    )
+
+    table = tmp_path / "prior.json"
+    table.write_text(json.dumps({"table": [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]}))
+    cmd = RealCommand(episodes=episodes, env=EnvConfig(task_length=task_length),
+                      driver=DriverConfig(timeout_s=0.3, min_interval_s=0.0, poll_interval_s=0.02),
+                      prior=CalibrationConfig(table=table), run=RealRunConfig(dir=tmp_path / "run", progress=False))
+    world = StubWorld()
+    firmware = SimFirmware(world, settle_steps=2, **(firmware_kwargs or {}))
+    firmware.start()
+    backends = Backends(StubCamera(), MotorDriver(firmware.port, cmd.driver), StaticRig(), world, firmware)
+    if setup is not None:
+        setup(backends)
+    with backends:
+        try:
+            return run_session(cmd, backends), firmware
+        except RealRunAborted as err:
+            return err, firmware
+
+
+def test_an_over_range_episode_ends_and_the_next_begins(tmp_path):
+    """The motor still reads over range when STOP and ZERO answer (a real motor takes a while to
+    come back): the episode ends as "overrange", the return to zero completes, the run goes on."""
+    def setup(b):
+        b.firmware.faults.overrange_after_sets = 2
+        b.firmware.faults.overrange_replies = 3  # the 2nd SET's reply, the STOP's and the ZERO's
+
+    result, firmware = stub_session(tmp_path, setup=setup)
+    assert not isinstance(result, Exception), result
+    first, second = result.rows
+    assert first["outcome"] == "overrange" and first["task_length"] == 1 and "motor 1" in first["note"]
+    assert second["outcome"] != "overrange" and second["task_length"] > 0
+    stop = firmware.log.index("STOP")
+    assert firmware.log[stop + 1] == "ZERO" and firmware.faults.overrange_replies == 0
+    assert ckpt.read_metadata(tmp_path / "run" / CHECKPOINTS)["episodes"] == 2
+
+
+def test_a_slow_save_between_episodes_does_not_stop_the_run_through_the_watchdog(tmp_path, monkeypatch):
+    """The line is idle from the return to zero until the next episode's first SET (the checkpoint
+    is saved, the target found); the firmware's watchdog stops the motors meanwhile, and a ZERO
+    right before that SET clears it."""
+    from ipk_jax.robot.loop import HostLoop
+
+    save = HostLoop.save
+
+    def slow_save(self, state, outcome):
+        time.sleep(0.6)  # twice the watchdog period
+        return save(self, state, outcome)
+
+    monkeypatch.setattr(HostLoop, "save", slow_save)
+    result, firmware = stub_session(tmp_path, {"watchdog_s": 0.3}, episodes=3, task_length=3)
+    assert not isinstance(result, Exception), result
+    assert [r["episode"] for r in result.rows] == [0, 1, 2]
+    assert firmware.watchdog_trips >= 2 and [r["watchdog_cleared"] for r in result.rows][1:] == [1, 1]
+    # ZEROs: the session's first, one after each episode, and one per cleared watchdog stop
+    cleared = sum(r["watchdog_cleared"] for r in result.rows)
+    assert firmware.log.count("ZERO") == 1 + 3 + cleared and firmware.log.count("STOP") == 0
+
+
+def test_the_watchdog_trips_only_after_its_period_of_silence():
+    from ipk_jax.robot import protocol
+    from ipk_jax.robot.driver import DriverConfig, MotorDriver
+    from ipk_jax.robot.firmware_sim import SimFirmware
+
+    with SimFirmware(StubWorld(), settle_steps=0, watchdog_s=0.3) as firmware, \
+            MotorDriver(firmware.port, DriverConfig(min_interval_s=0.0)) as driver:
+        driver.hello()
+        for _ in range(8):  # a command every 0.1 s keeps it quiet
+            time.sleep(0.1)
+            assert not driver.set([0.1, 0.0, 0.0, 0.0]).stopped
+        assert firmware.watchdog_trips == 0
+        time.sleep(0.5)
+        reading = driver.read_encoders()
+        assert reading.stopped and reading.flags & protocol.FLAG_WATCHDOG and firmware.watchdog_trips == 1
+        from ipk_jax.robot.errors import FirmwareError
+
+        with pytest.raises(FirmwareError, match="STOPPED"):
+            driver.set([0.2, 0.0, 0.0, 0.0])
+        assert not driver.zero().stopped and driver.set([0.2, 0.0, 0.0, 0.0]).positions[0] == pytest.approx(0.2)
+
+
+# ------------------------------------------------------------------ protocol fuzzing
+
+
+def test_random_lines_are_refused_whole_and_never_move_the_motors():
+    from ipk_jax.robot import protocol
+    from ipk_jax.robot.firmware_sim import SimFirmware
+
+    rng = np.random.default_rng(0)
+    world = StubWorld()
+    firmware = SimFirmware(world)  # not started: lines go straight to its handler
+    for _ in range(3000):
+        line = bytes(rng.integers(0, 256, int(rng.integers(0, 200))).astype(np.uint8))
+        reply = protocol.parse_reply(protocol.decode(firmware._handle(line.replace(b"\n", b""))))
+        assert reply.kind == "ERR" and reply.code in ("CRC", "UNKNOWN", "SYNTAX")
+    assert world.drives == 0 and firmware.error is None
+
+
+def random_payload(rng) -> str:
+    words = ["SET", "ENC", "ZERO", "STOP", "HELLO", "OK", "ERR", "-", "1e9", "nan", "inf", "-0", "1.5",
+             "0.1", "65535", "65536", "-1", "x", "1.4999", "3"]
+    if rng.random() < 0.3:  # well formed, with set-points up to twice the travel
+        return " ".join(["SET", str(int(rng.integers(0, 0x10000))), *(f"{x:.4f}" for x in rng.uniform(-3, 3, 4))])
+    fields = [words[i] for i in rng.integers(0, len(words), int(rng.integers(1, 8)))]
+    if rng.random() < 0.5:
+        fields.insert(1, str(int(rng.integers(0, 70000))))
+    return " ".join(fields)
+
+
+def test_valid_crc_random_payloads_never_break_the_firmware_or_exceed_its_travel():
+    from ipk_jax.robot import protocol
+    from ipk_jax.robot.firmware_sim import SimFirmware
+
+    rng = np.random.default_rng(1)
+    world = StubWorld()
+    firmware = SimFirmware(world)
+    for _ in range(5000):
+        payload = random_payload(rng)
+        reply = protocol.parse_reply(protocol.decode(firmware._handle(protocol.encode(payload))))
+        assert reply.kind in ("OK", "ENC", "ERR")
+        assert np.all(np.abs(world.setpoint) <= 1.5 + 1e-9) and np.all(np.isfinite(world.setpoint))
+    assert firmware.error is None and world.drives > 0  # some were valid SETs, and executed
+
+
+def test_valid_crc_random_replies_are_a_frame_error_or_a_reply_for_the_host():
+    from ipk_jax.robot import protocol
+
+    rng = np.random.default_rng(2)
+    for _ in range(5000):
+        payload = random_payload(rng)
+        try:
+            reply = protocol.parse_reply(protocol.decode(protocol.encode(payload)))
+        except protocol.FrameError:
+            continue
+        assert reply.kind in ("OK", "ENC", "ERR")
+        if reply.kind == "ENC":
+            assert len(reply.encoders) == 4 and all(np.isfinite(reply.encoders))
+
+
+def test_replayed_sets_in_any_order_execute_nothing_old(stub_link):
+    from ipk_jax.robot import protocol
+
+    world, firmware, driver = stub_link
+    sent = []
+    for i in range(1, 21):
+        driver.set([0.05 * i, 0.0, 0.0, 0.0])
+        sent.append(protocol.set_command(driver._seq, [0.05 * i, 0.0, 0.0, 0.0]))
+    drives = world.drives
+    rng = np.random.default_rng(3)
+    for command in rng.permutation(np.array(sent, dtype=object)):
+        reply = protocol.parse_reply(protocol.decode(firmware._handle(command.encode().rstrip(b"\n"))))
+        if command == sent[-1]:
+            assert reply.kind == "ENC"  # the last one again: its cached reply, not run twice
+        else:
+            assert reply.kind == "ERR" and "stale seq" in reply.text
+    assert world.drives == drives and world.setpoint[0] == pytest.approx(1.0)
+    assert firmware.stale_refused == 19

@@ -8,8 +8,10 @@
   is retried `retries` times with the same sequence number (the firmware answers a repeated
   sequence number from its cache without acting twice), then raises `CorruptReply` /
   `SerialTimeout`; late replies to older commands are dropped;
-- encoder range: any encoder beyond `travel + overrange_margin` raises `EncoderOverRange`
-  (except in `stop`, which must always get through).
+- encoder range: any encoder beyond `travel + overrange_margin` raises `EncoderOverRange`,
+  except in `stop`, which must always get through, and in `zero` while the motors are on their
+  way back (ZERO is how an over-range motor returns); one still over range once the firmware
+  reports the return done raises it there.
 """
 from __future__ import annotations
 
@@ -251,8 +253,9 @@ class MotorDriver:
         command = protocol.set_command(self._next_seq(), np.round(self.clip(setpoints), 4))
         return self._reading(self.transact(command))
 
-    def read_encoders(self) -> EncoderReading:
-        return self._reading(self.transact(protocol.Command("ENC", self._next_seq())))
+    def read_encoders(self, check: bool = True) -> EncoderReading:
+        """The encoders (and flags); with `check`, EncoderOverRange for one beyond the travel."""
+        return self._reading(self.transact(protocol.Command("ENC", self._next_seq())), check=check)
 
     def stop(self) -> EncoderReading:
         """Stop and hold (latched until `zero`). Never raises EncoderOverRange."""
@@ -260,17 +263,27 @@ class MotorDriver:
 
     def zero(self, wait: bool = True) -> EncoderReading:
         """Return every motor to 0 (clears a latched stop); with `wait`, poll the encoders until
-        they are within `zero_tolerance` of 0 and idle, or raise ReturnToZeroFailed."""
-        reading = self._reading(self.transact(protocol.Command("ZERO", self._next_seq())))
+        they are within `zero_tolerance` of 0 and idle. The replies are not range-checked while
+        the motors move back (an over-range motor is what ZERO recovers from); raises
+        EncoderOverRange when one is still over range with the motors idle, ReturnToZeroFailed
+        when the return does not complete within `zero_timeout_s`."""
+        reading = self._reading(self.transact(protocol.Command("ZERO", self._next_seq())), check=False)
         if not wait:
             return reading
         deadline = time.monotonic() + self.config.zero_timeout_s
+        polled = False
         while reading.moving or np.max(np.abs(reading.positions)) > self.config.zero_tolerance:
+            if polled and not reading.moving:  # the firmware is done (the ZERO reply itself may predate MOVING)
+                try:
+                    self.check_range(reading)
+                except EncoderOverRange as err:
+                    raise EncoderOverRange(f"still over range after a return to zero: {err}", err.positions) from None
             if time.monotonic() > deadline:
                 raise ReturnToZeroFailed(
                     f"motors did not return to zero within {self.config.zero_timeout_s:g} s "
                     f"(encoders {np.round(reading.positions, 4).tolist()})"
                 )
             time.sleep(self.config.poll_interval_s)
-            reading = self.read_encoders()
+            reading = self.read_encoders(check=False)
+            polled = True
         return reading

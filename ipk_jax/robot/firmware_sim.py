@@ -75,6 +75,7 @@ class SimFirmware:
         self.faults = faults or FirmwareFaults()
         self.stopped = False
         self.watchdog_tripped = False
+        self.watchdog_trips = 0
         self.sets = 0
         self._goal: np.ndarray | None = None  # set-points of a motion under way
         self._zeroing = False
@@ -132,6 +133,7 @@ class SimFirmware:
                 if self.watchdog_s > 0 and not self.stopped and time.monotonic() - last_command > self.watchdog_s:
                     self.stopped = self.watchdog_tripped = True
                     self._goal, self._zeroing = None, False
+                    self.watchdog_trips += 1
                 if not ready:
                     if self._moving():
                         self._motion_step()

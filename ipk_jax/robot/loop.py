@@ -52,7 +52,9 @@ from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, EnvConfig  # noqa: E40
 from ipk_jax.robot.detection import DetectorConfig  # noqa: E402
 from ipk_jax.robot.driver import DriverConfig  # noqa: E402
 from ipk_jax.robot.errors import EncoderOverRange, RobotFault, TargetNotFound  # noqa: E402
-from ipk_jax.robot.safety import SafetyConfig, describe, emergency_stop, return_to_zero  # noqa: E402
+from ipk_jax.robot.safety import (  # noqa: E402
+    SafetyConfig, clear_watchdog, describe, emergency_stop, return_to_zero,
+)
 
 SIM = "sim"
 CHECKPOINTS = "checkpoints"
@@ -150,8 +152,9 @@ class RealCommand:
     sim: SimBackendConfig = SimBackendConfig()
     run: RealRunConfig = RealRunConfig()
     resume: pathlib.Path | None = None
-    """Continue the run in this directory from its last checkpoint (its saved config is used,
-    except --camera, --port and a larger --episodes)."""
+    """Continue the run in this directory from its last checkpoint. Its saved config is used:
+    only --camera, --port, --episodes (default: the saved count) and --run.progress may be given;
+    a flag that would change any other saved setting is refused."""
     init_from: pathlib.Path | None = None
     """Start a new run from the learned state (networks, buffers, env steps) and the prior of
     this run directory, e.g. Mode II (--env.mode distance) from a Mode I run, as the paper did."""
@@ -466,12 +469,14 @@ class HostLoop:
         agent, key, env_steps = state.agent, state.key, int(state.env_steps)
         waypoint, errors, updates = 0, [], []
         outcome = "truncated"
-        for _ in range(cmd.env.task_length):
+        for step in range(cmd.env.task_length):
             key, act_key, learn_key = jax.random.split(key, 3)
             action, extras = self._act(agent, jnp.asarray(obs)[None], act_key, env_steps)
             a = np.clip(np.asarray(action, np.float64)[0], -1.0, 1.0)
             target = driver.clip(np.clip(setpoint + cmd.env.action_scale * a, -cmd.env.motor_travel,
                                          cmd.env.motor_travel))
+            if step == 0:  # the serial line was idle since the last return to zero (save, compile, detection)
+                row["watchdog_cleared"] = int(clear_watchdog(driver, cmd.safety))
             since = time.monotonic()
             try:
                 driver.set(target)
@@ -533,8 +538,10 @@ class HostLoop:
             row["zero_seconds"] = time.perf_counter() - t0
             stats = backends.driver.stats
             row.update(serial_retries=stats.retries, corrupt_replies=stats.corrupt_replies)
-            self.save(state, row["outcome"])
+            # Logged before it is saved (as the trainer does): the history always reaches the
+            # checkpoint, and a row past it (a crash in between) is dropped on resume.
             self.log(row)
+            self.save(state, row["outcome"])
             if int(state.episodes) < episodes:
                 backends.rig.start_episode()
         return state
@@ -571,7 +578,9 @@ def _learner_metrics(updates: list[dict]) -> dict:
 
 # ---------------------------------------------------------------------------------- session
 def resolve_command(cmd: RealCommand) -> RealCommand:
-    """With --resume: the saved command of that run, with this one's camera, port and episodes."""
+    """With --resume: the saved command of that run, with this one's camera, port and episodes
+    (the total to reach). The command line goes through `ipk_jax.train.resumed_command` first,
+    which refuses other flags and keeps the saved episode count unless --episodes is given."""
     if cmd.resume is None:
         return cmd
     path = pathlib.Path(cmd.resume)
@@ -585,18 +594,19 @@ def resolve_command(cmd: RealCommand) -> RealCommand:
     saved = json.loads(config.read_text())
     saved.pop("resume", None)
     old = from_jsonable(RealCommand, saved)
-    return dataclasses.replace(old, camera=cmd.camera, port=cmd.port, episodes=max(cmd.episodes, old.episodes),
+    return dataclasses.replace(old, camera=cmd.camera, port=cmd.port, episodes=cmd.episodes,
                                resume=path, init_from=None, run=dataclasses.replace(old.run, dir=path))
 
 
 def _open_run_dir(cmd: RealCommand):
+    """The run directory, locked by this process (RunDirBusy, a ValueError, when another holds it)."""
     from ipk_jax.rundir import RunDir
 
     if cmd.resume is not None:
-        return RunDir(cmd.resume)
+        return RunDir(cmd.resume).lock()
     if cmd.run.dir is not None:
-        return RunDir(cmd.run.dir)
-    return RunDir.create(cmd.run.root, f"real-{cmd.algo}-{cmd.env.mode}")
+        return RunDir(cmd.run.dir).lock()
+    return RunDir.create(cmd.run.root, f"real-{cmd.algo}-{cmd.env.mode}").lock()
 
 
 def _load_table(path: pathlib.Path) -> np.ndarray:
@@ -606,8 +616,9 @@ def _load_table(path: pathlib.Path) -> np.ndarray:
     return table
 
 
-def run_session(cmd: RealCommand, backends: Backends) -> SessionResult:
-    """Calibrate (or load) the prior, then run the episodes of `cmd` on `backends`.
+def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult:
+    """Calibrate (or load) the prior, then run the episodes of `cmd` on `backends`, in `run` (a
+    locked RunDir; default: the command's, opened and locked here).
 
     Raises RealRunAborted after a fatal fault, Ctrl-C or any other error, with the motors
     stopped and the state saved (if any was learned yet)."""
@@ -617,7 +628,7 @@ def run_session(cmd: RealCommand, backends: Backends) -> SessionResult:
     from ipk_jax.rundir import MetricsLogger
     from ipk_jax.robot.detection import calibrate_size
 
-    run = _open_run_dir(cmd)
+    run = run if run is not None else _open_run_dir(cmd)
     run.write_json("config.json", cmd)
     driver = backends.driver
     loop: HostLoop | None = None
@@ -715,6 +726,7 @@ def run_real(cmd: RealCommand, sim_env=None, setup: Callable[[Backends], None] |
     `setup(backends)` runs once they are open (fault injection in tests)."""
     try:
         cmd = resolve_command(cmd)
+        run_dir = _open_run_dir(cmd)  # before the hardware is touched
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr, flush=True)
         raise SystemExit(2) from None
@@ -722,13 +734,15 @@ def run_real(cmd: RealCommand, sim_env=None, setup: Callable[[Backends], None] |
         with open_backends(cmd, sim_env) as backends:
             if setup is not None:
                 setup(backends)
-            result = run_session(cmd, backends)
+            result = run_session(cmd, backends, run_dir)
     except RealRunAborted as err:
         print(f"error: {err}", file=sys.stderr, flush=True)
         raise SystemExit(EXIT_INTERRUPTED if err.interrupted else EXIT_FAULT) from None
     except RobotFault as err:  # opening the camera or the port
         print(f"error: {describe(err)}", file=sys.stderr, flush=True)
         raise SystemExit(EXIT_FAULT) from None
+    finally:
+        run_dir.unlock()  # the session is over, whichever way: `--resume` may take the run at once
     return result.run_dir
 
 
@@ -739,6 +753,10 @@ def main(argv: list[str] | None = None) -> None:
 
     try:
         cmd = tyro.cli(RealCommand, args=argv)
+        if cmd.resume is not None:
+            from ipk_jax.train import resumed_command
+
+            cmd = resumed_command(cmd, sys.argv[1:] if argv is None else argv)
         cmd = resolve_command(cmd)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -5,6 +5,7 @@
 | target lost / out of view (SPEC §3)     | reward - 10, episode ends, return to zero, go on       |
 | encoder over range                      | STOP, episode ends ("overrange"), return to zero, go on |
 | still over range after return to zero   | fatal (below)                                          |
+| watchdog stop between episodes          | cleared by a ZERO before the episode's first SET       |
 | lost frame (camera timeout)             | fatal: STOP, save state, exit with a message           |
 | serial timeout / corrupt replies        | fatal (after `driver.retries` resends)                 |
 | controller refuses a command (ERR)      | fatal                                                  |
@@ -52,6 +53,20 @@ def return_to_zero(driver, config: SafetyConfig):
     if config.settle_s:
         time.sleep(config.settle_s)
     return reading
+
+
+def clear_watchdog(driver, config: SafetyConfig) -> bool:
+    """Before an episode's first SET: read the encoders and, if the firmware's watchdog latched a
+    stop while the host was busy between commands (saving a checkpoint, compiling), clear it with
+    a return to zero (the robot is at zero already). Returns whether it had. A stop latched for
+    any other reason is left: the SET is refused and the run stops."""
+    from ipk_jax.robot.protocol import FLAG_WATCHDOG
+
+    reading = driver.read_encoders()
+    if reading.stopped and reading.flags & FLAG_WATCHDOG:
+        return_to_zero(driver, config)
+        return True
+    return False
 
 
 def emergency_stop(driver) -> str:
