@@ -238,6 +238,15 @@ def saved_command(path: pathlib.Path) -> tuple[str, Any]:
     raise ValueError(f"--resume {path}: config.json is not the config of a {' / '.join(COMMANDS)} run")
 
 
+def saved_run(path: pathlib.Path, name: str):
+    """The saved command of the run in `path`, which must be a run of command `name`."""
+    saved_name, old = saved_command(path)
+    if saved_name != name:
+        raise ValueError(f"--resume {path}: that is a `{saved_name}` run, not a `{name}` one; continue it with "
+                         f"`python -m ipk_jax.train {saved_name} --resume {path}`")
+    return old
+
+
 def resumed_command(cmd, argv: list[str] | None = None):
     """The command `--resume` runs: the run's saved one, with the settings of RESUME_SAFE that
     were given (`argv`: the command line, see `given_settings`). Raises ValueError, before
@@ -248,10 +257,7 @@ def resumed_command(cmd, argv: list[str] | None = None):
 
     path = pathlib.Path(cmd.resume)
     name = COMMAND_NAMES[type(cmd)]
-    saved_name, old = saved_command(path)
-    if saved_name != name:
-        raise ValueError(f"--resume {path}: that is a `{saved_name}` run, not a `{name}` one; continue it with "
-                         f"`python -m ipk_jax.train {saved_name} --resume {path}`")
+    old = saved_run(path, name)
     new, was = leaf_settings(cmd), leaf_settings(old)
     changed = sorted(s for s in given_settings(cmd, argv) if new[s] != was[s])
     refused = [s for s in changed if s not in RESUME_SAFE[name]]

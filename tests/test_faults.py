@@ -894,3 +894,46 @@ def test_replayed_sets_in_any_order_execute_nothing_old(stub_link):
             assert reply.kind == "ERR" and "stale seq" in reply.text
     assert world.drives == drives and world.setpoint[0] == pytest.approx(1.0)
     assert firmware.stale_refused == 19
+
+
+def test_ctrl_c_in_the_first_epoch_resumes_from_the_fresh_state(tmp_path, capsys, monkeypatch):
+    from ipk_jax.rundir import read_csv_rows
+    from ipk_jax.train import main
+
+    path = tmp_path / "run"
+    fake_gym(monkeypatch, interrupt_at=1)
+    code, _, err = main_exit(capsys, "gym", "--run.dir", path, "--train.epochs", "2", "--train.steps-per-epoch", "10",
+                             "--run.no-progress", "--sac-algo.initial-exploration", "5", "--sac-algo.learning-starts", "5")
+    assert code == 130 and f"--resume {path}" in err and ckpt.all_steps(path / CHECKPOINTS) == [0]
+    fake_gym(monkeypatch)
+    main(["gym", "--resume", str(path)])  # no metrics.csv yet, and none needed: no epoch was logged
+    assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2]
+
+
+def real_run(path: pathlib.Path, episodes_done: int = 2, episodes: int = 2) -> pathlib.Path:
+    """A real-robot run directory as the loop leaves it (config, checkpoint, episodes.csv)."""
+    from ipk_jax.robot.loop import RealCommand
+
+    run = RunDir(path)
+    run.write_json("config.json", RealCommand(episodes=episodes))
+    ckpt.save(path / CHECKPOINTS, episodes_done, small_state(), {"episodes": episodes_done, "env_steps": 30})
+    run.write_csv("episodes.csv", [{"episode": i, "env_steps": 15 * (i + 1)} for i in range(episodes_done)])
+    return path
+
+
+def test_real_resume_keeps_the_saved_episode_count_and_refuses_other_flags(tmp_path, capsys):
+    from ipk_jax.robot.loop import RealCommand
+    from ipk_jax.train import resumed_command
+
+    path = real_run(tmp_path / "run", episodes_done=2, episodes=2)
+    code, _, err = main_exit(capsys, "real", "--resume", path)  # not raised to the default 3
+    assert code == 2 and "has done 2 of its 2 episodes; pass --episodes N with N > 2" in err, err
+    code, _, err = main_exit(capsys, "real", "--resume", path, "--episodes", "4", "--driver.travel", "1.0")
+    assert code == 2 and "--driver.travel 1.0 (the run has 1.5)" in err
+    assert "only --episodes, --camera, --port, --run.progress may be given" in err
+    argv = ["--resume", str(path), "--episodes", "3", "--camera", "0", "--port", "/dev/ttyUSB0"]
+    merged = resumed_command(RealCommand(resume=path, episodes=3, camera="0", port="/dev/ttyUSB0"), argv)
+    assert (merged.episodes, merged.camera, merged.port, merged.resume) == (3, "0", "/dev/ttyUSB0", path)
+    (path / "episodes.csv").unlink()
+    code, _, err = main_exit(capsys, "real", "--resume", path, "--episodes", "3")
+    assert code == 2 and "episodes.csv is missing" in err

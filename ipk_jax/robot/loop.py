@@ -583,17 +583,12 @@ def resolve_command(cmd: RealCommand) -> RealCommand:
     which refuses other flags and keeps the saved episode count unless --episodes is given."""
     if cmd.resume is None:
         return cmd
+    from ipk_jax.train import saved_run
+
     path = pathlib.Path(cmd.resume)
-    config = path / "config.json"
-    if not config.exists():
-        raise ValueError(f"--resume {path}: not a run directory (no config.json)")
+    old = saved_run(path, "real")
     if not (path / CHECKPOINTS).exists():
         raise ValueError(f"--resume {path}: no checkpoints found in that run directory")
-    from ipk_jax.train import from_jsonable
-
-    saved = json.loads(config.read_text())
-    saved.pop("resume", None)
-    old = from_jsonable(RealCommand, saved)
     return dataclasses.replace(old, camera=cmd.camera, port=cmd.port, episodes=cmd.episodes,
                                resume=path, init_from=None, run=dataclasses.replace(old.run, dir=path))
 
