@@ -1,7 +1,11 @@
-"""Fault injection: damaged checkpoints, the NaN stop on a resumed run, settings that would do
-nothing, two writers on one run directory, names that would leave --run.root, the firmware and
-the detector on bad input. Everything here is cheap: small pytrees, a fake epoch runner, CLI
-validation that stops before anything compiles."""
+"""The fault-injection suite: damaged checkpoints (bit flips, truncation, deleted files), the NaN
+stop on a resumed run, settings that would do nothing, two writers on one run directory, names
+that would leave --run.root, bad gym env ids, `--resume` of another command's run / of a run
+without checkpoint / with flags it would ignore / with a lost metrics.csv, Ctrl-C, the firmware
+and the detector on bad input, protocol fuzzing (random frames, valid-CRC random payloads,
+replays), the watchdog's timing and over-range episodes through the pty firmware. Everything here
+is cheap: small pytrees, a fake epoch runner, a stub robot and camera (no MJX), CLI validation
+that stops before anything compiles."""
 from __future__ import annotations
 
 import hashlib
