@@ -1,11 +1,13 @@
 """Env steps per second of a full IPK-MBPO training epoch (G SAC updates per step, model training
-and rollouts included), for one configuration and for a vmapped sweep of many, on the default
-JAX device. Prints the sweep's cost over one run; the ratio is measured in the same process.
+and rollouts included), for one configuration and for vmapped sweeps of many, on the default
+JAX device. Prints each sweep's cost over one run; the ratios are measured in the same process.
 
-  python benchmarks/train_sps.py [--sweep 16] [--steps 500] [--updates 20] [--out train_sps.json]
+  python benchmarks/train_sps.py [--sweep 16 64] [--steps 500] [--updates 20] [--chunk 0] [--out train_sps.json]
 
-The timed epoch is the second one: the first includes the basic controller's exploration
-(--explore steps, no updates) and is excluded with the compile.
+The sweeps are built as `python -m ipk_jax.sweep` builds them (`ipk_jax.sweep.sweep_programs`):
+on the CPU a `lax.map` over vmapped chunks (see that module), elsewhere one vmap. Every row is
+written to --out as soon as it is measured. The timed epoch is the second one: the first includes
+the basic controller's exploration (--explore steps, no updates) and is excluded with the compile.
 """
 from __future__ import annotations
 
@@ -29,6 +31,7 @@ from ipk_jax.algos.factory import make_algo  # noqa: E402
 from ipk_jax.algos.mbpo import MBPOConfig  # noqa: E402
 from ipk_jax.algos.sac import SACAlgoConfig  # noqa: E402
 from ipk_jax.envs import ContinuumEnv  # noqa: E402
+from ipk_jax.sweep import Layout, chunk_size, sweep_programs  # noqa: E402
 from ipk_jax.train import SimCommand  # noqa: E402
 from ipk_jax.trainer import TrainConfig, Trainer  # noqa: E402
 
@@ -64,37 +67,61 @@ def time_epochs(init, epoch, args_init) -> dict:
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--sweep", type=int, default=16, help="configurations in the vmapped sweep")
+    p.add_argument("--sweep", type=int, nargs="+", default=[16], help="configurations of each vmapped sweep")
     p.add_argument("--steps", type=int, default=500, help="env steps per epoch")
     p.add_argument("--explore", type=int, default=250, help="basic-controller exploration steps")
     p.add_argument("--updates", type=int, default=20, help="G: SAC updates per env step")
     p.add_argument("--rollout-batch", type=int, default=2000)
     p.add_argument("--model-epochs", type=int, default=20)
     p.add_argument("--model-freq", type=int, default=250, help="env steps between model trainings")
+    p.add_argument("--chunk", type=int, default=0,
+                   help="configurations per vmapped chunk (0: all on a GPU, the inline-Cholesky limit on the CPU)")
     p.add_argument("--out", default="train_sps.json")
     args = p.parse_args()
     if args.model_freq < 1 or args.steps % args.model_freq:  # else the timed epoch may train no model
         p.error(f"--model-freq must be a divisor of --steps ({args.steps}), got {args.model_freq}")
+    if min(args.sweep) < 1 or args.chunk < 0:
+        p.error(f"--sweep sizes must be >= 1 and --chunk >= 0, got {args.sweep} and {args.chunk}")
 
     trainer = make_trainer(args)
+    devices = jax.local_devices()
+    device = devices[0].device_kind
+    meta = {"device": device, "devices": len(devices), "platform": platform.platform(), "jax": jax.__version__,
+            "args": vars(args)}
+    rows = []
+
+    def record(row):
+        row["env_steps_per_s"] = row["configs"] * args.steps / row["timed_epoch_s"]
+        if rows:
+            row["cost_vs_one"] = row["timed_epoch_s"] / rows[0]["timed_epoch_s"]
+        rows.append(row)
+        print(f"{row['configs']} configuration(s): epoch {row['timed_epoch_s']:.2f} s, first epoch (compile) "
+              f"{row['first_epoch_s']:.1f} s" + (f", {row['cost_vs_one']:.2f}x one run" if len(rows) > 1 else ""),
+              flush=True)
+        with open(args.out, "w") as f:  # every row as soon as it is measured
+            json.dump({"meta": meta, "rows": rows}, f, indent=2)
+
     base = ZetaParams.from_config(trainer.algo.config.zeta)
-    one = time_epochs(jax.jit(trainer.init), jax.jit(trainer.epoch), (jax.random.key(0),))
-    keys = jax.random.split(jax.random.key(1), args.sweep)
-    params = jax.tree.map(lambda x: jnp.full((args.sweep,), x), base).replace(d0=jnp.linspace(-3.0, -1.0, args.sweep))
-    many = time_epochs(jax.jit(jax.vmap(trainer.init)), jax.jit(trainer.batched_epoch), (keys, params))
-    rows = [dict(one, configs=1), dict(many, configs=args.sweep)]
+    record(dict(time_epochs(jax.jit(trainer.init), jax.jit(trainer.epoch), (jax.random.key(0),)), configs=1))
+    nv, num_envs = trainer.env.mjx_model.nv, trainer.config.num_envs
+    for n in args.sweep:
+        per_device = -(-n // len(devices))
+        layout = Layout.of(n, len(devices), chunk_size(args.chunk, devices[0].platform, nv, num_envs, per_device))
+        init, epoch, sharding = sweep_programs(trainer, layout, devices)
+        keys = jax.random.split(jax.random.key(1), layout.rows)
+        params = jax.tree.map(lambda x: jnp.full((layout.rows,), x), base).replace(
+            d0=jnp.linspace(-3.0, -1.0, layout.rows))
+        print(f"sweep of {n}: {layout.chunks} chunk(s) of {layout.width} ({layout.rows - n} padding)", flush=True)
+        args_init = jax.device_put(layout.grid((keys, params)), sharding)
+        record(dict(time_epochs(init, epoch, args_init), configs=n, chunks=layout.chunks, width=layout.width))
+
+    print(f"\ndevice: {device} x{len(devices)}   epoch: {args.steps} env steps, G={args.updates}, "
+          f"model training every {args.model_freq} steps")
+    print(f"{'configs':>8s} {'epoch s':>9s} {'env steps/s (all configs)':>26s} {'vs one run':>11s} "
+          f"{'first epoch s (compile)':>24s}")
     for r in rows:
-        r["env_steps_per_s"] = r["configs"] * args.steps / r["timed_epoch_s"]
-    ratio = rows[1]["timed_epoch_s"] / rows[0]["timed_epoch_s"]
-    device = jax.devices()[0].device_kind
-    print(f"\ndevice: {device}   epoch: {args.steps} env steps, G={args.updates}, model training every {args.model_freq} steps")
-    print(f"{'configs':>8s} {'epoch s':>9s} {'env steps/s (all configs)':>26s} {'first epoch s (compile)':>24s}")
-    for r in rows:
-        print(f"{r['configs']:8d} {r['timed_epoch_s']:9.2f} {r['env_steps_per_s']:26.1f} {r['first_epoch_s']:24.1f}")
-    print(f"sweep of {args.sweep} costs {ratio:.2f}x the time of one run ({args.sweep / ratio:.1f}x the throughput)")
-    meta = {"device": device, "platform": platform.platform(), "jax": jax.__version__, "args": vars(args)}
-    with open(args.out, "w") as f:
-        json.dump({"meta": meta, "rows": rows, "sweep_cost_ratio": ratio}, f, indent=2)
+        print(f"{r['configs']:8d} {r['timed_epoch_s']:9.2f} {r['env_steps_per_s']:26.1f} "
+              f"{r.get('cost_vs_one', 1.0):10.2f}x {r['first_epoch_s']:24.1f}")
     print(f"wrote {args.out}")
 
 

@@ -6,11 +6,22 @@ The cross product of the values is stacked along one batch axis, `vmap`-ed throu
 pure `init` and `epoch`, and sharded across all local devices with `jax.sharding` (pad to a
 multiple of the device count). Writes one metrics CSV per configuration, a summary CSV and plots
 of mean ± spread over seeds.
+
+On the CPU the batch runs as a `lax.map` over vmapped chunks (`--chunk`): jaxlib 0.10's batched
+Cholesky, which every MJX step calls, deadlocks XLA:CPU's thread pool once its batch is split
+over the pool (benchmarks/xla_cpu_hang_repro.py). The chunks keep it on its inline path; a
+compute-bound CPU loses no throughput by running them one after another.
+
+With `--distributed` each of several processes (`jax.distributed`; SLURM and the other launchers
+it detects, or --coordinator/--num-processes/--process-id) runs its share of the configurations
+on its local devices; the run directory must be on a filesystem they share. Process 0 writes the
+config, the prior, the summary and the plots; each process writes its configurations' CSVs.
 """
 from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 import pathlib
 import sys
 import time
@@ -32,12 +43,31 @@ class SweepCommand:
     """ζ rule for every configuration: dual, tanh or fixed."""
     seeds: int = 2
     """Seeds per configuration."""
+    chunk: int = 0
+    """Configurations vmapped together per device; more run as a lax.map over chunks. 0: all of
+    them on a GPU or TPU, and on the CPU the most whose MJX batch jaxlib's Cholesky runs inline."""
+    distributed: bool = False
+    """Run over several processes with jax.distributed (each its share of the configurations);
+    the coordinator is detected (SLURM, Open MPI, ...) unless --coordinator is given."""
+    coordinator: str | None = None
+    """host:port of process 0's coordinator (with --distributed; also set the two below)."""
+    num_processes: int | None = None
+    """Processes in the run (with --coordinator)."""
+    process_id: int | None = None
+    """This process's index, 0 .. num_processes - 1 (with --coordinator)."""
     sim: SimCommand = SimCommand()
     """Everything else, as for `python -m ipk_jax.train sim` (algo is ipk)."""
 
     def __post_init__(self):
         if self.seeds < 1:
             raise ValueError(f"seeds must be >= 1, got {self.seeds}")
+        if self.chunk < 0:
+            raise ValueError(f"chunk must be >= 0 (0: automatic), got {self.chunk}")
+        manual = (self.coordinator, self.num_processes, self.process_id)
+        if any(v is not None for v in manual) and (not self.distributed or None in manual):
+            raise ValueError("coordinator, num_processes and process_id go together, with distributed")
+        if self.num_processes is not None and not 0 <= self.process_id < self.num_processes:
+            raise ValueError(f"process_id must be in 0 .. {self.num_processes - 1}, got {self.process_id}")
         if not self.d0 or not self.zeta:
             raise ValueError("d0 and zeta need at least one value each")
         from ipk_jax.agents.ipk import ZETA_RULES
@@ -73,10 +103,84 @@ def stack_params(algo, points: list[dict]):
     return base.replace(d0=d0, zeta_fixed=zeta, zeta_lr=jnp.full(n, base.zeta_lr), zeta_init=jnp.full(n, base.zeta_init))
 
 
-def make_sweep(cmd: SweepCommand, table):
-    """(trainer, batched init, batched epoch, sharding) for the sweep's grid."""
+# jaxlib 0.10's batched CPU LAPACK kernels split a batch over the intra-op pool, and wait on it,
+# from this cost (batch x floor(n^3 / 3)) on; see benchmarks/xla_cpu_hang_repro.py.
+LAPACK_SPLIT_COST = 200_000
+
+
+def lapack_inline_batch(n: int) -> int:
+    """The most n x n matrices one batched CPU Cholesky runs inline: its chunks are
+    max(ceil(batch / threads), ceil(LAPACK_SPLIT_COST / floor(n^3 / 3))), never fewer than the batch."""
+    return max(1, -(-LAPACK_SPLIT_COST // max(1, n**3 // 3)))
+
+
+def chunk_size(chunk: int, platform: str, nv: int, num_envs: int, per_device: int) -> int:
+    """Configurations per vmapped chunk. `chunk` 0: all of them on a GPU/TPU, and on the CPU the
+    most whose MJX batch (chunk x num_envs) stays on the Cholesky's inline path; a CPU batch past
+    that path (which deadlocks) is refused."""
+    if platform != "cpu":
+        return chunk or per_device
+    limit = lapack_inline_batch(nv)
+    if max(chunk, 1) * num_envs > limit:
+        field = f"chunk={chunk}" if chunk else f"sim.train.num_envs={num_envs}"
+        raise ValueError(
+            f"{field}: on the CPU a chunk's MJX batch of {max(chunk, 1)} x {num_envs} {nv}x{nv} Cholesky "
+            f"factorisations would leave jaxlib's inline path (at most {limit} matrices), which deadlocks "
+            f"(benchmarks/xla_cpu_hang_repro.py); chunk x sim.train.num_envs must be <= {limit}")
+    return chunk or min(per_device, limit // num_envs)
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Runs as a (chunks, width) grid: `lax.map` over the chunks, each a vmap of `width` runs
+    sharded over the local devices. Rows past the real runs repeat the last one and are dropped."""
+
+    chunks: int
+    width: int
+
+    @classmethod
+    def of(cls, runs: int, devices: int, chunk: int) -> "Layout":
+        per_device = -(-runs // devices)
+        chunks = -(-per_device // max(1, min(chunk, per_device)))
+        return cls(chunks, devices * -(-per_device // chunks))  # equal chunks: the least padding
+
+    @property
+    def rows(self) -> int:
+        return self.chunks * self.width
+
+    def pad(self, runs: list) -> list:
+        return runs + runs[-1:] * (self.rows - len(runs))
+
+    def grid(self, tree):
+        """Leading axis of `rows` -> (chunks, width)."""
+        import jax
+
+        return jax.tree.map(lambda x: x.reshape((self.chunks, self.width) + x.shape[1:]), tree)
+
+    @staticmethod
+    def flat(tree):
+        import jax
+
+        return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tree)
+
+
+def sweep_programs(trainer, layout: Layout, devices):
+    """(init, epoch, sharding) of a sweep laid out as `layout` over `devices`: init(keys[, hparams])
+    and epoch(state) take and give (chunks, width, ...) trees, sharded along width."""
     import jax
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    if layout.width % len(devices):
+        raise ValueError(f"sweep layout width {layout.width} is not a multiple of the {len(devices)} devices")
+    sharding = NamedSharding(Mesh(devices, ("runs",)), PartitionSpec(None, "runs"))
+    init = jax.jit(jax.vmap(jax.vmap(trainer.init)), out_shardings=sharding)
+    epoch = jax.jit(lambda ts: jax.lax.map(trainer.batched_epoch, ts), out_shardings=(sharding, sharding))
+    return init, epoch, sharding
+
+
+def make_sweep(cmd: SweepCommand, table, runs: int):
+    """(trainer, layout, init, epoch, sharding) for `runs` configurations on this process's devices."""
+    import jax
 
     from ipk_jax.envs import ContinuumEnv
     from ipk_jax.algos.factory import make_algo
@@ -86,62 +190,103 @@ def make_sweep(cmd: SweepCommand, table):
     env = ContinuumEnv(sim.env)
     algo = make_algo(sim, env.obs_size, env.action_size, table)
     trainer = Trainer(env, algo, sim.train)
-    mesh = Mesh(jax.devices(), ("runs",))
-    sharding = NamedSharding(mesh, PartitionSpec("runs"))
-    init = jax.jit(jax.vmap(trainer.init), out_shardings=sharding)
-    epoch = jax.jit(trainer.batched_epoch, out_shardings=(sharding, sharding))
-    return trainer, init, epoch, sharding
+    devices = jax.local_devices()
+    per_device = -(-runs // len(devices))
+    chunk = chunk_size(cmd.chunk, devices[0].platform, env.mjx_model.nv, sim.train.num_envs, per_device)
+    layout = Layout.of(runs, len(devices), chunk)
+    return (trainer, layout, *sweep_programs(trainer, layout, devices))
+
+
+def process_share(points: list, index: int, count: int) -> list:
+    """Process `index`'s contiguous share of `points` (sizes differ by at most one)."""
+    if len(points) < count:
+        raise ValueError(f"{len(points)} configurations for {count} processes: use at most {len(points)} processes")
+    size, extra = divmod(len(points), count)
+    start = index * size + min(index, extra)
+    return points[start:start + size + (index < extra)]
+
+
+def _broadcast_path(path: pathlib.Path | None) -> pathlib.Path:
+    """Process 0's path, on every process."""
+    import numpy as np
+    from jax.experimental import multihost_utils
+
+    raw = np.zeros(4096, np.uint8)
+    if path is not None:
+        encoded = str(path).encode()
+        raw[:len(encoded)] = np.frombuffer(encoded, np.uint8)
+    raw = np.asarray(multihost_utils.broadcast_one_to_all(raw))
+    return pathlib.Path(bytes(raw[raw > 0]).decode())
 
 
 def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     import jax
     import jax.numpy as jnp
     import numpy as np
+    from jax.experimental import multihost_utils
     from tqdm import tqdm
 
     from ipk_jax.envs import ContinuumEnv
     from ipk_jax.run_loop import host_scalars
-    from ipk_jax.rundir import MetricsLogger, RunDir, plot_mean_spread
+    from ipk_jax.rundir import MetricsLogger, RunDir
     from ipk_jax.train import calibrated_prior
 
     sim = cmd.effective_sim()
-    run = RunDir(sim.run.dir) if sim.run.dir else RunDir.create(sim.run.root, "sweep")
-    run.write_json("config.json", cmd)
+    first = jax.process_index() == 0
+    run = None
+    if first:
+        run = RunDir(sim.run.dir) if sim.run.dir else RunDir.create(sim.run.root, "sweep")
+        run.write_json("config.json", cmd)
+        table = calibrated_prior(sim, ContinuumEnv(sim.env), run)
+    if jax.process_count() > 1:  # the others take process 0's directory and, from it, the prior
+        run = RunDir(_broadcast_path(run.path if first else None))
+        table = np.asarray(json.loads((run.path / "prior.json").read_text())["table"], np.float32)
     points = cmd.grid()
-    devices = jax.device_count()
-    padded = points + [points[-1]] * (-len(points) % devices)  # whole shards; extra rows dropped
-    print(f"run directory: {run.path}\n{len(points)} configurations on {devices} device(s)", flush=True)
+    mine = process_share(points, jax.process_index(), jax.process_count())
+    trainer, layout, init, epoch, sharding = make_sweep(cmd, table, len(mine))
+    print(f"run directory: {run.path}\n{len(points)} configurations; process {jax.process_index()} of "
+          f"{jax.process_count()} runs {len(mine)} on {jax.local_device_count()} device(s) as "
+          f"{layout.chunks} chunk(s) of {layout.width}", flush=True)
 
-    table = calibrated_prior(sim, ContinuumEnv(sim.env), run)
-    trainer, init, epoch, sharding = make_sweep(cmd, table)
+    padded = layout.pad(mine)
     keys = jnp.stack([jax.random.key(sim.run.seed + p["seed"]) for p in padded])
-    params = stack_params(trainer.algo, padded)
-    keys, params = jax.device_put((keys, params), sharding)
+    keys, params = jax.device_put(layout.grid((keys, stack_params(trainer.algo, padded))), sharding)
     print("compiling the batched training epoch...", flush=True)
     state = init(keys, params)
-    loggers = [MetricsLogger(run.path / config_name(p) / f"seed{p['seed']}") for p in points]
+    loggers = [MetricsLogger(run.path / config_name(p) / f"seed{p['seed']}") for p in mine]
     steps = sim.train.steps_per_epoch
-    with tqdm(total=sim.train.epochs * steps, unit="step", desc=f"sweep x{len(points)}",
+    with tqdm(total=sim.train.epochs * steps, unit="step", desc=f"sweep x{len(mine)}",
               disable=not sim.run.progress) as bar:
         for _ in range(sim.train.epochs):
             t0 = time.perf_counter()
             state, metrics = epoch(state)
-            metrics = jax.device_get(metrics)
+            metrics = Layout.flat(jax.device_get(metrics))
             elapsed = time.perf_counter() - t0
             for i, logger in enumerate(loggers):
                 row = host_scalars(jax.tree.map(lambda x: x[i], metrics))
-                row.update(points[i], steps_per_s=steps * len(points) / elapsed)
+                row.update(mine[i], steps_per_s=steps * len(mine) / elapsed)
                 row.pop("zeta") if row["zeta"] is None else None
                 logger.log(row)
             bar.update(steps)
     for logger in loggers:
         logger.close()
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices("ipk_jax.sweep: every configuration written")
+    if first:
+        write_summary(run, points)
+    return run.path
+
+
+def write_summary(run, points: list[dict]) -> None:
+    """summary.csv and the mean ± spread plots, from every configuration's metrics CSV."""
+    from ipk_jax.rundir import plot_mean_spread, read_csv_rows
 
     summary = []
     groups: dict[str, list] = {}
-    for p, logger in zip(points, loggers):
-        groups.setdefault(config_name(p), []).append(logger.csv_path)
-        last = logger.rows[-1]
+    for p in points:
+        csv_path = run.path / config_name(p) / f"seed{p['seed']}" / "metrics.csv"
+        groups.setdefault(config_name(p), []).append(csv_path)
+        last = read_csv_rows(csv_path)[-1]
         summary.append({"config": config_name(p), **{k: v for k, v in p.items() if v is not None},
                         "final_train_return": last.get("train_return"), "final_kl": last.get("kl"),
                         "final_zeta_bas": last.get("zeta_bas"), "final_task_length": last.get("train_task_length")})
@@ -149,7 +294,6 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     for y in ("train_return", "kl", "zeta_bas", "train_task_length"):
         plot_mean_spread(groups, run.path / f"sweep_{y}.png", x="env_steps", y=y, title=f"{y}: mean, min-max over seeds")
     print(f"wrote {run.path / 'summary.csv'} and the sweep_*.png plots")
-    return run.path
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -161,7 +305,15 @@ def main(argv: list[str] | None = None) -> None:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
     compile_cache.enable()
-    run_sweep(cmd)
+    if cmd.distributed:
+        import jax
+
+        jax.distributed.initialize(cmd.coordinator, cmd.num_processes, cmd.process_id)
+    try:
+        run_sweep(cmd)
+    except ValueError as err:  # a setting the sweep cannot run with, named in the message
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 if __name__ == "__main__":

@@ -1,8 +1,12 @@
-"""The sweep: one vmapped, sharded program equals the separate runs (slow: two MJX compiles)."""
+"""The sweep: one vmapped, sharded program equals the separate runs; on the CPU a lax.map over
+chunks that keeps jaxlib's batched Cholesky inline (the MJX tests are slow: they compile MJX)."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import os
+import re
+import socket
 import subprocess
 import sys
 
@@ -11,10 +15,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ipk_jax.sweep import SweepCommand, config_name, make_sweep, run_sweep, stack_params
+from ipk_jax.sweep import (Layout, SweepCommand, chunk_size, config_name, lapack_inline_batch, make_sweep,
+                           process_share, run_sweep, stack_params, sweep_programs)
 from ipk_jax.train import SimCommand
+from ipk_jax.trainer import TrainConfig
 
 from test_cli import TINY_IPK
+from test_evaluation import SMALL, trainer_for
+from toy import ToyEnv
+
+NV = 40  # the robot's MJX nv: every env step factors NV x NV matrices
 
 
 def tiny_sweep(tmp_path, **kw):
@@ -29,7 +39,7 @@ def test_two_by_two_sweep_equals_four_separate_runs(tmp_path):
     cmd = tiny_sweep(tmp_path)
     run_sweep(cmd)
     table = np.asarray(__import__("json").loads((tmp_path / "prior.json").read_text())["table"])
-    trainer, _, _, _ = make_sweep(cmd, table)
+    trainer = make_sweep(cmd, table, 4)[0]
     single_epoch = jax.jit(trainer.epoch)
     points = cmd.grid()
     assert len(points) == 4
@@ -54,3 +64,84 @@ def test_sweep_shards_across_two_host_devices(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     assert "on 2 device(s)" in out.stdout
     assert len(list(csv.DictReader(open(tmp_path / "summary.csv")))) == 2
+
+
+# --------------------------------------------------------------------------- the CPU path
+
+
+class FactoringToyEnv(ToyEnv):
+    """The toy env whose step and reset each factor an NV x NV matrix, as MJX's step does (and its
+    autoreset twice, independently): the batched CPU Cholesky of benchmarks/xla_cpu_hang_repro.py."""
+
+    def _factor(self, obs):
+        m = (2.0 + jnp.tanh(obs[0])) * jnp.eye(NV) + 0.01 * jnp.ones((NV, NV))
+        return 1e-6 * jnp.linalg.cholesky(m)[-1, -1]
+
+    def reset(self, key):
+        state = super().reset(key)
+        return state.replace(obs=state.obs.at[2].add(self._factor(state.obs)))
+
+    def step(self, state, action):
+        state, obs, reward, terminated, truncated, info = super().step(state, action)
+        return state, obs, reward + self._factor(obs), terminated, truncated, info
+
+
+def cholesky_batches(lowered) -> list[int]:
+    """Matrices per call of every lapack potrf custom call in a lowered program."""
+    shapes = re.findall(r"lapack_[sd]potrf_ffi.*?\(tensor<([0-9x]+)x[a-z0-9]+>", lowered.as_text())
+    return [int(np.prod([int(d) for d in shape.split("x")[:-2]])) for shape in shapes]
+
+
+def test_inline_batch_and_chunks_follow_jaxlibs_split_rule():
+    # jaxlib 0.10 splits batch x floor(n^3/3) >= 200000 into chunks of >= ceil(200000 / floor(n^3/3))
+    assert lapack_inline_batch(NV) == 10 and lapack_inline_batch(20) == 76 and lapack_inline_batch(100) == 1
+    assert chunk_size(0, "cpu", NV, 1, 16) == 10 and chunk_size(0, "cpu", NV, 2, 16) == 5
+    assert chunk_size(0, "gpu", NV, 2, 64) == 64 and chunk_size(3, "cpu", NV, 2, 16) == 3
+    with pytest.raises(ValueError, match=r"chunk=6: .*chunk x sim.train.num_envs must be <= 10"):
+        chunk_size(6, "cpu", NV, 2, 16)
+    with pytest.raises(ValueError, match=r"sim.train.num_envs=11: "):
+        chunk_size(0, "cpu", NV, 11, 16)
+    with pytest.raises(ValueError, match="chunk must be >= 0"):
+        SweepCommand(chunk=-1)
+
+
+def test_layout_pads_least_and_process_shares_cover_every_configuration_once():
+    assert Layout.of(16, 1, 10) == Layout(2, 8) and Layout.of(11, 1, 5) == Layout(3, 4)
+    assert Layout.of(16, 2, 10) == Layout(1, 16) and Layout.of(64, 1, 64) == Layout(1, 64)
+    assert Layout(3, 4).pad(list(range(11))) == list(range(11)) + [10]
+    points = list(range(7))
+    shares = [process_share(points, i, 3) for i in range(3)]
+    assert shares == [[0, 1, 2], [3, 4], [5, 6]]
+    with pytest.raises(ValueError, match="2 configurations for 3 processes"):
+        process_share(points[:2], 0, 3)
+    with pytest.raises(ValueError, match="go together"):
+        SweepCommand(coordinator="localhost:1234")
+
+
+def test_cpu_sweep_runs_in_chunks_that_keep_the_cholesky_inline_and_equals_separate_runs():
+    """11 runs of 2 envs: one vmap would factor 22 matrices at once (which can deadlock); the CPU
+    layout is 3 chunks of 4 (one row of padding), 8 matrices a call, and each run's epoch equals
+    its separate run."""
+    learn = dataclasses.replace(SMALL["sac_algo"], initial_exploration=4, learning_starts=4)
+    trainer = trainer_for("sac", env=FactoringToyEnv(), sac_algo=learn,
+                          train=TrainConfig(steps_per_epoch=8, num_envs=2, eval_episodes=0))
+    runs, devices = 11, jax.local_devices()[:1]
+    layout = Layout.of(runs, 1, chunk_size(0, "cpu", NV, 2, runs))
+    assert layout == Layout(3, 4)
+    init, epoch, sharding = sweep_programs(trainer, layout, devices)
+    keys = jnp.stack([jax.random.key(i) for i in layout.pad(list(range(runs)))])
+    state = init(jax.device_put(layout.grid(keys), sharding))
+    batches = cholesky_batches(epoch.lower(state))
+    assert batches and max(batches) == 4 * 2 <= lapack_inline_batch(NV)
+    whole = Layout.of(runs, 1, runs)  # the GPU layout, only lowered here
+    whole_init, whole_epoch, _ = sweep_programs(trainer, whole, devices)
+    whole_state = jax.eval_shape(whole_init, whole.grid(jnp.stack([jax.random.key(i) for i in range(runs)])))
+    assert max(cholesky_batches(whole_epoch.lower(whole_state))) == runs * 2
+
+    _, metrics = epoch(state)
+    metrics = Layout.flat(jax.device_get(metrics))
+    single_init, single_epoch = jax.jit(trainer.init), jax.jit(trainer.epoch)
+    for i in (0, 5, runs - 1):  # first chunk, middle chunk, last real row before the padding
+        _, single = single_epoch(single_init(jax.random.key(i)))
+        for name in ("mean_reward", "critic_loss", "update_steps"):
+            np.testing.assert_allclose(metrics[name][i], single[name], rtol=2e-3, atol=2e-3, err_msg=f"{name} run {i}")
