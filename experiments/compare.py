@@ -6,6 +6,10 @@ ablations) with the same env-step budget, several seeds each, figures drawn from
                                 [--out experiments/results/DIR]
   python experiments/compare.py --plot-only --out experiments/results/DIR
 
+With --state DIR every variant's vmapped trainer state is checkpointed after each epoch, and a
+rerun with the same --state and --out continues each variant after its last saved epoch (so a run
+cut off by a time limit loses at most one epoch).
+
 Every variant is built by the one factory (`ipk_jax.algos.factory.make_algo`) from a `sim` command
 with the variant's overrides (VARIANTS below), so it is what `python -m ipk_jax.train sim` with the
 same flags trains. The jitted trainers run their seeds vmapped in one program; after every epoch
@@ -26,7 +30,7 @@ import os
 import pathlib
 import time
 
-from ipk_jax import compile_cache
+from ipk_jax import checkpoint, compile_cache
 
 compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
 
@@ -40,7 +44,7 @@ from ipk_jax.envs import ContinuumEnv, EnvConfig  # noqa: E402
 from ipk_jax.priors import calibrate  # noqa: E402
 from ipk_jax.rollout import calibration_fns  # noqa: E402
 from ipk_jax.run_loop import host_scalars  # noqa: E402
-from ipk_jax.rundir import MetricsLogger, atomic_write_text, mean_spread, plot_mean_spread, rows_to_csv  # noqa: E402
+from ipk_jax.rundir import MetricsLogger, atomic_write_text, to_jsonable, mean_spread, plot_mean_spread, rows_to_csv  # noqa: E402
 from ipk_jax.train import SimCommand  # noqa: E402
 from ipk_jax.trainer import TrainConfig, Trainer  # noqa: E402
 
@@ -100,6 +104,9 @@ def main():
     p.add_argument("--prior", type=pathlib.Path, default=None, help="prior.json of a calibration (default: calibrate)")
     p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("experiments/results/compare"))
     p.add_argument("--plot-only", action="store_true", help="redraw the figures from the CSVs in --out")
+    p.add_argument("--state", type=pathlib.Path, default=None,
+                   help="checkpoint each variant's trainer state here after every epoch (<state>/<variant>); "
+                        "a later run with the same --state continues each variant from its last epoch")
     p.add_argument("--only-seed", type=int, default=None,
                    help="PILCO: run only this seed index (to run PILCO's seeds in parallel processes)")
     args = p.parse_args()
@@ -132,10 +139,19 @@ def run_variant(name: str, cmd: SimCommand, env, table, args) -> None:
     init, epoch = jax.jit(jax.vmap(trainer.init)), jax.jit(trainer.batched_epoch)
     evaluate = jax.jit(jax.vmap(trainer.evaluate))
     state = init(jax.random.split(jax.random.key(2026), args.seeds))
+    saved = args.state / name if args.state is not None else None
+    done = 0
+    if saved is not None and checkpoint.latest_step(saved) is not None:
+        state, meta = checkpoint.restore(saved, state)
+        done = meta["epoch"]
+        if meta["setup"] != json.loads(json.dumps(to_jsonable(cmd))):
+            raise SystemExit(f"--state {args.state}: {name}'s saved state is of another setup; use a fresh --state")
+        print(f"{name:10s} continues after epoch {done} from {saved}", flush=True)
     eval_root = jax.random.key(5005)
-    loggers = [MetricsLogger(args.out / name, name=f"seed{s}", tensorboard=False) for s in range(args.seeds)]
+    loggers = [MetricsLogger(args.out / name, name=f"seed{s}", step_key="epoch", resume=done > 0,
+                             resume_step=done, tensorboard=False) for s in range(args.seeds)]
     t0 = time.perf_counter()
-    for e in range(args.epochs):
+    for e in range(done, args.epochs):
         state, metrics = epoch(state)
         if args.eval_episodes:
             keys = jax.random.split(jax.random.fold_in(eval_root, e), args.seeds)
@@ -147,6 +163,8 @@ def run_variant(name: str, cmd: SimCommand, env, table, args) -> None:
                                                                  "q_mean", "zeta_bas") if k in metrics}
         print(f"{name:10s} epoch {e + 1:2d}  " + "  ".join(f"{k} {v:8.2f}" for k, v in shown.items())
               + f"  {time.perf_counter() - t0:6.0f} s", flush=True)
+        if saved is not None:
+            checkpoint.save(saved, e + 1, state, {"epoch": e + 1, "setup": to_jsonable(cmd)}, keep=1)
     for logger in loggers:
         logger.close()
 

@@ -8,7 +8,8 @@
 #
 # Logs go to OUT/logs/VARIANT.log. With SNAPSHOT=FILE.tgz set, OUT is also packed into that file
 # every 15 s (written whole, then renamed), so a run cut off by a time limit still leaves every
-# finished epoch's CSV behind.
+# finished epoch's CSV behind. With STATE=DIR set, each variant's trainer state is checkpointed in
+# DIR after every epoch, and a rerun with the same STATE and OUT continues where it stopped.
 set -uo pipefail
 out=$1 mode=$2 epochs=$3 seeds=$4
 shift 4
@@ -21,7 +22,7 @@ fi
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # the processes share the GPU's memory
 for variant in "$@"; do
   python experiments/compare.py --out "$out" --mode "$mode" --epochs "$epochs" --seeds "$seeds" \
-    --prior experiments/results/prior.json --variants "$variant" > "$out/logs/$variant.log" 2>&1 &
+    --prior experiments/results/prior.json --variants "$variant" ${STATE:+--state "$STATE"} >> "$out/logs/$variant.log" 2>&1 &
 done
 status=0
 for job in $(jobs -p); do [ "${snapshotter:-}" = "$job" ] || wait "$job" || status=1; done
