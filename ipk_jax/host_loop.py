@@ -36,6 +36,17 @@ def make_gym_env(env_id: str, seed: int) -> gymnasium.Env:
     return env
 
 
+def to_env_action(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Algorithms act in [-1, 1]; an env's Box may have other bounds."""
+    return low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
+
+
+def init_state(algo: Any, key: jax.Array) -> HostState:
+    """A fresh host-loop state (what a gym run's checkpoints hold)."""
+    agent_key, key = jax.random.split(key)
+    return HostState(agent=algo.init(agent_key), key=key, env_steps=jnp.int32(0), epoch=jnp.int32(0))
+
+
 @dataclasses.dataclass
 class HostTrainer:
     """Epochs of `steps_per_epoch` env steps; each step calls the jitted act and observe."""
@@ -55,12 +66,10 @@ class HostTrainer:
         self._obs = None
 
     def to_env_action(self, action: np.ndarray) -> np.ndarray:
-        """Algorithms act in [-1, 1]; the env's Box may have other bounds."""
-        return self._low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (self._high - self._low)
+        return to_env_action(action, self._low, self._high)
 
     def init(self, key: jax.Array) -> HostState:
-        agent_key, key = jax.random.split(key)
-        return HostState(agent=self.algo.init(agent_key), key=key, env_steps=jnp.int32(0), epoch=jnp.int32(0))
+        return init_state(self.algo, key)
 
     def epoch(self, state: HostState) -> tuple[HostState, dict]:
         agent, key, env_steps = state.agent, state.key, int(state.env_steps)

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ipk_jax.envs import ContinuumEnv
+from ipk_jax.envs import ContinuumEnv, EnvState
 
 Policy = Callable[[jax.Array, jax.Array], jax.Array]  # (obs, key) -> action
 
@@ -22,18 +22,23 @@ class EpisodeStats:
     episode_return: float
     task_length: int
     waypoints: int
-    outcome: str  # "truncated", "lost", "finished" or "nonfinite"
+    outcome: str  # "truncated", "lost", "finished", "nonfinite" or "stopped" (max_steps)
 
 
 class EnvRunner:
     """Runs episodes on the host with the env's shared jitted step and a jitted policy
     (kept apart so that the expensive env step compiles once for every host loop)."""
 
-    def __init__(self, env: ContinuumEnv, policy: Policy):
+    def __init__(self, env: ContinuumEnv, policy: Policy, jit: bool = True):
         self.env = env
-        self.policy = jax.jit(policy)
+        # jit=False: `policy` is jitted already with its parameters as arguments (closing over
+        # them here would bake a trained agent's buffers into the program as constants).
+        self.policy = jax.jit(policy) if jit else policy
 
-    def episode(self, key: jax.Array, index: int = 0, on_step: Callable[[], None] | None = None) -> EpisodeStats:
+    def episode(self, key: jax.Array, index: int = 0, on_step: Callable[[], None] | None = None,
+                watch: Callable[[EnvState, float], None] | None = None, max_steps: int | None = None) -> EpisodeStats:
+        """One episode; `watch(state, reward)` sees every step's new state, `max_steps` cuts the
+        episode short (outcome "stopped")."""
         reset_key, key = jax.random.split(key)
         state = self.env.jit_reset(reset_key)
         total, steps = 0.0, 0
@@ -45,9 +50,13 @@ class EnvRunner:
             steps += 1
             if on_step is not None:
                 on_step()
-            if bool(terminated) or bool(truncated):
+            if watch is not None:
+                watch(state, float(reward))
+            if bool(terminated) or bool(truncated) or steps == max_steps:
                 break
-        if bool(info["nonfinite"]):
+        if steps == max_steps and not (bool(terminated) or bool(truncated)):
+            outcome = "stopped"
+        elif bool(info["nonfinite"]):
             outcome = "nonfinite"
         elif bool(info["finished"]):
             outcome = "finished"

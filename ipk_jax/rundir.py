@@ -220,9 +220,44 @@ def _dir_of(run_dir: "RunDir | str | os.PathLike") -> pathlib.Path:
     return pathlib.Path(run_dir.path if isinstance(run_dir, RunDir) else run_dir)
 
 
+# TensorBoard groups: a metric's tag is <group>/<name>, the group's prefix dropped from the name
+# (eval_actor_return -> eval/actor_return, critic_loss -> sac/critic_loss). The CSV keeps the keys.
+TB_PREFIXES = {"eval_": "eval", "train_": "train", "model_": "model"}
+TB_GROUPS = {
+    "sac": ("critic_loss", "actor_loss", "alpha_loss", "alpha", "q_mean", "entropy", "update_steps"),
+    "model": ("rollout_length", "mbpo_share", "elites"),
+    "ipk": ("kl", "zeta_bas", "zeta_bas_end", "penalty", "mu_hat", "sigma2_hat"),
+}
+
+
+def tb_tag(key: str) -> str:
+    """The TensorBoard tag of a metric key: eval/, train/, sac/, model/ or ipk/ (train/ for any
+    other per-epoch figure: episodes, speed, ...)."""
+    for prefix, group in TB_PREFIXES.items():
+        if key.startswith(prefix):
+            return f"{group}/{key[len(prefix):]}"
+    for group, keys in TB_GROUPS.items():
+        if key in keys:
+            return f"{group}/{key}"
+    return f"train/{key}"
+
+
+def flat_settings(config: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A saved config's settings as dotted names and TensorBoard-friendly values (numbers,
+    strings, bools; anything else as its text)."""
+    out: dict[str, Any] = {}
+    for name, value in config.items():
+        if isinstance(value, Mapping):
+            out.update(flat_settings(value, f"{prefix}{name}."))
+        else:
+            out[prefix + name] = value if isinstance(value, (bool, int, float, str)) else str(value)
+    return out
+
+
 class MetricsLogger:
     """Per-epoch scalar metrics: `<run_dir>/<name>.csv`, rewritten atomically on every `log`, and
-    TensorBoard events under `<run_dir>/tb/<name>/`, flushed on every `log`.
+    TensorBoard events under `<run_dir>/tb/<name>/`, flushed on every `log` (tags grouped, see
+    `tb_tag`; NaN/Inf left out; the settings of `<run_dir>/config.json` as hyperparameters).
 
     The CSV is the record (plots and comparisons read it); rows may gain keys over time. With
     `resume=True` the existing CSV is read back so the resumed run continues the same file; pass
@@ -258,6 +293,8 @@ class MetricsLogger:
 
             purge = resume_step + 1 if (resume and resume_step is not None) else None
             self._writer = SummaryWriter(logdir=str(self.tb_dir), purge_step=purge, flush_secs=10**6)
+            if not resume:  # a resumed run wrote them when it started
+                self._log_hparams()
 
     def log(self, row: Mapping[str, Any]) -> dict[str, Any]:
         """Append one row (scalars / strings), rewrite the CSV and send the numbers to TensorBoard.
@@ -269,10 +306,25 @@ class MetricsLogger:
         if self._writer is not None:
             step = clean.get(self.step_key, len(self.rows) - 1)
             for key, value in clean.items():
-                if key != self.step_key and isinstance(value, (bool, int, float)):
-                    self._writer.add_scalar(key, float(value), global_step=int(step))
+                # A value not defined yet (a loss before learning starts: NaN) is left out, not drawn.
+                if key != self.step_key and isinstance(value, (bool, int, float)) and np.isfinite(value):
+                    self._writer.add_scalar(tb_tag(key), float(value), global_step=int(step))
             self._writer.flush()
         return clean
+
+    def _log_hparams(self) -> None:
+        """The run's settings (its config.json, flattened) as TensorBoard hyperparameters and as a
+        text table, so runs can be told apart and filtered in TensorBoard."""
+        config = self.dir / "config.json"
+        if not config.is_file():
+            return
+        from tensorboardX.summary import hparams
+
+        settings = flat_settings(json.loads(config.read_text()))
+        for summary in hparams(settings, {"eval/return": 0.0}):
+            self._writer.file_writer.add_summary(summary)
+        table = "| setting | value |\n|---|---|\n" + "".join(f"| {k} | {v} |\n" for k, v in settings.items())
+        self._writer.add_text("hparams", table, global_step=0)
 
     def close(self) -> None:
         if self._writer is not None:

@@ -507,5 +507,18 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(EXIT_INTERRUPTED) from None
 
 
+class _CallableModule(type(sys)):
+    """`ipk_jax.train(...)` is the Python API's train (ipk_jax/api.py): the package's attribute
+    `train` is this module once it is imported, so the module itself answers the call."""
+
+    def __call__(self, *args, **kwargs):
+        from ipk_jax import api
+
+        return api.train(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule
+
+
 if __name__ == "__main__":
     main()

@@ -64,9 +64,39 @@ def test_metrics_logger_union_keys_and_tensorboard(tmp_path):
     assert not [p for p in run.path.iterdir() if ".tmp-" in p.name]
 
     scalars = read_tb_scalars(run.path / "tb" / "metrics")
-    assert ("eval_return", 2000, -12.25) in scalars
-    assert ("loss", 1000, 0.5) in scalars
-    assert not any(tag in ("env_steps", "note") for tag, _, _ in scalars)
+    assert ("eval/return", 2000, -12.25) in scalars
+    assert ("train/loss", 1000, 0.5) in scalars
+    assert not any(tag.endswith(("env_steps", "note")) for tag, _, _ in scalars)
+
+
+def test_tensorboard_tags_are_grouped_nan_is_absent_and_the_settings_are_hyperparameters(tmp_path):
+    from tensorboardX.proto import event_pb2
+
+    from ipk_jax.rundir import tb_tag
+
+    assert [tb_tag(k) for k in ("eval_actor_return", "train_return", "critic_loss", "alpha", "model_holdout_loss",
+                                "rollout_length", "kl", "zeta_bas", "steps_per_s")] == [
+        "eval/actor_return", "train/return", "sac/critic_loss", "sac/alpha", "model/holdout_loss",
+        "model/rollout_length", "ipk/kl", "ipk/zeta_bas", "train/steps_per_s"]
+    run = RunDir(tmp_path / "run")
+    run.write_json("config.json", {"algo": "ipk", "ipk": {"zeta": {"d0": -1.5}}, "sac": {"hidden": [32, 32]}})
+    with MetricsLogger(run) as log:
+        log.log({"env_steps": 100, "critic_loss": float("nan"), "alpha": float("inf"), "eval_return": 3.0})
+        log.log({"env_steps": 200, "critic_loss": 0.25, "alpha": 0.5, "eval_return": 4.0})
+    scalars = read_tb_scalars(run.path / "tb" / "metrics")
+    assert [(t, s) for t, s, _ in scalars if t.startswith("sac/")] == [("sac/critic_loss", 200), ("sac/alpha", 200)]
+    assert [s for t, s, _ in scalars if t == "eval/return"] == [100, 200]
+    assert np.isnan(read_csv_rows(run.path / "metrics.csv")[0]["critic_loss"])  # the CSV keeps the record
+    data = b"".join(p.read_bytes() for p in (run.path / "tb" / "metrics").glob("events.out.tfevents.*"))
+    assert b"ipk.zeta.d0" in data and b"sac.hidden" in data  # hparams and the text table
+    plugins = set()
+    pos = 0
+    while pos < len(data):
+        (length,) = struct.unpack("<Q", data[pos: pos + 8])
+        event = event_pb2.Event.FromString(data[pos + 12: pos + 12 + length])
+        pos += 12 + length + 4
+        plugins |= {v.metadata.plugin_data.plugin_name for v in event.summary.value}
+    assert {"hparams", "text"} <= plugins
 
 
 def test_metrics_logger_rejects_arrays(tmp_path):
