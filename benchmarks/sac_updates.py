@@ -10,6 +10,12 @@ Contenders (one "update" = one critic + actor + temperature + target step):
   sampling its batch on device from a filled ``ipk_jax.replay`` buffer (as the trainer does);
   the state is donated.
 * ``ours update x1``: one jitted call = one ``replay.sample`` + one ``SAC.update``.
+* ``jnp.dot, one update's shapes``: the CPU's matmul roofline for this update. Every
+  ``dot_general`` of one ``SAC.update`` (read from its jaxpr: forward, input-gradient and
+  weight-gradient products of actor and twin critics) replayed with the same shapes and
+  dimension numbers on fresh operands, nothing else; G jitted calls per timing call.
+* ``jnp.dot 1024x1024x1024``: one large square matmul per call, what the CPU's matmuls reach
+  at a size that suits them (its "updates/s" are matmuls/s; only its GFLOP/s compare).
 * ``sbx SAC train(G)``: ``sbx.SAC.train(gradient_steps=G, batch_size=256)``; it draws the
   G*256 rows from its SB3 numpy replay buffer on the host, then runs one jitted fori_loop.
 * ``SB3 SAC train(G)``: ``stable_baselines3.SAC.train(gradient_steps=G, batch_size=256)`` on
@@ -23,6 +29,12 @@ calibrated to about ``--sample-seconds``; the repeats are interleaved round-robi
 contenders (so a burst of load from other processes hits all of them alike) and the median
 updates/s of each is reported, with ratios against SB3 and against ours (update_many).
 Only the ratios are meaningful on a shared machine.
+
+FLOPs: XLA's count for one update (``jax.jit(update).lower(...).compile().cost_analysis()``)
+and the matmul FLOPs from the dot shapes (2·M·N·K per product, which is nearly all of it).
+GFLOP/s = matmul FLOPs per update × updates/s for the update and for the dot replay alike, so
+"of dot roofline" = dot-replay time / update time: how close the update runs to what this CPU's
+matmuls alone can do, and the rest is everything else (elementwise work, sampling, Adam).
 
 The JAX contenders run with the project's XLA CPU flags (``compile_cache.configure_xla_flags``)
 but WITHOUT the persistent compilation cache, so the first-call time is a real compile.
@@ -65,6 +77,7 @@ from ipk_jax.agents.sac import SACConfig, make_sac  # noqa: E402
 
 OBS_DIM, ACTION_DIM, BATCH = 7, 4, 256
 HIDDEN = (256, 256)
+SQUARE = 1024  # the square matmul that shows this CPU's matmul throughput
 LR = 3e-4
 
 
@@ -83,6 +96,88 @@ def random_transitions(n: int, seed: int = 0) -> dict[str, np.ndarray]:
     }
 
 
+# --------------------------------------------------------------------------- roofline
+
+
+def make_bench_sac():
+    return make_sac(
+        SACConfig(actor_lr=LR, critic_lr=LR, alpha_lr=LR, hidden=HIDDEN, activation="relu",
+                  batch_size=BATCH, target_entropy=-float(ACTION_DIM)),
+        OBS_DIM, ACTION_DIM,
+    )
+
+
+def _update_args(sac, data):
+    batch = jax.tree_util.tree_map(lambda x: jnp.asarray(x[:BATCH]), data)
+    return sac.init(jax.random.PRNGKey(0)), batch, jax.random.PRNGKey(1)
+
+
+def update_dots(sac, data) -> list[tuple[tuple, tuple, tuple]]:
+    """(lhs shape, rhs shape, dimension_numbers) of every dot_general in one SAC update."""
+    from jax.extend import core as jcore
+
+    def walk(jaxpr, out):
+        for eqn in jaxpr.eqns:
+            if eqn.primitive.name == "dot_general":
+                out.append((eqn.invars[0].aval.shape, eqn.invars[1].aval.shape, eqn.params["dimension_numbers"]))
+            for param in eqn.params.values():  # nested jaxprs: pjit, custom_jvp, cond, scan ...
+                for sub in param if isinstance(param, (list, tuple)) else (param,):
+                    if isinstance(sub, (jcore.Jaxpr, jcore.ClosedJaxpr)):
+                        walk(getattr(sub, "jaxpr", sub), out)
+        return out
+
+    return walk(jax.make_jaxpr(sac.update)(*_update_args(sac, data)).jaxpr, [])
+
+
+def dot_flops(dots) -> int:
+    """2·(batch)·M·N·K summed over the products."""
+    total = 0
+    for lhs, rhs, ((lc, rc), (lb, _)) in dots:
+        contract = math.prod(lhs[i] for i in lc)
+        total += 2 * math.prod(lhs) * math.prod(rhs) // contract // math.prod(lhs[i] for i in lb)
+    return total
+
+
+def xla_update_flops(sac, data) -> float:
+    """XLA's FLOP count of one compiled SAC update (no sampling)."""
+    cost = jax.jit(sac.update).lower(*_update_args(sac, data)).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost  # older jax: one dict per program
+    return float(cost["flops"])
+
+
+def setup_dots(dots, num_updates: int):
+    """The update's dot_generals alone, each on its own operands (so none is merged away)."""
+    rng = np.random.default_rng(0)
+    operands = [(jnp.asarray(rng.standard_normal(lhs, dtype=np.float32)),
+                 jnp.asarray(rng.standard_normal(rhs, dtype=np.float32))) for lhs, rhs, _ in dots]
+    dims = [d for _, _, d in dots]
+
+    @jax.jit
+    def one_update(operands):
+        return [jax.lax.dot_general(a, b, d) for (a, b), d in zip(operands, dims)]
+
+    def run(n: int) -> None:
+        for _ in range(n * num_updates):
+            out = one_update(operands)
+        jax.block_until_ready(out)
+
+    return run, num_updates, {"dots_per_update": len(dots), "flops_per_update": dot_flops(dots)}
+
+
+def setup_square_dot(n: int):
+    """One n x n x n float32 matmul per call: what this CPU's matmuls reach at a friendly size."""
+    rng = np.random.default_rng(0)
+    a, b = (jnp.asarray(rng.standard_normal((n, n), dtype=np.float32)) for _ in range(2))
+    dot = jax.jit(jnp.dot)
+
+    def run(calls: int) -> None:
+        for _ in range(calls):
+            out = dot(a, b)
+        jax.block_until_ready(out)
+
+    return run, 1, {"flops_per_update": 2 * n**3}
+
+
 # --------------------------------------------------------------------------- contenders
 # Each setup returns (run, updates_per_call, info): run(n) performs n calls and returns once
 # all their work is finished.
@@ -90,11 +185,7 @@ def random_transitions(n: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 def setup_ours(data: dict[str, np.ndarray], num_updates: int | None):
     """num_updates=None: one sample + update per jitted call; else update_many(G) per call."""
-    sac = make_sac(
-        SACConfig(actor_lr=LR, critic_lr=LR, alpha_lr=LR, hidden=HIDDEN, activation="relu",
-                  batch_size=BATCH, target_entropy=-float(ACTION_DIM)),
-        OBS_DIM, ACTION_DIM,
-    )
+    sac = make_bench_sac()
     capacity = len(data["obs"])
     buf = replay.init(jax.tree_util.tree_map(lambda x: x[0], data), capacity)
     buf = jax.jit(replay.insert)(buf, jax.tree_util.tree_map(jnp.asarray, data))
@@ -253,9 +344,19 @@ def main(argv=None) -> int:
 
     t_start = time.perf_counter()
     data = random_transitions(args.buffer_size)
+    flops = {}
+    if "ours" in wanted:
+        dots = update_dots(make_bench_sac(), data)
+        flops = {"xla_flops_per_update": xla_update_flops(make_bench_sac(), data),
+                 "dot_flops_per_update": dot_flops(dots), "dots_per_update": len(dots)}
+        print(f"[flops] one update: {flops['xla_flops_per_update'] / 1e6:.1f} MFLOP (XLA cost analysis), "
+              f"{flops['dot_flops_per_update'] / 1e6:.1f} MFLOP in its {len(dots)} dot_generals", flush=True)
+    dots_name, square_name = "jnp.dot, one update's shapes", f"jnp.dot {SQUARE}x{SQUARE}x{SQUARE}"
     contenders = [
         ("ours", f"ours update_many G={G}", lambda: setup_ours(data, G)),
         ("ours", "ours update x1 per call", lambda: setup_ours(data, None)),
+        ("ours", dots_name, lambda: setup_dots(dots, G)),
+        ("ours", square_name, lambda: setup_square_dot(SQUARE)),
         ("sbx", f"sbx SAC train(G={G})", lambda: setup_sbx(data, G)),
         ("sb3", f"SB3 SAC train(G={G}), torch CPU", lambda: setup_sb3(data, G)),
         ("sb3", f"SB3 SAC train(G={G}), torch 1 thread", lambda: setup_sb3(data, G, threads=1)),
@@ -306,6 +407,18 @@ def main(argv=None) -> int:
     for name in results:
         results[name]["ratio_vs_sb3"] = ratio(name, sb3_name)
         results[name]["ratio_vs_ours"] = ratio(name, ours_name)
+        if name.startswith(("ours", "jnp.dot")) and results[name].get("updates_per_s"):
+            per_update = results[name].get("flops_per_update", flops["dot_flops_per_update"])
+            results[name]["gflop_per_s"] = results[name]["updates_per_s"] * per_update / 1e9
+
+    def gflop_ratio(name: str, base: str):
+        a, b = results[name].get("gflop_per_s"), results.get(base, {}).get("gflop_per_s")
+        return a / b if a and b else None
+
+    for name in results:
+        if "gflop_per_s" in results[name]:
+            results[name]["of_dot_roofline"] = gflop_ratio(name, dots_name)
+            results[name]["of_square_dot"] = gflop_ratio(name, square_name)
 
     fmt = lambda x, f: "n/a" if x is None else format(x, f)  # noqa: E731
     print()
@@ -323,6 +436,13 @@ def main(argv=None) -> int:
         print(f"{name:<34} {res['updates_per_s']:>10.0f} {f'{min(s):.0f}..{max(s):.0f}':>17} "
               f"{fmt(res['ratio_vs_sb3'], '.2f'):>7} {fmt(res['ratio_vs_ours'], '.2f'):>8} "
               f"{res['first_call_s']:>10.2f}")
+    if flops:
+        print(f"\nroofline: matmul GFLOP/s ({flops['dot_flops_per_update'] / 1e6:.1f} MFLOP per update x updates/s; "
+              f"the square dot: 2 n^3 per call), as a share of the update's dots alone and of the square dot")
+        for name, res in results.items():
+            if "gflop_per_s" in res:
+                print(f"{name:<34} {res['gflop_per_s']:>7.1f} GFLOP/s  {fmt(res['of_dot_roofline'], '.0%'):>5} of "
+                      f"the update's dots  {fmt(res['of_square_dot'], '.0%'):>5} of the square dot")
     sb3_res = results.get(sb3_name, {})
     if "torch_num_threads" in sb3_res:
         print(f"SB3 row: torch.get_num_threads() = {sb3_res['torch_num_threads']} (torch's default, "
@@ -333,7 +453,7 @@ def main(argv=None) -> int:
                    "hidden": list(HIDDEN), "activation": "relu", "lr": LR,
                    "num_updates_per_call": G, "buffer_size": args.buffer_size,
                    "repeats": args.repeats, "rounds_done": rounds,
-                   "sample_seconds": args.sample_seconds},
+                   "sample_seconds": args.sample_seconds, **flops},
         "machine": {"platform": platform.platform(), "python": sys.version.split()[0],
                     "cpu_count": os.cpu_count(), "jax": jax.__version__,
                     "jax_backend": jax.default_backend(),

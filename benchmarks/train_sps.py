@@ -31,7 +31,7 @@ from ipk_jax.algos.factory import make_algo  # noqa: E402
 from ipk_jax.algos.mbpo import MBPOConfig  # noqa: E402
 from ipk_jax.algos.sac import SACAlgoConfig  # noqa: E402
 from ipk_jax.envs import ContinuumEnv  # noqa: E402
-from ipk_jax.sweep import Layout, chunk_size, sweep_programs  # noqa: E402
+from ipk_jax.sweep import layout_for, sweep_programs  # noqa: E402
 from ipk_jax.train import SimCommand  # noqa: E402
 from ipk_jax.trainer import TrainConfig, Trainer  # noqa: E402
 
@@ -105,8 +105,7 @@ def main():
     record(dict(time_epochs(jax.jit(trainer.init), jax.jit(trainer.epoch), (jax.random.key(0),)), configs=1))
     nv, num_envs = trainer.env.mjx_model.nv, trainer.config.num_envs
     for n in args.sweep:
-        per_device = -(-n // len(devices))
-        layout = Layout.of(n, len(devices), chunk_size(args.chunk, devices[0].platform, nv, num_envs, per_device))
+        layout = layout_for(n, devices, args.chunk, nv, num_envs)
         init, epoch, sharding = sweep_programs(trainer, layout, devices)
         keys = jax.random.split(jax.random.key(1), layout.rows)
         params = jax.tree.map(lambda x: jnp.full((layout.rows,), x), base).replace(

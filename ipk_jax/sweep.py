@@ -121,10 +121,11 @@ def chunk_size(chunk: int, platform: str, nv: int, num_envs: int, per_device: in
     if platform != "cpu":
         return chunk or per_device
     limit = lapack_inline_batch(nv)
-    if max(chunk, 1) * num_envs > limit:
+    runs = min(chunk, per_device) if chunk else 1  # configurations in the largest chunk
+    if runs * num_envs > limit:
         field = f"chunk={chunk}" if chunk else f"sim.train.num_envs={num_envs}"
         raise ValueError(
-            f"{field}: on the CPU a chunk's MJX batch of {max(chunk, 1)} x {num_envs} {nv}x{nv} Cholesky "
+            f"{field}: on the CPU a chunk's MJX batch of {runs} x {num_envs} {nv}x{nv} Cholesky "
             f"factorisations would leave jaxlib's inline path (at most {limit} matrices), which deadlocks "
             f"(benchmarks/xla_cpu_hang_repro.py); chunk x sim.train.num_envs must be <= {limit}")
     return chunk or min(per_device, limit // num_envs)
@@ -178,8 +179,14 @@ def sweep_programs(trainer, layout: Layout, devices):
     return init, epoch, sharding
 
 
-def make_sweep(cmd: SweepCommand, table, runs: int):
-    """(trainer, layout, init, epoch, sharding) for `runs` configurations on this process's devices."""
+def layout_for(runs: int, devices, chunk: int, nv: int, num_envs: int) -> Layout:
+    """The layout of `runs` configurations on `devices` (see `chunk_size`)."""
+    per_device = -(-runs // len(devices))
+    return Layout.of(runs, len(devices), chunk_size(chunk, devices[0].platform, nv, num_envs, per_device))
+
+
+def make_sweep(cmd: SweepCommand, table, layout: Layout):
+    """(trainer, init, epoch, sharding) of the sweep's programs on this process's devices."""
     import jax
 
     from ipk_jax.envs import ContinuumEnv
@@ -188,13 +195,8 @@ def make_sweep(cmd: SweepCommand, table, runs: int):
 
     sim = cmd.effective_sim()
     env = ContinuumEnv(sim.env)
-    algo = make_algo(sim, env.obs_size, env.action_size, table)
-    trainer = Trainer(env, algo, sim.train)
-    devices = jax.local_devices()
-    per_device = -(-runs // len(devices))
-    chunk = chunk_size(cmd.chunk, devices[0].platform, env.mjx_model.nv, sim.train.num_envs, per_device)
-    layout = Layout.of(runs, len(devices), chunk)
-    return (trainer, layout, *sweep_programs(trainer, layout, devices))
+    trainer = Trainer(env, make_algo(sim, env.obs_size, env.action_size, table), sim.train)
+    return (trainer, *sweep_programs(trainer, layout, jax.local_devices()))
 
 
 def process_share(points: list, index: int, count: int) -> list:
@@ -232,18 +234,21 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     from ipk_jax.train import calibrated_prior
 
     sim = cmd.effective_sim()
+    points = cmd.grid()
+    mine = process_share(points, jax.process_index(), jax.process_count())
+    # before anything compiles, on every process alike: a chunk the CPU cannot run stops here
+    env = ContinuumEnv(sim.env)
+    layout = layout_for(len(mine), jax.local_devices(), cmd.chunk, env.mjx_model.nv, sim.train.num_envs)
     first = jax.process_index() == 0
     run = None
     if first:
         run = RunDir(sim.run.dir) if sim.run.dir else RunDir.create(sim.run.root, "sweep")
         run.write_json("config.json", cmd)
-        table = calibrated_prior(sim, ContinuumEnv(sim.env), run)
+        table = calibrated_prior(sim, env, run)
     if jax.process_count() > 1:  # the others take process 0's directory and, from it, the prior
         run = RunDir(_broadcast_path(run.path if first else None))
         table = np.asarray(json.loads((run.path / "prior.json").read_text())["table"], np.float32)
-    points = cmd.grid()
-    mine = process_share(points, jax.process_index(), jax.process_count())
-    trainer, layout, init, epoch, sharding = make_sweep(cmd, table, len(mine))
+    trainer, init, epoch, sharding = make_sweep(cmd, table, layout)
     print(f"run directory: {run.path}\n{len(points)} configurations; process {jax.process_index()} of "
           f"{jax.process_count()} runs {len(mine)} on {jax.local_device_count()} device(s) as "
           f"{layout.chunks} chunk(s) of {layout.width}", flush=True)

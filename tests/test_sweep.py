@@ -39,7 +39,7 @@ def test_two_by_two_sweep_equals_four_separate_runs(tmp_path):
     cmd = tiny_sweep(tmp_path)
     run_sweep(cmd)
     table = np.asarray(__import__("json").loads((tmp_path / "prior.json").read_text())["table"])
-    trainer = make_sweep(cmd, table, 4)[0]
+    trainer = make_sweep(cmd, table, Layout.of(4, 1, 4))[0]
     single_epoch = jax.jit(trainer.epoch)
     points = cmd.grid()
     assert len(points) == 4
@@ -97,12 +97,22 @@ def test_inline_batch_and_chunks_follow_jaxlibs_split_rule():
     assert lapack_inline_batch(NV) == 10 and lapack_inline_batch(20) == 76 and lapack_inline_batch(100) == 1
     assert chunk_size(0, "cpu", NV, 1, 16) == 10 and chunk_size(0, "cpu", NV, 2, 16) == 5
     assert chunk_size(0, "gpu", NV, 2, 64) == 64 and chunk_size(3, "cpu", NV, 2, 16) == 3
+    assert chunk_size(6, "cpu", NV, 2, 4) == 6  # only 4 runs: the chunk of 4 x 2 matrices is inline
     with pytest.raises(ValueError, match=r"chunk=6: .*chunk x sim.train.num_envs must be <= 10"):
         chunk_size(6, "cpu", NV, 2, 16)
     with pytest.raises(ValueError, match=r"sim.train.num_envs=11: "):
         chunk_size(0, "cpu", NV, 11, 16)
     with pytest.raises(ValueError, match="chunk must be >= 0"):
         SweepCommand(chunk=-1)
+
+
+def test_a_cpu_chunk_past_the_inline_path_stops_before_anything_is_written(tmp_path):
+    if jax.local_devices()[0].platform != "cpu":
+        pytest.skip("the limit is the CPU's")
+    cmd = dataclasses.replace(tiny_sweep(tmp_path / "run"), seeds=2, chunk=6)  # 6 runs x 2 envs = 12 matrices > 10
+    with pytest.raises(ValueError, match=r"chunk=6: .*<= 10"):
+        run_sweep(cmd)
+    assert not (tmp_path / "run").exists()
 
 
 def test_layout_pads_least_and_process_shares_cover_every_configuration_once():
@@ -145,3 +155,31 @@ def test_cpu_sweep_runs_in_chunks_that_keep_the_cholesky_inline_and_equals_separ
         _, single = single_epoch(single_init(jax.random.key(i)))
         for name in ("mean_reward", "critic_loss", "update_steps"):
             np.testing.assert_allclose(metrics[name][i], single[name], rtol=2e-3, atol=2e-3, err_msg=f"{name} run {i}")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow  # two processes compile the MJX sweep epoch (minutes on 2 cores)
+def test_two_processes_each_run_their_share_and_process_zero_writes_the_summary(tmp_path):
+    port = free_port()
+    sim = [f"--sim.{a[2:]}" if a.startswith("--") else a for a in TINY_IPK]
+    args = [sys.executable, "-m", "ipk_jax.sweep", "--d0", "-3", "-2", "-1", "--seeds", "1", "--distributed",
+            "--coordinator", f"localhost:{port}", "--num-processes", "2", *sim,
+            "--sim.train.epochs", "1", "--sim.run.dir", str(tmp_path), "--sim.run.no-progress"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    procs = [subprocess.Popen(args + ["--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env=env) for i in range(2)]
+    outs = [p.communicate(timeout=1800) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-3000:]
+    assert "process 0 of 2 runs 2 " in outs[0][0] and "process 1 of 2 runs 1 " in outs[1][0]
+    assert "wrote" in outs[0][0] and "wrote" not in outs[1][0]  # the summary is written once
+    summary = list(csv.DictReader(open(tmp_path / "summary.csv")))
+    assert [r["config"] for r in summary] == ["d0-3", "d0-2", "d0-1"]
+    for d0 in ("-3", "-2", "-1"):
+        assert len(list(csv.DictReader(open(tmp_path / f"d0{d0}" / "seed0" / "metrics.csv")))) == 1
+    assert (tmp_path / "config.json").exists() and (tmp_path / "prior.json").exists()
