@@ -17,9 +17,10 @@ each seed's policies are evaluated deterministically (4 episodes; IPK: the fused
 actor alone). Training returns leave out the episodes begun during the initial exploration. PILCO
 runs host-side iterations one seed after another; its log is binned into the same epochs.
 
-Writes <out>/<variant>/seed<k>.csv per run and, from all CSVs in <out>: eval_return.png (evaluation
-return against env steps, every seed's raw curve, mean and 95% CI), train_return.png,
-task_length.png, kl.png and zeta.png (IPK variants), q_vs_mc.png, and return_table.md.
+Writes <out>/<variant>/seed<k>.csv per run and, from all CSVs in <out>, PDF and 200-dpi PNG figures
+(ipk_jax.plot: mean over seeds against env steps, bootstrap 95% band): eval_return (deterministic
+evaluation; IPK-MBPO's actor alone beside it), eval_actor_return, task_length (evaluation),
+train_return, kl (with −D0) and zeta (IPK variants), q_vs_mc, mc_return, and return_table.md.
 """
 from __future__ import annotations
 
@@ -44,7 +45,7 @@ from ipk_jax.envs import ContinuumEnv, EnvConfig  # noqa: E402
 from ipk_jax.priors import calibrate  # noqa: E402
 from ipk_jax.rollout import calibration_fns  # noqa: E402
 from ipk_jax.run_loop import host_scalars  # noqa: E402
-from ipk_jax.rundir import MetricsLogger, atomic_write_text, to_jsonable, mean_spread, plot_mean_spread, rows_to_csv  # noqa: E402
+from ipk_jax.rundir import MetricsLogger, atomic_write_text, to_jsonable, mean_spread, rows_to_csv  # noqa: E402
 from ipk_jax.train import SimCommand  # noqa: E402
 from ipk_jax.trainer import TrainConfig, Trainer  # noqa: E402
 
@@ -191,25 +192,37 @@ def run_pilco(env, args) -> None:
 
 
 def plot(out: pathlib.Path, mode: str = "tracking") -> None:
-    """The paper's figures from the raw per-seed CSVs: every seed's curve, mean and 95% CI."""
+    """The paper's figures (PDF and PNG) from the raw per-seed CSVs: mean over seeds against env
+    steps with a bootstrap 95% band (ipk_jax.plot), and return_table.md."""
+    from ipk_jax.agents.ipk import ZetaConfig
+    from ipk_jax.plot import figure, find_runs, kl_line, series_for
+
     runs = {p.name: sorted(p.glob("seed*.csv")) for p in sorted(out.iterdir()) if p.is_dir() and list(p.glob("seed*.csv"))}
+    groups, _ = find_runs([out])  # the same runs, keyed by their legend entries
     label = {"tracking": "Mode I", "distance": "Mode II"}[mode]
-    ipk = {name: paths for name, paths in runs.items() if name.startswith("ipk")}
-    figure = dict(x="env_steps", band="ci95", show_runs=True)
-    plot_mean_spread(runs, out / "eval_return.png", y="eval_return", title=f"evaluation return ({label})", **figure)
-    plot_mean_spread(runs, out / "train_return.png", y="train_return", title=f"training return ({label})", **figure)
-    plot_mean_spread(runs, out / "task_length.png", y="train_task_length", title=f"task length ({label})", **figure)
-    if ipk:
-        plot_mean_spread(ipk, out / "eval_actor_return.png", y="eval_actor_return",
-                         title=f"IPK: the actor alone, evaluation return ({label})", **figure)
-        plot_mean_spread(ipk, out / "kl.png", y="kl", title=f"IPK: mean KL per epoch ({label})", **figure)
-        plot_mean_spread(ipk, out / "zeta.png", y="zeta_bas", title=f"IPK: zeta_bas per epoch ({label})", **figure)
-    learners = {name: paths for name, paths in runs.items() if name not in ("basic", "pilco")}
-    if learners:
-        q = {f"{name} Q": paths for name, paths in learners.items()}
-        plot_mean_spread(q, out / "q_vs_mc.png", y="eval_q0", title=f"Q(s0, a0) at evaluation starts ({label})", **figure)
-        plot_mean_spread({f"{name} MC": paths for name, paths in learners.items()}, out / "mc_return.png",
-                         y="eval_mc_return0", title=f"discounted MC return from s0 ({label})", **figure)
+    ipk = {name: paths for name, paths in groups.items() if name.startswith("IPK-MBPO")}
+    ret = "return (sum of rewards per episode)"
+
+    def draw(name, series, ylabel, title, **kw):
+        if series:
+            figure(series, out / name, ylabel, title=f"{title} ({label})", **kw)
+
+    draw("eval_return", series_for(groups, "eval_return"), f"evaluation {ret}", "deterministic evaluation")
+    draw("eval_actor_return", [(f"{n} (actor alone)", p, "eval_actor_return") for n, p in ipk.items()]
+         + [(n, p, "eval_return") for n, p in ipk.items()], f"evaluation {ret}", "IPK-MBPO: fused and actor alone")
+    draw("task_length", series_for(groups, "eval_task_length", actor=False), "evaluation task length (control steps)",
+         "task length")
+    draw("train_return", series_for(groups, "train_return", actor=False), f"training {ret}",
+         "training episodes after the initial exploration")
+    # The variants run the default ζ rule's D0 (experiments/results/*/setup-*.json hold no other).
+    draw("kl", [(n, p, "kl") for n, p in ipk.items()], "KL(G_bas ‖ G_gau) per epoch (nats)", "IPK-MBPO: KL to the prior",
+         hline=kl_line(ZetaConfig().d0))
+    draw("zeta", [(n, p, "zeta_bas") for n, p in ipk.items()], "ζ_bas (weight of the prior, 0 to 1)", "IPK-MBPO: ζ_bas")
+    learners = {n: p for n, p in groups.items() if n not in ("Basic controller", "PILCO")}
+    draw("q_vs_mc", [(n, p, "eval_q0") for n, p in learners.items()], "Q(s₀, a₀) at evaluation starts (return units)",
+         "critics' estimate at the evaluation starts")
+    draw("mc_return", [(n, p, "eval_mc_return0") for n, p in learners.items()],
+         "discounted return from s₀ (return units)", "what followed the evaluation starts")
     atomic_write_text(out / "return_table.md", return_table(runs, "eval_return") + "\n" + return_table(runs, "train_return"))
     print((out / "return_table.md").read_text(), end="")
     print(f"wrote the figures and return_table.md in {out}")

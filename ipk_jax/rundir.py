@@ -342,13 +342,13 @@ class MetricsLogger:
 # plots (Agg through matplotlib.figure.Figure: no pyplot global state, no display needed)
 
 
-def _save_figure(fig: Any, png_path: str | os.PathLike) -> pathlib.Path:
-    """Write the figure as PNG to a temporary file, then rename it over `png_path`."""
+def _save_figure(fig: Any, png_path: str | os.PathLike, dpi: int = 110) -> pathlib.Path:
+    """Write the figure (PNG, or PDF for a .pdf path) to a temporary file, then rename it over the path."""
     path = pathlib.Path(png_path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+        fig.savefig(tmp, format="pdf" if path.suffix == ".pdf" else "png", dpi=dpi, bbox_inches="tight")
         os.replace(tmp, path)
     finally:
         if tmp.exists():
@@ -400,19 +400,25 @@ def mean_spread(csv_paths: Iterable[str | os.PathLike], x: str, y: str) -> dict[
     """Mean, std, min and max of `y` over runs, on the union of their `x` values within the range all
     runs cover (runs are linearly interpolated onto it). Why: seeds of one config log at the same x
     except when a run stopped early; the common range keeps every point a mean over all runs."""
-    import numpy as np
+    grid, vals = aligned_runs(csv_paths, x, y)
+    if not len(vals):
+        return {**{k: np.zeros(0) for k in ("x", "mean", "std", "min", "max")}, "n": 0}
+    return {"x": grid, "mean": vals.mean(0), "std": vals.std(0), "min": vals.min(0),
+            "max": vals.max(0), "n": len(vals)}
 
+
+def aligned_runs(csv_paths: Iterable[str | os.PathLike], x: str, y: str) -> tuple[np.ndarray, np.ndarray]:
+    """(grid, values (runs, len(grid))): `y` of every run that logged it, linearly interpolated
+    onto the union of their `x` values within the range all of them cover (see `mean_spread`)."""
     series = [_series(read_csv_rows(p), x, y) for p in csv_paths]
     series = [(np.asarray(a), np.asarray(b)) for a, b in series if len(a)]
     if not series:
-        return {**{k: np.zeros(0) for k in ("x", "mean", "std", "min", "max")}, "n": 0}
+        return np.zeros(0), np.zeros((0, 0))
     lo = max(a[0] for a, _ in series)
     hi = min(a[-1] for a, _ in series)
     grid = np.unique(np.concatenate([a for a, _ in series]))
     grid = grid[(grid >= lo) & (grid <= hi)]
-    vals = np.stack([np.interp(grid, a, b) for a, b in series])
-    return {"x": grid, "mean": vals.mean(0), "std": vals.std(0), "min": vals.min(0),
-            "max": vals.max(0), "n": len(series)}
+    return grid, np.stack([np.interp(grid, a, b) for a, b in series])
 
 
 # Two-sided 95% Student t quantiles by degrees of freedom (n - 1 runs), for the mean's band.
