@@ -101,6 +101,14 @@ class Policy:
         self._act = jax.jit(fn)
 
     @property
+    def label(self) -> str:
+        """"IPK-MBPO (fused)", "IPK-MBPO (actor alone)", "SAC", ... (for captions and legends)."""
+        from ipk_jax.plot import NAMES
+
+        name = NAMES.get(self.config.algo, self.config.algo)
+        return f"{name} ({'actor alone' if self.kind == 'actor' else 'fused'})" if self.config.algo == "ipk" else name
+
+    @property
     def obs_size(self) -> int:
         return int(self.algo.obs_size)
 

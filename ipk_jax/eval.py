@@ -173,7 +173,7 @@ def sim_episodes(policy, env, episodes: int, seed: int, max_steps: int | None, f
             progress["t"] += 1
             progress["ret"] += reward
             if video is not None:
-                caption = (f"{policy.kind}  episode {i + 1}/{episodes}  step {progress['t']}  "
+                caption = (f"{policy.label}  episode {i + 1}/{episodes}  step {progress['t']}  "
                            f"reward {reward:+.2f}  return {progress['ret']:.1f}")
                 video.write(frames(state, caption))
 
@@ -270,7 +270,7 @@ def run(args) -> list[dict]:
               f"{extra}  ({r['outcome']})")
     returns = np.array([r["episode_return"] for r in rows])
     lengths = np.array([r["task_length"] for r in rows])
-    print(f"{pol.kind} policy of {args.run_dir} (epoch {pol.epoch}): mean return {returns.mean():.2f} ± "
+    print(f"{pol.label} of {args.run_dir} (epoch {pol.epoch}): mean return {returns.mean():.2f} ± "
           f"{returns.std():.2f}, mean task length {lengths.mean():.1f} over {len(rows)} episodes")
     print(f"wrote {csv}" + (f" and {args.video}" if args.video is not None else ""))
     return rows

@@ -1,0 +1,98 @@
+"""The Python API: `import ipk_jax` is cheap, `ipk_jax.load` restores a run's policy exactly, bad
+input is refused before anything is written, and the README's snippet runs."""
+from __future__ import annotations
+
+import pathlib
+import re
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+import ipk_jax
+
+README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
+TINY_GYM = {"env": "Pendulum-v1", "sac.hidden": (16, 16), "sac.batch_size": 16, "sac_algo.replay_capacity": 64}
+
+
+def test_import_is_cheap_and_the_cli_module_stays_a_module():
+    code = ("import sys, ipk_jax; assert 'jax' not in sys.modules and 'ipk_jax.api' not in sys.modules, "
+            "sorted(m for m in sys.modules if m.startswith(('jax', 'ipk_jax')))")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).returncode == 0
+    from ipk_jax.train import main
+
+    assert callable(ipk_jax.train) and ipk_jax.train.main is main  # the module, callable as the API's train
+
+
+def gym_run(tmp_path, seed=3) -> tuple[pathlib.Path, object]:
+    """A gym run directory as `train gym` writes one, its checkpoint a fresh host state (no training)."""
+    from ipk_jax import api, checkpoint
+    from ipk_jax.algos.factory import derive, make_algo
+    from ipk_jax.host_loop import init_state
+    from ipk_jax.rundir import RunDir
+
+    cmd = derive(api.command("gym", {**TINY_GYM, "run.seed": seed}))
+    run = RunDir(tmp_path / "gym")
+    run.write_json("config.json", cmd)
+    state = init_state(make_algo(cmd, 3, 1), jax.random.key(seed))
+    checkpoint.save(run.path / "checkpoints", 1, state, {"epoch": 1, "env_steps": 10})
+    return run.path, state
+
+
+def test_load_restores_the_checkpointed_policy_single_and_batched(tmp_path):
+    path, state = gym_run(tmp_path)
+    policy = ipk_jax.load(path)
+    assert policy.epoch == 1 and policy.config.env == "Pendulum-v1" and policy.config.sac.hidden == (16, 16)
+    obs = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, -2.0], [-1.0, 0.0, 8.0]], np.float32)
+    want = np.asarray(policy.algo.eval_act(state.agent, obs, jax.random.key(0)))
+    batch = policy(obs)
+    assert isinstance(batch, np.ndarray) and batch.shape == (3, 1)
+    np.testing.assert_allclose(batch, 2.0 * want, rtol=1e-6)  # Pendulum's Box is [-2, 2]
+    np.testing.assert_allclose(policy(obs[1]), batch[1], rtol=1e-6)
+    with pytest.raises(ValueError, match=r"obs must have shape \(3,\)"):
+        policy(np.zeros(7))
+
+
+def test_load_and_train_refuse_bad_input_naming_it(tmp_path):
+    path, _ = gym_run(tmp_path)
+    with pytest.raises(ValueError, match="policy must be one of.*fused.*actor"):
+        ipk_jax.load(path, policy="mean")
+    with pytest.raises(ValueError, match="actor.*`sac` run"):
+        ipk_jax.load(path, policy="actor")
+    with pytest.raises(ValueError, match="not a run directory"):
+        ipk_jax.load(tmp_path / "nothing")
+    before = sorted(tmp_path.rglob("*"))
+    with pytest.raises(ValueError, match=r"unknown setting.*train\.epoch\b"):
+        ipk_jax.train("gym", {"train.epoch": 1, "run.root": str(tmp_path)})
+    with pytest.raises(ValueError, match="train.epochs must be >= 1"):
+        ipk_jax.train("gym", {"train.epochs": 0, "run.root": str(tmp_path)})
+    with pytest.raises(ValueError, match="command must be one of"):
+        ipk_jax.train("simulator")
+    assert sorted(tmp_path.rglob("*")) == before  # nothing written
+
+
+def readme_snippet() -> str:
+    """The first Python block of the README's opening (before its first section)."""
+    opening = README.read_text().split("\n## ", 1)[0]
+    blocks = re.findall(r"```python\n(.*?)```", opening, re.S)
+    assert blocks, "no Python snippet in the README's opening"
+    return blocks[0]
+
+
+def test_the_readme_snippet_is_short_and_uses_the_api():
+    code = readme_snippet()
+    assert len(code.strip().splitlines()) <= 5
+    assert "ipk_jax.train(" in code and "ipk_jax.load(" in code
+
+
+@pytest.mark.slow  # trains 400 Pendulum steps with SAC (about 30 s on 2 cores, compiling included)
+def test_the_readme_snippet_runs(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    scope = {}
+    exec(compile(readme_snippet(), "README.md", "exec"), scope)
+    run_dir = pathlib.Path(scope["run_dir"])
+    assert (tmp_path / run_dir / "checkpoints").is_dir() and (tmp_path / run_dir / "metrics.csv").is_file()
+    assert scope["policy"].epoch == 1
+    assert "(8, 1)" in capsys.readouterr().out
