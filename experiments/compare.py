@@ -192,8 +192,8 @@ def run_pilco(env, args) -> None:
 
 
 def plot(out: pathlib.Path, mode: str = "tracking") -> None:
-    """The paper's figures (PDF and PNG) from the raw per-seed CSVs: mean over seeds against env
-    steps with a bootstrap 95% band (ipk_jax.plot), and return_table.md."""
+    """The paper's figures (PDF and PNG) from the raw per-seed CSVs: every seed's curve, the mean over
+    seeds against env steps with a bootstrap 95% band (ipk_jax.plot), and return_table.md."""
     from ipk_jax.agents.ipk import ZetaConfig
     from ipk_jax.plot import figure, find_runs, kl_line, series_for
 
@@ -205,7 +205,7 @@ def plot(out: pathlib.Path, mode: str = "tracking") -> None:
 
     def draw(name, series, ylabel, title, **kw):
         if series:
-            figure(series, out / name, ylabel, title=f"{title} ({label})", **kw)
+            figure(series, out / name, ylabel, title=f"{title} ({label})", raw=True, **kw)  # every seed's curve too
 
     draw("eval_return", series_for(groups, "eval_return"), f"evaluation {ret}", "deterministic evaluation")
     draw("eval_actor_return", [(f"{n} (actor alone)", p, "eval_actor_return") for n, p in ipk.items()]
