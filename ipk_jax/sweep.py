@@ -185,16 +185,33 @@ def layout_for(runs: int, devices, chunk: int, nv: int, num_envs: int) -> Layout
     return Layout.of(runs, len(devices), chunk_size(chunk, devices[0].platform, nv, num_envs, per_device))
 
 
+def local_env(config):
+    """The simulator with its MJX model and rest state on this process's first device: mjx.put_model
+    and put_data pick jax.devices()[0], which under jax.distributed is process 0's device."""
+    import jax
+    import mujoco
+    from mujoco import mjx
+
+    from ipk_jax.envs import ContinuumEnv
+
+    env = ContinuumEnv(config)
+    if jax.process_count() > 1:
+        m, device = env.robot.mj_model, jax.local_devices()[0]
+        rest = mujoco.MjData(m)
+        mujoco.mj_forward(m, rest)
+        env.mjx_model, env._rest_data = mjx.put_model(m, device=device), mjx.put_data(m, rest, device=device)
+    return env
+
+
 def make_sweep(cmd: SweepCommand, table, layout: Layout):
     """(trainer, init, epoch, sharding) of the sweep's programs on this process's devices."""
     import jax
 
-    from ipk_jax.envs import ContinuumEnv
     from ipk_jax.algos.factory import make_algo
     from ipk_jax.trainer import Trainer
 
     sim = cmd.effective_sim()
-    env = ContinuumEnv(sim.env)
+    env = local_env(sim.env)
     trainer = Trainer(env, make_algo(sim, env.obs_size, env.action_size, table), sim.train)
     return (trainer, *sweep_programs(trainer, layout, jax.local_devices()))
 
@@ -228,7 +245,6 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     from jax.experimental import multihost_utils
     from tqdm import tqdm
 
-    from ipk_jax.envs import ContinuumEnv
     from ipk_jax.run_loop import host_scalars
     from ipk_jax.rundir import MetricsLogger, RunDir
     from ipk_jax.train import calibrated_prior
@@ -237,7 +253,7 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     points = cmd.grid()
     mine = process_share(points, jax.process_index(), jax.process_count())
     # before anything compiles, on every process alike: a chunk the CPU cannot run stops here
-    env = ContinuumEnv(sim.env)
+    env = local_env(sim.env)
     layout = layout_for(len(mine), jax.local_devices(), cmd.chunk, env.mjx_model.nv, sim.train.num_envs)
     first = jax.process_index() == 0
     run = None

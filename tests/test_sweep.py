@@ -35,11 +35,11 @@ def tiny_sweep(tmp_path, **kw):
 
 
 @pytest.mark.slow
-def test_two_by_two_sweep_equals_four_separate_runs(tmp_path):
-    cmd = tiny_sweep(tmp_path)
+def test_two_by_two_sweep_in_two_chunks_equals_four_separate_runs(tmp_path):
+    cmd = tiny_sweep(tmp_path, chunk=2)  # a lax.map over 2 vmapped chunks of 2
     run_sweep(cmd)
     table = np.asarray(__import__("json").loads((tmp_path / "prior.json").read_text())["table"])
-    trainer = make_sweep(cmd, table, Layout.of(4, 1, 4))[0]
+    trainer = make_sweep(cmd, table, Layout.of(4, 1, 2))[0]
     single_epoch = jax.jit(trainer.epoch)
     points = cmd.grid()
     assert len(points) == 4
