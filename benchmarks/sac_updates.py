@@ -33,8 +33,10 @@ Only the ratios are meaningful on a shared machine.
 FLOPs: XLA's count for one update (``jax.jit(update).lower(...).compile().cost_analysis()``)
 and the matmul FLOPs from the dot shapes (2·M·N·K per product, which is nearly all of it).
 GFLOP/s = matmul FLOPs per update × updates/s for the update and for the dot replay alike, so
-"of dot roofline" = dot-replay time / update time: how close the update runs to what this CPU's
-matmuls alone can do, and the rest is everything else (elementwise work, sampling, Adam).
+"of the update's dots" (``of_dot_roofline``) = dot-replay time / update time: how close the update
+runs to what this CPU's matmuls alone do at its shapes, the rest being everything else
+(elementwise work, sampling, Adam); "of the square dot" (``of_square_dot``) compares with the
+1024³ matmul's GFLOP/s.
 
 The JAX contenders run with the project's XLA CPU flags (``compile_cache.configure_xla_flags``)
 but WITHOUT the persistent compilation cache, so the first-call time is a real compile.
@@ -132,7 +134,7 @@ def update_dots(sac, data) -> list[tuple[tuple, tuple, tuple]]:
 def dot_flops(dots) -> int:
     """2·(batch)·M·N·K summed over the products."""
     total = 0
-    for lhs, rhs, ((lc, rc), (lb, _)) in dots:
+    for lhs, rhs, ((lc, _), (lb, _)) in dots:
         contract = math.prod(lhs[i] for i in lc)
         total += 2 * math.prod(lhs) * math.prod(rhs) // contract // math.prod(lhs[i] for i in lb)
     return total
