@@ -1,6 +1,6 @@
 """This project's SAC against Stable-Baselines3's SAC (defaults) on the same env, seeds and steps.
 
-  python experiments/against_standard.py [--ours experiments/results/gpu_partial]
+  python experiments/against_standard.py [--ours experiments/results/long_comparison]
                                          [--standard experiments/results/standard_sac]
 
 Reads <ours>/<mode>/sac/seed*.csv (experiments/compare.py) and <standard>/<mode>/seed*.csv
@@ -22,7 +22,7 @@ MODES = {"tracking": "Mode I", "distance": "Mode II"}
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--ours", type=pathlib.Path, default=pathlib.Path("experiments/results/gpu_partial"))
+    p.add_argument("--ours", type=pathlib.Path, default=pathlib.Path("experiments/results/long_comparison"))
     p.add_argument("--standard", type=pathlib.Path, default=pathlib.Path("experiments/results/standard_sac"))
     args = p.parse_args()
     lines = []
