@@ -103,6 +103,10 @@ def stack_params(algo, points: list[dict]):
     return base.replace(d0=d0, zeta_fixed=zeta, zeta_lr=jnp.full(n, base.zeta_lr), zeta_init=jnp.full(n, base.zeta_init))
 
 
+class SweepSettingsError(ValueError):
+    """Settings this sweep cannot run with (the message names the field and the bound)."""
+
+
 # jaxlib 0.10's batched CPU LAPACK kernels split a batch over the intra-op pool, and wait on it,
 # from this cost (batch x floor(n^3 / 3)) on; see benchmarks/xla_cpu_hang_repro.py.
 LAPACK_SPLIT_COST = 200_000
@@ -124,7 +128,7 @@ def chunk_size(chunk: int, platform: str, nv: int, num_envs: int, per_device: in
     runs = min(chunk, per_device) if chunk else 1  # configurations in the largest chunk
     if runs * num_envs > limit:
         field = f"chunk={chunk}" if chunk else f"sim.train.num_envs={num_envs}"
-        raise ValueError(
+        raise SweepSettingsError(
             f"{field}: on the CPU a chunk's MJX batch of {runs} x {num_envs} {nv}x{nv} Cholesky "
             f"factorisations would leave jaxlib's inline path (at most {limit} matrices), which deadlocks "
             f"(benchmarks/xla_cpu_hang_repro.py); chunk x sim.train.num_envs must be <= {limit}")
@@ -219,7 +223,7 @@ def make_sweep(cmd: SweepCommand, table, layout: Layout):
 def process_share(points: list, index: int, count: int) -> list:
     """Process `index`'s contiguous share of `points` (sizes differ by at most one)."""
     if len(points) < count:
-        raise ValueError(f"{len(points)} configurations for {count} processes: use at most {len(points)} processes")
+        raise SweepSettingsError(f"{len(points)} configurations for {count} processes: use at most {len(points)} processes")
     size, extra = divmod(len(points), count)
     start = index * size + min(index, extra)
     return points[start:start + size + (index < extra)]
@@ -332,7 +336,7 @@ def main(argv: list[str] | None = None) -> None:
         jax.distributed.initialize(cmd.coordinator, cmd.num_processes, cmd.process_id)
     try:
         run_sweep(cmd)
-    except ValueError as err:  # a setting the sweep cannot run with, named in the message
+    except SweepSettingsError as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
 
