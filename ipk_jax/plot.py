@@ -26,6 +26,8 @@ NAMES = {"ipk": "IPK-MBPO", "sac": "SAC", "mbpo": "MBPO", "basic": "Basic contro
 VARIANTS = {  # experiments/compare.py's variants that are not an algorithm's defaults
     "ipk_stored": "IPK-MBPO (stored KL)", "ipk_zeta1": "IPK-MBPO (ζ_bas = 1)", "sac_g20": "SAC (G = 20)",
     "sac_ln": "SAC (LayerNorm critics)", "mbpo_ln": "MBPO (LayerNorm critics)",
+    "mbpo_k20_rr005": "MBPO (k = 20, real ratio 0.05)", "mbpo_g5_ln_k1": "MBPO (k = 1, real ratio 0.05)",
+    "mbpo_g5_ln_k5_rr05": "MBPO (k = 5, real ratio 0.5)",
 }
 COLOURS = {"IPK-MBPO": "C3", "SAC": "C0", "MBPO": "C2", "Basic controller": "0.45", "PILCO": "C4"}
 RETURN = "return (sum of rewards per episode)"

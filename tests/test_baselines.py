@@ -14,7 +14,8 @@ from ipk_jax.agents import ensemble, model_rollout
 from ipk_jax.agents.ensemble import EnsembleConfig
 from ipk_jax.agents.sac import SACConfig, make_sac
 from ipk_jax.algos import factory
-from ipk_jax.algos.mbpo import MODEL_BASED_UPDATES, MBPOAlgo, MBPOConfig, ModelBranch
+from ipk_jax.algos.ipk import IPK_ROLLOUTS
+from ipk_jax.algos.mbpo import MBPO_ROLLOUTS, MODEL_BASED_UPDATES, MBPOAlgo, MBPOConfig, ModelBranch
 from ipk_jax.algos.sac import SACAlgoConfig, example_transition
 from ipk_jax.envs.continuum import EnvConfig, RewardConfig
 from ipk_jax.train import SimCommand, main
@@ -34,12 +35,25 @@ def test_derived_values_follow_their_source_for_every_algorithm():
     assert (algo.config.action_scale, algo.config.motor_travel) == (0.2, 1.2)
     mbpo = build("mbpo", train=TrainConfig(steps_per_epoch=500))
     # the model buffer holds one epoch of rollouts: trainings per epoch x batch x length
-    assert mbpo.config.model_capacity == (500 // 250) * 2000 * 20
+    assert mbpo.config.model_capacity == (500 // 250) * 2000 * MBPO_ROLLOUTS["rollout_length"]
     # an explicit value that disagrees is refused, naming both fields
     with pytest.raises(ValueError, match=r"mbpo\.epoch_length=1000 disagrees with train\.steps_per_epoch=500"):
         build("mbpo", mbpo=MBPOConfig(epoch_length=1000), train=TrainConfig(steps_per_epoch=500))
     with pytest.raises(ValueError, match=r"ipk\.action_scale.*env\.action_scale"):
         factory.derive(dataclasses.replace(SimCommand(), env=env, ipk=dataclasses.replace(SimCommand().ipk, action_scale=0.1)))
+
+
+def test_rollout_length_and_real_ratio_default_per_algorithm_and_explicit_values_stay():
+    # MBPO: short rollouts, half the batch real (measured best); IPK-MBPO: the paper's table
+    mbpo, ipk = build("mbpo"), build("ipk")
+    assert (mbpo.config.rollout_length, mbpo.config.real_ratio) == (5, 0.5) == tuple(MBPO_ROLLOUTS.values())
+    assert (ipk.mbpo.rollout_length, ipk.mbpo.real_ratio) == (20, 0.05) == tuple(IPK_ROLLOUTS.values())
+    # and they reach what uses them: the model buffer holds one epoch of rollouts of that length
+    assert mbpo.config.model_capacity == 4 * 2000 * 5 and ipk.mbpo.model_capacity == 4 * 2000 * 20
+    given = build("mbpo", mbpo=MBPOConfig(rollout_length=3, real_ratio=0.25))
+    assert (given.config.rollout_length, given.config.real_ratio) == (3, 0.25)
+    given = build("ipk", mbpo=MBPOConfig(rollout_length=3, real_ratio=0.25))
+    assert (given.mbpo.rollout_length, given.mbpo.real_ratio) == (3, 0.25)
 
 
 def test_the_cli_refuses_a_disagreeing_value_before_compiling(capsys):

@@ -31,6 +31,10 @@ from ipk_jax.priors import accuracy
 from ipk_jax.priors.basic import basic_action, basic_action_with, motor_choices
 
 IPK_TARGET_ENTROPY = -2.0  # the paper's table
+IPK_ROLLOUTS = dict(rollout_length=20, real_ratio=0.05)
+"""IPK-MBPO's model rollouts where mbpo.rollout_length / mbpo.real_ratio are None: the paper's
+table (what experiments/results/long_comparison ran). MBPO alone defaults to shorter rollouts and
+more real rows (algos/mbpo.py, MBPO_ROLLOUTS)."""
 KL_MODES = ("update", "stored")
 ROLLOUT_POLICIES = ("fused", "actor")
 
@@ -150,6 +154,7 @@ class IPKAlgo:
         object.__setattr__(self, "sac_algo", with_defaults(self.sac_algo, updates_per_step=MODEL_BASED_UPDATES))
         object.__setattr__(self, "sac_config", with_defaults(self.sac_config, critic_layer_norm=True,
                                                              target_entropy=IPK_TARGET_ENTROPY))
+        object.__setattr__(self, "mbpo", with_defaults(self.mbpo, **IPK_ROLLOUTS))
         for name in ("action_scale", "motor_travel"):
             if getattr(self.config, name) is None:
                 raise ValueError(f"ipk.{name} is unset: build the algorithm with ipk_jax.algos.factory.make_algo, "

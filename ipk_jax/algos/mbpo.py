@@ -21,7 +21,13 @@ from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition, with_d
 MODEL_BASED_UPDATES = 5
 """G of MBPO and IPK-MBPO when sac_algo.updates_per_step is None. The paper's table says 20; on
 this robot G = 20 made the critics diverge (q_mean 1e4-1e6) with or without the model, and G = 5
-with LayerNorm critics learned best of the settings measured (README, "Choosing MBPO's settings")."""
+with LayerNorm critics learned best of the settings measured (README, "Choosing the settings")."""
+
+MBPO_ROLLOUTS = dict(rollout_length=5, real_ratio=0.5)
+"""MBPO's rollout length and real ratio where mbpo.rollout_length / mbpo.real_ratio are None. With
+the paper's k = 20 and real ratio 0.05, 95% of each batch is model data, wrong exactly where the
+target jumps (the next waypoint is not in the observation); k = 5 with half the batch real learned
+best of the settings measured (README, "Choosing the settings")."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,16 +36,18 @@ class MBPOConfig:
 
     model_train_freq: int = 250
     """Env steps between model trainings (each followed by model rollouts)."""
-    rollout_length: int = 20
-    """k: model steps per rollout (the maximum, when a schedule is set)."""
+    rollout_length: int | None = None
+    """k: model steps per rollout (the maximum, when a schedule is set); None: the algorithm's
+    (MBPO 5, IPK-MBPO 20; see MBPO_ROLLOUTS)."""
     rollout_schedule: tuple[float, float, float, float] | None = None
     """MBPO's linear schedule (min_epoch, max_epoch, min_length, max_length); None: fixed k."""
     rollout_batch: int = 2_000
     """Start states per model training (MBPO's 100k is sized for GPUs; 2k suits a laptop CPU)."""
     model_retain_epochs: int = 1
     """Epochs of model rollouts the model buffer keeps."""
-    real_ratio: float = 0.05
-    """Share of env-buffer transitions in each SAC batch."""
+    real_ratio: float | None = None
+    """Share of env-buffer transitions in each SAC batch; None: the algorithm's (MBPO 0.5,
+    IPK-MBPO 0.05; see MBPO_ROLLOUTS)."""
     epoch_length: int | None = None
     """Env steps per epoch, for the schedule and the model-buffer size; None: train.steps_per_epoch
     (set by `ipk_jax.algos.factory.derive`; a different explicit value is refused there)."""
@@ -50,16 +58,17 @@ class MBPOConfig:
 
     def __post_init__(self):
         for name in ("model_train_freq", "rollout_length", "rollout_batch", "model_retain_epochs"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"mbpo.{name} must be >= 1, got {getattr(self, name)}")
         if self.epoch_length is not None and self.epoch_length < 1:
             raise ValueError(f"mbpo.epoch_length must be >= 1 or None, got {self.epoch_length}")
         if self.view_limit is not None and not self.view_limit > 0:
             raise ValueError(f"mbpo.view_limit must be > 0 or None, got {self.view_limit}")
-        if not 0.0 <= self.real_ratio <= 1.0:
+        if self.real_ratio is not None and not 0.0 <= self.real_ratio <= 1.0:
             raise ValueError(f"mbpo.real_ratio must be in [0, 1], got {self.real_ratio}")
         if self.rollout_schedule is not None:
-            if len(self.rollout_schedule) != 4 or self.rollout_schedule[3] > self.rollout_length:
+            if len(self.rollout_schedule) != 4 or (self.rollout_length is not None
+                                                   and self.rollout_schedule[3] > self.rollout_length):
                 raise ValueError(
                     "mbpo.rollout_schedule must be (min_epoch, max_epoch, min_length, max_length) "
                     f"with max_length <= mbpo.rollout_length={self.rollout_length}, got {self.rollout_schedule}"
@@ -164,6 +173,7 @@ class MBPOAlgo:
         object.__setattr__(self, "sac_algo", with_defaults(self.sac_algo, updates_per_step=MODEL_BASED_UPDATES))
         object.__setattr__(self, "sac_config", with_defaults(self.sac_config, critic_layer_norm=True,
                                                              target_entropy=-float(self.action_size)))
+        object.__setattr__(self, "config", with_defaults(self.config, **MBPO_ROLLOUTS))
 
     @property
     def base(self) -> SACAlgo:
