@@ -19,7 +19,8 @@ compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from ipk_jax.agents import ensemble, model_rollout  # noqa: E402
+from ipk_jax.agents import ensemble
+from ipk_jax.agents.mbpo import model_rollout  # noqa: E402
 
 
 def main():

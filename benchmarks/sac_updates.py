@@ -75,7 +75,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ipk_jax import replay  # noqa: E402
-from ipk_jax.agents.sac import SACConfig, make_sac  # noqa: E402
+from ipk_jax.agents.sac.equations import SACConfig, make_sac  # noqa: E402
 
 OBS_DIM, ACTION_DIM, BATCH = 7, 4, 256
 HIDDEN = (256, 256)

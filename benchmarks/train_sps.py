@@ -26,14 +26,14 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
-from ipk_jax.agents.ipk import ZetaParams  # noqa: E402
-from ipk_jax.algos.factory import make_algo  # noqa: E402
-from ipk_jax.algos.mbpo import MBPOConfig  # noqa: E402
-from ipk_jax.algos.sac import SACAlgoConfig  # noqa: E402
+from ipk_jax.agents.ipk.equations import ZetaParams  # noqa: E402
+from ipk_jax.agents.registry import make_algo  # noqa: E402
+from ipk_jax.agents.mbpo.agent import MBPOConfig  # noqa: E402
+from ipk_jax.agents.sac.agent import SACAlgoConfig  # noqa: E402
 from ipk_jax.envs import ContinuumEnv  # noqa: E402
 from ipk_jax.sweep import layout_for, sweep_programs  # noqa: E402
 from ipk_jax.train import SimCommand  # noqa: E402
-from ipk_jax.trainer import TrainConfig, Trainer  # noqa: E402
+from ipk_jax.loops.sim import TrainConfig, Trainer  # noqa: E402
 
 TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))  # the simulator's calibrated prior
 

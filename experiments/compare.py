@@ -10,7 +10,7 @@ With --state DIR every variant's vmapped trainer state is checkpointed after eac
 rerun with the same --state and --out continues each variant after its last saved epoch (so a run
 cut off by a time limit loses at most one epoch).
 
-Every variant is built by the one factory (`ipk_jax.algos.factory.make_algo`) from a `sim` command
+Every variant is built by the one factory (`ipk_jax.agents.registry.make_algo`) from a `sim` command
 with the variant's overrides (VARIANTS below), so it is what `python -m ipk_jax.train sim` with the
 same flags trains. The jitted trainers run their seeds vmapped in one program; after every epoch
 each seed's policies are evaluated deterministically (4 episodes; IPK: the fused controller and the
@@ -38,16 +38,16 @@ compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ipk_jax.agents.pilco import PilcoConfig  # noqa: E402
-from ipk_jax.algos.factory import make_algo  # noqa: E402
-from ipk_jax.algos.pilco import PilcoAlgoConfig, SimPilco, per_epoch  # noqa: E402
+from ipk_jax.agents.pilco.equations import PilcoConfig  # noqa: E402
+from ipk_jax.agents.registry import make_algo  # noqa: E402
+from ipk_jax.agents.pilco.agent import PilcoAlgoConfig, SimPilco, per_epoch  # noqa: E402
 from ipk_jax.envs import ContinuumEnv, EnvConfig  # noqa: E402
 from ipk_jax.priors import calibrate  # noqa: E402
 from ipk_jax.rollout import calibration_fns  # noqa: E402
-from ipk_jax.run_loop import host_scalars  # noqa: E402
+from ipk_jax.loops.epochs import host_scalars  # noqa: E402
 from ipk_jax.rundir import MetricsLogger, atomic_write_text, to_jsonable, mean_spread, rows_to_csv  # noqa: E402
 from ipk_jax.train import SimCommand  # noqa: E402
-from ipk_jax.trainer import TrainConfig, Trainer  # noqa: E402
+from ipk_jax.loops.sim import TrainConfig, Trainer  # noqa: E402
 
 # name -> (algo, {"section.field": value}) on top of the `sim` defaults.
 VARIANTS = {
@@ -201,7 +201,7 @@ def run_pilco(env, args) -> None:
 def plot(out: pathlib.Path, mode: str = "tracking") -> None:
     """The paper's figures (PDF and PNG) from the raw per-seed CSVs: every seed's curve, the mean over
     seeds against env steps with a bootstrap 95% band (ipk_jax.plot), and return_table.md."""
-    from ipk_jax.agents.ipk import ZetaConfig
+    from ipk_jax.agents.ipk.equations import ZetaConfig
     from ipk_jax.plot import figure, find_runs, kl_line, series_for
 
     runs = {p.name: sorted(p.glob("seed*.csv")) for p in sorted(out.iterdir()) if p.is_dir() and list(p.glob("seed*.csv"))}

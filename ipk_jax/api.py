@@ -6,7 +6,7 @@
     action = policy(obs)                    # numpy in and out, one observation or a batch
 
 Both build everything through the same pieces as `python -m ipk_jax.train`: the saved config is
-read by `ipk_jax.train.saved_command`, the algorithm made by `ipk_jax.algos.factory.make_algo`,
+read by `ipk_jax.train.saved_command`, the algorithm made by `ipk_jax.agents.registry.make_algo`,
 the state restored (and verified) by `ipk_jax.checkpoint.restore`.
 """
 from __future__ import annotations
@@ -55,7 +55,7 @@ def train(name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None, *
     anything is written."""
     from ipk_jax import compile_cache
     from ipk_jax import train as cli
-    from ipk_jax.algos.factory import derive
+    from ipk_jax.agents.registry import derive
 
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {list(POLICIES)}, got {policy!r}")
@@ -123,7 +123,7 @@ class Policy:
         import jax
         import jax.numpy as jnp
 
-        from ipk_jax.host_loop import to_env_action
+        from ipk_jax.loops.host import to_env_action
 
         x = np.asarray(obs, np.float32)
         if x.ndim not in (1, 2) or x.shape[-1] != self.obs_size:
@@ -160,7 +160,7 @@ def load(run_dir, policy: str = "fused") -> Policy:
 
     from ipk_jax import checkpoint
     from ipk_jax import train as cli
-    from ipk_jax.algos.factory import derive, make_algo
+    from ipk_jax.agents.registry import derive, make_algo
 
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {list(POLICIES)}, got {policy!r}")
@@ -181,7 +181,7 @@ def load(run_dir, policy: str = "fused") -> Policy:
         obs_size, action_size = OBS_SIZE, ACTION_SIZE
         low, high = -np.ones(action_size, np.float32), np.ones(action_size, np.float32)
     else:
-        from ipk_jax.host_loop import make_gym_env
+        from ipk_jax.loops.host import make_gym_env
 
         env = make_gym_env(cmd.env, cmd.run.seed)
         obs_size, action_size = env.observation_space.shape[0], env.action_space.shape[0]
@@ -204,11 +204,11 @@ def _trainer_init(name: str, cmd, algo):
     """The `init` whose state the run's checkpoints hold (the simulator trainer's or the host loop's)."""
     if name == "sim":
         from ipk_jax.envs import ContinuumEnv
-        from ipk_jax.trainer import Trainer
+        from ipk_jax.loops.sim import Trainer
 
         return Trainer(ContinuumEnv(cmd.env), algo, cmd.train).init
     import functools
 
-    from ipk_jax.host_loop import init_state
+    from ipk_jax.loops.host import init_state
 
     return functools.partial(init_state, algo)

@@ -70,7 +70,7 @@ class SweepCommand:
             raise ValueError(f"process_id must be in 0 .. {self.num_processes - 1}, got {self.process_id}")
         if not self.d0 or not self.zeta:
             raise ValueError("d0 and zeta need at least one value each")
-        from ipk_jax.agents.ipk import ZETA_RULES
+        from ipk_jax.agents.ipk.equations import ZETA_RULES
 
         if self.zeta_rule not in ZETA_RULES:
             raise ValueError(f"zeta_rule must be one of {list(ZETA_RULES)}, got {self.zeta_rule!r}")
@@ -94,7 +94,7 @@ def stack_params(algo, points: list[dict]):
     """The traced ζ parameters of every configuration, stacked along a leading axis."""
     import jax.numpy as jnp
 
-    from ipk_jax.agents.ipk import ZetaParams
+    from ipk_jax.agents.ipk.equations import ZetaParams
 
     base = ZetaParams.from_config(algo.config.zeta)
     d0 = jnp.asarray([p["d0"] for p in points], jnp.float32)
@@ -211,8 +211,8 @@ def make_sweep(cmd: SweepCommand, table, layout: Layout):
     """(trainer, init, epoch, sharding) of the sweep's programs on this process's devices."""
     import jax
 
-    from ipk_jax.algos.factory import make_algo
-    from ipk_jax.trainer import Trainer
+    from ipk_jax.agents.registry import make_algo
+    from ipk_jax.loops.sim import Trainer
 
     sim = cmd.effective_sim()
     env = local_env(sim.env)
@@ -249,7 +249,7 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     from jax.experimental import multihost_utils
     from tqdm import tqdm
 
-    from ipk_jax.run_loop import host_scalars
+    from ipk_jax.loops.epochs import host_scalars
     from ipk_jax.rundir import MetricsLogger, RunDir
     from ipk_jax.train import calibrated_prior
 

@@ -27,15 +27,15 @@ from ipk_jax import compile_cache
 compile_cache.configure_xla_flags()  # before anything starts the JAX backend
 
 from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
-from ipk_jax.agents.sac import SACConfig
-from ipk_jax.algos.ipk import IPKConfig
-from ipk_jax.agents.pilco import PilcoConfig  # noqa: E402
-from ipk_jax.algos.mbpo import MBPOConfig
-from ipk_jax.algos.pilco import PilcoAlgoConfig  # noqa: E402
-from ipk_jax.algos.sac import SACAlgoConfig
+from ipk_jax.agents.sac.equations import SACConfig
+from ipk_jax.agents.ipk.agent import IPKConfig
+from ipk_jax.agents.pilco.equations import PilcoConfig  # noqa: E402
+from ipk_jax.agents.mbpo.agent import MBPOConfig
+from ipk_jax.agents.pilco.agent import PilcoAlgoConfig  # noqa: E402
+from ipk_jax.agents.sac.agent import SACAlgoConfig
 from ipk_jax.envs.continuum import EnvConfig
-from ipk_jax.robot.loop import RealCommand  # noqa: E402
-from ipk_jax.trainer import TrainConfig  # noqa: E402
+from ipk_jax.robot.runner import RealCommand  # noqa: E402
+from ipk_jax.loops.sim import TrainConfig  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -336,9 +336,9 @@ def run_basic(cmd: SimCommand) -> pathlib.Path:
 
 
 def opened_run_dir(cmd, name: str):
-    """The command's run directory, locked by this process (see `ipk_jax.run_loop.open_run_dir`);
+    """The command's run directory, locked by this process (see `ipk_jax.loops.epochs.open_run_dir`);
     a directory that is busy or (for a fresh run) not empty stops with exit 2 and the reason."""
-    from ipk_jax.run_loop import open_run_dir
+    from ipk_jax.loops.epochs import open_run_dir
 
     try:
         return open_run_dir(cmd.run.root, cmd.run.dir, getattr(cmd, "resume", None), name,
@@ -371,7 +371,7 @@ def stop_interrupted(cmd, run_path: pathlib.Path) -> NoReturn:
 def checked_gym_env(cmd: GymCommand):
     """The gymnasium env of `cmd`, made (and its spaces checked) before the run directory exists;
     an id that cannot be made stops with exit 2."""
-    from ipk_jax.host_loop import make_gym_env
+    from ipk_jax.loops.host import make_gym_env
 
     try:
         return make_gym_env(cmd.env, cmd.run.seed)
@@ -381,7 +381,7 @@ def checked_gym_env(cmd: GymCommand):
 
 def make_algo(cmd, obs_size: int, action_size: int, table=None):
     """The algorithm a command asks for (`table`: the calibrated prior, for ipk)."""
-    from ipk_jax.algos import factory
+    from ipk_jax.agents import registry as factory
 
     return factory.make_algo(cmd, obs_size, action_size, table)
 
@@ -410,12 +410,12 @@ def sim_epoch_runner(cmd: SimCommand, run=None):
     import jax
 
     from ipk_jax.envs import ContinuumEnv
-    from ipk_jax.run_loop import EpochRunner
-    from ipk_jax.trainer import Trainer
+    from ipk_jax.loops.epochs import EpochRunner
+    from ipk_jax.loops.sim import Trainer
 
     env = ContinuumEnv(cmd.env)
     if cmd.algo == "pilco":  # host-side iterations (fit, optimise, one episode), not a jitted epoch
-        from ipk_jax.algos.pilco import sim_runner
+        from ipk_jax.agents.pilco.agent import sim_runner
 
         return sim_runner(env, cmd.pilco, cmd.pilco_algo, cmd.train.eval_episodes)
     table = calibrated_prior(cmd, env, run) if cmd.algo == "ipk" else None
@@ -432,11 +432,11 @@ def sim_epoch_runner(cmd: SimCommand, run=None):
 
 def gym_epoch_runner(cmd: GymCommand, env):
     """The host-loop trainer on `env` (`checked_gym_env(cmd)`)."""
-    from ipk_jax.host_loop import HostTrainer
-    from ipk_jax.run_loop import EpochRunner
+    from ipk_jax.loops.host import HostTrainer
+    from ipk_jax.loops.epochs import EpochRunner
 
     if cmd.algo == "pilco":
-        from ipk_jax.algos.pilco import gym_runner
+        from ipk_jax.agents.pilco.agent import gym_runner
 
         env.close()  # PILCO makes its own
         return gym_runner(cmd.env, cmd.pilco, cmd.pilco_algo, cmd.run.seed, cmd.train.eval_episodes)
@@ -454,7 +454,7 @@ def gym_epoch_runner(cmd: GymCommand, env):
 
 def run_training(cmd) -> pathlib.Path:
     """Train `cmd` (resumed already, see `resumed_command`); returns the run dir."""
-    from ipk_jax.run_loop import run_epochs
+    from ipk_jax.loops.epochs import run_epochs
 
     sim = isinstance(cmd, SimCommand)
     name = f"{cmd.algo}-sim-{cmd.env.mode}" if sim else f"{cmd.algo}-{cmd.env}"
@@ -483,17 +483,17 @@ def main(argv: list[str] | None = None) -> None:
         cmd = tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv)
         if cmd.resume is not None:
             cmd = resumed_command(cmd, sys.argv[1:] if argv is None else argv)
-        from ipk_jax.algos.factory import derive
+        from ipk_jax.agents.registry import derive
 
         cmd = derive(cmd)  # values that follow others, checked before anything compiles
     except ValueError as err:  # config validation: say which field is wrong, before any compiling
         fail(err)
     compile_cache.enable()
-    from ipk_jax.run_loop import TrainingDiverged
+    from ipk_jax.loops.epochs import TrainingDiverged
 
     try:
         if isinstance(cmd, RealCommand):
-            from ipk_jax.robot.loop import run_real
+            from ipk_jax.robot.runner import run_real
 
             run_real(cmd)
         elif isinstance(cmd, SimCommand) and cmd.algo == "basic":

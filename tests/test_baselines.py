@@ -10,16 +10,17 @@ import numpy as np
 import pytest
 
 from ipk_jax import replay
-from ipk_jax.agents import ensemble, model_rollout
+from ipk_jax.agents import ensemble
+from ipk_jax.agents.mbpo import model_rollout
 from ipk_jax.agents.ensemble import EnsembleConfig
-from ipk_jax.agents.sac import SACConfig, make_sac
-from ipk_jax.algos import factory
-from ipk_jax.algos.ipk import IPK_ROLLOUTS
-from ipk_jax.algos.mbpo import MBPO_ROLLOUTS, MODEL_BASED_UPDATES, MBPOAlgo, MBPOConfig, ModelBranch
-from ipk_jax.algos.sac import SACAlgoConfig, example_transition
+from ipk_jax.agents.sac.equations import SACConfig, make_sac
+from ipk_jax.agents import registry as factory
+from ipk_jax.agents.ipk.agent import IPK_ROLLOUTS
+from ipk_jax.agents.mbpo.agent import MBPO_ROLLOUTS, MODEL_BASED_UPDATES, MBPOAlgo, MBPOConfig, ModelBranch
+from ipk_jax.agents.sac.agent import SACAlgoConfig, example_transition
 from ipk_jax.envs.continuum import EnvConfig, RewardConfig
 from ipk_jax.train import SimCommand, main
-from ipk_jax.trainer import TrainConfig
+from ipk_jax.loops.sim import TrainConfig
 
 TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))
 

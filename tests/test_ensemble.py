@@ -16,7 +16,7 @@ import pytest
 
 from ipk_jax import replay
 from ipk_jax.agents import ensemble as ens
-from ipk_jax.agents import model_rollout as mr
+from ipk_jax.agents.mbpo import model_rollout as mr
 
 OBS, ACT = 2, 1
 N = 4096  # static capacity of every training array in this file

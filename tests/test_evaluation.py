@@ -9,12 +9,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from ipk_jax.agents.ensemble import EnsembleConfig
-from ipk_jax.agents.sac import SACConfig
-from ipk_jax.algos import factory
-from ipk_jax.algos.mbpo import MBPOConfig
-from ipk_jax.algos.sac import SACAlgoConfig
+from ipk_jax.agents.sac.equations import SACConfig
+from ipk_jax.agents import registry as factory
+from ipk_jax.agents.mbpo.agent import MBPOConfig
+from ipk_jax.agents.sac.agent import SACAlgoConfig
 from ipk_jax.train import SimCommand
-from ipk_jax.trainer import TrainConfig, Trainer
+from ipk_jax.loops.sim import TrainConfig, Trainer
 
 from toy import TABLE, ToyConfig, ToyEnv, assert_batched_epochs_equal_separate_runs
 

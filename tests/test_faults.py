@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from ipk_jax import checkpoint as ckpt
-from ipk_jax.run_loop import CHECKPOINTS, EpochRunner, TrainingDiverged, run_epochs
+from ipk_jax.loops.epochs import CHECKPOINTS, EpochRunner, TrainingDiverged, run_epochs
 from ipk_jax.rundir import RunDir
 
 
@@ -251,10 +251,10 @@ def test_nonnegative_d0_is_refused(capsys):
 
 
 def test_settings_checks_follow_the_algorithm():
-    from ipk_jax.agents.ipk import ZetaConfig
-    from ipk_jax.algos.factory import derive
-    from ipk_jax.algos.ipk import IPKConfig
-    from ipk_jax.algos.sac import SACAlgoConfig
+    from ipk_jax.agents.ipk.equations import ZetaConfig
+    from ipk_jax.agents.registry import derive
+    from ipk_jax.agents.ipk.agent import IPKConfig
+    from ipk_jax.agents.sac.agent import SACAlgoConfig
     from ipk_jax.train import SimCommand
 
     tiny = SACAlgoConfig(replay_capacity=8)
@@ -267,9 +267,9 @@ def test_settings_checks_follow_the_algorithm():
 
 
 def test_learning_starts_beyond_the_run_warns():
-    from ipk_jax.algos.factory import SettingsWarning, derive
-    from ipk_jax.algos.sac import SACAlgoConfig
-    from ipk_jax.robot.loop import RealCommand
+    from ipk_jax.agents.registry import SettingsWarning, derive
+    from ipk_jax.agents.sac.agent import SACAlgoConfig
+    from ipk_jax.robot.runner import RealCommand
     from ipk_jax.train import SimCommand, TrainConfig
 
     late = SACAlgoConfig(learning_starts=2000)
@@ -347,7 +347,7 @@ def old_run(path: pathlib.Path) -> pathlib.Path:
 
 
 def test_a_fresh_run_into_a_used_directory_is_refused_or_replaced(tmp_path):
-    from ipk_jax.run_loop import open_run_dir
+    from ipk_jax.loops.epochs import open_run_dir
     from ipk_jax.rundir import RunDirNotEmpty
 
     path = old_run(tmp_path / "run")
@@ -519,8 +519,8 @@ def test_a_bad_env_id_stops_before_the_run_directory_is_made(tmp_path, capsys, e
 def gym_run(path: pathlib.Path, epochs_done: int = 2, epochs: int = 5, **changes) -> pathlib.Path:
     """A gym run directory as `train gym` leaves it after `epochs_done` of `epochs` epochs (the
     fake runner's epochs; no env is stepped)."""
-    from ipk_jax.algos.factory import derive
-    from ipk_jax.algos.sac import SACAlgoConfig
+    from ipk_jax.agents.registry import derive
+    from ipk_jax.agents.sac.agent import SACAlgoConfig
     from ipk_jax.train import GymCommand, RunConfig, TrainConfig
 
     cmd = derive(GymCommand(train=TrainConfig(epochs=epochs, steps_per_epoch=10, eval_episodes=0),
@@ -739,7 +739,7 @@ def stub_session(tmp_path, firmware_kwargs=None, episodes=2, task_length=5, setu
     from ipk_jax.envs import EnvConfig
     from ipk_jax.robot.driver import DriverConfig, MotorDriver
     from ipk_jax.robot.firmware_sim import SimFirmware
-    from ipk_jax.robot.loop import (
+    from ipk_jax.robot.runner import (
         Backends, CalibrationConfig, RealCommand, RealRunAborted, RealRunConfig, StaticRig, run_session,
     )
 
@@ -782,7 +782,7 @@ def test_a_slow_save_between_episodes_does_not_stop_the_run_through_the_watchdog
     """The line is idle from the return to zero until the next episode's first SET (the checkpoint
     is saved, the target found); the firmware's watchdog stops the motors meanwhile, and a ZERO
     right before that SET clears it."""
-    from ipk_jax.robot.loop import HostLoop
+    from ipk_jax.robot.runner import HostLoop
 
     save = HostLoop.save
 
@@ -916,7 +916,7 @@ def test_ctrl_c_in_the_first_epoch_resumes_from_the_fresh_state(tmp_path, capsys
 
 def real_run(path: pathlib.Path, episodes_done: int = 2, episodes: int = 2) -> pathlib.Path:
     """A real-robot run directory as the loop leaves it (config, checkpoint, episodes.csv)."""
-    from ipk_jax.robot.loop import RealCommand
+    from ipk_jax.robot.runner import RealCommand
 
     run = RunDir(path)
     run.write_json("config.json", RealCommand(episodes=episodes))
@@ -926,7 +926,7 @@ def real_run(path: pathlib.Path, episodes_done: int = 2, episodes: int = 2) -> p
 
 
 def test_real_resume_keeps_the_saved_episode_count_and_refuses_other_flags(tmp_path, capsys):
-    from ipk_jax.robot.loop import RealCommand
+    from ipk_jax.robot.runner import RealCommand
     from ipk_jax.train import resumed_command
 
     path = real_run(tmp_path / "run", episodes_done=2, episodes=2)

@@ -7,12 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ipk_jax.agents import ipk as ipk_lib
+from ipk_jax.agents.ipk import equations as ipk_lib
 from ipk_jax.agents.ensemble import EnsembleConfig
-from ipk_jax.agents.sac import SACConfig
-from ipk_jax.algos.ipk import IPKAlgo, IPKConfig
-from ipk_jax.algos.mbpo import MBPOConfig
-from ipk_jax.algos.sac import SACAlgoConfig
+from ipk_jax.agents.sac.equations import SACConfig
+from ipk_jax.agents.ipk.agent import IPKAlgo, IPKConfig
+from ipk_jax.agents.mbpo.agent import MBPOConfig
+from ipk_jax.agents.sac.agent import SACAlgoConfig
 from ipk_jax.priors import accuracy
 
 TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))  # as calibrated on the simulator

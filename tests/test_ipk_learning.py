@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from ipk_jax import replay
-from ipk_jax.agents import ipk as ipk_lib
-from ipk_jax.agents import sac as sac_lib
-from ipk_jax.algos import factory
-from ipk_jax.algos.ipk import SOURCE_MBPO, SOURCE_MODEL, SOURCE_REAL, example_ipk_transition
-from ipk_jax.algos.mbpo import MBPOConfig
-from ipk_jax.algos.sac import example_transition
+from ipk_jax.agents.ipk import equations as ipk_lib
+from ipk_jax.agents.sac import equations as sac_lib
+from ipk_jax.agents import registry as factory
+from ipk_jax.agents.ipk.agent import SOURCE_MBPO, SOURCE_MODEL, SOURCE_REAL, example_ipk_transition
+from ipk_jax.agents.mbpo.agent import MBPOConfig
+from ipk_jax.agents.sac.agent import example_transition
 from ipk_jax.priors import accuracy
 from ipk_jax.priors.basic import basic_action_with, motor_choices
 from ipk_jax.train import SimCommand

@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ipk_jax.agents import ipk
-from ipk_jax.agents.sac import squashed_gaussian
+from ipk_jax.agents.ipk import equations as ipk
+from ipk_jax.agents.sac.equations import squashed_gaussian
 from ipk_jax.priors import accuracy
 
 # Motors 0/2 move the image in l, 1/3 in w (the simulator's geometry, as in test_priors).

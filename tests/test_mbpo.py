@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from ipk_jax.agents.ensemble import EnsembleConfig
-from ipk_jax.agents.sac import SACConfig
-from ipk_jax.algos.mbpo import MBPOAlgo, MBPOConfig, crossed, reached
-from ipk_jax.algos.sac import SACAlgoConfig
-from ipk_jax.host_loop import HostTrainer, make_gym_env
-from ipk_jax.run_loop import EpochRunner, run_epochs
+from ipk_jax.agents.sac.equations import SACConfig
+from ipk_jax.agents.mbpo.agent import MBPOAlgo, MBPOConfig, crossed, reached
+from ipk_jax.agents.sac.agent import SACAlgoConfig
+from ipk_jax.loops.host import HostTrainer, make_gym_env
+from ipk_jax.loops.epochs import EpochRunner, run_epochs
 from ipk_jax.rundir import RunDir
 
 SAC = SACConfig(hidden=(32, 32), batch_size=16)

@@ -32,7 +32,7 @@ from ipk_jax.robot.errors import (
     CorruptReply, EncoderOverRange, FirmwareError, FrameTimeout, SerialTimeout,
 )
 from ipk_jax.robot.firmware_sim import FirmwareFaults, SimFirmware, corrupt_byte
-from ipk_jax.robot.loop import (
+from ipk_jax.robot.runner import (
     CHECKPOINTS, EXIT_FAULT, EXIT_INTERRUPTED, RealCommand, RealRunAborted, RealRunConfig, open_backends,
     run_real, run_session,
 )
@@ -338,7 +338,7 @@ def table_file(tmp_path_factory):
 
 
 def real_cmd(tmp_path, table_file=None, episodes=2, task_length=10, name="run", **overrides):
-    from ipk_jax.robot.loop import CalibrationConfig
+    from ipk_jax.robot.runner import CalibrationConfig
 
     return RealCommand(
         episodes=episodes,
@@ -390,8 +390,8 @@ def test_basic_real_run_returns_to_zero_between_episodes_and_resumes(tmp_path, e
 
 
 def test_sac_real_run(tmp_path, env, table_file):
-    from ipk_jax.agents.sac import SACConfig
-    from ipk_jax.algos.sac import SACAlgoConfig
+    from ipk_jax.agents.sac.equations import SACConfig
+    from ipk_jax.agents.sac.agent import SACAlgoConfig
 
     cmd = real_cmd(tmp_path, table_file, episodes=2, task_length=8, algo="sac",
                    sac=SACConfig(hidden=(16, 16), batch_size=4),

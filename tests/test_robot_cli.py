@@ -1,4 +1,4 @@
-"""The real-robot command line as a user runs it (`python -m ipk_jax.robot.loop`, the same
+"""The real-robot command line as a user runs it (`python -m ipk_jax.robot.runner`, the same
 `RealCommand` that `python -m ipk_jax.train real` parses), on the simulated camera and firmware.
 The subprocess renders without MUJOCO_GL set (the loop picks EGL itself) and loads the env step
 from the shared compilation cache."""
@@ -19,7 +19,7 @@ def real(*args, timeout=600, gl=True):
     if not gl:
         env.pop("MUJOCO_GL", None)
         env.pop("DISPLAY", None)
-    return subprocess.run([sys.executable, "-m", "ipk_jax.robot.loop", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "ipk_jax.robot.runner", *args], capture_output=True, text=True,
                           timeout=timeout, env=env)
 
 
@@ -43,7 +43,7 @@ def test_bad_input_fails_fast_with_a_clear_message(tmp_path):
 
 
 def test_bad_input_fails_fast_with_a_clear_message_in_process(tmp_path, capsys):
-    from ipk_jax.robot.loop import main
+    from ipk_jax.robot.runner import main
 
     def code_and_stderr(*args):
         with pytest.raises(SystemExit) as exit_:

@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ipk_jax.agents import networks, sac as sac_lib
+from ipk_jax.agents import networks
+from ipk_jax.agents.sac import equations as sac_lib
 
 OBS, ACT, B = 5, 2, 16
 # target_entropy 5 nats is above any tanh-Gaussian entropy on 2 actions (<= 2 log 2),

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from ipk_jax import checkpoint
-from ipk_jax.agents.sac import SACConfig
-from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig
-from ipk_jax.run_loop import CHECKPOINTS, EpochRunner, TrainingDiverged, run_epochs
+from ipk_jax.agents.sac.equations import SACConfig
+from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig
+from ipk_jax.loops.epochs import CHECKPOINTS, EpochRunner, TrainingDiverged, run_epochs
 from ipk_jax.rundir import RunDir
-from ipk_jax.trainer import TrainConfig, Trainer
+from ipk_jax.loops.sim import TrainConfig, Trainer
 from toy import assert_batched_epochs_equal_separate_runs
 
 # One small configuration for every test here, so the epoch compiles once (single) and once (vmapped).

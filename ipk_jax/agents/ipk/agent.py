@@ -22,11 +22,11 @@ from flax import struct
 
 from ipk_jax import replay
 from ipk_jax.agents import ensemble
-from ipk_jax.agents import ipk as ipk_lib
-from ipk_jax.agents import sac as sac_lib
-from ipk_jax.algos.mbpo import (MODEL_BASED_UPDATES, MBPOConfig, ModelBranch, crossed, model_metrics_template,
+from ipk_jax.agents.ipk import equations as ipk_lib
+from ipk_jax.agents.sac import equations as sac_lib
+from ipk_jax.agents.mbpo.agent import (MODEL_BASED_UPDATES, MBPOConfig, ModelBranch, crossed, model_metrics_template,
                                 reached)
-from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition, with_defaults
+from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, example_transition, with_defaults
 from ipk_jax.priors import accuracy
 from ipk_jax.priors.basic import basic_action, basic_action_with, motor_choices
 
@@ -56,10 +56,10 @@ class IPKConfig:
     walk); from 0.3 up Σ̂ is 0.3-0.6 and G_bas tracks as well as the basic controller."""
     action_scale: float | None = None
     """Set-point change per unit action, for the augmented accumulated actions; None: the env's
-    env.action_scale (set by `ipk_jax.algos.factory.derive`; a different value is refused there)."""
+    env.action_scale (set by `ipk_jax.agents.registry.derive`; a different value is refused there)."""
     motor_travel: float | None = None
     """Set-point limit, for the augmented accumulated actions; None: the env's env.motor_travel
-    (set by `ipk_jax.algos.factory.derive`)."""
+    (set by `ipk_jax.agents.registry.derive`)."""
 
     kl_mode: str = "update"
     """update (SPEC §6.7): KL(G_bas‖G_gau) computed at update time on the batch's states with the
@@ -157,7 +157,7 @@ class IPKAlgo:
         object.__setattr__(self, "mbpo", with_defaults(self.mbpo, **IPK_ROLLOUTS))
         for name in ("action_scale", "motor_travel"):
             if getattr(self.config, name) is None:
-                raise ValueError(f"ipk.{name} is unset: build the algorithm with ipk_jax.algos.factory.make_algo, "
+                raise ValueError(f"ipk.{name} is unset: build the algorithm with ipk_jax.agents.registry.make_algo, "
                                  f"which sets it to env.{name}")
 
     @property

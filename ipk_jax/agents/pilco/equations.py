@@ -46,8 +46,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from ipk_jax.agents import gp as gp_lib
-from ipk_jax.agents.gp import GPConfig, GPModel
+from ipk_jax.agents.pilco import gp as gp_lib
+from ipk_jax.agents.pilco.gp import GPConfig, GPModel
 
 POLICIES = ("rbf", "linear")
 OPTIMIZERS = ("lbfgs", "adam")

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from ipk_jax import replay
-from ipk_jax.agents import sac as sac_lib
+from ipk_jax.agents.sac import equations as sac_lib
 
 
 @dataclasses.dataclass(frozen=True)

@@ -10,7 +10,7 @@ it checkpoints and resumes exactly. Episodes are stepped on the host: the simula
 shared ``env.jit_reset`` / ``env.jit_step`` (no new env program is compiled), gymnasium envs in
 Python. A PILCO step may hold its action for ``action_repeat`` env steps; all env steps count.
 
-Two drivers expose ``runner(eval_episodes)``, an ``ipk_jax.run_loop.EpochRunner``:
+Two drivers expose ``runner(eval_episodes)``, an ``ipk_jax.loops.epochs.EpochRunner``:
 
 * :class:`SimPilco`, the simulated continuum robot. The GP state is the observation without the
   quantities the task does not need: Mode I (tracking) ``[w, l, acc_1..acc_4]`` (h is neither in
@@ -49,9 +49,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from ipk_jax.agents import gp as gp_lib
-from ipk_jax.agents import pilco as pilco_lib
-from ipk_jax.agents.pilco import PilcoConfig
+from ipk_jax.agents.pilco import gp as gp_lib
+from ipk_jax.agents.pilco import equations as pilco_lib
+from ipk_jax.agents.pilco.equations import PilcoConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -338,8 +338,8 @@ class _PilcoDriver:
                 "eval_task_length": float(np.mean([ep.env_steps for ep in eps]))}
 
     def runner(self, eval_episodes: int = 0):
-        """The object `ipk_jax.run_loop.run_epochs` drives: one epoch = one PILCO iteration."""
-        from ipk_jax.run_loop import EpochRunner
+        """The object `ipk_jax.loops.epochs.run_epochs` drives: one epoch = one PILCO iteration."""
+        from ipk_jax.loops.epochs import EpochRunner
 
         self.eval_episodes = eval_episodes
         return EpochRunner(
@@ -436,7 +436,7 @@ class GymPilco(_PilcoDriver):
 
     def __init__(self, env_id: str, config: PilcoConfig = PilcoConfig(),
                  algo_config: PilcoAlgoConfig = PilcoAlgoConfig(), seed: int = 0):
-        from ipk_jax.host_loop import make_gym_env
+        from ipk_jax.loops.host import make_gym_env
 
         self.env_id = env_id
         self.env = make_gym_env(env_id, seed)

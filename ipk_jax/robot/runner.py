@@ -8,11 +8,11 @@ the algorithm's jitted `observe` (store, learn), episode after episode, with the
     python -m ipk_jax.train real --resume runs/real-sac-tracking-...   # go on after a stop
     python -m ipk_jax.train real --env.mode distance --init-from RUN   # Mode II from a Mode I run
 
-(`python -m ipk_jax.robot.loop ...` takes the same arguments.) `--camera sim --port sim` renders
+(`python -m ipk_jax.robot.runner ...` takes the same arguments.) `--camera sim --port sim` renders
 the simulator's tip camera as the camera and runs the simulated firmware on a pseudo-terminal as
 the motor controller, so the same driver, detector and loop code run as on hardware.
 
-Any algorithm with the interface of `ipk_jax.algos` (init / act / observe / eval_act) runs here
+Any algorithm with the interface of `ipk_jax.agents.base` (init / act / observe / eval_act) runs here
 unchanged: `ALGOS` maps `--algo` names to factories `(cmd, table) -> algorithm`, where `table` is
 the calibrated 4x2 prior. A new algorithm needs one `register_algo` call (or an entry in `ALGOS`).
 
@@ -44,10 +44,10 @@ from ipk_jax import compile_cache
 compile_cache.configure_xla_flags(os.environ.get("IPK_JAX_FAST_COMPILE", "0") == "1")
 
 from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
-from ipk_jax.agents.sac import SACConfig  # noqa: E402
-from ipk_jax.algos.ipk import IPKConfig  # noqa: E402
-from ipk_jax.algos.mbpo import MBPOConfig  # noqa: E402
-from ipk_jax.algos.sac import SACAlgoConfig  # noqa: E402
+from ipk_jax.agents.sac.equations import SACConfig  # noqa: E402
+from ipk_jax.agents.ipk.agent import IPKConfig  # noqa: E402
+from ipk_jax.agents.mbpo.agent import MBPOConfig  # noqa: E402
+from ipk_jax.agents.sac.agent import SACAlgoConfig  # noqa: E402
 from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, EnvConfig  # noqa: E402
 from ipk_jax.robot.detection import DetectorConfig  # noqa: E402
 from ipk_jax.robot.driver import DriverConfig  # noqa: E402
@@ -126,7 +126,7 @@ class RealCommand:
     """'sim' (the simulated firmware on a pseudo-terminal) or a serial device / pyserial URL."""
     algo: str = "basic"
     """Algorithm: basic (the prior's rule), sac, ipk (IPK-MBPO), or any registered in
-    ipk_jax.robot.loop.ALGOS."""
+    ipk_jax.robot.runner.ALGOS."""
     episodes: int = 3
     """Episodes to run (in total, counting those of a resumed run)."""
     control_period_s: float = 0.2
@@ -190,14 +190,14 @@ def _table_tuple(table: np.ndarray) -> tuple:
 
 
 def _make_basic(cmd: RealCommand, table: np.ndarray):
-    from ipk_jax.algos.basic import BasicAlgo
+    from ipk_jax.agents.basic import BasicAlgo
 
     return BasicAlgo(_table_tuple(table), OBS_SIZE, ACTION_SIZE)
 
 
 def _make_learner(cmd: RealCommand, table: np.ndarray):
     """SAC or IPK-MBPO with the command's configs (derived as for the simulator) and the prior."""
-    from ipk_jax.algos import factory
+    from ipk_jax.agents import registry as factory
 
     return factory.make_algo(cmd, OBS_SIZE, ACTION_SIZE, table)
 

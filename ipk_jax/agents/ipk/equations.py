@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ipk_jax.agents.sac import squashed_gaussian
+from ipk_jax.agents.sac.equations import squashed_gaussian
 
 ZETA_RULES = ("dual", "tanh", "fixed")
 SAMPLING_RULES = ("zeta", "fixed_half")

@@ -109,10 +109,10 @@ def table_tuple(table) -> tuple:
 
 def make_algo(cmd: Any, obs_size: int, action_size: int, table=None):
     """The algorithm `cmd.algo` names, with the derived configs (`table`: the prior, for basic/ipk)."""
-    from ipk_jax.algos.basic import BasicAlgo
-    from ipk_jax.algos.ipk import IPKAlgo
-    from ipk_jax.algos.mbpo import MBPOAlgo
-    from ipk_jax.algos.sac import SACAlgo
+    from ipk_jax.agents.basic import BasicAlgo
+    from ipk_jax.agents.ipk.agent import IPKAlgo
+    from ipk_jax.agents.mbpo.agent import MBPOAlgo
+    from ipk_jax.agents.sac.agent import SACAlgo
 
     cmd = derive(cmd)
     if cmd.algo == "basic":

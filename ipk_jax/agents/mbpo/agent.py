@@ -14,9 +14,10 @@ import jax.numpy as jnp
 from flax import struct
 
 from ipk_jax import replay
-from ipk_jax.agents import ensemble, model_rollout
-from ipk_jax.agents import sac as sac_lib
-from ipk_jax.algos.sac import SACAlgo, SACAlgoConfig, example_transition, with_defaults
+from ipk_jax.agents import ensemble
+from ipk_jax.agents.mbpo import model_rollout
+from ipk_jax.agents.sac import equations as sac_lib
+from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, example_transition, with_defaults
 
 MODEL_BASED_UPDATES = 5
 """G of MBPO and IPK-MBPO when sac_algo.updates_per_step is None. The paper's table says 20; on
@@ -50,11 +51,11 @@ class MBPOConfig:
     IPK-MBPO 0.05; see MBPO_ROLLOUTS)."""
     epoch_length: int | None = None
     """Env steps per epoch, for the schedule and the model-buffer size; None: train.steps_per_epoch
-    (set by `ipk_jax.algos.factory.derive`; a different explicit value is refused there)."""
+    (set by `ipk_jax.agents.registry.derive`; a different explicit value is refused there)."""
     view_limit: float | None = None
     """A model rollout ends (done = 1, not continued) where the predicted |w| or |l| reaches this,
     as the task ends when the target leaves the view; None: the simulator's
-    env.reward.out_of_view (set by `ipk_jax.algos.factory.derive`), no termination on gym envs."""
+    env.reward.out_of_view (set by `ipk_jax.agents.registry.derive`), no termination on gym envs."""
 
     def __post_init__(self):
         for name in ("model_train_freq", "rollout_length", "rollout_batch", "model_retain_epochs"):
@@ -78,7 +79,7 @@ class MBPOConfig:
     def model_capacity(self) -> int:
         if self.epoch_length is None:
             raise ValueError("mbpo.epoch_length is unset: build the algorithm with "
-                             "ipk_jax.algos.factory.make_algo, which sets it to train.steps_per_epoch")
+                             "ipk_jax.agents.registry.make_algo, which sets it to train.steps_per_epoch")
         trainings = max(1, self.epoch_length // self.model_train_freq)
         return self.rollout_batch * self.rollout_length * trainings * self.model_retain_epochs
 

@@ -16,7 +16,7 @@ Normalisation: inputs are standardised (masked mean / std of the data) and each 
 divided by its root-mean-square (no mean is subtracted: the prior stays "no change", PILCO's
 zero-mean prior on Δstate). All hyperparameters and inducing inputs live in those normalised
 units; :class:`GPModel` keeps the normaliser, and the predictions (here and the moment matching
-in ``ipk_jax.agents.pilco``) are mapped back to raw units (an affine map, so exact).
+in ``ipk_jax.agents.pilco.equations``) are mapped back to raw units (an affine map, so exact).
 
 Data are fixed-capacity arrays with a 0/1 ``mask`` (padding rows are neutral: identity rows of
 the kernel matrix, zero targets), so every shape is static and one compile serves a run.
@@ -38,7 +38,7 @@ inducing inputs (FITC; ``beta = (Kmm + Kmn Λ⁻¹ Knm)⁻¹ Kmn Λ⁻¹ y``, ``
 Precision: the functions follow the dtype of their arguments. PILCO's driver runs them in float64
 (inside ``jax.enable_x64(True)``, never the global flag): kernel matrices of a few hundred rows with
 signal-to-noise ratios up to ``max_snr`` have condition numbers near 1e7-1e8, and the moment
-matching's variance term cancels (see ``ipk_jax.agents.pilco``).
+matching's variance term cancels (see ``ipk_jax.agents.pilco.equations``).
 
 CPU notes: every LAPACK call here has a batch of one (the output GPs are mapped with ``lax.map``,
 not ``vmap``), because jaxlib 0.10.2 splits batched CPU LAPACK calls over XLA's intra-op thread

@@ -1,0 +1,1 @@
+"""IPK-MBPO, the paper's method: its equations (equations.py) and the agent (agent.py)."""
