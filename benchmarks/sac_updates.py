@@ -55,6 +55,7 @@ Usage: python benchmarks/sac_updates.py [--num-updates 20] [--buffer-size 100000
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -75,7 +76,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ipk_jax import replay  # noqa: E402
-from ipk_jax.agents.sac.equations import SACConfig, make_sac  # noqa: E402
+from ipk_jax.agents.base import Transition  # noqa: E402
+from ipk_jax.agents.sac import equations as sac_lib  # noqa: E402
+from ipk_jax.agents.sac.equations import SACConfig  # noqa: E402
 
 OBS_DIM, ACTION_DIM, BATCH = 7, 4, 256
 HIDDEN = (256, 256)
@@ -102,7 +105,7 @@ def random_transitions(n: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 
 def make_bench_sac():
-    return make_sac(
+    return sac_lib.SAC(
         SACConfig(actor_lr=LR, critic_lr=LR, alpha_lr=LR, hidden=HIDDEN, activation="relu",
                   batch_size=BATCH, target_entropy=-float(ACTION_DIM)),
         OBS_DIM, ACTION_DIM,
@@ -110,8 +113,8 @@ def make_bench_sac():
 
 
 def _update_args(sac, data):
-    batch = jax.tree_util.tree_map(lambda x: jnp.asarray(x[:BATCH]), data)
-    return sac.init(jax.random.PRNGKey(0)), batch, jax.random.PRNGKey(1)
+    batch = Transition(**{k: jnp.asarray(v[:BATCH]) for k, v in data.items()})
+    return sac_lib.init(sac, jax.random.PRNGKey(0)), batch, jax.random.PRNGKey(1)
 
 
 def update_dots(sac, data) -> list[tuple[tuple, tuple, tuple]]:
@@ -128,7 +131,7 @@ def update_dots(sac, data) -> list[tuple[tuple, tuple, tuple]]:
                         walk(getattr(sub, "jaxpr", sub), out)
         return out
 
-    return walk(jax.make_jaxpr(sac.update)(*_update_args(sac, data)).jaxpr, [])
+    return walk(jax.make_jaxpr(functools.partial(sac_lib.update, sac))(*_update_args(sac, data)).jaxpr, [])
 
 
 def dot_flops(dots) -> int:
@@ -142,7 +145,7 @@ def dot_flops(dots) -> int:
 
 def xla_update_flops(sac, data) -> float:
     """XLA's FLOP count of one compiled SAC update (no sampling)."""
-    cost = jax.jit(sac.update).lower(*_update_args(sac, data)).compile().cost_analysis()
+    cost = jax.jit(functools.partial(sac_lib.update, sac)).lower(*_update_args(sac, data)).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost  # older jax: one dict per program
     return float(cost["flops"])
 
@@ -189,26 +192,27 @@ def setup_ours(data: dict[str, np.ndarray], num_updates: int | None):
     """num_updates=None: one sample + update per jitted call; else update_many(G) per call."""
     sac = make_bench_sac()
     capacity = len(data["obs"])
-    buf = replay.init(jax.tree_util.tree_map(lambda x: x[0], data), capacity)
-    buf = jax.jit(replay.insert)(buf, jax.tree_util.tree_map(jnp.asarray, data))
+    rows = Transition(**{k: jnp.asarray(v) for k, v in data.items()})
+    buf = replay.init(jax.tree_util.tree_map(lambda x: x[0], rows), capacity)
+    buf = jax.jit(replay.insert)(buf, rows)
 
     if num_updates is None:
         def step(state, buf, key):
             key, sample_key, update_key = jax.random.split(key, 3)
-            state, metrics = sac.update(state, replay.sample(buf, sample_key, BATCH), update_key)
+            state, metrics = sac_lib.update(sac, state, replay.sample(buf, sample_key, BATCH), update_key)
             return state, metrics, key
         per_call = 1
     else:
         def step(state, buf, key):
             key, sub = jax.random.split(key)
-            state, metrics = sac.update_many(
-                state, lambda k: replay.sample(buf, k, BATCH), sub, num_updates
+            state, metrics = sac_lib.update_many(
+                sac, state, lambda k: replay.sample(buf, k, BATCH), sub, num_updates
             )
             return state, metrics, key
         per_call = num_updates
 
     step = jax.jit(step, donate_argnums=0)
-    carry = {"state": sac.init(jax.random.PRNGKey(0)), "key": jax.random.PRNGKey(1)}
+    carry = {"state": sac_lib.init(sac, jax.random.PRNGKey(0)), "key": jax.random.PRNGKey(1)}
 
     def run(n: int) -> None:
         state, key = carry["state"], carry["key"]

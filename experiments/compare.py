@@ -10,9 +10,9 @@ With --state DIR every variant's vmapped trainer state is checkpointed after eac
 rerun with the same --state and --out continues each variant after its last saved epoch (so a run
 cut off by a time limit loses at most one epoch).
 
-Every variant is built by the one factory (`ipk_jax.agents.registry.make_algo`) from a `sim` command
-with the variant's overrides (VARIANTS below), so it is what `python -m ipk_jax.train sim` with the
-same flags trains. The jitted trainers run their seeds vmapped in one program; after every epoch
+Every variant is built by the one factory (`ipk_jax.agents.registry.make_algo`; PILCO from its own
+configs, as `train sim --algo pilco` does) from a `sim` command with the variant's overrides
+(VARIANTS below), so it is what `python -m ipk_jax.train sim` with the same flags trains. The jitted trainers run their seeds vmapped in one program; after every epoch
 each seed's policies are evaluated deterministically (4 episodes; IPK: the fused controller and the
 actor alone). Training returns leave out the episodes begun during the initial exploration. PILCO
 runs host-side iterations one seed after another; its log is binned into the same epochs.
@@ -38,16 +38,15 @@ compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ipk_jax.agents.pilco.equations import PilcoConfig  # noqa: E402
+from ipk_jax.commands import SimCommand  # noqa: E402
+from ipk_jax.loops.pilco import SimPilco, per_epoch  # noqa: E402
 from ipk_jax.agents.registry import make_algo  # noqa: E402
-from ipk_jax.agents.pilco.agent import PilcoAlgoConfig, SimPilco, per_epoch  # noqa: E402
 from ipk_jax.envs import ContinuumEnv, EnvConfig  # noqa: E402
-from ipk_jax.priors import calibrate  # noqa: E402
-from ipk_jax.rollout import calibration_fns  # noqa: E402
 from ipk_jax.loops.epochs import host_scalars  # noqa: E402
-from ipk_jax.rundir import MetricsLogger, atomic_write_text, to_jsonable, mean_spread, rows_to_csv  # noqa: E402
-from ipk_jax.train import SimCommand  # noqa: E402
+from ipk_jax.loops.host import calibration_fns  # noqa: E402
 from ipk_jax.loops.sim import TrainConfig, Trainer  # noqa: E402
+from ipk_jax.priors import calibrate  # noqa: E402
+from ipk_jax.rundir import MetricsLogger, atomic_write_text, mean_spread, read_prior, rows_to_csv, to_jsonable  # noqa: E402
 
 # name -> (algo, {"section.field": value}) on top of the `sim` defaults.
 VARIANTS = {
@@ -126,7 +125,7 @@ def main():
 
     env = ContinuumEnv(EnvConfig(mode=args.mode))
     if args.prior is not None:
-        table = np.asarray(json.loads(args.prior.read_text())["table"], np.float32)
+        table = read_prior(args.prior)
     else:
         table = calibrate(*calibration_fns(env, jax.random.key(0))).table
     args.out.mkdir(parents=True, exist_ok=True)
@@ -135,7 +134,7 @@ def main():
     atomic_write_text(args.out / f"setup-{'-'.join(args.variants)}.json", json.dumps(setup, indent=2))
     for name, cmd in commands.items():
         if cmd.algo == "pilco":
-            run_pilco(env, args)
+            run_pilco(cmd, env, args)
         else:
             run_variant(name, cmd, env, table, args)
     plot(args.out, args.mode)
@@ -177,14 +176,14 @@ def run_variant(name: str, cmd: SimCommand, env, table, args) -> None:
         logger.close()
 
 
-def run_pilco(env, args) -> None:
+def run_pilco(cmd: SimCommand, env, args) -> None:
     """PILCO's seeds one after another (or only --only-seed), each until the env-step budget is
     spent. The binned CSV is rewritten after every iteration with the epochs completed so far."""
     budget = args.epochs * args.steps
     for s, key in enumerate(jax.random.split(jax.random.key(2026), args.seeds)):
         if args.only_seed is not None and s != args.only_seed:
             continue
-        runner = SimPilco(env, PilcoConfig(), PilcoAlgoConfig()).runner(0)
+        runner = SimPilco(env, cmd.pilco, cmd.pilco_algo).runner(0)
         state, iterations, t0 = runner.init(key), [], time.perf_counter()
         raw = MetricsLogger(args.out / "pilco" / "iterations", name=f"seed{s}", tensorboard=False)
         while runner.env_steps_of(state) < budget:

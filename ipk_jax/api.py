@@ -6,7 +6,7 @@
     action = policy(obs)                    # numpy in and out, one observation or a batch
 
 Both build everything through the same pieces as `python -m ipk_jax.train`: the saved config is
-read by `ipk_jax.train.saved_command`, the algorithm made by `ipk_jax.agents.registry.make_algo`,
+read by `ipk_jax.resume.saved_command`, the algorithm made by `ipk_jax.agents.registry.make_algo`,
 the state restored (and verified) by `ipk_jax.checkpoint.restore`.
 """
 from __future__ import annotations
@@ -25,6 +25,7 @@ def command(name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None)
     """A train command: `name_or_cmd` is "sim", "gym" or "real" (its defaults) or a command
     dataclass; `settings` replaces dotted settings as the flags name them, with '_' ("train.epochs",
     "sac_algo.learning_starts"). ValueError names an unknown command or setting."""
+    from ipk_jax import resume
     from ipk_jax import train as cli
 
     if isinstance(name_or_cmd, str):
@@ -37,7 +38,7 @@ def command(name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None)
         raise ValueError(f"command must be one of {list(cli.COMMANDS)} or a command dataclass, "
                          f"got {type(name_or_cmd).__name__}")
     settings = {str(k).replace("-", "_"): v for k, v in (settings or {}).items()}
-    known = set(cli.leaf_settings(cmd)) | {"resume"}
+    known = set(resume.leaf_settings(cmd)) | {"resume"}
     unknown = sorted(set(settings) - known)
     if unknown:
         raise ValueError(f"unknown setting(s) {unknown} for `{cli.COMMAND_NAMES[type(cmd)]}`; "
@@ -45,7 +46,7 @@ def command(name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None)
     settings = {k: tuple(v) if isinstance(v, list) else v for k, v in settings.items()}
     if "resume" in settings and settings["resume"] is not None:
         settings["resume"] = pathlib.Path(settings["resume"])
-    return cli.with_settings(cmd, settings)  # each config checks its own fields here
+    return resume.with_settings(cmd, settings)  # each config checks its own fields here
 
 
 def train(name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None, *,
@@ -142,12 +143,13 @@ def _prior_table(path: pathlib.Path) -> np.ndarray:
 
 
 def saved(path: pathlib.Path) -> tuple[str, Any]:
-    """(command name, command) of the run in `path` (`ipk_jax.train.saved_command`); ValueError
+    """(command name, command) of the run in `path` (`ipk_jax.resume.saved_command`); ValueError
     when it is no run directory."""
+    from ipk_jax import resume
     from ipk_jax import train as cli
 
     try:
-        return cli.saved_command(path)
+        return resume.saved_command(path, cli.COMMANDS)
     except ValueError as err:  # its messages are worded for --resume
         raise ValueError(str(err).replace(f"--resume {path}", str(path))) from None
 

@@ -162,7 +162,7 @@ def sim_episodes(policy, env, episodes: int, seed: int, max_steps: int | None, f
 
     import jax
 
-    from ipk_jax.rollout import EnvRunner
+    from ipk_jax.loops.host import EnvRunner
 
     runner = EnvRunner(env, lambda obs, key: policy.act_jax(obs[None], key)[0], jit=False)
     rows, keys = [], jax.random.split(jax.random.key(seed), episodes)

@@ -7,6 +7,7 @@ seeds. Capacity is the static leading dimension of every leaf of ``data``.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import jax
@@ -98,6 +99,32 @@ def insert(buffer: ReplayBuffer, batch: PyTree) -> ReplayBuffer:
         data=data,
         insert_pos=((buffer.insert_pos + n) % capacity).astype(jnp.int32),
         size=jnp.minimum(buffer.size + n, capacity).astype(jnp.int32),
+    )
+
+
+def insert_valid(buffer: ReplayBuffer, batch: PyTree, valid: jax.Array) -> ReplayBuffer:
+    """Ring-buffer insert of only the rows where ``valid`` is True, written contiguously.
+
+    ``batch`` must have the buffer's structure (for a rollout dict, pick the buffer's keys:
+    ``{k: tr[k] for k in buffer.data}``); a Mapping with extra keys is trimmed to them.
+    Invalid rows are scattered out of bounds and dropped; ``insert_pos`` and ``size``
+    advance by the number of valid rows. The batch may not exceed the capacity.
+    """
+    capacity = buffer.capacity
+    if isinstance(batch, Mapping) and isinstance(buffer.data, Mapping):
+        batch = {k: batch[k] for k in buffer.data}
+    n = check_insert_batch(buffer, batch)
+    valid = jnp.asarray(valid, bool).reshape((n,))
+    offset = jnp.cumsum(valid.astype(jnp.int32)) - 1
+    slots = jnp.where(valid, (buffer.insert_pos + offset) % capacity, capacity)
+    count = jnp.sum(valid.astype(jnp.int32))
+    data = jax.tree_util.tree_map(
+        lambda d, b: d.at[slots].set(jnp.asarray(b, d.dtype), mode="drop"), buffer.data, batch
+    )
+    return ReplayBuffer(
+        data=data,
+        insert_pos=((buffer.insert_pos + count) % capacity).astype(jnp.int32),
+        size=jnp.minimum(buffer.size + count, capacity).astype(jnp.int32),
     )
 
 

@@ -40,6 +40,8 @@ def to_jsonable(obj: Any) -> Any:
     return obj
 
 
+CHECKPOINTS = "checkpoints"  # the folder of a run's checkpoints
+PRIOR = "prior.json"  # the calibrated prior: {"table": 4x2 motor image directions, "response": ...}
 LOCK_FILE = ".lock"
 # What a run writes into its directory; `--run.overwrite` removes these (and nothing else).
 RUN_ARTEFACTS = ("config.json", "prior.json", "detector.json", "metrics.csv", "episodes.csv",
@@ -155,6 +157,10 @@ class RunDir:
         atomic_write_text(target, json.dumps(to_jsonable(obj), indent=2) + "\n")
         return target
 
+    def write_prior(self, calibration, **extra) -> pathlib.Path:
+        """prior.json from a `ipk_jax.priors.Calibration` (and `extra` fields, e.g. its source)."""
+        return self.write_json(PRIOR, {"table": calibration.table, "response": calibration.response, **extra})
+
     def write_csv(self, name: str, rows: Iterable[Mapping[str, Any]]) -> pathlib.Path:
         rows = list(rows)
         buf = io.StringIO()
@@ -165,6 +171,118 @@ class RunDir:
         target = self.path / name
         atomic_write_text(target, buf.getvalue())
         return target
+
+
+def read_prior(path: str | os.PathLike, motors: int = 4) -> np.ndarray:
+    """The table of a prior.json (one row per motor, its image direction in w and l)."""
+    table = np.asarray(json.loads(pathlib.Path(path).read_text())["table"], np.float32)
+    if table.shape != (motors, 2):
+        raise ValueError(f"{path}: the prior table must be {motors}x2, got shape {table.shape}")
+    return table
+
+
+def prior_table(run: RunDir, prior, calibrate, resume: bool = False, init_from=None, progress: bool = True,
+                **source) -> tuple[np.ndarray, Any]:
+    """The run's prior table and its `Calibration` (None where none ran): read back from the run's
+    own prior.json on resume, else read from `prior.table` or `init_from`'s run (and copied into
+    the run), else measured by `calibrate()` and written to prior.json with `source`."""
+    own = run.path / PRIOR
+    given = prior.table or (pathlib.Path(init_from) / PRIOR if init_from else None)
+    if resume and own.exists():
+        return read_prior(own), None
+    if given is not None:
+        table = read_prior(given)
+        if pathlib.Path(given).resolve() != own.resolve():
+            shutil.copyfile(given, own)
+        return table, None
+    import time
+
+    if progress:
+        print("calibrating the prior (compiles the env step, cached after the first run)...", flush=True)
+    t0 = time.perf_counter()
+    calibration = calibrate()
+    run.write_prior(calibration, **source)
+    if progress:
+        print(f"calibrated the prior in {time.perf_counter() - t0:.1f} s (motor image directions, w l):\n"
+              f"{calibration.table}", flush=True)
+    return np.asarray(calibration.table, np.float32), calibration
+
+
+def open_run_dir(root: pathlib.Path, explicit: pathlib.Path | None, resume: pathlib.Path | None, name: str,
+                 overwrite: bool = False) -> RunDir:
+    """The run directory, locked by this process (`RunDir.lock`) before anything is written.
+
+    resume: that directory, which must hold checkpoints. explicit (--run.dir): used if empty;
+    one that already holds files is refused (a fresh run would mix its lineage with the old
+    one's), unless `overwrite`, which removes the earlier run's files first. Otherwise a new
+    `<root>/<name>-<timestamp>` (name made safe, so it stays under root). Raises ValueError
+    (RunDirBusy, RunDirNotEmpty) with the reason."""
+    if resume is not None:
+        if not (pathlib.Path(resume) / CHECKPOINTS).exists():
+            raise ValueError(f"--resume {resume}: no checkpoints found in that run directory")
+        return RunDir(resume).lock()
+    if not explicit:
+        return RunDir.create(root, name).lock()
+    run = RunDir(explicit).lock()
+    held = run.contents()
+    if held and not overwrite:
+        run.unlock()
+        shown = ", ".join(held[:6]) + (", ..." if len(held) > 6 else "")
+        raise RunDirNotEmpty(
+            f"--run.dir {run.path} is not empty ({shown}); continue that run with --resume {run.path}, "
+            f"or pass --run.overwrite to replace it"
+        )
+    if held:
+        run.clear_run()
+    return run
+
+
+def command_run_dir(cmd, name: str) -> RunDir:
+    """`open_run_dir` for a command `cmd` (its run.root, run.dir, run.overwrite and resume)."""
+    return open_run_dir(cmd.run.root, cmd.run.dir, getattr(cmd, "resume", None), name, overwrite=cmd.run.overwrite)
+
+
+def opened_run_dir(cmd, name: str) -> RunDir:
+    """`command_run_dir` for a command line: a directory that is busy or (for a fresh run) not
+    empty stops the program with exit code 2 and the reason."""
+    import sys
+
+    try:
+        return command_run_dir(cmd, name)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
+
+
+# --------------------------------------------------------------------------------------------
+# configs: a command dataclass to config.json and back
+
+
+def from_jsonable(cls, data: Any):
+    """Rebuild a (nested) config dataclass from its JSON form (`to_jsonable`'s inverse); ValueError
+    for a field `cls` does not have, or a plain value where `cls` has a nested config (the config
+    of another command)."""
+    if dataclasses.is_dataclass(cls) and isinstance(data, dict):
+        hints = {f.name: f for f in dataclasses.fields(cls)}
+        kwargs = {}
+        for name, value in data.items():
+            if name not in hints:
+                raise ValueError(f"saved config has an unknown field {cls.__name__}.{name}")
+            default = getattr(cls(), name)
+            field_cls = type(default) if dataclasses.is_dataclass(default) else None
+            if field_cls is not None:
+                if not isinstance(value, dict):
+                    raise ValueError(f"saved config has {value!r} for {cls.__name__}.{name}, a group of settings")
+                kwargs[name] = from_jsonable(field_cls, value)
+            elif isinstance(value, list):
+                kwargs[name] = tuple(value)
+            elif isinstance(default, pathlib.Path) or (name in ("root", "dir", "resume", "table", "init_from")
+                                                       and value is not None):
+                kwargs[name] = pathlib.Path(value)
+            else:
+                kwargs[name] = value
+        return cls(**kwargs)
+    return data
 
 
 # --------------------------------------------------------------------------------------------

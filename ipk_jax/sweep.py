@@ -21,14 +21,13 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import json
 import pathlib
 import sys
 import time
 
 import tyro
 
-from ipk_jax.train import SimCommand
+from ipk_jax.commands import SimCommand
 
 
 @dataclasses.dataclass(frozen=True)
@@ -250,8 +249,8 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     from tqdm import tqdm
 
     from ipk_jax.loops.epochs import host_scalars
-    from ipk_jax.rundir import MetricsLogger, RunDir
-    from ipk_jax.train import calibrated_prior
+    from ipk_jax.loops.host import calibrated_prior
+    from ipk_jax.rundir import PRIOR, MetricsLogger, RunDir, opened_run_dir, read_prior
 
     sim = cmd.effective_sim()
     points = cmd.grid()
@@ -262,12 +261,12 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     first = jax.process_index() == 0
     run = None
     if first:
-        run = RunDir(sim.run.dir) if sim.run.dir else RunDir.create(sim.run.root, "sweep")
+        run = opened_run_dir(sim, "sweep")
         run.write_json("config.json", cmd)
-        table = calibrated_prior(sim, env, run)
+        table = calibrated_prior(sim, env, run, jax.random.fold_in(jax.random.key(sim.run.seed), 1))
     if jax.process_count() > 1:  # the others take process 0's directory and, from it, the prior
         run = RunDir(_broadcast_path(run.path if first else None))
-        table = np.asarray(json.loads((run.path / "prior.json").read_text())["table"], np.float32)
+        table = read_prior(run.path / PRIOR)
     trainer, init, epoch, sharding = make_sweep(cmd, table, layout)
     print(f"run directory: {run.path}\n{len(points)} configurations; process {jax.process_index()} of "
           f"{jax.process_count()} runs {len(mine)} on {jax.local_device_count()} device(s) as "

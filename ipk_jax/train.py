@@ -14,281 +14,25 @@ Ctrl-C 130 (with the command that continues the run).
 from __future__ import annotations
 
 import dataclasses
-import json
 import pathlib
 import sys
-import time
-from typing import Any, Literal, NoReturn
+from typing import NoReturn
 
 import tyro
 
-from ipk_jax import compile_cache
-
-compile_cache.configure_xla_flags()  # before anything starts the JAX backend
-
-from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
-from ipk_jax.agents.sac.equations import SACConfig
-from ipk_jax.agents.ipk.agent import IPKConfig
-from ipk_jax.agents.pilco.equations import PilcoConfig  # noqa: E402
-from ipk_jax.agents.mbpo.agent import MBPOConfig
-from ipk_jax.agents.pilco.agent import PilcoAlgoConfig  # noqa: E402
-from ipk_jax.agents.sac.agent import SACAlgoConfig
-from ipk_jax.envs.continuum import EnvConfig
-from ipk_jax.robot.runner import RealCommand  # noqa: E402
-from ipk_jax.loops.sim import TrainConfig  # noqa: E402
-
-
-@dataclasses.dataclass(frozen=True)
-class PriorConfig:
-    """Calibration of the prior: which way each motor moves the target image."""
-
-    drive_steps: int = 5
-    """Control steps each motor is driven '+' during calibration."""
-    threshold: float = 0.3
-    """An image axis counts for a motor if it carries this fraction of the motor's largest response."""
-
-    def __post_init__(self):
-        if self.drive_steps < 1:
-            raise ValueError(f"prior.drive_steps must be >= 1, got {self.drive_steps}")
-        if not 0.0 < self.threshold < 1.0:
-            raise ValueError(f"prior.threshold must be in (0, 1), got {self.threshold}")
-
-
-@dataclasses.dataclass(frozen=True)
-class RunConfig:
-    """Where a run writes and how it reports."""
-
-    seed: int = 0
-    """Seed of every random draw of the run."""
-    root: pathlib.Path = pathlib.Path("runs")
-    """Run directories are created under this folder."""
-    dir: pathlib.Path | None = None
-    """Exact run directory (default: <root>/<algo>-<env>-<timestamp>)."""
-    progress: bool = True
-    """Show a progress bar."""
-    episodes: int = 3
-    """Episodes to run (basic controller only)."""
-    overwrite: bool = False
-    """Let a fresh run use a --run.dir that already holds a run, removing that run's files
-    (config, metrics, TensorBoard events, checkpoints) first. Without it such a directory is refused."""
-
-    def __post_init__(self):
-        if self.episodes < 1:
-            raise ValueError(f"run.episodes must be >= 1, got {self.episodes}")
-
-
-@dataclasses.dataclass(frozen=True)
-class SimCommand:
-    """Train or run a controller on the simulated continuum robot (MJX)."""
-
-    algo: Literal["ipk", "basic", "sac", "mbpo", "pilco"] = "ipk"
-    """Algorithm: ipk (IPK-MBPO, the paper's method), basic (the rule-based prior controller), sac,
-    mbpo or pilco."""
-    env: EnvConfig = EnvConfig()
-    prior: PriorConfig = PriorConfig()
-    sac: SACConfig = SACConfig()
-    sac_algo: SACAlgoConfig = SACAlgoConfig()
-    ensemble: EnsembleConfig = EnsembleConfig()
-    mbpo: MBPOConfig = MBPOConfig()
-    ipk: IPKConfig = IPKConfig()
-    pilco: PilcoConfig = PilcoConfig()
-    pilco_algo: PilcoAlgoConfig = PilcoAlgoConfig()
-    train: TrainConfig = TrainConfig()
-    run: RunConfig = RunConfig()
-    resume: pathlib.Path | None = None
-    """Continue the run in this directory from its last checkpoint. Its saved config is used:
-    only --train.epochs (default: the saved count) and --run.progress may be given; a flag that
-    would change any other saved setting is refused."""
-
-
-@dataclasses.dataclass(frozen=True)
-class GymCommand:
-    """Train on a gymnasium environment through the host loop (the env is stepped in Python)."""
-
-    env: str = "Pendulum-v1"
-    """Gymnasium id of an env with Box observation and action spaces."""
-    algo: Literal["sac", "mbpo", "pilco"] = "sac"
-    """Algorithm: sac, mbpo or pilco."""
-    sac: SACConfig = SACConfig()
-    sac_algo: SACAlgoConfig = SACAlgoConfig(updates_per_step=1, initial_exploration=1000, learning_starts=1000)
-    ensemble: EnsembleConfig = EnsembleConfig()
-    mbpo: MBPOConfig = MBPOConfig()
-    pilco: PilcoConfig = PilcoConfig()
-    pilco_algo: PilcoAlgoConfig = PilcoAlgoConfig()
-    train: TrainConfig = TrainConfig(epochs=15, steps_per_epoch=1000, eval_episodes=5)
-    run: RunConfig = RunConfig()
-    resume: pathlib.Path | None = None
-    """Continue the run in this directory from its last checkpoint. Its saved config is used:
-    only --train.epochs (default: the saved count) and --run.progress may be given; a flag that
-    would change any other saved setting is refused. The run goes on at an episode boundary:
-    the gymnasium env's internal state is not saved, so the episode under way at the checkpoint
-    is cut off there and a fresh one starts."""
-
+from ipk_jax import compile_cache, resume
+from ipk_jax.commands import GymCommand, SimCommand  # (first: it sets XLA's flags)
+from ipk_jax.robot.command import RealCommand
+from ipk_jax.rundir import CHECKPOINTS, opened_run_dir
 
 COMMANDS = {"sim": SimCommand, "gym": GymCommand, "real": RealCommand}
 COMMAND_NAMES = {cls: name for name, cls in COMMANDS.items()}
 
-# The settings `--resume` takes from the command line, per command; every other one comes from
-# the run's config.json, and a flag that would change one of those is refused (it would be ignored).
-RESUME_SAFE = {
-    "sim": ("train.epochs", "run.progress"),
-    "gym": ("train.epochs", "run.progress"),
-    "real": ("episodes", "camera", "port", "run.progress"),
-}
-# Per command: the setting that counts the run's length, its name in the checkpoint's metadata,
-# and the CSV that holds the run's history.
-RUN_LENGTH = {
-    "sim": ("train.epochs", "epoch", "metrics.csv"),
-    "gym": ("train.epochs", "epoch", "metrics.csv"),
-    "real": ("episodes", "episodes", "episodes.csv"),
-}
-
-
-def from_jsonable(cls, data: Any):
-    """Rebuild a (nested) config dataclass from its JSON form; ValueError for a field `cls` does not
-    have, or a plain value where `cls` has a nested config (the config of another command)."""
-    if dataclasses.is_dataclass(cls) and isinstance(data, dict):
-        hints = {f.name: f for f in dataclasses.fields(cls)}
-        kwargs = {}
-        for name, value in data.items():
-            if name not in hints:
-                raise ValueError(f"saved config has an unknown field {cls.__name__}.{name}")
-            default = getattr(cls(), name) if name in hints else None
-            field_cls = type(default) if dataclasses.is_dataclass(default) else None
-            if field_cls is not None:
-                if not isinstance(value, dict):
-                    raise ValueError(f"saved config has {value!r} for {cls.__name__}.{name}, a group of settings")
-                kwargs[name] = from_jsonable(field_cls, value)
-            elif isinstance(value, list):
-                kwargs[name] = tuple(value)
-            elif isinstance(default, pathlib.Path) or (name in ("root", "dir", "resume") and value is not None):
-                kwargs[name] = pathlib.Path(value)
-            else:
-                kwargs[name] = value
-        return cls(**kwargs)
-    return data
-
-
-def leaf_settings(config, prefix: str = "") -> dict[str, Any]:
-    """Dotted names (as in the flags, with '_') and values of a config's settings, nested ones included."""
-    out = {}
-    for f in dataclasses.fields(config):
-        value = getattr(config, f.name)
-        if dataclasses.is_dataclass(value):
-            out.update(leaf_settings(value, f"{prefix}{f.name}."))
-        else:
-            out[prefix + f.name] = value
-    return out
-
-
-def with_settings(config, values: dict[str, Any]):
-    """`config` with the dotted settings in `values` replaced."""
-    top, nested = {}, {}
-    for name, value in values.items():
-        head, _, rest = name.partition(".")
-        if rest:
-            nested.setdefault(head, {})[rest] = value
-        else:
-            top[head] = value
-    for head, sub in nested.items():
-        top[head] = with_settings(getattr(config, head), sub)
-    return dataclasses.replace(config, **top)
-
-
-def flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
-
-def given_settings(cmd, argv: list[str] | None) -> set[str]:
-    """Settings of `cmd` that were asked for: those named by a flag in `argv`, and those that
-    differ from the command's defaults (all a command built in code can show)."""
-    values = leaf_settings(cmd)
-    given = {name for name, default in leaf_settings(type(cmd)()).items() if values[name] != default}
-    for token in argv or ():
-        if not token.startswith("--"):
-            continue
-        name = token[2:].split("=", 1)[0].replace("-", "_")
-        head, dot, last = name.rpartition(".")
-        if name in values:
-            given.add(name)
-        elif last.startswith("no_") and head + dot + last[3:] in values:  # --run.no-progress
-            given.add(head + dot + last[3:])
-    given.discard("resume")
-    return given
-
-
-def saved_command(path: pathlib.Path) -> tuple[str, Any]:
-    """(command name, command) of the run in `path`, read from its config.json; ValueError when
-    there is none or it is no command's."""
-    config = path / "config.json"
-    if not config.is_file():
-        raise ValueError(f"--resume {path}: not a run directory (no config.json)")
-    try:
-        saved = json.loads(config.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"--resume {path}: config.json is unreadable ({err})") from None
-    if isinstance(saved, dict):
-        saved.pop("resume", None)
-        saved.pop("init_from", None)  # where a real run's state first came from; a resume takes its own
-        for name, cls in COMMANDS.items():
-            try:
-                return name, from_jsonable(cls, saved)
-            except (ValueError, TypeError):  # another command's fields, or values it refuses
-                continue
-    raise ValueError(f"--resume {path}: config.json is not the config of a {' / '.join(COMMANDS)} run")
-
-
-def saved_run(path: pathlib.Path, name: str):
-    """The saved command of the run in `path`, which must be a run of command `name`."""
-    saved_name, old = saved_command(path)
-    if saved_name != name:
-        raise ValueError(f"--resume {path}: that is a `{saved_name}` run, not a `{name}` one; continue it with "
-                         f"`python -m ipk_jax.train {saved_name} --resume {path}`")
-    return old
-
 
 def resumed_command(cmd, argv: list[str] | None = None):
-    """The command `--resume` runs: the run's saved one, with the settings of RESUME_SAFE that
-    were given (`argv`: the command line, see `given_settings`). Raises ValueError, before
-    anything is written, for a run of another command, a flag that would change another saved
-    setting, a run with no checkpoint, nothing left to run, or a missing history."""
-    from ipk_jax import checkpoint
-    from ipk_jax.rundir import read_csv_rows
-
-    path = pathlib.Path(cmd.resume)
-    name = COMMAND_NAMES[type(cmd)]
-    old = saved_run(path, name)
-    new, was = leaf_settings(cmd), leaf_settings(old)
-    changed = sorted(s for s in given_settings(cmd, argv) if new[s] != was[s])
-    refused = [s for s in changed if s not in RESUME_SAFE[name]]
-    if refused:
-        shown = ", ".join(f"{flag(s)} {new[s]!r} (the run has {was[s]!r})" for s in refused)
-        raise ValueError(f"--resume {path}: {shown}: a resumed run keeps its saved settings, only "
-                         f"{', '.join(flag(s) for s in RESUME_SAFE[name])} may be given; start a new run to change others")
-    merged = dataclasses.replace(with_settings(old, {s: new[s] for s in changed}), resume=path)
-
-    ckpt_dir = path / "checkpoints"
-    if not checkpoint.all_steps(ckpt_dir):
-        raise ValueError(f"--resume {path}: no checkpoint in that run directory (it stopped before its first "
-                         "was saved); nothing to resume, start a new run")
-    try:
-        meta = checkpoint.read_metadata(ckpt_dir)
-    except checkpoint.CheckpointCorruptError as err:
-        raise ValueError(f"--resume {path}: {err}") from None
-    length, counter, history = RUN_LENGTH[name]
-    done, total, unit = int(meta.get(counter, 0)), leaf_settings(merged)[length], length.rpartition(".")[2]
-    if done >= total:
-        raise ValueError(f"--resume {path}: the run has done {done} of its {total} {unit}; pass "
-                         f"{flag(length)} N with N > {done} to go on")
-    # Every finished epoch (episode) is logged before it is saved, so the history reaches the checkpoint.
-    env_steps = int(meta.get("env_steps", 0))
-    csv = path / history
-    logged = [r.get("env_steps", 0) for r in read_csv_rows(csv)] if csv.is_file() else []
-    if env_steps > 0 and max(logged, default=0) < env_steps:
-        what = f"ends at env step {max(logged)}" if logged else ("is empty" if csv.is_file() else "is missing")
-        raise ValueError(f"--resume {path}: {history} {what}, but the checkpoint is at env step {env_steps} "
-                         f"(after {done} {unit}); resuming would lose that history. Put the file back, or start a new run")
-    return merged
+    """The command `--resume` runs, a run of any of this command line's commands being told
+    apart (see `ipk_jax.resume.resumed_command`)."""
+    return resume.resumed_command(cmd, argv, COMMANDS)
 
 
 def run_basic(cmd: SimCommand) -> pathlib.Path:
@@ -298,8 +42,8 @@ def run_basic(cmd: SimCommand) -> pathlib.Path:
     from tqdm import tqdm
 
     from ipk_jax.envs import ContinuumEnv
-    from ipk_jax.priors import basic_action, calibrate
-    from ipk_jax.rollout import EnvRunner, calibration_fns
+    from ipk_jax.loops.host import EnvRunner, calibrated_prior
+    from ipk_jax.priors import basic_action
 
     run = opened_run_dir(cmd, f"basic-sim-{cmd.env.mode}")
     run.write_json("config.json", cmd)
@@ -307,13 +51,9 @@ def run_basic(cmd: SimCommand) -> pathlib.Path:
     calib_key, key = jax.random.split(key)
 
     env = ContinuumEnv(cmd.env)
-    print(f"run directory: {run.path}\ncompiling the environment step (cached after the first run)...", flush=True)
-    t0 = time.perf_counter()
-    calibration = calibrate(*calibration_fns(env, calib_key), drive_steps=cmd.prior.drive_steps, threshold=cmd.prior.threshold)
-    print(f"calibrated the prior in {time.perf_counter() - t0:.1f} s:\n{calibration.table}", flush=True)
-    run.write_json("prior.json", {"table": calibration.table, "response": calibration.response})
-
-    table = jax.numpy.asarray(calibration.table)
+    print(f"run directory: {run.path}", flush=True)
+    table = calibrated_prior(cmd, env, run, calib_key)
+    table = jax.numpy.asarray(table)
     runner = EnvRunner(env, lambda obs, k: basic_action(table, obs, k))
     rows = []
     total_steps = cmd.run.episodes * cmd.env.task_length
@@ -335,18 +75,6 @@ def run_basic(cmd: SimCommand) -> pathlib.Path:
     return run.path
 
 
-def opened_run_dir(cmd, name: str):
-    """The command's run directory, locked by this process (see `ipk_jax.loops.epochs.open_run_dir`);
-    a directory that is busy or (for a fresh run) not empty stops with exit 2 and the reason."""
-    from ipk_jax.loops.epochs import open_run_dir
-
-    try:
-        return open_run_dir(cmd.run.root, cmd.run.dir, getattr(cmd, "resume", None), name,
-                            overwrite=cmd.run.overwrite)
-    except ValueError as err:
-        fail(err)
-
-
 def fail(err, code: int = 2) -> NoReturn:
     """Stop with one line on stderr (a user's error: exit status 2)."""
     print(f"error: {err}", file=sys.stderr, flush=True)
@@ -360,7 +88,7 @@ def stop_interrupted(cmd, run_path: pathlib.Path) -> NoReturn:
     """After Ctrl-C: say so and how to go on (exit status 130)."""
     from ipk_jax import checkpoint
 
-    if checkpoint.all_steps(run_path / "checkpoints"):
+    if checkpoint.all_steps(run_path / CHECKPOINTS):
         how = f"continue with: python -m ipk_jax.train {COMMAND_NAMES[type(cmd)]} --resume {run_path}"
     else:
         how = f"no checkpoint was saved in {run_path}, so there is nothing to resume"
@@ -379,46 +107,23 @@ def checked_gym_env(cmd: GymCommand):
         fail(err if isinstance(err, ValueError) else f"--env {cmd.env!r}: cannot be made ({type(err).__name__}: {err})")
 
 
-def make_algo(cmd, obs_size: int, action_size: int, table=None):
-    """The algorithm a command asks for (`table`: the calibrated prior, for ipk)."""
-    from ipk_jax.agents import registry as factory
-
-    return factory.make_algo(cmd, obs_size, action_size, table)
-
-
-def calibrated_prior(cmd: SimCommand, env, run) -> "np.ndarray":
-    """The prior table: calibrated on the simulator (saved to prior.json), or read back on resume."""
-    import jax
-    import numpy as np
-
-    from ipk_jax.priors import calibrate
-    from ipk_jax.rollout import calibration_fns
-
-    path = run.path / "prior.json"
-    if cmd.resume is not None and path.exists():
-        return np.asarray(json.loads(path.read_text())["table"], np.float32)
-    print("calibrating the prior (compiles the env step, cached after the first run)...", flush=True)
-    key = jax.random.fold_in(jax.random.key(cmd.run.seed), 1)
-    calibration = calibrate(*calibration_fns(env, key), drive_steps=cmd.prior.drive_steps, threshold=cmd.prior.threshold)
-    run.write_json("prior.json", {"table": calibration.table, "response": calibration.response})
-    print(f"prior (motor image directions, w l):\n{calibration.table}", flush=True)
-    return calibration.table
-
-
 def sim_epoch_runner(cmd: SimCommand, run=None):
     """The jitted trainer for `sim --algo ipk|sac|mbpo`, wrapped for the host epoch loop."""
     import jax
 
+    from ipk_jax.agents.registry import make_algo
     from ipk_jax.envs import ContinuumEnv
     from ipk_jax.loops.epochs import EpochRunner
+    from ipk_jax.loops.host import calibrated_prior
     from ipk_jax.loops.sim import Trainer
 
     env = ContinuumEnv(cmd.env)
     if cmd.algo == "pilco":  # host-side iterations (fit, optimise, one episode), not a jitted epoch
-        from ipk_jax.agents.pilco.agent import sim_runner
+        from ipk_jax.loops.pilco import sim_runner
 
         return sim_runner(env, cmd.pilco, cmd.pilco_algo, cmd.train.eval_episodes)
-    table = calibrated_prior(cmd, env, run) if cmd.algo == "ipk" else None
+    prior_key = jax.random.fold_in(jax.random.key(cmd.run.seed), 1)
+    table = calibrated_prior(cmd, env, run, prior_key) if cmd.algo == "ipk" else None
     trainer = Trainer(env, make_algo(cmd, env.obs_size, env.action_size, table), cmd.train)
     return EpochRunner(
         init=jax.jit(trainer.init),
@@ -432,11 +137,12 @@ def sim_epoch_runner(cmd: SimCommand, run=None):
 
 def gym_epoch_runner(cmd: GymCommand, env):
     """The host-loop trainer on `env` (`checked_gym_env(cmd)`)."""
-    from ipk_jax.loops.host import HostTrainer
+    from ipk_jax.agents.registry import make_algo
     from ipk_jax.loops.epochs import EpochRunner
+    from ipk_jax.loops.host import HostTrainer
 
     if cmd.algo == "pilco":
-        from ipk_jax.agents.pilco.agent import gym_runner
+        from ipk_jax.loops.pilco import gym_runner
 
         env.close()  # PILCO makes its own
         return gym_runner(cmd.env, cmd.pilco, cmd.pilco_algo, cmd.run.seed, cmd.train.eval_episodes)

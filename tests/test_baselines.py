@@ -13,13 +13,16 @@ from ipk_jax import replay
 from ipk_jax.agents import ensemble
 from ipk_jax.agents.mbpo import model_rollout
 from ipk_jax.agents.ensemble import EnsembleConfig
-from ipk_jax.agents.sac.equations import SACConfig, make_sac
+from ipk_jax.agents.sac import equations as sac_lib
+from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.agents import registry as factory
+from ipk_jax.agents.base import Transition
 from ipk_jax.agents.ipk.agent import IPK_ROLLOUTS
 from ipk_jax.agents.mbpo.agent import MBPO_ROLLOUTS, MODEL_BASED_UPDATES, MBPOAlgo, MBPOConfig, ModelBranch
-from ipk_jax.agents.sac.agent import SACAlgoConfig, example_transition
+from ipk_jax.agents.sac.agent import SACAlgoConfig
 from ipk_jax.envs.continuum import EnvConfig, RewardConfig
-from ipk_jax.train import SimCommand, main
+from ipk_jax.commands import SimCommand
+from ipk_jax.train import main
 from ipk_jax.loops.sim import TrainConfig
 
 TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))
@@ -74,22 +77,22 @@ def test_algorithm_defaults_sac_is_standard_model_based_use_layer_norm():
         assert algo.base.sac.target_entropy == entropy
     g20 = build("sac", sac_algo=SACAlgoConfig(updates_per_step=20), sac=SACConfig(critic_layer_norm=True))
     assert g20.config.updates_per_step == 20 and g20.sac_config.critic_layer_norm is True
-    params = g20.sac.init(jax.random.key(0)).critic_params["params"]["critics"]["mlp"]
-    assert "norm_0" in params and "norm_0" not in sac.sac.init(jax.random.key(0)).critic_params["params"]["critics"]["mlp"]
+    params = sac_lib.init(g20.sac, jax.random.key(0)).critic_params["params"]["critics"]["mlp"]
+    assert "norm_0" in params and "norm_0" not in sac_lib.init(sac.sac, jax.random.key(0)).critic_params["params"]["critics"]["mlp"]
 
 
 def test_default_initialisation_is_pytorchs_and_keeps_the_fresh_actor_unsaturated():
     sac = build("sac").sac
-    params = sac.init(jax.random.key(0)).actor_params["params"]["trunk"]
+    params = sac_lib.init(sac, jax.random.key(0)).actor_params["params"]["trunk"]
     for name, fan_in in (("hidden_0", 7), ("hidden_1", 256), ("out", 256)):
         bound = 1.0 / np.sqrt(fan_in)
         for leaf in ("kernel", "bias"):
             values = np.asarray(params[name][leaf])
             assert 0.5 * bound < np.abs(values).max() <= bound, (name, leaf)
     obs = jnp.tile(jnp.array([[20.0, -15.0, 0.0, 0.5, -0.3, 0.0, 0.0]]), (64, 1))
-    _, log_prob, _ = sac.act(sac.init(jax.random.key(0)).actor_params, obs, jax.random.key(1))
-    lecun_sac = make_sac(dataclasses.replace(build("sac").sac_config, weight_init="lecun"), 7, 4)
-    _, lecun_log_prob, _ = lecun_sac.act(lecun_sac.init(jax.random.key(0)).actor_params, obs, jax.random.key(1))
+    _, log_prob, _ = sac_lib.sample_action(sac, sac_lib.init(sac, jax.random.key(0)).actor_params, obs, jax.random.key(1))
+    lecun_sac = sac_lib.SAC(dataclasses.replace(build("sac").sac_config, weight_init="lecun"), 7, 4)
+    _, lecun_log_prob, _ = sac_lib.sample_action(lecun_sac, sac_lib.init(lecun_sac, jax.random.key(0)).actor_params, obs, jax.random.key(1))
     assert float(log_prob.mean()) < 2.0 < float(lecun_log_prob.mean())  # a wide policy, vs a saturated one
 
 
@@ -119,16 +122,17 @@ def test_a_rollout_crossing_the_view_limit_is_done_and_not_extended():
     # row 1 (from -10: -6, -2, 2, 6, 10, 14) never reaches the limit
     assert valid[:, 1].all() and not done[:, 1].any()
     # inserted into a buffer, the rollout keeps exactly the valid rows
-    buf = model_rollout.insert_valid(replay.init(example_transition(7, 4), 64), out, out["valid"])
+    rows = Transition(out["obs"], out["action"], out["reward"], out["next_obs"], out["done"])
+    buf = replay.insert_valid(replay.init(Transition.example(7, 4), 64), rows, out["valid"])
     assert int(buf.size) == 3 + 6
     # without a view limit (gymnasium envs) nothing ends early
     assert ModelBranch(config, MBPOConfig(epoch_length=1000)).termination() is None
 
 
 def marked_buffer(reward: float, capacity: int = 64) -> replay.ReplayBuffer:
-    rows = jax.tree.map(lambda x: jnp.zeros((capacity,) + x.shape), example_transition(7, 4))
-    rows["reward"] = jnp.full(capacity, reward)
-    return replay.insert(replay.init(example_transition(7, 4), capacity), rows)
+    rows = jax.tree.map(lambda x: jnp.zeros((capacity,) + x.shape), Transition.example(7, 4))
+    rows = rows.replace(reward=jnp.full(capacity, reward))
+    return replay.insert(replay.init(Transition.example(7, 4), capacity), rows)
 
 
 @pytest.mark.parametrize("real_ratio", [0.05, 0.3, 0.5])
@@ -137,7 +141,7 @@ def test_mbpo_batches_hold_the_intended_share_of_env_rows(real_ratio):
     env_buf, model_buf = marked_buffer(1.0), marked_buffer(2.0)
     for seed in range(3):
         batch, from_env = algo.sample_batch(env_buf, model_buf, jax.random.key(seed))
-        reward = np.asarray(batch["reward"])
+        reward = np.asarray(batch.reward)
         n_env = (reward == 1.0).sum()
         assert abs(n_env - real_ratio * 256) <= 1 and n_env + (reward == 2.0).sum() == 256
         np.testing.assert_array_equal(np.asarray(from_env), reward == 1.0)

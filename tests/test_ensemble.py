@@ -261,7 +261,7 @@ def test_insert_valid_writes_only_valid_rows():
     buf = replay.insert(buf, {"obs": jnp.ones((3, 2)), "reward": jnp.ones(3)})
     batch = {"obs": jnp.arange(8.0).reshape(4, 2), "reward": jnp.arange(4.0) + 10, "extra": jnp.zeros(4)}
     valid = jnp.array([True, False, True, True])
-    out = jax.jit(mr.insert_valid)(buf, batch, valid)
+    out = jax.jit(replay.insert_valid)(buf, batch, valid)
     assert int(out.size) == 5 and int(out.insert_pos) == 1
     np.testing.assert_array_equal(out.data["reward"], [13.0, 1.0, 1.0, 10.0, 12.0])
     np.testing.assert_array_equal(out.data["obs"][3], [0.0, 1.0])

@@ -13,7 +13,7 @@ from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.agents import registry as factory
 from ipk_jax.agents.mbpo.agent import MBPOConfig
 from ipk_jax.agents.sac.agent import SACAlgoConfig
-from ipk_jax.train import SimCommand
+from ipk_jax.commands import SimCommand
 from ipk_jax.loops.sim import TrainConfig, Trainer
 
 from toy import TABLE, ToyConfig, ToyEnv, assert_batched_epochs_equal_separate_runs

@@ -20,7 +20,8 @@ import numpy as np
 import pytest
 
 from ipk_jax import checkpoint as ckpt
-from ipk_jax.loops.epochs import CHECKPOINTS, EpochRunner, TrainingDiverged, run_epochs
+from ipk_jax.loops.epochs import EpochRunner, TrainingDiverged, run_epochs
+from ipk_jax.rundir import CHECKPOINTS
 from ipk_jax.rundir import RunDir
 
 
@@ -255,7 +256,7 @@ def test_settings_checks_follow_the_algorithm():
     from ipk_jax.agents.registry import derive
     from ipk_jax.agents.ipk.agent import IPKConfig
     from ipk_jax.agents.sac.agent import SACAlgoConfig
-    from ipk_jax.train import SimCommand
+    from ipk_jax.commands import SimCommand
 
     tiny = SACAlgoConfig(replay_capacity=8)
     derive(SimCommand(algo="basic", sac_algo=tiny))  # no learner: nothing to refuse
@@ -269,8 +270,9 @@ def test_settings_checks_follow_the_algorithm():
 def test_learning_starts_beyond_the_run_warns():
     from ipk_jax.agents.registry import SettingsWarning, derive
     from ipk_jax.agents.sac.agent import SACAlgoConfig
-    from ipk_jax.robot.runner import RealCommand
-    from ipk_jax.train import SimCommand, TrainConfig
+    from ipk_jax.robot.command import RealCommand
+    from ipk_jax.commands import SimCommand
+    from ipk_jax.loops.sim import TrainConfig
 
     late = SACAlgoConfig(learning_starts=2000)
     with pytest.warns(SettingsWarning, match=r"learning_starts=2000 >= the run's 2000 env steps"):
@@ -347,7 +349,7 @@ def old_run(path: pathlib.Path) -> pathlib.Path:
 
 
 def test_a_fresh_run_into_a_used_directory_is_refused_or_replaced(tmp_path):
-    from ipk_jax.loops.epochs import open_run_dir
+    from ipk_jax.rundir import open_run_dir
     from ipk_jax.rundir import RunDirNotEmpty
 
     path = old_run(tmp_path / "run")
@@ -521,7 +523,8 @@ def gym_run(path: pathlib.Path, epochs_done: int = 2, epochs: int = 5, **changes
     fake runner's epochs; no env is stepped)."""
     from ipk_jax.agents.registry import derive
     from ipk_jax.agents.sac.agent import SACAlgoConfig
-    from ipk_jax.train import GymCommand, RunConfig, TrainConfig
+    from ipk_jax.commands import GymCommand, RunConfig
+    from ipk_jax.loops.sim import TrainConfig
 
     cmd = derive(GymCommand(train=TrainConfig(epochs=epochs, steps_per_epoch=10, eval_episodes=0),
                             sac_algo=SACAlgoConfig(initial_exploration=5, learning_starts=5),
@@ -589,7 +592,8 @@ def test_resume_refuses_flags_it_would_ignore(tmp_path, capsys):
 
 
 def test_resume_applies_the_safe_flags_and_keeps_the_saved_epoch_count(tmp_path):
-    from ipk_jax.train import GymCommand, RunConfig, resumed_command
+    from ipk_jax.commands import GymCommand, RunConfig
+    from ipk_jax.train import resumed_command
 
     path = gym_run(tmp_path / "run", epochs_done=2, epochs=5)
     plain = GymCommand(resume=path)
@@ -739,15 +743,15 @@ def stub_session(tmp_path, firmware_kwargs=None, episodes=2, task_length=5, setu
     from ipk_jax.envs import EnvConfig
     from ipk_jax.robot.driver import DriverConfig, MotorDriver
     from ipk_jax.robot.firmware_sim import SimFirmware
-    from ipk_jax.robot.runner import (
-        Backends, CalibrationConfig, RealCommand, RealRunAborted, RealRunConfig, StaticRig, run_session,
-    )
+    from ipk_jax.commands import PriorConfig, RunConfig
+    from ipk_jax.robot.command import RealCommand
+    from ipk_jax.robot.runner import Backends, RealRunAborted, StaticRig, run_session
 
     table = tmp_path / "prior.json"
     table.write_text(json.dumps({"table": [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]}))
     cmd = RealCommand(episodes=episodes, env=EnvConfig(task_length=task_length),
                       driver=DriverConfig(timeout_s=0.3, min_interval_s=0.0, poll_interval_s=0.02),
-                      prior=CalibrationConfig(table=table), run=RealRunConfig(dir=tmp_path / "run", progress=False))
+                      prior=PriorConfig(table=table), run=RunConfig(dir=tmp_path / "run", progress=False, keep_checkpoints=3))
     world = StubWorld()
     firmware = SimFirmware(world, settle_steps=2, **(firmware_kwargs or {}))
     firmware.start()
@@ -916,7 +920,7 @@ def test_ctrl_c_in_the_first_epoch_resumes_from_the_fresh_state(tmp_path, capsys
 
 def real_run(path: pathlib.Path, episodes_done: int = 2, episodes: int = 2) -> pathlib.Path:
     """A real-robot run directory as the loop leaves it (config, checkpoint, episodes.csv)."""
-    from ipk_jax.robot.runner import RealCommand
+    from ipk_jax.robot.command import RealCommand
 
     run = RunDir(path)
     run.write_json("config.json", RealCommand(episodes=episodes))
@@ -926,7 +930,7 @@ def real_run(path: pathlib.Path, episodes_done: int = 2, episodes: int = 2) -> p
 
 
 def test_real_resume_keeps_the_saved_episode_count_and_refuses_other_flags(tmp_path, capsys):
-    from ipk_jax.robot.runner import RealCommand
+    from ipk_jax.robot.command import RealCommand
     from ipk_jax.train import resumed_command
 
     path = real_run(tmp_path / "run", episodes_done=2, episodes=2)

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from ipk_jax.agents.base import Transition
 from ipk_jax.agents.ipk import equations as ipk_lib
 from ipk_jax.agents.ensemble import EnsembleConfig
 from ipk_jax.agents.sac.equations import SACConfig
@@ -49,8 +50,8 @@ def run(algo, key, steps, zeta_params=None):
         action, extras = algo.act(state, obs, act_key, i)
         next_obs, reward = toy_step(obs, action, env_key)
         lost = jnp.any(jnp.abs(next_obs[:, :2]) >= 30, axis=1)
-        transition = {"obs": obs, "action": action, "reward": reward, "next_obs": next_obs,
-                      "done": lost.astype(jnp.float32), "moved_on": jnp.zeros(1), "extras": extras}
+        transition = Transition(obs=obs, action=action, reward=reward, next_obs=next_obs,
+                                done=lost.astype(jnp.float32), moved_on=jnp.zeros(1), extras=extras)
         state, metrics = algo.observe(state, transition, learn_key, i + 1)
         fresh = jnp.concatenate([jax.random.uniform(reset_key, (1, 2), minval=-15, maxval=15), jnp.zeros((1, 5))], 1)
         obs = jnp.where(lost[:, None] | ((i + 1) % 25 == 0), fresh, next_obs)

@@ -16,10 +16,10 @@ from ipk_jax.agents.sac import equations as sac_lib
 from ipk_jax.agents import registry as factory
 from ipk_jax.agents.ipk.agent import SOURCE_MBPO, SOURCE_MODEL, SOURCE_REAL, example_ipk_transition
 from ipk_jax.agents.mbpo.agent import MBPOConfig
-from ipk_jax.agents.sac.agent import example_transition
+from ipk_jax.agents.base import Transition
 from ipk_jax.priors import accuracy
 from ipk_jax.priors.basic import basic_action_with, motor_choices
-from ipk_jax.train import SimCommand
+from ipk_jax.commands import SimCommand
 
 TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))
 
@@ -36,9 +36,9 @@ def tuple_buffer(capacity=64):
 
 
 def model_buffer(capacity=64):
-    rows = jax.tree.map(lambda x: jnp.zeros((capacity,) + x.shape), example_transition(7, 4))
-    rows["reward"] = jnp.full(capacity, 3.0)
-    return replay.insert(replay.init(example_transition(7, 4), capacity), rows)
+    rows = jax.tree.map(lambda x: jnp.zeros((capacity,) + x.shape), Transition.example(7, 4))
+    rows = rows.replace(reward=jnp.full(capacity, 3.0))
+    return replay.insert(replay.init(Transition.example(7, 4), capacity), rows)
 
 
 @pytest.mark.parametrize("real_ratio, share", [(0.05, 0.1), (0.05, 0.9), (0.3, 0.5), (0.5, 0.1), (1.0, 0.5)])
@@ -46,7 +46,7 @@ def test_batch_rows_split_real_mbpo_and_model_as_intended(real_ratio, share):
     algo = ipk_algo(mbpo=MBPOConfig(real_ratio=real_ratio))
     env_buf, model_buf = tuple_buffer(), model_buffer()
     batch, source = algo.sample_batch(env_buf, model_buf, jax.random.key(0), jnp.float32(share))
-    reward, source = np.asarray(batch["reward"]), np.asarray(source)
+    reward, source = np.asarray(batch.reward), np.asarray(source)
     n_env = real_ratio * 256
     counts = {r: int((reward == r).sum()) for r in (1.0, 2.0, 3.0)}
     assert abs(counts[1.0] - (1 - share) * n_env) <= 1  # executed (o, a_fus, r_real, o'_real) tuples
@@ -81,28 +81,28 @@ def test_update_time_kl_is_the_expectation_of_the_closed_form_over_motor_choices
     np.testing.assert_allclose(np.asarray(extras["kl"]), kl, rtol=1e-5)
 
 
-SAC = sac_lib.make_sac(sac_lib.SACConfig(hidden=(16, 16), batch_size=8, actor_lr=1e-2, critic_lr=1e-9), 7, 4)
+SAC = sac_lib.SAC(sac_lib.SACConfig(hidden=(16, 16), batch_size=8, actor_lr=1e-2, critic_lr=1e-9), 7, 4)
 MU_BAS = jnp.array([1.2, -1.0, 0.9, 1.1])  # away from 0, where a flat Q's entropy pull leads
 
 
 def kl_to_fixed(actor_params, obs):
     """KL(N(MU_BAS, 0.1²) ‖ G_gau(s)) per row: a stand-in for G_bas."""
-    mu, std = SAC.gaussian(actor_params, obs)
+    mu, std = sac_lib.actor_gaussian(SAC, actor_params, obs)
     return ipk_lib.kl_diag_gaussians(MU_BAS, jnp.full(4, 0.01), mu, std**2)
 
 
 def toy_batch(key):
     k1, k2, k3 = jax.random.split(key, 3)
-    return {"obs": jax.random.normal(k1, (8, 7)), "action": jax.random.uniform(k2, (8, 4), minval=-1, maxval=1),
-            "reward": jax.random.normal(k3, (8,)), "next_obs": jax.random.normal(k1, (8, 7)), "done": jnp.zeros(8)}
+    return Transition(obs=jax.random.normal(k1, (8, 7)), action=jax.random.uniform(k2, (8, 4), minval=-1, maxval=1),
+                      reward=jax.random.normal(k3, (8,)), next_obs=jax.random.normal(k1, (8, 7)), done=jnp.zeros(8))
 
 
 def test_zero_zeta_gives_plain_sac_losses():
-    state, batch, key = SAC.init(jax.random.key(0)), toy_batch(jax.random.key(1)), jax.random.key(2)
+    state, batch, key = sac_lib.init(SAC, jax.random.key(0)), toy_batch(jax.random.key(1)), jax.random.key(2)
     penalty = sac_lib.PolicyPenalty(kl_to_fixed, jnp.float32(0.0), jnp.float32(-1.5))
     args = (SAC, state.critic_params, state.target_critic_params, state.actor_params, state.log_alpha, batch, key)
     assert float(sac_lib.critic_loss(*args)[0]) == float(sac_lib.critic_loss(*args, penalty)[0])
-    a_args = (SAC, state.actor_params, state.critic_params, state.log_alpha, batch["obs"], key)
+    a_args = (SAC, state.actor_params, state.critic_params, state.log_alpha, batch.obs, key)
     assert float(sac_lib.actor_loss(*a_args)[0]) == float(sac_lib.actor_loss(*a_args, penalty)[0])
     plain, _ = sac_lib.update(SAC, state, batch, key)
     shaped, _ = sac_lib.update(SAC, state, batch, key, penalty)
@@ -111,23 +111,23 @@ def test_zero_zeta_gives_plain_sac_losses():
 
 
 def test_the_critic_learns_the_shaped_reward_on_every_row():
-    state, batch, key = SAC.init(jax.random.key(0)), toy_batch(jax.random.key(1)), jax.random.key(2)
+    state, batch, key = sac_lib.init(SAC, jax.random.key(0)), toy_batch(jax.random.key(1)), jax.random.key(2)
     zeta, d0 = jnp.float32(0.7), jnp.float32(-1.5)
     args = (SAC, state.critic_params, state.target_critic_params, state.actor_params, state.log_alpha)
-    shaped_batch = dict(batch, reward=batch["reward"] - zeta * (kl_to_fixed(state.actor_params, batch["obs"]) + d0))
+    shaped_batch = batch.replace(reward=batch.reward - zeta * (kl_to_fixed(state.actor_params, batch.obs) + d0))
     np.testing.assert_allclose(
         float(sac_lib.critic_loss(*args, batch, key, sac_lib.PolicyPenalty(kl_to_fixed, zeta, d0))[0]),
         float(sac_lib.critic_loss(*args, shaped_batch, key)[0]), rtol=1e-6)
 
 
 def test_with_a_flat_critic_the_actor_moves_towards_g_bas():
-    state = SAC.init(jax.random.key(0))
+    state = sac_lib.init(SAC, jax.random.key(0))
     # Q ≡ 0 (and a negligible critic step rate keeps it so): only the KL and α log π act on the actor
     flat = jax.tree.map(jnp.zeros_like, state.critic_params)
     state = state.replace(critic_params=flat, target_critic_params=flat, log_alpha=jnp.log(jnp.float32(1e-4)))
     batch = toy_batch(jax.random.key(1))
     penalty = sac_lib.PolicyPenalty(kl_to_fixed, jnp.float32(1.0), jnp.float32(-1.5))
-    distance = lambda s: float(jnp.mean(jnp.abs(SAC.gaussian(s.actor_params, batch["obs"])[0] - MU_BAS)))
+    distance = lambda s: float(jnp.mean(jnp.abs(sac_lib.actor_gaussian(SAC, s.actor_params, batch.obs)[0] - MU_BAS)))
     start, moved = distance(state), state
     for i in range(20):
         moved, metrics = sac_lib.update(SAC, moved, batch, jax.random.key(10 + i), penalty)
@@ -160,14 +160,14 @@ def test_rollouts_follow_the_fused_controller():
 
 def test_stored_kl_is_an_ablation_and_update_mode_stores_the_real_reward():
     obs = jnp.array([[10.0, -4.0, 0, 0, 0, 0, 0], [-3.0, 20.0, 1, 0.2, 0, 0, 0]])
-    transition = {"obs": obs, "action": jnp.zeros((2, 4)), "reward": jnp.array([1.0, -2.0]), "next_obs": obs,
-                  "done": jnp.zeros(2), "moved_on": jnp.zeros(2),
-                  "extras": {"a_bas": jnp.zeros((2, 4)), "a_mbpo": jnp.full((2, 4), 0.3), "kl": jnp.array([4.0, 0.5])}}
+    transition = Transition(obs=obs, action=jnp.zeros((2, 4)), reward=jnp.array([1.0, -2.0]), next_obs=obs,
+                            done=jnp.zeros(2), moved_on=jnp.zeros(2),
+                            extras={"a_bas": jnp.zeros((2, 4)), "a_mbpo": jnp.full((2, 4), 0.3), "kl": jnp.array([4.0, 0.5])})
     for mode in ("update", "stored"):
         algo = ipk_algo(ipk=dataclasses.replace(SimCommand().ipk, kl_mode=mode))
         state = algo.init(jax.random.key(0))
         rows = algo._tuples(state, transition, jax.random.key(1), jnp.bool_(False))  # after exploration
-        expected = (transition["reward"] if mode == "update" else
-                    ipk_lib.shaped_reward(transition["reward"], transition["extras"]["kl"], state.zeta.zeta,
+        expected = (transition.reward if mode == "update" else
+                    ipk_lib.shaped_reward(transition.reward, transition.extras["kl"], state.zeta.zeta,
                                           state.zeta_params.d0))
         np.testing.assert_allclose(np.asarray(rows["r_mbpo"]), np.asarray(expected), rtol=1e-6)

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from ipk_jax.agents.base import Transition
 from ipk_jax.agents.ensemble import EnsembleConfig
 from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.agents.mbpo.agent import MBPOAlgo, MBPOConfig, crossed, reached
@@ -31,8 +32,8 @@ def synthetic_transition(key, n=1, obs_size=3, action_size=1):
     obs = jax.random.normal(k1, (n, obs_size))
     action = jax.random.uniform(k2, (n, action_size), minval=-1, maxval=1)
     next_obs = 0.9 * obs + 0.1 * action.sum(-1, keepdims=True)
-    return {"obs": obs, "action": action, "reward": -jnp.sum(obs**2, -1), "next_obs": next_obs,
-            "done": jnp.zeros(n), "extras": {}}
+    return Transition(obs=obs, action=action, reward=-jnp.sum(obs**2, -1), next_obs=next_obs, done=jnp.zeros(n),
+                      extras={})
 
 
 def run_steps(algo, key, steps):
@@ -80,7 +81,7 @@ def test_model_trains_on_schedule_and_fills_the_model_buffer(ran):
     assert int(state.sac.step) == BASE.updates_per_step * int(updated.sum())
     # model rollouts start from env-buffer states and follow the policy's action bounds
     rows = int(state.model_buffer.size)
-    assert np.all(np.abs(np.asarray(state.model_buffer.data["action"][:rows])) <= 1.0)
+    assert np.all(np.abs(np.asarray(state.model_buffer.data.action[:rows])) <= 1.0)
 
 
 def test_vmap_over_seeds_equals_separate_runs(ran):

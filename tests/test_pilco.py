@@ -19,7 +19,8 @@ from ipk_jax.agents.pilco import gp as gp_lib
 from ipk_jax.agents.pilco import equations as pilco_lib
 from ipk_jax.agents.pilco.gp import GPConfig
 from ipk_jax.agents.pilco.equations import PilcoConfig
-from ipk_jax.agents.pilco.agent import GymPilco, PilcoAlgoConfig, PilcoLearner, PilcoState, SimPilco, per_epoch
+from ipk_jax.agents.pilco.agent import PilcoAlgoConfig, PilcoLearner, PilcoState
+from ipk_jax.loops.pilco import GymPilco, SimPilco, per_epoch
 
 gp_lib.limit_blas_threads(1)
 
@@ -123,7 +124,7 @@ def test_sim_driver_state_and_cost(env):
     assert tuple(driver.dims) == (0, 1, 3, 4, 5, 6) and driver.episode_length == env.config.task_length
     np.testing.assert_allclose(driver.learner.weights, [0.01, 0.01, 0, 0, 0, 0])
     assert driver.learner.input_dim == 10
-    from ipk_jax.agents.pilco.agent import sim_state_dims
+    from ipk_jax.loops.pilco import sim_state_dims
     assert sim_state_dims("distance") == (0, 1, 2, 3, 4, 5, 6)
 
 

@@ -10,7 +10,7 @@ import pytest
 from ipk_jax.envs import project
 from ipk_jax.envs import model as robot_model
 from ipk_jax.priors import basic_action, calibrate, direction_table
-from ipk_jax.rollout import calibration_fns
+from ipk_jax.loops.host import calibration_fns
 
 from conftest import BATCH
 

@@ -32,13 +32,12 @@ from ipk_jax.robot.errors import (
     CorruptReply, EncoderOverRange, FirmwareError, FrameTimeout, SerialTimeout,
 )
 from ipk_jax.robot.firmware_sim import FirmwareFaults, SimFirmware, corrupt_byte
-from ipk_jax.robot.runner import (
-    CHECKPOINTS, EXIT_FAULT, EXIT_INTERRUPTED, RealCommand, RealRunAborted, RealRunConfig, open_backends,
-    run_real, run_session,
-)
+from ipk_jax.robot.command import RealCommand
+from ipk_jax.robot.runner import EXIT_FAULT, EXIT_INTERRUPTED, RealRunAborted, open_backends, run_real, run_session
 from ipk_jax.robot.sim_world import SimWorld
-from ipk_jax.rollout import calibration_fns
-from ipk_jax.rundir import read_csv_rows
+from ipk_jax.loops.host import calibration_fns
+from ipk_jax.commands import PriorConfig, RunConfig
+from ipk_jax.rundir import CHECKPOINTS, read_csv_rows
 
 TABLE = [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]  # the simulator's calibrated prior
 FAST_DRIVER = DriverConfig(timeout_s=0.3, min_interval_s=0.0)
@@ -338,14 +337,13 @@ def table_file(tmp_path_factory):
 
 
 def real_cmd(tmp_path, table_file=None, episodes=2, task_length=10, name="run", **overrides):
-    from ipk_jax.robot.runner import CalibrationConfig
 
     return RealCommand(
         episodes=episodes,
         env=EnvConfig(task_length=task_length),
         driver=FAST_DRIVER,
-        prior=CalibrationConfig(table=table_file),
-        run=RealRunConfig(dir=tmp_path / name, seed=1),
+        prior=PriorConfig(table=table_file),
+        run=RunConfig(dir=tmp_path / name, seed=1, keep_checkpoints=3),
         **overrides,
     )
 

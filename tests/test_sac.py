@@ -6,6 +6,7 @@ built once per module (fixtures) so nothing recompiles in a loop.
 """
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 
 from ipk_jax.agents import networks
+from ipk_jax.agents.base import Transition
 from ipk_jax.agents.sac import equations as sac_lib
 
 OBS, ACT, B = 5, 2, 16
@@ -25,7 +27,7 @@ CONFIG = sac_lib.SACConfig(
 
 @pytest.fixture(scope="module")
 def sac():
-    return sac_lib.make_sac(CONFIG, OBS, ACT)
+    return sac_lib.SAC(CONFIG, OBS, ACT)
 
 
 SEED_KEYS = jax.random.split(jax.random.key(9), 2)
@@ -34,7 +36,7 @@ SEED_KEYS = jax.random.split(jax.random.key(9), 2)
 @pytest.fixture(scope="module")
 def states(sac):
     """Two seeds from one vmapped init (one compile serves every test)."""
-    return jax.device_get(jax.jit(jax.vmap(sac.init))(SEED_KEYS))
+    return jax.device_get(jax.jit(jax.vmap(functools.partial(sac_lib.init, sac)))(SEED_KEYS))
 
 
 @pytest.fixture(scope="module")
@@ -45,24 +47,24 @@ def state(states):
 def _batch(seed, n=B):
     rng = np.random.default_rng(seed)
     obs = rng.normal(size=(n, OBS)).astype(np.float32)
-    return {
-        "obs": obs,
-        "action": rng.uniform(-1, 1, size=(n, ACT)).astype(np.float32),
-        "reward": (obs[:, 0] - 0.5 * obs[:, 1]).astype(np.float32),
-        "next_obs": rng.normal(size=(n, OBS)).astype(np.float32),
-        "done": (rng.uniform(size=n) < 0.25).astype(np.float32),
-    }
+    return Transition(
+        obs=obs,
+        action=rng.uniform(-1, 1, size=(n, ACT)).astype(np.float32),
+        reward=(obs[:, 0] - 0.5 * obs[:, 1]).astype(np.float32),
+        next_obs=rng.normal(size=(n, OBS)).astype(np.float32),
+        done=(rng.uniform(size=n) < 0.25).astype(np.float32),
+    )
 
 
 @pytest.fixture(scope="module")
 def jit_update(sac):
-    return jax.jit(sac.update)
+    return jax.jit(functools.partial(sac_lib.update, sac))
 
 
 @pytest.fixture(scope="module")
 def act(sac):
     """Jitted once: eager distrax/flax would compile each small op separately."""
-    return jax.jit(sac.act)
+    return jax.jit(functools.partial(sac_lib.sample_action, sac))
 
 
 @pytest.fixture(scope="module")
@@ -102,9 +104,9 @@ def test_config_defaults_are_paper_values_and_hashable():
     assert c.hidden == (256, 256) and c.activation == "relu"
     assert (c.gamma, c.tau, c.init_alpha, c.batch_size) == (0.99, 0.005, 1.0, 256)
     # None: the algorithm's choice; the spec alone falls back to the standard −dim(A)
-    assert c.target_entropy is None and sac_lib.make_sac(c, OBS, ACT).target_entropy == -ACT
+    assert c.target_entropy is None and sac_lib.SAC(c, OBS, ACT).target_entropy == -ACT
     assert sac_lib.SACConfig(hidden=[8, 8]).hidden == (8, 8)
-    hash(sac_lib.make_sac(c, OBS, ACT))  # static-arg / closure friendly
+    hash(sac_lib.SAC(c, OBS, ACT))  # static-arg / closure friendly
     with pytest.raises(dataclasses.FrozenInstanceError):
         c.gamma = 0.5
 
@@ -118,13 +120,13 @@ def test_network_activation_error_names_field():
 
 
 def test_init_shapes_and_independent_twin_critics(sac, state, q_apply):
-    obs, action = _batch(0)["obs"], _batch(0)["action"]
+    obs, action = _batch(0).obs, _batch(0).action
     q = q_apply(state.critic_params, obs, action)
     assert q.shape == (2, B)
     assert not np.allclose(q[0], q[1])  # two independently initialised critics
     jax.tree_util.tree_map(np.testing.assert_array_equal, state.target_critic_params, state.critic_params)
     np.testing.assert_allclose(jnp.exp(state.log_alpha), CONFIG.init_alpha)
-    mean, std = jax.jit(sac.gaussian)(state.actor_params, obs)
+    mean, std = jax.jit(functools.partial(sac_lib.actor_gaussian, sac))(state.actor_params, obs)
     assert mean.shape == std.shape == (B, ACT)
     assert np.all(std > 0)
 
@@ -145,7 +147,7 @@ def _manual_tanh_gaussian_log_prob(u, m, s):
 
 def test_tanh_gaussian_log_prob_matches_manual_formula(sac, state, act):
     # Small observations keep the pre-tanh sample moderate, so atanh(action) is accurate.
-    obs = 0.1 * jnp.asarray(_batch(1)["obs"])
+    obs = 0.1 * jnp.asarray(_batch(1).obs)
     action, log_prob, (mean, std) = act(state.actor_params, obs, jax.random.key(3))
     assert action.shape == (B, ACT) and log_prob.shape == (B,)
     a = np.asarray(action, np.float64)
@@ -153,7 +155,7 @@ def test_tanh_gaussian_log_prob_matches_manual_formula(sac, state, act):
     m, s = np.asarray(mean, np.float64), np.asarray(std, np.float64)
     expected = _manual_tanh_gaussian_log_prob(np.arctanh(a), m, s)
     np.testing.assert_allclose(log_prob, expected, rtol=1e-4, atol=1e-4)
-    det = jax.jit(sac.deterministic_action)(state.actor_params, obs)
+    det = jax.jit(functools.partial(sac_lib.deterministic_action, sac))(state.actor_params, obs)
     np.testing.assert_allclose(det, np.tanh(m), rtol=1e-5)
     # The shared squashed distribution, on chosen pre-tanh points.
     u = np.array([[0.3, -1.2], [2.0, 0.0]])
@@ -175,10 +177,10 @@ def test_critic_loss_matches_hand_computed_td_target(sac, state, act, q_apply):
         sac, state.critic_params, state.target_critic_params, state.actor_params, log_alpha, batch, key
     )
     # Same network outputs, recombined in numpy: the loss uses `key` directly for a'.
-    next_a, next_lp, _ = act(state.actor_params, batch["next_obs"], key)
-    next_q = np.asarray(q_apply(state.target_critic_params, batch["next_obs"], next_a))
-    q = np.asarray(q_apply(state.critic_params, batch["obs"], batch["action"]))
-    y = batch["reward"] + CONFIG.gamma * (1 - batch["done"]) * (
+    next_a, next_lp, _ = act(state.actor_params, batch.next_obs, key)
+    next_q = np.asarray(q_apply(state.target_critic_params, batch.next_obs, next_a))
+    q = np.asarray(q_apply(state.critic_params, batch.obs, batch.action))
+    y = batch.reward + CONFIG.gamma * (1 - batch.done) * (
         np.minimum(next_q[0], next_q[1]) - 0.3 * np.asarray(next_lp)
     )
     expected = 0.5 * np.mean((q[0] - y) ** 2) + 0.5 * np.mean((q[1] - y) ** 2)
@@ -198,7 +200,7 @@ def test_soft_td_target_ignores_next_value_when_done():
 
 
 def test_actor_loss_matches_hand_computation(sac, state, act, q_apply):
-    obs = jnp.asarray(_batch(3)["obs"])
+    obs = jnp.asarray(_batch(3).obs)
     key = jax.random.key(5)
     loss, aux = jax.jit(sac_lib.actor_loss, static_argnums=0)(
         sac, state.actor_params, state.critic_params, jnp.float32(0.0), obs, key
@@ -255,7 +257,7 @@ def test_update_step_target_polyak_and_alpha_direction(sac, state, jit_update):
 def test_update_many_reduces_critic_loss_on_fixed_batch(sac, state, jit_update):
     batch = _batch(6)
     key = jax.random.key(8)
-    final, metrics = jax.jit(lambda s, k: sac.update_many(s, lambda _: batch, k, 50))(state, key)
+    final, metrics = jax.jit(lambda s, k: sac_lib.update_many(sac, s, lambda _: batch, k, 50))(state, key)
     losses = np.asarray(metrics["critic_loss"])
     assert losses.shape == (50,) and int(final.step) == 50
     assert losses[-5:].mean() < 0.5 * losses[:5].mean(), losses
@@ -277,7 +279,7 @@ def test_update_many_samples_a_fresh_batch_each_step(sac, state):
         )
 
     # Trace only (no compile): the sampler is traced once inside the scan body.
-    out = jax.eval_shape(lambda s, k: sac.update_many(s, sample_fn, k, 3), state, jax.random.key(0))
+    out = jax.eval_shape(lambda s, k: sac_lib.update_many(sac, s, sample_fn, k, 3), state, jax.random.key(0))
     assert len(seen) == 1
     assert out[1]["critic_loss"].shape == (3,)
 
@@ -288,7 +290,7 @@ def test_vmap_over_seeds_matches_separate_runs(sac, states, jit_update):
                            states.actor_params["params"]["trunk"]["out"]["kernel"][1])
     batches = jax.tree_util.tree_map(lambda a, b: np.stack([a, b]), _batch(10), _batch(11))
     ukeys = jax.random.split(jax.random.key(12), 2)
-    v_state, v_metrics = jax.device_get(jax.jit(jax.vmap(sac.update))(states, batches, ukeys))
+    v_state, v_metrics = jax.device_get(jax.jit(jax.vmap(functools.partial(sac_lib.update, sac)))(states, batches, ukeys))
     for i in range(2):
         s_i = jax.tree_util.tree_map(lambda x: x[i], states)  # numpy slices: no eager compiles
         b_i = jax.tree_util.tree_map(lambda x: x[i], batches)

@@ -15,10 +15,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from ipk_jax.commands import SimCommand
+from ipk_jax.loops.sim import TrainConfig
 from ipk_jax.sweep import (Layout, SweepCommand, chunk_size, config_name, lapack_inline_batch, make_sweep,
                            process_share, run_sweep, stack_params, sweep_programs)
-from ipk_jax.train import SimCommand
-from ipk_jax.loops.sim import TrainConfig
 
 from test_cli import TINY_IPK
 from test_evaluation import SMALL, trainer_for

@@ -12,7 +12,8 @@ import pytest
 from ipk_jax import checkpoint
 from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig
-from ipk_jax.loops.epochs import CHECKPOINTS, EpochRunner, TrainingDiverged, run_epochs
+from ipk_jax.loops.epochs import EpochRunner, TrainingDiverged, run_epochs
+from ipk_jax.rundir import CHECKPOINTS
 from ipk_jax.rundir import RunDir
 from ipk_jax.loops.sim import TrainConfig, Trainer
 from toy import assert_batched_epochs_equal_separate_runs

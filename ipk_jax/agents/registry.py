@@ -1,5 +1,5 @@
-"""The one place that builds an algorithm from a command's configs, for every entry point (train,
-sweep, the comparison, the benchmarks, the robot loop).
+"""The one place that builds an algorithm from a command's configs, for every entry point (train
+sim/gym/real, the sweep, the comparison, the benchmarks), and says which algorithms each offers.
 
 Some config values must agree with others: the model buffer and the rollout schedule follow the
 epoch length, IPK's augmentation uses the env's action scale and motor travel, MBPO's rollouts end
@@ -9,11 +9,24 @@ source; an explicit value that disagrees with its source is refused, naming both
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Literal, get_args
 
 from ipk_jax.envs.continuum import EnvConfig
 
+# The algorithms with the interface of `ipk_jax.agents.base`: they run in the jitted epoch, in the
+# gymnasium host loop and on the robot alike.
 ALGOS = ("basic", "sac", "mbpo", "ipk")
+# What each entry point offers. basic and ipk need the continuum robot's calibrated prior, so not
+# gymnasium envs; PILCO runs whole episodes through its own host loop (`ipk_jax.loops.pilco`), on
+# environments that reset on request, so not on the robot.
+SimAlgo = Literal["ipk", "basic", "sac", "mbpo", "pilco"]
+GymAlgo = Literal["sac", "mbpo", "pilco"]
+RealAlgo = Literal["basic", "sac", "mbpo", "ipk"]
+
+
+def offered(menu) -> tuple[str, ...]:
+    """The names of a menu (SimAlgo, GymAlgo, RealAlgo)."""
+    return get_args(menu)
 
 
 def _agree(section: str, field: str, value, source: str, expected):

@@ -12,9 +12,7 @@ import jax
 import numpy as np
 
 from ipk_jax import checkpoint
-from ipk_jax.rundir import MetricsLogger, RunDir, RunDirBusy, RunDirNotEmpty, plot_curves  # noqa: F401
-
-CHECKPOINTS = "checkpoints"
+from ipk_jax.rundir import CHECKPOINTS, MetricsLogger, RunDir, plot_curves
 
 
 class TrainingDiverged(RuntimeError):
@@ -145,32 +143,3 @@ def run_epochs(
         logger.close()
         bar.close()
     return state
-
-
-def open_run_dir(root: pathlib.Path, explicit: pathlib.Path | None, resume: pathlib.Path | None, name: str,
-                 overwrite: bool = False) -> RunDir:
-    """The run directory, locked by this process (`RunDir.lock`) before anything is written.
-
-    resume: that directory, which must hold checkpoints. explicit (--run.dir): used if empty;
-    one that already holds files is refused (a fresh run would mix its lineage with the old
-    one's), unless `overwrite`, which removes the earlier run's files first. Otherwise a new
-    `<root>/<name>-<timestamp>` (name made safe, so it stays under root). Raises ValueError
-    (RunDirBusy, RunDirNotEmpty) with the reason."""
-    if resume is not None:
-        if not (pathlib.Path(resume) / CHECKPOINTS).exists():
-            raise ValueError(f"--resume {resume}: no checkpoints found in that run directory")
-        return RunDir(resume).lock()
-    if not explicit:
-        return RunDir.create(root, name).lock()
-    run = RunDir(explicit).lock()
-    held = run.contents()
-    if held and not overwrite:
-        run.unlock()
-        shown = ", ".join(held[:6]) + (", ..." if len(held) > 6 else "")
-        raise RunDirNotEmpty(
-            f"--run.dir {run.path} is not empty ({shown}); continue that run with --resume {run.path}, "
-            f"or pass --run.overwrite to replace it"
-        )
-    if held:
-        run.clear_run()
-    return run

@@ -1,15 +1,19 @@
-"""The host loop: any algorithm on an environment stepped in Python (gymnasium now, the real
-robot later), with the same jitted act and observe functions as the simulator trainer."""
+"""Envs stepped from Python: the host trainer (any algorithm on a gymnasium env, with the same
+jitted act and observe functions as the simulator trainer), episodes of a fixed policy on the
+simulator (the basic controller's runs), and the prior's calibration on the simulator."""
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Callable
 
 import gymnasium
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+
+from ipk_jax.agents.base import Transition, learner_metrics, stack
+from ipk_jax.envs import ContinuumEnv, EnvState
 
 
 @struct.dataclass
@@ -37,7 +41,7 @@ def make_gym_env(env_id: str, seed: int) -> gymnasium.Env:
 
 
 def to_env_action(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    """Algorithms act in [-1, 1]; an env's Box may have other bounds."""
+    """An algorithm's action in [-1, 1] mapped onto a Box with bounds `low`, `high`."""
     return low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
 
 
@@ -47,9 +51,37 @@ def init_state(algo: Any, key: jax.Array) -> HostState:
     return HostState(agent=algo.init(agent_key), key=key, env_steps=jnp.int32(0), epoch=jnp.int32(0))
 
 
+class JittedAlgo:
+    """An algorithm's act, observe and eval_act, each jitted once, for envs stepped from the host."""
+
+    def __init__(self, algo):
+        self.algo = algo
+        self.act = jax.jit(algo.act)
+        self.observe = jax.jit(algo.observe)
+        self.eval_act = jax.jit(algo.eval_act)
+
+    def step(self, agent, key: jax.Array, env_steps: int, obs: np.ndarray, env_step):
+        """The one acting step of every host loop (gymnasium, the robot): act on `obs`, apply the
+        action (in [-1, 1]) with `env_step(action) -> (next_obs, reward, terminated)`, and hand the
+        transition to `observe`. An exception in `env_step` leaves the caller's state as it was.
+        Returns (agent, key, env_steps, metrics, next_obs, reward, terminated)."""
+        key, act_key, learn_key = jax.random.split(key, 3)
+        obs = jnp.asarray(obs, jnp.float32)[None]
+        action, extras = self.act(agent, obs, act_key, env_steps)
+        action = np.clip(np.asarray(action)[0], -1.0, 1.0)
+        next_obs, reward, terminated = env_step(action)
+        transition = Transition(obs=obs, action=jnp.asarray(action, jnp.float32)[None],
+                                reward=jnp.asarray([reward], jnp.float32),
+                                next_obs=jnp.asarray(next_obs, jnp.float32)[None],
+                                done=jnp.asarray([float(terminated)], jnp.float32), extras=extras)
+        env_steps += 1
+        agent, metrics = self.observe(agent, transition, learn_key, env_steps)
+        return agent, key, env_steps, metrics, next_obs, reward, terminated
+
+
 @dataclasses.dataclass
 class HostTrainer:
-    """Epochs of `steps_per_epoch` env steps; each step calls the jitted act and observe."""
+    """Epochs of `steps_per_epoch` env steps of a gymnasium env, each one `JittedAlgo.step`."""
 
     env: gymnasium.Env
     algo: Any
@@ -58,18 +90,22 @@ class HostTrainer:
     seed: int
 
     def __post_init__(self):
-        self._act = jax.jit(self.algo.act)
-        self._observe = jax.jit(self.algo.observe)
-        self._eval_act = jax.jit(self.algo.eval_act)
+        self.jitted = JittedAlgo(self.algo)
         self._low = self.env.action_space.low.astype(np.float32)
         self._high = self.env.action_space.high.astype(np.float32)
         self._obs = None
 
     def to_env_action(self, action: np.ndarray) -> np.ndarray:
+        """Algorithms act in [-1, 1]; the env's Box may have other bounds."""
         return to_env_action(action, self._low, self._high)
 
     def init(self, key: jax.Array) -> HostState:
         return init_state(self.algo, key)
+
+    def _env_step(self, action: np.ndarray):
+        next_obs, reward, terminated, truncated, _ = self.env.step(self.to_env_action(action))
+        self._truncated = truncated
+        return next_obs, reward, terminated
 
     def epoch(self, state: HostState) -> tuple[HostState, dict]:
         agent, key, env_steps = state.agent, state.key, int(state.env_steps)
@@ -78,26 +114,13 @@ class HostTrainer:
             self._ep_return, self._ep_length = 0.0, 0
         returns, lengths, updates = [], [], []
         for _ in range(self.steps_per_epoch):
-            key, act_key, learn_key = jax.random.split(key, 3)
-            obs = jnp.asarray(self._obs, jnp.float32)[None]
-            action, extras = self._act(agent, obs, act_key, env_steps)
-            action = np.asarray(action)[0]
-            next_obs, reward, terminated, truncated, _ = self.env.step(self.to_env_action(action))
-            env_steps += 1
-            transition = {
-                "obs": obs,
-                "action": jnp.asarray(action)[None],
-                "reward": jnp.asarray([reward], jnp.float32),
-                "next_obs": jnp.asarray(next_obs, jnp.float32)[None],
-                "done": jnp.asarray([float(terminated)], jnp.float32),
-                "extras": extras,
-            }
-            agent, metrics = self._observe(agent, transition, learn_key, env_steps)
+            agent, key, env_steps, metrics, next_obs, reward, terminated = self.jitted.step(
+                agent, key, env_steps, self._obs, self._env_step)
             updates.append(metrics)
             self._ep_return += float(reward)
             self._ep_length += 1
             self._obs = next_obs
-            if terminated or truncated:
+            if terminated or self._truncated:
                 returns.append(self._ep_return)
                 lengths.append(self._ep_length)
                 self._obs, _ = self.env.reset()
@@ -110,11 +133,7 @@ class HostTrainer:
             "train_return": float(np.mean(returns)) if returns else float("nan"),
             "train_task_length": float(np.mean(lengths)) if lengths else float("nan"),
         }
-        stacked = jax.device_get(jax.tree.map(lambda *xs: np.stack(xs), *updates))
-        updated = stacked.pop("updated")
-        metrics["update_steps"] = float(updated.sum())
-        for name, values in stacked.items():
-            metrics[name] = float((values * updated).sum() / updated.sum()) if updated.sum() else float("nan")
+        metrics.update(jax.device_get(learner_metrics(stack(updates))))
         if hasattr(self.algo, "summary"):
             metrics.update(jax.device_get(self.algo.summary(agent)))
         return state, metrics
@@ -130,7 +149,7 @@ class HostTrainer:
             episode_key = jax.random.fold_in(key, i)
             while not done:
                 step_key = jax.random.fold_in(episode_key, steps)
-                action = np.asarray(self._eval_act(state.agent, jnp.asarray(obs, jnp.float32)[None], step_key))[0]
+                action = np.asarray(self.jitted.eval_act(state.agent, jnp.asarray(obs, jnp.float32)[None], step_key))[0]
                 obs, reward, terminated, truncated, _ = env.step(self.to_env_action(action))
                 total += float(reward)
                 steps += 1
@@ -140,3 +159,89 @@ class HostTrainer:
         env.close()
         return {"eval_return": float(np.mean(returns)), "eval_return_std": float(np.std(returns)),
                 "eval_task_length": float(np.mean(lengths))}
+
+
+Policy = Callable[[jax.Array, jax.Array], jax.Array]  # (obs, key) -> action
+
+
+@dataclasses.dataclass
+class EpisodeStats:
+    episode: int
+    episode_return: float
+    task_length: int
+    waypoints: int
+    outcome: str  # "truncated", "lost", "finished", "nonfinite" or "stopped" (max_steps)
+
+
+class EnvRunner:
+    """Runs episodes on the host with the env's shared jitted step and a jitted policy
+    (kept apart so that the expensive env step compiles once for every host loop)."""
+
+    def __init__(self, env: ContinuumEnv, policy: Policy, jit: bool = True):
+        self.env = env
+        # jit=False: `policy` is jitted already with its parameters as arguments (closing over
+        # them here would bake a trained agent's buffers into the program as constants).
+        self.policy = jax.jit(policy) if jit else policy
+
+    def episode(self, key: jax.Array, index: int = 0, on_step: Callable[[], None] | None = None,
+                watch: Callable[[EnvState, float], None] | None = None, max_steps: int | None = None) -> EpisodeStats:
+        """One episode; `watch(state, reward)` sees every step's new state, `max_steps` cuts the
+        episode short (outcome "stopped")."""
+        reset_key, key = jax.random.split(key)
+        state = self.env.jit_reset(reset_key)
+        total, steps = 0.0, 0
+        while True:
+            key, sub = jax.random.split(key)
+            action = self.policy(state.obs, sub)
+            state, _, reward, terminated, truncated, info = self.env.jit_step(state, action)
+            total += float(reward)
+            steps += 1
+            if on_step is not None:
+                on_step()
+            if watch is not None:
+                watch(state, float(reward))
+            if bool(terminated) or bool(truncated) or steps == max_steps:
+                break
+        if steps == max_steps and not (bool(terminated) or bool(truncated)):
+            outcome = "stopped"
+        elif bool(info["nonfinite"]):
+            outcome = "nonfinite"
+        elif bool(info["finished"]):
+            outcome = "finished"
+        elif bool(info["lost"]):
+            outcome = "lost"
+        else:
+            outcome = "truncated"
+        return EpisodeStats(index, total, steps, int(state.waypoint), outcome)
+
+
+def calibration_fns(env: ContinuumEnv, key: jax.Array):
+    """Host callables `reset() -> obs` and `step(action) -> obs` for calibrating the prior on the
+    simulator. The target is held at the route's start (under the resting tip) instead of moving on
+    when centred, so the image moves only because the robot does."""
+    hold_target = jax.jit(lambda state: env.set_waypoint(state, 0))
+    holder = {}
+
+    def do_reset():
+        holder["state"] = env.jit_reset(key)
+        return np.asarray(holder["state"].obs)
+
+    def do_step(action):
+        state, *_ = env.jit_step(holder["state"], jnp.asarray(action, jnp.float32))
+        holder["state"] = hold_target(state)
+        return np.asarray(holder["state"].obs)
+
+    return do_reset, do_step
+
+
+def calibrated_prior(cmd, env: ContinuumEnv, run, key: jax.Array) -> np.ndarray:
+    """The prior table of a simulator run (`cmd`: a SimCommand): read back on resume or from
+    --prior.table, else calibrated on `env` with `key` and written to the run's prior.json."""
+    from ipk_jax.priors import calibrate
+    from ipk_jax.rundir import prior_table
+
+    def measure():
+        return calibrate(*calibration_fns(env, key), drive_steps=cmd.prior.drive_steps,
+                         magnitude=cmd.prior.magnitude, threshold=cmd.prior.threshold)
+
+    return prior_table(run, cmd.prior, measure, resume=cmd.resume is not None, progress=cmd.run.progress)[0]

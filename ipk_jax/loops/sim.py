@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from ipk_jax.agents.base import Transition, learner_metrics
 from ipk_jax.envs import ContinuumEnv, EnvState
 
 
@@ -82,15 +83,9 @@ class Trainer:
         obs = ts.env_state.obs
         action, extras = self.algo.act(ts.agent, obs, act_key, ts.env_steps)
         env_state, _, reward, terminated, truncated, info = jax.vmap(self.env.step_autoreset)(ts.env_state, action)
-        transition = {
-            "obs": obs,
-            "action": action,
-            "reward": reward,
-            "next_obs": info["final_obs"],
-            "done": terminated.astype(jnp.float32),
-            "moved_on": info["centred"].astype(jnp.float32),  # the target jumped to its next waypoint
-            "extras": extras,
-        }
+        transition = Transition(obs=obs, action=action, reward=reward, next_obs=info["final_obs"],
+                                done=terminated.astype(jnp.float32), extras=extras,
+                                moved_on=info["centred"].astype(jnp.float32))
         env_steps = ts.env_steps + self.config.num_envs
         agent, metrics = self.algo.observe(ts.agent, transition, learn_key, env_steps)
         done = terminated | truncated
@@ -143,12 +138,7 @@ class Trainer:
             "train_waypoints": mean_over(jnp.sum(out["waypoints"]), episodes),
             "mean_reward": jnp.mean(out["reward"]),
         }
-        agent = out["agent"]
-        updated = agent.pop("updated")
-        n_updated = jnp.sum(updated)
-        metrics["update_steps"] = n_updated
-        for name, values in agent.items():
-            metrics[name] = jnp.where(n_updated > 0, jnp.sum(values * updated) / jnp.maximum(n_updated, 1), nan)
+        metrics.update(learner_metrics(out["agent"]))
         if hasattr(self.algo, "summary"):  # state-like figures (model loss, elites, ...)
             metrics.update(self.algo.summary(ts.agent))
         return ts.replace(epoch=ts.epoch + 1), metrics

@@ -13,8 +13,7 @@ the simulator's tip camera as the camera and runs the simulated firmware on a ps
 the motor controller, so the same driver, detector and loop code run as on hardware.
 
 Any algorithm with the interface of `ipk_jax.agents.base` (init / act / observe / eval_act) runs here
-unchanged: `ALGOS` maps `--algo` names to factories `(cmd, table) -> algorithm`, where `table` is
-the calibrated 4x2 prior. A new algorithm needs one `register_algo` call (or an entry in `ALGOS`).
+unchanged, built by `ipk_jax.agents.registry.make_algo` with the calibrated 4x2 prior.
 
 Episodes follow SPEC §3 on detections: the raw reward and its special cases come from
 `ipk_jax.envs.continuum.reward_and_events`, with "not visible" meaning "no valid blob in the
@@ -28,187 +27,28 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import os
 import pathlib
-import shutil
 import sys
 import time
 from typing import Any, Callable
 
 import numpy as np
 
-from ipk_jax import compile_cache
+from flax import struct
 
-# XLA reads its flags when jax first initialises its backend, which importing ipk_jax.envs does.
-compile_cache.configure_xla_flags(os.environ.get("IPK_JAX_FAST_COMPILE", "0") == "1")
+from ipk_jax.agents.base import learner_metrics, stack
+from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, EnvConfig
+from ipk_jax.loops.host import JittedAlgo
+from ipk_jax.robot.command import RealCommand
+from ipk_jax.robot.detection import DetectorConfig
+from ipk_jax.robot.errors import EncoderOverRange, RobotFault, TargetNotFound
+from ipk_jax.robot.safety import SafetyConfig, clear_watchdog, describe, emergency_stop, return_to_zero
+from ipk_jax.resume import resumed_command
+from ipk_jax.rundir import CHECKPOINTS, command_run_dir
 
-from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
-from ipk_jax.agents.sac.equations import SACConfig  # noqa: E402
-from ipk_jax.agents.ipk.agent import IPKConfig  # noqa: E402
-from ipk_jax.agents.mbpo.agent import MBPOConfig  # noqa: E402
-from ipk_jax.agents.sac.agent import SACAlgoConfig  # noqa: E402
-from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, EnvConfig  # noqa: E402
-from ipk_jax.robot.detection import DetectorConfig  # noqa: E402
-from ipk_jax.robot.driver import DriverConfig  # noqa: E402
-from ipk_jax.robot.errors import EncoderOverRange, RobotFault, TargetNotFound  # noqa: E402
-from ipk_jax.robot.safety import (  # noqa: E402
-    SafetyConfig, clear_watchdog, describe, emergency_stop, return_to_zero,
-)
-
-SIM = "sim"
-CHECKPOINTS = "checkpoints"
 EXIT_FAULT = 4
 EXIT_INTERRUPTED = 130
-
-
-# ------------------------------------------------------------------------------------ configs
-@dataclasses.dataclass(frozen=True)
-class CalibrationConfig:
-    """The prior's motor-direction calibration, run through the camera and the motors."""
-
-    drive_steps: int = 5
-    """Control steps each motor is driven '+' during calibration."""
-    threshold: float = 0.3
-    """An image axis counts for a motor if it carries this fraction of the motor's largest response."""
-    magnitude: float = 1.0
-    """Action magnitude of the calibration drive."""
-    table: pathlib.Path | None = None
-    """Use the 4x2 table of this prior.json instead of calibrating."""
-
-    def __post_init__(self):
-        if self.drive_steps < 1:
-            raise ValueError(f"prior.drive_steps must be >= 1, got {self.drive_steps}")
-        if not 0.0 < self.threshold < 1.0:
-            raise ValueError(f"prior.threshold must be in (0, 1), got {self.threshold}")
-        if not 0.0 < self.magnitude <= 1.0:
-            raise ValueError(f"prior.magnitude must be in (0, 1], got {self.magnitude}")
-
-
-@dataclasses.dataclass(frozen=True)
-class RealRunConfig:
-    """Where the run writes and how it reports."""
-
-    seed: int = 0
-    """Seed of the algorithm's random draws (and of the simulated target routes)."""
-    root: pathlib.Path = pathlib.Path("runs")
-    """Run directories are created under this folder."""
-    dir: pathlib.Path | None = None
-    """Exact run directory (default: <root>/real-<algo>-<mode>-<timestamp>)."""
-    progress: bool = True
-    """Print a line per episode."""
-    keep_checkpoints: int = 3
-    """Checkpoints kept (the newest)."""
-
-
-@dataclasses.dataclass(frozen=True)
-class SimBackendConfig:
-    """The simulated hardware of `--camera sim --port sim`."""
-
-    settle_steps: int = 10
-    """Control steps the simulated firmware lets the robot settle after a return to zero."""
-    watchdog_s: float = 0.0
-    """Simulated firmware watchdog (0: off)."""
-
-
-def _algo_names() -> tuple[str, ...]:
-    return tuple(ALGOS)
-
-
-@dataclasses.dataclass(frozen=True)
-class RealCommand:
-    """Run a controller on the real robot: camera + serial motor controller (or their simulated
-    stand-ins with --camera sim --port sim)."""
-
-    camera: str = SIM
-    """'sim' (the simulator's tip camera), a device index ('0') or a video file / stream URL."""
-    port: str = SIM
-    """'sim' (the simulated firmware on a pseudo-terminal) or a serial device / pyserial URL."""
-    algo: str = "basic"
-    """Algorithm: basic (the prior's rule), sac, ipk (IPK-MBPO), or any registered in
-    ipk_jax.robot.runner.ALGOS."""
-    episodes: int = 3
-    """Episodes to run (in total, counting those of a resumed run)."""
-    control_period_s: float = 0.2
-    """Hardware: wall-clock time from a SET to the frame read after it (the paper's 0.2 s step).
-    The simulated firmware is lock-step (one control step of physics per SET), so 'sim' skips the wait."""
-    size_distance: float | None = None
-    """Measure the detector's size calibration at the start, with the robot at zero and the
-    target at this known distance (default: use --detector.calib-radius-px/calib-distance)."""
-    calibrate_only: bool = False
-    """Only run the prior's calibration (writes prior.json) and stop."""
-    env: EnvConfig = EnvConfig()
-    """Task: mode, task length, reward constants, action scale and motor travel (also the
-    simulated robot's, with 'sim')."""
-    detector: DetectorConfig = DetectorConfig()
-    driver: DriverConfig = DriverConfig()
-    safety: SafetyConfig = SafetyConfig()
-    prior: CalibrationConfig = CalibrationConfig()
-    sac: SACConfig = SACConfig()
-    sac_algo: SACAlgoConfig = SACAlgoConfig()
-    ensemble: EnsembleConfig = EnsembleConfig()
-    mbpo: MBPOConfig = MBPOConfig(epoch_length=1000)
-    ipk: IPKConfig = IPKConfig()
-    sim: SimBackendConfig = SimBackendConfig()
-    run: RealRunConfig = RealRunConfig()
-    resume: pathlib.Path | None = None
-    """Continue the run in this directory from its last checkpoint. Its saved config is used:
-    only --camera, --port, --episodes (default: the saved count) and --run.progress may be given;
-    a flag that would change any other saved setting is refused."""
-    init_from: pathlib.Path | None = None
-    """Start a new run from the learned state (networks, buffers, env steps) and the prior of
-    this run directory, e.g. Mode II (--env.mode distance) from a Mode I run, as the paper did."""
-
-    def __post_init__(self):
-        if (self.camera == SIM) != (self.port == SIM):
-            raise ValueError("--camera sim and --port sim go together (the simulated camera shows the "
-                             "robot that the simulated firmware moves)")
-        if not self.camera or not self.port:
-            raise ValueError("--camera and --port must not be empty")
-        if self.algo not in ALGOS:
-            raise ValueError(f"--algo {self.algo!r}: unknown, choose one of {_algo_names()}")
-        if self.episodes < 1:
-            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
-        if self.control_period_s < 0:
-            raise ValueError(f"control_period_s must be >= 0, got {self.control_period_s}")
-        if self.size_distance is not None and self.size_distance <= 0:
-            raise ValueError(f"size_distance must be > 0, got {self.size_distance}")
-        if self.resume is not None and self.init_from is not None:
-            raise ValueError("--resume and --init-from exclude each other")
-
-    @property
-    def simulated(self) -> bool:
-        return self.camera == SIM
-
-
-# --------------------------------------------------------------------------------- algorithms
-from flax import struct  # noqa: E402
-
-
-def _table_tuple(table: np.ndarray) -> tuple:
-    return tuple(tuple(float(x) for x in row) for row in np.asarray(table))
-
-
-def _make_basic(cmd: RealCommand, table: np.ndarray):
-    from ipk_jax.agents.basic import BasicAlgo
-
-    return BasicAlgo(_table_tuple(table), OBS_SIZE, ACTION_SIZE)
-
-
-def _make_learner(cmd: RealCommand, table: np.ndarray):
-    """SAC or IPK-MBPO with the command's configs (derived as for the simulator) and the prior."""
-    from ipk_jax.agents import registry as factory
-
-    return factory.make_algo(cmd, OBS_SIZE, ACTION_SIZE, table)
-
-
-AlgoFactory = Callable[[RealCommand, np.ndarray], Any]
-ALGOS: dict[str, AlgoFactory] = {"basic": _make_basic, "sac": _make_learner, "ipk": _make_learner}
-
-
-def register_algo(name: str, factory: AlgoFactory) -> None:
-    """Make `--algo name` build its algorithm with `factory(cmd, table)`."""
-    ALGOS[name] = factory
 
 
 @struct.dataclass
@@ -422,8 +262,7 @@ class HostLoop:
         self.cmd, self.backends, self.algo, self.detector = cmd, backends, algo, detector
         self.run_dir = pathlib.Path(run_dir)
         self.logger = logger
-        self._act = jax.jit(algo.act)
-        self._observe = jax.jit(algo.observe)
+        self.jitted = JittedAlgo(algo)
         self._events = jax.jit(functools.partial(_events_fn, cmd.env, route_length(cmd.env)))
         self.state = None
         self.pending: dict | None = None  # the row of an episode not yet logged
@@ -442,11 +281,9 @@ class HostLoop:
         import jax
         import jax.numpy as jnp
 
-        obs = jnp.zeros((1, OBS_SIZE), jnp.float32)
-        action, extras = self._act(state.agent, obs, state.key, int(state.env_steps))
-        transition = {"obs": obs, "action": jnp.asarray(action), "reward": jnp.zeros((1,), jnp.float32),
-                      "next_obs": obs, "done": jnp.zeros((1,), jnp.float32), "extras": extras}
-        jax.block_until_ready(self._observe(state.agent, transition, state.key, int(state.env_steps) + 1))
+        zeros = np.zeros(OBS_SIZE, np.float32)
+        jax.block_until_ready(self.jitted.step(state.agent, state.key, int(state.env_steps), zeros,
+                                               lambda action: (zeros, 0.0, False))[:4])
         jax.block_until_ready(self._events(0.0, 0.0, 0.0, 0.0, 0.0, True, 0))
 
     # ------------------------------------------------------------------------------ episodes
@@ -470,39 +307,36 @@ class HostLoop:
         waypoint, errors, updates = 0, [], []
         outcome = "truncated"
         for step in range(cmd.env.task_length):
-            key, act_key, learn_key = jax.random.split(key, 3)
-            action, extras = self._act(agent, jnp.asarray(obs)[None], act_key, env_steps)
-            a = np.clip(np.asarray(action, np.float64)[0], -1.0, 1.0)
-            target = driver.clip(np.clip(setpoint + cmd.env.action_scale * a, -cmd.env.motor_travel,
-                                         cmd.env.motor_travel))
-            if step == 0:  # the serial line was idle since the last return to zero (save, compile, detection)
-                row["watchdog_cleared"] = int(clear_watchdog(driver, cmd.safety))
-            since = time.monotonic()
-            try:
+            seen = {}
+
+            def env_step(a):
+                """Move the motors by `a`, read the camera; the task's reward and events."""
+                target = driver.clip(np.clip(setpoint + cmd.env.action_scale * np.asarray(a, np.float64),
+                                             -cmd.env.motor_travel, cmd.env.motor_travel))
+                if step == 0:  # the serial line was idle since the last return to zero (save, compile, detection)
+                    row["watchdog_cleared"] = int(clear_watchdog(driver, cmd.safety))
+                since = time.monotonic()
                 driver.set(target)
-            except EncoderOverRange as err:
+                seen["setpoint"] = target
+                _pace(cmd, since)
+                found = detect(camera.read(cmd.safety.frame_timeout_s), self.detector, reference)
+                visible = found is not None
+                w, l, h = (found.w, found.l, found.h) if visible else (float(obs[0]), float(obs[1]), float(obs[2]))
+                reward, terminated, advance, finished = jax.device_get(
+                    self._events(float(obs[0]), float(obs[1]), w, l, h, visible, waypoint))
+                seen.update(w=w, l=l, h=h, advance=advance, finished=finished)
+                return np.array([w, l, h, *target], np.float32), reward, terminated
+
+            try:
+                agent, key, env_steps, metrics, next_obs, reward, terminated = self.jitted.step(
+                    agent, key, env_steps, obs, env_step)
+            except EncoderOverRange as err:  # the move was refused: nothing to learn from
                 row["note"] = str(err)
                 outcome = "overrange"
                 emergency_stop(driver)
                 break
-            setpoint = target
-            _pace(cmd, since)
-            found = detect(camera.read(cmd.safety.frame_timeout_s), self.detector, reference)
-            visible = found is not None
-            w, l, h = (found.w, found.l, found.h) if visible else (float(obs[0]), float(obs[1]), float(obs[2]))
-            reward, terminated, advance, finished = jax.device_get(
-                self._events(float(obs[0]), float(obs[1]), w, l, h, visible, waypoint))
-            next_obs = np.array([w, l, h, *setpoint], np.float32)
-            transition = {
-                "obs": jnp.asarray(obs)[None],
-                "action": jnp.asarray(a, jnp.float32)[None],
-                "reward": jnp.asarray([reward], jnp.float32),
-                "next_obs": jnp.asarray(next_obs)[None],
-                "done": jnp.asarray([float(terminated)], jnp.float32),
-                "extras": extras,
-            }
-            env_steps += 1
-            agent, metrics = self._observe(agent, transition, learn_key, env_steps)
+            setpoint = seen["setpoint"]
+            w, l, h = seen["w"], seen["l"], seen["h"]
             self.state = state = state.replace(agent=agent, key=key, env_steps=jnp.int32(env_steps))
             updates.append(metrics)
             row["episode_return"] += float(reward)
@@ -510,11 +344,11 @@ class HostLoop:
             row["task_length"] += 1
             row["env_steps"] = env_steps
             errors.append((abs(w), abs(l), abs(h)))
-            if advance:
+            if seen["advance"]:
                 waypoint += 1
             obs = next_obs
             if terminated:
-                outcome = "finished" if finished else "lost"
+                outcome = "finished" if seen["finished"] else "lost"
                 break
         row.update(outcome=outcome, waypoints=waypoint)
         if errors:
@@ -522,7 +356,8 @@ class HostLoop:
             row.update(mean_abs_w=float(e[:, 0].mean()), mean_abs_l=float(e[:, 1].mean()),
                        mean_abs_h=float(e[:, 2].mean()))
         row["episode_seconds"] = time.perf_counter() - t_start
-        row.update(_learner_metrics(updates))
+        if updates:
+            row.update({k: float(v) for k, v in jax.device_get(learner_metrics(stack(updates))).items()})
         self.state = state = state.replace(episodes=jnp.int32(index + 1))
         return state, row
 
@@ -562,55 +397,7 @@ class HostLoop:
                   f"{row['task_length']:3d}  waypoints {row['waypoints']:2d}  ({row['outcome']})", flush=True)
 
 
-def _learner_metrics(updates: list[dict]) -> dict:
-    import jax
-
-    if not updates:
-        return {}
-    stacked = jax.device_get(jax.tree.map(lambda *xs: np.stack(xs), *updates))
-    updated = np.asarray(stacked.pop("updated"), np.float64)
-    out = {"update_steps": float(updated.sum())}
-    for name, values in stacked.items():
-        values = np.asarray(values, np.float64).reshape(len(updated), -1).mean(axis=1)
-        out[name] = float((values * updated).sum() / updated.sum()) if updated.sum() else float("nan")
-    return out
-
-
 # ---------------------------------------------------------------------------------- session
-def resolve_command(cmd: RealCommand) -> RealCommand:
-    """With --resume: the saved command of that run, with this one's camera, port and episodes
-    (the total to reach). The command line goes through `ipk_jax.train.resumed_command` first,
-    which refuses other flags and keeps the saved episode count unless --episodes is given."""
-    if cmd.resume is None:
-        return cmd
-    from ipk_jax.train import saved_run
-
-    path = pathlib.Path(cmd.resume)
-    old = saved_run(path, "real")
-    if not (path / CHECKPOINTS).exists():
-        raise ValueError(f"--resume {path}: no checkpoints found in that run directory")
-    return dataclasses.replace(old, camera=cmd.camera, port=cmd.port, episodes=cmd.episodes,
-                               resume=path, init_from=None, run=dataclasses.replace(old.run, dir=path))
-
-
-def _open_run_dir(cmd: RealCommand):
-    """The run directory, locked by this process (RunDirBusy, a ValueError, when another holds it)."""
-    from ipk_jax.rundir import RunDir
-
-    if cmd.resume is not None:
-        return RunDir(cmd.resume).lock()
-    if cmd.run.dir is not None:
-        return RunDir(cmd.run.dir).lock()
-    return RunDir.create(cmd.run.root, f"real-{cmd.algo}-{cmd.env.mode}").lock()
-
-
-def _load_table(path: pathlib.Path) -> np.ndarray:
-    table = np.asarray(json.loads(pathlib.Path(path).read_text())["table"], np.float32)
-    if table.shape != (ACTION_SIZE, 2):
-        raise ValueError(f"{path}: the prior table must be 4x2, got shape {table.shape}")
-    return table
-
-
 def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult:
     """Calibrate (or load) the prior, then run the episodes of `cmd` on `backends`, in `run` (a
     locked RunDir; default: the command's, opened and locked here).
@@ -620,10 +407,11 @@ def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult
     import jax
 
     from ipk_jax import checkpoint
-    from ipk_jax.rundir import MetricsLogger
+    from ipk_jax.agents.registry import make_algo
+    from ipk_jax.rundir import MetricsLogger, prior_table
     from ipk_jax.robot.detection import calibrate_size
 
-    run = run if run is not None else _open_run_dir(cmd)
+    run = run if run is not None else command_run_dir(cmd, f"real-{cmd.algo}-{cmd.env.mode}")
     run.write_json("config.json", cmd)
     driver = backends.driver
     loop: HostLoop | None = None
@@ -646,27 +434,15 @@ def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult
                 raise TargetNotFound(f"size calibration: {err}") from None
             run.write_json("detector.json", detector)
 
-        prior_file = run.path / "prior.json"
-        source = cmd.prior.table or (pathlib.Path(cmd.init_from) / "prior.json" if cmd.init_from else None)
-        if cmd.resume is not None and prior_file.exists():
-            table = _load_table(prior_file)
-        elif source is not None:
-            table = _load_table(source)
-            if pathlib.Path(source).resolve() != prior_file.resolve():
-                shutil.copyfile(source, prior_file)
-        else:
-            t0 = time.perf_counter()
-            calibration = calibrate_prior(cmd, backends, detector)
-            table = calibration.table
-            run.write_json("prior.json", {"table": calibration.table, "response": calibration.response,
-                                          "source": f"camera {cmd.camera}, port {cmd.port}"})
-            if cmd.run.progress:
-                print(f"calibrated the prior in {time.perf_counter() - t0:.1f} s:\n{calibration.table}", flush=True)
+        table, calibration = prior_table(
+            run, cmd.prior, lambda: calibrate_prior(cmd, backends, detector), resume=cmd.resume is not None,
+            init_from=cmd.init_from, progress=cmd.run.progress, source=f"camera {cmd.camera}, port {cmd.port}")
+        if calibration is not None:
             backends.rig.start_episode()
         if cmd.calibrate_only:
             return SessionResult(run.path, None, [], calibration)
 
-        algo = ALGOS[cmd.algo](cmd, table)
+        algo = make_algo(cmd, OBS_SIZE, ACTION_SIZE, table)
         loop = HostLoop(cmd, backends, algo, detector, run.path, None)
         state = loop.init_state(cmd.run.seed)
         if cmd.resume is not None:
@@ -720,8 +496,9 @@ def run_real(cmd: RealCommand, sim_env=None, setup: Callable[[Backends], None] |
     `sim_env` (a ContinuumEnv) is the simulated robot of 'sim', to reuse its compiled step;
     `setup(backends)` runs once they are open (fault injection in tests)."""
     try:
-        cmd = resolve_command(cmd)
-        run_dir = _open_run_dir(cmd)  # before the hardware is touched
+        # a command built in code states its camera, port and episode count (the total to reach)
+        cmd = resumed_command(cmd, None, {"real": RealCommand}, stated=("camera", "port", "episodes"))
+        run_dir = command_run_dir(cmd, f"real-{cmd.algo}-{cmd.env.mode}")  # before the hardware is touched
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr, flush=True)
         raise SystemExit(2) from None
@@ -748,11 +525,7 @@ def main(argv: list[str] | None = None) -> None:
 
     try:
         cmd = tyro.cli(RealCommand, args=argv)
-        if cmd.resume is not None:
-            from ipk_jax.train import resumed_command
-
-            cmd = resumed_command(cmd, sys.argv[1:] if argv is None else argv)
-        cmd = resolve_command(cmd)
+        cmd = resumed_command(cmd, sys.argv[1:] if argv is None else argv, {"real": RealCommand})
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None

@@ -26,7 +26,8 @@ from ipk_jax.agents.ipk import equations as ipk_lib
 from ipk_jax.agents.sac import equations as sac_lib
 from ipk_jax.agents.mbpo.agent import (MODEL_BASED_UPDATES, MBPOConfig, ModelBranch, crossed, model_metrics_template,
                                 reached)
-from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, example_transition, with_defaults
+from ipk_jax.agents.base import Transition
+from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, with_defaults
 from ipk_jax.priors import accuracy
 from ipk_jax.priors.basic import basic_action, basic_action_with, motor_choices
 
@@ -103,17 +104,17 @@ class IPKState:
     sigma2_hat: jax.Array  # (4,)
 
 
-def real_part(rows: dict) -> dict:
-    return {"obs": rows["obs"], "action": rows["a_real"], "reward": rows["r_real"], "next_obs": rows["next_real"],
-            "done": rows["done"]}
+def real_part(rows: dict) -> Transition:
+    """The real half (o, a_real, r_real, o'_real) of 7-tuples."""
+    return Transition(rows["obs"], rows["a_real"], rows["r_real"], rows["next_real"], rows["done"])
 
 
-def mbpo_part(rows: dict) -> dict:
-    return {"obs": rows["obs"], "action": rows["a_mbpo"], "reward": rows["r_mbpo"], "next_obs": rows["next_mbpo"],
-            "done": rows["done"]}
+def mbpo_part(rows: dict) -> Transition:
+    """The MBPO half (o, a_mbpo, r_mbpo, o'_mbpo) of 7-tuples."""
+    return Transition(rows["obs"], rows["a_mbpo"], rows["r_mbpo"], rows["next_mbpo"], rows["done"])
 
 
-def select_rows(mask, a: dict, b: dict) -> dict:
+def select_rows(mask, a: Transition, b: Transition) -> Transition:
     """Row-wise choice between two batches of the same structure."""
     def pick(x, y):
         return jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y)
@@ -124,12 +125,12 @@ def select_rows(mask, a: dict, b: dict) -> dict:
 SOURCE_REAL, SOURCE_MBPO, SOURCE_MODEL = 0, 1, 2
 
 
-def compose_batch(env_rows: dict, model_rows: dict, real_ratio: float, mbpo_share) -> tuple[dict, jax.Array]:
+def compose_batch(env_rows: dict, model_rows: Transition, real_ratio: float, mbpo_share) -> tuple[Transition, jax.Array]:
     """One SAC batch (SPEC §6.8): its leading round(real_ratio·B) rows are env rows, of which the
     leading round(mbpo_share·n_env) are MBPO halves (o, a_mbpo, r_mbpo, o'_mbpo) and the rest real
     halves (o, a_real, r_real, o'_real); the remaining rows are model rows. `env_rows` (7-tuples)
     and `model_rows` are B rows each. Returns the batch and each row's source (SOURCE_*)."""
-    batch_size = model_rows["reward"].shape[0]
+    batch_size = model_rows.reward.shape[0]
     row = jnp.arange(batch_size)
     n_env = int(round(real_ratio * batch_size))  # static: the ratio is a config value
     n_mbpo = jnp.round(jnp.clip(mbpo_share, 0.0, 1.0) * n_env).astype(jnp.int32)
@@ -177,9 +178,9 @@ class IPKAlgo:
         sac_key, model_key = jax.random.split(key)
         params = zeta_params if zeta_params is not None else ipk_lib.ZetaParams.from_config(self.config.zeta)
         return IPKState(
-            sac=self.base.sac.init(sac_key),
+            sac=sac_lib.init(self.base.sac, sac_key),
             env_buffer=replay.init(example_ipk_transition(self.obs_size, self.action_size), self.sac_algo.replay_capacity),
-            model_buffer=replay.init(example_transition(self.obs_size, self.action_size), self.mbpo.model_capacity),
+            model_buffer=replay.init(Transition.example(self.obs_size, self.action_size), self.mbpo.model_capacity),
             model=ensemble.init(self.ens_config, model_key, self.obs_size, self.action_size),
             model_metrics=model_metrics_template(self.ens_config),
             zeta=ipk_lib.zeta_init(self.config.zeta, params),
@@ -212,7 +213,7 @@ class IPKAlgo:
         """The fusion controller's sampled action (SPEC §6.5) for a batch of observations."""
         bas_key, fus_key = jax.random.split(key)
         a_bas = self._basic_actions(state, obs, bas_key)
-        mu_gau, std_gau = self.base.sac.gaussian(state.sac.actor_params, obs)
+        mu_gau, std_gau = sac_lib.actor_gaussian(self.base.sac, state.sac.actor_params, obs)
         mu_bas, var_bas = self._basic_gaussian(state, a_bas)
         return ipk_lib.fused_action(mu_gau, std_gau, mu_bas, var_bas, state.zeta.zeta, fus_key)[0]
 
@@ -220,7 +221,7 @@ class IPKAlgo:
         """Everything both controllers say about a batch of observations."""
         bas_key, uni_key, gau_key, fus_key = jax.random.split(key, 4)
         a_bas = self._basic_actions(state, obs, bas_key)
-        mu_gau, std_gau = self.base.sac.gaussian(state.sac.actor_params, obs)
+        mu_gau, std_gau = sac_lib.actor_gaussian(self.base.sac, state.sac.actor_params, obs)
         mu_bas, var_bas = self._basic_gaussian(state, a_bas)
         a_fus, _ = ipk_lib.fused_action(mu_gau, std_gau, mu_bas, var_bas, state.zeta.zeta, fus_key)
         a_gau = jnp.tanh(mu_gau + std_gau * jax.random.normal(gau_key, mu_gau.shape))
@@ -239,7 +240,7 @@ class IPKAlgo:
         """The fusion controller's deterministic action: tanh of the fused mean (the basic
         controller's motor choice drawn from `key`)."""
         a_bas = self._basic_actions(state, obs, key)
-        mu_gau, std_gau = self.base.sac.gaussian(state.sac.actor_params, obs)
+        mu_gau, std_gau = sac_lib.actor_gaussian(self.base.sac, state.sac.actor_params, obs)
         mu_bas, var_bas = self._basic_gaussian(state, a_bas)
         mu_fus, _ = ipk_lib.weighted_kalman_fusion(mu_gau, std_gau**2, mu_bas, var_bas, state.zeta.zeta)
         return jnp.tanh(mu_fus)
@@ -257,10 +258,10 @@ class IPKAlgo:
         return self.base.q_value(state, obs, action)
 
     # ------------------------------------------------------------------------------ learning
-    def _tuples(self, state: IPKState, transition: dict, key, exploring):
+    def _tuples(self, state: IPKState, transition: Transition, key, exploring):
         """The 7-tuples of a batch of env steps (SPEC §6.1, §6.7)."""
-        obs, a_real, r_real, next_real = (transition[k] for k in ("obs", "action", "reward", "next_obs"))
-        extras = transition["extras"]
+        obs, a_real, r_real, next_real = transition.obs, transition.action, transition.reward, transition.next_obs
+        extras = transition.extras
         next_uni, r_uni = accuracy.local_linear_augmentation(
             obs, next_real, extras["a_bas"], extras["a_mbpo"], r_real, state.table, self.config.eps,
             action_scale=self.config.action_scale, travel=self.config.motor_travel, d0=state.zeta_params.d0,
@@ -278,8 +279,9 @@ class IPKAlgo:
             "a_real": a_real,
             "r_real": r_real,
             "next_real": next_real,
-            "done": transition["done"],
-            "moved_on": transition.get("moved_on", jnp.zeros_like(r_real)),
+            "done": transition.done,
+            # only the simulator knows where the target jumped on; elsewhere no step is left out for it
+            "moved_on": jnp.zeros_like(r_real) if transition.moved_on is None else transition.moved_on,
         }
 
     def sample_batch(self, env_buffer, model_buffer, key, mbpo_share):
@@ -298,9 +300,9 @@ class IPKAlgo:
         return accuracy.estimate_accuracy(d["obs"][:, :2], d["next_real"][:, :2], d["a_real"], valid,
                                           self.config.eps, table=table, min_action=self.config.accuracy_min_action)
 
-    def observe(self, state: IPKState, transition: dict, key, env_steps):
+    def observe(self, state: IPKState, transition: Transition, key, env_steps):
         tuple_key, model_key, learn_key = jax.random.split(key, 3)
-        n = transition["reward"].shape[0]
+        n = transition.reward.shape[0]
         explore_steps = self.sac_algo.initial_exploration
         exploring = (env_steps - n) < explore_steps  # these steps were taken by the basic controller
         env_buffer = replay.insert(state.env_buffer, self._tuples(state, transition, tuple_key, exploring))
@@ -312,7 +314,7 @@ class IPKAlgo:
         )
 
         # ζ follows the KL of the states the fusion controller visits.
-        kl_mean = jnp.mean(transition["extras"]["kl"])
+        kl_mean = jnp.mean(transition.extras["kl"])
         zeta, _ = ipk_lib.zeta_update(self.config.zeta, state.zeta, kl_mean, state.zeta_params)
         zeta = jax.tree.map(lambda new, old: jnp.where(exploring, old, new), zeta, state.zeta)
 
@@ -325,7 +327,7 @@ class IPKAlgo:
                 rollout_state = state.replace(zeta=zeta, mu_hat=mu_hat, sigma2_hat=sigma2_hat)
                 policy = lambda obs, k: self.fused_policy(rollout_state, obs, k)
             else:
-                policy = lambda obs, k: self.base.sac.act(state.sac.actor_params, obs, k)[0]
+                policy = lambda obs, k: sac_lib.sample_action(self.base.sac, state.sac.actor_params, obs, k)[0]
             return self.branch.train_and_rollout(
                 model, model_buffer, real_part(env_buffer.data), env_buffer.size,
                 lambda k, b: replay.sample(env_buffer, k, b)["obs"], policy, model_key, env_steps, metrics,
@@ -346,7 +348,7 @@ class IPKAlgo:
             learn_state = state.replace(mu_hat=mu_hat, sigma2_hat=sigma2_hat)
 
             def kl_of(actor_params, obs):
-                mu_gau, std_gau = self.base.sac.gaussian(actor_params, obs)
+                mu_gau, std_gau = sac_lib.actor_gaussian(self.base.sac, actor_params, obs)
                 return self.prior_kl(learn_state, obs, mu_gau, std_gau**2)
 
             penalty = sac_lib.PolicyPenalty(kl_of, zeta.zeta, state.zeta_params.d0)

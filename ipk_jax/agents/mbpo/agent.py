@@ -17,7 +17,8 @@ from ipk_jax import replay
 from ipk_jax.agents import ensemble
 from ipk_jax.agents.mbpo import model_rollout
 from ipk_jax.agents.sac import equations as sac_lib
-from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, example_transition, with_defaults
+from ipk_jax.agents.base import Transition
+from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, with_defaults
 
 MODEL_BASED_UPDATES = 5
 """G of MBPO and IPK-MBPO when sac_algo.updates_per_step is None. The paper's table says 20; on
@@ -137,19 +138,19 @@ class ModelBranch:
             return jnp.int32(self.config.rollout_length)
         return model_rollout.rollout_length(self.config.rollout_schedule, env_steps // self.config.epoch_length)
 
-    def train_and_rollout(self, model, model_buffer, data: dict, valid_count, start_obs_fn, policy_fn, key, env_steps, metrics):
-        """Fit the ensemble on `data` (obs, action, reward, next_obs; rows < valid_count real),
+    def train_and_rollout(self, model, model_buffer, data, valid_count, start_obs_fn, policy_fn, key, env_steps, metrics):
+        """Fit the ensemble on `data` (a Transition-like pytree; rows < valid_count real),
         then roll `rollout_batch` model trajectories of the policy into the model buffer."""
         train_key, start_key, roll_key = jax.random.split(key, 3)
-        inputs, targets = ensemble.make_inputs_targets(data["obs"], data["action"], data["reward"], data["next_obs"])
+        inputs, targets = ensemble.make_inputs_targets(data.obs, data.action, data.reward, data.next_obs)
         model, fit = ensemble.train(self.ens_config, model, inputs, targets, valid_count, train_key)
         length = self.rollout_length(env_steps)
         rollout = model_rollout.rollout(
             self.ens_config, model, policy_fn, start_obs_fn(start_key, self.config.rollout_batch), roll_key,
             length=self.config.rollout_length, termination_fn=self.termination(), valid_length=length,
         )
-        rows = {k: rollout[k] for k in ("obs", "action", "reward", "next_obs", "done")}
-        model_buffer = model_rollout.insert_valid(model_buffer, rows, rollout["valid"])
+        rows = Transition(rollout["obs"], rollout["action"], rollout["reward"], rollout["next_obs"], rollout["done"])
+        model_buffer = replay.insert_valid(model_buffer, rows, rollout["valid"])
         metrics = {
             "model_holdout_loss": fit["holdout_loss"],
             "model_train_loss": fit["train_loss"],
@@ -190,9 +191,9 @@ class MBPOAlgo:
 
     def init(self, key: jax.Array) -> MBPOState:
         sac_key, model_key = jax.random.split(key)
-        example = example_transition(self.obs_size, self.action_size)
+        example = Transition.example(self.obs_size, self.action_size)
         return MBPOState(
-            sac=self.base.sac.init(sac_key),
+            sac=sac_lib.init(self.base.sac, sac_key),
             env_buffer=replay.init(example, self.sac_algo.replay_capacity),
             model_buffer=replay.init(example, self.config.model_capacity),
             model=ensemble.init(self.ens_config, model_key, self.obs_size, self.action_size),
@@ -209,13 +210,12 @@ class MBPOAlgo:
         return self.base.q_value(state, obs, action)
 
     def policy_fn(self, sac_state) -> Callable:
-        return lambda obs, key: self.base.sac.act(sac_state.actor_params, obs, key)[0]
+        return lambda obs, key: sac_lib.sample_action(self.base.sac, sac_state.actor_params, obs, key)[0]
 
-    def observe(self, state: MBPOState, transition: dict, key, env_steps):
+    def observe(self, state: MBPOState, transition: Transition, key, env_steps):
         model_key, learn_key = jax.random.split(key)
-        rows = {k: transition[k] for k in ("obs", "action", "reward", "next_obs", "done")}
-        env_buffer = replay.insert(state.env_buffer, rows)
-        n = rows["reward"].shape[0]
+        env_buffer = replay.insert(state.env_buffer, transition.row())
+        n = transition.reward.shape[0]
         explored = env_steps >= self.sac_algo.initial_exploration
         train_model = explored & (crossed(env_steps, n, self.config.model_train_freq)
                                   | reached(env_steps, n, self.sac_algo.initial_exploration))
@@ -224,7 +224,7 @@ class MBPOAlgo:
             model, model_buffer, metrics = args
             return self.branch.train_and_rollout(
                 model, model_buffer, env_buffer.data, env_buffer.size,
-                lambda k, b: replay.sample(env_buffer, k, b)["obs"], self.policy_fn(state.sac), model_key,
+                lambda k, b: replay.sample(env_buffer, k, b).obs, self.policy_fn(state.sac), model_key,
                 env_steps, metrics,
             )
 

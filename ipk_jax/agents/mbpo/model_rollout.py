@@ -4,13 +4,12 @@ Shapes must be static, so MBPO's growing rollout length is done by masking: alwa
 static ``length`` (the schedule's maximum) and mark steps at or beyond the current length
 (:func:`rollout_length`, may be traced) as invalid in the returned ``valid`` mask. Rows after
 a predicted termination are invalid too (MBPO stops those branches). The caller inserts only
-the valid rows, e.g. with :func:`insert_valid`, which scatters them contiguously into a ring
+the valid rows, e.g. with :func:`ipk_jax.replay.insert_valid`, which scatters them contiguously into a ring
 buffer (invalid rows are dropped, ``size`` / ``insert_pos`` advance by the valid count).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from typing import Any, Callable, Optional, Sequence
 
 import jax
@@ -18,7 +17,6 @@ import jax.numpy as jnp
 
 from ipk_jax.agents import ensemble
 from ipk_jax.agents.ensemble import EnsembleConfig, EnsembleState
-from ipk_jax.replay import ReplayBuffer, check_insert_batch
 
 PyTree = Any
 PolicyFn = Callable[[jax.Array, jax.Array], jax.Array]
@@ -93,29 +91,3 @@ def rollout(
     carry = (start_obs, jnp.ones((batch,), bool), key)
     _, out = jax.lax.scan(step, carry, jnp.arange(length, dtype=jnp.int32))
     return jax.tree_util.tree_map(lambda x: x.reshape((length * batch,) + x.shape[2:]), out)
-
-
-def insert_valid(buffer: ReplayBuffer, batch: PyTree, valid: jax.Array) -> ReplayBuffer:
-    """Ring-buffer insert of only the rows where ``valid`` is True, written contiguously.
-
-    ``batch`` must have the buffer's structure (for a rollout dict, pick the buffer's keys:
-    ``{k: tr[k] for k in buffer.data}``); a Mapping with extra keys is trimmed to them.
-    Invalid rows are scattered out of bounds and dropped; ``insert_pos`` and ``size``
-    advance by the number of valid rows. The batch may not exceed the capacity.
-    """
-    capacity = buffer.capacity
-    if isinstance(batch, Mapping) and isinstance(buffer.data, Mapping):
-        batch = {k: batch[k] for k in buffer.data}
-    n = check_insert_batch(buffer, batch)
-    valid = jnp.asarray(valid, bool).reshape((n,))
-    offset = jnp.cumsum(valid.astype(jnp.int32)) - 1
-    slots = jnp.where(valid, (buffer.insert_pos + offset) % capacity, capacity)
-    count = jnp.sum(valid.astype(jnp.int32))
-    data = jax.tree_util.tree_map(
-        lambda d, b: d.at[slots].set(jnp.asarray(b, d.dtype), mode="drop"), buffer.data, batch
-    )
-    return ReplayBuffer(
-        data=data,
-        insert_pos=((buffer.insert_pos + count) % capacity).astype(jnp.int32),
-        size=jnp.minimum(buffer.size + count, capacity).astype(jnp.int32),
-    )

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from ipk_jax import replay
+from ipk_jax.agents.base import Transition
 from ipk_jax.agents.sac import equations as sac_lib
 
 
@@ -46,16 +47,6 @@ class SACAlgoState:
     buffer: replay.ReplayBuffer
 
 
-def example_transition(obs_size: int, action_size: int) -> dict:
-    return {
-        "obs": jnp.zeros(obs_size),
-        "action": jnp.zeros(action_size),
-        "reward": jnp.zeros(()),
-        "next_obs": jnp.zeros(obs_size),
-        "done": jnp.zeros(()),
-    }
-
-
 def mean_metrics(metrics: dict) -> dict:
     """Average the (G,)-stacked metrics of one `update_many`."""
     return jax.tree.map(jnp.mean, metrics)
@@ -81,20 +72,20 @@ class SACAlgo:
 
     @property
     def sac(self) -> sac_lib.SAC:
-        return sac_lib.make_sac(self.sac_config, self.obs_size, self.action_size)
+        return sac_lib.SAC(self.sac_config, self.obs_size, self.action_size)
 
     def init(self, key: jax.Array) -> SACAlgoState:
-        buffer = replay.init(example_transition(self.obs_size, self.action_size), self.config.replay_capacity)
-        return SACAlgoState(sac=self.sac.init(key), buffer=buffer)
+        buffer = replay.init(Transition.example(self.obs_size, self.action_size), self.config.replay_capacity)
+        return SACAlgoState(sac=sac_lib.init(self.sac, key), buffer=buffer)
 
     def act(self, state: SACAlgoState, obs: jax.Array, key: jax.Array, env_steps):
         explore_key, policy_key = jax.random.split(key)
         uniform = jax.random.uniform(explore_key, obs.shape[:-1] + (self.action_size,), minval=-1.0, maxval=1.0)
-        policy, _, _ = self.sac.act(state.sac.actor_params, obs, policy_key)
+        policy, _, _ = sac_lib.sample_action(self.sac, state.sac.actor_params, obs, policy_key)
         return jnp.where(env_steps < self.config.initial_exploration, uniform, policy), {}
 
     def eval_act(self, state: SACAlgoState, obs: jax.Array, key: jax.Array) -> jax.Array:
-        return self.sac.deterministic_action(state.sac.actor_params, obs)
+        return sac_lib.deterministic_action(self.sac, state.sac.actor_params, obs)
 
     def q_value(self, state, obs: jax.Array, action: jax.Array) -> jax.Array:
         """min_i Q_i(s, a) of the critics (for the evaluation's over-estimation check)."""
@@ -104,7 +95,7 @@ class SACAlgo:
         """G updates when `ready`, else nothing; returns the state and the mean metrics."""
 
         def run(s):
-            s, metrics = self.sac.update_many(s, sample_fn, key, self.config.updates_per_step, penalty)
+            s, metrics = sac_lib.update_many(self.sac, s, sample_fn, key, self.config.updates_per_step, penalty)
             return s, mean_metrics(metrics)
 
         def skip(s):
@@ -114,9 +105,8 @@ class SACAlgo:
         sac_state, metrics = jax.lax.cond(ready, run, skip, sac_state)
         return sac_state, dict(metrics, updated=ready.astype(jnp.float32))
 
-    def observe(self, state: SACAlgoState, transition: dict, key: jax.Array, env_steps):
-        transition = {k: transition[k] for k in ("obs", "action", "reward", "next_obs", "done")}
-        buffer = replay.insert(state.buffer, transition)
+    def observe(self, state: SACAlgoState, transition: Transition, key: jax.Array, env_steps):
+        buffer = replay.insert(state.buffer, transition.row())
         batch = self.sac_config.batch_size
         ready = (buffer.size >= batch) & (env_steps >= self.config.learning_starts)
         sac_state, metrics = self.learn(state.sac, lambda k: replay.sample(buffer, k, batch), key, ready)

@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
-from collections.abc import Mapping
 from typing import Any, Callable
 
 import distrax
@@ -39,10 +38,8 @@ from ipk_jax.agents.networks import (
 )
 
 PyTree = Any
-Batch = Any  # Mapping or dataclass with obs, action, reward, next_obs, done
+Batch = Any  # an ipk_jax.agents.base.Transition of B rows
 Metrics = dict[str, jax.Array]
-
-BATCH_FIELDS = ("obs", "action", "reward", "next_obs", "done")
 
 
 # --------------------------------------------------------------------------- config
@@ -189,7 +186,7 @@ class SAC:
     """Static SAC spec: config and sizes; builds modules and optimisers on demand.
 
     Frozen and hashable, so it can be closed over or passed as a static jit
-    argument. Methods are thin wrappers over the module-level pure functions.
+    argument; the module-level functions take it as their first argument.
     """
 
     config: SACConfig
@@ -230,47 +227,15 @@ class SAC:
     def alpha_optimizer(self) -> optax.GradientTransformation:
         return optax.adam(self.config.alpha_lr)
 
-    # Convenience: the pure functions below with this spec bound.
-    def init(self, key: jax.Array) -> SACState:
-        return init(self.config, key, self.obs_size, self.action_size)
 
-    def gaussian(self, actor_params: PyTree, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return actor_gaussian(self, actor_params, obs)
-
-    def act(self, actor_params: PyTree, obs: jax.Array, key: jax.Array):
-        return sample_action(self, actor_params, obs, key)
-
-    def deterministic_action(self, actor_params: PyTree, obs: jax.Array) -> jax.Array:
-        return deterministic_action(self, actor_params, obs)
-
-    def update(self, state: SACState, batch: Batch, key: jax.Array, penalty=None) -> tuple[SACState, Metrics]:
-        return update(self, state, batch, key, penalty)
-
-    def update_many(
-        self,
-        state: SACState,
-        sample_fn: Callable[[jax.Array], Batch],
-        key: jax.Array,
-        num_updates: int,
-        penalty: PolicyPenalty | None = None,
-    ) -> tuple[SACState, Metrics]:
-        return update_many(self, state, sample_fn, key, num_updates, penalty)
-
-
-def make_sac(config: SACConfig, obs_size: int, action_size: int) -> SAC:
-    """The static spec to close over in jit (``sac.init``, ``sac.act``, ``sac.update``...)."""
-    return SAC(config, obs_size, action_size)
-
-
-def init(config: SACConfig, key: jax.Array, obs_size: int, action_size: int) -> SACState:
+def init(sac: SAC, key: jax.Array) -> SACState:
     """Fresh parameters and optimiser states; the target critic starts as a copy."""
-    sac = SAC(config, obs_size, action_size)
     actor_key, critic_key = jax.random.split(key)
-    obs = jnp.zeros((1, obs_size), jnp.float32)
-    action = jnp.zeros((1, action_size), jnp.float32)
+    obs = jnp.zeros((1, sac.obs_size), jnp.float32)
+    action = jnp.zeros((1, sac.action_size), jnp.float32)
     actor_params = sac.actor.init(actor_key, obs)
     critic_params = sac.critic.init(critic_key, obs, action)
-    log_alpha = jnp.asarray(math.log(config.init_alpha), jnp.float32)
+    log_alpha = jnp.asarray(math.log(sac.config.init_alpha), jnp.float32)
     return SACState(
         actor_params=actor_params,
         critic_params=critic_params,
@@ -323,11 +288,6 @@ def deterministic_action(sac: SAC, actor_params: PyTree, obs: jax.Array) -> jax.
 # --------------------------------------------------------------------------- losses
 
 
-def _field(batch: Batch, name: str) -> jax.Array:
-    """Read a batch field from a Mapping or an attribute container."""
-    return batch[name] if isinstance(batch, Mapping) else getattr(batch, name)
-
-
 def _per_row(x: jax.Array) -> jax.Array:
     """Reward/done as shape (B,), accepting (B,) or (B, 1)."""
     x = jnp.asarray(x, jnp.float32)
@@ -365,17 +325,17 @@ def critic_loss(
     ``key`` is used directly to draw a'. The target is a constant (stop_gradient). A ``penalty``
     shapes the reward: r − weight (fn(s) + offset).
     """
-    reward = _per_row(_field(batch, "reward"))
+    reward = _per_row(batch.reward)
     if penalty is not None:
-        reward = reward - penalty.weight * (penalty.fn(actor_params, _field(batch, "obs")) + penalty.offset)
-    done = _per_row(_field(batch, "done"))
-    next_action, next_log_prob, _ = sample_action(sac, actor_params, _field(batch, "next_obs"), key)
-    next_q = sac.critic.apply(target_critic_params, _field(batch, "next_obs"), next_action)
+        reward = reward - penalty.weight * (penalty.fn(actor_params, batch.obs) + penalty.offset)
+    done = _per_row(batch.done)
+    next_action, next_log_prob, _ = sample_action(sac, actor_params, batch.next_obs, key)
+    next_q = sac.critic.apply(target_critic_params, batch.next_obs, next_action)
     alpha = jnp.exp(log_alpha)
     target = jax.lax.stop_gradient(
         soft_td_target(reward, done, next_q, next_log_prob, alpha, sac.config.gamma)
     )
-    q = sac.critic.apply(critic_params, _field(batch, "obs"), _field(batch, "action"))
+    q = sac.critic.apply(critic_params, batch.obs, batch.action)
     loss = 0.5 * jnp.sum(jnp.mean((q - target[None]) ** 2, axis=-1))
     return loss, {"q_mean": jnp.mean(q), "target_mean": jnp.mean(target)}
 
@@ -422,6 +382,15 @@ def polyak_update(target: PyTree, online: PyTree, tau: float) -> PyTree:
 # --------------------------------------------------------------------------- update
 
 
+def optimiser_step(optimizer: optax.GradientTransformation, loss_fn, params: PyTree, opt_state: optax.OptState,
+                   has_aux: bool = True):
+    """One gradient step on `loss_fn(params)` (-> (loss, aux), or the loss alone without `has_aux`):
+    returns (what `loss_fn` returned, the new params, the new optimiser state)."""
+    out, grads = jax.value_and_grad(loss_fn, has_aux=has_aux)(params)
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    return out, optax.apply_updates(params, updates), opt_state
+
+
 def update(
     sac: SAC, state: SACState, batch: Batch, key: jax.Array, penalty: PolicyPenalty | None = None
 ) -> tuple[SACState, Metrics]:
@@ -432,36 +401,21 @@ def update(
     """
     critic_key, actor_key = jax.random.split(key)
 
-    (c_loss, c_aux), c_grads = jax.value_and_grad(critic_loss, argnums=1, has_aux=True)(
-        sac,
-        state.critic_params,
-        state.target_critic_params,
-        state.actor_params,
-        state.log_alpha,
-        batch,
-        critic_key,
-        penalty,
+    (c_loss, c_aux), critic_params, critic_opt_state = optimiser_step(
+        sac.critic_optimizer,
+        lambda p: critic_loss(sac, p, state.target_critic_params, state.actor_params, state.log_alpha, batch,
+                              critic_key, penalty),
+        state.critic_params, state.critic_opt_state,
     )
-    c_updates, critic_opt_state = sac.critic_optimizer.update(
-        c_grads, state.critic_opt_state, state.critic_params
+    (a_loss, a_aux), actor_params, actor_opt_state = optimiser_step(
+        sac.actor_optimizer,
+        lambda p: actor_loss(sac, p, critic_params, state.log_alpha, batch.obs, actor_key, penalty),
+        state.actor_params, state.actor_opt_state,
     )
-    critic_params = optax.apply_updates(state.critic_params, c_updates)
-
-    (a_loss, a_aux), a_grads = jax.value_and_grad(actor_loss, argnums=1, has_aux=True)(
-        sac, state.actor_params, critic_params, state.log_alpha, _field(batch, "obs"), actor_key, penalty
+    al_loss, log_alpha, alpha_opt_state = optimiser_step(
+        sac.alpha_optimizer, lambda p: alpha_loss(p, a_aux["log_prob"], sac.target_entropy),
+        state.log_alpha, state.alpha_opt_state, has_aux=False,
     )
-    a_updates, actor_opt_state = sac.actor_optimizer.update(
-        a_grads, state.actor_opt_state, state.actor_params
-    )
-    actor_params = optax.apply_updates(state.actor_params, a_updates)
-
-    al_loss, al_grad = jax.value_and_grad(alpha_loss)(
-        state.log_alpha, a_aux["log_prob"], sac.target_entropy
-    )
-    al_updates, alpha_opt_state = sac.alpha_optimizer.update(
-        al_grad, state.alpha_opt_state, state.log_alpha
-    )
-    log_alpha = optax.apply_updates(state.log_alpha, al_updates)
 
     new_state = SACState(
         actor_params=actor_params,

@@ -1,0 +1,99 @@
+"""The real robot's command: the task, the hardware's configs (detector, driver, safety, the
+simulated stand-ins of 'sim') and the learner's, for `python -m ipk_jax.train real`."""
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+from typing import ClassVar
+
+from ipk_jax.agents.ensemble import EnsembleConfig
+from ipk_jax.agents.ipk.agent import IPKConfig
+from ipk_jax.agents.mbpo.agent import MBPOConfig
+from ipk_jax.agents.registry import RealAlgo, offered
+from ipk_jax.agents.sac.agent import SACAlgoConfig
+from ipk_jax.agents.sac.equations import SACConfig
+from ipk_jax.commands import PriorConfig, RunConfig
+from ipk_jax.envs.continuum import EnvConfig
+from ipk_jax.robot.detection import DetectorConfig
+from ipk_jax.robot.driver import DriverConfig
+from ipk_jax.robot.safety import SafetyConfig
+
+SIM = "sim"
+
+
+@dataclasses.dataclass(frozen=True)
+class SimBackendConfig:
+    """The simulated hardware of `--camera sim --port sim`."""
+
+    settle_steps: int = 10
+    """Control steps the simulated firmware lets the robot settle after a return to zero."""
+    watchdog_s: float = 0.0
+    """Simulated firmware watchdog (0: off)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RealCommand:
+    """Run a controller on the real robot: camera + serial motor controller (or their simulated
+    stand-ins with --camera sim --port sim)."""
+
+    camera: str = SIM
+    """'sim' (the simulator's tip camera), a device index ('0') or a video file / stream URL."""
+    port: str = SIM
+    """'sim' (the simulated firmware on a pseudo-terminal) or a serial device / pyserial URL."""
+    algo: RealAlgo = "basic"
+    """Algorithm: basic (the prior's rule), sac, mbpo or ipk (IPK-MBPO)."""
+    episodes: int = 3
+    """Episodes to run (in total, counting those of a resumed run)."""
+    control_period_s: float = 0.2
+    """Hardware: wall-clock time from a SET to the frame read after it (the paper's 0.2 s step).
+    The simulated firmware is lock-step (one control step of physics per SET), so 'sim' skips the wait."""
+    size_distance: float | None = None
+    """Measure the detector's size calibration at the start, with the robot at zero and the
+    target at this known distance (default: use --detector.calib-radius-px/calib-distance)."""
+    calibrate_only: bool = False
+    """Only run the prior's calibration (writes prior.json) and stop."""
+    env: EnvConfig = EnvConfig()
+    """Task: mode, task length, reward constants, action scale and motor travel (also the
+    simulated robot's, with 'sim')."""
+    detector: DetectorConfig = DetectorConfig()
+    driver: DriverConfig = DriverConfig()
+    safety: SafetyConfig = SafetyConfig()
+    prior: PriorConfig = PriorConfig()
+    sac: SACConfig = SACConfig()
+    sac_algo: SACAlgoConfig = SACAlgoConfig()
+    ensemble: EnsembleConfig = EnsembleConfig()
+    mbpo: MBPOConfig = MBPOConfig(epoch_length=1000)
+    ipk: IPKConfig = IPKConfig()
+    sim: SimBackendConfig = SimBackendConfig()
+    run: RunConfig = RunConfig(keep_checkpoints=3)
+    resume: pathlib.Path | None = None
+    """Continue the run in this directory from its last checkpoint. Its saved config is used:
+    only --camera, --port, --episodes (default: the saved count) and --run.progress may be given;
+    a flag that would change any other saved setting is refused."""
+    init_from: pathlib.Path | None = None
+    """Start a new run from the learned state (networks, buffers, env steps) and the prior of
+    this run directory, e.g. Mode II (--env.mode distance) from a Mode I run, as the paper did."""
+
+    resume_safe: ClassVar[tuple[str, ...]] = ("episodes", "camera", "port", "run.progress")
+    run_length: ClassVar[tuple[str, str, str]] = ("episodes", "episodes", "episodes.csv")
+
+    def __post_init__(self):
+        if (self.camera == SIM) != (self.port == SIM):
+            raise ValueError("--camera sim and --port sim go together (the simulated camera shows the "
+                             "robot that the simulated firmware moves)")
+        if not self.camera or not self.port:
+            raise ValueError("--camera and --port must not be empty")
+        if self.algo not in offered(RealAlgo):
+            raise ValueError(f"--algo {self.algo!r}: unknown, choose one of {offered(RealAlgo)}")
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.control_period_s < 0:
+            raise ValueError(f"control_period_s must be >= 0, got {self.control_period_s}")
+        if self.size_distance is not None and self.size_distance <= 0:
+            raise ValueError(f"size_distance must be > 0, got {self.size_distance}")
+        if self.resume is not None and self.init_from is not None:
+            raise ValueError("--resume and --init-from exclude each other")
+
+    @property
+    def simulated(self) -> bool:
+        return self.camera == SIM
