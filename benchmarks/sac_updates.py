@@ -9,9 +9,9 @@ Contenders (one "update" = one critic + actor + temperature + target step):
 * ``ours update_many G``: one jitted call scans G updates (``SAC.update_many``), each
   sampling its batch on device from a filled ``ipk_jax.replay`` buffer (as the trainer does);
   the state is donated.
-* ``ours update x1``: one jitted call = one ``replay.sample`` + one ``SAC.update``.
+* ``ours update x1``: one jitted call = one ``replay.sample`` + one ``sac.equations.update``.
 * ``jnp.dot, one update's shapes``: the CPU's matmul roofline for this update. Every
-  ``dot_general`` of one ``SAC.update`` (read from its jaxpr: forward, input-gradient and
+  ``dot_general`` of one ``sac.equations.update`` (read from its jaxpr: forward, input-gradient and
   weight-gradient products of actor and twin critics) replayed with the same shapes and
   dimension numbers on fresh operands, nothing else; G jitted calls per timing call.
 * ``jnp.dot 1024x1024x1024``: one large square matmul per call, what the CPU's matmuls reach

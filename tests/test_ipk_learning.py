@@ -63,7 +63,7 @@ def test_update_time_kl_is_the_expectation_of_the_closed_form_over_motor_choices
     state = algo.init(jax.random.key(0)).replace(mu_hat=jnp.array([0.1, -0.2, 0.05, 0.3]),
                                                  sigma2_hat=jnp.array([0.2, 0.4, 0.1, 0.3]))
     obs = jnp.array([[10.0, -4.0, 0, 0, 0, 0, 0], [-3.0, 20.0, 1, 0.2, 0, 0, 0], [0.5, 0.5, 0, 0, 0, 0, 0]])
-    mu_gau, std_gau = algo.base.sac.gaussian(state.sac.actor_params, obs)
+    mu_gau, std_gau = sac_lib.actor_gaussian(algo.base.sac, state.sac.actor_params, obs)
     kl = np.asarray(algo.prior_kl(state, obs, mu_gau, std_gau**2))
     choices, probability = motor_choices(TABLE)
     assert len(choices) == 4 and np.isclose(sum(probability), 1.0)
@@ -148,7 +148,7 @@ def test_rollouts_follow_the_fused_controller():
     key = jax.random.key(5)
     actor_only = state.replace(zeta=state.zeta.replace(zeta=jnp.float32(0.0)))
     np.testing.assert_array_equal(np.asarray(algo.fused_policy(actor_only, obs, key)),
-                                  np.asarray(algo.base.sac.act(state.sac.actor_params, obs, jax.random.split(key)[1])[0]))
+                                  np.asarray(sac_lib.sample_action(algo.base.sac, state.sac.actor_params, obs, jax.random.split(key)[1])[0]))
     prior_only = state.replace(zeta=state.zeta.replace(zeta=jnp.float32(1.0)))
     action = np.asarray(algo.fused_policy(prior_only, obs, key))
     for row in range(2):  # one of the basic controller's motor choices, corrected by μ̂, squashed
