@@ -20,10 +20,11 @@ from typing import NoReturn
 
 import tyro
 
-from ipk_jax import compile_cache, resume
-from ipk_jax.commands import GymCommand, SimCommand  # (first: it sets XLA's flags)
-from ipk_jax.robot.command import RealCommand
-from ipk_jax.rundir import CHECKPOINTS, opened_run_dir
+from ipk_jax.commands import GymCommand, SimCommand  # first: importing the commands sets XLA's flags
+
+from ipk_jax import compile_cache, resume  # noqa: E402
+from ipk_jax.robot.command import RealCommand  # noqa: E402
+from ipk_jax.rundir import CHECKPOINTS, opened_run_dir  # noqa: E402
 
 COMMANDS = {"sim": SimCommand, "gym": GymCommand, "real": RealCommand}
 COMMAND_NAMES = {cls: name for name, cls in COMMANDS.items()}

@@ -60,6 +60,24 @@ def test_rollout_length_and_real_ratio_default_per_algorithm_and_explicit_values
     assert (given.mbpo.rollout_length, given.mbpo.real_ratio) == (3, 0.25)
 
 
+def test_every_entry_point_builds_what_it_offers_through_the_one_factory():
+    from ipk_jax.agents.basic import BasicAlgo
+    from ipk_jax.agents.ipk.agent import IPKAlgo
+    from ipk_jax.agents.registry import GymAlgo, RealAlgo, SimAlgo, offered
+    from ipk_jax.agents.sac.agent import SACAlgo
+    from ipk_jax.commands import GymCommand
+    from ipk_jax.robot.command import RealCommand
+
+    kinds = {"basic": BasicAlgo, "sac": SACAlgo, "mbpo": MBPOAlgo, "ipk": IPKAlgo}
+    assert set(offered(SimAlgo)) == {*kinds, "pilco"} and set(offered(GymAlgo)) == {"sac", "mbpo", "pilco"}
+    assert set(offered(RealAlgo)) == set(kinds)  # the robot runs every algorithm of the common interface
+    for cmd in [SimCommand(algo=a) for a in kinds] + [GymCommand(algo=a) for a in ("sac", "mbpo")] + [
+            RealCommand(algo=a) for a in kinds]:
+        assert isinstance(factory.make_algo(cmd, 7, 4, TABLE), kinds[cmd.algo]), cmd
+    # the robot's MBPO ends model rollouts where its task does, as the simulator's
+    assert factory.make_algo(RealCommand(algo="mbpo"), 7, 4).config.view_limit == EnvConfig().reward.out_of_view
+
+
 def test_the_cli_refuses_a_disagreeing_value_before_compiling(capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["sim", "--train.steps-per-epoch", "500", "--mbpo.epoch-length", "1000", "--run.root", "/nonexistent"])

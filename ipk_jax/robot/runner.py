@@ -27,25 +27,24 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import os
 import pathlib
 import sys
 import time
 from typing import Any, Callable
 
 import numpy as np
-
 from flax import struct
 
-from ipk_jax.agents.base import learner_metrics, stack
-from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, EnvConfig
-from ipk_jax.loops.host import JittedAlgo
-from ipk_jax.robot.command import RealCommand
-from ipk_jax.robot.detection import DetectorConfig
-from ipk_jax.robot.errors import EncoderOverRange, RobotFault, TargetNotFound
-from ipk_jax.robot.safety import SafetyConfig, clear_watchdog, describe, emergency_stop, return_to_zero
-from ipk_jax.resume import resumed_command
-from ipk_jax.rundir import CHECKPOINTS, command_run_dir
+from ipk_jax.robot.command import RealCommand  # first: importing the commands sets XLA's flags
+
+from ipk_jax.agents.base import learner_metrics, stack  # noqa: E402
+from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, EnvConfig  # noqa: E402
+from ipk_jax.loops.host import JittedAlgo  # noqa: E402
+from ipk_jax.robot.detection import DetectorConfig  # noqa: E402
+from ipk_jax.robot.errors import EncoderOverRange, RobotFault, TargetNotFound  # noqa: E402
+from ipk_jax.robot.safety import SafetyConfig, clear_watchdog, describe, emergency_stop, return_to_zero  # noqa: E402
+from ipk_jax.resume import resumed_command  # noqa: E402
+from ipk_jax.rundir import CHECKPOINTS, command_run_dir  # noqa: E402
 
 EXIT_FAULT = 4
 EXIT_INTERRUPTED = 130
