@@ -745,7 +745,8 @@ def stub_session(tmp_path, firmware_kwargs=None, episodes=2, task_length=5, setu
     from ipk_jax.robot.firmware_sim import SimFirmware
     from ipk_jax.commands import PriorConfig, RunConfig
     from ipk_jax.robot.command import RealCommand
-    from ipk_jax.robot.runner import Backends, RealRunAborted, StaticRig, run_session
+    from ipk_jax.robot.backends import Backends, StaticRig
+    from ipk_jax.robot.runner import RealRunAborted, run_session
 
     table = tmp_path / "prior.json"
     table.write_text(json.dumps({"table": [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]}))

@@ -33,7 +33,8 @@ from ipk_jax.robot.errors import (
 )
 from ipk_jax.robot.firmware_sim import FirmwareFaults, SimFirmware, corrupt_byte
 from ipk_jax.robot.command import RealCommand
-from ipk_jax.robot.runner import EXIT_FAULT, EXIT_INTERRUPTED, RealRunAborted, open_backends, run_real, run_session
+from ipk_jax.robot.backends import open_backends
+from ipk_jax.robot.runner import EXIT_FAULT, EXIT_INTERRUPTED, RealRunAborted, run_real, run_session
 from ipk_jax.robot.sim_world import SimWorld
 from ipk_jax.loops.host import calibration_fns
 from ipk_jax.commands import PriorConfig, RunConfig

@@ -40,6 +40,7 @@ from ipk_jax.robot.command import RealCommand  # first: importing the commands s
 from ipk_jax.agents.base import learner_metrics, stack  # noqa: E402
 from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, EnvConfig  # noqa: E402
 from ipk_jax.loops.host import JittedAlgo  # noqa: E402
+from ipk_jax.robot.backends import Backends, open_backends  # noqa: E402
 from ipk_jax.robot.detection import DetectorConfig  # noqa: E402
 from ipk_jax.robot.errors import EncoderOverRange, RobotFault, TargetNotFound  # noqa: E402
 from ipk_jax.robot.safety import SafetyConfig, clear_watchdog, describe, emergency_stop, return_to_zero  # noqa: E402
@@ -59,94 +60,6 @@ class RealState:
     key: Any
     env_steps: Any  # int32
     episodes: Any  # int32, episodes completed (aborted ones included)
-
-
-# ---------------------------------------------------------------------------------- backends
-class StaticRig:
-    """Hardware: the target is placed (or moved along its route) by the operator or its own
-    mover; the loop waits up to --safety.start-timeout-s for it at each episode's start."""
-
-    def start_episode(self) -> None:
-        pass
-
-    def hold_target(self, hold: bool) -> None:
-        pass
-
-
-class SimRig:
-    """The simulator's target: a new route per episode; pinned during calibration."""
-
-    def __init__(self, world):
-        self.world = world
-
-    def start_episode(self) -> None:
-        self.world.new_route()
-
-    def hold_target(self, hold: bool) -> None:
-        self.world.hold_target(hold)
-
-
-@dataclasses.dataclass
-class Backends:
-    """The hardware (or its simulated stand-ins) the loop talks to."""
-
-    camera: Any  # FrameSource
-    driver: Any  # MotorDriver
-    rig: Any
-    world: Any = None  # SimWorld with 'sim'
-    firmware: Any = None  # SimFirmware with 'sim'
-
-    def close(self) -> None:
-        for part in (self.driver, self.camera, self.firmware):
-            if part is not None:
-                try:
-                    part.close()
-                except Exception:  # noqa: BLE001
-                    pass
-
-    def __enter__(self) -> "Backends":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
-def sim_env_config(env: EnvConfig) -> EnvConfig:
-    """The simulated robot's config: the task's, with the mode and task length (which only
-    change the env's reward and truncation, unused by the firmware) at their defaults, so every
-    mode shares one compiled env step."""
-    return dataclasses.replace(env, mode=EnvConfig.mode, task_length=EnvConfig.task_length)
-
-
-def open_backends(cmd: RealCommand, sim_env=None) -> Backends:
-    """Camera, motor driver and target rig for `cmd`: the simulated ones for 'sim' (built on
-    `sim_env`, a ContinuumEnv, if given, to reuse its compiled step)."""
-    from ipk_jax.robot.camera import OpenCVCamera, SimCamera
-    from ipk_jax.robot.driver import MotorDriver
-
-    if cmd.simulated:
-        from ipk_jax.envs import ContinuumEnv
-        from ipk_jax.robot.firmware_sim import SimFirmware
-        from ipk_jax.robot.sim_world import SimWorld
-
-        env = sim_env if sim_env is not None else ContinuumEnv(sim_env_config(cmd.env))
-        world = SimWorld(env, seed=cmd.run.seed)
-        firmware = SimFirmware(world, travel=cmd.env.motor_travel, settle_steps=cmd.sim.settle_steps,
-                               watchdog_s=cmd.sim.watchdog_s)
-        port = firmware.start()
-        try:
-            driver = MotorDriver(port, cmd.driver)
-        except BaseException:
-            firmware.close()
-            raise
-        return Backends(SimCamera(world), driver, SimRig(world), world, firmware)
-    camera = OpenCVCamera(cmd.camera)
-    try:
-        driver = MotorDriver(cmd.port, cmd.driver)
-    except BaseException:
-        camera.close()
-        raise
-    return Backends(camera, driver, StaticRig())
 
 
 # ------------------------------------------------------------------------------ observation
