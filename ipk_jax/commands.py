@@ -70,14 +70,14 @@ class RunConfig:
     overwrite: bool = False
     """Let a fresh run use a --run.dir that already holds a run, removing that run's files
     (config, metrics, TensorBoard events, checkpoints) first. Without it such a directory is refused."""
-    keep_checkpoints: int | None = None
-    """Checkpoints kept (the newest); None: all."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept (the newest)."""
 
     def __post_init__(self):
         if self.episodes < 1:
             raise ValueError(f"run.episodes must be >= 1, got {self.episodes}")
-        if self.keep_checkpoints is not None and self.keep_checkpoints < 1:
-            raise ValueError(f"run.keep_checkpoints must be >= 1 or None, got {self.keep_checkpoints}")
+        if self.keep_checkpoints < 1:
+            raise ValueError(f"run.keep_checkpoints must be >= 1, got {self.keep_checkpoints}")
 
 
 @dataclasses.dataclass(frozen=True)

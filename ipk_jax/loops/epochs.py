@@ -75,8 +75,9 @@ def run_epochs(
     progress: bool = True,
     desc: str = "train",
     plot_ys: tuple[str, ...] = ("train_return", "eval_return"),
+    keep: int = 3,
 ) -> Any:
-    """Run (or continue) `epochs` epochs, logging each and checkpointing after each.
+    """Run (or continue) `epochs` epochs, logging each and checkpointing after each (keeping `keep`).
 
     Stops with `TrainingDiverged` on a NaN/Inf loss or parameter; the last good state is the
     checkpoint already on disk (every finished epoch is saved, a resumed state was verified on
@@ -87,7 +88,7 @@ def run_epochs(
 
     def save(state):
         meta = {"epoch": runner.epoch_of(state), "env_steps": runner.env_steps_of(state)}
-        return checkpoint.save(ckpt_dir, runner.epoch_of(state), state, meta)
+        return checkpoint.save(ckpt_dir, runner.epoch_of(state), state, meta, keep=keep)
 
     ckpt_dir = run_dir.path / CHECKPOINTS
     # Commit the state to the device, as a restored one is: otherwise a resumed run's first epoch

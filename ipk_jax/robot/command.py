@@ -66,7 +66,7 @@ class RealCommand:
     mbpo: MBPOConfig = MBPOConfig(epoch_length=1000)
     ipk: IPKConfig = IPKConfig()
     sim: SimBackendConfig = SimBackendConfig()
-    run: RunConfig = RunConfig(keep_checkpoints=3)
+    run: RunConfig = RunConfig()
     resume: pathlib.Path | None = None
     """Continue the run in this directory from its last checkpoint. Its saved config is used:
     only --camera, --port, --episodes (default: the saved count) and --run.progress may be given;
