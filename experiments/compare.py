@@ -12,10 +12,11 @@ cut off by a time limit loses at most one epoch).
 
 Every variant is built by the one factory (`ipk_jax.agents.registry.make_algo`; PILCO from its own
 configs, as `train sim --algo pilco` does) from a `sim` command with the variant's overrides
-(VARIANTS below), so it is what `python -m ipk_jax.train sim` with the same flags trains. The jitted trainers run their seeds vmapped in one program; after every epoch
-each seed's policies are evaluated deterministically (4 episodes; IPK: the fused controller and the
-actor alone). Training returns leave out the episodes begun during the initial exploration. PILCO
-runs host-side iterations one seed after another; its log is binned into the same epochs.
+(VARIANTS below), so it is what `python -m ipk_jax.train sim` with the same flags trains. The
+jitted trainers run their seeds vmapped in one program; after every epoch each seed's policies are
+evaluated deterministically (4 episodes; IPK: the fused controller and the actor alone). Training
+returns leave out the episodes begun during the initial exploration. PILCO runs host-side
+iterations one seed after another; its log is binned into the same epochs.
 
 Writes <out>/<variant>/seed<k>.csv per run and, from all CSVs in <out>, PDF and 200-dpi PNG figures
 (ipk_jax.plot: mean over seeds against env steps, bootstrap 95% band): eval_return (deterministic
