@@ -6,7 +6,7 @@ actor and twin critics 2x256 ReLU MLPs, Adam lr 3e-4, learned temperature (targe
 
 Contenders (one "update" = one critic + actor + temperature + target step):
 
-* ``ours update_many G``: one jitted call scans G updates (``SAC.update_many``), each
+* ``ours update_many G``: one jitted call scans G updates (``sac.equations.update_many``), each
   sampling its batch on device from a filled ``ipk_jax.replay`` buffer (as the trainer does);
   the state is donated.
 * ``ours update x1``: one jitted call = one ``replay.sample`` + one ``sac.equations.update``.

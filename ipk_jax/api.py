@@ -26,7 +26,7 @@ def command(name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None)
     dataclass; `settings` replaces dotted settings as the flags name them, with '_' ("train.epochs",
     "sac_algo.learning_starts"). ValueError names an unknown command or setting."""
     from ipk_jax import resume
-    from ipk_jax import train as cli
+    from ipk_jax import runs as cli
 
     if isinstance(name_or_cmd, str):
         if name_or_cmd not in cli.COMMANDS:
@@ -55,7 +55,7 @@ def train(name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None, *
     returns (run directory, its trained policy, see `load`). A bad setting raises ValueError before
     anything is written."""
     from ipk_jax import compile_cache
-    from ipk_jax import train as cli
+    from ipk_jax import runs as cli
     from ipk_jax.agents.registry import derive
 
     if policy not in POLICIES:
@@ -146,7 +146,7 @@ def saved(path: pathlib.Path) -> tuple[str, Any]:
     """(command name, command) of the run in `path` (`ipk_jax.resume.saved_command`); ValueError
     when it is no run directory."""
     from ipk_jax import resume
-    from ipk_jax import train as cli
+    from ipk_jax import runs as cli
 
     try:
         return resume.saved_command(path, cli.COMMANDS)
@@ -161,7 +161,7 @@ def load(run_dir, policy: str = "fused") -> Policy:
     import jax
 
     from ipk_jax import checkpoint
-    from ipk_jax import train as cli
+    from ipk_jax import runs as cli
     from ipk_jax.agents.registry import derive, make_algo
 
     if policy not in POLICIES:

@@ -635,9 +635,9 @@ def test_a_missing_history_on_resume_is_refused(tmp_path, capsys, damage, words)
 
 def fake_gym(monkeypatch, **kwargs):
     """`train gym` with the fake epoch runner in place of the host loop (Pendulum is still made)."""
-    import ipk_jax.train
+    import ipk_jax.runs
 
-    monkeypatch.setattr(ipk_jax.train, "gym_epoch_runner", lambda cmd, env: fake_runner(**kwargs))
+    monkeypatch.setattr(ipk_jax.runs, "gym_epoch_runner", lambda cmd, env: fake_runner(**kwargs))
 
 
 def test_ctrl_c_exits_130_with_the_resume_command_and_the_run_resumes(tmp_path, capsys, monkeypatch):
@@ -662,12 +662,12 @@ def test_ctrl_c_exits_130_with_the_resume_command_and_the_run_resumes(tmp_path, 
 
 
 def test_ctrl_c_before_the_first_checkpoint_says_there_is_nothing_to_resume(tmp_path, capsys, monkeypatch):
-    import ipk_jax.train
+    import ipk_jax.runs
 
     def compiling(cmd, env):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(ipk_jax.train, "gym_epoch_runner", compiling)
+    monkeypatch.setattr(ipk_jax.runs, "gym_epoch_runner", compiling)
     path = tmp_path / "run"
     code, out, err = main_exit(capsys, "gym", "--run.dir", path, "--run.no-progress")
     assert code == 130 and "interrupted; no checkpoint was saved" in err and "wrote" not in out
