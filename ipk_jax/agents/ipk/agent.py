@@ -35,7 +35,7 @@ IPK_TARGET_ENTROPY = -2.0  # the paper's table
 IPK_ROLLOUTS = dict(rollout_length=20, real_ratio=0.05)
 """IPK-MBPO's model rollouts where mbpo.rollout_length / mbpo.real_ratio are None: the paper's
 table (what experiments/results/long_comparison ran). MBPO alone defaults to shorter rollouts and
-more real rows (algos/mbpo.py, MBPO_ROLLOUTS)."""
+more real rows (agents/mbpo/agent.py, MBPO_ROLLOUTS)."""
 KL_MODES = ("update", "stored")
 ROLLOUT_POLICIES = ("fused", "actor")
 
