@@ -273,11 +273,10 @@ def test_driver_and_firmware_over_a_pty(firmware, driver, world):
 
 def test_rate_limit(firmware):
     with MotorDriver(firmware.port, DriverConfig(min_interval_s=0.05)) as d:
-        d.read_encoders()
-        t0 = time.monotonic()
-        for _ in range(5):
+        t0 = time.monotonic()  # before the first command: six commands hold at least five intervals
+        for _ in range(6):
             d.read_encoders()
-        assert time.monotonic() - t0 >= 5 * 0.05 - 1e-3
+        assert time.monotonic() - t0 >= 5 * 0.05
         assert d.stats.commands == 6
 
 
