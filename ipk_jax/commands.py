@@ -133,3 +133,8 @@ class GymCommand:
 
     resume_safe: ClassVar[tuple[str, ...]] = SimCommand.resume_safe
     run_length: ClassVar[tuple[str, str, str]] = SimCommand.run_length
+
+    def __post_init__(self):
+        if self.train.num_envs != 1:
+            raise ValueError(f"train.num_envs={self.train.num_envs}: the gym host loop steps one env, so "
+                             f"train.num_envs must be 1 (parallel robots: `train sim --train.num-envs N`)")

@@ -186,6 +186,9 @@ def gym_episodes(policy, episodes: int, seed: int, max_steps: int | None, video=
     """Deterministic episodes of a gym run's policy on a fresh copy of its env (reset seeds seed+i)."""
     import gymnasium
 
+    from ipk_jax.loops.host import register_own_ids
+
+    register_own_ids(policy.config.env)
     env = gymnasium.make(policy.config.env, render_mode="rgb_array" if video is not None else None)
     rows = []
     try:
@@ -213,6 +216,9 @@ def check_gym_render(env_id: str) -> None:
     """A gym env that cannot render refuses --video before anything is written."""
     import gymnasium
 
+    from ipk_jax.loops.host import register_own_ids
+
+    register_own_ids(env_id)
     try:
         env = gymnasium.make(env_id, render_mode="rgb_array")
         env.reset(seed=0)

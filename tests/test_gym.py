@@ -14,6 +14,8 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import importlib  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import warnings  # noqa: E402
 
 import gymnasium  # noqa: E402
@@ -24,7 +26,9 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 from gymnasium.vector import AutoresetMode  # noqa: E402
 from mujoco.rendering.classic import gl_context  # noqa: E402
 
+from ipk_jax.commands import GymCommand  # noqa: E402
 from ipk_jax.envs import EnvConfig  # noqa: E402
+from ipk_jax.loops.sim import TrainConfig  # noqa: E402
 from ipk_jax.envs.gym_env import ENV_IDS, ContinuumGymEnv, ContinuumVectorEnv  # noqa: E402
 
 from conftest import BATCH  # noqa: E402
@@ -275,3 +279,18 @@ def test_vector_env_renders_each_sub_environment(vec_env):
         assert img.shape == (H, W, 3) and img.dtype == np.uint8
         x, y = red_centroid(img)
         assert np.hypot(x - W / 2, y - H / 2) < 20
+
+
+def test_the_packages_own_ids_work_without_importing_their_module_first():
+    # a fresh interpreter: nothing has imported ipk_jax.envs.gym_env, so gymnasium does not know the ids
+    code = ("import sys; from ipk_jax.loops.host import make_gym_env; "
+            "env = make_gym_env('ipk_jax/ContinuumTracking-v0', 0); "
+            "print(env.spec.id, env.action_space.shape, 'ipk_jax.envs.gym_env' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["ipk_jax/ContinuumTracking-v0", "(4,)", "True"]
+
+
+def test_gym_refuses_parallel_envs_it_would_ignore():
+    with pytest.raises(ValueError, match=r"train\.num_envs=4: the gym host loop steps one env"):
+        GymCommand(train=TrainConfig(num_envs=4))

@@ -24,8 +24,16 @@ class HostState:
     epoch: jax.Array  # int32
 
 
+def register_own_ids(env_id: str) -> None:
+    """Register the package's own gymnasium ids (ipk_jax/...) before `env_id` is made: gymnasium
+    only knows them once ipk_jax.envs.gym_env is imported."""
+    if env_id.split("/", 1)[0] == "ipk_jax":
+        import ipk_jax.envs.gym_env  # noqa: F401  (registers the ids)
+
+
 def make_gym_env(env_id: str, seed: int) -> gymnasium.Env:
     """A gymnasium env with a flat Box observation and a Box action space (checked up front)."""
+    register_own_ids(env_id)
     try:
         env = gymnasium.make(env_id)
     except gymnasium.error.Error as err:
