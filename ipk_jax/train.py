@@ -5,6 +5,8 @@
   python -m ipk_jax.train sim --algo sac|mbpo         the baselines, trained end to end in JAX (MJX envs)
   python -m ipk_jax.train gym --env Pendulum-v1       SAC through the host loop on a gymnasium env
   ... --resume RUN_DIR                                continue a run from its last checkpoint
+  python -m ipk_jax.train sim --config FILE [flags]   a run's config.json (or the same as YAML) as the
+                                                      settings; the flags given beside it override it
 
 Every component has its own config dataclass; `--help` on a subcommand lists every field.
 Errors in what was asked (a bad setting, an unknown env id, a run that cannot be resumed) stop
@@ -23,9 +25,54 @@ from ipk_jax.runs import (COMMANDS, EXIT_INTERRUPTED, RealCommand, SimCommand, f
 from ipk_jax import compile_cache  # noqa: E402
 
 
+def read_config(path: str, cls: type):
+    """The `cls` command a config file holds: JSON as `config.json` saves it, or the same as YAML
+    (.yaml/.yml). ValueError naming the file for one that is missing, unreadable or another command's."""
+    import json
+    import pathlib
+
+    from ipk_jax.rundir import from_jsonable
+
+    file = pathlib.Path(path)
+    try:
+        text = file.read_text()
+        if file.suffix in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text)
+        else:
+            data = json.loads(text)
+    except (OSError, UnicodeDecodeError, ValueError) as err:  # JSON's and YAML's errors are ValueErrors
+        raise ValueError(f"--config {path}: unreadable ({err})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"--config {path}: expected a mapping of settings, got {type(data).__name__}")
+    for key in ("resume", "init_from"):  # where a run came from, not a setting of a new one
+        data.pop(key, None)
+    try:
+        return from_jsonable(cls, data)
+    except (ValueError, TypeError) as err:
+        raise ValueError(f"--config {path}: not a config of this command ({err})") from None
+
+
+def parse_command(argv: list[str] | None = None):
+    """The command the command line asks for; with `--config FILE` the file's settings are the
+    defaults that the other flags override."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--config" in argv and argv and argv[0] in COMMANDS:
+        i = argv.index("--config")
+        if i + 1 >= len(argv):
+            raise ValueError("--config needs a file: a run's config.json, or the same as YAML")
+        path, rest = argv[i + 1], argv[1:i] + argv[i + 2:]
+        if "--resume" in rest:
+            raise ValueError("--config and --resume: a resumed run keeps its own saved config; give one of them")
+        cls = COMMANDS[argv[0]]
+        return tyro.cli(cls, args=rest, default=read_config(path, cls))
+    return tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv)
+
+
 def main(argv: list[str] | None = None) -> None:
     try:
-        cmd = tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv)
+        cmd = parse_command(argv)
         if cmd.resume is not None:
             cmd = resumed_command(cmd, sys.argv[1:] if argv is None else argv)
         from ipk_jax.agents.registry import derive

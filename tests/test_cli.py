@@ -142,3 +142,40 @@ def test_default_main_job_trains_ipk_on_the_simulator(tmp_path):
     for name in ("kl", "zeta_bas", "mbpo_share", "model_holdout_loss", "train_task_length", "mu_hat"):
         assert last[name] != "", name
     assert 0.0 <= float(last["zeta_bas"]) <= 1.0
+
+
+def test_a_config_file_gives_the_settings_and_flags_override_it(tmp_path):
+    import dataclasses
+
+    import yaml
+
+    from ipk_jax.commands import SimCommand
+    from ipk_jax.rundir import to_jsonable
+    from ipk_jax.train import parse_command
+
+    saved = SimCommand(algo="sac")
+    saved = dataclasses.replace(saved, sac=dataclasses.replace(saved.sac, gamma=0.9, hidden=(32, 32)),
+                                train=dataclasses.replace(saved.train, epochs=3))
+    as_json, as_yaml = tmp_path / "config.json", tmp_path / "run.yaml"
+    as_json.write_text(json.dumps(to_jsonable(saved)))  # as a run directory saves it
+    as_yaml.write_text(yaml.safe_dump(to_jsonable(saved)))
+    for path in (as_json, as_yaml):
+        assert parse_command(["sim", "--config", str(path)]) == saved  # the round trip
+        changed = parse_command(["sim", "--config", str(path), "--train.epochs", "7", "--sac.gamma", "0.95"])
+        assert (changed.train.epochs, changed.sac.gamma, changed.sac.hidden, changed.algo) == (7, 0.95, (32, 32), "sac")
+
+
+def test_a_bad_config_file_is_one_line_before_anything_is_written(tmp_path):
+    from ipk_jax.commands import GymCommand
+    from ipk_jax.rundir import to_jsonable
+
+    (tmp_path / "gym.json").write_text(json.dumps(to_jsonable(GymCommand())))
+    (tmp_path / "broken.json").write_text("{not json")
+    root = tmp_path / "runs"
+    for args, message in ((["--config", str(tmp_path / "missing.json")], "missing.json: unreadable"),
+                          (["--config", str(tmp_path / "broken.json")], "broken.json: unreadable"),
+                          (["--config", str(tmp_path / "gym.json")], "gym.json: not a config of this command"),
+                          (["--config", str(tmp_path / "gym.json"), "--resume", str(tmp_path)], "--config and --resume")):
+        out = train("sim", *args, "--run.root", str(root))
+        assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr, out.stderr
+    assert not root.exists()
