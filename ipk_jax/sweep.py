@@ -69,6 +69,11 @@ class SweepCommand:
             raise ValueError(f"process_id must be in 0 .. {self.num_processes - 1}, got {self.process_id}")
         if not self.d0 or not self.zeta:
             raise ValueError("d0 and zeta need at least one value each")
+        # settings of `sim` a sweep would ignore are refused, not dropped
+        if self.sim.algo != "ipk":
+            raise ValueError(f"sim.algo={self.sim.algo!r}: a sweep trains IPK-MBPO over D0 and zeta; leave sim.algo at 'ipk'")
+        if self.sim.resume is not None:
+            raise ValueError("sim.resume: a sweep does not resume; run it again into a new --sim.run.dir")
         from ipk_jax.agents.ipk.equations import ZETA_RULES
 
         if self.zeta_rule not in ZETA_RULES:

@@ -115,6 +115,13 @@ def test_a_cpu_chunk_past_the_inline_path_stops_before_anything_is_written(tmp_p
     assert not (tmp_path / "run").exists()
 
 
+def test_the_sweep_refuses_sim_settings_it_would_ignore():
+    with pytest.raises(ValueError, match=r"sim\.algo='sac': a sweep trains IPK-MBPO"):
+        SweepCommand(sim=SimCommand(algo="sac"))
+    with pytest.raises(ValueError, match=r"sim\.resume: a sweep does not resume"):
+        SweepCommand(sim=SimCommand(resume="runs/old"))
+
+
 def test_layout_pads_least_and_process_shares_cover_every_configuration_once():
     assert Layout.of(16, 1, 10) == Layout(2, 8) and Layout.of(11, 1, 5) == Layout(3, 4)
     assert Layout.of(16, 2, 10) == Layout(1, 16) and Layout.of(64, 1, 64) == Layout(1, 64)
