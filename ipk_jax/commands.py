@@ -72,8 +72,16 @@ class RunConfig:
     (config, metrics, TensorBoard events, checkpoints) first. Without it such a directory is refused."""
     keep_checkpoints: int = 3
     """Checkpoints kept (the newest)."""
+    wandb: bool = False
+    """Also log each epoch's metrics (and the run's settings) to Weights & Biases, project
+    ipk-jax, one W&B run per run directory (a resumed run continues it); needs `pip install wandb`."""
 
     def __post_init__(self):
+        if self.wandb:
+            import importlib.util
+
+            if importlib.util.find_spec("wandb") is None:
+                raise ValueError("run.wandb: wandb is not installed; `pip install wandb`, or leave run.wandb off")
         if self.episodes < 1:
             raise ValueError(f"run.episodes must be >= 1, got {self.episodes}")
         if self.keep_checkpoints < 1:
@@ -100,10 +108,10 @@ class SimCommand:
     run: RunConfig = RunConfig()
     resume: pathlib.Path | None = None
     """Continue the run in this directory from its last checkpoint. Its saved config is used:
-    only --train.epochs (default: the saved count) and --run.progress may be given; a flag that
+    only --train.epochs (default: the saved count), --run.progress and --run.wandb may be given; a flag that
     would change any other saved setting is refused."""
 
-    resume_safe: ClassVar[tuple[str, ...]] = ("train.epochs", "run.progress")
+    resume_safe: ClassVar[tuple[str, ...]] = ("train.epochs", "run.progress", "run.wandb")
     # the setting that counts the run's length, its name in the checkpoints' metadata, its history
     run_length: ClassVar[tuple[str, str, str]] = ("train.epochs", "epoch", "metrics.csv")
 
@@ -126,7 +134,7 @@ class GymCommand:
     run: RunConfig = RunConfig()
     resume: pathlib.Path | None = None
     """Continue the run in this directory from its last checkpoint. Its saved config is used:
-    only --train.epochs (default: the saved count) and --run.progress may be given; a flag that
+    only --train.epochs (default: the saved count), --run.progress and --run.wandb may be given; a flag that
     would change any other saved setting is refused. The run goes on at an episode boundary:
     the gymnasium env's internal state is not saved, so the episode under way at the checkpoint
     is cut off there and a fresh one starts."""

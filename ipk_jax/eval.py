@@ -186,26 +186,21 @@ def gym_episodes(policy, episodes: int, seed: int, max_steps: int | None, video=
     """Deterministic episodes of a gym run's policy on a fresh copy of its env (reset seeds seed+i)."""
     import gymnasium
 
-    from ipk_jax.loops.host import register_own_ids
+    from ipk_jax.loops.host import gym_episode, register_own_ids
 
     register_own_ids(policy.config.env)
     env = gymnasium.make(policy.config.env, render_mode="rgb_array" if video is not None else None)
     rows = []
     try:
         for i in range(episodes):
-            obs, _ = env.reset(seed=seed + i)
-            total, steps, done, outcome = 0.0, 0, False, "stopped"
-            while not done and steps != max_steps:
-                obs, reward, terminated, truncated, _ = env.step(policy(obs))
-                total += float(reward)
-                steps += 1
-                done = terminated or truncated
-                outcome = "terminated" if terminated else "truncated" if truncated else outcome
-                if video is not None:
-                    frame = np.ascontiguousarray(env.render())
-                    put_text(frame, f"episode {i + 1}/{episodes}  step {steps}  reward {float(reward):+.2f}  "
-                                    f"return {total:.1f}", (10, 24), scale=0.5)
-                    video.write(frame)
+            def record(step, reward, total, i=i):
+                frame = np.ascontiguousarray(env.render())
+                put_text(frame, f"episode {i + 1}/{episodes}  step {step}  reward {reward:+.2f}  return {total:.1f}",
+                         (10, 24), scale=0.5)
+                video.write(frame)
+
+            total, steps, outcome = gym_episode(env, lambda obs, _: policy(obs), seed + i, max_steps,
+                                                record if video is not None else None)
             rows.append({"episode": i, "episode_return": total, "task_length": steps, "outcome": outcome})
     finally:
         env.close()

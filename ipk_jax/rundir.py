@@ -392,6 +392,7 @@ class MetricsLogger:
         resume: bool = False,
         resume_step: int | None = None,
         tensorboard: bool = True,
+        wandb: bool = False,
     ):
         self.dir = _dir_of(run_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -413,6 +414,7 @@ class MetricsLogger:
             self._writer = SummaryWriter(logdir=str(self.tb_dir), purge_step=purge, flush_secs=10**6)
             if not resume:  # a resumed run wrote them when it started
                 self._log_hparams()
+        self._wandb = self._start_wandb() if wandb else None
 
     def log(self, row: Mapping[str, Any]) -> dict[str, Any]:
         """Append one row (scalars / strings), rewrite the CSV and send the numbers to TensorBoard.
@@ -428,17 +430,36 @@ class MetricsLogger:
                 if key != self.step_key and isinstance(value, (bool, int, float)) and np.isfinite(value):
                     self._writer.add_scalar(tb_tag(key), float(value), global_step=int(step))
             self._writer.flush()
+        if self._wandb is not None:  # the same grouped tags; a value not defined yet is left out
+            step = clean.get(self.step_key, len(self.rows) - 1)
+            self._wandb.log({tb_tag(k): float(v) for k, v in clean.items() if k != self.step_key
+                             and isinstance(v, (bool, int, float)) and np.isfinite(v)}, step=int(step))
         return clean
+
+    def _settings(self) -> dict:
+        config = self.dir / "config.json"
+        return flat_settings(json.loads(config.read_text())) if config.is_file() else {}
+
+    def _start_wandb(self):
+        """A W&B run for this run directory (its id from the directory, so a resumed run continues
+        it), with the run's settings as its config."""
+        import hashlib
+
+        import wandb
+
+        run_id = hashlib.sha256(str(self.dir.resolve()).encode()).hexdigest()[:16] + (
+            "" if self.name == "metrics" else f"-{self.name}")
+        return wandb.init(project="ipk-jax", name=self.dir.name, id=run_id, resume="allow", dir=str(self.dir),
+                          config=self._settings())
 
     def _log_hparams(self) -> None:
         """The run's settings (its config.json, flattened) as TensorBoard hyperparameters and as a
         text table, so runs can be told apart and filtered in TensorBoard."""
-        config = self.dir / "config.json"
-        if not config.is_file():
+        settings = self._settings()
+        if not settings:
             return
         from tensorboardX.summary import hparams
 
-        settings = flat_settings(json.loads(config.read_text()))
         for summary in hparams(settings, {"eval/return": 0.0}):
             self._writer.file_writer.add_summary(summary)
         table = "| setting | value |\n|---|---|\n" + "".join(f"| {k} | {v} |\n" for k, v in settings.items())
@@ -448,6 +469,9 @@ class MetricsLogger:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+        if self._wandb is not None:
+            self._wandb.finish()
+            self._wandb = None
 
     def __enter__(self) -> "MetricsLogger":
         return self

@@ -164,7 +164,8 @@ def run_training(cmd) -> pathlib.Path:
         if sim:
             print("compiling the training epoch (cached after the first run)...", flush=True)
         state = run_epochs(runner, run, cmd.train.epochs, cmd.run.seed, resume=cmd.resume is not None,
-                           progress=cmd.run.progress, desc=name, keep=cmd.run.keep_checkpoints)
+                           progress=cmd.run.progress, desc=name, keep=cmd.run.keep_checkpoints,
+                           wandb=cmd.run.wandb)
     except KeyboardInterrupt:  # while building or compiling, before the epoch loop takes over
         state = None
     finally:

@@ -282,7 +282,7 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     keys, params = jax.device_put(layout.grid((keys, stack_params(trainer.algo, padded))), sharding)
     print("compiling the batched training epoch...", flush=True)
     state = init(keys, params)
-    loggers = [MetricsLogger(run.path / config_name(p) / f"seed{p['seed']}") for p in mine]
+    loggers = [MetricsLogger(run.path / config_name(p) / f"seed{p['seed']}", wandb=cmd.sim.run.wandb) for p in mine]
     steps = sim.train.steps_per_epoch
     with tqdm(total=sim.train.epochs * steps, unit="step", desc=f"sweep x{len(mine)}",
               disable=not sim.run.progress) as bar:

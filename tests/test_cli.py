@@ -165,9 +165,10 @@ def test_a_config_file_gives_the_settings_and_flags_override_it(tmp_path):
         assert (changed.train.epochs, changed.sac.gamma, changed.sac.hidden, changed.algo) == (7, 0.95, (32, 32), "sac")
 
 
-def test_a_bad_config_file_is_one_line_before_anything_is_written(tmp_path):
+def test_a_bad_config_file_is_one_line_before_anything_is_written(tmp_path, capsys):
     from ipk_jax.commands import GymCommand
     from ipk_jax.rundir import to_jsonable
+    from ipk_jax.train import main
 
     (tmp_path / "gym.json").write_text(json.dumps(to_jsonable(GymCommand())))
     (tmp_path / "broken.json").write_text("{not json")
@@ -176,6 +177,8 @@ def test_a_bad_config_file_is_one_line_before_anything_is_written(tmp_path):
                           (["--config", str(tmp_path / "broken.json")], "broken.json: unreadable"),
                           (["--config", str(tmp_path / "gym.json")], "gym.json: not a config of this command"),
                           (["--config", str(tmp_path / "gym.json"), "--resume", str(tmp_path)], "--config and --resume")):
-        out = train("sim", *args, "--run.root", str(root))
-        assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr, out.stderr
+        with pytest.raises(SystemExit) as stop:
+            main(["sim", *args, "--run.root", str(root)])
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, err
     assert not root.exists()

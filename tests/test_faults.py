@@ -587,7 +587,7 @@ def test_resume_refuses_flags_it_would_ignore(tmp_path, capsys):
     ]:
         code, _, err = main_exit(capsys, "gym", "--resume", path, *argv)
         assert code == 2 and words in err, err
-        assert "only --train.epochs, --run.progress may be given" in err
+        assert "only --train.epochs, --run.progress, --run.wandb may be given" in err
     assert digest(path) == before and not (tmp_path / "elsewhere").exists()
 
 
@@ -939,7 +939,7 @@ def test_real_resume_keeps_the_saved_episode_count_and_refuses_other_flags(tmp_p
     assert code == 2 and "has done 2 of its 2 episodes; pass --episodes N with N > 2" in err, err
     code, _, err = main_exit(capsys, "real", "--resume", path, "--episodes", "4", "--driver.travel", "1.0")
     assert code == 2 and "--driver.travel 1.0 (the run has 1.5)" in err
-    assert "only --episodes, --camera, --port, --run.progress may be given" in err
+    assert "only --episodes, --camera, --port, --run.progress, --run.wandb may be given" in err
     argv = ["--resume", str(path), "--episodes", "3", "--camera", "0", "--port", "/dev/ttyUSB0"]
     merged = resumed_command(RealCommand(resume=path, episodes=3, camera="0", port="/dev/ttyUSB0"), argv)
     assert (merged.episodes, merged.camera, merged.port, merged.resume) == (3, "0", "/dev/ttyUSB0", path)

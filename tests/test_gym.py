@@ -186,6 +186,7 @@ def test_bad_arguments_name_the_argument():
 
 
 # ------------------------------------------------------------------------------- vector env
+@pytest.mark.slow  # the vector env's own batched step: about 60 s to compile on 2 cores
 def test_vector_env_spaces_and_metadata(vec_env):
     envs = vec_env
     assert isinstance(envs.unwrapped, ContinuumVectorEnv) and envs.num_envs == BATCH
@@ -209,6 +210,7 @@ def run_vector(envs, seed, steps):
     return history
 
 
+@pytest.mark.slow  # the vector env's own batched step: about 60 s to compile on 2 cores
 def test_vector_env_one_seed_one_result_and_mode_two_reward_depends_on_h(vec_env):
     a = run_vector(vec_env, seed=7, steps=30)
     b = run_vector(vec_env, seed=7, steps=30)
@@ -234,6 +236,7 @@ def test_vector_env_one_seed_one_result_and_mode_two_reward_depends_on_h(vec_env
     assert checked >= BATCH * 5 and h_term > 0.1
 
 
+@pytest.mark.slow  # the vector env's own batched step: about 60 s to compile on 2 cores
 def test_vector_env_autoresets_in_the_same_step(vec_env):
     envs = vec_env
     obs, info = envs.reset(seed=11)
@@ -271,6 +274,7 @@ def test_vector_env_autoresets_in_the_same_step(vec_env):
     assert nxt2.shape == (BATCH, 7)
 
 
+@pytest.mark.slow  # the vector env's own batched step: about 60 s to compile on 2 cores
 def test_vector_env_renders_each_sub_environment(vec_env):
     vec_env.reset(seed=0)
     frames = vec_env.render()

@@ -122,6 +122,7 @@ def test_zeta_follows_the_kl_and_sets_the_batch_shares(ran):
     assert int(state.model_metrics["model_trainings"]) >= 3 and int(state.model_buffer.size) > 0
 
 
+@pytest.mark.slow  # its own vmapped program: about 30 s to compile on 2 cores (tests/test_sweep.py covers the sweep by default)
 def test_fixed_zeta_sweep_vmaps_over_d0_and_zeta(ran):
     algo = make(ipk_lib.ZetaConfig(zeta_rule="fixed"))
     params = ipk_lib.ZetaParams.from_config(algo.config.zeta)

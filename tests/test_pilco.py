@@ -328,6 +328,7 @@ def pendulum_two_iterations():
     return runner, shapes, state0, m0, *runner.epoch(state0)
 
 
+@pytest.mark.slow  # two PILCO iterations on Pendulum: about 90 s on 2 cores
 def test_pendulum_iteration_improves_expected_cost_and_state_is_checkpointable(tmp_path, pendulum_two_iterations):
     """Iteration 0 (a random episode: 100 PILCO steps, of which a 64-row ring keeps the last 64)
     then one PILCO iteration on the exact GP: the optimiser lowers the expected cost, the state
@@ -359,6 +360,7 @@ def test_pendulum_iteration_improves_expected_cost_and_state_is_checkpointable(t
         assert again[key] == m2[key], key
 
 
+@pytest.mark.slow  # two PILCO iterations on Pendulum: about 90 s on 2 cores
 def test_policy_restarts_keep_the_lowest_expected_cost(pendulum_two_iterations):
     """Fresh-controller restarts only ever replace the warm-started policy by a better one: same data,
     same fit, so the expected cost with restarts is at most the one without."""

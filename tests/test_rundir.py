@@ -99,6 +99,47 @@ def test_tensorboard_tags_are_grouped_nan_is_absent_and_the_settings_are_hyperpa
     assert {"hparams", "text"} <= plugins
 
 
+def test_wandb_gets_the_grouped_metrics_and_settings_and_a_resume_continues_its_run(tmp_path, monkeypatch):
+    import sys
+    import types
+
+    runs = []
+
+    class FakeRun:
+        def __init__(self, **kw):
+            self.kw, self.logged, self.finished = kw, [], False
+            runs.append(self)
+
+        def log(self, data, step):
+            self.logged.append((step, data))
+
+        def finish(self):
+            self.finished = True
+
+    monkeypatch.setitem(sys.modules, "wandb", types.SimpleNamespace(init=lambda **kw: FakeRun(**kw)))
+    (tmp_path / "config.json").write_text(json.dumps({"algo": "sac", "sac": {"gamma": 0.99}}))
+    with MetricsLogger(tmp_path, tensorboard=False, wandb=True) as logger:
+        logger.log({"env_steps": 1000, "eval_return": 12.5, "actor_loss": float("nan"), "epoch": 1})
+    with MetricsLogger(tmp_path, tensorboard=False, wandb=True, resume=True, resume_step=1000) as logger:
+        logger.log({"env_steps": 2000, "eval_return": 13.0, "actor_loss": -1.0, "epoch": 2})
+    first, resumed = runs
+    assert first.kw["config"] == {"algo": "sac", "sac.gamma": 0.99} and first.kw["project"] == "ipk-jax"
+    assert first.kw["id"] == resumed.kw["id"] and resumed.kw["resume"] == "allow"  # the same W&B run
+    assert first.logged == [(1000, {"eval/return": 12.5, "train/epoch": 1.0})]  # NaN left out, tags grouped
+    assert resumed.logged[0][0] == 2000 and resumed.logged[0][1]["sac/actor_loss"] == -1.0
+    assert first.finished and resumed.finished
+
+
+def test_run_wandb_without_wandb_installed_is_refused_by_name(monkeypatch):
+    import importlib.util
+
+    from ipk_jax.commands import RunConfig
+
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else object())
+    with pytest.raises(ValueError, match=r"run\.wandb: wandb is not installed"):
+        RunConfig(wandb=True)
+
+
 def test_metrics_logger_rejects_arrays(tmp_path):
     log = MetricsLogger(tmp_path, tensorboard=False)
     with pytest.raises(TypeError, match="scalars"):

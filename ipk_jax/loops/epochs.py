@@ -76,6 +76,7 @@ def run_epochs(
     desc: str = "train",
     plot_ys: tuple[str, ...] = ("train_return", "eval_return"),
     keep: int = 3,
+    wandb: bool = False,
 ) -> Any:
     """Run (or continue) `epochs` epochs, logging each and checkpointing after each (keeping `keep`).
 
@@ -102,7 +103,8 @@ def run_epochs(
                                    f"restored from {ckpt_dir}; not resuming from it")
     start_epoch = runner.epoch_of(state)
     # On resume, rows logged after the checkpoint (an epoch cut short by a crash) are dropped.
-    logger = MetricsLogger(run_dir.path, resume=resume, resume_step=runner.env_steps_of(state) if resume else None)
+    logger = MetricsLogger(run_dir.path, resume=resume, resume_step=runner.env_steps_of(state) if resume else None,
+                           wandb=wandb)
     eval_key_root = jax.random.fold_in(jax.random.key(seed), 0x5EED)
     bar = tqdm(total=epochs * runner.steps_per_epoch, initial=start_epoch * runner.steps_per_epoch,
                disable=not progress, unit="step", desc=desc, dynamic_ncols=True)

@@ -152,21 +152,36 @@ class HostTrainer:
         seed = int(jax.random.randint(key, (), 0, 2**30))
         returns, lengths = [], []
         for i in range(self.eval_episodes):
-            obs, _ = env.reset(seed=seed + i)
-            total, steps, done = 0.0, 0, False
             episode_key = jax.random.fold_in(key, i)
-            while not done:
-                step_key = jax.random.fold_in(episode_key, steps)
-                action = np.asarray(self.jitted.eval_act(state.agent, jnp.asarray(obs, jnp.float32)[None], step_key))[0]
-                obs, reward, terminated, truncated, _ = env.step(self.to_env_action(action))
-                total += float(reward)
-                steps += 1
-                done = terminated or truncated
+
+            def act(obs, step):
+                action = self.jitted.eval_act(state.agent, jnp.asarray(obs, jnp.float32)[None],
+                                              jax.random.fold_in(episode_key, step))
+                return self.to_env_action(np.asarray(action)[0])
+
+            total, steps, _ = gym_episode(env, act, seed + i)
             returns.append(total)
             lengths.append(steps)
         env.close()
         return {"eval_return": float(np.mean(returns)), "eval_return_std": float(np.std(returns)),
                 "eval_task_length": float(np.mean(lengths))}
+
+
+def gym_episode(env: gymnasium.Env, act: Callable[[np.ndarray, int], np.ndarray], seed: int,
+                max_steps: int | None = None, on_step: Callable[[int, float, float], None] | None = None):
+    """One episode of `act(obs, step) -> env action` on a gymnasium env reset with `seed`, up to
+    `max_steps` (None: until it ends); `on_step(step, reward, return so far)` after every step.
+    Returns (return, steps, outcome: "terminated", "truncated" or "stopped")."""
+    obs, _ = env.reset(seed=seed)
+    total, steps, outcome = 0.0, 0, "stopped"
+    while outcome == "stopped" and steps != max_steps:
+        obs, reward, terminated, truncated, _ = env.step(act(obs, steps))
+        total += float(reward)
+        steps += 1
+        outcome = "terminated" if terminated else "truncated" if truncated else outcome
+        if on_step is not None:
+            on_step(steps, float(reward), total)
+    return total, steps, outcome
 
 
 Policy = Callable[[jax.Array, jax.Array], jax.Array]  # (obs, key) -> action

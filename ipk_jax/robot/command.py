@@ -69,13 +69,13 @@ class RealCommand:
     run: RunConfig = RunConfig()
     resume: pathlib.Path | None = None
     """Continue the run in this directory from its last checkpoint. Its saved config is used:
-    only --camera, --port, --episodes (default: the saved count) and --run.progress may be given;
+    only --camera, --port, --episodes (default: the saved count), --run.progress and --run.wandb may be given;
     a flag that would change any other saved setting is refused."""
     init_from: pathlib.Path | None = None
     """Start a new run from the learned state (networks, buffers, env steps) and the prior of
     this run directory, e.g. Mode II (--env.mode distance) from a Mode I run, as the paper did."""
 
-    resume_safe: ClassVar[tuple[str, ...]] = ("episodes", "camera", "port", "run.progress")
+    resume_safe: ClassVar[tuple[str, ...]] = ("episodes", "camera", "port", "run.progress", "run.wandb")
     run_length: ClassVar[tuple[str, str, str]] = ("episodes", "episodes", "episodes.csv")
 
     def __post_init__(self):

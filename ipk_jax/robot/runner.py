@@ -363,7 +363,7 @@ def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult
             other, _ = checkpoint.restore(pathlib.Path(cmd.init_from) / CHECKPOINTS, state)
             state = state.replace(agent=other.agent, env_steps=other.env_steps)
         loop.state = state
-        logger = MetricsLogger(run.path, name="episodes", resume=cmd.resume is not None,
+        logger = MetricsLogger(run.path, name="episodes", resume=cmd.resume is not None, wandb=cmd.run.wandb,
                                resume_step=int(state.env_steps) if cmd.resume is not None else None)
         loop.logger = logger
         if cmd.run.progress:
