@@ -184,10 +184,11 @@ def read_prior(path: str | os.PathLike, motors: int = 4) -> np.ndarray:
 def prior_table(run: RunDir, prior, calibrate, resume: bool = False, init_from=None, progress: bool = True,
                 **source) -> tuple[np.ndarray, Any]:
     """The run's prior table and its `Calibration` (None where none ran): read back from the run's
-    own prior.json on resume, else read from `prior.table` or `init_from`'s run (and copied into
-    the run), else measured by `calibrate()` and written to prior.json with `source`."""
+    own prior.json on resume, else read from `prior.table` or `init_from`'s run where it has one (and
+    copied into the run), else measured by `calibrate()` and written to prior.json with `source`."""
     own = run.path / PRIOR
-    given = prior.table or (pathlib.Path(init_from) / PRIOR if init_from else None)
+    theirs = pathlib.Path(init_from) / PRIOR if init_from else None
+    given = prior.table or (theirs if theirs is not None and theirs.exists() else None)  # a sac run may have none
     if resume and own.exists():
         return read_prior(own), None
     if given is not None:

@@ -387,6 +387,49 @@ def test_basic_real_run_returns_to_zero_between_episodes_and_resumes(tmp_path, e
     assert json.loads((run2 / "prior.json").read_text())["table"] == TABLE
 
 
+def sim_run_config(path, **changes):
+    """A simulator run directory as `train sim` leaves it, for --init-from (its config only)."""
+    from ipk_jax.commands import SimCommand
+    from ipk_jax.rundir import to_jsonable
+
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps(to_jsonable(dataclasses.replace(SimCommand(), **changes))))
+    return path
+
+
+def test_init_from_a_simulator_run_with_other_settings_is_refused_before_anything_is_written(tmp_path, capsys):
+    from ipk_jax.agents.sac.equations import SACConfig
+
+    sim = sim_run_config(tmp_path / "sim", algo="sac", sac=SACConfig(hidden=(32, 32)))
+    for cmd, message in ((real_cmd(tmp_path, algo="ipk", init_from=sim), "a run of --algo sac, this one is --algo ipk"),
+                         (real_cmd(tmp_path, algo="sac", init_from=sim), "sac.hidden ([32, 32] there, [256, 256] here)")):
+        with pytest.raises(SystemExit) as stop:
+            run_real(cmd)
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and message in err, err
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow  # a simulator training run, then a robot run on the simulated rig
+def test_a_real_run_starts_from_a_simulator_runs_learned_state(tmp_path, env, table_file):
+    from ipk_jax.agents.sac.agent import SACAlgoConfig
+    from ipk_jax.agents.sac.equations import SACConfig
+    from ipk_jax.train import main
+    from test_cli import TINY_SAC
+
+    main(["sim", "--algo", "sac", *TINY_SAC, "--train.epochs", "1", "--run.dir", str(tmp_path / "sim"),
+          "--run.no-progress"])
+    sim_steps = checkpoint.read_metadata(tmp_path / "sim" / CHECKPOINTS)["env_steps"]
+    cmd = real_cmd(tmp_path, table_file, episodes=1, task_length=8, algo="sac", init_from=tmp_path / "sim",
+                   sac=SACConfig(hidden=(32, 32), batch_size=16),
+                   sac_algo=SACAlgoConfig(replay_capacity=256, initial_exploration=8, learning_starts=8,
+                                          updates_per_step=2))
+    run = run_real(cmd, sim_env=env)
+    rows = read_csv_rows(run / "episodes.csv")
+    assert rows[0]["env_steps"] == sim_steps + rows[0]["task_length"]  # the simulator's steps carried on
+    assert rows[0]["update_steps"] > 0  # past learning_starts from the first step: the buffer came too
+
+
 def test_sac_real_run(tmp_path, env, table_file):
     from ipk_jax.agents.sac.equations import SACConfig
     from ipk_jax.agents.sac.agent import SACAlgoConfig

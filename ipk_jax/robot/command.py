@@ -72,8 +72,9 @@ class RealCommand:
     only --camera, --port, --episodes (default: the saved count), --run.progress and --run.wandb may be given;
     a flag that would change any other saved setting is refused."""
     init_from: pathlib.Path | None = None
-    """Start a new run from the learned state (networks, buffers, env steps) and the prior of
-    this run directory, e.g. Mode II (--env.mode distance) from a Mode I run, as the paper did."""
+    """Start a new run from the learned state (networks, buffers, G_bas's accuracy estimate, env
+    steps) and the prior of this run directory: a real run (e.g. Mode II from a Mode I run, as
+    the paper did) or a simulator run (`train sim`, same --algo and learner settings)."""
 
     resume_safe: ClassVar[tuple[str, ...]] = ("episodes", "camera", "port", "run.progress", "run.wandb")
     run_length: ClassVar[tuple[str, str, str]] = ("episodes", "episodes", "episodes.csv")

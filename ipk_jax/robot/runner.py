@@ -360,7 +360,7 @@ def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult
         if cmd.resume is not None:
             state, _ = checkpoint.restore(run.path / CHECKPOINTS, state)
         elif cmd.init_from is not None:
-            other, _ = checkpoint.restore(pathlib.Path(cmd.init_from) / CHECKPOINTS, state)
+            other, _ = checkpoint.restore(pathlib.Path(cmd.init_from) / CHECKPOINTS, init_template(cmd, state, table))
             state = state.replace(agent=other.agent, env_steps=other.env_steps)
         loop.state = state
         logger = MetricsLogger(run.path, name="episodes", resume=cmd.resume is not None, wandb=cmd.run.wandb,
@@ -400,6 +400,58 @@ def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult
             logger.close()
 
 
+# the configs that shape each algorithm's learned state
+LEARNER_SECTIONS = {"basic": (), "sac": ("sac", "sac_algo"), "mbpo": ("sac", "sac_algo", "ensemble", "mbpo"),
+                    "ipk": ("sac", "sac_algo", "ensemble", "mbpo", "ipk")}
+
+
+def init_source(cmd: RealCommand):
+    """The command of `cmd.init_from`'s run (a real or a simulator run), or None without it.
+    ValueError where that run cannot seed this one: another algorithm, or learner settings whose
+    state would not fit (each differing setting named)."""
+    if cmd.init_from is None:
+        return None
+    import warnings
+
+    from ipk_jax.agents.registry import SettingsWarning, derive
+    from ipk_jax.commands import SimCommand
+    from ipk_jax.resume import saved_command
+    from ipk_jax.rundir import flat_settings, to_jsonable
+
+    path = pathlib.Path(cmd.init_from)
+    _, source = saved_command(path, {"real": RealCommand, "sim": SimCommand})
+    if source.algo != cmd.algo:
+        raise ValueError(f"--init-from {path}: a run of --algo {source.algo}, this one is --algo {cmd.algo}")
+    with warnings.catch_warnings():  # derive's settings warnings were given when the command was made
+        warnings.simplefilter("ignore", SettingsWarning)
+        mine, theirs = derive(cmd), derive(source)
+    differ = [f"{section}.{name} ({value} there, {flat_settings(to_jsonable(getattr(mine, section))).get(name)} here)"
+              for section in LEARNER_SECTIONS[cmd.algo]
+              for name, value in flat_settings(to_jsonable(getattr(theirs, section))).items()
+              if flat_settings(to_jsonable(getattr(mine, section))).get(name) != value]
+    if differ:
+        raise ValueError(f"--init-from {path}: its learned state does not fit these settings; give the same "
+                         f"values as that run: " + "; ".join(differ))
+    return source
+
+
+def init_template(cmd: RealCommand, state, table):
+    """The structure `cmd.init_from`'s checkpoints restore into: this run's state for a real run; a
+    simulator run's trainer state (its agent is what this run takes) for a simulator run."""
+    source = init_source(cmd)
+    if isinstance(source, RealCommand):
+        return state
+    import jax
+
+    from ipk_jax.agents.registry import make_algo
+    from ipk_jax.envs import ContinuumEnv
+    from ipk_jax.loops.sim import Trainer
+
+    env = ContinuumEnv(source.env)
+    trainer = Trainer(env, make_algo(source, env.obs_size, env.action_size, table), source.train)
+    return jax.eval_shape(trainer.init, jax.random.key(0))
+
+
 def run_real(cmd: RealCommand, sim_env=None, setup: Callable[[Backends], None] | None = None) -> pathlib.Path:
     """`python -m ipk_jax.train real`: open the camera and the motor controller (or the
     simulated ones), run the session, and exit with a clear message on a fault (exit code 4,
@@ -410,6 +462,7 @@ def run_real(cmd: RealCommand, sim_env=None, setup: Callable[[Backends], None] |
     try:
         # a command built in code states its camera, port and episode count (the total to reach)
         cmd = resumed_command(cmd, None, {"real": RealCommand}, stated=("camera", "port", "episodes"))
+        init_source(cmd)  # a bad --init-from stops here, before the run directory is made
         run_dir = command_run_dir(cmd, f"real-{cmd.algo}-{cmd.env.mode}")  # before the hardware is touched
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr, flush=True)
