@@ -4,8 +4,8 @@
                                          [--standard experiments/results/standard_sac]
 
 Reads <ours>/<mode>/sac/seed*.csv (experiments/compare.py) and <standard>/<mode>/seed*.csv
-(experiments/standard_sac.py) and writes <standard>/against_<mode>.png (evaluation and training
-return against env steps: every seed's raw curve, mean and 95% CI) and <standard>/against.md (the
+(experiments/standard_sac.py) and writes <standard>/against_<mode>_<y>.pdf/.png (evaluation and
+training return against env steps: every seed's raw curve, mean and bootstrap 95% band) and <standard>/against.md (the
 per-epoch means over the epochs both have).
 """
 from __future__ import annotations
@@ -15,7 +15,8 @@ import pathlib
 
 import numpy as np
 
-from ipk_jax.rundir import atomic_write_text, mean_spread, plot_mean_spread
+from ipk_jax.plot import LABELS, figure
+from ipk_jax.rundir import atomic_write_text, mean_spread
 
 MODES = {"tracking": "Mode I", "distance": "Mode II"}
 
@@ -32,8 +33,8 @@ def main():
         if not all(runs.values()):
             continue
         for y in ("eval_return", "train_return"):
-            plot_mean_spread(runs, args.standard / f"against_{mode}_{y}.png", x="env_steps", y=y, band="ci95",
-                             show_runs=True, title=f"{y}: ipk-jax SAC vs Stable-Baselines3 SAC ({label})")
+            figure([(name, paths, y) for name, paths in runs.items()], args.standard / f"against_{mode}_{y}",
+                   LABELS[y], title=f"ipk-jax SAC vs Stable-Baselines3 SAC ({label})", raw=True)
             stats = {name: mean_spread(paths, "epoch", y) for name, paths in runs.items()}
             epochs = sorted(set(stats["ipk-jax sac"]["x"]) & set(stats["SB3 SAC"]["x"]))
             lines += [f"{label}, {y}, mean over seeds (min to max):", "", "| epoch | " +
