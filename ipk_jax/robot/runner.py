@@ -425,10 +425,11 @@ def init_source(cmd: RealCommand):
     with warnings.catch_warnings():  # derive's settings warnings were given when the command was made
         warnings.simplefilter("ignore", SettingsWarning)
         mine, theirs = derive(cmd), derive(source)
-    differ = [f"{section}.{name} ({value} there, {flat_settings(to_jsonable(getattr(mine, section))).get(name)} here)"
-              for section in LEARNER_SECTIONS[cmd.algo]
-              for name, value in flat_settings(to_jsonable(getattr(theirs, section))).items()
-              if flat_settings(to_jsonable(getattr(mine, section))).get(name) != value]
+    differ = []
+    for section in LEARNER_SECTIONS[cmd.algo]:
+        here, there = (flat_settings(to_jsonable(getattr(c, section))) for c in (mine, theirs))
+        differ += [f"{section}.{name} ({value} there, {here.get(name)} here)"
+                   for name, value in there.items() if here.get(name) != value]
     if differ:
         raise ValueError(f"--init-from {path}: its learned state does not fit these settings; give the same "
                          f"values as that run: " + "; ".join(differ))
