@@ -1,6 +1,7 @@
 """Envs stepped from Python: the host trainer (any algorithm on a gymnasium env, with the same
-jitted act and observe functions as the simulator trainer), episodes of a fixed policy on the
-simulator (the basic controller's runs), and the prior's calibration on the simulator."""
+jitted act and observe functions as the simulator trainer), the one episode loop (`run_episode`:
+gymnasium episodes, episodes of a fixed policy on the simulator such as the basic controller's
+runs, PILCO's episodes), and the prior's calibration on the simulator."""
 from __future__ import annotations
 
 import dataclasses
@@ -167,21 +168,29 @@ class HostTrainer:
                 "eval_task_length": float(np.mean(lengths))}
 
 
-def gym_episode(env: gymnasium.Env, act: Callable[[np.ndarray, int], np.ndarray], seed: int,
+def run_episode(reset: Callable[[], Any], step: Callable[[Any], tuple], act: Callable[[Any, int], Any],
                 max_steps: int | None = None, on_step: Callable[[int, float, float], None] | None = None):
-    """One episode of `act(obs, step) -> env action` on a gymnasium env reset with `seed`, up to
-    `max_steps` (None: until it ends); `on_step(step, reward, return so far)` after every step.
-    Returns (return, steps, outcome: "terminated", "truncated" or "stopped")."""
-    obs, _ = env.reset(seed=seed)
-    total, steps, outcome = 0.0, 0, "stopped"
+    """The one episode loop of every env stepped from the host, so that episodes end and count
+    alike everywhere: `reset() -> obs`, then `act(obs, step) -> action` and `step(action) ->
+    (obs, reward, terminated, truncated, info)` (gymnasium's order) until the episode ends or
+    `max_steps` steps are done (None: no limit); `on_step(steps, reward, return so far)` after every
+    step. Returns (return, steps, outcome: "terminated", "truncated" or "stopped", the last info)."""
+    obs, total, steps, outcome, info = reset(), 0.0, 0, "stopped", None
     while outcome == "stopped" and steps != max_steps:
-        obs, reward, terminated, truncated, _ = env.step(act(obs, steps))
+        obs, reward, terminated, truncated, info = step(act(obs, steps))
         total += float(reward)
         steps += 1
         outcome = "terminated" if terminated else "truncated" if truncated else outcome
         if on_step is not None:
             on_step(steps, float(reward), total)
-    return total, steps, outcome
+    return total, steps, outcome, info
+
+
+def gym_episode(env: gymnasium.Env, act: Callable[[np.ndarray, int], np.ndarray], seed: int,
+                max_steps: int | None = None, on_step: Callable[[int, float, float], None] | None = None):
+    """`run_episode` of `act(obs, step) -> env action` on a gymnasium env reset with `seed`.
+    Returns (return, steps, outcome)."""
+    return run_episode(lambda: env.reset(seed=seed)[0], env.step, act, max_steps, on_step)[:3]
 
 
 Policy = Callable[[jax.Array, jax.Array], jax.Array]  # (obs, key) -> action
@@ -208,33 +217,36 @@ class EnvRunner:
 
     def episode(self, key: jax.Array, index: int = 0, on_step: Callable[[], None] | None = None,
                 watch: Callable[[EnvState, float], None] | None = None, max_steps: int | None = None) -> EpisodeStats:
-        """One episode; `watch(state, reward)` sees every step's new state, `max_steps` cuts the
-        episode short (outcome "stopped")."""
+        """One `run_episode`; the policy's key is split off anew before every action.
+        `watch(state, reward)` sees every step's new state, `max_steps` cuts the episode short
+        (outcome "stopped"); an ended episode's outcome is the env's reason for it."""
         reset_key, key = jax.random.split(key)
-        state = self.env.jit_reset(reset_key)
-        total, steps = 0.0, 0
-        while True:
+        state = None
+
+        def reset():
+            nonlocal state
+            state = self.env.jit_reset(reset_key)
+            return state.obs
+
+        def act(obs, _):
+            nonlocal key
             key, sub = jax.random.split(key)
-            action = self.policy(state.obs, sub)
+            return self.policy(obs, sub)
+
+        def step(action):
+            nonlocal state
             state, _, reward, terminated, truncated, info = self.env.jit_step(state, action)
-            total += float(reward)
-            steps += 1
+            return state.obs, reward, terminated, truncated, info
+
+        def seen(steps, reward, total):
             if on_step is not None:
                 on_step()
             if watch is not None:
-                watch(state, float(reward))
-            if bool(terminated) or bool(truncated) or steps == max_steps:
-                break
-        if steps == max_steps and not (bool(terminated) or bool(truncated)):
-            outcome = "stopped"
-        elif bool(info["nonfinite"]):
-            outcome = "nonfinite"
-        elif bool(info["finished"]):
-            outcome = "finished"
-        elif bool(info["lost"]):
-            outcome = "lost"
-        else:
-            outcome = "truncated"
+                watch(state, reward)
+
+        total, steps, outcome, info = run_episode(reset, step, act, max_steps, seen)
+        if outcome != "stopped":
+            outcome = next((name for name in ("nonfinite", "finished", "lost") if bool(info[name])), "truncated")
         return EpisodeStats(index, total, steps, int(state.waypoint), outcome)
 
 

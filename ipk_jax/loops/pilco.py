@@ -35,14 +35,14 @@ import numpy as np
 from ipk_jax.agents.pilco.agent import GYM_PRESETS, Episode, PilcoAlgoConfig, PilcoLearner, PilcoState
 from ipk_jax.agents.pilco.equations import PilcoConfig
 from ipk_jax.loops.epochs import EpochRunner
-from ipk_jax.loops.host import make_gym_env, to_env_action
+from ipk_jax.loops.host import make_gym_env, run_episode, to_env_action
 
 
 class _PilcoDriver:
-    """The iteration logic and the episode loop shared by the simulator and the gymnasium drivers.
-    Subclasses provide `reset`, `step` (and `state_of` where the GP state is not the whole
-    observation), `sample_starts(key, n) -> (n, Ds)`, `episode_length` (env steps), `action_repeat`
-    and `learner`."""
+    """The iteration logic and the episodes (on `run_episode`) shared by the simulator and the
+    gymnasium drivers. Subclasses provide `reset`, `step` (and `state_of` where the GP state is not
+    the whole observation), `sample_starts(key, n) -> (n, Ds)`, `episode_length` (env steps),
+    `action_repeat` and `learner`."""
 
     learner: PilcoLearner
     episode_length: int
@@ -51,8 +51,8 @@ class _PilcoDriver:
         """Start an episode (on the env whose steps count, or on the evaluation copy); its first observation."""
         raise NotImplementedError
 
-    def step(self, u: np.ndarray) -> tuple[np.ndarray, float, bool, bool]:  # pragma: no cover
-        """One env step of the running episode: (obs, reward, terminated, truncated)."""
+    def step(self, u: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:  # pragma: no cover
+        """One env step of the running episode: (obs, reward, terminated, truncated, info)."""
         raise NotImplementedError
 
     def state_of(self, obs: np.ndarray) -> np.ndarray:
@@ -60,29 +60,31 @@ class _PilcoDriver:
         return np.asarray(obs, np.float64)
 
     def run_episode(self, policy, key: jax.Array, count: bool = True) -> Episode:
-        """One episode of `policy` (None: uniform actions), each PILCO action held for
+        """One `run_episode` of `policy` (None: uniform actions), each PILCO action held for
         `action_repeat` env steps; a last action cut short by the episode's end (not a termination)
         gives no model row."""
         reset_key, act_key = jax.random.split(key)
         rng = np.random.default_rng(_seed_of(act_key))
-        obs = self.reset(reset_key, count)
-        xs, us, xns, total, steps, done = [], [], [], 0.0, 0, False
-        while not done and steps < self.episode_length:
-            x = self.state_of(obs)
-            u = self._act(policy, x, rng)
-            full = True
-            for i in range(self.action_repeat):
-                obs, reward, terminated, truncated = self.step(u)
-                total += float(reward)
-                steps += 1
-                if terminated or truncated or steps >= self.episode_length:
-                    done = True
-                    full = i == self.action_repeat - 1 or terminated
-                    break
-            if full:
+        xs, us, xns = [], [], []
+        x = u = ends_hold = None  # the PILCO step's state and action; whether the next env step is its last
+
+        def act(obs, t):
+            nonlocal x, u, ends_hold
+            if t % self.action_repeat == 0:
+                x = self.state_of(obs)
+                u = self._act(policy, x, rng)
+            ends_hold = t % self.action_repeat == self.action_repeat - 1
+            return u
+
+        def step(action):
+            obs, reward, terminated, truncated, info = self.step(action)
+            if ends_hold or terminated:  # a fully held action, or one the env ended: a model row
                 xs.append(x)
                 us.append(u)
                 xns.append(self.state_of(obs))
+            return obs, reward, terminated, truncated, info
+
+        total, steps, _, _ = run_episode(lambda: self.reset(reset_key, count), step, act, self.episode_length)
         ds, du = self.learner.state_dim, self.learner.action_dim
         return Episode(
             x=np.asarray(xs, np.float64).reshape(-1, ds),
@@ -196,8 +198,8 @@ class SimPilco(_PilcoDriver):
         return np.asarray(self._env_state.obs)
 
     def step(self, u: np.ndarray):
-        self._env_state, obs, reward, terminated, truncated, _ = self.env.jit_step(self._env_state, jnp.asarray(u))
-        return np.asarray(obs), reward, bool(terminated), bool(truncated)
+        self._env_state, obs, reward, terminated, truncated, info = self.env.jit_step(self._env_state, jnp.asarray(u))
+        return np.asarray(obs), reward, bool(terminated), bool(truncated), info
 
     def state_of(self, obs: np.ndarray) -> np.ndarray:
         return np.asarray(obs, np.float64)[self.dims]
@@ -249,8 +251,7 @@ class GymPilco(_PilcoDriver):
         return self._running.reset(seed=_seed_of(key))[0]
 
     def step(self, u: np.ndarray):
-        obs, reward, terminated, truncated, _ = self._running.step(self.to_env_action(u))
-        return obs, reward, terminated, truncated
+        return self._running.step(self.to_env_action(u))
 
 
 def per_epoch(iterations: list[dict], steps_per_epoch: int, epochs: int) -> list[dict]:
