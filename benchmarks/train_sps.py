@@ -3,17 +3,26 @@ and rollouts included), for one configuration and for vmapped sweeps of many, on
 JAX device. Prints each sweep's cost over one run; the ratios are measured in the same process.
 
   python benchmarks/train_sps.py [--sweep 16 64] [--steps 500] [--updates 20] [--chunk 0] [--out train_sps.json]
+                                 [--profile DIR]
 
 The sweeps are built as `python -m ipk_jax.sweep` builds them (`ipk_jax.sweep.sweep_programs`):
 on the CPU a `lax.map` over vmapped chunks (see that module), elsewhere one vmap. Every row is
 written to --out as soon as it is measured. The timed epoch is the second one: the first includes
 the basic controller's exploration (--explore steps, no updates) and is excluded with the compile.
+
+With --profile DIR each row runs one more epoch, traced (`jax.profiler`, a Perfetto trace per row
+under DIR), and gets the device's busy fraction (the union of its ops' spans over that epoch's
+wall time) and its top ops by total time, printed too: what a sweep spends its time on, and how
+much of the epoch the device sits idle waiting on the host.
 """
 from __future__ import annotations
 
 import argparse
+import collections
+import gzip
 import json
 import os
+import pathlib
 import platform
 import time
 
@@ -52,7 +61,7 @@ def make_trainer(args) -> Trainer:
     return Trainer(env, make_algo(cmd, env.obs_size, env.action_size, TABLE), cmd.train)
 
 
-def time_epochs(init, epoch, args_init) -> dict:
+def time_epochs(init, epoch, args_init, trace_dir: pathlib.Path | None = None) -> dict:
     t0 = time.perf_counter()
     state = init(*args_init)
     state, m = epoch(state)  # compile + exploration epoch
@@ -61,8 +70,43 @@ def time_epochs(init, epoch, args_init) -> dict:
     t0 = time.perf_counter()
     state, m = epoch(state)
     jax.block_until_ready(m)
-    return {"first_epoch_s": first, "timed_epoch_s": time.perf_counter() - t0,
-            "updates_in_timed_epoch": float(np.mean(np.asarray(m["update_steps"])))}
+    row = {"first_epoch_s": first, "timed_epoch_s": time.perf_counter() - t0,
+           "updates_in_timed_epoch": float(np.mean(np.asarray(m["update_steps"])))}
+    if trace_dir is not None:  # one more epoch, traced (the profiler's overhead stays out of the timing)
+        jax.profiler.start_trace(trace_dir, create_perfetto_trace=True)
+        t0 = time.perf_counter()
+        jax.block_until_ready(epoch(state))
+        traced = time.perf_counter() - t0
+        jax.profiler.stop_trace()
+        row.update(traced_epoch_s=traced, **trace_summary(trace_dir, traced))
+    return row
+
+
+def trace_summary(trace_dir: pathlib.Path, wall_s: float, top: int = 12) -> dict:
+    """The device's busy fraction and top ops (total seconds, calls) from the Perfetto trace in
+    `trace_dir`: the kernels on the lanes of the processes named after an accelerator
+    (/device:GPU:0, ...: its "Stream" lanes, else all but "XLA Modules", which spans whole
+    programs). A CPU trace has no such lanes: its top spans are the host's and there is no busy
+    fraction."""
+    path = max(trace_dir.rglob("perfetto_trace.json.gz"), key=os.path.getmtime)
+    with gzip.open(path, "rt") as f:
+        events = json.load(f)["traceEvents"]
+    meta = [e for e in events if e.get("ph") == "M"]
+    device = {e["pid"] for e in meta if e.get("name") == "process_name"
+              and "/device:" in e["args"]["name"] and "CPU" not in e["args"]["name"]}
+    lanes = {(e["pid"], e["tid"]): e["args"]["name"] for e in meta if e.get("name") == "thread_name" and e["pid"] in device}
+    streams = {k for k, n in lanes.items() if n.startswith("Stream")} or {k for k, n in lanes.items() if n != "XLA Modules"}
+    spans = [e for e in events if e.get("ph") == "X" and "dur" in e and (not device or (e["pid"], e["tid"]) in streams)]
+    totals, calls = collections.Counter(), collections.Counter()
+    for e in spans:
+        totals[e["name"]] += e["dur"] * 1e-6
+        calls[e["name"]] += 1
+    busy, end = 0.0, -1.0  # union of the spans, in µs
+    for start, stop in sorted((e["ts"], e["ts"] + e["dur"]) for e in spans):
+        busy += max(0.0, stop - max(start, end))
+        end = max(end, stop)
+    return {"trace": str(path), "device_busy_fraction": busy * 1e-6 / wall_s if device else None,
+            "top_ops": [{"op": n, "seconds": s, "calls": calls[n]} for n, s in totals.most_common(top)]}
 
 
 def main():
@@ -77,6 +121,8 @@ def main():
     p.add_argument("--chunk", type=int, default=0,
                    help="configurations per vmapped chunk (0: all on a GPU, the inline-Cholesky limit on the CPU)")
     p.add_argument("--out", default="train_sps.json")
+    p.add_argument("--profile", type=pathlib.Path, default=None,
+                   help="trace each row's timed epoch into this folder and summarise its top ops")
     args = p.parse_args()
     if args.model_freq < 1 or args.steps % args.model_freq:  # else the timed epoch may train no model
         p.error(f"--model-freq must be a divisor of --steps ({args.steps}), got {args.model_freq}")
@@ -98,11 +144,17 @@ def main():
         print(f"{row['configs']} configuration(s): epoch {row['timed_epoch_s']:.2f} s, first epoch (compile) "
               f"{row['first_epoch_s']:.1f} s" + (f", {row['cost_vs_one']:.2f}x one run" if len(rows) > 1 else ""),
               flush=True)
+        if "top_ops" in row:
+            busy = row["device_busy_fraction"]
+            print(f"  device busy {busy:.0%} of the epoch" if busy is not None else "  (no device lanes in the trace)")
+            for op in row["top_ops"]:
+                print(f"  {op['seconds']:8.3f} s {op['calls']:8d} calls  {op['op'][:100]}")
         with open(args.out, "w") as f:  # every row as soon as it is measured
-            json.dump({"meta": meta, "rows": rows}, f, indent=2)
+            json.dump({"meta": meta, "rows": rows}, f, indent=2, default=str)
 
     base = ZetaParams.from_config(trainer.algo.config.zeta)
-    record(dict(time_epochs(jax.jit(trainer.init), jax.jit(trainer.epoch), (jax.random.key(0),)), configs=1))
+    trace = (lambda name: args.profile / name) if args.profile else (lambda name: None)
+    record(dict(time_epochs(jax.jit(trainer.init), jax.jit(trainer.epoch), (jax.random.key(0),), trace("x1")), configs=1))
     nv, num_envs = trainer.env.mjx_model.nv, trainer.config.num_envs
     for n in args.sweep:
         layout = layout_for(n, devices, args.chunk, nv, num_envs)
@@ -112,7 +164,8 @@ def main():
             d0=jnp.linspace(-3.0, -1.0, layout.rows))
         print(f"sweep of {n}: {layout.chunks} chunk(s) of {layout.width} ({layout.rows - n} padding)", flush=True)
         args_init = jax.device_put(layout.grid((keys, params)), sharding)
-        record(dict(time_epochs(init, epoch, args_init), configs=n, chunks=layout.chunks, width=layout.width))
+        record(dict(time_epochs(init, epoch, args_init, trace(f"x{n}")), configs=n, chunks=layout.chunks,
+                    width=layout.width))
 
     print(f"\ndevice: {device} x{len(devices)}   epoch: {args.steps} env steps, G={args.updates}, "
           f"model training every {args.model_freq} steps")
