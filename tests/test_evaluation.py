@@ -61,6 +61,10 @@ def test_ipk_evaluation_reports_the_fused_controller_and_the_actor_alone():
     np.testing.assert_allclose(float(metrics["eval_actor_mc_return0"]), np.mean([r[1] for r in runs]), rtol=1e-4, atol=1e-4)
     q0 = algo.q_value(ts.agent, starts.obs, jnp.stack([r[2] for r in runs]))
     np.testing.assert_allclose(float(metrics["eval_actor_q0"]), float(jnp.mean(q0)), rtol=1e-4, atol=1e-5)
+    # the policies step as one batch: the fused controller's episodes are those it runs alone
+    fused_key = jax.random.fold_in(jax.random.split(key)[1], 0)
+    alone = jax.jit(lambda: trainer._eval_episodes(ts, starts, [algo.eval_act], [fused_key], gamma))()
+    np.testing.assert_allclose(float(metrics["eval_return"]), float(jnp.mean(alone[0])), rtol=1e-5, atol=1e-5)
     # at ζ_bas = 1 the fused controller is G_bas: it differs from the untrained actor
     assert float(ts.agent.zeta.zeta) == 1.0
     assert abs(float(metrics["eval_return"]) - float(metrics["eval_actor_return"])) > 1e-3
@@ -71,10 +75,10 @@ def test_each_evaluation_episode_draws_its_own_keys():
     env = trainer.env
     same = jax.vmap(env.reset)(jnp.stack([jax.random.key(3)] * 4))  # four identical start states
     ts = trainer.init(jax.random.key(0))
-    ret, *_ = jax.jit(lambda k: trainer._eval_episodes(ts, same, trainer.algo.eval_act, k, 1.0))(jax.random.key(0))
+    ret, *_ = jax.jit(lambda k: trainer._eval_episodes(ts, same, [trainer.algo.eval_act], [k], 1.0))(jax.random.key(0))
     # the basic controller picks one of two motors per axis at random (responses 3 and 6): with a
     # fresh key per episode and step, identical starts give different episodes
-    assert len(np.unique(np.round(np.asarray(ret), 4))) > 1
+    assert len(np.unique(np.round(np.asarray(ret[0]), 4))) > 1
 
 
 def test_training_return_leaves_out_episodes_begun_during_exploration():

@@ -164,43 +164,51 @@ class Trainer:
         alone) runs from the same start states; a random draw inside a deterministic policy (the
         basic controller's motor choice) gets a fresh key per episode and step. Where the algorithm
         has critics, `eval_q0` is min_i Q_i at each episode's first state and action and
-        `eval_mc_return0` the discounted return that followed, so over-estimation shows.
+        `eval_mc_return0` the discounted return that followed, so over-estimation shows. The
+        policies' episodes step as one batch, so the program holds one env step, not one a policy.
         """
         n = self.config.eval_episodes
         reset_key, policy_key = jax.random.split(key)
         starts = jax.vmap(self.env.reset)(jax.random.split(reset_key, n))
         policies = getattr(self.algo, "eval_policies", {"": self.algo.eval_act})
         gamma = self.algo.sac_config.gamma if hasattr(self.algo, "q_value") else 1.0
+        keys = [jax.random.fold_in(policy_key, index) for index in range(len(policies))]
+        ret, length, waypoints, discounted, q0 = self._eval_episodes(ts, starts, list(policies.values()), keys, gamma)
         metrics = {}
-        for index, (prefix, policy) in enumerate(policies.items()):
-            ret, length, waypoints, discounted, q0 = self._eval_episodes(
-                ts, starts, policy, jax.random.fold_in(policy_key, index), gamma)
+        for index, prefix in enumerate(policies):
             metrics.update({
-                f"eval_{prefix}return": jnp.mean(ret),
-                f"eval_{prefix}return_std": jnp.std(ret),
-                f"eval_{prefix}task_length": jnp.mean(length),
-                f"eval_{prefix}waypoints": jnp.mean(waypoints),
+                f"eval_{prefix}return": jnp.mean(ret[index]),
+                f"eval_{prefix}return_std": jnp.std(ret[index]),
+                f"eval_{prefix}task_length": jnp.mean(length[index]),
+                f"eval_{prefix}waypoints": jnp.mean(waypoints[index]),
             })
             if q0 is not None:
-                metrics[f"eval_{prefix}q0"] = jnp.mean(q0)
-                metrics[f"eval_{prefix}mc_return0"] = jnp.mean(discounted)
+                metrics[f"eval_{prefix}q0"] = jnp.mean(q0[index])
+                metrics[f"eval_{prefix}mc_return0"] = jnp.mean(discounted[index])
         return metrics
 
-    def _eval_episodes(self, ts: TrainState, states, policy, key, gamma):
-        n = states.obs.shape[0]
-        episode_keys = jax.random.split(key, n)
+    def _eval_episodes(self, ts: TrainState, starts, policies: list, keys: list, gamma):
+        """Episodes of every policy from the same `starts` (n envs), stepped as one batch of
+        len(policies) x n; returns (return, length, waypoints, discounted return, Q at the start),
+        each (len(policies), n)."""
+        p, n = len(policies), starts.obs.shape[0]
+        episode_keys = [jax.random.split(k, n) for k in keys]
 
-        def act(states, t):
-            step_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(episode_keys, t)
-            # One key per episode: the policy sees a batch of one row per call.
-            return jax.vmap(lambda o, k: policy(ts.agent, o[None], k)[0])(states.obs, step_keys)
+        def act(obs, t):  # obs: (p * n, obs_size), policy i's episodes in rows i*n .. (i+1)*n
+            actions = []
+            for i, policy in enumerate(policies):
+                step_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(episode_keys[i], t)
+                # One key per episode: the policy sees a batch of one row per call.
+                actions.append(jax.vmap(lambda o, k: policy(ts.agent, o[None], k)[0])(obs[i * n:(i + 1) * n], step_keys))
+            return jnp.concatenate(actions)
 
-        first_action = act(states, 0)
-        q0 = self.algo.q_value(ts.agent, states.obs, first_action) if hasattr(self.algo, "q_value") else None
+        states = jax.tree.map(lambda x: jnp.concatenate([x] * p), starts)
+        first_action = act(states.obs, 0)
+        q0 = self.algo.q_value(ts.agent, states.obs, first_action).reshape(p, n) if hasattr(self.algo, "q_value") else None
 
         def body(carry, t):
             states, alive, ret, length, waypoints, discounted = carry
-            action = act(states, t)
+            action = act(states.obs, t)
             states, _, reward, terminated, truncated, info = jax.vmap(self.env.step)(states, action)
             ret = ret + jnp.where(alive, reward, 0.0)
             discounted = discounted + jnp.where(alive, gamma**t * reward, 0.0)
@@ -209,8 +217,8 @@ class Trainer:
             alive = alive & ~(terminated | truncated)
             return (states, alive, ret, length, waypoints, discounted), None
 
-        zeros = jnp.zeros(n)
-        init = (states, jnp.ones(n, bool), zeros, jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.int32), zeros)
+        zeros = jnp.zeros(p * n)
+        init = (states, jnp.ones(p * n, bool), zeros, jnp.zeros(p * n, jnp.int32), jnp.zeros(p * n, jnp.int32), zeros)
         steps = jnp.arange(self.env.config.task_length)
         (_, _, ret, length, waypoints, discounted), _ = jax.lax.scan(body, init, steps)
-        return ret, length, waypoints, discounted, q0
+        return tuple(x.reshape(p, n) for x in (ret, length, waypoints, discounted)) + (q0,)
