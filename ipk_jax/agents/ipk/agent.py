@@ -337,27 +337,29 @@ class IPKAlgo:
             train_model, fit, lambda args: args, (state.model, state.model_buffer, state.model_metrics)
         )
 
-        # SAC on ζ-weighted env batches mixed with model rollouts.
-        share = ipk_lib.mbpo_share(zeta.zeta, self.config.zeta.sampling_rule, self.config.zeta.share_min,
-                                   self.config.zeta.share_max)
-
-        sample = lambda k: self.sample_batch(env_buffer, model_buffer, k, share)[0]
-
-        penalty = None
-        if self.config.kl_mode == "update":
-            learn_state = state.replace(mu_hat=mu_hat, sigma2_hat=sigma2_hat)
-
-            def kl_of(actor_params, obs):
-                mu_gau, std_gau = sac_lib.actor_gaussian(self.base.sac, actor_params, obs)
-                return self.prior_kl(learn_state, obs, mu_gau, std_gau**2)
-
-            penalty = sac_lib.PolicyPenalty(kl_of, zeta.zeta, state.zeta_params.d0)
+        new = state.replace(env_buffer=env_buffer, model_buffer=model_buffer, model=model,
+                            model_metrics=model_metrics, zeta=zeta, mu_hat=mu_hat, sigma2_hat=sigma2_hat)
+        sample, penalty, share = self.sac_inputs(new)
         ready = (model_buffer.size > 0) & (env_steps >= self.sac_algo.learning_starts)
         sac_state, metrics = self.base.learn(state.sac, sample, learn_key, ready, penalty)
         metrics = dict(metrics, kl=kl_mean, zeta_bas=zeta.zeta, mbpo_share=share)
-        new = state.replace(sac=sac_state, env_buffer=env_buffer, model_buffer=model_buffer, model=model,
-                            model_metrics=model_metrics, zeta=zeta, mu_hat=mu_hat, sigma2_hat=sigma2_hat)
-        return new, metrics
+        return new.replace(sac=sac_state), metrics
+
+    def sac_inputs(self, state: IPKState):
+        """(sample_fn, penalty, MBPO share) of the SAC updates at `state`: ζ-weighted env batches
+        mixed with model rows, and the update-time KL to the prior in policy improvement (None
+        with kl_mode "stored")."""
+        share = ipk_lib.mbpo_share(state.zeta.zeta, self.config.zeta.sampling_rule, self.config.zeta.share_min,
+                                   self.config.zeta.share_max)
+        sample = lambda k: self.sample_batch(state.env_buffer, state.model_buffer, k, share)[0]
+        penalty = None
+        if self.config.kl_mode == "update":
+            def kl_of(actor_params, obs):
+                mu_gau, std_gau = sac_lib.actor_gaussian(self.base.sac, actor_params, obs)
+                return self.prior_kl(state, obs, mu_gau, std_gau**2)
+
+            penalty = sac_lib.PolicyPenalty(kl_of, state.zeta.zeta, state.zeta_params.d0)
+        return sample, penalty, share
 
     def summary(self, state: IPKState) -> dict:
         return dict(state.model_metrics, model_buffer_size=state.model_buffer.size, zeta_bas_end=state.zeta.zeta,

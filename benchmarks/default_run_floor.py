@@ -1,0 +1,100 @@
+"""The default `train sim` run against its SAC-update floor, on the default JAX device.
+
+  python benchmarks/default_run_floor.py [--out default_run_floor.json]
+
+The default run (IPK-MBPO, 10 epochs of 1000 env steps, G SAC updates per env step, 4 evaluation
+episodes an epoch) spends most of its time in SAC updates. In one process this builds its
+programs as `train sim` does, runs the first epoch (compile, the basic controller's exploration,
+the first learning steps), then times a full learning epoch, its evaluation, and the epoch's SAC
+updates alone: the same number of updates with the same batches (`IPKAlgo.sac_inputs`: ζ-weighted
+env rows and model rows, the update-time KL) in one jitted scan. The ratio (epoch + evaluation) /
+updates alone is what model training, rollouts, the env and evaluation add on top of the floor.
+The full run is estimated from the measured parts: every learning step at the timed epoch's rate
+plus every epoch's evaluation; calibration, compiles and the exploration steps before
+learning_starts (no updates) are left out (benchmarks/compile_times.py has the compiles).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+from ipk_jax import compile_cache
+
+compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ipk_jax.agents.registry import derive, make_algo  # noqa: E402
+from ipk_jax.commands import SimCommand  # noqa: E402
+from ipk_jax.envs import ContinuumEnv  # noqa: E402
+from ipk_jax.loops.sim import Trainer  # noqa: E402
+
+TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))  # the simulator's calibrated prior
+
+
+def timed(fn, *args):
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - t0
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="default_run_floor.json")
+    args = p.parse_args()
+
+    cmd = derive(SimCommand())
+    env = ContinuumEnv(cmd.env)
+    algo = make_algo(cmd, env.obs_size, env.action_size, TABLE)
+    trainer = Trainer(env, algo, cmd.train)
+    steps, g = cmd.train.steps_per_epoch, algo.sac_algo.updates_per_step
+
+    def updates_alone(agent, key):
+        """One epoch's SAC updates (steps x G), nothing else, from `agent`'s buffers."""
+        sample, penalty, _ = algo.sac_inputs(agent)
+        ready = jax.numpy.bool_(True)
+        return jax.lax.scan(lambda s, k: algo.base.learn(s, sample, k, ready, penalty), agent.sac,
+                            jax.random.split(key, steps))[0]
+
+    epoch, evaluate, floor = jax.jit(trainer.epoch), jax.jit(trainer.evaluate), jax.jit(updates_alone)
+    state = jax.jit(trainer.init)(jax.random.key(0))
+    (state, first), first_s = timed(epoch, state)  # compile + exploration + the first learning steps
+    (state, m), epoch_s = timed(epoch, state)
+    _, eval_first_s = timed(evaluate, state, jax.random.key(1))  # compile
+    _, eval_s = timed(evaluate, state, jax.random.key(2))
+    _, floor_first_s = timed(floor, state.agent, jax.random.key(3))  # compile
+    _, floor_s = timed(floor, state.agent, jax.random.key(4))
+    learning = cmd.train.epochs * steps - algo.sac_algo.learning_starts  # env steps that update
+    # the exploration steps before learning_starts (acting by the prior, no updates) are left out
+    run_s = learning * epoch_s / steps + cmd.train.epochs * eval_s
+    row = {
+        "updates_per_epoch": steps * g, "updates_in_timed_epoch_mean": float(np.asarray(m["update_steps"])),
+        "epoch_s": epoch_s, "eval_s": eval_s, "updates_alone_s": floor_s,
+        "updates_per_s_alone": steps * g / floor_s,
+        "epoch_plus_eval_vs_floor": (epoch_s + eval_s) / floor_s,
+        "epoch_vs_floor": epoch_s / floor_s,
+        "full_run_floor_s": learning * g / (steps * g / floor_s),
+        "full_run_estimate_s": run_s,
+        "first_epoch_s": first_s, "eval_first_call_s": eval_first_s, "updates_alone_first_call_s": floor_first_s,
+    }
+    meta = {"device": jax.devices()[0].device_kind, "platform": platform.platform(), "cpu_count": os.cpu_count(),
+            "jax": jax.__version__, "updates_per_step": g, "steps_per_epoch": steps, "epochs": cmd.train.epochs,
+            "eval_episodes": cmd.train.eval_episodes, "learning_starts": algo.sac_algo.learning_starts}
+    with open(args.out, "w") as f:
+        json.dump({"meta": meta, "rows": [row]}, f, indent=2)
+    print(f"device: {meta['device']}; one learning epoch: {steps} env steps, {steps * g} SAC updates")
+    print(f"  epoch {epoch_s:.1f} s + evaluation {eval_s:.1f} s; its SAC updates alone {floor_s:.1f} s "
+          f"({steps * g / floor_s:.0f} updates/s)")
+    print(f"  (epoch + evaluation) / updates alone = {row['epoch_plus_eval_vs_floor']:.2f}x "
+          f"(epoch alone {row['epoch_vs_floor']:.2f}x)")
+    print(f"  full default run, estimated without calibration and compiles: {run_s / 60:.1f} min against a "
+          f"floor of {row['full_run_floor_s'] / 60:.1f} min")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
