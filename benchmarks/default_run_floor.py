@@ -11,7 +11,9 @@ env rows and model rows, the update-time KL) in one jitted scan. The ratio (epoc
 updates alone is what model training, rollouts, the env and evaluation add on top of the floor.
 The full run is estimated from the measured parts: every learning step at the timed epoch's rate
 plus every epoch's evaluation; calibration, compiles and the exploration steps before
-learning_starts (no updates) are left out (benchmarks/compile_times.py has the compiles).
+learning_starts (no updates) are left out (benchmarks/compile_times.py has the compiles). The
+timed epoch is the second: the ensemble trains on every real row to convergence, so later epochs'
+model training costs more, and the estimate is a lower bound.
 """
 from __future__ import annotations
 
@@ -91,8 +93,8 @@ def main():
           f"({steps * g / floor_s:.0f} updates/s)")
     print(f"  (epoch + evaluation) / updates alone = {row['epoch_plus_eval_vs_floor']:.2f}x "
           f"(epoch alone {row['epoch_vs_floor']:.2f}x)")
-    print(f"  full default run, estimated without calibration and compiles: {run_s / 60:.1f} min against a "
-          f"floor of {row['full_run_floor_s'] / 60:.1f} min")
+    print(f"  full default run at the timed epoch's rate (a lower bound), without calibration and compiles: "
+          f"{run_s / 60:.1f} min against a floor of {row['full_run_floor_s'] / 60:.1f} min")
     print(f"wrote {args.out}")
 
 

@@ -48,6 +48,25 @@ def test_calibration_recovers_the_models_true_signs(env):
     assert np.all(np.abs(result.response).max(axis=1) > 0.5)  # every motor moved the image
 
 
+def test_calibration_steps_follow_the_mjx_env(env, reset, step):
+    """Calibration steps MuJoCo C (no MJX step to compile); its observations are the MJX env's
+    under the same actions, with the target held at the route's start."""
+    key = jax.random.key(0)
+    hold = jax.jit(lambda state: env.set_waypoint(state, 0))
+    c_reset, c_step = calibration_fns(env, key)
+    for motor in (0, 3):  # one motor of each section
+        state, c_obs = reset(key), c_reset()
+        np.testing.assert_allclose(c_obs[:2], np.asarray(state.obs[:2]), atol=1e-5)
+        action = np.zeros(4, np.float32)
+        action[motor] = 1.0
+        for _ in range(5):
+            state = hold(step(state, jnp.asarray(action))[0])
+            c_obs = c_step(action)
+            np.testing.assert_allclose(c_obs[:2], np.asarray(state.obs[:2]), rtol=1e-3, atol=1e-3)
+            np.testing.assert_allclose(c_obs[3:], np.asarray(state.obs[3:]), atol=1e-6)  # the set-points
+        assert np.abs(c_obs[:2]).max() > 0.05  # the image moved
+
+
 def test_direction_table_keeps_the_dominant_axes():
     table = direction_table(np.array([[0.1, -3.0], [2.0, 0.2], [-1.0, 1.0], [0.0, 0.0]]))
     np.testing.assert_array_equal(table, [[0, -1], [1, 0], [-1, 1], [0, 0]])

@@ -249,7 +249,11 @@ class ContinuumEnv:
     # -------------------------------------------------------------------------------- helpers
     def camera_pose(self, data: mjx.Data):
         """World position and rotation matrix of the tip camera for the data's current qpos."""
-        body_pos, body_mat = kinematics.body_pose(self._chain, data.qpos)
+        return self.camera_pose_at(data.qpos)
+
+    def camera_pose_at(self, qpos):
+        """World position and rotation matrix of the tip camera at joint positions `qpos`."""
+        body_pos, body_mat = kinematics.body_pose(self._chain, qpos)
         return body_pos + body_mat @ self._cam_local_pos, body_mat @ self._cam_local_mat
 
     def tip_position(self, data: mjx.Data):
@@ -262,7 +266,12 @@ class ContinuumEnv:
         return jnp.linalg.norm(target - cam_pos)
 
     def _observe(self, data, target, ref_distance) -> CameraReading:
-        cam_pos, cam_mat = self.camera_pose(data)
+        return self.observe_at(data.qpos, target, ref_distance)
+
+    def observe_at(self, qpos, target, ref_distance) -> CameraReading:
+        """What the tip camera reports of `target` at joint positions `qpos` (the observation's
+        w, l and h); also for host loops that step the model in MuJoCo C (the prior's calibration)."""
+        cam_pos, cam_mat = self.camera_pose_at(qpos)
         w, l, distance, visible = project(self.config.camera, cam_pos, cam_mat, target)
         # A real camera cannot report a target outside its image: clip to the image's extent.
         half_w, half_l = self.config.camera.half_extent

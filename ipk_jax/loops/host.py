@@ -252,19 +252,39 @@ class EnvRunner:
 
 def calibration_fns(env: ContinuumEnv, key: jax.Array):
     """Host callables `reset() -> obs` and `step(action) -> obs` for calibrating the prior on the
-    simulator. The target is held at the route's start (under the resting tip) instead of moving on
-    when centred, so the image moves only because the robot does."""
-    hold_target = jax.jit(lambda state: env.set_waypoint(state, 0))
-    holder = {}
+    simulator. They step the env's model in MuJoCo C with the env's control (set-point, tendon
+    targets, substeps), which MJX's step follows to 1e-5 on the tip, so calibrating compiles no
+    MJX step: the training run's programs are the only MJX programs it builds. The target stays
+    at the start of the route of `key` (under the resting tip) instead of moving on when centred,
+    so the image moves only because the robot does. Only obs[:2] (w, l) are read: h is 0."""
+    import mujoco
+
+    from ipk_jax.envs import model as robot_model
+
+    cfg, robot = env.config, env.robot
+    m = robot.mj_model
+    d = mujoco.MjData(m)
+    target = env.jit_reset(key).route[0]
+    image = jax.jit(lambda qpos: env.observe_at(qpos, target, 0.0))  # the env's own camera model
+    setpoint = np.zeros(env.action_size)
+
+    def observe():
+        seen = image(jnp.asarray(d.qpos, jnp.float32))
+        return np.array([float(seen.w), float(seen.l), 0.0, *setpoint], np.float32)
 
     def do_reset():
-        holder["state"] = env.jit_reset(key)
-        return np.asarray(holder["state"].obs)
+        mujoco.mj_resetData(m, d)
+        mujoco.mj_forward(m, d)
+        setpoint[:] = 0.0
+        return observe()
 
     def do_step(action):
-        state, *_ = env.jit_step(holder["state"], jnp.asarray(action, jnp.float32))
-        holder["state"] = hold_target(state)
-        return np.asarray(holder["state"].obs)
+        move = cfg.action_scale * np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+        setpoint[:] = np.clip(setpoint + move, -cfg.motor_travel, cfg.motor_travel)
+        d.ctrl[:] = np.asarray(robot_model.tendon_targets(robot, setpoint, cfg.motor_gain))
+        for _ in range(cfg.substeps):
+            mujoco.mj_step(m, d)
+        return observe()
 
     return do_reset, do_step
 
