@@ -8,7 +8,8 @@ programs as `train sim` does, runs the first epoch (compile, the basic controlle
 the first learning steps), then times a full learning epoch, its evaluation, and the epoch's SAC
 updates alone: the same number of updates with the same batches (`IPKAlgo.sac_inputs`: ζ-weighted
 env rows and model rows, the update-time KL) in one jitted scan. The ratio (epoch + evaluation) /
-updates alone is what model training, rollouts, the env and evaluation add on top of the floor.
+updates alone is what model training, rollouts, the env and evaluation add on top of the floor;
+the env's steps and one model training are also timed apart, on the state after the timed epoch.
 The full run is estimated from the measured parts: every learning step at the timed epoch's rate
 plus every epoch's evaluation; calibration, compiles and the exploration steps before
 learning_starts (no updates) are left out (benchmarks/compile_times.py has the compiles). The
@@ -30,6 +31,8 @@ compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ipk_jax.agents import ensemble  # noqa: E402
+from ipk_jax.agents.ipk.agent import real_part  # noqa: E402
 from ipk_jax.agents.registry import derive, make_algo  # noqa: E402
 from ipk_jax.commands import SimCommand  # noqa: E402
 from ipk_jax.envs import ContinuumEnv  # noqa: E402
@@ -62,6 +65,18 @@ def main():
         return jax.lax.scan(lambda s, k: algo.base.learn(s, sample, k, ready, penalty), agent.sac,
                             jax.random.split(key, steps))[0]
 
+    def env_alone(env_state):
+        """One epoch's env steps alone (zero actions)."""
+        step = jax.vmap(env.step_autoreset)
+        zeros = jax.numpy.zeros((cmd.train.num_envs, env.action_size))
+        return jax.lax.scan(lambda s, _: (step(s, zeros)[0], None), env_state, None, length=steps)[0]
+
+    def model_training(agent, key):
+        """One ensemble training on the real rows, as the epoch runs four times."""
+        data = real_part(agent.env_buffer.data)
+        inputs, targets = ensemble.make_inputs_targets(data.obs, data.action, data.reward, data.next_obs)
+        return ensemble.train(algo.ens_config, agent.model, inputs, targets, agent.env_buffer.size, key)
+
     epoch, evaluate, floor = jax.jit(trainer.epoch), jax.jit(trainer.evaluate), jax.jit(updates_alone)
     state = jax.jit(trainer.init)(jax.random.key(0))
     (state, first), first_s = timed(epoch, state)  # compile + exploration + the first learning steps
@@ -70,6 +85,10 @@ def main():
     _, eval_s = timed(evaluate, state, jax.random.key(2))
     _, floor_first_s = timed(floor, state.agent, jax.random.key(3))  # compile
     _, floor_s = timed(floor, state.agent, jax.random.key(4))
+    timed(jax.jit(env_alone), state.env_state)  # compile
+    _, env_s = timed(jax.jit(env_alone), state.env_state)
+    timed(jax.jit(model_training), state.agent, jax.random.key(5))  # compile
+    (_, fit), model_s = timed(jax.jit(model_training), state.agent, jax.random.key(6))
     learning = cmd.train.epochs * steps - algo.sac_algo.learning_starts  # env steps that update
     # the exploration steps before learning_starts (acting by the prior, no updates) are left out
     run_s = learning * epoch_s / steps + cmd.train.epochs * eval_s
@@ -81,6 +100,9 @@ def main():
         "epoch_vs_floor": epoch_s / floor_s,
         "full_run_floor_s": learning * g / (steps * g / floor_s),
         "full_run_estimate_s": run_s,
+        "env_steps_alone_s": env_s, "one_model_training_s": model_s,
+        "model_epochs_trained": int(fit["epochs_trained"]), "real_rows": int(state.agent.env_buffer.size),
+        "model_trainings_per_epoch": steps // algo.mbpo.model_train_freq,
         "first_epoch_s": first_s, "eval_first_call_s": eval_first_s, "updates_alone_first_call_s": floor_first_s,
     }
     meta = {"device": jax.devices()[0].device_kind, "platform": platform.platform(), "cpu_count": os.cpu_count(),
@@ -91,6 +113,9 @@ def main():
     print(f"device: {meta['device']}; one learning epoch: {steps} env steps, {steps * g} SAC updates")
     print(f"  epoch {epoch_s:.1f} s + evaluation {eval_s:.1f} s; its SAC updates alone {floor_s:.1f} s "
           f"({steps * g / floor_s:.0f} updates/s)")
+    print(f"  timed apart after the epoch: {steps} env steps {env_s:.1f} s; one model training {model_s:.1f} s "
+          f"({row['model_epochs_trained']} epochs on {row['real_rows']} real rows; "
+          f"{row['model_trainings_per_epoch']} trainings an epoch)")
     print(f"  (epoch + evaluation) / updates alone = {row['epoch_plus_eval_vs_floor']:.2f}x "
           f"(epoch alone {row['epoch_vs_floor']:.2f}x)")
     print(f"  full default run at the timed epoch's rate (a lower bound), without calibration and compiles: "

@@ -264,8 +264,8 @@ def calibration_fns(env: ContinuumEnv, key: jax.Array):
     cfg, robot = env.config, env.robot
     m = robot.mj_model
     d = mujoco.MjData(m)
-    target = env.jit_reset(key).route[0]
-    image = jax.jit(lambda qpos: env.observe_at(qpos, target, 0.0))  # the env's own camera model
+    route = env.jit_reset(key).route
+    image = jax.jit(lambda qpos: env.observe_at(qpos, route[0], 0.0))  # the env's own camera model
     setpoint = np.zeros(env.action_size)
 
     def observe():
