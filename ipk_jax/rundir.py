@@ -199,7 +199,7 @@ def prior_table(run: RunDir, prior, calibrate, resume: bool = False, init_from=N
     import time
 
     if progress:
-        print("calibrating the prior (compiles the env step, cached after the first run)...", flush=True)
+        print("calibrating the prior (MuJoCo C, a few seconds)...", flush=True)
     t0 = time.perf_counter()
     calibration = calibrate()
     run.write_prior(calibration, **source)
