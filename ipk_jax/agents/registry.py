@@ -58,6 +58,17 @@ def total_env_steps(cmd: Any) -> int | None:
     return None
 
 
+def warn_if_never_learning(cmd: Any, last_step: int | None, stacklevel: int = 2) -> None:
+    """SettingsWarning where `cmd`'s run ends (at env step `last_step`) before learning_starts."""
+    starts = cmd.sac_algo.learning_starts
+    if last_step is not None and starts >= last_step:
+        import warnings
+
+        warnings.warn(f"sac_algo.learning_starts={starts} >= the run's {last_step} env steps: no gradient "
+                      f"update will run (lower sac_algo.learning_starts or train longer)",
+                      SettingsWarning, stacklevel=stacklevel)
+
+
 def check(cmd: Any) -> None:
     """The rules that join fields of different configs (each config checks its own fields).
 
@@ -71,14 +82,9 @@ def check(cmd: Any) -> None:
                 f"sac_algo.replay_capacity={sac_algo.replay_capacity} is below sac.batch_size={sac.batch_size}: "
                 f"the buffer never holds a batch, so no update would run; sac_algo.replay_capacity must be "
                 f">= sac.batch_size")
-        total = total_env_steps(cmd)
-        if total is not None and sac_algo.learning_starts >= total:
-            import warnings
-
-            warnings.warn(
-                f"sac_algo.learning_starts={sac_algo.learning_starts} >= the run's {total} env steps: "
-                f"no gradient update will run (lower sac_algo.learning_starts or train longer)",
-                SettingsWarning, stacklevel=3)
+        # a run seeded --init-from another starts at that run's env steps: init_source checks it
+        if getattr(cmd, "init_from", None) is None:
+            warn_if_never_learning(cmd, total_env_steps(cmd), stacklevel=4)
     ipk = getattr(cmd, "ipk", None)
     zeta = getattr(ipk, "zeta", None)
     if algo == "ipk" and zeta is not None and not zeta.d0 < 0:

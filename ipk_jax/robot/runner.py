@@ -413,7 +413,7 @@ def init_source(cmd: RealCommand):
         return None
     import warnings
 
-    from ipk_jax.agents.registry import SettingsWarning, derive
+    from ipk_jax.agents.registry import LEARNED, SettingsWarning, derive, total_env_steps, warn_if_never_learning
     from ipk_jax.commands import SimCommand
     from ipk_jax.resume import saved_command
     from ipk_jax.rundir import flat_settings, to_jsonable
@@ -433,6 +433,8 @@ def init_source(cmd: RealCommand):
     if differ:
         raise ValueError(f"--init-from {path}: its learned state does not fit these settings; give the same "
                          f"values as that run: " + "; ".join(differ))
+    if cmd.algo in LEARNED:  # this run goes on from the source's env steps (all of them, for a finished run)
+        warn_if_never_learning(cmd, total_env_steps(source) + total_env_steps(cmd), stacklevel=3)
     return source
 
 
