@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pathlib
 import platform
 import time
 
@@ -36,9 +37,11 @@ from ipk_jax.agents.ipk.agent import real_part  # noqa: E402
 from ipk_jax.agents.registry import derive, make_algo  # noqa: E402
 from ipk_jax.commands import SimCommand  # noqa: E402
 from ipk_jax.envs import ContinuumEnv  # noqa: E402
+from ipk_jax.rundir import read_prior  # noqa: E402
 from ipk_jax.loops.sim import Trainer  # noqa: E402
 
-TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))  # the simulator's calibrated prior
+# the simulator's calibrated prior, as the comparisons use it
+TABLE = read_prior(pathlib.Path(__file__).parents[1] / "experiments" / "results" / "prior.json")
 
 
 def timed(fn, *args):

@@ -40,11 +40,13 @@ from ipk_jax.agents.registry import make_algo  # noqa: E402
 from ipk_jax.agents.mbpo.agent import MBPOConfig  # noqa: E402
 from ipk_jax.agents.sac.agent import SACAlgoConfig  # noqa: E402
 from ipk_jax.envs import ContinuumEnv  # noqa: E402
+from ipk_jax.rundir import read_prior  # noqa: E402
 from ipk_jax.commands import SimCommand  # noqa: E402
 from ipk_jax.sweep import layout_for, sweep_programs  # noqa: E402
 from ipk_jax.loops.sim import TrainConfig, Trainer  # noqa: E402
 
-TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))  # the simulator's calibrated prior
+# the simulator's calibrated prior, as the comparisons use it
+TABLE = read_prior(pathlib.Path(__file__).parents[1] / "experiments" / "results" / "prior.json")
 
 
 def make_trainer(args) -> Trainer:
