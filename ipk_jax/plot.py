@@ -69,7 +69,9 @@ def fused_label(label: str) -> str:
 def colours_for(labels: Sequence[str]) -> dict[str, str]:
     """A colour per legend entry: the algorithms' own (SAC blue, IPK-MBPO red, ...), spare ones for
     variants and sweep points in order; an actor-alone series shares its fused series' colour."""
-    out, spare = {}, iter(SPARE_COLOURS * 4)
+    bases = [fused_label(label) for label in labels]
+    taken = {COLOURS[base] for base in bases if base in COLOURS}  # no spare repeats an algorithm's own
+    out, spare = {}, iter([c for c in SPARE_COLOURS if c not in taken] * 4)
     for label in labels:
         base = fused_label(label)
         if base not in out:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ipk_jax.plot import bootstrap_band, label_of, main, plot_paths
+from ipk_jax.plot import bootstrap_band, colours_for, label_of, main, plot_paths
 
 
 def test_bootstrap_band_is_seeded_and_brackets_the_mean():
@@ -57,3 +57,12 @@ def test_unknown_columns_and_empty_paths_are_refused(tmp_path, capsys):
     with pytest.raises(ValueError, match="no metrics.csv or seed"):
         plot_paths([tmp_path / "empty"])
     assert not (tmp_path / "x.png").exists()
+
+
+def test_every_series_of_a_figure_gets_its_own_colour():
+    labels = ["Basic controller", "IPK-MBPO", "IPK-MBPO (stored KL)", "IPK-MBPO (ζ_bas = 1)", "MBPO", "PILCO",
+              "SAC", "SAC (G = 20)", "IPK-MBPO (actor alone)"]
+    colours = colours_for(labels)
+    assert colours["IPK-MBPO (actor alone)"] == colours["IPK-MBPO"]  # the actor alone beside its fused series
+    assert len({colours[label] for label in labels[:-1]}) == len(labels) - 1
+    assert colours["PILCO"] == "C4" and colours["SAC"] == "C0"  # the algorithms keep their own
