@@ -181,9 +181,7 @@ class ContinuumEnv:
     def step(self, state: EnvState, action: jax.Array):
         """One control step. Returns `(state, obs, reward, terminated, truncated, info)`."""
         cfg = self.config
-        action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
-        setpoint = jnp.clip(state.setpoint + cfg.action_scale * action, -cfg.motor_travel, cfg.motor_travel)
-        ctrl = robot_model.tendon_targets(self.robot, setpoint, cfg.motor_gain)
+        setpoint, ctrl = self.control(state.setpoint, action)
         data = state.data.replace(ctrl=ctrl.astype(state.data.ctrl.dtype))
 
         def substep(d, _):
@@ -223,6 +221,14 @@ class ContinuumEnv:
             "tip_pos": self.tip_position(data),
         }
         return new_state, obs, reward.astype(jnp.float32), terminated, truncated, info
+
+    def control(self, setpoint, action):
+        """(next set-point, tendon servo targets) of an action in [-1, 1] (clipped) from
+        `setpoint`: the motors' law of `step`, also for host loops that step the model in MuJoCo C."""
+        cfg = self.config
+        action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+        setpoint = jnp.clip(setpoint + cfg.action_scale * action, -cfg.motor_travel, cfg.motor_travel)
+        return setpoint, robot_model.tendon_targets(self.robot, setpoint, cfg.motor_gain)
 
     def step_autoreset(self, state: EnvState, action: jax.Array):
         """`step`, then a reset (from the state's own key) where the episode ended.

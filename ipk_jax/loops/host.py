@@ -259,30 +259,28 @@ def calibration_fns(env: ContinuumEnv, key: jax.Array):
     so the image moves only because the robot does. Only obs[:2] (w, l) are read: h is 0."""
     import mujoco
 
-    from ipk_jax.envs import model as robot_model
-
-    cfg, robot = env.config, env.robot
-    m = robot.mj_model
+    m = env.robot.mj_model
     d = mujoco.MjData(m)
     route = env.jit_reset(key).route
     image = jax.jit(lambda qpos: env.observe_at(qpos, route[0], 0.0))  # the env's own camera model
-    setpoint = np.zeros(env.action_size)
+    setpoint = jnp.zeros(env.action_size)
 
     def observe():
         seen = image(jnp.asarray(d.qpos, jnp.float32))
-        return np.array([float(seen.w), float(seen.l), 0.0, *setpoint], np.float32)
+        return np.array([float(seen.w), float(seen.l), 0.0, *np.asarray(setpoint)], np.float32)
 
     def do_reset():
+        nonlocal setpoint
         mujoco.mj_resetData(m, d)
         mujoco.mj_forward(m, d)
-        setpoint[:] = 0.0
+        setpoint = jnp.zeros(env.action_size)
         return observe()
 
     def do_step(action):
-        move = cfg.action_scale * np.clip(np.asarray(action, np.float64), -1.0, 1.0)
-        setpoint[:] = np.clip(setpoint + move, -cfg.motor_travel, cfg.motor_travel)
-        d.ctrl[:] = np.asarray(robot_model.tendon_targets(robot, setpoint, cfg.motor_gain))
-        for _ in range(cfg.substeps):
+        nonlocal setpoint
+        setpoint, ctrl = env.control(setpoint, action)  # the env's own motor law
+        d.ctrl[:] = np.asarray(ctrl)
+        for _ in range(env.config.substeps):
             mujoco.mj_step(m, d)
         return observe()
 
