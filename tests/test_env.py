@@ -219,6 +219,7 @@ def run_single(reset, step, key, actions):
     return out
 
 
+@pytest.mark.slow  # compiles the batched MJX step; the default run's batched envs are the trainer's (test_trainer.py)
 def test_batch_of_envs_equals_single_envs(reset, step, batch_reset, batch_step):
     keys = jax.random.split(jax.random.key(5), BATCH)
     actions = jax.random.uniform(jax.random.key(6), (10, BATCH, 4), minval=-1, maxval=1)
@@ -244,17 +245,19 @@ def test_one_key_gives_one_trajectory(reset, step):
     assert any(not np.array_equal(x[0], y[0]) for x, y in zip(a, c))
 
 
-def test_env_stays_finite_under_extreme_actions(batch_reset, batch_step):
-    states = batch_reset(jax.random.split(jax.random.key(8), BATCH))
+def test_env_stays_finite_under_extreme_actions(reset, step):
+    """BATCH envs one by one, on the shared single-env step (no batched program to compile)."""
+    states = [reset(k) for k in jax.random.split(jax.random.key(8), BATCH)]
     key = jax.random.key(9)
     for t in range(120):
         key, sub = jax.random.split(key)
         # bang-bang: every motor at +-1, switching at random
         actions = jnp.sign(jax.random.uniform(sub, (BATCH, 4), minval=-1, maxval=1))
-        states, obs, reward, terminated, truncated, info = batch_step(states, actions)
-        assert np.all(np.isfinite(np.asarray(obs))) and np.all(np.isfinite(np.asarray(reward)))
-        assert not np.any(np.asarray(info["nonfinite"]))
-    assert np.all(np.isfinite(np.asarray(states.data.qpos)))
+        for i in range(BATCH):
+            states[i], obs, reward, terminated, truncated, info = step(states[i], actions[i])
+            assert np.all(np.isfinite(np.asarray(obs))) and np.isfinite(float(reward))
+            assert not bool(info["nonfinite"])
+    assert all(np.all(np.isfinite(np.asarray(s.data.qpos))) for s in states)
 
 
 # --------------------------------------------------------------------------------------- config

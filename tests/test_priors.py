@@ -97,40 +97,44 @@ def test_basic_action_is_zero_when_centred():
     np.testing.assert_array_equal(np.asarray(a), 0.0)
 
 
-def share_of_steps_reducing_error(env, batch_reset, batch_step, table, trials=2, steps=40):
+def share_of_steps_reducing_error(env, reset, step, table, trials=2, steps=40):
     """Run the basic controller from off-centre targets; the share of steps on which |w|+|l| fell
-    while the target was off-centre (steps where it was centred and moved on are not counted)."""
+    while the target was off-centre (steps where it was centred and moved on are not counted).
+    BATCH envs a trial, stepped one by one on the shared single-env step."""
     policy = jax.jit(jax.vmap(basic_action, in_axes=(None, 0, 0)))
-    set_waypoint = jax.jit(jax.vmap(env.set_waypoint))
+    set_waypoint = jax.jit(env.set_waypoint)
     improved = counted = 0
     for trial in range(trials):
-        states = batch_reset(jax.random.split(jax.random.key(100 + trial), BATCH))
+        states = [reset(k) for k in jax.random.split(jax.random.key(100 + trial), BATCH)]
         # start from an off-centre waypoint that is still inside the view
-        radius = np.linalg.norm(np.asarray(states.route[:, :, :2] - states.route[:, :1, :2]), axis=-1)
-        start = np.argmax((radius > 0.25) & (radius < 0.6), axis=1)
-        states = set_waypoint(states, jnp.asarray(start))
+        for i, state in enumerate(states):
+            radius = np.linalg.norm(np.asarray(state.route[:, :2] - state.route[:1, :2]), axis=-1)
+            states[i] = set_waypoint(state, jnp.int32(np.argmax((radius > 0.25) & (radius < 0.6))))
         key = jax.random.key(200 + trial)
-        error = np.abs(np.asarray(states.obs[:, :2])).sum(-1)
+        error = np.abs(np.stack([np.asarray(s.obs[:2]) for s in states])).sum(-1)
         alive = np.ones(BATCH, bool)
         assert np.all(error > 4.0)
         for _ in range(steps):
             key, sub = jax.random.split(key)
-            action = policy(table, states.obs, jax.random.split(sub, BATCH))
-            states, obs, _, terminated, truncated, info = batch_step(states, action)
-            new_error = np.abs(np.asarray(obs[:, :2])).sum(-1)
-            mask = alive & (error > 2.0 * env.config.reward.centred) & ~np.asarray(info["centred"])
+            action = policy(table, jnp.stack([s.obs for s in states]), jax.random.split(sub, BATCH))
+            out = [step(s, a) for s, a in zip(states, action)]
+            states = [o[0] for o in out]
+            new_error = np.abs(np.stack([np.asarray(o[1][:2]) for o in out])).sum(-1)
+            centred = np.array([bool(o[5]["centred"]) for o in out])
+            ended = np.array([bool(o[3]) or bool(o[4]) for o in out])
+            mask = alive & (error > 2.0 * env.config.reward.centred) & ~centred
             improved += int(np.sum(mask & (new_error < error)))
             counted += int(np.sum(mask))
-            alive &= ~np.asarray(terminated | truncated)
+            alive &= ~ended
             error = new_error
     return improved / counted, counted
 
 
-def test_basic_controller_reduces_the_image_error_on_most_steps(env, batch_reset, batch_step):
+def test_basic_controller_reduces_the_image_error_on_most_steps(env, reset, step):
     table = jnp.asarray(calibrate(*calibration_fns(env, jax.random.key(1))).table)
-    share, counted = share_of_steps_reducing_error(env, batch_reset, batch_step, table)
+    share, counted = share_of_steps_reducing_error(env, reset, step, table)
     assert counted > 100
     assert share > 0.6, f"the error fell on only {share:.0%} of {counted} steps"
     # The same rule with the prior's signs flipped drives the target away.
-    flipped, counted = share_of_steps_reducing_error(env, batch_reset, batch_step, -table, trials=1)
+    flipped, counted = share_of_steps_reducing_error(env, reset, step, -table, trials=1)
     assert counted > 10 and flipped < 0.4
