@@ -1,6 +1,6 @@
 """The default `train sim` run against its SAC-update floor, on the default JAX device.
 
-  python benchmarks/default_run_floor.py [--out default_run_floor.json]
+  python benchmarks/default_run_floor.py [--full] [--out default_run_floor.json]
 
 The default run (IPK-MBPO, 10 epochs of 1000 env steps, G SAC updates per env step, 4 evaluation
 episodes an epoch) spends most of its time in SAC updates. In one process this builds its
@@ -14,7 +14,9 @@ The full run is estimated from the measured parts: every learning step at the ti
 plus every epoch's evaluation; calibration, compiles and the exploration steps before
 learning_starts (no updates) are left out (benchmarks/compile_times.py has the compiles). The
 timed epoch is the second: the ensemble trains on every real row to convergence, so later epochs'
-model training costs more, and the estimate is a lower bound.
+model training costs more, and the estimate is a lower bound. With --full every epoch of the run
+is timed (the programs compiled ahead, so no epoch's time holds a compile) and the whole run's
+measured time, its exploration steps included, is set against the floor: no estimate.
 """
 from __future__ import annotations
 
@@ -53,6 +55,7 @@ def timed(fn, *args):
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="default_run_floor.json")
+    p.add_argument("--full", action="store_true", help="time every epoch of the default run, not only the second")
     args = p.parse_args()
 
     cmd = derive(SimCommand())
@@ -80,12 +83,19 @@ def main():
         inputs, targets = ensemble.make_inputs_targets(data.obs, data.action, data.reward, data.next_obs)
         return ensemble.train(algo.ens_config, agent.model, inputs, targets, agent.env_buffer.size, key)
 
-    epoch, evaluate, floor = jax.jit(trainer.epoch), jax.jit(trainer.evaluate), jax.jit(updates_alone)
     state = jax.jit(trainer.init)(jax.random.key(0))
-    (state, first), first_s = timed(epoch, state)  # compile + exploration + the first learning steps
-    (state, m), epoch_s = timed(epoch, state)
-    _, eval_first_s = timed(evaluate, state, jax.random.key(1))  # compile
-    _, eval_s = timed(evaluate, state, jax.random.key(2))
+    t0 = time.perf_counter()  # compiled ahead, so the timed epochs hold no compile
+    epoch = jax.jit(trainer.epoch).lower(state).compile()
+    evaluate = jax.jit(trainer.evaluate).lower(state, jax.random.key(1)).compile()
+    compile_s = time.perf_counter() - t0
+    epoch_times, eval_times = [], []
+    for e in range(cmd.train.epochs if args.full else 2):
+        (state, m), epoch_s = timed(epoch, state)  # the first: exploration + the first learning steps
+        _, eval_s = timed(evaluate, state, jax.random.key(2 + e))
+        epoch_times.append(epoch_s)
+        eval_times.append(eval_s)
+        print(f"  epoch {e + 1}: {epoch_s:.1f} s + evaluation {eval_s:.1f} s", flush=True)
+    floor = jax.jit(updates_alone)
     _, floor_first_s = timed(floor, state.agent, jax.random.key(3))  # compile
     _, floor_s = timed(floor, state.agent, jax.random.key(4))
     timed(jax.jit(env_alone), state.env_state)  # compile
@@ -95,19 +105,24 @@ def main():
     learning = cmd.train.epochs * steps - algo.sac_algo.learning_starts  # env steps that update
     # the exploration steps before learning_starts (acting by the prior, no updates) are left out
     run_s = learning * epoch_s / steps + cmd.train.epochs * eval_s
+    floor_run_s = learning * g / (steps * g / floor_s)
     row = {
         "updates_per_epoch": steps * g, "updates_in_timed_epoch_mean": float(np.asarray(m["update_steps"])),
         "epoch_s": epoch_s, "eval_s": eval_s, "updates_alone_s": floor_s,
         "updates_per_s_alone": steps * g / floor_s,
         "epoch_plus_eval_vs_floor": (epoch_s + eval_s) / floor_s,
         "epoch_vs_floor": epoch_s / floor_s,
-        "full_run_floor_s": learning * g / (steps * g / floor_s),
+        "full_run_floor_s": floor_run_s,
         "full_run_estimate_s": run_s,
+        "epochs_s": epoch_times, "evals_s": eval_times, "compile_epoch_and_eval_s": compile_s,
         "env_steps_alone_s": env_s, "one_model_training_s": model_s,
         "model_epochs_trained": int(fit["epochs_trained"]), "real_rows": int(state.agent.env_buffer.size),
         "model_trainings_per_epoch": steps // algo.mbpo.model_train_freq,
-        "first_epoch_s": first_s, "eval_first_call_s": eval_first_s, "updates_alone_first_call_s": floor_first_s,
+        "updates_alone_first_call_s": floor_first_s,
     }
+    if args.full:  # measured, not estimated: every epoch and evaluation of the run
+        row["full_run_measured_s"] = sum(epoch_times) + sum(eval_times)
+        row["full_run_vs_floor"] = row["full_run_measured_s"] / floor_run_s
     meta = {"device": jax.devices()[0].device_kind, "platform": platform.platform(), "cpu_count": os.cpu_count(),
             "jax": jax.__version__, "updates_per_step": g, "steps_per_epoch": steps, "epochs": cmd.train.epochs,
             "eval_episodes": cmd.train.eval_episodes, "learning_starts": algo.sac_algo.learning_starts}
@@ -122,7 +137,10 @@ def main():
     print(f"  (epoch + evaluation) / updates alone = {row['epoch_plus_eval_vs_floor']:.2f}x "
           f"(epoch alone {row['epoch_vs_floor']:.2f}x)")
     print(f"  full default run at the timed epoch's rate (a lower bound), without calibration and compiles: "
-          f"{run_s / 60:.1f} min against a floor of {row['full_run_floor_s'] / 60:.1f} min")
+          f"{run_s / 60:.1f} min against a floor of {floor_run_s / 60:.1f} min")
+    if args.full:
+        print(f"  full default run measured, every epoch and evaluation (compiles apart, {compile_s:.0f} s): "
+              f"{row['full_run_measured_s'] / 60:.1f} min = {row['full_run_vs_floor']:.2f}x the floor")
     print(f"wrote {args.out}")
 
 
