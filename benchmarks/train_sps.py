@@ -10,16 +10,14 @@ on the CPU a `lax.map` over vmapped chunks (see that module), elsewhere one vmap
 written to --out as soon as it is measured. The timed epoch is the second one: the first includes
 the basic controller's exploration (--explore steps, no updates) and is excluded with the compile.
 
-With --profile DIR each row runs one more epoch, traced (`jax.profiler`, a Perfetto trace per row
-under DIR), and gets the device's busy fraction (the union of its ops' spans over that epoch's
-wall time) and its top ops by total time, printed too: what a sweep spends its time on, and how
+With --profile DIR each row runs one more epoch, traced (`jax.profiler`, a trace per row under
+DIR), and gets the device's busy fraction (the union of its ops' spans over that epoch's wall time) and its top ops by total time, printed too: what a sweep spends its time on, and how
 much of the epoch the device sits idle waiting on the host.
 """
 from __future__ import annotations
 
 import argparse
 import collections
-import gzip
 import json
 import os
 import pathlib
@@ -75,7 +73,7 @@ def time_epochs(init, epoch, args_init, trace_dir: pathlib.Path | None = None) -
     row = {"first_epoch_s": first, "timed_epoch_s": time.perf_counter() - t0,
            "updates_in_timed_epoch": float(np.mean(np.asarray(m["update_steps"])))}
     if trace_dir is not None:  # one more epoch, traced (the profiler's overhead stays out of the timing)
-        jax.profiler.start_trace(trace_dir, create_perfetto_trace=True)
+        jax.profiler.start_trace(trace_dir)
         t0 = time.perf_counter()
         jax.block_until_ready(epoch(state))
         traced = time.perf_counter() - t0
@@ -85,29 +83,30 @@ def time_epochs(init, epoch, args_init, trace_dir: pathlib.Path | None = None) -
 
 
 def trace_summary(trace_dir: pathlib.Path, wall_s: float, top: int = 12) -> dict:
-    """The device's busy fraction and top ops (total seconds, calls) from the Perfetto trace in
-    `trace_dir`: the kernels on the lanes of the processes named after an accelerator
-    (/device:GPU:0, ...: its "Stream" lanes, else all but "XLA Modules", which spans whole
-    programs). A CPU trace has no such lanes: its top spans are the host's and there is no busy
-    fraction."""
-    path = max(trace_dir.rglob("perfetto_trace.json.gz"), key=os.path.getmtime)
-    with gzip.open(path, "rt") as f:
-        events = json.load(f)["traceEvents"]
-    meta = [e for e in events if e.get("ph") == "M"]
-    device = {e["pid"] for e in meta if e.get("name") == "process_name"
-              and "/device:" in e["args"]["name"] and "CPU" not in e["args"]["name"]}
-    lanes = {(e["pid"], e["tid"]): e["args"]["name"] for e in meta if e.get("name") == "thread_name" and e["pid"] in device}
-    streams = {k for k, n in lanes.items() if n.startswith("Stream")} or {k for k, n in lanes.items() if n != "XLA Modules"}
-    spans = [e for e in events if e.get("ph") == "X" and "dur" in e and (not device or (e["pid"], e["tid"]) in streams)]
-    totals, calls = collections.Counter(), collections.Counter()
-    for e in spans:
-        totals[e["name"]] += e["dur"] * 1e-6
-        calls[e["name"]] += 1
-    busy, end = 0.0, -1.0  # union of the spans, in µs
-    for start, stop in sorted((e["ts"], e["ts"] + e["dur"]) for e in spans):
+    """The device's busy fraction and top ops (total seconds, calls) from the profile in
+    `trace_dir` (its .xplane.pb, read by `jax.profiler.ProfileData`, which parses a trace of
+    millions of kernels in seconds): the kernels on the lines of the planes named after an
+    accelerator (/device:GPU:0, ...: its "Stream" lines, else all but "XLA Modules", which spans
+    whole programs). A CPU profile has no such planes: its top spans are the host's and there is
+    no busy fraction."""
+    path = max(trace_dir.rglob("*.xplane.pb"), key=os.path.getmtime)
+    profile = jax.profiler.ProfileData.from_file(str(path))  # held: its planes are views into it
+    planes = list(profile.planes)
+    device = [pl for pl in planes if pl.name.startswith("/device:") and "CPU" not in pl.name]
+    lines = [ln for pl in (device or planes) for ln in pl.lines]
+    if device:
+        lines = [ln for ln in lines if ln.name.startswith("Stream")] or [ln for ln in lines if ln.name != "XLA Modules"]
+    totals, calls, spans = collections.Counter(), collections.Counter(), []
+    for ln in lines:
+        for e in ln.events:
+            totals[e.name] += e.duration_ns * 1e-9
+            calls[e.name] += 1
+            spans.append((e.start_ns, e.start_ns + e.duration_ns))
+    busy, end = 0.0, -1.0  # union of the spans, in ns
+    for start, stop in sorted(spans):
         busy += max(0.0, stop - max(start, end))
         end = max(end, stop)
-    return {"trace": str(path), "device_busy_fraction": busy * 1e-6 / wall_s if device else None,
+    return {"trace": str(path), "device_busy_fraction": busy * 1e-9 / wall_s if device else None,
             "top_ops": [{"op": n, "seconds": s, "calls": calls[n]} for n, s in totals.most_common(top)]}
 
 
