@@ -75,14 +75,14 @@ def main():
             row.update(run=i + 1, cache="cold" if i == 0 and args.cache is None else "warm", wall_s=wall,
                        compile_s=sum(e["seconds"] for e in row["compiles"]), programs=len(row["compiles"]))
             rows.append(row)
+            meta = {"device": rows[0]["device"], "epochs": args.epochs, "flags": flags, "cpu_count": os.cpu_count()}
+            with open(args.out, "w") as f:  # every run as soon as it is measured
+                json.dump({"meta": meta, "rows": rows}, f, indent=2)
             print(f"run {i + 1} ({row['cache']} cache): {wall:.1f} s wall, {row['programs']} programs, "
                   f"{row['compile_s']:.1f} s compiling or loading them, {row['cache_hits']} from the cache", flush=True)
             for e in sorted(row["compiles"], key=lambda e: -e["seconds"]):
                 if e["seconds"] >= 0.5:
                     print(f"    {e['seconds']:7.1f} s  {e['program']}")
-    meta = {"device": rows[0]["device"], "epochs": args.epochs, "flags": flags, "cpu_count": os.cpu_count()}
-    with open(args.out, "w") as f:
-        json.dump({"meta": meta, "rows": rows}, f, indent=2)
     print(f"wrote {args.out}")
 
 
