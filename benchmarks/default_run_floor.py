@@ -136,9 +136,10 @@ def main():
           f"{row['model_trainings_per_epoch']} trainings an epoch)")
     print(f"  (epoch + evaluation) / updates alone = {row['epoch_plus_eval_vs_floor']:.2f}x "
           f"(epoch alone {row['epoch_vs_floor']:.2f}x)")
-    print(f"  full default run at the timed epoch's rate (a lower bound), without calibration and compiles: "
-          f"{run_s / 60:.1f} min against a floor of {floor_run_s / 60:.1f} min")
-    if args.full:
+    if not args.full:  # the second epoch's rate: later epochs train the model on more rows
+        print(f"  full default run at the timed epoch's rate (a lower bound), without calibration and compiles: "
+              f"{run_s / 60:.1f} min against a floor of {floor_run_s / 60:.1f} min")
+    else:
         print(f"  full default run measured, every epoch and evaluation (compiles apart, {compile_s:.0f} s): "
               f"{row['full_run_measured_s'] / 60:.1f} min = {row['full_run_vs_floor']:.2f}x the floor")
     print(f"wrote {args.out}")

@@ -11,8 +11,9 @@ written to --out as soon as it is measured. The timed epoch is the second one: t
 the basic controller's exploration (--explore steps, no updates) and is excluded with the compile.
 
 With --profile DIR each row runs one more epoch, traced (`jax.profiler`, a trace per row under
-DIR), and gets the device's busy fraction (the union of its ops' spans over that epoch's wall time) and its top ops by total time, printed too: what a sweep spends its time on, and how
-much of the epoch the device sits idle waiting on the host.
+DIR), and gets the device's busy fraction (the union of its ops' spans over that epoch's wall
+time) and its top ops by total time, printed too: what a sweep spends its time on, and how much
+of the epoch the device sits idle waiting on the host.
 """
 from __future__ import annotations
 
