@@ -34,6 +34,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
+from ipk_jax.agents.base import Knobs  # noqa: E402
 from ipk_jax.agents.ipk.equations import ZetaParams  # noqa: E402
 from ipk_jax.agents.registry import make_algo  # noqa: E402
 from ipk_jax.agents.mbpo.agent import MBPOConfig  # noqa: E402
@@ -62,7 +63,7 @@ def make_trainer(args) -> Trainer:
     return Trainer(env, make_algo(cmd, env.obs_size, env.action_size, TABLE), cmd.train)
 
 
-def time_epochs(init, epoch, args_init, trace_dir: pathlib.Path | None = None) -> dict:
+def time_epochs(init, epoch, args_init, trace_dir: pathlib.Path | None = None, updates_per_step: int = 1) -> dict:
     t0 = time.perf_counter()
     state = init(*args_init)
     state, m = epoch(state)  # compile + exploration epoch
@@ -80,6 +81,8 @@ def time_epochs(init, epoch, args_init, trace_dir: pathlib.Path | None = None) -
         traced = time.perf_counter() - t0
         jax.profiler.stop_trace()
         row.update(traced_epoch_s=traced, **trace_summary(trace_dir, traced))
+        # every kernel of the epoch (env steps and model training too) per SAC update of a configuration
+        row["kernels_per_update"] = row["kernels"] / max(row["updates_in_timed_epoch"] * updates_per_step, 1.0)
     return row
 
 
@@ -108,12 +111,13 @@ def trace_summary(trace_dir: pathlib.Path, wall_s: float, top: int = 12) -> dict
         busy += max(0.0, stop - max(start, end))
         end = max(end, stop)
     return {"trace": str(path), "device_busy_fraction": busy * 1e-9 / wall_s if device else None,
+            "kernels": sum(calls.values()),
             "top_ops": [{"op": n, "seconds": s, "calls": calls[n]} for n, s in totals.most_common(top)]}
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--sweep", type=int, nargs="+", default=[16], help="configurations of each vmapped sweep")
+    p.add_argument("--sweep", type=int, nargs="*", default=[16], help="configurations of each vmapped sweep")
     p.add_argument("--steps", type=int, default=500, help="env steps per epoch")
     p.add_argument("--explore", type=int, default=250, help="basic-controller exploration steps")
     p.add_argument("--updates", type=int, default=20, help="G: SAC updates per env step")
@@ -154,19 +158,19 @@ def main():
         with open(args.out, "w") as f:  # every row as soon as it is measured
             json.dump({"meta": meta, "rows": rows}, f, indent=2, default=str)
 
-    base = ZetaParams.from_config(trainer.algo.config.zeta)
+    base = ZetaParams.from_config(trainer.algo.config.zeta, trainer.algo.config.kl_mode)
     trace = (lambda name: args.profile / name) if args.profile else (lambda name: None)
-    record(dict(time_epochs(jax.jit(trainer.init), jax.jit(trainer.epoch), (jax.random.key(0),), trace("x1")), configs=1))
+    record(dict(time_epochs(jax.jit(trainer.init), jax.jit(trainer.epoch), (jax.random.key(0),), trace("x1"), args.updates), configs=1))
     nv, num_envs = trainer.env.mjx_model.nv, trainer.config.num_envs
     for n in args.sweep:
         layout = layout_for(n, devices, args.chunk, nv, num_envs)
         init, epoch, sharding = sweep_programs(trainer, layout, devices)
         keys = jax.random.split(jax.random.key(1), layout.rows)
-        params = jax.tree.map(lambda x: jnp.full((layout.rows,), x), base).replace(
-            d0=jnp.linspace(-3.0, -1.0, layout.rows))
+        params = Knobs(zeta=jax.tree.map(lambda x: jnp.full((layout.rows,), x), base).replace(
+            d0=jnp.linspace(-3.0, -1.0, layout.rows)))
         print(f"sweep of {n}: {layout.chunks} chunk(s) of {layout.width} ({layout.rows - n} padding)", flush=True)
         args_init = jax.device_put(layout.grid((keys, params)), sharding)
-        record(dict(time_epochs(init, epoch, args_init, trace(f"x{n}")), configs=n, chunks=layout.chunks,
+        record(dict(time_epochs(init, epoch, args_init, trace(f"x{n}"), args.updates), configs=n, chunks=layout.chunks,
                     width=layout.width))
 
     print(f"\ndevice: {device} x{len(devices)}   epoch: {args.steps} env steps, G={args.updates}, "

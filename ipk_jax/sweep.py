@@ -95,16 +95,19 @@ def config_name(point: dict) -> str:
 
 
 def stack_params(algo, points: list[dict]):
-    """The traced ζ parameters of every configuration, stacked along a leading axis."""
+    """The traced ζ parameters of every configuration, stacked along a leading axis, as the
+    `Knobs` that `Trainer.init` takes."""
+    import jax
     import jax.numpy as jnp
 
+    from ipk_jax.agents.base import Knobs
     from ipk_jax.agents.ipk.equations import ZetaParams
 
-    base = ZetaParams.from_config(algo.config.zeta)
+    base = ZetaParams.from_config(algo.config.zeta, algo.config.kl_mode)
     d0 = jnp.asarray([p["d0"] for p in points], jnp.float32)
     zeta = jnp.asarray([base.zeta_fixed if p["zeta"] is None else p["zeta"] for p in points], jnp.float32)
-    n = len(points)
-    return base.replace(d0=d0, zeta_fixed=zeta, zeta_lr=jnp.full(n, base.zeta_lr), zeta_init=jnp.full(n, base.zeta_init))
+    stacked = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(points),) + x.shape), base)
+    return Knobs(zeta=stacked.replace(d0=d0, zeta_fixed=zeta))
 
 
 class SweepSettingsError(ValueError):

@@ -64,10 +64,56 @@ def test_ipk_evaluation_reports_the_fused_controller_and_the_actor_alone():
     # the policies step as one batch: the fused controller's episodes are those it runs alone
     fused_key = jax.random.fold_in(jax.random.split(key)[1], 0)
     alone = jax.jit(lambda: trainer._eval_episodes(ts, starts, [algo.eval_act], [fused_key], gamma))()
-    np.testing.assert_allclose(float(metrics["eval_return"]), float(jnp.mean(alone[0])), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(float(metrics["eval_return"]), float(jnp.mean(alone["return"])), rtol=1e-5, atol=1e-5)
     # at ζ_bas = 1 the fused controller is G_bas: it differs from the untrained actor
     assert float(ts.agent.zeta.zeta) == 1.0
     assert abs(float(metrics["eval_return"]) - float(metrics["eval_actor_return"])) > 1e-3
+
+
+def test_evaluation_tells_completed_lost_and_timed_out_episodes():
+    """Each episode's outcome, counted by hand from the same start states and keys, gives the
+    completion, lost and time-out rates (they sum to 1) and the waypoints centred."""
+    env = ToyEnv(ToyConfig(task_length=12, view=20.0, finish=4.0))
+    trainer = trainer_for("basic", env, train=TrainConfig(steps_per_epoch=60, eval_episodes=8))
+    ts, key = trainer.init(jax.random.key(0)), jax.random.key(3)
+    metrics = jax.jit(trainer.evaluate)(ts, key)
+    reset_key, policy_key = jax.random.split(key)
+    episode_keys = jax.random.split(jax.random.fold_in(policy_key, 0), 8)
+    outcomes = []
+    starts = jax.vmap(env.reset)(jax.random.split(reset_key, 8))
+    for i in range(8):
+        state = jax.tree.map(lambda x: x[i], starts)
+        for t in range(env.config.task_length):
+            action = trainer.algo.eval_act(ts.agent, state.obs[None], jax.random.fold_in(episode_keys[i], t))[0]
+            state, _, _, terminated, truncated, info = env.step(state, action)
+            if terminated or truncated:
+                break
+        outcomes.append("completed" if info["finished"] else "lost" if terminated else "timeout")
+    rates = {k: outcomes.count(k) / 8 for k in ("completed", "lost", "timeout")}
+    assert 0 < rates["completed"] < 1, outcomes  # the routes tell the outcomes apart
+    np.testing.assert_allclose(float(metrics["eval_completion_rate"]), rates["completed"])
+    np.testing.assert_allclose(float(metrics["eval_lost_rate"]), rates["lost"])
+    np.testing.assert_allclose(float(metrics["eval_timeout_rate"]), rates["timeout"])
+    # the toy's only waypoint is centred where the route completes
+    np.testing.assert_allclose(float(metrics["eval_waypoints"]), rates["completed"])
+    assert np.asarray(metrics["eval_episode_returns"]).shape == (8,)
+
+
+def test_ipk_evaluates_the_prior_as_it_executes_it():
+    """eval_prior_* is tanh(a_bas (1 + μ̂)): the basic controller's episodes while μ̂ = 0, other
+    episodes once μ̂ is estimated."""
+    trainer = trainer_for("ipk")
+    ts, key = trainer.init(jax.random.key(0)), jax.random.key(7)
+    evaluate = jax.jit(trainer.evaluate)
+    fresh = evaluate(ts, key)
+    starts = jax.vmap(trainer.env.reset)(jax.random.split(jax.random.split(key)[0], 3))
+    basic = trainer_for("basic").algo
+    prior_key = jax.random.fold_in(jax.random.split(key)[1], 2)  # the third of IPK's policies
+    by_hand = jax.jit(lambda: trainer._eval_episodes(ts, starts, [lambda s, o, k: basic.eval_act(basic.init(k), o, k)],
+                                                     [prior_key], 1.0))()
+    np.testing.assert_allclose(float(fresh["eval_prior_return"]), float(jnp.mean(by_hand["return"])), rtol=1e-5, atol=1e-5)
+    estimated = ts.replace(agent=ts.agent.replace(mu_hat=jnp.full(4, -0.6)))
+    assert abs(float(evaluate(estimated, key)["eval_prior_return"]) - float(fresh["eval_prior_return"])) > 1e-3
 
 
 def test_each_evaluation_episode_draws_its_own_keys():
@@ -75,7 +121,7 @@ def test_each_evaluation_episode_draws_its_own_keys():
     env = trainer.env
     same = jax.vmap(env.reset)(jnp.stack([jax.random.key(3)] * 4))  # four identical start states
     ts = trainer.init(jax.random.key(0))
-    ret, *_ = jax.jit(lambda k: trainer._eval_episodes(ts, same, [trainer.algo.eval_act], [k], 1.0))(jax.random.key(0))
+    ret = jax.jit(lambda k: trainer._eval_episodes(ts, same, [trainer.algo.eval_act], [k], 1.0))(jax.random.key(0))["return"]
     # the basic controller picks one of two motors per axis at random (responses 3 and 6): with a
     # fresh key per episode and step, identical starts give different episodes
     assert len(np.unique(np.round(np.asarray(ret[0]), 4))) > 1

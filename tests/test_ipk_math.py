@@ -437,7 +437,8 @@ def test_zeta_rules_vmap_over_d0_and_zeta_without_retracing(rule):
     outputs = []
     for d0, fixed in ([-1.5, -1.0, -3.0], [0.2, 0.5, 0.8]), ([-0.5, -2.0, -4.0], [0.1, 0.9, 0.4]):
         params = ipk.ZetaParams.from_config(config, d0=jnp.array(d0), zeta_fixed=jnp.array(fixed))
-        params = params.replace(zeta_lr=jnp.full(3, 0.1), zeta_init=jnp.full(3, 0.5))
+        params = params.replace(zeta_lr=jnp.full(3, 0.1), zeta_init=jnp.full(3, 0.5),
+                                fixed_rule=jnp.full(3, params.fixed_rule), kl_at_update=jnp.full(3, params.kl_at_update))
         zeta, _, _ = step(params, jnp.full(3, 2.0), jnp.ones(3))
         outputs.append((d0, fixed, np.asarray(zeta)))
     assert len(traces) == 1

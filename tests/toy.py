@@ -18,6 +18,8 @@ RESPONSE = jnp.array([[0.0, 3.0], [-3.0, 0.0], [0.0, 6.0], [-6.0, 0.0]])
 class ToyConfig:
     task_length: int = 12
     view: float = 30.0  # the episode ends where |w| or |l| reaches this
+    distance_weight: float = 0.0  # the reward's weight of |h| (the simulator's Mode II: 0.5)
+    finish: float = -1.0  # the route is completed (episode ends) where |w| and |l| are within this
 
 
 @struct.dataclass
@@ -25,6 +27,7 @@ class ToyState:
     obs: jax.Array
     t: jax.Array
     key: jax.Array
+    distance_weight: jax.Array
 
 
 class ToyEnv:
@@ -39,22 +42,26 @@ class ToyEnv:
     def reset(self, key):
         wl_key, key = jax.random.split(key)
         wl = jax.random.uniform(wl_key, (2,), minval=-15.0, maxval=15.0)
-        return ToyState(obs=jnp.concatenate([wl, jnp.zeros(5)]), t=jnp.int32(0), key=key)
+        h = jax.random.uniform(jax.random.fold_in(wl_key, 1), (1,), minval=-5.0, maxval=5.0)
+        return ToyState(obs=jnp.concatenate([wl, h, jnp.zeros(4)]), t=jnp.int32(0), key=key,
+                        distance_weight=jnp.float32(self.config.distance_weight))
 
     def step(self, state, action):
         action = jnp.clip(action, -1.0, 1.0)
         wl = state.obs[:2] + action @ RESPONSE
         obs = jnp.concatenate([wl, state.obs[2:3], jnp.clip(state.obs[3:] + 0.1 * action, -1.5, 1.5)])
-        reward = jnp.sum(jnp.abs(state.obs[:2]) - jnp.abs(wl))
-        terminated = jnp.any(jnp.abs(wl) >= self.config.view)
+        reward = jnp.sum(jnp.abs(state.obs[:2]) - jnp.abs(wl)) - state.distance_weight * jnp.abs(state.obs[2])
+        lost = jnp.any(jnp.abs(wl) >= self.config.view)
+        finished = ~lost & jnp.all(jnp.abs(wl) <= self.config.finish)
+        terminated = lost | finished
         t = state.t + 1
         truncated = (t >= self.config.task_length) & ~terminated
-        info = {"centred": jnp.zeros((), bool), "waypoint": jnp.int32(0)}
+        info = {"centred": jnp.zeros((), bool), "waypoint": jnp.int32(0), "finished": finished, "lost": lost}
         return state.replace(obs=obs, t=t), obs, reward, terminated, truncated, info
 
     def step_autoreset(self, state, action):
         state, obs, reward, terminated, truncated, info = self.step(state, action)
-        fresh = self.reset(state.key)
+        fresh = self.reset(state.key).replace(distance_weight=state.distance_weight)
         state = jax.tree.map(lambda new, old: jnp.where(terminated | truncated, new, old), fresh, state)
         return state, state.obs, reward, terminated, truncated, dict(info, final_obs=obs)
 

@@ -2,7 +2,8 @@
 real robot) run any of them with the same functions.
 
 An algorithm is a frozen object with pure methods:
-  init(key) -> state
+  init(key, knobs=None) -> state                       (`knobs`: a `Knobs`, None for its own)
+  knobs() -> Knobs                                     (its own settings held as state)
   act(state, obs, key, env_steps) -> (action, extras)  (batched obs, actions in [-1, 1])
   observe(state, transition, key, env_steps) -> (state, metrics)   (store, then learn)
   eval_act(state, obs, key) -> action                  (deterministic; `key` for a random draw
@@ -45,6 +46,18 @@ class Transition:
         """One zero row, the template of a replay buffer."""
         obs, action, scalar = jnp.zeros(obs_size), jnp.zeros(action_size), jnp.zeros(())
         return cls(obs, action, scalar, obs, scalar)
+
+
+@struct.dataclass
+class Knobs:
+    """Settings a run holds as state rather than as static config, so that one compiled program
+    runs configurations that differ in them (`ipk_jax.family`): the reward's distance weight (the
+    task mode), SAC's target entropy, critic LayerNorm and G (`SACKnobs`), and IPK-MBPO's ζ numbers
+    and switches (`ZetaParams`). None where a run has no such part (then its config's value)."""
+
+    distance_weight: Any = None
+    sac: Any = None
+    zeta: Any = None
 
 
 def learner_metrics(stacked: dict) -> dict:

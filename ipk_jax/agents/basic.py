@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ipk_jax.agents.base import Knobs
 from ipk_jax.priors.basic import basic_action
 
 
@@ -17,8 +18,11 @@ class BasicAlgo:
     obs_size: int
     action_size: int
 
-    def init(self, key: jax.Array):
+    def init(self, key: jax.Array, knobs: Knobs | None = None):
         return {"table": jnp.asarray(np.asarray(self.table, np.float32))}
+
+    def knobs(self) -> Knobs:
+        return Knobs()
 
     def act(self, state, obs, key, env_steps):
         keys = jax.random.split(key, obs.shape[0])

@@ -56,12 +56,15 @@ class MLP(nn.Module):
     weight_init: str = "lecun"  # see `dense`
 
     @nn.compact
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, norm_on: jax.Array | None = None) -> jax.Array:
+        """`norm_on` (a traced bool) switches the LayerNorm layers off where False, so networks that
+        differ only in LayerNorm run as one program (`ipk_jax.family`); None: on where present."""
         act = get_activation(self.activation)
         for i, width in enumerate(self.hidden):
             x = dense(width, self.weight_init, x.shape[-1], f"hidden_{i}")(x)
             if self.layer_norm:
-                x = nn.LayerNorm(name=f"norm_{i}")(x)
+                normed = nn.LayerNorm(name=f"norm_{i}")(x)
+                x = normed if norm_on is None else jnp.where(norm_on, normed, x)
             x = act(x)
         return dense(self.out_size, self.weight_init, x.shape[-1], "out")(x)
 
@@ -98,9 +101,9 @@ class QNetwork(nn.Module):
     weight_init: str = "lecun"
 
     @nn.compact
-    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+    def __call__(self, obs: jax.Array, action: jax.Array, norm_on: jax.Array | None = None) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
-        return MLP(self.hidden, 1, self.activation, self.layer_norm, self.weight_init, name="mlp")(x)[..., 0]
+        return MLP(self.hidden, 1, self.activation, self.layer_norm, self.weight_init, name="mlp")(x, norm_on)[..., 0]
 
 
 class TwinQ(nn.Module):
@@ -117,7 +120,7 @@ class TwinQ(nn.Module):
     weight_init: str = "lecun"
 
     @nn.compact
-    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+    def __call__(self, obs: jax.Array, action: jax.Array, norm_on: jax.Array | None = None) -> jax.Array:
         ensemble = nn.vmap(
             QNetwork,
             variable_axes={"params": 0},
@@ -126,4 +129,4 @@ class TwinQ(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        return ensemble(self.hidden, self.activation, self.layer_norm, self.weight_init, name="critics")(obs, action)
+        return ensemble(self.hidden, self.activation, self.layer_norm, self.weight_init, name="critics")(obs, action, norm_on)

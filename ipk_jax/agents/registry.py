@@ -126,8 +126,9 @@ def table_tuple(table) -> tuple:
     return tuple(tuple(float(x) for x in row) for row in table)
 
 
-def make_algo(cmd: Any, obs_size: int, action_size: int, table=None):
-    """The algorithm `cmd.algo` names, with the derived configs (`table`: the prior, for basic/ipk)."""
+def make_algo(cmd: Any, obs_size: int, action_size: int, table=None, masked_updates: bool = False):
+    """The algorithm `cmd.algo` names, with the derived configs (`table`: the prior, for basic/ipk).
+    `masked_updates`: see `SACAlgo.masked_updates` (the family programs of `ipk_jax.family`)."""
     from ipk_jax.agents.basic import BasicAlgo
     from ipk_jax.agents.ipk.agent import IPKAlgo
     from ipk_jax.agents.mbpo.agent import MBPOAlgo
@@ -137,10 +138,10 @@ def make_algo(cmd: Any, obs_size: int, action_size: int, table=None):
     if cmd.algo == "basic":
         return BasicAlgo(table_tuple(table), obs_size, action_size)
     if cmd.algo == "sac":
-        return SACAlgo(cmd.sac, cmd.sac_algo, obs_size, action_size)
+        return SACAlgo(cmd.sac, cmd.sac_algo, obs_size, action_size, masked_updates)
     if cmd.algo == "mbpo":
-        return MBPOAlgo(cmd.sac, cmd.sac_algo, cmd.ensemble, cmd.mbpo, obs_size, action_size)
+        return MBPOAlgo(cmd.sac, cmd.sac_algo, cmd.ensemble, cmd.mbpo, obs_size, action_size, masked_updates)
     if cmd.algo == "ipk":
         return IPKAlgo(cmd.sac, cmd.sac_algo, cmd.ensemble, cmd.mbpo, cmd.ipk, table_tuple(table), obs_size,
-                       action_size)
+                       action_size, masked_updates)
     raise ValueError(f"algo {cmd.algo!r} has no jitted trainer; choose one of {list(ALGOS)}")

@@ -118,6 +118,7 @@ class EnvState:
     ref_distance: jax.Array  # camera-target distance at reset
     t: jax.Array  # int32, control steps taken this episode
     key: jax.Array  # for the next automatic reset
+    distance_weight: jax.Array  # c_h of the reward (EnvConfig.distance_weight): state, so both modes share a program
 
 
 @struct.dataclass
@@ -175,6 +176,7 @@ class ContinuumEnv:
             ref_distance=ref,
             t=jnp.int32(0),
             key=next_key,
+            distance_weight=jnp.float32(self.config.distance_weight),
         )
 
     # ------------------------------------------------------------------------------------ step
@@ -192,7 +194,8 @@ class ContinuumEnv:
         finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         target = state.route[state.waypoint]
         seen = self._observe(data, target, state.ref_distance)
-        outcome = reward_and_events(cfg, state.obs[0], state.obs[1], seen, state.waypoint, state.route.shape[0])
+        outcome = reward_and_events(cfg, state.obs[0], state.obs[1], seen, state.waypoint, state.route.shape[0],
+                                    state.distance_weight)
 
         # A centred target moves on to the next waypoint before the next observation.
         waypoint = jnp.where(outcome.advance, jnp.minimum(state.waypoint + 1, state.route.shape[0] - 1), state.waypoint)
@@ -238,7 +241,7 @@ class ContinuumEnv:
         """
         state, obs, reward, terminated, truncated, info = self.step(state, action)
         done = terminated | truncated
-        fresh = self.reset(state.key)
+        fresh = self.reset(state.key).replace(distance_weight=state.distance_weight)
         state = jax.tree.map(lambda new, old: jnp.where(done, new, old), fresh, state)
         info = dict(info, final_obs=obs)
         return state, state.obs, reward, terminated, truncated, info
@@ -305,13 +308,16 @@ class StepOutcome:
     finished: jax.Array  # last waypoint centred
 
 
-def reward_and_events(cfg: EnvConfig, w_prev, l_prev, seen: CameraReading, waypoint, num_waypoints) -> StepOutcome:
-    """Raw reward and the special cases of the paper's reward table (SPEC §3)."""
+def reward_and_events(cfg: EnvConfig, w_prev, l_prev, seen: CameraReading, waypoint, num_waypoints,
+                      distance_weight=None) -> StepOutcome:
+    """Raw reward and the special cases of the paper's reward table (SPEC §3); `distance_weight`
+    (c_h, possibly traced) defaults to the config's."""
     rc = cfg.reward
+    distance_weight = cfg.distance_weight if distance_weight is None else distance_weight
     not_visible = ~seen.visible
     w = jnp.where(not_visible, w_prev, seen.w)
     l = jnp.where(not_visible, l_prev, seen.l)
-    reward = (jnp.abs(w_prev) - jnp.abs(w)) + (jnp.abs(l_prev) - jnp.abs(l)) - cfg.distance_weight * jnp.abs(seen.h)
+    reward = (jnp.abs(w_prev) - jnp.abs(w)) + (jnp.abs(l_prev) - jnp.abs(l)) - distance_weight * jnp.abs(seen.h)
     out_of_view = ~not_visible & ((jnp.abs(w) >= rc.out_of_view) | (jnp.abs(l) >= rc.out_of_view))
     lost = not_visible | out_of_view
     centred = ~lost & (jnp.abs(w) <= rc.centred) & (jnp.abs(l) <= rc.centred)

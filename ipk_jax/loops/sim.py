@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from ipk_jax.agents.base import Transition, learner_metrics
+from ipk_jax.agents.base import Knobs, Transition, learner_metrics
 from ipk_jax.envs import ContinuumEnv, EnvState
 
 
@@ -61,15 +61,18 @@ class Trainer:
     algo: Any
     config: TrainConfig
 
-    def init(self, key: jax.Array, hparams: Any = None) -> TrainState:
-        """A fresh run. `hparams` are the algorithm's traced hyperparameters (e.g. IPK's D0 and
-        ζ), which a sweep vmaps over; None takes the config's values."""
+    def init(self, key: jax.Array, knobs: Knobs | None = None) -> TrainState:
+        """A fresh run. `knobs` are the settings held as state (`ipk_jax.agents.base.Knobs`: e.g.
+        IPK's D0 and ζ, the reward's distance weight), which sweeps and family programs vmap over;
+        None, or a None part, takes the configs' values."""
         agent_key, env_key, key = jax.random.split(key, 3)
         n = self.config.num_envs
-        agent = self.algo.init(agent_key) if hparams is None else self.algo.init(agent_key, hparams)
+        env_state = jax.vmap(self.env.reset)(jax.random.split(env_key, n))
+        if knobs is not None and knobs.distance_weight is not None:
+            env_state = env_state.replace(distance_weight=jnp.broadcast_to(knobs.distance_weight, (n,)))
         return TrainState(
-            agent=agent,
-            env_state=jax.vmap(self.env.reset)(jax.random.split(env_key, n)),
+            agent=self.algo.init(agent_key, knobs),
+            env_state=env_state,
             key=key,
             env_steps=jnp.int32(0),
             epoch=jnp.int32(0),
@@ -77,6 +80,10 @@ class Trainer:
             episode_length=jnp.zeros(n, jnp.int32),
             episode_start=jnp.zeros(n, jnp.int32),
         )
+
+    def knobs(self) -> Knobs:
+        """This run's own settings held as state (the algorithm's and the reward's distance weight)."""
+        return self.algo.knobs().replace(distance_weight=jnp.float32(self.env.config.distance_weight))
 
     def _env_step(self, ts: TrainState, _):
         key, act_key, learn_key = jax.random.split(ts.key, 3)
@@ -160,37 +167,50 @@ class Trainer:
     def evaluate(self, ts: TrainState, key: jax.Array) -> dict:
         """Deterministic policies on `eval_episodes` fresh envs, one full episode each.
 
-        Every policy of the algorithm's `eval_policies` (IPK: the fused controller and the actor
-        alone) runs from the same start states; a random draw inside a deterministic policy (the
-        basic controller's motor choice) gets a fresh key per episode and step. Where the algorithm
-        has critics, `eval_q0` is min_i Q_i at each episode's first state and action and
+        Every policy of the algorithm's `eval_policies` (IPK: the fused controller, the actor alone
+        and the prior as executed) runs from the same start states; a random draw inside a
+        deterministic policy (the basic controller's motor choice) gets a fresh key per episode and
+        step. Each episode ends one of three ways: the route completed (its last waypoint
+        centred), the target lost (out of view, behind the camera, or a non-finite state), or the
+        time out at env.task_length; `eval_completion_rate`, `eval_lost_rate` and
+        `eval_timeout_rate` are their shares, `eval_waypoints` the mean number of waypoints centred
+        and `eval_episode_returns` every episode's return (space-separated). Where the algorithm has
+        critics, `eval_q0` is min_i Q_i at each episode's first state and action and
         `eval_mc_return0` the discounted return that followed, so over-estimation shows. The
         policies' episodes step as one batch, so the program holds one env step, not one a policy.
         """
         n = self.config.eval_episodes
         reset_key, policy_key = jax.random.split(key)
         starts = jax.vmap(self.env.reset)(jax.random.split(reset_key, n))
+        # the run's reward (its mode), which a family program holds as state
+        starts = starts.replace(distance_weight=jnp.broadcast_to(ts.env_state.distance_weight[0], (n,)))
         policies = getattr(self.algo, "eval_policies", {"": self.algo.eval_act})
         gamma = self.algo.sac_config.gamma if hasattr(self.algo, "q_value") else 1.0
         keys = [jax.random.fold_in(policy_key, index) for index in range(len(policies))]
-        ret, length, waypoints, discounted, q0 = self._eval_episodes(ts, starts, list(policies.values()), keys, gamma)
+        out = self._eval_episodes(ts, starts, list(policies.values()), keys, gamma)
         metrics = {}
         for index, prefix in enumerate(policies):
+            ret = out["return"][index]
             metrics.update({
-                f"eval_{prefix}return": jnp.mean(ret[index]),
-                f"eval_{prefix}return_std": jnp.std(ret[index]),
-                f"eval_{prefix}task_length": jnp.mean(length[index]),
-                f"eval_{prefix}waypoints": jnp.mean(waypoints[index]),
+                f"eval_{prefix}return": jnp.mean(ret),
+                f"eval_{prefix}return_std": jnp.std(ret),
+                f"eval_{prefix}task_length": jnp.mean(out["length"][index]),
+                f"eval_{prefix}waypoints": jnp.mean(out["waypoints"][index]),
+                f"eval_{prefix}completion_rate": jnp.mean(out["completed"][index]),
+                f"eval_{prefix}lost_rate": jnp.mean(out["lost"][index]),
+                f"eval_{prefix}timeout_rate": jnp.mean(~(out["completed"][index] | out["lost"][index])),
+                f"eval_{prefix}episode_returns": ret,
             })
-            if q0 is not None:
-                metrics[f"eval_{prefix}q0"] = jnp.mean(q0[index])
-                metrics[f"eval_{prefix}mc_return0"] = jnp.mean(discounted[index])
+            if "q0" in out:
+                metrics[f"eval_{prefix}q0"] = jnp.mean(out["q0"][index])
+                metrics[f"eval_{prefix}mc_return0"] = jnp.mean(out["discounted"][index])
         return metrics
 
-    def _eval_episodes(self, ts: TrainState, starts, policies: list, keys: list, gamma):
+    def _eval_episodes(self, ts: TrainState, starts, policies: list, keys: list, gamma) -> dict:
         """Episodes of every policy from the same `starts` (n envs), stepped as one batch of
-        len(policies) x n; returns (return, length, waypoints, discounted return, Q at the start),
-        each (len(policies), n)."""
+        len(policies) x n; returns each episode's return, length, waypoints centred, whether it
+        completed the route or lost the target, its discounted return and (with critics) Q at the
+        start, each (len(policies), n)."""
         p, n = len(policies), starts.obs.shape[0]
         episode_keys = [jax.random.split(k, n) for k in keys]
 
@@ -204,21 +224,28 @@ class Trainer:
 
         states = jax.tree.map(lambda x: jnp.concatenate([x] * p), starts)
         first_action = act(states.obs, 0)
-        q0 = self.algo.q_value(ts.agent, states.obs, first_action).reshape(p, n) if hasattr(self.algo, "q_value") else None
 
         def body(carry, t):
-            states, alive, ret, length, waypoints, discounted = carry
+            states, alive, tally = carry
             action = act(states.obs, t)
             states, _, reward, terminated, truncated, info = jax.vmap(self.env.step)(states, action)
-            ret = ret + jnp.where(alive, reward, 0.0)
-            discounted = discounted + jnp.where(alive, gamma**t * reward, 0.0)
-            length = length + alive
-            waypoints = jnp.where(alive, info["waypoint"], waypoints)
-            alive = alive & ~(terminated | truncated)
-            return (states, alive, ret, length, waypoints, discounted), None
+            finished = alive & info["finished"]
+            tally = {
+                "return": tally["return"] + jnp.where(alive, reward, 0.0),
+                "discounted": tally["discounted"] + jnp.where(alive, gamma**t * reward, 0.0),
+                "length": tally["length"] + alive,
+                "waypoints": tally["waypoints"] + (alive & info["centred"]) + finished,
+                "completed": tally["completed"] | finished,
+                "lost": tally["lost"] | (alive & terminated & ~info["finished"]),
+            }
+            return (states, alive & ~(terminated | truncated), tally), None
 
-        zeros = jnp.zeros(p * n)
-        init = (states, jnp.ones(p * n, bool), zeros, jnp.zeros(p * n, jnp.int32), jnp.zeros(p * n, jnp.int32), zeros)
+        zeros, never = jnp.zeros(p * n), jnp.zeros(p * n, bool)
+        tally = {"return": zeros, "discounted": zeros, "length": jnp.zeros(p * n, jnp.int32),
+                 "waypoints": jnp.zeros(p * n, jnp.int32), "completed": never, "lost": never}
         steps = jnp.arange(self.env.config.task_length)
-        (_, _, ret, length, waypoints, discounted), _ = jax.lax.scan(body, init, steps)
-        return tuple(x.reshape(p, n) for x in (ret, length, waypoints, discounted)) + (q0,)
+        (_, _, tally), _ = jax.lax.scan(body, (states, jnp.ones(p * n, bool), tally), steps)
+        out = {k: v.reshape(p, n) for k, v in tally.items()}
+        if hasattr(self.algo, "q_value"):
+            out["q0"] = self.algo.q_value(ts.agent, states.obs, first_action).reshape(p, n)
+        return out

@@ -26,7 +26,7 @@ from ipk_jax.agents.ipk import equations as ipk_lib
 from ipk_jax.agents.sac import equations as sac_lib
 from ipk_jax.agents.mbpo.agent import (MODEL_BASED_UPDATES, MBPOConfig, ModelBranch, crossed, model_metrics_template,
                                 reached)
-from ipk_jax.agents.base import Transition
+from ipk_jax.agents.base import Knobs, Transition
 from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, with_defaults
 from ipk_jax.priors import accuracy
 from ipk_jax.priors.basic import basic_action, basic_action_with, motor_choices
@@ -150,6 +150,7 @@ class IPKAlgo:
     table: tuple  # the calibrated 4x2 prior, as nested tuples (static, hashable)
     obs_size: int
     action_size: int
+    masked_updates: bool = False  # see SACAlgo.masked_updates
 
     def __post_init__(self):
         object.__setattr__(self, "sac_algo", with_defaults(self.sac_algo, updates_per_step=MODEL_BASED_UPDATES))
@@ -163,7 +164,7 @@ class IPKAlgo:
 
     @property
     def base(self) -> SACAlgo:
-        return SACAlgo(self.sac_config, self.sac_algo, self.obs_size, self.action_size)
+        return SACAlgo(self.sac_config, self.sac_algo, self.obs_size, self.action_size, self.masked_updates)
 
     @property
     def branch(self) -> ModelBranch:
@@ -174,11 +175,16 @@ class IPKAlgo:
         """Env steps the basic controller runs first (left out of the comparison's returns)."""
         return self.sac_algo.initial_exploration
 
-    def init(self, key: jax.Array, zeta_params: ipk_lib.ZetaParams | None = None) -> IPKState:
+    def knobs(self) -> Knobs:
+        """This run's own settings held as state: SAC's (`SACAlgo.knobs`) and the ζ rule's."""
+        return self.base.knobs().replace(zeta=ipk_lib.ZetaParams.from_config(self.config.zeta, self.config.kl_mode))
+
+    def init(self, key: jax.Array, knobs: Knobs | None = None) -> IPKState:
+        """A fresh state; `knobs` (a sweep's or a family's) replace this run's own settings where given."""
         sac_key, model_key = jax.random.split(key)
-        params = zeta_params if zeta_params is not None else ipk_lib.ZetaParams.from_config(self.config.zeta)
+        params = self.knobs().zeta if knobs is None or knobs.zeta is None else knobs.zeta
         return IPKState(
-            sac=sac_lib.init(self.base.sac, sac_key),
+            sac=self.base.init_sac(sac_key, knobs),
             env_buffer=replay.init(example_ipk_transition(self.obs_size, self.action_size), self.sac_algo.replay_capacity),
             model_buffer=replay.init(Transition.example(self.obs_size, self.action_size), self.mbpo.model_capacity),
             model=ensemble.init(self.ens_config, model_key, self.obs_size, self.action_size),
@@ -249,10 +255,16 @@ class IPKAlgo:
         """The learned actor alone, tanh(μ_gau): whether learning overtook the prior (SPEC §6.9)."""
         return self.base.eval_act(state, obs, key)
 
+    def eval_prior(self, state: IPKState, obs, key):
+        """The prior as the fusion executes it at ζ_bas = 1: tanh(a_bas (1 + μ̂)), μ̂ estimated
+        from this run's exploration (before its end μ̂ = 0: the basic controller)."""
+        a_bas = self._basic_actions(state, obs, key)
+        return jnp.tanh(self._basic_gaussian(state, a_bas)[0])
+
     @property
     def eval_policies(self) -> dict:
         """Deterministic policies the trainer evaluates each epoch, by metric prefix."""
-        return {"": self.eval_act, "actor_": self.eval_actor}
+        return {"": self.eval_act, "actor_": self.eval_actor, "prior_": self.eval_prior}
 
     def q_value(self, state: IPKState, obs, action):
         return self.base.q_value(state, obs, action)
@@ -267,10 +279,10 @@ class IPKAlgo:
             action_scale=self.config.action_scale, travel=self.config.motor_travel, d0=state.zeta_params.d0,
         )
         next_gau, _, _ = ensemble.predict(self.ens_config, state.model, obs, extras["a_mbpo"], key)
-        if self.config.kl_mode == "stored":  # ablation: the acting-time KL, frozen into the reward
-            r_gau = ipk_lib.shaped_reward(r_real, extras["kl"], state.zeta.zeta, state.zeta_params.d0)
-        else:  # the KL is applied at update time, on every row
-            r_gau = r_real
+        # kl_mode "update": the KL is applied at update time, on every row (`sac_inputs`); "stored"
+        # (ablation): the acting-time KL, frozen into the reward. A traced switch (ZetaParams).
+        stored = ipk_lib.shaped_reward(r_real, extras["kl"], state.zeta.zeta, state.zeta_params.d0)
+        r_gau = jnp.where(state.zeta_params.kl_at_update, r_real, stored)
         return {
             "obs": obs,
             "a_mbpo": extras["a_mbpo"],
@@ -347,19 +359,17 @@ class IPKAlgo:
 
     def sac_inputs(self, state: IPKState):
         """(sample_fn, penalty, MBPO share) of the SAC updates at `state`: ζ-weighted env batches
-        mixed with model rows, and the update-time KL to the prior in policy improvement (None
-        with kl_mode "stored")."""
+        mixed with model rows, and the update-time KL to the prior in policy improvement (weight 0
+        with kl_mode "stored", whose KL is in the stored reward)."""
         share = ipk_lib.mbpo_share(state.zeta.zeta, self.config.zeta.sampling_rule, self.config.zeta.share_min,
                                    self.config.zeta.share_max)
         sample = lambda k: self.sample_batch(state.env_buffer, state.model_buffer, k, share)[0]
-        penalty = None
-        if self.config.kl_mode == "update":
-            def kl_of(actor_params, obs):
-                mu_gau, std_gau = sac_lib.actor_gaussian(self.base.sac, actor_params, obs)
-                return self.prior_kl(state, obs, mu_gau, std_gau**2)
+        def kl_of(actor_params, obs):
+            mu_gau, std_gau = sac_lib.actor_gaussian(self.base.sac, actor_params, obs)
+            return self.prior_kl(state, obs, mu_gau, std_gau**2)
 
-            penalty = sac_lib.PolicyPenalty(kl_of, state.zeta.zeta, state.zeta_params.d0)
-        return sample, penalty, share
+        weight = jnp.where(state.zeta_params.kl_at_update, state.zeta.zeta, 0.0)
+        return sample, sac_lib.PolicyPenalty(kl_of, weight, state.zeta_params.d0), share
 
     def summary(self, state: IPKState) -> dict:
         return dict(state.model_metrics, model_buffer_size=state.model_buffer.size, zeta_bas_end=state.zeta.zeta,

@@ -203,22 +203,29 @@ class ZetaConfig:
             )
 
 
+NUMBERS = ("d0", "zeta_lr", "zeta_init", "zeta_fixed")  # ZetaConfig's fields that ZetaParams carries
+
+
 @struct.dataclass
 class ZetaParams:
-    """The numbers of the ζ rules, as (possibly traced, possibly batched) arrays."""
+    """The numbers and switches of the ζ rules, as (possibly traced, possibly batched) arrays, so
+    sweeps and the family programs (`ipk_jax.family`) vmap over them."""
 
     d0: jax.Array
     zeta_lr: jax.Array
     zeta_init: jax.Array
     zeta_fixed: jax.Array
+    fixed_rule: jax.Array  # bool: ζ_bas = zeta_fixed in place of the config's rule
+    kl_at_update: jax.Array  # bool: ipk.kl_mode "update" (the KL applied at update time), else "stored"
 
     @classmethod
-    def from_config(cls, config: ZetaConfig, **overrides) -> "ZetaParams":
-        """The config's numbers as float32 arrays; ``overrides`` (e.g. ``d0=jnp.array([...])``)
-        replace some, for a vmapped sweep."""
-        values = {f.name: getattr(config, f.name) for f in dataclasses.fields(cls)}
-        values.update(overrides)
-        return cls(**{k: jnp.asarray(v, jnp.float32) for k, v in values.items()})
+    def from_config(cls, config: ZetaConfig, kl_mode: str = "update", **overrides) -> "ZetaParams":
+        """The config's numbers as float32 arrays and its rule and `kl_mode` as switches;
+        ``overrides`` (e.g. ``d0=jnp.array([...])``) replace some, for a vmapped sweep."""
+        values = {name: jnp.asarray(getattr(config, name), jnp.float32) for name in NUMBERS}
+        values.update(fixed_rule=jnp.asarray(config.zeta_rule == "fixed"), kl_at_update=jnp.asarray(kl_mode == "update"))
+        values.update({k: jnp.asarray(v, values[k].dtype) for k, v in overrides.items()})
+        return cls(**values)
 
 
 @struct.dataclass
@@ -232,7 +239,7 @@ class ZetaState:
 def zeta_init(config: ZetaConfig, params: ZetaParams | None = None) -> ZetaState:
     """ζ_bas at the start of the fusion phase: ``zeta_fixed`` for the fixed rule, else ``zeta_init``."""
     params = ZetaParams.from_config(config) if params is None else params
-    zeta = params.zeta_fixed if config.zeta_rule == "fixed" else params.zeta_init
+    zeta = jnp.where(params.fixed_rule, params.zeta_fixed, params.zeta_init)
     return ZetaState(zeta=jnp.asarray(zeta, jnp.float32))
 
 
@@ -265,7 +272,7 @@ def zeta_update(
     rises (the shaped reward pulls the policy to the prior), ζ settles where KL = −D0. The
     parameter is ζ itself, projected onto [0, 1] (rather than a logit), so it reaches and leaves
     the boundaries without a vanishing gradient.
-    tanh: :func:`zeta_tanh`. fixed: ``zeta_fixed``.
+    tanh: :func:`zeta_tanh`. fixed (the config's rule, or ``params.fixed_rule``): ``zeta_fixed``.
     ``params`` defaults to the config's numbers; pass traced ones to sweep.
     """
     params = ZetaParams.from_config(config) if params is None else params
@@ -276,8 +283,10 @@ def zeta_update(
     elif config.zeta_rule == "tanh":
         zeta = zeta_tanh(kl_mean, params.d0)
     else:
-        zeta = jnp.broadcast_to(params.zeta_fixed, jnp.shape(state.zeta))
-    zeta = jnp.asarray(zeta, jnp.float32)
+        zeta = params.zeta_fixed
+    # the traced switch: configurations of different rules share one program
+    zeta = jnp.where(params.fixed_rule, params.zeta_fixed, zeta)
+    zeta = jnp.asarray(jnp.broadcast_to(zeta, jnp.shape(state.zeta)), jnp.float32)
     return state.replace(zeta=zeta), zeta
 
 

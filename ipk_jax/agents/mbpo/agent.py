@@ -17,12 +17,12 @@ from ipk_jax import replay
 from ipk_jax.agents import ensemble
 from ipk_jax.agents.mbpo import model_rollout
 from ipk_jax.agents.sac import equations as sac_lib
-from ipk_jax.agents.base import Transition
+from ipk_jax.agents.base import Knobs, Transition
 from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, with_defaults
 
 MODEL_BASED_UPDATES = 5
-"""G of MBPO and IPK-MBPO when sac_algo.updates_per_step is None. The paper's table says 20; on
-this robot G = 20 made the critics diverge (q_mean 1e4-1e6) with or without the model, and G = 5
+"""G of MBPO and IPK-MBPO when sac_algo.updates_per_step is None. The paper's table gives no G;
+MBPO's reference implementation (Janner et al. 2019) uses 20. On this robot G = 20 made the critics diverge (q_mean 1e4-1e6) with or without the model, and G = 5
 with LayerNorm critics learned best of the settings measured (README, "Choosing the settings")."""
 
 MBPO_ROLLOUTS = dict(rollout_length=5, real_ratio=0.5)
@@ -170,6 +170,7 @@ class MBPOAlgo:
     config: MBPOConfig
     obs_size: int
     action_size: int
+    masked_updates: bool = False  # see SACAlgo.masked_updates
 
     def __post_init__(self):
         object.__setattr__(self, "sac_algo", with_defaults(self.sac_algo, updates_per_step=MODEL_BASED_UPDATES))
@@ -179,7 +180,7 @@ class MBPOAlgo:
 
     @property
     def base(self) -> SACAlgo:
-        return SACAlgo(self.sac_config, self.sac_algo, self.obs_size, self.action_size)
+        return SACAlgo(self.sac_config, self.sac_algo, self.obs_size, self.action_size, self.masked_updates)
 
     @property
     def branch(self) -> ModelBranch:
@@ -189,16 +190,19 @@ class MBPOAlgo:
     def exploration_steps(self) -> int:
         return self.sac_algo.initial_exploration
 
-    def init(self, key: jax.Array) -> MBPOState:
+    def init(self, key: jax.Array, knobs: Knobs | None = None) -> MBPOState:
         sac_key, model_key = jax.random.split(key)
         example = Transition.example(self.obs_size, self.action_size)
         return MBPOState(
-            sac=sac_lib.init(self.base.sac, sac_key),
+            sac=self.base.init_sac(sac_key, knobs),
             env_buffer=replay.init(example, self.sac_algo.replay_capacity),
             model_buffer=replay.init(example, self.config.model_capacity),
             model=ensemble.init(self.ens_config, model_key, self.obs_size, self.action_size),
             model_metrics=model_metrics_template(self.ens_config),
         )
+
+    def knobs(self) -> Knobs:
+        return self.base.knobs()
 
     def act(self, state: MBPOState, obs, key, env_steps):
         return self.base.act(state, obs, key, env_steps)  # uniform, then the SAC policy

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from ipk_jax import replay
-from ipk_jax.agents.base import Transition
+from ipk_jax.agents.base import Knobs, Transition
 from ipk_jax.agents.sac import equations as sac_lib
 
 
@@ -47,9 +47,9 @@ class SACAlgoState:
     buffer: replay.ReplayBuffer
 
 
-def mean_metrics(metrics: dict) -> dict:
-    """Average the (G,)-stacked metrics of one `update_many`."""
-    return jax.tree.map(jnp.mean, metrics)
+def mean_metrics(metrics: dict, masked: bool = False) -> dict:
+    """Average the (G,)-stacked metrics of one `update_many` (masked: over the updates that ran)."""
+    return jax.tree.map(jnp.nanmean if masked else jnp.mean, metrics)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +58,9 @@ class SACAlgo:
     config: SACAlgoConfig
     obs_size: int
     action_size: int
+    masked_updates: bool = False
+    """Run G = config.updates_per_step updates per step but let each state's own
+    `SACKnobs.updates_per_step` (<= G) count (`ipk_jax.family`)."""
 
     def __post_init__(self):
         object.__setattr__(self, "config", with_defaults(self.config, updates_per_step=1))
@@ -74,9 +77,18 @@ class SACAlgo:
     def sac(self) -> sac_lib.SAC:
         return sac_lib.SAC(self.sac_config, self.obs_size, self.action_size)
 
-    def init(self, key: jax.Array) -> SACAlgoState:
+    def init(self, key: jax.Array, knobs: Knobs | None = None) -> SACAlgoState:
         buffer = replay.init(Transition.example(self.obs_size, self.action_size), self.config.replay_capacity)
-        return SACAlgoState(sac=sac_lib.init(self.sac, key), buffer=buffer)
+        return SACAlgoState(sac=self.init_sac(key, knobs), buffer=buffer)
+
+    def knobs(self) -> Knobs:
+        """This SAC's own settings held as state: target entropy, critic LayerNorm, G."""
+        return Knobs(sac=sac_lib.SACKnobs.of(self.sac, self.config.updates_per_step))
+
+    def init_sac(self, key: jax.Array, knobs: Knobs | None = None) -> sac_lib.SACState:
+        """Fresh SAC state with `knobs.sac` (None: this SAC's own)."""
+        state = sac_lib.init(self.sac, key, self.config.updates_per_step)
+        return state if knobs is None or knobs.sac is None else state.replace(knobs=knobs.sac)
 
     def act(self, state: SACAlgoState, obs: jax.Array, key: jax.Array, env_steps):
         explore_key, policy_key = jax.random.split(key)
@@ -89,14 +101,15 @@ class SACAlgo:
 
     def q_value(self, state, obs: jax.Array, action: jax.Array) -> jax.Array:
         """min_i Q_i(s, a) of the critics (for the evaluation's over-estimation check)."""
-        return jnp.min(self.sac.critic.apply(state.sac.critic_params, obs, action), axis=0)
+        return jnp.min(sac_lib.q_values(self.sac, state.sac.critic_params, state.sac.knobs, obs, action), axis=0)
 
     def learn(self, sac_state, sample_fn, key, ready, penalty=None):
         """G updates when `ready`, else nothing; returns the state and the mean metrics."""
 
         def run(s):
-            s, metrics = sac_lib.update_many(self.sac, s, sample_fn, key, self.config.updates_per_step, penalty)
-            return s, mean_metrics(metrics)
+            s, metrics = sac_lib.update_many(self.sac, s, sample_fn, key, self.config.updates_per_step, penalty,
+                                             self.masked_updates)
+            return s, mean_metrics(metrics, self.masked_updates)
 
         def skip(s):
             shapes = jax.eval_shape(run, s)[1]

@@ -168,6 +168,22 @@ class PolicyPenalty:
 
 
 @struct.dataclass
+class SACKnobs:
+    """The settings SAC reads from its state rather than its static spec, so that one compiled
+    program can run configurations that differ in them (``ipk_jax.family``): each is a (possibly
+    batched) array, filled from the config by :func:`init`."""
+
+    target_entropy: jax.Array  # float32, H̄
+    critic_layer_norm: jax.Array  # bool: LayerNorm on in the critics (their LayerNorm layers must exist)
+    updates_per_step: jax.Array  # int32, G; updates past it are masked out (see `update_many`)
+
+    @classmethod
+    def of(cls, sac: "SAC", updates_per_step: int = 1) -> "SACKnobs":
+        return cls(jnp.float32(sac.target_entropy), jnp.bool_(bool(sac.config.critic_layer_norm)),
+                   jnp.int32(updates_per_step))
+
+
+@struct.dataclass
 class SACState:
     """Everything SAC learns or accumulates; a pytree, so it can be vmapped over seeds."""
 
@@ -179,6 +195,7 @@ class SACState:
     critic_opt_state: optax.OptState
     alpha_opt_state: optax.OptState
     step: jax.Array
+    knobs: SACKnobs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,21 +232,24 @@ class SAC:
         return TwinQ(self.config.hidden, self.config.activation, layer_norm=bool(self.config.critic_layer_norm),
                      weight_init=self.config.weight_init)
 
+    # Adam on the parameters raveled into one vector (optax.flatten): the same arithmetic, one fused
+    # step instead of one a parameter array (fewer kernels per update on a GPU).
     @property
     def actor_optimizer(self) -> optax.GradientTransformation:
-        return optax.adam(self.config.actor_lr)
+        return optax.flatten(optax.adam(self.config.actor_lr))
 
     @property
     def critic_optimizer(self) -> optax.GradientTransformation:
-        return optax.adam(self.config.critic_lr)
+        return optax.flatten(optax.adam(self.config.critic_lr))
 
     @property
     def alpha_optimizer(self) -> optax.GradientTransformation:
         return optax.adam(self.config.alpha_lr)
 
 
-def init(sac: SAC, key: jax.Array) -> SACState:
-    """Fresh parameters and optimiser states; the target critic starts as a copy."""
+def init(sac: SAC, key: jax.Array, updates_per_step: int = 1) -> SACState:
+    """Fresh parameters and optimiser states; the target critic starts as a copy. The knobs
+    (`SACKnobs`) come from the spec's config and `updates_per_step` (G)."""
     actor_key, critic_key = jax.random.split(key)
     obs = jnp.zeros((1, sac.obs_size), jnp.float32)
     action = jnp.zeros((1, sac.action_size), jnp.float32)
@@ -245,7 +265,13 @@ def init(sac: SAC, key: jax.Array) -> SACState:
         critic_opt_state=sac.critic_optimizer.init(critic_params),
         alpha_opt_state=sac.alpha_optimizer.init(log_alpha),
         step=jnp.zeros((), jnp.int32),
+        knobs=SACKnobs.of(sac, updates_per_step),
     )
+
+
+def q_values(sac: SAC, critic_params: PyTree, knobs: SACKnobs, obs: jax.Array, action: jax.Array) -> jax.Array:
+    """Q_i(s, a) of every critic, shape (num_critics, B); LayerNorm as the knobs say."""
+    return sac.critic.apply(critic_params, obs, action, knobs.critic_layer_norm)
 
 
 # --------------------------------------------------------------------------- policy
@@ -319,6 +345,7 @@ def critic_loss(
     batch: Batch,
     key: jax.Array,
     penalty: PolicyPenalty | None = None,
+    knobs: SACKnobs | None = None,
 ) -> tuple[jax.Array, Metrics]:
     """J_Q = Σ_i ½ mean_B (Q_i(s, a) - y)², y from the target critics at a' ~ π(·|s').
 
@@ -330,12 +357,13 @@ def critic_loss(
         reward = reward - penalty.weight * (penalty.fn(actor_params, batch.obs) + penalty.offset)
     done = _per_row(batch.done)
     next_action, next_log_prob, _ = sample_action(sac, actor_params, batch.next_obs, key)
-    next_q = sac.critic.apply(target_critic_params, batch.next_obs, next_action)
+    knobs = SACKnobs.of(sac) if knobs is None else knobs
+    next_q = q_values(sac, target_critic_params, knobs, batch.next_obs, next_action)
     alpha = jnp.exp(log_alpha)
     target = jax.lax.stop_gradient(
         soft_td_target(reward, done, next_q, next_log_prob, alpha, sac.config.gamma)
     )
-    q = sac.critic.apply(critic_params, batch.obs, batch.action)
+    q = q_values(sac, critic_params, knobs, batch.obs, batch.action)
     loss = 0.5 * jnp.sum(jnp.mean((q - target[None]) ** 2, axis=-1))
     return loss, {"q_mean": jnp.mean(q), "target_mean": jnp.mean(target)}
 
@@ -348,6 +376,7 @@ def actor_loss(
     obs: jax.Array,
     key: jax.Array,
     penalty: PolicyPenalty | None = None,
+    knobs: SACKnobs | None = None,
 ) -> tuple[jax.Array, Metrics]:
     """J_π = mean_B (α log π(a|s) - min_i Q_i(s, a) [+ weight fn(s)]), a reparameterised from ``key``.
 
@@ -355,7 +384,8 @@ def actor_loss(
     are held fixed by the caller differentiating w.r.t. ``actor_params``).
     """
     action, log_prob, _ = sample_action(sac, actor_params, obs, key)
-    q = jnp.min(sac.critic.apply(critic_params, obs, action), axis=0)
+    knobs = SACKnobs.of(sac) if knobs is None else knobs
+    q = jnp.min(q_values(sac, critic_params, knobs, obs, action), axis=0)
     alpha = jax.lax.stop_gradient(jnp.exp(log_alpha))
     per_row = alpha * log_prob - q
     metrics = {"log_prob": log_prob, "entropy": -jnp.mean(log_prob)}
@@ -366,7 +396,7 @@ def actor_loss(
     return jnp.mean(per_row), metrics
 
 
-def alpha_loss(log_alpha: jax.Array, log_prob: jax.Array, target_entropy: float) -> jax.Array:
+def alpha_loss(log_alpha: jax.Array, log_prob: jax.Array, target_entropy) -> jax.Array:
     """J_α = mean(-log α (log π + H̄)): α grows when the entropy -log π is below H̄.
 
     Parameterised by log α so α stays positive under unconstrained Adam steps.
@@ -376,7 +406,7 @@ def alpha_loss(log_alpha: jax.Array, log_prob: jax.Array, target_entropy: float)
 
 def polyak_update(target: PyTree, online: PyTree, tau: float) -> PyTree:
     """θ' ← (1 - τ) θ' + τ θ: the slowly moving target critic."""
-    return jax.tree_util.tree_map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+    return optax.incremental_update(online, target, tau)
 
 
 # --------------------------------------------------------------------------- update
@@ -404,16 +434,16 @@ def update(
     (c_loss, c_aux), critic_params, critic_opt_state = optimiser_step(
         sac.critic_optimizer,
         lambda p: critic_loss(sac, p, state.target_critic_params, state.actor_params, state.log_alpha, batch,
-                              critic_key, penalty),
+                              critic_key, penalty, state.knobs),
         state.critic_params, state.critic_opt_state,
     )
     (a_loss, a_aux), actor_params, actor_opt_state = optimiser_step(
         sac.actor_optimizer,
-        lambda p: actor_loss(sac, p, critic_params, state.log_alpha, batch.obs, actor_key, penalty),
+        lambda p: actor_loss(sac, p, critic_params, state.log_alpha, batch.obs, actor_key, penalty, state.knobs),
         state.actor_params, state.actor_opt_state,
     )
     al_loss, log_alpha, alpha_opt_state = optimiser_step(
-        sac.alpha_optimizer, lambda p: alpha_loss(p, a_aux["log_prob"], sac.target_entropy),
+        sac.alpha_optimizer, lambda p: alpha_loss(p, a_aux["log_prob"], state.knobs.target_entropy),
         state.log_alpha, state.alpha_opt_state, has_aux=False,
     )
 
@@ -428,6 +458,7 @@ def update(
         critic_opt_state=critic_opt_state,
         alpha_opt_state=alpha_opt_state,
         step=state.step + 1,
+        knobs=state.knobs,
     )
     metrics = {
         "critic_loss": c_loss,
@@ -449,16 +480,26 @@ def update_many(
     key: jax.Array,
     num_updates: int,
     penalty: PolicyPenalty | None = None,
+    masked: bool = False,
 ) -> tuple[SACState, Metrics]:
     """``num_updates`` (static G) SAC steps in one ``lax.scan``, a fresh batch each.
 
     ``sample_fn(key) -> batch`` typically closes over the replay buffer(s), e.g.
-    ``lambda k: replay.sample_mixed(env_buf, model_buf, k, bs, ratio)[0]``.
-    Returns the final state and metrics stacked along a leading (G,) axis.
+    ``lambda k: replay.sample_mixed(env_buf, model_buf, k, bs, ratio)[0]``. Update i draws from
+    ``fold_in(key, i)``, so the first g updates of a longer scan are those of a scan of g.
+    With ``masked`` only the first ``state.knobs.updates_per_step`` updates change the state (the
+    others are computed and dropped): configurations of different G share one program
+    (``ipk_jax.family``). Returns the final state and metrics stacked along a leading (G,) axis
+    (masked updates' metrics are NaN).
     """
 
-    def body(carry: SACState, step_key: jax.Array):
-        sample_key, update_key = jax.random.split(step_key)
-        return update(sac, carry, sample_fn(sample_key), update_key, penalty)
+    def body(carry: SACState, i: jax.Array):
+        sample_key, update_key = jax.random.split(jax.random.fold_in(key, i))
+        new, metrics = update(sac, carry, sample_fn(sample_key), update_key, penalty)
+        if masked:
+            active = i < carry.knobs.updates_per_step
+            new = jax.tree.map(lambda n, o: jnp.where(active, n, o), new, carry)
+            metrics = jax.tree.map(lambda m: jnp.where(active, m, jnp.nan), metrics)
+        return new, metrics
 
-    return jax.lax.scan(body, state, jax.random.split(key, num_updates))
+    return jax.lax.scan(body, state, jnp.arange(num_updates))

@@ -1,0 +1,65 @@
+#!/usr/bin/env bash
+# Every GPU measurement of the comparison and its speed, in one script, each result written to
+# $OUT (or ./gpu_out) as soon as it is measured, so a run cut short keeps what it finished.
+#
+#   benchmarks/gpu_all.sh [paper|bench|compile|all] [SECONDS]
+#
+# paper: experiments/paper.py (the whole comparison) with its state in runs/paper_state, stopped
+#        before SECONDS (default 540) have passed; run again on the same machine, it continues.
+#        The CSVs, tables and figures are packed into $OUT/paper.tgz every 20 s and at the end.
+# bench: train_sps (one configuration, vmapped 16 and 64; profiled: kernels and busy fraction),
+#        one configuration at the base commit in .before/ (`git archive BASE ipk_jax benchmarks
+#        assets experiments/results/prior.json pyproject.toml | tar -x -C .before`), and with XLA
+#        command buffers off and with while loops captured too.
+# compile: the default `train sim`'s compile time with an empty and a warm cache.
+# Each part fits one 10-minute call.
+#
+# Wheels of the packages the GPU machine lacks are read from .whl/ when it exists.
+set -uo pipefail
+part=${1:-all} limit=${2:-540}
+out=${OUT:-gpu_out}
+mkdir -p "$out" runs
+export PYTHONUNBUFFERED=1 IPK_JAX_CACHE=$PWD/runs/xla_cache
+site=/tmp/site
+if [ -d .whl ] && ! python3 -c "import mujoco, mujoco.mjx, distrax, tyro" 2>/dev/null; then
+  [ -d $site/mujoco ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+    --target $site .whl/*.whl || exit 1
+fi
+export PYTHONPATH=$PWD:$site
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$out/gpu.txt" 2>&1
+started=$(date +%s)
+
+paper() {
+  local budget=$(( limit - ($(date +%s) - started) - 30 ))
+  (while sleep 20; do tar czf "$out/paper.tgz.part" experiments/results/paper 2>/dev/null && mv "$out/paper.tgz.part" "$out/paper.tgz"; done) &
+  local packer=$!
+  python experiments/paper.py --state runs/paper_state --state-every 5 --time-limit "$budget" 2>&1 | tee -a "$out/paper.log"
+  kill $packer 2>/dev/null
+  tar czf "$out/paper.tgz" experiments/results/paper
+}
+
+bench() {
+  local res=benchmarks/results
+  # before: the base commit's code, same machine, same run
+  local here=$PWD
+  (cd .before && PYTHONPATH=$PWD:$site IPK_JAX_CACHE=$here/runs/xla_before python benchmarks/train_sps.py \
+     --sweep --profile "$here/runs/prof_before" --out "$out/train_sps_gpu_before.json") 2>&1 | tee -a "$out/bench.log"
+  python benchmarks/train_sps.py --sweep 16 64 --profile runs/prof --out "$out/train_sps_gpu.json" 2>&1 | tee -a "$out/bench.log"
+  XLA_FLAGS="--xla_gpu_enable_command_buffer=" python benchmarks/train_sps.py --sweep --profile runs/prof_nocb \
+     --out "$out/train_sps_gpu_no_command_buffer.json" 2>&1 | tee -a "$out/bench.log"
+  XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
+     python benchmarks/train_sps.py --sweep --profile runs/prof_cbwhile \
+     --out "$out/train_sps_gpu_command_buffer_while.json" 2>&1 | tee -a "$out/bench.log"
+}
+
+compile() {
+  python benchmarks/compile_times.py --epochs 1 --out "$out/compile_times_gpu.json" 2>&1 | tee -a "$out/bench.log"
+}
+
+case $part in
+  paper) paper ;;
+  bench) bench ;;
+  compile) compile ;;
+  all) paper; bench; compile ;;
+  *) echo "usage: benchmarks/gpu_all.sh [paper|bench|compile|all] [SECONDS]" >&2; exit 2 ;;
+esac
