@@ -2,8 +2,12 @@
 # Every GPU measurement of the comparison and its speed, in one script, each result written to
 # $OUT (or ./gpu_out) as soon as it is measured, so a run cut short keeps what it finished.
 #
-#   benchmarks/gpu_all.sh [paper|bench|compile|all] [SECONDS]
+#   benchmarks/gpu_all.sh [probe|paper|bench|compile|all] [SECONDS]
 #
+# probe: one configuration's train_sps epoch with XLA's default command buffers and with while
+#        loops and conditionals captured too (CUDA graphs for the whole scan); the faster flags
+#        (where the other did not fail and was >= 10% faster) are kept in runs/xla_flags for the
+#        parts after it.
 # paper: experiments/paper.py (the whole comparison) with its state in runs/paper_state, stopped
 #        before SECONDS (default 540) have passed; run again on the same machine, it continues.
 #        The CSVs, tables and figures are packed into $OUT/paper.tgz every 20 s and at the end.
@@ -28,6 +32,26 @@ fi
 export PYTHONPATH=$PWD:$site
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$out/gpu.txt" 2>&1
 started=$(date +%s)
+CB_WHILE="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+[ -f runs/xla_flags ] && export XLA_FLAGS="$(cat runs/xla_flags)" && echo "XLA_FLAGS=$XLA_FLAGS" | tee -a "$out/flags.txt"
+
+probe() {
+  timeout 180 python benchmarks/train_sps.py --sweep --out "$out/probe_default.json" 2>&1 | tee -a "$out/probe.log"
+  XLA_FLAGS="$CB_WHILE" timeout 180 python benchmarks/train_sps.py --sweep --out "$out/probe_cb_while.json" 2>&1 | tee -a "$out/probe.log"
+  python3 - "$out" "$CB_WHILE" <<'PY'
+import json, pathlib, sys
+out, flags = pathlib.Path(sys.argv[1]), sys.argv[2]
+def epoch(name):
+    try:
+        return json.loads((out / name).read_text())["rows"][0]["timed_epoch_s"]
+    except (OSError, KeyError, IndexError, ValueError):
+        return None
+base, cb = epoch("probe_default.json"), epoch("probe_cb_while.json")
+print(f"probe: default {base} s, while-loop command buffers {cb} s")
+if base and cb and cb < 0.9 * base:
+    pathlib.Path("runs/xla_flags").write_text(flags)
+PY
+}
 
 paper() {
   local budget=$(( limit - ($(date +%s) - started) - 30 ))
@@ -47,8 +71,7 @@ bench() {
   python benchmarks/train_sps.py --sweep 16 64 --profile runs/prof --out "$out/train_sps_gpu.json" 2>&1 | tee -a "$out/bench.log"
   XLA_FLAGS="--xla_gpu_enable_command_buffer=" python benchmarks/train_sps.py --sweep --profile runs/prof_nocb \
      --out "$out/train_sps_gpu_no_command_buffer.json" 2>&1 | tee -a "$out/bench.log"
-  XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
-     python benchmarks/train_sps.py --sweep --profile runs/prof_cbwhile \
+  XLA_FLAGS="$CB_WHILE" python benchmarks/train_sps.py --sweep --profile runs/prof_cbwhile \
      --out "$out/train_sps_gpu_command_buffer_while.json" 2>&1 | tee -a "$out/bench.log"
 }
 
@@ -57,9 +80,11 @@ compile() {
 }
 
 case $part in
+  probe) probe ;;
   paper) paper ;;
   bench) bench ;;
   compile) compile ;;
-  all) paper; bench; compile ;;
-  *) echo "usage: benchmarks/gpu_all.sh [paper|bench|compile|all] [SECONDS]" >&2; exit 2 ;;
+  probe+paper) probe; [ -f runs/xla_flags ] && export XLA_FLAGS="$(cat runs/xla_flags)"; paper ;;
+  all) probe; paper; bench; compile ;;
+  *) echo "usage: benchmarks/gpu_all.sh [probe|paper|probe+paper|bench|compile|all] [SECONDS]" >&2; exit 2 ;;
 esac

@@ -121,6 +121,7 @@ def parse(argv=None):
     p.add_argument("--report-only", action="store_true", help="redraw the tables and figures from the CSVs in --out")
     p.add_argument("--list", action="store_true", help="print the variants and their settings")
     args = p.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     for name in ("epochs", "steps", "seeds", "state_every"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -200,21 +201,29 @@ def main(argv=None):
     if args.report_only:
         return report(args.out)
     compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
+    from ipk_jax.envs import ContinuumEnv, EnvConfig
+    from ipk_jax.envs.continuum import ACTION_SIZE
+    from ipk_jax.rundir import read_prior
+
+    t_start = time.perf_counter()
+    table = read_prior(args.prior)
+    members = members_of(args, ACTION_SIZE)  # bad settings stop here, before anything is built or written
+    # both modes in one env: the reward's distance weight is each run's state
+    if run(args, members, ContinuumEnv(EnvConfig()), table, t_start):
+        report(args.out)
+
+
+def run(args, members, env, table, t_start: float) -> bool:
+    """Train and evaluate every member (grouped into family programs) on `env`, writing the CSVs,
+    setups and timing.json into args.out; True when every epoch is done."""
     import jax
     import numpy as np
     from tqdm import tqdm
 
     from ipk_jax import checkpoint, family
-    from ipk_jax.envs import ContinuumEnv, EnvConfig
     from ipk_jax.loops.epochs import host_scalars
-    from ipk_jax.rundir import MetricsLogger, atomic_write_text, read_prior, to_jsonable
+    from ipk_jax.rundir import MetricsLogger, atomic_write_text, to_jsonable
 
-    t_start = time.perf_counter()
-    table = read_prior(args.prior)
-    from ipk_jax.envs.continuum import ACTION_SIZE
-
-    members = members_of(args, ACTION_SIZE)  # bad settings stop here, before anything is built or written
-    env = ContinuumEnv(EnvConfig())  # both modes: the reward's distance weight is each run's state
     groups = family.group(members)
     programs = [family.build(g, table, env, f"{g[0].cmd.algo}{i}") for i, g in enumerate(groups)]
     device, revision = jax.devices()[0].device_kind, commit()
@@ -317,15 +326,15 @@ def main(argv=None):
     timing = {"wall_s": sum(r["wall_s"] for r in runs), "device": device, "commit": revision,
               "complete": reached == args.epochs, "epochs_done": reached, "runs_in_one_call": len(runs) == 1,
               "members": len(members), "programs": {p.name: len(p.members) for p in programs},
-              "command": " ".join(["python", "experiments/paper.py"] + (sys.argv[1:] if argv is None else list(argv))),
+              "command": " ".join(["python", "experiments/paper.py"] + args.argv),
               "runs": runs}
     atomic_write_text(timing_path, json.dumps(timing, indent=2) + "\n")
     if stopped is not None:
         print(f"stopped before epoch {stopped + 1} (--time-limit {args.time_limit:g} s); the same command with "
               f"--state {args.state} continues", flush=True)
-        return
+        return False
     print(f"the comparison took {timing['wall_s']:.0f} s on {device}", flush=True)
-    report(args.out)
+    return True
 
 
 def save_states(programs, states, root: pathlib.Path, epoch: int, checkpoint, to_jsonable) -> float:
