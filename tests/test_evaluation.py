@@ -7,6 +7,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from ipk_jax.agents.ensemble import EnsembleConfig
 from ipk_jax.agents.sac.equations import SACConfig
@@ -73,7 +74,7 @@ def test_ipk_evaluation_reports_the_fused_controller_and_the_actor_alone():
 def test_evaluation_tells_completed_lost_and_timed_out_episodes():
     """Each episode's outcome, counted by hand from the same start states and keys, gives the
     completion, lost and time-out rates (they sum to 1) and the waypoints centred."""
-    env = ToyEnv(ToyConfig(task_length=12, view=20.0, finish=4.0))
+    env = ToyEnv(ToyConfig(task_length=6, view=20.0, finish=1.0))
     trainer = trainer_for("basic", env, train=TrainConfig(steps_per_epoch=60, eval_episodes=8))
     ts, key = trainer.init(jax.random.key(0)), jax.random.key(3)
     metrics = jax.jit(trainer.evaluate)(ts, key)
@@ -97,11 +98,16 @@ def test_evaluation_tells_completed_lost_and_timed_out_episodes():
     # the toy's only waypoint is centred where the route completes
     np.testing.assert_allclose(float(metrics["eval_waypoints"]), rates["completed"])
     assert np.asarray(metrics["eval_episode_returns"]).shape == (8,)
+    # a view the targets start outside of: every episode loses its target at the first step
+    narrow = trainer_for("basic", ToyEnv(ToyConfig(task_length=6, view=0.5, finish=0.1)),
+                         train=TrainConfig(steps_per_epoch=60, eval_episodes=8))
+    lost = jax.jit(narrow.evaluate)(ts, key)
+    assert float(lost["eval_lost_rate"]) == 1.0 and float(lost["eval_task_length"]) == 1.0
 
 
 def test_ipk_evaluates_the_prior_as_it_executes_it():
-    """eval_prior_* is tanh(a_bas (1 + μ̂)): the basic controller's episodes while μ̂ = 0, other
-    episodes once μ̂ is estimated."""
+    """eval_prior_* is tanh(a_bas (1 + μ̂)): tanh of the basic controller's action while μ̂ = 0,
+    other episodes once μ̂ is estimated."""
     trainer = trainer_for("ipk")
     ts, key = trainer.init(jax.random.key(0)), jax.random.key(7)
     evaluate = jax.jit(trainer.evaluate)
@@ -109,7 +115,7 @@ def test_ipk_evaluates_the_prior_as_it_executes_it():
     starts = jax.vmap(trainer.env.reset)(jax.random.split(jax.random.split(key)[0], 3))
     basic = trainer_for("basic").algo
     prior_key = jax.random.fold_in(jax.random.split(key)[1], 2)  # the third of IPK's policies
-    by_hand = jax.jit(lambda: trainer._eval_episodes(ts, starts, [lambda s, o, k: basic.eval_act(basic.init(k), o, k)],
+    by_hand = jax.jit(lambda: trainer._eval_episodes(ts, starts, [lambda s, o, k: jnp.tanh(basic.eval_act(basic.init(k), o, k))],
                                                      [prior_key], 1.0))()
     np.testing.assert_allclose(float(fresh["eval_prior_return"]), float(jnp.mean(by_hand["return"])), rtol=1e-5, atol=1e-5)
     estimated = ts.replace(agent=ts.agent.replace(mu_hat=jnp.full(4, -0.6)))
@@ -136,6 +142,7 @@ def test_training_return_leaves_out_episodes_begun_during_exploration():
     assert np.isfinite(float(metrics["train_return"])) and np.isfinite(float(metrics["train_return_all"]))
 
 
+@pytest.mark.slow  # tests/test_family.py's IPK-MBPO family checks the same, model training included
 def test_batched_epoch_over_seeds_equals_separate_runs_with_model_training():
     """`batched_epoch` keeps the step-count conditions (model training, rollouts) real branches;
     its results equal separate runs' (the MJX version of this test is marked slow)."""

@@ -58,13 +58,17 @@ def test_sac_family_runs_g_layernorm_entropy_and_mode_as_data():
 
 
 def test_ipk_family_runs_kl_mode_and_the_fixed_rule_as_data():
+    """The paper's IPK-MBPO beside one member that differs in every IPK switch at once (the KL
+    stored at acting time, ζ_bas fixed, H̄ = −4, Mode II): each equals its own run, model
+    training and rollouts included."""
     members = [member("ipk", "ipk", "tracking", 0),
-               member("ipk_stored", "ipk", "distance", 0, **{"ipk.kl_mode": "stored", "sac.target_entropy": -4.0}),
-               member("ipk_zeta03", "ipk", "tracking", 2, **{"ipk.zeta.zeta_rule": "fixed", "ipk.zeta.zeta_fixed": 0.3})]
+               member("ipk_stored_zeta03", "ipk", "distance", 2, **{
+                   "ipk.kl_mode": "stored", "sac.target_entropy": -4.0, "ipk.zeta.zeta_rule": "fixed",
+                   "ipk.zeta.zeta_fixed": 0.3})]
     batched = assert_members_equal_own_runs(members)
     # the fixed rule holds ζ_bas at its value; the dual rule starts from 1 and moves
-    np.testing.assert_allclose(batched["zeta_bas"][2], 0.3, rtol=1e-6)
-    assert float(batched["zeta_bas"][0]) > 0.9 and "penalty" in batched
+    np.testing.assert_allclose(batched["zeta_bas"][1], 0.3, rtol=1e-6)
+    assert float(batched["zeta_bas"][0]) > 0.9 and int(batched["model_trainings"][0]) >= 2
 
 
 @pytest.mark.slow

@@ -257,7 +257,8 @@ class IPKAlgo:
 
     def eval_prior(self, state: IPKState, obs, key):
         """The prior as the fusion executes it at ζ_bas = 1: tanh(a_bas (1 + μ̂)), μ̂ estimated
-        from this run's exploration (before its end μ̂ = 0: the basic controller)."""
+        from this run's exploration (μ̂ = 0 before its end: tanh(a_bas), not the basic
+        controller's a_bas)."""
         a_bas = self._basic_actions(state, obs, key)
         return jnp.tanh(self._basic_gaussian(state, a_bas)[0])
 
