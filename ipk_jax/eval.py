@@ -59,11 +59,16 @@ def check_args(args, command_name: str) -> None:
 
 # ------------------------------------------------------------------------------------ frames
 def put_text(img: np.ndarray, text: str, org: tuple[int, int], scale: float = 0.6) -> None:
-    """Text with a dark outline, readable on any background (in place)."""
+    """Text drawn once on a dark box behind it, readable on any background (in place). (An
+    outline drawn as a thicker copy of the text read as a second, offset copy at video sizes.)"""
     import cv2
 
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 4, cv2.LINE_AA)
-    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, TEXT, 1, cv2.LINE_AA)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    (w, h), baseline = cv2.getTextSize(text, font, scale, 1)
+    x, y = org
+    cv2.rectangle(img, (max(x - 4, 0), max(y - h - 4, 0)), (min(x + w + 4, img.shape[1] - 1),
+                  min(y + baseline + 2, img.shape[0] - 1)), (0, 0, 0), cv2.FILLED)
+    cv2.putText(img, text, org, font, scale, TEXT, 1, cv2.LINE_AA)
 
 
 def ring(img: np.ndarray, xy, radius: int = 18) -> None:

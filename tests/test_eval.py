@@ -73,3 +73,20 @@ def test_bad_arguments_stop_before_anything_is_written(tmp_path, capsys, args, m
         main([str(path), *args])
     assert stop.value.code == 2 and message in capsys.readouterr().err
     assert sorted(tmp_path.rglob("*")) == before
+
+
+def test_a_caption_is_drawn_once_on_a_dark_box_readable_on_any_background():
+    import numpy as np
+
+    from ipk_jax.eval import TEXT, put_text
+
+    for background in (0, 128, 255):
+        img = np.full((60, 400, 3), background, np.uint8)
+        put_text(img, "IPK-MBPO  episode 1/3", (10, 24))
+        changed = np.argwhere(np.any(img != background, axis=-1))
+        (top, left), (bottom, right) = changed.min(0), changed.max(0)
+        box = img[top:bottom + 1, left:right + 1]
+        text = np.all(np.abs(box.astype(int) - np.array(TEXT)) < 60, axis=-1)
+        dark = np.all(box < 40, axis=-1)
+        assert bottom - top < 30 and right > 150  # one line of text, not a second, offset copy
+        assert 0.03 < text.mean() < 0.5 and dark.mean() > 0.4 and (text | dark).mean() > 0.7, background
