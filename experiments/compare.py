@@ -40,6 +40,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ipk_jax.commands import SimCommand  # noqa: E402
+from ipk_jax.family import with_overrides  # noqa: E402
 from ipk_jax.loops.pilco import SimPilco, per_epoch  # noqa: E402
 from ipk_jax.agents.registry import make_algo  # noqa: E402
 from ipk_jax.envs import ContinuumEnv, EnvConfig  # noqa: E402
@@ -81,15 +82,6 @@ VARIANTS = {
     "ipk_zeta1": ("ipk", {"ipk.zeta.zeta_rule": "fixed", "ipk.zeta.zeta_fixed": 1.0}),
     "pilco": ("pilco", {}),
 }
-
-
-def with_overrides(obj, overrides: dict):
-    """`obj` (nested frozen dataclasses) with dotted fields replaced."""
-    for dotted, value in overrides.items():
-        head, _, rest = dotted.partition(".")
-        part = with_overrides(getattr(obj, head), {rest: value}) if rest else value
-        obj = dataclasses.replace(obj, **{head: part})
-    return obj
 
 
 def variant_command(name: str, args) -> SimCommand:
