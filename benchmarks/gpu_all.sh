@@ -11,6 +11,7 @@
 # paper: experiments/paper.py (the whole comparison) with its state in runs/paper_state, stopped
 #        before SECONDS (default 540) have passed; run again on the same machine, it continues.
 #        The CSVs, tables and figures are packed into $OUT/paper.tgz every 20 s and at the end.
+#        PAPER_ARGS replaces the state options (PAPER_ARGS= : no state saved).
 # bench: train_sps (one configuration, vmapped 16 and 64; profiled: kernels and busy fraction),
 #        one configuration at the base commit in .before/ (`git archive BASE ipk_jax benchmarks
 #        assets experiments/results/prior.json pyproject.toml | tar -x -C .before`), and with XLA
@@ -57,7 +58,7 @@ paper() {
   local budget=$(( limit - ($(date +%s) - started) - 30 ))
   (while sleep 20; do tar czf "$out/paper.tgz.part" experiments/results/paper 2>/dev/null && mv "$out/paper.tgz.part" "$out/paper.tgz"; done) &
   local packer=$!
-  python experiments/paper.py --state runs/paper_state --state-every 5 --time-limit "$budget" 2>&1 | tee -a "$out/paper.log"
+  python experiments/paper.py ${PAPER_ARGS---state runs/paper_state --state-every 5} --time-limit "$budget" 2>&1 | tee -a "$out/paper.log"
   kill $packer 2>/dev/null
   tar czf "$out/paper.tgz" experiments/results/paper
 }
