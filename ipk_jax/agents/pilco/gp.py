@@ -47,7 +47,6 @@ and :func:`limit_blas_threads` stops OpenBLAS's own threads from fighting XLA's.
 """
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import math
 from typing import Literal
@@ -370,26 +369,11 @@ def limit_blas_threads(threads: int = 1) -> list[str]:
     """
     import numpy  # noqa: F401  (load both OpenBLAS builds: numpy's and scipy's, which jaxlib uses)
     import scipy.linalg  # noqa: F401
+    from threadpoolctl import ThreadpoolController
 
-    changed = []
-    try:
-        with open("/proc/self/maps") as f:
-            paths = sorted({line.split()[-1] for line in f if "openblas" in line.split()[-1].lower()})
-    except OSError:
-        return changed
-    for path in paths:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for name in ("scipy_openblas_set_num_threads", "scipy_openblas_set_num_threads64_",
-                     "openblas_set_num_threads", "openblas_set_num_threads64_"):
-            fn = getattr(lib, name, None)
-            if fn is not None:
-                fn(ctypes.c_int(threads))
-                changed.append(path)
-                break
-    return changed
+    blas = ThreadpoolController().select(user_api="blas")
+    blas.limit(limits=threads)
+    return [lib.filepath for lib in blas.lib_controllers]
 
 
 def lengthscales(model: GPModel) -> jax.Array:
