@@ -2,7 +2,7 @@
 # Every GPU measurement of the comparison and its speed, in one script, each result written to
 # $OUT (or ./gpu_out) as soon as it is measured, so a run cut short keeps what it finished.
 #
-#   benchmarks/gpu_all.sh [probe|paper|bench|compile|all] [SECONDS]
+#   benchmarks/gpu_all.sh [probe|paper|bench|quick|compile|all] [SECONDS]
 #
 # probe: one configuration's train_sps epoch with XLA's default command buffers and with while
 #        loops and conditionals captured too (CUDA graphs for the whole scan); the faster flags
@@ -16,6 +16,7 @@
 #        one configuration at the base commit in .before/ (`git archive BASE ipk_jax benchmarks
 #        assets experiments/results/prior.json pyproject.toml | tar -x -C .before`), and with XLA
 #        command buffers off and with while loops captured too.
+# quick: bench's one-configuration rows alone (before and after, profiled).
 # compile: the default `train sim`'s compile time with an empty and a warm cache.
 # Each part fits one 10-minute call.
 #
@@ -76,6 +77,13 @@ bench() {
      --out "$out/train_sps_gpu_command_buffer_while.json" 2>&1 | tee -a "$out/bench.log"
 }
 
+quick() {  # one configuration before and after, profiled: kernels per update and epoch seconds
+  local here=$PWD
+  (cd .before && PYTHONPATH=$PWD:$site IPK_JAX_CACHE=$here/runs/xla_before python benchmarks/train_sps.py \
+     --sweep --profile "$here/runs/prof_before" --out "$out/train_sps_gpu_before.json") 2>&1 | tee -a "$out/bench.log"
+  python benchmarks/train_sps.py --sweep --profile runs/prof --out "$out/train_sps_gpu_x1.json" 2>&1 | tee -a "$out/bench.log"
+}
+
 compile() {
   python benchmarks/compile_times.py --epochs 1 --out "$out/compile_times_gpu.json" 2>&1 | tee -a "$out/bench.log"
 }
@@ -84,8 +92,9 @@ case $part in
   probe) probe ;;
   paper) paper ;;
   bench) bench ;;
+  quick) quick ;;
   compile) compile ;;
   probe+paper) probe; [ -f runs/xla_flags ] && export XLA_FLAGS="$(cat runs/xla_flags)"; paper ;;
   all) probe; paper; bench; compile ;;
-  *) echo "usage: benchmarks/gpu_all.sh [probe|paper|probe+paper|bench|compile|all] [SECONDS]" >&2; exit 2 ;;
+  *) echo "usage: benchmarks/gpu_all.sh [probe|paper|probe+paper|bench|quick|compile|all] [SECONDS]" >&2; exit 2 ;;
 esac
