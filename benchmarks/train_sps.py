@@ -132,7 +132,7 @@ def main():
     args = p.parse_args()
     if args.model_freq < 1 or args.steps % args.model_freq:  # else the timed epoch may train no model
         p.error(f"--model-freq must be a divisor of --steps ({args.steps}), got {args.model_freq}")
-    if min(args.sweep) < 1 or args.chunk < 0:
+    if any(n < 1 for n in args.sweep) or args.chunk < 0:
         p.error(f"--sweep sizes must be >= 1 and --chunk >= 0, got {args.sweep} and {args.chunk}")
 
     trainer = make_trainer(args)
