@@ -119,14 +119,22 @@ class Policy:
         return self._act(self.agent, obs, key)
 
     def __call__(self, obs, key=None) -> np.ndarray:
-        """The action for `obs`. `key` (a JAX key) draws the random motor choice inside the basic
-        controller (the fused controller and the basic one); None uses a fixed key."""
+        """The action for `obs` (real numbers, all finite: a NaN, an infinity, a complex or a bool
+        array is refused with ValueError rather than acted on). `key` (a JAX key) draws the random
+        motor choice inside the basic controller (the fused controller and the basic one); None
+        uses a fixed key."""
         import jax
         import jax.numpy as jnp
 
         from ipk_jax.loops.host import to_env_action
 
-        x = np.asarray(obs, np.float32)
+        raw = np.asarray(obs)
+        if raw.dtype == bool or not (np.issubdtype(raw.dtype, np.integer) or np.issubdtype(raw.dtype, np.floating)):
+            raise ValueError(f"obs must hold real numbers (an integer or floating dtype), got dtype {raw.dtype}")
+        x = raw.astype(np.float32)
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"obs holds {np.size(x) - np.count_nonzero(np.isfinite(x))} non-finite value(s) "
+                             f"(NaN or inf, or beyond float32's range): a policy cannot act on them")
         if x.ndim not in (1, 2) or x.shape[-1] != self.obs_size:
             raise ValueError(f"obs must have shape ({self.obs_size},) or (n, {self.obs_size}), got {x.shape}")
         key = jax.random.key(0) if key is None else key

@@ -75,16 +75,25 @@ def fail(err, code: int = 2) -> NoReturn:
 EXIT_INTERRUPTED = 130
 
 
-def stop_interrupted(cmd, run_path: pathlib.Path) -> NoReturn:
-    """After Ctrl-C: say so and how to go on (exit status 130)."""
+def interrupted_status(err: BaseException | None) -> int:
+    """The exit status after an interrupt: 130 after Ctrl-C, 128 + the signal's number after
+    SIGTERM (143) or SIGHUP (129)."""
+    from ipk_jax.loops.epochs import Terminated
+
+    return 128 + err.signum if isinstance(err, Terminated) else EXIT_INTERRUPTED
+
+
+def stop_interrupted(cmd, run_path: pathlib.Path, err: BaseException | None = None) -> NoReturn:
+    """After Ctrl-C (or SIGTERM, SIGHUP: `err`): say so and how to go on (`interrupted_status`)."""
     from ipk_jax import checkpoint
 
     if checkpoint.all_steps(run_path / CHECKPOINTS):
         how = f"continue with: python -m ipk_jax.train {COMMAND_NAMES[type(cmd)]} --resume {run_path}"
     else:
         how = f"no checkpoint was saved in {run_path}, so there is nothing to resume"
-    print(f"interrupted; {how}", file=sys.stderr, flush=True)
-    raise SystemExit(EXIT_INTERRUPTED)
+    what = f"terminated by {err}" if interrupted_status(err) != EXIT_INTERRUPTED else "interrupted"
+    print(f"{what}; {how}", file=sys.stderr, flush=True)
+    raise SystemExit(interrupted_status(err))
 
 
 def checked_gym_env(cmd: GymCommand):
@@ -159,6 +168,7 @@ def run_training(cmd) -> pathlib.Path:
     run = opened_run_dir(cmd, name)
     run.write_json("config.json", cmd)
     print(f"run directory: {run.path}", flush=True)
+    interrupt = None
     try:
         runner = sim_epoch_runner(cmd, run) if sim else gym_epoch_runner(cmd, gym_env)
         if sim:
@@ -166,11 +176,11 @@ def run_training(cmd) -> pathlib.Path:
         state = run_epochs(runner, run, cmd.train.epochs, cmd.run.seed, resume=cmd.resume is not None,
                            progress=cmd.run.progress, desc=name, keep=cmd.run.keep_checkpoints,
                            wandb=cmd.run.wandb)
-    except KeyboardInterrupt:  # while building or compiling, before the epoch loop takes over
-        state = None
+    except KeyboardInterrupt as err:  # while building or compiling, or SIGTERM/SIGHUP in the epoch loop
+        state, interrupt = None, err
     finally:
         run.unlock()  # the run is over, whichever way: `--resume` may take it at once
     if state is None or runner.epoch_of(state) < cmd.train.epochs:  # run_epochs returns early only after Ctrl-C
-        stop_interrupted(cmd, run.path)
+        stop_interrupted(cmd, run.path, interrupt)
     print(f"wrote {run.path / 'metrics.csv'} and {run.path / 'returns.png'}")
     return run.path

@@ -11,7 +11,8 @@
 Every component has its own config dataclass; `--help` on a subcommand lists every field.
 Errors in what was asked (a bad setting, an unknown env id, a run that cannot be resumed) stop
 with one line on stderr and exit status 2 before anything is written; a diverged run exits 3,
-Ctrl-C 130 (with the command that continues the run).
+Ctrl-C 130, SIGTERM 143 and SIGHUP 129 (each keeps the last finished epoch and prints the command
+that continues the run).
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ import sys
 
 import tyro
 
-from ipk_jax.runs import (COMMANDS, EXIT_INTERRUPTED, RealCommand, SimCommand, fail,  # first: sets XLA's flags
+from ipk_jax.runs import (COMMANDS, RealCommand, SimCommand, fail, interrupted_status,  # first: sets XLA's flags
                           resumed_command, run_basic, run_training)
 
 from ipk_jax import compile_cache  # noqa: E402
@@ -94,9 +95,9 @@ def main(argv: list[str] | None = None) -> None:
             run_training(cmd)
     except TrainingDiverged as err:
         fail(err, 3)
-    except KeyboardInterrupt:  # before a run directory was made, or in a basic run (no checkpoints)
+    except KeyboardInterrupt as err:  # before a run directory was made, or in a basic run (no checkpoints)
         print("interrupted", file=sys.stderr, flush=True)
-        raise SystemExit(EXIT_INTERRUPTED) from None
+        raise SystemExit(interrupted_status(err)) from None
 
 
 class _CallableModule(type(sys)):

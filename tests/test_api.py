@@ -53,6 +53,14 @@ def test_load_restores_the_checkpointed_policy_single_and_batched(tmp_path):
     np.testing.assert_allclose(policy(obs[1]), batch[1], rtol=1e-6)
     with pytest.raises(ValueError, match=r"obs must have shape \(3,\)"):
         policy(np.zeros(7))
+    # what a policy cannot act on is refused, not turned into NaN actions or cast silently
+    for bad in (np.array([1.0, np.nan, 0.0]), np.array([[1.0, 0.0, np.inf]]), np.array([1e39, 0.0, 0.0])):
+        with pytest.raises(ValueError, match="non-finite"):
+            policy(bad)
+    for bad in (np.array([1, 0, 1], bool), np.array([1j, 0, 0]), np.array(["1", "0", "0"])):
+        with pytest.raises(ValueError, match="real numbers"):
+            policy(bad)
+    np.testing.assert_allclose(policy(np.array([1, 0, 2])), policy(np.array([1.0, 0.0, 2.0])))  # integers are numbers
 
 
 def test_load_and_train_refuse_bad_input_naming_it(tmp_path):

@@ -8,6 +8,7 @@ is cheap: small pytrees, a fake epoch runner, a stub robot and camera (no MJX), 
 that stops before anything compiles."""
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import pathlib
@@ -946,3 +947,40 @@ def test_real_resume_keeps_the_saved_episode_count_and_refuses_other_flags(tmp_p
     (path / "episodes.csv").unlink()
     code, _, err = main_exit(capsys, "real", "--resume", path, "--episodes", "3")
     assert code == 2 and "episodes.csv is missing" in err
+
+
+def test_sigterm_keeps_the_last_epoch_exits_143_with_the_resume_command(tmp_path, capsys, monkeypatch):
+    """A scheduler's SIGTERM (SLURM's before a kill or at preemption) is taken as Ctrl-C is: the
+    epoch under way is abandoned, the finished ones kept, the resume command printed, status 143."""
+    import os
+    import signal
+
+    from ipk_jax.rundir import read_csv_rows
+
+    runner = fake_runner()
+    epoch = runner.epoch
+
+    def terminated_at_3(state):
+        if int(state["epoch"]) + 1 == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return epoch(state)
+
+    import ipk_jax.runs
+
+    monkeypatch.setattr(ipk_jax.runs, "gym_epoch_runner",
+                        lambda cmd, env: dataclasses.replace(runner, epoch=terminated_at_3))
+    path = tmp_path / "run"
+    handler = signal.getsignal(signal.SIGTERM)
+    code, out, err = main_exit(capsys, "gym", "--run.dir", path, "--train.epochs", "4",
+                               "--train.steps-per-epoch", "10", "--run.no-progress",
+                               "--sac-algo.initial-exploration", "5", "--sac-algo.learning-starts", "5")
+    assert code == 143, err
+    assert f"terminated by SIGTERM; continue with: python -m ipk_jax.train gym --resume {path}" in err
+    assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2]
+    assert ckpt.intact_steps(path / CHECKPOINTS) == [1, 2]
+    assert signal.getsignal(signal.SIGTERM) is handler  # the handler before is back
+    fake_gym(monkeypatch)
+    from ipk_jax.train import main
+
+    main(["gym", "--resume", str(path)])
+    assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2, 3, 4]

@@ -2,8 +2,11 @@
 divergence checks and Ctrl-C. Shared by the simulator trainer and the gymnasium host loop."""
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
+import signal
+import threading
 import time
 from typing import Any, Callable
 
@@ -16,6 +19,35 @@ from ipk_jax.rundir import CHECKPOINTS, MetricsLogger, RunDir, plot_curves
 
 class TrainingDiverged(RuntimeError):
     """A loss or a parameter became NaN/Inf; the last good checkpoint is the newest one on disk."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP (what SLURM and other schedulers send before a kill or at preemption, a
+    closed terminal), taken as Ctrl-C is: the epoch under way is abandoned, the last finished one
+    kept. The process then exits with status 128 + the signal's number (143, 129)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def stop_signals_interrupt():
+    """Inside, SIGTERM and SIGHUP raise `Terminated` in the main thread (elsewhere, e.g. a
+    thread of the Python API, nothing changes); the handlers before are restored after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Terminated(signum)
+
+    before = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        yield
+    finally:
+        for sig, old in before.items():
+            signal.signal(sig, old)
 
 
 def first_nonfinite(tree: Any, prefix: str = "") -> str | None:
@@ -83,7 +115,8 @@ def run_epochs(
     Stops with `TrainingDiverged` on a NaN/Inf loss or parameter; the last good state is the
     checkpoint already on disk (every finished epoch is saved, a resumed state was verified on
     restore), so nothing is saved then and that checkpoint is never overwritten. On Ctrl-C returns
-    the last completed epoch (saved already; only a fresh state with no epoch yet is saved).
+    the last completed epoch (saved already; only a fresh state with no epoch yet is saved). On
+    SIGTERM or SIGHUP does the same, then raises `Terminated` for the caller's exit status.
     """
     from tqdm import tqdm
 
@@ -113,35 +146,38 @@ def run_epochs(
     # and every finished epoch is saved before it becomes `good`. Such a state is never re-saved
     # (re-saving would replace the verified files with a copy of what is in memory).
     good_on_disk = resume
-    try:
-        for epoch in range(start_epoch, epochs):
-            t0 = time.perf_counter()
-            state, metrics = runner.epoch(state)
-            metrics = host_scalars(jax.device_get(metrics))
-            elapsed = time.perf_counter() - t0
-            problem = bad_metric(metrics, runner.loss_names) or first_nonfinite(runner.params_of(state), "params")
-            if problem:
-                where = (f"last good state (epoch {runner.epoch_of(good)}) is the checkpoint "
-                         f"{ckpt_dir / str(runner.epoch_of(good))}" if good_on_disk
-                         else "no epoch finished before it, nothing saved")
-                raise TrainingDiverged(f"{problem} became NaN/Inf in epoch {epoch + 1}; stopped, {where}")
-            if runner.evaluate is not None:
-                metrics.update(host_scalars(jax.device_get(runner.evaluate(state, jax.random.fold_in(eval_key_root, epoch)))))
-            metrics["steps_per_s"] = runner.steps_per_epoch / elapsed
-            metrics["epoch_seconds"] = elapsed
-            logger.log(metrics)
-            save(state)
-            good, good_on_disk = state, True
-            bar.update(runner.steps_per_epoch)
-            shown = {k: metrics[k] for k in ("train_return", "eval_return") if k in metrics}
-            bar.set_postfix({**{k: f"{v:.1f}" for k, v in shown.items()}, "sps": f"{metrics['steps_per_s']:.0f}"})
-            plot_curves(logger.csv_path, run_dir.path / "returns.png", x="env_steps",
-                        ys=tuple(y for y in plot_ys if y in metrics), title=desc)
-    except KeyboardInterrupt:
-        path = ckpt_dir / str(runner.epoch_of(good)) if good_on_disk else save(good)
-        print(f"\ninterrupted: saved epoch {runner.epoch_of(good)} at {path}; continue with --resume {run_dir.path}")
-        return good
-    finally:
-        logger.close()
-        bar.close()
+    with stop_signals_interrupt():  # SIGTERM, SIGHUP: as Ctrl-C
+        try:
+            for epoch in range(start_epoch, epochs):
+                t0 = time.perf_counter()
+                state, metrics = runner.epoch(state)
+                metrics = host_scalars(jax.device_get(metrics))
+                elapsed = time.perf_counter() - t0
+                problem = bad_metric(metrics, runner.loss_names) or first_nonfinite(runner.params_of(state), "params")
+                if problem:
+                    where = (f"last good state (epoch {runner.epoch_of(good)}) is the checkpoint "
+                             f"{ckpt_dir / str(runner.epoch_of(good))}" if good_on_disk
+                             else "no epoch finished before it, nothing saved")
+                    raise TrainingDiverged(f"{problem} became NaN/Inf in epoch {epoch + 1}; stopped, {where}")
+                if runner.evaluate is not None:
+                    metrics.update(host_scalars(jax.device_get(runner.evaluate(state, jax.random.fold_in(eval_key_root, epoch)))))
+                metrics["steps_per_s"] = runner.steps_per_epoch / elapsed
+                metrics["epoch_seconds"] = elapsed
+                logger.log(metrics)
+                save(state)
+                good, good_on_disk = state, True
+                bar.update(runner.steps_per_epoch)
+                shown = {k: metrics[k] for k in ("train_return", "eval_return") if k in metrics}
+                bar.set_postfix({**{k: f"{v:.1f}" for k, v in shown.items()}, "sps": f"{metrics['steps_per_s']:.0f}"})
+                plot_curves(logger.csv_path, run_dir.path / "returns.png", x="env_steps",
+                            ys=tuple(y for y in plot_ys if y in metrics), title=desc)
+        except KeyboardInterrupt as err:
+            path = ckpt_dir / str(runner.epoch_of(good)) if good_on_disk else save(good)
+            print(f"\ninterrupted: saved epoch {runner.epoch_of(good)} at {path}; continue with --resume {run_dir.path}")
+            if isinstance(err, Terminated):
+                raise
+            return good
+        finally:
+            logger.close()
+            bar.close()
     return state
