@@ -131,7 +131,8 @@ class Policy:
         raw = np.asarray(obs)
         if raw.dtype == bool or not (np.issubdtype(raw.dtype, np.integer) or np.issubdtype(raw.dtype, np.floating)):
             raise ValueError(f"obs must hold real numbers (an integer or floating dtype), got dtype {raw.dtype}")
-        x = raw.astype(np.float32)
+        with np.errstate(over="ignore"):  # a value beyond float32's range becomes inf, refused below
+            x = raw.astype(np.float32)
         if not np.all(np.isfinite(x)):
             raise ValueError(f"obs holds {np.size(x) - np.count_nonzero(np.isfinite(x))} non-finite value(s) "
                              f"(NaN or inf, or beyond float32's range): a policy cannot act on them")
