@@ -198,6 +198,12 @@ def setup_record(member, program, env, table, device: str, revision: str) -> dic
 
 def main(argv=None):
     args = parse(argv)
+    if args.list:
+        for name, (algo, overrides) in variants(4).items():
+            print(f"{name:18s} {algo:6s} " + " ".join(f"{k}={v}" for k, v in overrides.items()))
+        for name, (source, prefix) in DERIVED.items():
+            print(f"{name:18s} {'':6s} the {source} runs' {prefix}* columns")
+        return None
     if args.report_only:
         return report(args.out)
     compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
