@@ -193,6 +193,15 @@ def all_steps(directory: str | os.PathLike) -> list[int]:
     return sorted(steps)
 
 
+def uncommitted_steps(directory: str | os.PathLike) -> list[int]:
+    """Steps whose folder exists but lacks its commit marker (a save that did not finish)."""
+    directory = pathlib.Path(directory)
+    if not directory.is_dir():
+        return []
+    return sorted(int(c.name) for c in directory.iterdir()
+                  if c.name.isdigit() and c.is_dir() and not (c / _COMMITTED).is_file())
+
+
 def latest_step(directory: str | os.PathLike) -> int | None:
     """Newest complete checkpoint's step, or None when there is none."""
     steps = all_steps(directory)
@@ -448,6 +457,10 @@ def _newest_first(directory: pathlib.Path, step: int | None, attempt):
     if step is not None:
         return attempt(_resolve_step(directory, step))
     steps = all_steps(directory)
+    for newer in uncommitted_steps(directory):  # named, never passed over in silence
+        if not steps or newer > steps[-1]:
+            print(f"warning: checkpoint step {newer} in {directory} has no {_COMMITTED} marker (its save did "
+                  f"not finish); skipped", file=sys.stderr, flush=True)
     if not steps:
         raise CheckpointNotFoundError(f"no complete checkpoint in {directory}")
     damaged = []

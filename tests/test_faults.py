@@ -984,3 +984,14 @@ def test_sigterm_keeps_the_last_epoch_exits_143_with_the_resume_command(tmp_path
 
     main(["gym", "--resume", str(path)])
     assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2, 3, 4]
+
+
+def test_a_step_missing_its_commit_marker_is_named_when_an_older_one_is_used(tmp_path, capsys):
+    run = RunDir(tmp_path / "run")
+    run_epochs(fake_runner(), run, epochs=2, seed=0, progress=False)
+    capsys.readouterr()
+    (run.path / CHECKPOINTS / "2" / "COMMITTED").unlink()
+    state = run_epochs(fake_runner(), run, epochs=3, seed=0, resume=True, progress=False)
+    err = capsys.readouterr().err
+    assert "checkpoint step 2" in err and "no COMMITTED marker" in err and "skipped" in err, err
+    assert int(state["epoch"]) == 3
