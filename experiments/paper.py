@@ -180,7 +180,14 @@ def members_of(args, action_size: int):
     return out
 
 
-def setup_record(member, program, env, table, device: str, revision: str) -> dict:
+def program_setup(program) -> list:
+    """What a saved program state was made for: each member's variant, mode, seed and command."""
+    from ipk_jax.rundir import to_jsonable
+
+    return [[m.variant, m.mode, m.seed, to_jsonable(m.cmd)] for m in program.members]
+
+
+def setup_record(member, program, env, table, seeds: int, device: str, revision: str) -> dict:
     """Every resolved setting of a member's run, the program it ran in, device and commit."""
     from ipk_jax.agents.registry import derive
     from ipk_jax.family import own_trainer
@@ -189,7 +196,7 @@ def setup_record(member, program, env, table, device: str, revision: str) -> dic
     algo = own_trainer(member, env, table).algo
     resolved = {f.name: to_jsonable(getattr(algo, f.name)) for f in dataclasses.fields(algo)
                 if f.name not in ("table", "obs_size", "action_size", "masked_updates")}
-    return {"variant": member.variant, "mode": member.mode, "seeds": None, "command": to_jsonable(derive(member.cmd)),
+    return {"variant": member.variant, "mode": member.mode, "seeds": seeds, "command": to_jsonable(derive(member.cmd)),
             "algorithm": {"name": member.cmd.algo, **resolved},
             "program": {"name": program.name, "members": len(program.members), "masked_updates": program.masked_updates,
                         "variants": sorted({m.variant for m in program.members})},
@@ -228,7 +235,7 @@ def run(args, members, env, table, t_start: float) -> bool:
 
     from ipk_jax import checkpoint, family
     from ipk_jax.loops.epochs import host_scalars
-    from ipk_jax.rundir import MetricsLogger, atomic_write_text, to_jsonable
+    from ipk_jax.rundir import MetricsLogger, atomic_write_text
 
     groups = family.group(members)
     programs = [family.build(g, table, env, f"{g[0].cmd.algo}{i}") for i, g in enumerate(groups)]
@@ -242,8 +249,7 @@ def run(args, members, env, table, t_start: float) -> bool:
         (args.out / mode).mkdir(parents=True, exist_ok=True)
     for p in programs:
         for m in {(m.variant, m.mode): m for m in p.members}.values():
-            record = setup_record(m, p, env, table, device, revision)
-            record["seeds"] = args.seeds
+            record = setup_record(m, p, env, table, args.seeds, device, revision)
             atomic_write_text(args.out / m.mode / f"setup-{m.variant}.json", json.dumps(record, indent=2) + "\n")
     for name in args.variants:
         if name in DERIVED:
@@ -261,7 +267,7 @@ def run(args, members, env, table, t_start: float) -> bool:
     states, done = {}, None
     for p in programs:
         state = p.init(p.keys, p.knobs)
-        setup = [[m.variant, m.mode, m.seed, to_jsonable(m.cmd)] for m in p.members]
+        setup = program_setup(p)
         saved = args.state / p.name if args.state else None
         start = 0
         if saved is not None and checkpoint.latest_step(saved) is not None:
@@ -309,14 +315,14 @@ def run(args, members, env, table, t_start: float) -> bool:
                 log.log({"epoch": row["epoch"], "env_steps": row["env_steps"],
                          **{"eval_" + k[len(prefix):]: v for k, v in row.items() if k.startswith(prefix)}})
         if args.state is not None and ((e + 1) % args.state_every == 0 or e + 1 == args.epochs):
-            state_s.append(save_states(programs, states, args.state, e + 1, checkpoint, to_jsonable))
+            state_s.append(save_states(programs, states, args.state, e + 1))
         bar.update(1)
         bar.set_postfix_str("  ".join(
             f"{p.name} {np.nanmean(np.asarray(results[p.name][1]['eval_return'])):.0f}" for p in programs)
             + f"  {last:.1f} s/epoch")
     bar.close()
     if stopped is not None and args.state is not None and (not state_s or stopped % args.state_every):
-        state_s.append(save_states(programs, states, args.state, stopped, checkpoint, to_jsonable))
+        state_s.append(save_states(programs, states, args.state, stopped))
     for logs in list(loggers.values()) + [[log for _, log, _ in d] for d in derived.values()]:
         for log in logs:
             log.close()
@@ -343,12 +349,13 @@ def run(args, members, env, table, t_start: float) -> bool:
     return True
 
 
-def save_states(programs, states, root: pathlib.Path, epoch: int, checkpoint, to_jsonable) -> float:
+def save_states(programs, states, root: pathlib.Path, epoch: int) -> float:
     """Every program's state after `epoch`, under root/<program>; returns the seconds it took."""
+    from ipk_jax import checkpoint
+
     t0 = time.perf_counter()
     for p in programs:
-        setup = [[m.variant, m.mode, m.seed, to_jsonable(m.cmd)] for m in p.members]
-        checkpoint.save(root / p.name, epoch, states[p.name], {"epoch": epoch, "setup": setup}, keep=1)
+        checkpoint.save(root / p.name, epoch, states[p.name], {"epoch": epoch, "setup": program_setup(p)}, keep=1)
     return time.perf_counter() - t0
 
 
