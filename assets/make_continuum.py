@@ -1,4 +1,4 @@
-"""Writes assets/continuum.xml, the two-section tendon-driven continuum robot (SPEC §2).
+"""Writes assets/continuum.xml, the two-section tendon-driven continuum robot (docs/method.md §2).
 
 Run `python assets/make_continuum.py` after changing a constant; the test suite checks that the
 committed XML is what this script writes.
@@ -24,7 +24,7 @@ PASS_THROUGH_RADIUS = 0.008
 TENDON_KP = 200.0  # servo stiffness of each tendon (N per unit of length)
 TENDON_FORCE = 60.0  # tendons only pull: force range [-TENDON_FORCE, 0]
 TARGET_RADIUS = 0.06
-VIEW_DISTANCE = 2.6  # rest tip height above the route start point (SPEC §4)
+VIEW_DISTANCE = 2.6  # rest tip height above the route start point (docs/method.md §4)
 
 TOTAL_LINKS = LINKS_PER_SECTION * SECTIONS
 BASE_HEIGHT = VIEW_DISTANCE + (TOTAL_LINKS + 1) * LINK_LENGTH

@@ -1,4 +1,4 @@
-"""Batched sweeps of IPK-MBPO over D0, ζ and seeds, as one compiled program (SPEC §8).
+"""Batched sweeps of IPK-MBPO over D0, ζ and seeds, as one compiled program (docs/method.md §8).
 
   python -m ipk_jax.sweep --d0 -3 -2 -1.5 -1 --zeta-rule fixed --zeta 0.2 0.5 0.8 --seeds 3
 

@@ -1,4 +1,4 @@
-"""Evaluation that tells the actor from the prior (SPEC §6.9) and training returns without the
+"""Evaluation that tells the actor from the prior (docs/method.md §6.9) and training returns without the
 exploration steps, on a toy env with the simulator's interface (compiles in seconds)."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""IPK-MBPO's learning half (SPEC §6.7-6.8): which rows reach a SAC batch, and the KL(G_bas‖G_gau)
+"""IPK-MBPO's learning half (docs/method.md §6.7-6.8): which rows reach a SAC batch, and the KL(G_bas‖G_gau)
 computed at update time that shapes the critic's reward and regularises the actor."""
 from __future__ import annotations
 
@@ -140,7 +140,7 @@ def test_with_a_flat_critic_the_actor_moves_towards_g_bas():
 
 
 def test_rollouts_follow_the_fused_controller():
-    """IPK's model rollouts act with the controller the robot executes (SPEC §6.3): at ζ_bas = 0 it
+    """IPK's model rollouts act with the controller the robot executes (docs/method.md §6.3): at ζ_bas = 0 it
     is the actor's own sample, at ζ_bas = 1 a draw from G_bas."""
     algo = ipk_algo(ipk=dataclasses.replace(SimCommand().ipk, var_floor=1e-8))
     state = algo.init(jax.random.key(0)).replace(mu_hat=jnp.array([0.1, -0.2, 0.05, 0.3]))

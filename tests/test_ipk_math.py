@@ -1,4 +1,4 @@
-"""IPK-MBPO's math: augmentation, accuracy estimation, fusion, KL, ζ rules (SPEC §6.1-2, §6.5-8)."""
+"""IPK-MBPO's math: augmentation, accuracy estimation, fusion, KL, ζ rules (docs/method.md §6.1-6.2, §6.5-6.8)."""
 from __future__ import annotations
 
 import distrax

@@ -1,4 +1,4 @@
-"""The real-robot path on the simulator (SPEC §7): detection on rendered frames, the serial
+"""The real-robot path on the simulator (docs/method.md §7): detection on rendered frames, the serial
 protocol and driver against the simulated firmware over a pseudo-terminal, the safety rules under
 injected faults, calibration through the loop, and short sim-backed real runs.
 

@@ -1,4 +1,4 @@
-"""The simulated continuum robot as a pure-JAX environment (SPEC §2-§4).
+"""The simulated continuum robot as a pure-JAX environment (docs/method.md §2-§4).
 
 `reset(key)` and `step(state, action)` are pure, jittable and vmappable: one MJX model, a batch of
 `EnvState`s. One control step is `config.control_dt` seconds of simulated time, run as
@@ -310,7 +310,7 @@ class StepOutcome:
 
 def reward_and_events(cfg: EnvConfig, w_prev, l_prev, seen: CameraReading, waypoint, num_waypoints,
                       distance_weight=None) -> StepOutcome:
-    """Raw reward and the special cases of the paper's reward table (SPEC §3); `distance_weight`
+    """Raw reward and the special cases of the paper's reward table (docs/method.md §3); `distance_weight`
     (c_h, possibly traced) defaults to the config's."""
     rc = cfg.reward
     distance_weight = cfg.distance_weight if distance_weight is None else distance_weight

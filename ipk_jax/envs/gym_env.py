@@ -1,4 +1,4 @@
-"""Gymnasium front ends to the pure-JAX continuum robot (SPEC §1-§3).
+"""Gymnasium front ends to the pure-JAX continuum robot (docs/method.md §1-§3).
 
 - `ContinuumGymEnv`: one environment, `gymnasium.Env` API, numpy in and out, jitted JAX step inside.
 - `ContinuumVectorEnv`: a batch of environments as one `jax.vmap`-ed, jitted `step_autoreset`,
@@ -109,7 +109,7 @@ def observation_bounds(env: ContinuumEnv) -> tuple[np.ndarray, np.ndarray]:
     `w, l` are clipped to the image extent and `acc` (the motor set-points) to the motor travel by
     the env itself. `h = 100 (d - d_ref)` is bounded by geometry: `d >= 0`, `d_ref` is the reset
     (rest) distance, the camera stays within the straight chain's length `L` of the base and route
-    points within `|start - base|` of it (the workspace shell's outer radius, SPEC §4), so
+    points within `|start - base|` of it (the workspace shell's outer radius, docs/method.md §4), so
     `d <= L + |start - base|`. A 1% margin covers float32 rounding.
     """
     cfg = env.config

@@ -1,4 +1,4 @@
-"""Random target routes: uniform cubic B-splines through random polar points (SPEC §4)."""
+"""Random target routes: uniform cubic B-splines through random polar points (docs/method.md §4)."""
 from __future__ import annotations
 
 import dataclasses

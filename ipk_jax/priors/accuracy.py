@@ -1,10 +1,10 @@
-"""What the basic controller's data is worth: local-linear augmentation and accuracy (SPEC §6.1-2).
+"""What the basic controller's data is worth: local-linear augmentation and accuracy (docs/method.md §6.1-6.2).
 
 Pure JAX, jittable and vmappable. Each paper equation is one small function:
 
-* :func:`local_linear_augmentation`  o'_uni, r_uni by local linearity (paper eq. r_uni, SPEC §6.1)
+* :func:`local_linear_augmentation`  o'_uni, r_uni by local linearity (paper eq. r_uni, docs/method.md §6.1)
 * :func:`estimate_accuracy`          μ̂, Σ̂ of the deviation per unit action (paper §"Basic
-                                      Controller Accuracy Estimation", SPEC §6.2)
+                                      Controller Accuracy Estimation", docs/method.md §6.2)
 * :func:`basic_gaussian`             G_bas = N(a_bas (1 + μ̂), a_bas² Σ̂) (same section)
 
 Conventions shared with :mod:`ipk_jax.priors.basic`: the observation is ``[w, l, h, acc_1..4]``
@@ -43,7 +43,7 @@ def local_linear_augmentation(
     travel: float,
     d0: jax.Array,
 ) -> tuple[jax.Array, jax.Array]:
-    """What the uniform action ``a_uni`` would have given, by local linearity (SPEC §6.1,
+    """What the uniform action ``a_uni`` would have given, by local linearity (docs/method.md §6.1,
     paper eq. r_uni). Returns ``(o'_uni, r_uni)``; works on one transition or a batch (``...``).
 
     Image coordinates, per axis k ∈ {w, l}, with s(a)_k = Σ_i table[i,k] a_i (the summed motor
@@ -70,7 +70,7 @@ def local_linear_augmentation(
     ``clip(acc + action_scale · a_uni, ±travel)``; per motor where ``a_uni_i == a_bas_i`` the
     value of ``o'_bas`` is kept (identical up to rounding), so the exactness above holds for acc too.
 
-    Reward, the reference's imitation form (SPEC §6.1, amended):
+    Reward, the reference's imitation form (docs/method.md §6.1):
     ``r_uni = r_real − (Σ_k |s(a_uni)_k − s(a_bas)_k| + D0)``: the real reward less how far the
     uniform action's image command strays from the basic one, against the target divergence D0.
     (The paper prints the signed sum ``Σ_i (a_uni_i − a_bas_i) + r_real``, which would reward
@@ -121,7 +121,7 @@ def estimate_accuracy(
     table: jax.Array,
     min_action: float | None = None,
 ) -> tuple[jax.Array, jax.Array]:
-    """Accuracy of the basic controller from its exploration data (SPEC §6.2; paper §"Basic
+    """Accuracy of the basic controller from its exploration data (docs/method.md §6.2; paper §"Basic
     Controller Accuracy Estimation": μ̂ = (1/T) Σ e_t/a_t, Σ̂ = diag (1/(T−1)) Σ (e_t/a_t − μ̂)²).
 
     ``wl``, ``wl_next``: (T, 2) image coordinates b_t, b_{t+1}; ``actions``: (T, 4) the basic
@@ -165,7 +165,7 @@ def estimate_accuracy(
 def basic_gaussian(
     a_bas: jax.Array, mu_hat: jax.Array, sigma2_hat: jax.Array, var_floor: float
 ) -> tuple[jax.Array, jax.Array]:
-    """The basic action as a distribution, G_bas = N(a_bas (1 + μ̂), a_bas² Σ̂) (SPEC §6.2, paper
+    """The basic action as a distribution, G_bas = N(a_bas (1 + μ̂), a_bas² Σ̂) (docs/method.md §6.2, paper
     §"Basic Controller Accuracy Estimation"). Returns ``(mean, var)`` per motor; the variance is
     floored at ``var_floor`` (it would be 0 where a_bas = 0 or Σ̂ = 0).
     """

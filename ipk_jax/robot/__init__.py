@@ -1,4 +1,4 @@
-"""The real robot (SPEC §7): target detection, camera sources, the serial motor driver and its
+"""The real robot (docs/method.md §7): target detection, camera sources, the serial motor driver and its
 protocol, a simulated firmware on a pseudo-terminal, safety rules, the command (`command.py`),
 the hardware or its stand-ins (`backends.py`) and the session that runs episodes on the host's
 acting step (`runner.py`).

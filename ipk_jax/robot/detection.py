@@ -1,4 +1,4 @@
-"""Target detection in a tip-camera frame (SPEC §3, §7): the OpenCV counterpart of `project`.
+"""Target detection in a tip-camera frame (docs/method.md §3, §7): the OpenCV counterpart of `project`.
 
 Pipeline on a BGR frame: HSV colour threshold (red wraps around hue 0, so it takes two hue
 ranges) -> morphological opening (specks) and closing (the specular highlight) -> external

@@ -1,4 +1,4 @@
-"""The host <-> motor-controller line protocol (SPEC §7).
+"""The host <-> motor-controller line protocol (docs/method.md §7).
 
 Every message, either way, is one ASCII line::
 

@@ -1,4 +1,4 @@
-"""The real robot's host loop (SPEC §7): camera frame -> target detection -> observation
+"""The real robot's host loop (docs/method.md §7): camera frame -> target detection -> observation
 `[w, l, h, acc_1..4]` -> an algorithm's jitted `act` -> motor set-points over the serial link ->
 the algorithm's jitted `observe` (store, learn), episode after episode, with the safety rules of
 `ipk_jax.robot.safety`.
@@ -15,7 +15,7 @@ the motor controller, so the same driver, detector and loop code run as on hardw
 Any algorithm with the interface of `ipk_jax.agents.base` (init / act / observe / eval_act) runs here
 unchanged, built by `ipk_jax.agents.registry.make_algo` with the calibrated 4x2 prior.
 
-Episodes follow SPEC §3 on detections: the raw reward and its special cases come from
+Episodes follow docs/method.md §3 on detections: the raw reward and its special cases come from
 `ipk_jax.envs.continuum.reward_and_events`, with "not visible" meaning "no valid blob in the
 frame", `h` relative to the distance detected at the episode's start (the simulator's reset
 reference), and the last transition of a lost target stored as terminal. Every episode ends with

@@ -1,8 +1,8 @@
-"""Safety rules of the real-robot loop (SPEC §3, §7) and the actions that carry them out.
+"""Safety rules of the real-robot loop (docs/method.md §3, §7) and the actions that carry them out.
 
 | event                                   | behaviour                                              |
 | --------------------------------------- | ------------------------------------------------------ |
-| target lost / out of view (SPEC §3)     | reward - 10, episode ends, return to zero, go on       |
+| target lost / out of view (§3)          | reward - 10, episode ends, return to zero, go on       |
 | encoder over range                      | STOP, episode ends ("overrange"), return to zero, go on |
 | still over range after return to zero   | fatal (below)                                          |
 | watchdog stop between episodes          | cleared by a ZERO before the episode's first SET       |

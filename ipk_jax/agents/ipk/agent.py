@@ -1,4 +1,4 @@
-"""IPK-MBPO, the paper's method (SPEC §6): MBPO guided by the basic controller.
+"""IPK-MBPO, the paper's method (docs/method.md §6): MBPO guided by the basic controller.
 
 - Initial exploration: the robot runs the basic controller (a_bas); a uniform action a_uni is
   drawn too and its outcome estimated by local linearity, so each step stores the 7-tuple
@@ -42,7 +42,7 @@ ROLLOUT_POLICIES = ("fused", "actor")
 
 @dataclasses.dataclass(frozen=True)
 class IPKConfig:
-    """The prior-guided parts of IPK-MBPO (SPEC §6 items 1, 2, 5-8)."""
+    """The prior-guided parts of IPK-MBPO (docs/method.md §6.1-6.2, §6.5-6.8)."""
 
     zeta: ipk_lib.ZetaConfig = ipk_lib.ZetaConfig()
     var_floor: float = 1e-2
@@ -63,12 +63,12 @@ class IPKConfig:
     (set by `ipk_jax.agents.registry.derive`)."""
 
     kl_mode: str = "update"
-    """update (SPEC §6.7): KL(G_bas‖G_gau) computed at update time on the batch's states with the
+    """update (docs/method.md §6.7): KL(G_bas‖G_gau) computed at update time on the batch's states with the
     current actor; the critic learns r − ζ_bas (KL + D0) on every row and the actor's loss gains
     ζ_bas·KL. stored (ablation, the earlier behaviour): the MBPO half's reward r_gau is computed
     once at acting time with the acting actor and stored; the actor gets no KL gradient."""
     rollout_policy: str = "fused"
-    """Controller of the model rollouts: fused (the one the robot executes, SPEC §6.3) or actor."""
+    """Controller of the model rollouts: fused (the one the robot executes, docs/method.md §6.3) or actor."""
 
     def __post_init__(self):
         if self.kl_mode not in KL_MODES:
@@ -126,7 +126,7 @@ SOURCE_REAL, SOURCE_MBPO, SOURCE_MODEL = 0, 1, 2
 
 
 def compose_batch(env_rows: dict, model_rows: Transition, real_ratio: float, mbpo_share) -> tuple[Transition, jax.Array]:
-    """One SAC batch (SPEC §6.8): its leading round(real_ratio·B) rows are env rows, of which the
+    """One SAC batch (docs/method.md §6.8): its leading round(real_ratio·B) rows are env rows, of which the
     leading round(mbpo_share·n_env) are MBPO halves (o, a_mbpo, r_mbpo, o'_mbpo) and the rest real
     halves (o, a_real, r_real, o'_real); the remaining rows are model rows. `env_rows` (7-tuples)
     and `model_rows` are B rows each. Returns the batch and each row's source (SOURCE_*)."""
@@ -216,7 +216,7 @@ class IPKAlgo:
         return kl
 
     def fused_policy(self, state: IPKState, obs, key):
-        """The fusion controller's sampled action (SPEC §6.5) for a batch of observations."""
+        """The fusion controller's sampled action (docs/method.md §6.5) for a batch of observations."""
         bas_key, fus_key = jax.random.split(key)
         a_bas = self._basic_actions(state, obs, bas_key)
         mu_gau, std_gau = sac_lib.actor_gaussian(self.base.sac, state.sac.actor_params, obs)
@@ -252,7 +252,7 @@ class IPKAlgo:
         return jnp.tanh(mu_fus)
 
     def eval_actor(self, state: IPKState, obs, key):
-        """The learned actor alone, tanh(μ_gau): whether learning overtook the prior (SPEC §6.9)."""
+        """The learned actor alone, tanh(μ_gau): whether learning overtook the prior (docs/method.md §6.9)."""
         return self.base.eval_act(state, obs, key)
 
     def eval_prior(self, state: IPKState, obs, key):
@@ -272,7 +272,7 @@ class IPKAlgo:
 
     # ------------------------------------------------------------------------------ learning
     def _tuples(self, state: IPKState, transition: Transition, key, exploring):
-        """The 7-tuples of a batch of env steps (SPEC §6.1, §6.7)."""
+        """The 7-tuples of a batch of env steps (docs/method.md §6.1, §6.7)."""
         obs, a_real, r_real, next_real = transition.obs, transition.action, transition.reward, transition.next_obs
         extras = transition.extras
         next_uni, r_uni = accuracy.local_linear_augmentation(
@@ -305,7 +305,7 @@ class IPKAlgo:
                              self.mbpo.real_ratio, mbpo_share)
 
     def _estimate_accuracy(self, buffer: replay.ReplayBuffer, table):
-        """μ̂, Σ̂ of the basic controller from the exploration rows (SPEC §6.2). Steps where the
+        """μ̂, Σ̂ of the basic controller from the exploration rows (docs/method.md §6.2). Steps where the
         target jumped to its next waypoint or the episode ended are left out."""
         d = buffer.data
         rows = jnp.arange(buffer.capacity)

@@ -1,16 +1,16 @@
-"""IPK-MBPO's fusion controller, KL and exploitation coefficient ζ as pure functions (SPEC §6.5-8).
+"""IPK-MBPO's fusion controller, KL and exploitation coefficient ζ as pure functions (docs/method.md §6.5-6.8).
 
 Each paper equation is one small function:
 
-* :func:`weighted_kalman_fusion`  μ_fus, σ²_fus (paper eq. weighted_kalman, SPEC §6.5)
-* :func:`fused_action`            a_fus = tanh(x), x ~ G_fus (SPEC §6.5)
+* :func:`weighted_kalman_fusion`  μ_fus, σ²_fus (paper eq. weighted_kalman, docs/method.md §6.5)
+* :func:`fused_action`            a_fus = tanh(x), x ~ G_fus (docs/method.md §6.5)
 * :func:`merge_motor_pairs`       the 4-D action Gaussian as a 2-D one, per image axis (paper
-                                  §"Implementation Details", SPEC §6.6)
+                                  §"Implementation Details", docs/method.md §6.6)
 * :func:`kl_diag_gaussians`       KL(p‖q), closed form (paper eq. KL)
 * :func:`zeta_loss`               −ζ (KL + D0) (paper Theorem "Exploitation Coefficient
-                                  Auto-Adjustment"); :func:`zeta_update` steps it (SPEC §6.6)
-* :func:`shaped_reward`           r_gau = ζ_bas(−KL − D0 + r_real) + ζ_real r_real (SPEC §6.7)
-* :func:`mbpo_share`              share of MBPO tuples in a SAC batch (SPEC §6.8)
+                                  Auto-Adjustment"); :func:`zeta_update` steps it (docs/method.md §6.6)
+* :func:`shaped_reward`           r_gau = ζ_bas(−KL − D0 + r_real) + ζ_real r_real (docs/method.md §6.7)
+* :func:`mbpo_share`              share of MBPO tuples in a SAC batch (docs/method.md §6.8)
 
 Static choices (which ζ rule, which sampling rule) live in the frozen, hashable :class:`ZetaConfig`;
 numbers that a sweep varies (D0, the fixed ζ, the initial ζ, the dual step size) live in the
@@ -47,7 +47,7 @@ def weighted_kalman_fusion(
     var_bas: jax.Array,
     zeta_bas: jax.Array,
 ) -> tuple[jax.Array, jax.Array]:
-    """Weighted Kalman fusion, paper eq. weighted_kalman (SPEC §6.5), elementwise::
+    """Weighted Kalman fusion, paper eq. weighted_kalman (docs/method.md §6.5), elementwise::
 
         μ_fus  = (ζ_real σ²_bas μ_gau + ζ_bas σ²_gau μ_bas) / (ζ_real σ²_bas + ζ_bas σ²_gau)
         σ²_fus = 1 / (ζ_bas / σ²_bas + ζ_real / σ²_gau),        ζ_real = 1 − ζ_bas
@@ -79,7 +79,7 @@ def fused_action(
     zeta_bas: jax.Array,
     key: jax.Array,
 ) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
-    """The fusion controller's action (SPEC §6.5): fuse G_gau = N(mu_gau, std_gau²) (pre-tanh) with
+    """The fusion controller's action (docs/method.md §6.5): fuse G_gau = N(mu_gau, std_gau²) (pre-tanh) with
     G_bas, draw x ~ G_fus, return ``(tanh(x), (mu_fus, var_fus))``. Squashed the same way as the
     SAC actor (:func:`ipk_jax.agents.sac.squashed_gaussian`), so ζ_bas = 0 draws exactly what
     :func:`ipk_jax.agents.sac.sample_action` draws from the same key.
@@ -98,7 +98,7 @@ def merge_motor_pairs(
 ) -> tuple[jax.Array, jax.Array]:
     """A diagonal Gaussian over the 4 motors as one over the 2 image axes (paper §"Implementation
     Details": "merge the two of same direction action distributions by sum up their means and
-    average their variances"; SPEC §6.6). ``mean``, ``var``: (..., 4) -> (..., 2).
+    average their variances"; docs/method.md §6.6). ``mean``, ``var``: (..., 4) -> (..., 2).
 
     Axis k takes the motors whose ``table[:, k]`` is nonzero. The means are summed *signed by the
     table*, ``Σ_i table[i,k] μ_i``: the merged mean is the image-direction command along k, so two
@@ -134,7 +134,7 @@ def prior_kl(
     var_gau: jax.Array,
     table: jax.Array,
 ) -> jax.Array:
-    """KL(G_bas ‖ G_gau) between the motor-pair-merged 2-D Gaussians (SPEC §6.6): the KL that
+    """KL(G_bas ‖ G_gau) between the motor-pair-merged 2-D Gaussians (docs/method.md §6.6): the KL that
     drives ζ and shapes the MBPO reward."""
     return kl_diag_gaussians(
         *merge_motor_pairs(mu_bas, var_bas, table), *merge_motor_pairs(mu_gau, var_gau, table)
@@ -154,7 +154,7 @@ def _finite(name: str, value, low: float | None = None, high: float | None = Non
 
 @dataclasses.dataclass(frozen=True)
 class ZetaConfig:
-    """How the exploitation coefficient ζ_bas is set and used (SPEC §6.6, §6.8).
+    """How the exploitation coefficient ζ_bas is set and used (docs/method.md §6.6, §6.8).
 
     The rule names are static (they choose code); the numbers are the defaults of
     :class:`ZetaParams`, which a sweep can replace by traced arrays.
@@ -251,7 +251,7 @@ def zeta_loss(zeta_bas: jax.Array, kl_mean: jax.Array, d0: jax.Array) -> jax.Arr
 
 
 def zeta_tanh(kl_mean: jax.Array, d0: jax.Array) -> jax.Array:
-    """The reference's rule: ζ_bas = clip(tanh(0.5 (KL + D0)), 0, 1) (SPEC §6.6)."""
+    """The reference's rule: ζ_bas = clip(tanh(0.5 (KL + D0)), 0, 1) (docs/method.md §6.6)."""
     return jnp.clip(jnp.tanh(0.5 * (kl_mean + d0)), 0.0, 1.0)
 
 
@@ -296,7 +296,7 @@ def zeta_update(
 def shaped_reward(
     r_real: jax.Array, kl: jax.Array, zeta_bas: jax.Array, d0: jax.Array
 ) -> jax.Array:
-    """The MBPO branch's reward (SPEC §6.7, paper eq. r_gau):
+    """The MBPO branch's reward (docs/method.md §6.7, paper eq. r_gau):
     r_gau = ζ_bas (−KL − D0 + r_real) + ζ_real r_real  (= r_real − ζ_bas (KL + D0))."""
     return zeta_bas * (-kl - d0 + r_real) + (1.0 - zeta_bas) * r_real
 
@@ -304,7 +304,7 @@ def shaped_reward(
 def mbpo_share(
     zeta_bas: jax.Array, rule: str = "zeta", low: float = 0.1, high: float = 0.9
 ) -> jax.Array:
-    """Fraction of each SAC batch drawn from the MBPO tuples (o, a_mbpo, r_mbpo, o'_mbpo) (SPEC §6.8):
+    """Fraction of each SAC batch drawn from the MBPO tuples (o, a_mbpo, r_mbpo, o'_mbpo) (docs/method.md §6.8):
     ζ_real = 1 − ζ_bas clipped to [low, high] ("zeta"), or 0.5 ("fixed_half", the reference's)."""
     if rule == "zeta":
         return jnp.clip(1.0 - jnp.asarray(zeta_bas, jnp.float32), low, high)

@@ -1,4 +1,4 @@
-"""MBPO (Janner et al. 2019) as an algorithm of the trainer (SPEC §6.3).
+"""MBPO (Janner et al. 2019) as an algorithm of the trainer (docs/method.md §6.3).
 
 Uniform random initial exploration, an ensemble trained on the env buffer every
 `model_train_freq` env steps, k-step model rollouts from env-buffer states into a model buffer,

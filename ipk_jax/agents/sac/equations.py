@@ -151,7 +151,7 @@ class SACConfig:
 
 @dataclasses.dataclass(frozen=True)
 class PolicyPenalty:
-    """A per-state penalty on the current policy for KL-regularised SAC (IPK-MBPO, SPEC §6.7).
+    """A per-state penalty on the current policy for KL-regularised SAC (IPK-MBPO, docs/method.md §6.7).
 
     ``fn(actor_params, obs) -> (B,)``, e.g. KL(G_bas(s) ‖ π(s)), is differentiable in the actor's
     parameters. With weight ζ and offset D0 the critic learns the shaped reward
