@@ -380,7 +380,7 @@ def test_policy_restarts_keep_the_lowest_expected_cost(pendulum_two_iterations):
 
 @pytest.mark.slow
 def test_pendulum_swings_up_and_balances():
-    """The README's Pendulum-v1 run (3 s horizon, start mixture, one restart): 2 random episodes, then
+    """The Pendulum-v1 run of docs/measurements.md (3 s horizon, start mixture, one restart): 2 random episodes, then
     12 PILCO episodes; one of the last four swings up and balances (Pendulum-v1 returns: random about
     -1200 to -1600, swung up and balanced about -100 to -400, a start already upright near 0)."""
     cfg = PilcoConfig(horizon=30, policy_steps=60, policy_restarts=1, start_mixture=True, gp=GPConfig(max_points=300))

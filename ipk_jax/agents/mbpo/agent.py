@@ -23,13 +23,13 @@ from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, with_defaults
 MODEL_BASED_UPDATES = 5
 """G of MBPO and IPK-MBPO when sac_algo.updates_per_step is None. The paper's table gives no G;
 MBPO's reference implementation (Janner et al. 2019) uses 20. On this robot G = 20 made the critics diverge (q_mean 1e4-1e6) with or without the model, and G = 5
-with LayerNorm critics learned best of the settings measured (README, "Choosing the settings")."""
+with LayerNorm critics learned best of the settings measured (docs/measurements.md, "Choosing the settings")."""
 
 MBPO_ROLLOUTS = dict(rollout_length=5, real_ratio=0.5)
 """MBPO's rollout length and real ratio where mbpo.rollout_length / mbpo.real_ratio are None. With
 the paper's k = 20 and real ratio 0.05, 95% of each batch is model data, wrong exactly where the
 target jumps (the next waypoint is not in the observation); k = 5 with half the batch real learned
-best of the settings measured (README, "Choosing the settings")."""
+best of the settings measured (docs/measurements.md, "Choosing the settings")."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -89,7 +89,7 @@ class SACConfig:
     uniform in ±1/√fan_in) or lecun (flax's default, 3x the variance). On this robot's unnormalised
     observations (|w|, |l| up to 48) lecun's actor starts saturated and nearly deterministic
     (log π ≈ 19 at a typical state, against −0.7 with torch's), and SAC learned 150–250 return
-    per epoch slower (README, "The baselines against a standard SAC")."""
+    per epoch slower (docs/measurements.md, "The baselines against a standard SAC")."""
     critic_layer_norm: bool | None = None
     """LayerNorm in the critics' hidden layers (as DroQ and RLPD): keeps Q bounded at high
     update-to-data ratios. None takes the algorithm's default (SAC off; MBPO and IPK-MBPO on)."""
