@@ -12,7 +12,6 @@ the state restored (and verified) by `ipk_jax.checkpoint.restore`.
 from __future__ import annotations
 
 import dataclasses
-import json
 import pathlib
 from typing import Any, Mapping
 
@@ -37,12 +36,18 @@ def command(name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None)
     else:
         raise ValueError(f"command must be one of {list(cli.COMMANDS)} or a command dataclass, "
                          f"got {type(name_or_cmd).__name__}")
+    if settings is not None and not isinstance(settings, Mapping):
+        raise ValueError(f"settings must be a mapping of dotted names to values, such as "
+                         f"{{'train.epochs': 3}}, got {type(settings).__name__}")
     settings = {str(k).replace("-", "_"): v for k, v in (settings or {}).items()}
     known = set(resume.leaf_settings(cmd)) | {"resume"}
     unknown = sorted(set(settings) - known)
     if unknown:
         raise ValueError(f"unknown setting(s) {unknown} for `{cli.COMMAND_NAMES[type(cmd)]}`; "
                          f"settings are dotted names such as {sorted(known)[:6]} ...")
+    from ipk_jax import validate
+
+    validate.check_settings(type(cmd), settings)  # each value's type and range, before a config is built
     settings = {k: tuple(v) if isinstance(v, list) else v for k, v in settings.items()}
     if "resume" in settings and settings["resume"] is not None:
         settings["resume"] = pathlib.Path(settings["resume"])
@@ -65,6 +70,9 @@ def train(name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None, *
         raise ValueError("the `real` command runs the robot loop; start it with `python -m ipk_jax.train real`")
     if cmd.resume is not None:
         cmd = cli.resumed_command(cmd)
+    from ipk_jax import validate
+
+    validate.check_command(cmd)  # as the command line does, before anything is made
     cmd = derive(cmd)
     compile_cache.enable()
     if isinstance(cmd, cli.SimCommand) and cmd.algo == "basic":
@@ -148,7 +156,9 @@ def _prior_table(path: pathlib.Path) -> np.ndarray:
     prior = path / "prior.json"
     if not prior.is_file():
         raise ValueError(f"{path}: no prior.json (an IPK or basic run saves its calibrated prior there)")
-    return np.asarray(json.loads(prior.read_text())["table"], np.float32)
+    from ipk_jax.rundir import read_prior
+
+    return read_prior(prior)  # a damaged one is named
 
 
 def saved(path: pathlib.Path) -> tuple[str, Any]:

@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ipk_jax.rundir import atomic_write_text, to_jsonable
+from ipk_jax.rundir import atomic_write_text, disk_full, no_space, to_jsonable
 
 PyTree = Any
 
@@ -230,11 +230,18 @@ def _prune(directory: pathlib.Path, keep: int | None, just_saved: int) -> None:
             shutil.rmtree(_step_dir(directory, s), ignore_errors=True)
 
 
-def _remove_stale_tmp(directory: pathlib.Path) -> None:
-    """Drop what a crashed save left behind (one writer per directory, so none is in progress)."""
-    for child in directory.iterdir():
-        if child.name.startswith(_TMP_PREFIX) and child.is_dir():
-            shutil.rmtree(child, ignore_errors=True)
+def remove_leftovers(directory: str | os.PathLike) -> list[str]:
+    """Remove what a killed save or prune left behind (one writer per directory, so none is in
+    progress): `tmp-*` folders, and step folders without their commit marker older than the newest
+    committed step (half deleted by a prune: a save only ever renames a complete folder into
+    place). A newer uncommitted step is left for `restore` to name. Returns the names removed."""
+    directory = pathlib.Path(directory)
+    newest = latest_step(directory)
+    gone = [child for child in directory.iterdir() if child.is_dir() and child.name.startswith(_TMP_PREFIX)]
+    gone += [_step_dir(directory, s) for s in uncommitted_steps(directory) if newest is not None and s < newest]
+    for child in gone:
+        shutil.rmtree(child, ignore_errors=True)
+    return [child.name for child in gone]
 
 
 # --------------------------------------------------------------------------------------------
@@ -265,7 +272,7 @@ def save(
         raise ValueError(f"keep must be >= 1 or None, got {keep!r}")
     directory = pathlib.Path(directory).absolute()
     directory.mkdir(parents=True, exist_ok=True)
-    _remove_stale_tmp(directory)
+    remove_leftovers(directory)
 
     paths, leaves, treedef = _flatten(state)
     arrays: dict[str, np.ndarray] = {}
@@ -294,8 +301,8 @@ def save(
     metadata_text = json.dumps(to_jsonable(metadata or {}), indent=2) + "\n"  # fail before writing
 
     tmp = directory / f"{_TMP_PREFIX}{step}-{os.getpid()}"
-    tmp.mkdir()
     try:
+        tmp.mkdir()
         if arrays:
             checkpointer = ocp.Checkpointer(ocp.StandardCheckpointHandler())
             try:
@@ -309,8 +316,11 @@ def save(
                      "metadata_sha256": _sha256(metadata_text.encode("utf-8"))}
         atomic_write_text(tmp / _COMMITTED, json.dumps(committed) + "\n")
         _fsync_tree(tmp)
-    except BaseException:
+    except BaseException as err:
         shutil.rmtree(tmp, ignore_errors=True)
+        if no_space(err):  # the previous steps are untouched: nothing is renamed or pruned before this
+            needed = sum(a.nbytes for a in arrays.values()) + len(metadata_text) + len(json.dumps(manifest, indent=1))
+            raise disk_full(directory, needed) from None
         raise
 
     final = _step_dir(directory, step)
@@ -468,16 +478,14 @@ def _newest_first(directory: pathlib.Path, step: int | None, attempt):
         try:
             result = attempt(candidate)
         except CheckpointCorruptError as err:
-            damaged.append(str(err))
+            damaged.append(f"step {candidate}, {str(err).partition(' is damaged: ')[2]}")  # one line for all
             print(f"warning: {err}; skipped", file=sys.stderr, flush=True)
             continue
         if damaged:
             print(f"warning: using checkpoint step {candidate}, the newest intact one in {directory}",
                   file=sys.stderr, flush=True)
         return result
-    raise CheckpointCorruptError(
-        f"no intact checkpoint in {directory}; every step is damaged:\n  " + "\n  ".join(damaged)
-    )
+    raise CheckpointCorruptError(f"no intact checkpoint in {directory}; every step is damaged: {'; '.join(damaged)}")
 
 
 def read_metadata(directory: str | os.PathLike, step: int | None = None) -> dict:

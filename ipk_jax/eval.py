@@ -288,11 +288,13 @@ def main(argv: list[str] | None = None) -> None:
         os.environ["MUJOCO_GL"] = "egl"
     from ipk_jax import compile_cache
 
+    from ipk_jax.checkpoint import CheckpointCorruptError
+
     args = parse_args(argv)
     compile_cache.enable()
     try:
         run(args)
-    except ValueError as err:
+    except (ValueError, CheckpointCorruptError) as err:  # a bad argument, a damaged prior.json, every checkpoint damaged
         print(f"error: {err}", file=sys.stderr, flush=True)
         raise SystemExit(2) from None
 

@@ -8,7 +8,7 @@ import pathlib
 from typing import Any, Mapping
 
 from ipk_jax import checkpoint
-from ipk_jax.rundir import CHECKPOINTS, from_jsonable, read_csv_rows
+from ipk_jax.rundir import CHECKPOINTS, NO_CHECKPOINT, PRIOR, DamagedRecord, from_jsonable, read_history, read_prior
 
 
 def leaf_settings(config, prefix: str = "") -> dict[str, Any]:
@@ -72,11 +72,16 @@ def saved_command(path: pathlib.Path, commands: Mapping[str, type]) -> tuple[str
     if isinstance(saved, dict):
         saved.pop("resume", None)
         saved.pop("init_from", None)  # where a real run's state first came from; a resume takes its own
+        from ipk_jax import validate
+
         for name, cls in commands.items():
             try:
+                validate.check_data(cls, saved)
                 return name, from_jsonable(cls, saved)
-            except (ValueError, TypeError):  # another command's fields, or values it refuses
+            except validate.UnknownSetting:  # another command's fields
                 continue
+            except (ValueError, TypeError) as err:  # its fields, with a value they refuse: name it
+                raise ValueError(f"--resume {path}: config.json of a `{name}` run: {err}") from None
     raise ValueError(f"--resume {path}: config.json is not the config of a {' / '.join(commands)} run")
 
 
@@ -108,8 +113,7 @@ def resumed_command(cmd, argv: list[str] | None, commands: Mapping[str, type], s
 
     ckpt_dir = path / CHECKPOINTS
     if not checkpoint.all_steps(ckpt_dir):
-        raise ValueError(f"--resume {path}: no checkpoint in that run directory (it stopped before its first "
-                         "was saved); nothing to resume, start a new run")
+        raise ValueError(f"--resume {path}: {NO_CHECKPOINT}")
     try:
         meta = checkpoint.read_metadata(ckpt_dir)
     except checkpoint.CheckpointCorruptError as err:
@@ -122,7 +126,12 @@ def resumed_command(cmd, argv: list[str] | None, commands: Mapping[str, type], s
     # Every finished epoch (episode) is logged before it is saved, so the history reaches the checkpoint.
     env_steps = int(meta.get("env_steps", 0))
     csv_path = path / history
-    logged = [r.get("env_steps", 0) for r in read_csv_rows(csv_path)] if csv_path.is_file() else []
+    try:
+        logged = [r.get("env_steps", 0) for r in read_history(csv_path)] if csv_path.is_file() else []
+        if (path / PRIOR).exists():  # damaged: refused here (a missing one where the run reads it)
+            read_prior(path / PRIOR)
+    except DamagedRecord as err:
+        raise ValueError(f"--resume {path}: {err}; put the file back, or start a new run") from None
     if env_steps > 0 and max(logged, default=0) < env_steps:
         what = f"ends at env step {max(logged)}" if logged else ("is empty" if csv_path.is_file() else "is missing")
         raise ValueError(f"--resume {path}: {history} {what}, but the checkpoint is at env step {env_steps} "

@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import datetime as _dt
+import errno
 import io
 import json
 import os
@@ -15,15 +16,52 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 
+class DiskFull(OSError):
+    """No space left on the device a run writes to (errno ENOSPC)."""
+
+
+def no_space(err: BaseException | None) -> bool:
+    """Whether `err`, or an error that led to it, is a full disk: ENOSPC, or orbax's (TensorStore's)
+    wording of it."""
+    while err is not None:
+        if (isinstance(err, OSError) and err.errno == errno.ENOSPC) or "No space left on device" in str(err):
+            return True
+        err = err.__cause__ or err.__context__
+    return False
+
+
+def disk_full(directory: str | os.PathLike, needed: int | None = None) -> DiskFull:
+    """The one-line DiskFull for writing `needed` bytes (None: not known) into `directory`."""
+    try:
+        free = f"{shutil.disk_usage(directory).free:,} bytes are free"
+    except OSError:
+        free = "the free space is unknown"
+    need = f"needs about {needed:,} bytes" if needed is not None else "could not be written"
+    err = DiskFull(f"no space left on the device of {directory}: what it writes {need}, {free}; "
+                   f"free some space there")
+    err.errno = errno.ENOSPC
+    return err
+
+
+TMP_INFIX = ".tmp-"  # `.<name>.tmp-<pid>`: a file being written by `atomic_write_text`
+
+
 def atomic_write_text(path: pathlib.Path, text: str) -> None:
-    """Write `text` to `path` so that readers see either the old file or the whole new one."""
+    """Write `text` to `path` so that readers see either the old file or the whole new one; on
+    failure the temporary file is removed (a full disk: DiskFull naming the folder and the bytes)."""
     path = pathlib.Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    tmp = path.with_name(f".{path.name}{TMP_INFIX}{os.getpid()}")
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as err:
+        tmp.unlink(missing_ok=True)
+        if no_space(err) and not isinstance(err, DiskFull):
+            raise disk_full(path.parent, len(text.encode("utf-8"))) from None
+        raise
 
 
 def to_jsonable(obj: Any) -> Any:
@@ -118,13 +156,41 @@ class RunDir:
                 f"run directory {self.path} is in use: {holder} holds {self.path / LOCK_FILE}; "
                 f"wait for it to finish (or stop it), or choose another --run.dir"
             ) from None
-        os.ftruncate(fd, 0)
         stamp = _dt.datetime.now().isoformat(timespec="seconds")
-        os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()} since {stamp}\n".encode(), 0)
-        os.fsync(fd)
+        holder = f"pid {os.getpid()} on {socket.gethostname()} since {stamp}\n".encode()
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, holder, 0)
+            os.fsync(fd)
+        except OSError as err:
+            os.close(fd)
+            if no_space(err):
+                raise disk_full(self.path, len(holder)) from None
+            raise
         self._lock_fd = fd
         self._finalizer = weakref.finalize(self, os.close, fd)
+        self.remove_leftovers()
         return self
+
+    def remove_leftovers(self) -> list[str]:
+        """Remove what a killed process left half-written: `.<name>.tmp-<pid>` files, and in
+        checkpoints/ its unfinished saves and half-pruned steps (`ipk_jax.checkpoint.remove_leftovers`).
+        Only with the lock: no other writer can be at work. Says on stderr what went; returns it."""
+        import sys
+
+        gone = []
+        for child in self.path.iterdir():
+            if child.name.startswith(".") and TMP_INFIX in child.name and child.is_file():
+                child.unlink(missing_ok=True)
+                gone.append(child.name)
+        if (self.path / CHECKPOINTS).is_dir():
+            from ipk_jax import checkpoint
+
+            gone += [f"{CHECKPOINTS}/{name}" for name in checkpoint.remove_leftovers(self.path / CHECKPOINTS)]
+        if gone:
+            print(f"note: removed what an interrupted run left half-written in {self.path}: {', '.join(sorted(gone))}",
+                  file=sys.stderr, flush=True)
+        return gone
 
     def unlock(self) -> None:
         if self._finalizer is not None:
@@ -173,11 +239,28 @@ class RunDir:
         return target
 
 
+class DamagedRecord(ValueError):
+    """A file of a run's record (prior.json, metrics.csv, episodes.csv) is missing or damaged."""
+
+
 def read_prior(path: str | os.PathLike, motors: int = 4) -> np.ndarray:
-    """The table of a prior.json (one row per motor, its image direction in w and l)."""
-    table = np.asarray(json.loads(pathlib.Path(path).read_text())["table"], np.float32)
-    if table.shape != (motors, 2):
-        raise ValueError(f"{path}: the prior table must be {motors}x2, got shape {table.shape}")
+    """The table of a prior.json (one row per motor, its image direction in w and l); DamagedRecord
+    naming the file where it is missing, not JSON, or holds no finite motors x 2 "table"."""
+    try:
+        data = json.loads(pathlib.Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DamagedRecord(f"{path} is missing") from None
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise DamagedRecord(f"{path} is unreadable ({type(err).__name__}: {err})") from None
+    if not isinstance(data, dict) or "table" not in data:
+        raise DamagedRecord(f"{path} holds no \"table\" (a prior.json is {{\"table\": {motors}x2 motor image directions}})")
+    try:
+        table = np.asarray(data["table"], np.float32)
+    except (TypeError, ValueError) as err:
+        raise DamagedRecord(f"{path}: the prior table is not numbers ({err})") from None
+    if table.shape != (motors, 2) or not np.all(np.isfinite(table)):
+        raise DamagedRecord(f"{path}: the prior table must be {motors}x2 finite numbers, got "
+                            f"{table.tolist() if table.size <= 2 * motors else f'shape {table.shape}'}")
     return table
 
 
@@ -189,8 +272,12 @@ def prior_table(run: RunDir, prior, calibrate, resume: bool = False, init_from=N
     own = run.path / PRIOR
     theirs = pathlib.Path(init_from) / PRIOR if init_from else None
     given = prior.table or (theirs if theirs is not None and theirs.exists() else None)  # a sac run may have none
-    if resume and own.exists():
-        return read_prior(own), None
+    if resume:  # the prior it learned with, never another one: a missing or damaged file stops the run
+        try:
+            return read_prior(own), None
+        except DamagedRecord as err:
+            raise DamagedRecord(f"{err}; a resumed run acts on the prior it learned with, so it is not "
+                                f"calibrated again: put the file back, or start a new run") from None
     if given is not None:
         table = read_prior(given)
         if pathlib.Path(given).resolve() != own.resolve():
@@ -220,7 +307,7 @@ def open_run_dir(root: pathlib.Path, explicit: pathlib.Path | None, resume: path
     (RunDirBusy, RunDirNotEmpty) with the reason."""
     if resume is not None:
         if not (pathlib.Path(resume) / CHECKPOINTS).exists():
-            raise ValueError(f"--resume {resume}: no checkpoints found in that run directory")
+            raise ValueError(f"--resume {resume}: {NO_CHECKPOINT}")
         return RunDir(resume).lock()
     if not explicit:
         return RunDir.create(root, name).lock()
@@ -229,13 +316,20 @@ def open_run_dir(root: pathlib.Path, explicit: pathlib.Path | None, resume: path
     if held and not overwrite:
         run.unlock()
         shown = ", ".join(held[:6]) + (", ..." if len(held) > 6 else "")
-        raise RunDirNotEmpty(
-            f"--run.dir {run.path} is not empty ({shown}); continue that run with --resume {run.path}, "
-            f"or pass --run.overwrite to replace it"
-        )
+        from ipk_jax import checkpoint
+
+        go_on = (f"continue that run with --resume {run.path}, or pass --run.overwrite to replace it"
+                 if checkpoint.all_steps(run.path / CHECKPOINTS) else f"it holds no checkpoint, so there is "
+                 f"nothing to resume: pass --run.overwrite to replace it, or choose another --run.dir")
+        raise RunDirNotEmpty(f"--run.dir {run.path} is not empty ({shown}); {go_on}")
     if held:
         run.clear_run()
     return run
+
+
+# What every message about a run directory without a checkpoint advises, whichever way it was met.
+NO_CHECKPOINT = ("no checkpoint in that run directory (it stopped before its first was saved), so there is "
+                 "nothing to resume: start a new run, into it with --run.overwrite or into another --run.dir")
 
 
 def command_run_dir(cmd, name: str) -> RunDir:
@@ -250,7 +344,7 @@ def opened_run_dir(cmd, name: str) -> RunDir:
 
     try:
         return command_run_dir(cmd, name)
-    except ValueError as err:
+    except (ValueError, DiskFull) as err:
         print(f"error: {err}", file=sys.stderr, flush=True)
         raise SystemExit(2) from None
 
@@ -333,6 +427,29 @@ def read_csv_rows(path: str | os.PathLike) -> list[dict[str, Any]]:
     """Rows of a metrics CSV with numbers parsed back; blank cells are left out of the row."""
     with open(path, newline="", encoding="utf-8") as f:
         return [{k: _parse_cell(v) for k, v in row.items() if v not in ("", None)} for row in csv.DictReader(f)]
+
+
+def read_history(path: str | os.PathLike, step_key: str = "env_steps") -> list[dict[str, Any]]:
+    """The rows of a run's history (metrics.csv: one per epoch; episodes.csv: one per episode),
+    checked as a resume needs them: DamagedRecord naming the file and the rows where it cannot be
+    read, where a row's epoch (episode) or `step_key` is not an integer, or where the count skips
+    or repeats (a row lost, or written twice). Rows are counted from 1, the header not counted."""
+    try:
+        rows = read_csv_rows(path)
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise DamagedRecord(f"{path} is unreadable ({type(err).__name__}: {err})") from None
+    index = next((k for k in ("epoch", "episode") if rows and k in rows[0]), None)
+    for n, row in enumerate(rows, 1):
+        for key in (index, step_key):
+            value = row.get(key) if key is not None else 0
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not float(value).is_integer():
+                raise DamagedRecord(f"{path} row {n}: {key}={row.get(key, '')!r} is not a whole number")
+    for n, (before, after) in enumerate(zip(rows, rows[1:]), 2):
+        if index is not None and after[index] != before[index] + 1:
+            what = (f"{index} {after[index]} twice" if after[index] == before[index] else
+                    f"{index} {before[index]} is followed by {after[index]}")
+            raise DamagedRecord(f"{path} rows {n - 1}-{n}: {what}; the history must hold one row per {index}")
+    return rows
 
 
 def _dir_of(run_dir: "RunDir | str | os.PathLike") -> pathlib.Path:

@@ -14,7 +14,8 @@ from ipk_jax.commands import GymCommand, SimCommand  # first: importing the comm
 
 from ipk_jax import resume  # noqa: E402
 from ipk_jax.robot.command import RealCommand  # noqa: E402
-from ipk_jax.rundir import CHECKPOINTS, opened_run_dir  # noqa: E402
+from ipk_jax.checkpoint import CheckpointCorruptError  # noqa: E402
+from ipk_jax.rundir import CHECKPOINTS, DamagedRecord, DiskFull, disk_full, no_space, opened_run_dir  # noqa: E402
 
 COMMANDS = {"sim": SimCommand, "gym": GymCommand, "real": RealCommand}
 COMMAND_NAMES = {cls: name for name, cls in COMMANDS.items()}
@@ -83,26 +84,37 @@ def interrupted_status(err: BaseException | None) -> int:
     return 128 + err.signum if isinstance(err, Terminated) else EXIT_INTERRUPTED
 
 
-def stop_interrupted(cmd, run_path: pathlib.Path, err: BaseException | None = None) -> NoReturn:
-    """After Ctrl-C (or SIGTERM, SIGHUP: `err`): say so and how to go on (`interrupted_status`)."""
+def how_to_go_on(cmd, run_path: pathlib.Path) -> str:
+    """The resume command of a run that stopped early, or why there is none."""
     from ipk_jax import checkpoint
 
     if checkpoint.all_steps(run_path / CHECKPOINTS):
-        how = f"continue with: python -m ipk_jax.train {COMMAND_NAMES[type(cmd)]} --resume {run_path}"
-    else:
-        how = f"no checkpoint was saved in {run_path}, so there is nothing to resume"
+        return f"continue with: python -m ipk_jax.train {COMMAND_NAMES[type(cmd)]} --resume {run_path}"
+    return (f"no checkpoint was saved in {run_path}, so there is nothing to resume: start a new run, "
+            f"into it with --run.overwrite or into another --run.dir")
+
+
+def stop_interrupted(cmd, run_path: pathlib.Path, err: BaseException | None = None) -> NoReturn:
+    """After Ctrl-C (or SIGTERM, SIGHUP: `err`): say so and how to go on (`interrupted_status`)."""
     what = f"terminated by {err}" if interrupted_status(err) != EXIT_INTERRUPTED else "interrupted"
-    print(f"{what}; {how}", file=sys.stderr, flush=True)
+    print(f"{what}; {how_to_go_on(cmd, run_path)}", file=sys.stderr, flush=True)
     raise SystemExit(interrupted_status(err))
+
+
+# A run's record found damaged while it runs (prior.json, every checkpoint): one line, exit 2.
+RECORD_ERRORS = (DamagedRecord, CheckpointCorruptError)
 
 
 def checked_gym_env(cmd: GymCommand):
     """The gymnasium env of `cmd`, made (and its spaces checked) before the run directory exists;
-    an id that cannot be made stops with exit 2."""
+    an id that cannot be made, or whose sizes make the replay buffer too large, stops with exit 2."""
+    from ipk_jax import validate
     from ipk_jax.loops.host import make_gym_env
 
     try:
-        return make_gym_env(cmd.env, cmd.run.seed)
+        env = make_gym_env(cmd.env, cmd.run.seed)
+        validate.check_replay_memory(cmd, env.observation_space.shape[0], env.action_space.shape[0])
+        return env
     except (ValueError, ImportError, AttributeError) as err:  # a registered id whose module or entry point is missing
         fail(err if isinstance(err, ValueError) else f"--env {cmd.env!r}: cannot be made ({type(err).__name__}: {err})")
 
@@ -166,10 +178,10 @@ def run_training(cmd) -> pathlib.Path:
     name = f"{cmd.algo}-sim-{cmd.env.mode}" if sim else f"{cmd.algo}-{cmd.env}"
     gym_env = None if sim else checked_gym_env(cmd)
     run = opened_run_dir(cmd, name)
-    run.write_json("config.json", cmd)
-    print(f"run directory: {run.path}", flush=True)
-    interrupt = None
+    interrupt = full = None
     try:
+        run.write_json("config.json", cmd)
+        print(f"run directory: {run.path}", flush=True)
         runner = sim_epoch_runner(cmd, run) if sim else gym_epoch_runner(cmd, gym_env)
         if sim:
             print("compiling the training epoch (cached after the first run)...", flush=True)
@@ -178,8 +190,14 @@ def run_training(cmd) -> pathlib.Path:
                            wandb=cmd.run.wandb)
     except KeyboardInterrupt as err:  # while building or compiling, or SIGTERM/SIGHUP in the epoch loop
         state, interrupt = None, err
+    except Exception as err:  # a full disk, wherever it was met (orbax, TensorBoard, a CSV, a plot)
+        if not no_space(err):
+            raise
+        full = err if isinstance(err, DiskFull) else disk_full(run.path)
     finally:
         run.unlock()  # the run is over, whichever way: `--resume` may take it at once
+    if full is not None:  # the temporaries are gone, the last finished epoch's checkpoint is intact
+        fail(f"{full}, then {how_to_go_on(cmd, run.path)}")
     if state is None or runner.epoch_of(state) < cmd.train.epochs:  # run_epochs returns early only after Ctrl-C
         stop_interrupted(cmd, run.path, interrupt)
     print(f"wrote {run.path / 'metrics.csv'} and {run.path / 'returns.png'}")

@@ -20,8 +20,8 @@ import sys
 
 import tyro
 
-from ipk_jax.runs import (COMMANDS, RealCommand, SimCommand, fail, interrupted_status,  # first: sets XLA's flags
-                          resumed_command, run_basic, run_training)
+from ipk_jax.runs import (COMMANDS, RECORD_ERRORS, RealCommand, SimCommand, fail,  # first: sets XLA's flags
+                          interrupted_status, resumed_command, run_basic, run_training)
 
 from ipk_jax import compile_cache  # noqa: E402
 
@@ -29,30 +29,19 @@ from ipk_jax import compile_cache  # noqa: E402
 def read_config(path: str, cls: type):
     """The `cls` command a config file holds: JSON as `config.json` saves it, or the same as YAML
     (.yaml/.yml). ValueError naming the file for one that is missing, unreadable or another command's."""
-    import json
-    import pathlib
-
+    from ipk_jax import validate
     from ipk_jax.rundir import from_jsonable
 
-    file = pathlib.Path(path)
-    try:
-        text = file.read_text()
-        if file.suffix in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text)
-        else:
-            data = json.loads(text)
-    except (OSError, UnicodeDecodeError, ValueError) as err:  # JSON's and YAML's errors are ValueErrors
-        raise ValueError(f"--config {path}: unreadable ({err})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"--config {path}: expected a mapping of settings, got {type(data).__name__}")
+    data = validate.config_file(path)
     for key in ("resume", "init_from"):  # where a run came from, not a setting of a new one
         data.pop(key, None)
     try:
+        validate.check_data(cls, data)  # each value's type and range, before a config is built from it
         return from_jsonable(cls, data)
-    except (ValueError, TypeError) as err:
+    except validate.UnknownSetting as err:
         raise ValueError(f"--config {path}: not a config of this command ({err})") from None
+    except (ValueError, TypeError) as err:  # a value its field cannot hold, or the config's own checks
+        raise ValueError(f"--config {path}: {err}") from None
 
 
 def parse_command(argv: list[str] | None = None):
@@ -76,8 +65,10 @@ def main(argv: list[str] | None = None) -> None:
         cmd = parse_command(argv)
         if cmd.resume is not None:
             cmd = resumed_command(cmd, sys.argv[1:] if argv is None else argv)
+        from ipk_jax import validate
         from ipk_jax.agents.registry import derive
 
+        validate.check_command(cmd)  # types, NaN/inf, seed, step count, memory: before anything is made
         cmd = derive(cmd)  # values that follow others, checked before anything compiles
     except ValueError as err:  # config validation: say which field is wrong, before any compiling
         fail(err)
@@ -95,6 +86,8 @@ def main(argv: list[str] | None = None) -> None:
             run_training(cmd)
     except TrainingDiverged as err:
         fail(err, 3)
+    except RECORD_ERRORS as err:  # a damaged prior.json or every checkpoint, met once the run reads them
+        fail(err)
     except KeyboardInterrupt as err:  # before a run directory was made, or in a basic run (no checkpoints)
         print("interrupted", file=sys.stderr, flush=True)
         raise SystemExit(interrupted_status(err)) from None

@@ -995,3 +995,352 @@ def test_a_step_missing_its_commit_marker_is_named_when_an_older_one_is_used(tmp
     err = capsys.readouterr().err
     assert "checkpoint step 2" in err and "no COMMITTED marker" in err and "skipped" in err, err
     assert int(state["epoch"]) == 3
+
+
+# ------------------------------------------------------------------ input checked before a run directory exists
+
+
+@pytest.mark.parametrize("argv,words", [
+    (["gym", "--train.epochs", str(10**30)], f"train.epochs={10**30}: must be in [-2147483648, 2147483647]"),
+    (["gym", "--sac-algo.replay-capacity", str(10**12)], "sac_algo.replay_capacity=1000000000000: must be in"),
+    (["gym", "--run.seed", "-1"], "run.seed=-1: must be in [0, 4294967295]"),
+    (["gym", "--run.seed", str(2**70)], f"run.seed={2**70}: must be in [0, 4294967295]"),
+    (["sim", "--env.action-scale", "nan"], "env.action_scale=nan: must be a finite number"),
+    (["sim", "--env.reward.final-bonus", "inf"], "env.reward.final_bonus=inf: must be a finite number"),
+    (["gym", "--train.epochs", "100000000"], "train.epochs x train.steps_per_epoch = 100,000,000,000 env steps"),
+])
+def test_input_that_would_fail_a_run_stops_before_the_run_directory_is_made(tmp_path, capsys, argv, words):
+    code, _, err = main_exit(capsys, *argv, "--run.root", tmp_path / "runs")
+    assert code == 2 and words in err and err.count("\n") == 1 and "Traceback" not in err, err
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("name,text,words", [
+    ("float.yaml", "train: {epochs: 1.5}\n", "float.yaml: train.epochs=1.5: must be an integer"),
+    ("word.yaml", "train:\n  epochs: ten\n", "word.yaml: train.epochs='ten': must be an integer"),
+    ("syntax.yaml", "train: {epochs: 3\nrun: [\n", "syntax.yaml: YAML syntax error at line 2, column 4"),
+    ("inf.yaml", "sac: {gamma: .inf}\n", "inf.yaml: sac.gamma=inf: must be a finite number"),
+    ("algo.yaml", "algo: dqn\n", "algo.yaml: algo='dqn': must be one of ['sac', 'mbpo', 'pilco']"),
+    ("config.json", '{"run": {"seed": -1}}', "config.json: run.seed=-1: must be in [0, 4294967295]"),
+    ("nan.json", '{"sac": {"hidden": [64, NaN]}}', "nan.json: sac.hidden=[64, nan]: item 1 (nan) must be an integer"),
+])
+def test_a_bad_value_in_a_config_file_is_named_before_the_run_directory_is_made(tmp_path, capsys, name, text, words):
+    (tmp_path / name).write_text(text)
+    code, _, err = main_exit(capsys, "gym", "--config", tmp_path / name, "--run.root", tmp_path / "runs")
+    assert code == 2 and words in err and err.count("\n") == 1, err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_bad_value_in_a_resumed_runs_config_is_named(tmp_path, capsys):
+    path = gym_run(tmp_path / "run")
+    config = json.loads((path / "config.json").read_text())
+    config["sac"]["gamma"] = "0.9"
+    (path / "config.json").write_text(json.dumps(config))
+    code, _, err = main_exit(capsys, "gym", "--resume", path)
+    assert code == 2 and "config.json of a `gym` run: sac.gamma='0.9': must be a number" in err, err
+
+
+@pytest.mark.parametrize("settings,words", [
+    ({"train.epochs": "ten"}, "train.epochs='ten': must be an integer"),
+    ({"train.epochs": 1.5}, "train.epochs=1.5: must be an integer"),
+    ([("train.epochs", 3)], "settings must be a mapping of dotted names to values"),
+    ({"run.seed": 2**70}, "run.seed=1180591620717411303424: must be in [0, 4294967295]"),
+    ({"sac.gamma": float("nan")}, "sac.gamma=nan: must be a finite number"),
+    ({"sac.hidden": [64, "x"]}, "sac.hidden=[64, 'x']: item 1 ('x') must be an integer"),
+])
+def test_the_python_api_refuses_the_same_before_the_run_directory_is_made(tmp_path, monkeypatch, settings, words):
+    import re
+
+    import ipk_jax
+
+    monkeypatch.chdir(tmp_path)  # where the default run.root, runs/, would be made
+    with pytest.raises(ValueError, match=re.escape(words)):
+        ipk_jax.train("gym", settings)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv,words", [
+    (["sim", "--algo", "sac"], "(7-value observations, 4-value actions)"),
+    (["gym", "--env", "Pendulum-v1"], "(3-value observations, 1-value actions)"),  # its sizes, once it is made
+])
+def test_a_replay_buffer_larger_than_memory_is_refused(tmp_path, capsys, monkeypatch, argv, words):
+    from ipk_jax import validate
+
+    monkeypatch.setattr(validate, "memory_limit", lambda: (10**9, "the host's memory"))  # a small host
+    rows = 40_000_000  # 1.6 GB at Pendulum's 40 bytes a row
+    code, _, err = main_exit(capsys, *argv, "--sac-algo.replay-capacity", rows, "--run.root", tmp_path / "runs")
+    assert code == 2 and f"sac_algo.replay_capacity={rows}: the replay buffer would take" in err, err
+    assert words in err and "more than the host's memory (1,000,000,000 bytes)" in err
+    assert not (tmp_path / "runs").exists()
+
+
+# ------------------------------------------------------------------ a run's record damaged or missing
+
+
+def sim_run(path: pathlib.Path, epochs_done: int = 2, epochs: int = 5) -> pathlib.Path:
+    """An IPK simulator run directory after `epochs_done` of `epochs` epochs (the fake runner's),
+    with the prior.json a calibration writes."""
+    from ipk_jax.agents.sac.agent import SACAlgoConfig
+    from ipk_jax.commands import RunConfig, SimCommand
+    from ipk_jax.loops.sim import TrainConfig
+
+    run = RunDir(path)
+    run.write_json("config.json", SimCommand(train=TrainConfig(epochs=epochs, steps_per_epoch=10, eval_episodes=0),
+                                             sac_algo=SACAlgoConfig(initial_exploration=5, learning_starts=5),
+                                             run=RunConfig(dir=path, progress=False)))
+    run.write_json("prior.json", {"table": [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]], "response": []})
+    run_epochs(fake_runner(), run, epochs=epochs_done, seed=0, progress=False)
+    return path
+
+
+PRIOR_DAMAGE = {
+    # name: (damage, words naming what is wrong)
+    "truncated": (lambda p: truncate(p), " is unreadable (JSONDecodeError"),
+    "garbled": (lambda p: p.write_bytes(b"\xff\xfe" + p.read_bytes()[2:]), " is unreadable (UnicodeDecodeError"),
+    "keyless": (lambda p: p.write_text('{"tabel": [[0, 1]]}'), ' holds no "table"'),
+    "not 4x2": (lambda p: p.write_text('{"table": [[0, 1]]}'), ": the prior table must be 4x2 finite numbers, got [[0.0, 1.0]]"),
+}
+
+
+@pytest.mark.parametrize("damage", list(PRIOR_DAMAGE))
+def test_a_damaged_prior_is_named_on_resume_and_by_load(tmp_path, capsys, damage):
+    import ipk_jax
+
+    path = sim_run(tmp_path / "run")
+    harm, words = PRIOR_DAMAGE[damage]
+    harm(path / "prior.json")
+    before = digest(path)
+    code, _, err = main_exit(capsys, "sim", "--resume", path)
+    assert code == 2 and f"{path / 'prior.json'}{words}" in err and err.count("\n") == 1, err
+    assert digest(path) == before  # never recalibrated, nothing rewritten
+    with pytest.raises(ValueError, match=f"prior.json{words}".replace("(", r"\(").replace("[", r"\[")):
+        ipk_jax.load(path)
+
+
+def test_a_deleted_prior_stops_a_resumed_run_instead_of_calibrating_another(tmp_path, capsys):
+    path = sim_run(tmp_path / "run")
+    (path / "prior.json").unlink()
+    code, _, err = main_exit(capsys, "sim", "--resume", path)
+    assert code == 2 and f"error: {path / 'prior.json'} is missing; a resumed run acts on the prior it learned " \
+                          f"with, so it is not calibrated again" in err, err
+    assert "Traceback" not in err and not (path / "prior.json").exists()
+
+
+def test_every_checkpoint_damaged_is_one_error_line_with_status_2(tmp_path, capsys, monkeypatch):
+    path = gym_run(tmp_path / "run")
+    for step in (1, 2):  # the metadata is intact: the damage shows only when the arrays are read
+        flip_bit(data_file(path / CHECKPOINTS / str(step)))
+    fake_gym(monkeypatch)
+    code, _, err = main_exit(capsys, "gym", "--resume", path)
+    errors = [line for line in err.splitlines() if line.startswith("error:")]
+    assert code == 2 and "Traceback" not in err and len(errors) == 1, err
+    assert f"no intact checkpoint in {path / CHECKPOINTS}; every step is damaged: step 2, " in errors[0]
+    assert "; step 1, state/ unreadable" in errors[0]
+
+
+def rewrite_rows(csv: pathlib.Path, edit) -> None:
+    lines = csv.read_text().splitlines(keepends=True)
+    csv.write_text("".join(lines[:1] + edit(lines[1:])))
+
+
+@pytest.mark.parametrize("damage,words", [
+    ("a word for a number", "metrics.csv row 2: env_steps='twenty' is not a whole number"),
+    ("a lost row", "metrics.csv rows 1-2: epoch 1.0 is followed by 3.0; the history must hold one row per epoch"),
+    ("a row twice", "metrics.csv rows 2-3: epoch 2.0 twice"),
+    ("garbled bytes", "metrics.csv is unreadable (UnicodeDecodeError"),
+])
+def test_a_damaged_history_is_refused_on_resume_naming_the_rows(tmp_path, capsys, damage, words):
+    path = gym_run(tmp_path / "run", epochs_done=3)
+    csv = path / "metrics.csv"
+    if damage == "a word for a number":
+        rewrite_rows(csv, lambda rows: [rows[0], rows[1].replace("20.0", "twenty", 1), *rows[2:]])
+    elif damage == "a lost row":
+        rewrite_rows(csv, lambda rows: [rows[0], *rows[2:]])
+    elif damage == "a row twice":
+        rewrite_rows(csv, lambda rows: [*rows[:2], rows[1], *rows[2:]])
+    else:
+        csv.write_bytes(csv.read_bytes()[:40] + b"\xff\xfe" + csv.read_bytes()[42:])
+    before = digest(path)
+    code, _, err = main_exit(capsys, "gym", "--resume", path)
+    assert code == 2 and words in err and err.count("\n") == 1, err
+    assert digest(path) == before
+
+
+# ------------------------------------------------------------------ a full disk
+
+
+def no_space_on(target):
+    """A stand-in for `atomic_write_text` that finds the disk full for files under `target`."""
+    import errno
+
+    write = ckpt.atomic_write_text
+
+    def full(path, text):
+        if target(pathlib.Path(path)):
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return write(path, text)
+
+    return full
+
+
+@pytest.mark.parametrize("where", ["our file", "orbax's arrays"])
+def test_a_full_disk_during_a_save_is_one_line_and_leaves_the_last_step_intact(tmp_path, monkeypatch, where):
+    from ipk_jax.rundir import DiskFull
+
+    two_steps(tmp_path)
+    before = digest(tmp_path)
+    if where == "our file":
+        monkeypatch.setattr(ckpt, "atomic_write_text", no_space_on(lambda p: p.name == "manifest.json"))
+    else:  # orbax (TensorStore) words it in its own exception
+        import orbax.checkpoint as ocp
+
+        def full(self, *args, **kwargs):
+            raise ValueError("RESOURCE_EXHAUSTED: Error writing local file: No space left on device [OS error: 28]")
+
+        monkeypatch.setattr(ocp.Checkpointer, "save", full)
+    with pytest.raises(DiskFull) as info:
+        ckpt.save(tmp_path, 3, small_state(3), {"epoch": 3})
+    message = str(info.value)
+    assert f"no space left on the device of {tmp_path}: what it writes needs about " in message
+    assert " bytes, " in message and "bytes are free" in message and "\n" not in message
+    needed = int(message.split("needs about ")[1].split(" bytes")[0].replace(",", ""))
+    assert needed > 32 * 32 * 4  # the arrays' bytes at least
+    assert digest(tmp_path) == before and ckpt.intact_steps(tmp_path) == [1, 2]  # no tmp-3-*, step 2 as it was
+
+
+def test_a_full_disk_stops_a_run_with_one_line_and_the_run_resumes(tmp_path, capsys, monkeypatch):
+    from ipk_jax.rundir import read_csv_rows
+
+    path = tmp_path / "run"
+    fake_gym(monkeypatch)
+    monkeypatch.setattr(ckpt, "atomic_write_text", no_space_on(lambda p: p.parent.name.startswith("tmp-3-")))
+    code, _, err = main_exit(capsys, "gym", "--run.dir", path, "--train.epochs", "4", "--train.steps-per-epoch", "10",
+                             "--run.no-progress", "--sac-algo.initial-exploration", "5", "--sac-algo.learning-starts", "5")
+    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    assert f"error: no space left on the device of {path / CHECKPOINTS}: what it writes needs about " in err
+    assert f"continue with: python -m ipk_jax.train gym --resume {path}" in err
+    assert ckpt.intact_steps(path / CHECKPOINTS) == [1, 2]
+    assert not [p for p in (path / CHECKPOINTS).iterdir() if p.name.startswith("tmp-")]
+    monkeypatch.undo()  # space freed
+    fake_gym(monkeypatch)
+    from ipk_jax.train import main
+
+    main(["gym", "--resume", str(path)])
+    assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2, 3, 4]
+
+
+def test_a_full_disk_when_a_file_or_the_lock_is_written_is_one_line(tmp_path, capsys, monkeypatch):
+    import errno
+    import os
+
+    from ipk_jax.rundir import DiskFull, atomic_write_text
+
+    target = tmp_path / "metrics.csv"
+    target.write_text("epoch\n1\n")
+
+    def full(fd, *args):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)  # where a full disk shows when writes are buffered
+    with pytest.raises(DiskFull, match=rf"device of {tmp_path}: what it writes needs about 10 bytes"):
+        atomic_write_text(target, "epoch\n1\n2\n")
+    monkeypatch.undo()
+    assert target.read_text() == "epoch\n1\n" and sorted(p.name for p in tmp_path.iterdir()) == ["metrics.csv"]
+    monkeypatch.setattr(os, "pwrite", full)  # the lock file names its holder
+    code, _, err = main_exit(capsys, "gym", "--run.dir", tmp_path / "run")
+    assert code == 2 and f"error: no space left on the device of {tmp_path / 'run'}" in err and err.count("\n") == 1, err
+
+
+# ------------------------------------------------------------------ interrupted saves and leftovers
+
+
+def test_ctrl_c_during_a_save_keeps_the_epoch_that_had_finished(tmp_path, capsys, monkeypatch):
+    from ipk_jax.rundir import read_csv_rows
+
+    write = ckpt.atomic_write_text
+    pressed = []
+
+    def ctrl_c_in_the_third_save(path, text):
+        if pathlib.Path(path).parent.name.startswith("tmp-3-") and not pressed:
+            pressed.append(path)
+            raise KeyboardInterrupt  # after orbax wrote the arrays, before the manifest
+        return write(path, text)
+
+    monkeypatch.setattr(ckpt, "atomic_write_text", ctrl_c_in_the_third_save)
+    run = RunDir(tmp_path / "run")
+    state = run_epochs(fake_runner(), run, epochs=5, seed=0, progress=False)
+    assert pressed and int(state["epoch"]) == 3
+    assert "interrupted: saved epoch 3" in capsys.readouterr().out
+    assert ckpt.intact_steps(run.path / CHECKPOINTS) == [1, 2, 3]
+    assert [r["epoch"] for r in read_csv_rows(run.path / "metrics.csv")] == [1, 2, 3]
+    assert not [p for p in (run.path / CHECKPOINTS).iterdir() if p.name.startswith("tmp-")]
+
+
+def test_what_a_kill_left_half_written_is_removed_when_the_run_is_next_opened(tmp_path, capsys, monkeypatch):
+    from ipk_jax.rundir import read_csv_rows
+
+    path = gym_run(tmp_path / "run", epochs_done=3, epochs=4)
+    (path / ".metrics.csv.tmp-99999").write_text("epoch,env_steps\n1,")  # killed while logging
+    (path / CHECKPOINTS / "tmp-4-99999" / "state").mkdir(parents=True)  # killed while saving
+    (path / CHECKPOINTS / "tmp-4-99999" / "state" / "x").write_bytes(b"0" * 64)
+    (path / CHECKPOINTS / "1" / "COMMITTED").unlink()  # killed while pruning step 1
+    newer = path / CHECKPOINTS / "9"  # not a kill's doing: left for restore to name
+    newer.mkdir()
+    fake_gym(monkeypatch)
+    from ipk_jax.train import main
+
+    main(["gym", "--resume", str(path)])
+    err = capsys.readouterr().err
+    assert "removed what an interrupted run left half-written" in err and ".metrics.csv.tmp-99999" in err, err
+    assert "checkpoints/1" in err and "checkpoints/tmp-4-99999" in err and "checkpoint step 9" in err
+    assert sorted(p.name for p in (path / CHECKPOINTS).iterdir()) == ["2", "3", "4", "9"]
+    assert not list(path.glob(".*.tmp-*"))
+    assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2, 3, 4]
+
+
+def test_a_directory_without_a_checkpoint_gets_the_same_advice_either_way(tmp_path, capsys):
+    path = command_run(tmp_path / "run", "gym")
+    (path / CHECKPOINTS).mkdir()
+    _, _, resumed = main_exit(capsys, "gym", "--resume", path)
+    _, _, fresh = main_exit(capsys, "gym", "--run.dir", path)
+    for err in (resumed, fresh):
+        assert "nothing to resume" in err and "--run.overwrite" in err, err
+    assert "continue that run with --resume" not in fresh
+
+
+# ------------------------------------------------------------------ an exact gym resume
+
+
+def test_a_gym_run_resumed_at_an_episode_boundary_equals_one_run_bit_for_bit(tmp_path):
+    """Pendulum with 20-step episodes, one per epoch, learning from epoch 2 on: 2 epochs and a
+    resume for 2 more log the same rows (wall-clock columns aside) and end in the same state as
+    4 epochs in one go, the env's episodes seeded from the run's key either way."""
+    import gymnasium
+
+    from ipk_jax.agents.sac.agent import SACAlgoConfig
+    from ipk_jax.agents.sac.equations import SACConfig
+    from ipk_jax.commands import GymCommand
+    from ipk_jax.loops.sim import TrainConfig
+    from ipk_jax.rundir import read_csv_rows
+    from ipk_jax.runs import gym_epoch_runner
+
+    cmd = GymCommand(sac=SACConfig(hidden=(8, 8), batch_size=8), train=TrainConfig(steps_per_epoch=20, eval_episodes=0),
+                     sac_algo=SACAlgoConfig(initial_exploration=10, learning_starts=30, replay_capacity=100))
+
+    def epochs(run: RunDir, n: int, resume: bool = False):
+        env = gymnasium.make("Pendulum-v1", max_episode_steps=20)
+        run_epochs(gym_epoch_runner(cmd, env), run, epochs=n, seed=3, resume=resume, progress=False)
+        env.close()
+
+    whole, split = RunDir(tmp_path / "whole"), RunDir(tmp_path / "split")
+    epochs(whole, 4)
+    epochs(split, 2)
+    epochs(split, 4, resume=True)
+    clock = ("steps_per_s", "epoch_seconds")
+    rows = [[{k: v for k, v in r.items() if k not in clock} for r in read_csv_rows(run.path / "metrics.csv")]
+            for run in (whole, split)]
+    assert [r["episodes"] for r in rows[0]] == [1.0] * 4 and rows[0][3]["update_steps"] > 0
+    assert json.dumps(rows[0]) == json.dumps(rows[1])  # as text: NaN (no update yet) equals NaN
+    leaves = [[(e["path"], e["sha256"]) for e in json.loads((run.path / CHECKPOINTS / "4" / "manifest.json").read_text())["leaves"]]
+              for run in (whole, split)]
+    assert leaves[0] == leaves[1]

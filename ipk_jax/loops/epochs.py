@@ -115,8 +115,9 @@ def run_epochs(
     Stops with `TrainingDiverged` on a NaN/Inf loss or parameter; the last good state is the
     checkpoint already on disk (every finished epoch is saved, a resumed state was verified on
     restore), so nothing is saved then and that checkpoint is never overwritten. On Ctrl-C returns
-    the last completed epoch (saved already; only a fresh state with no epoch yet is saved). On
-    SIGTERM or SIGHUP does the same, then raises `Terminated` for the caller's exit status.
+    the last completed epoch (saved already; a fresh state with no epoch yet, or an epoch whose save
+    the interrupt cut off, is saved then). On SIGTERM or SIGHUP does the same, then raises
+    `Terminated` for the caller's exit status.
     """
     from tqdm import tqdm
 
@@ -146,6 +147,7 @@ def run_epochs(
     # and every finished epoch is saved before it becomes `good`. Such a state is never re-saved
     # (re-saving would replace the verified files with a copy of what is in memory).
     good_on_disk = resume
+    finished = None  # an epoch logged whose checkpoint is not written yet
     with stop_signals_interrupt():  # SIGTERM, SIGHUP: as Ctrl-C
         try:
             for epoch in range(start_epoch, epochs):
@@ -164,14 +166,17 @@ def run_epochs(
                 metrics["steps_per_s"] = runner.steps_per_epoch / elapsed
                 metrics["epoch_seconds"] = elapsed
                 logger.log(metrics)
+                finished = state  # logged: an interrupt from here on keeps this epoch (saving it again)
                 save(state)
-                good, good_on_disk = state, True
+                good, good_on_disk, finished = state, True, None
                 bar.update(runner.steps_per_epoch)
                 shown = {k: metrics[k] for k in ("train_return", "eval_return") if k in metrics}
                 bar.set_postfix({**{k: f"{v:.1f}" for k, v in shown.items()}, "sps": f"{metrics['steps_per_s']:.0f}"})
                 plot_curves(logger.csv_path, run_dir.path / "returns.png", x="env_steps",
                             ys=tuple(y for y in plot_ys if y in metrics), title=desc)
         except KeyboardInterrupt as err:
+            if finished is not None:  # Ctrl-C during its save: the half-written copy is gone, write it whole
+                good, good_on_disk = finished, False
             path = ckpt_dir / str(runner.epoch_of(good)) if good_on_disk else save(good)
             print(f"\ninterrupted: saved epoch {runner.epoch_of(good)} at {path}; continue with --resume {run_dir.path}")
             if isinstance(err, Terminated):

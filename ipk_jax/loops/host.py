@@ -49,6 +49,11 @@ def make_gym_env(env_id: str, seed: int) -> gymnasium.Env:
     return env
 
 
+def seed_of(key: jax.Array) -> int:
+    """A gymnasium / numpy seed drawn from a JAX key."""
+    return int(jax.random.randint(key, (), 0, 2**31 - 1))
+
+
 def to_env_action(action: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """An algorithm's action in [-1, 1] mapped onto a Box with bounds `low`, `high`."""
     return low + (np.clip(action, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
@@ -116,13 +121,20 @@ class HostTrainer:
         self._truncated = truncated
         return next_obs, reward, terminated
 
+    def _new_episode(self, key: jax.Array) -> jax.Array:
+        """Reset the env with a seed split off the run's key (which the checkpoints hold), so that
+        every episode is the same whether the run was resumed before it or not; returns the key."""
+        key, episode_key = jax.random.split(key)
+        self._obs, _ = self.env.reset(seed=seed_of(episode_key))
+        self._ep_return, self._ep_length = 0.0, 0
+        return key
+
     def epoch(self, state: HostState) -> tuple[HostState, dict]:
         agent, key, env_steps = state.agent, state.key, int(state.env_steps)
-        if self._obs is None:  # a fresh (or resumed) run starts a new episode
-            self._obs, _ = self.env.reset(seed=self.seed + int(state.epoch))
-            self._ep_return, self._ep_length = 0.0, 0
         returns, lengths, updates = [], [], []
         for _ in range(self.steps_per_epoch):
+            if self._obs is None:  # an episode's first step (of a fresh or resumed run, or after one ended)
+                key = self._new_episode(key)
             agent, key, env_steps, metrics, next_obs, reward, terminated = self.jitted.step(
                 agent, key, env_steps, self._obs, self._env_step)
             updates.append(metrics)
@@ -132,8 +144,7 @@ class HostTrainer:
             if terminated or self._truncated:
                 returns.append(self._ep_return)
                 lengths.append(self._ep_length)
-                self._obs, _ = self.env.reset()
-                self._ep_return, self._ep_length = 0.0, 0
+                self._obs = None  # reset at the next step: one ending an epoch is reset in the next one
         state = HostState(agent=agent, key=key, env_steps=jnp.int32(env_steps), epoch=state.epoch + 1)
         metrics = {
             "epoch": int(state.epoch),

@@ -35,7 +35,7 @@ import numpy as np
 from ipk_jax.agents.pilco.agent import GYM_PRESETS, Episode, PilcoAlgoConfig, PilcoLearner, PilcoState
 from ipk_jax.agents.pilco.equations import PilcoConfig
 from ipk_jax.loops.epochs import EpochRunner
-from ipk_jax.loops.host import make_gym_env, run_episode, to_env_action
+from ipk_jax.loops.host import make_gym_env, run_episode, seed_of, to_env_action
 
 
 class _PilcoDriver:
@@ -64,7 +64,7 @@ class _PilcoDriver:
         `action_repeat` env steps; a last action cut short by the episode's end (not a termination)
         gives no model row."""
         reset_key, act_key = jax.random.split(key)
-        rng = np.random.default_rng(_seed_of(act_key))
+        rng = np.random.default_rng(seed_of(act_key))
         xs, us, xns = [], [], []
         x = u = ends_hold = None  # the PILCO step's state and action; whether the next env step is its last
 
@@ -159,10 +159,6 @@ class _PilcoDriver:
         return np.asarray(self.learner.act(policy, jnp.asarray(x, jnp.float32)), np.float32)
 
 
-def _seed_of(key: jax.Array) -> int:
-    return int(jax.random.randint(key, (), 0, 2**31 - 1))
-
-
 # ------------------------------------------------------------------------------------ simulator
 def sim_state_dims(mode: str) -> tuple[int, ...]:
     """Observation entries the GP state keeps: [w, l, acc] in Mode I, [w, l, h, acc] in Mode II."""
@@ -243,12 +239,12 @@ class GymPilco(_PilcoDriver):
         return to_env_action(u, self._low, self._high).astype(self.env.action_space.dtype)
 
     def sample_starts(self, key: jax.Array, n: int) -> np.ndarray:
-        seed = _seed_of(key)
+        seed = seed_of(key)
         return np.stack([self.start_env.reset(seed=seed + i)[0] for i in range(n)]).astype(np.float64)
 
     def reset(self, key: jax.Array, count: bool) -> np.ndarray:
         self._running = self.env if count else self.eval_env
-        return self._running.reset(seed=_seed_of(key))[0]
+        return self._running.reset(seed=seed_of(key))[0]
 
     def step(self, u: np.ndarray):
         return self._running.step(self.to_env_action(u))
