@@ -565,3 +565,147 @@ def test_config_validation():
         DetectorConfig(hue_ranges=(0, 10, 170))
     with pytest.raises(ValueError, match="driver.timeout_s"):
         DriverConfig(timeout_s=0)
+
+
+# ------------------------------------------------------------------ real time, actor/learner split
+def tiny_sac(**overrides):
+    """test_sac_real_run's learner: its compiled act/observe are reused."""
+    from ipk_jax.agents.sac.agent import SACAlgoConfig
+    from ipk_jax.agents.sac.equations import SACConfig
+
+    return dict(algo="sac", sac=SACConfig(hidden=(16, 16), batch_size=4),
+                sac_algo=SACAlgoConfig(replay_capacity=64, initial_exploration=4, learning_starts=4,
+                                       updates_per_step=1), **overrides)
+
+
+def test_lock_step_stays_the_default_and_real_time_learns_in_a_thread():
+    assert RealCommand().lock_step and not RealCommand(algo="sac").learner_thread
+    assert not RealCommand(realtime=True).learner_thread  # the basic controller learns nothing
+    assert RealCommand(algo="ipk", realtime=True).learner_thread
+    assert RealCommand(algo="ipk", camera="0", port="/dev/ttyUSB0").learner_thread  # hardware is real time
+    assert not RealCommand(algo="ipk", realtime=True, learner="inline").learner_thread
+    with pytest.raises(ValueError, match="simulated robot"):
+        RealCommand(camera="0", port="/dev/ttyUSB0", realtime=True)
+
+
+def test_pacer_keeps_the_period_from_set_to_set():
+    from ipk_jax.robot.runner import Pacer
+
+    pacer = Pacer(0.05)
+    pacer.start()
+    reads, sets = [], []
+    for step in range(12):
+        pacer.before_set()
+        sets.append(time.monotonic())
+        pacer.before_read()
+        reads.append(time.monotonic())
+        time.sleep(0.03 if step == 8 else 0.01)  # the frame, detection and acting; one slow step
+    gaps = np.diff(sets)
+    assert np.all(gaps >= 0.05 - 1e-4) and np.median(gaps) < 0.056
+    assert len(pacer.intervals) == 11 and pacer.intervals == pytest.approx(list(gaps), abs=2e-3)
+    # the frame is read as late as the work allows, never earlier than half a period after a SET
+    assert all(0.025 - 1e-3 <= r - s <= 0.05 for s, r in zip(sets[1:], reads[1:]))
+    assert pacer.lead == pytest.approx(0.03 + 0.005, abs=0.01)  # the slow step's work leads now
+
+
+def test_realtime_firmware_keeps_the_world_going(world):
+    world.to_rest()
+    world.new_route()
+    period = 0.1
+    with SimFirmware(world, period_s=period, settle_steps=1) as fw, MotorDriver(fw.port, FAST_DRIVER) as d:
+        d.hello()
+        d.zero()
+        steps = world.physics_steps
+        time.sleep(0.5)
+        assert world.physics_steps == steps  # at rest after a return to zero: the world waits
+        d.set([0.05, 0.0, 0.0, 0.0])
+        time.sleep(0.02)
+        assert world.physics_steps == steps + 1  # a SET's control step runs on arrival
+        time.sleep(1.0)  # a host that stalls: the world goes on, one step per period, motors held
+        stalled = world.physics_steps - steps - 1
+        assert 8 <= stalled <= 11 and fw.held_steps == stalled
+        np.testing.assert_allclose(world.setpoint, [0.05, 0, 0, 0], atol=1e-6)
+        # a host faster than the period: the world never runs more than half a period ahead
+        t0, before = time.monotonic(), world.physics_steps
+        for i in range(10):
+            d.set([0.05 + 0.01 * i, 0.0, 0.0, 0.0])
+            time.sleep(0.02)
+        elapsed = time.monotonic() - t0
+        assert world.physics_steps - before <= elapsed / period + 1.5
+        assert fw.error is None
+
+
+def test_learner_thread_learns_every_transition_once_in_order_and_its_parameters_reach_the_actor(tmp_path, table_file):
+    from ipk_jax.agents.registry import make_algo
+    from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE
+    from ipk_jax.loops.host import JittedAlgo
+    from ipk_jax.robot.learner import Learner
+
+    cmd = real_cmd(tmp_path, table_file, **tiny_sac())
+    algo = make_algo(cmd, OBS_SIZE, ACTION_SIZE, TABLE)
+    jitted = JittedAlgo(algo)
+    agent0 = algo.init(jax.random.key(0))
+    learner = Learner(jitted.observe, agent0, 0)
+    key, env_steps, rng = jax.random.key(1), 0, np.random.default_rng(0)
+    versions, handed = [], []
+    for i in range(24):
+        agent, version = learner.latest()
+        versions.append(version)
+        obs = rng.normal(size=OBS_SIZE).astype(np.float32)
+        key, env_steps, transition, learn_key, *_ = jitted.act_step(
+            agent, key, env_steps, obs, lambda a, i=i: (obs + 0.1, float(i), i % 7 == 6))
+        learner.put(transition, learn_key, env_steps)
+        handed.append((transition, learn_key, env_steps))
+        if i % 8 == 7:
+            learner.wait(60.0)  # the actor goes on with what the learner has published
+            agent, version = learner.latest()
+            assert agent is learner.agent and version == i + 1
+    learner.wait(60.0)
+    learner.close()
+    final = learner.agent
+    # every transition reached the replay buffer exactly once, in the order taken
+    assert int(final.buffer.size) == 24
+    np.testing.assert_array_equal(np.asarray(final.buffer.data.reward[:24]), np.arange(24, dtype=np.float32))
+    # the learner's parameters reached the actor: later steps acted with later states
+    assert versions[0] == 0 and versions[8] == 8 and versions[16] == 16 and versions == sorted(versions)
+    assert int(final.sac.step) == 24 - 4 + 1  # G = 1 from learning_starts on
+    # the learner is the lock-step sequence of `observe` calls on the same transitions and keys
+    inline = agent0
+    for transition, learn_key, steps in handed:
+        inline, _ = jitted.observe(inline, transition, learn_key, steps)
+    for a, b in zip(jax.tree.leaves(inline), jax.tree.leaves(final)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_sac_real_run_with_a_learner_thread_stores_every_step(tmp_path, env, table_file):
+    cmd = real_cmd(tmp_path, table_file, episodes=2, task_length=8, learner="thread", **tiny_sac())
+    with open_backends(cmd, sim_env=env) as b:
+        result = run_session(cmd, b)
+    rows, state = read_csv_rows(result.run_dir / "episodes.csv"), result.state
+    steps = sum(r["task_length"] for r in rows)
+    assert checkpoint.read_metadata(result.run_dir / CHECKPOINTS)["env_steps"] == steps
+    assert int(state.env_steps) == steps and int(state.agent.buffer.size) == steps
+    rewards = np.asarray(state.agent.buffer.data.reward[:steps])
+    assert rewards.sum() == pytest.approx(sum(r["episode_return"] for r in rows), abs=1e-3)
+    assert rows[-1]["update_steps"] > 0 and 0 < rows[-1]["updates_per_step"] <= 1.0
+    assert all(r["learner_wait_s"] >= 0 and r["period_max_s"] >= r["period_p50_s"] > 0 for r in rows)
+
+
+def test_short_realtime_run_keeps_the_period_while_a_learner_thread_learns(tmp_path, env, table_file):
+    from ipk_jax.robot.command import SimBackendConfig
+
+    cmd = real_cmd(tmp_path, table_file, episodes=2, task_length=8, realtime=True,
+                   sim=SimBackendConfig(settle_steps=2), **tiny_sac())
+    assert cmd.learner_thread
+    seen = {}
+    run = run_real(cmd, sim_env=env, setup=lambda b: seen.update(b=b))
+    rows = read_csv_rows(run / "episodes.csv")
+    assert [r["episode"] for r in rows] == [0, 1]
+    for r in rows:
+        # SET to SET, never shorter; longer only where the frame, detection and acting overran (a loaded CPU)
+        assert 0.2 - 1e-3 <= r["period_p50_s"] <= 0.5, r
+        assert r["period_max_s"] < 1.0 and r["learner_backlog_max"] >= 1
+    assert rows[-1]["update_steps"] > 0 and rows[-1]["updates_per_step"] > 0
+    fw = seen["b"].firmware
+    assert fw.period_s == pytest.approx(0.2) and fw.error is None
+    assert checkpoint.read_metadata(run / CHECKPOINTS)["env_steps"] == sum(r["task_length"] for r in rows)

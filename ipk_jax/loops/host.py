@@ -74,11 +74,12 @@ class JittedAlgo:
         self.observe = jax.jit(algo.observe)
         self.eval_act = jax.jit(algo.eval_act)
 
-    def step(self, agent, key: jax.Array, env_steps: int, obs: np.ndarray, env_step):
-        """The one acting step of every host loop (gymnasium, the robot): act on `obs`, apply the
-        action (in [-1, 1]) with `env_step(action) -> (next_obs, reward, terminated)`, and hand the
-        transition to `observe`. An exception in `env_step` leaves the caller's state as it was.
-        Returns (agent, key, env_steps, metrics, next_obs, reward, terminated)."""
+    def act_step(self, agent, key: jax.Array, env_steps: int, obs: np.ndarray, env_step):
+        """Acting without learning: act on `obs` and apply the action (in [-1, 1]) with
+        `env_step(action) -> (next_obs, reward, terminated)`. An exception in `env_step` leaves
+        the caller's state as it was. Returns (key, env_steps, transition, learn_key, next_obs,
+        reward, terminated): `observe(agent, transition, learn_key, env_steps)` is what learns
+        from the step (`step` at once; the robot's learner thread later)."""
         key, act_key, learn_key = jax.random.split(key, 3)
         obs = jnp.asarray(obs, jnp.float32)[None]
         action, extras = self.act(agent, obs, act_key, env_steps)
@@ -88,7 +89,14 @@ class JittedAlgo:
                                 reward=jnp.asarray([reward], jnp.float32),
                                 next_obs=jnp.asarray(next_obs, jnp.float32)[None],
                                 done=jnp.asarray([float(terminated)], jnp.float32), extras=extras)
-        env_steps += 1
+        return key, env_steps + 1, transition, learn_key, next_obs, reward, terminated
+
+    def step(self, agent, key: jax.Array, env_steps: int, obs: np.ndarray, env_step):
+        """The one acting step of every host loop (gymnasium, the robot): `act_step`, then the
+        transition handed to `observe`. Returns (agent, key, env_steps, metrics, next_obs, reward,
+        terminated)."""
+        key, env_steps, transition, learn_key, next_obs, reward, terminated = self.act_step(
+            agent, key, env_steps, obs, env_step)
         agent, metrics = self.observe(agent, transition, learn_key, env_steps)
         return agent, key, env_steps, metrics, next_obs, reward, terminated
 

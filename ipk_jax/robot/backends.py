@@ -81,14 +81,15 @@ def open_backends(cmd: RealCommand, sim_env=None) -> Backends:
         env = sim_env if sim_env is not None else ContinuumEnv(sim_env_config(cmd.env))
         world = SimWorld(env, seed=cmd.run.seed)
         firmware = SimFirmware(world, travel=cmd.env.motor_travel, settle_steps=cmd.sim.settle_steps,
-                               watchdog_s=cmd.sim.watchdog_s)
+                               watchdog_s=cmd.sim.watchdog_s, period_s=cmd.control_period_s if cmd.realtime else 0.0)
         port = firmware.start()
         try:
             driver = MotorDriver(port, cmd.driver)
         except BaseException:
             firmware.close()
             raise
-        return Backends(SimCamera(world), driver, SimRig(world), world, firmware)
+        camera = SimCamera(world, fast=cmd.sim.fast_render or cmd.realtime, streaming=cmd.realtime)
+        return Backends(camera, driver, SimRig(world), world, firmware)
     camera = OpenCVCamera(cmd.camera)
     try:
         driver = MotorDriver(cmd.port, cmd.driver)

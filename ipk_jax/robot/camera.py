@@ -119,14 +119,36 @@ def ensure_offscreen_gl() -> None:
 
 class SimCamera(FrameSource):
     """The simulator's tip camera: renders the `SimWorld`'s current state with MuJoCo (960x720,
-    the camera of the MJCF), converted to BGR as a real camera delivers it through OpenCV."""
+    the camera of the MJCF), converted to BGR as a real camera delivers it through OpenCV.
 
-    def __init__(self, world):
+    `fast` leaves out shadows, reflections and the skybox: on a 2-core CPU (Mesa's llvmpipe) a
+    frame then takes 66 ms at the median instead of 214 ms, which a real-time loop with a 0.2 s
+    period cannot spend, and the target's detection moves by at most 0.008 in w and l, 0.7 in h
+    (`benchmarks/realtime.py render`).
+
+    `streaming` renders in a thread of its own whenever the world changes, as a camera streams
+    frames whatever the host does; `read` returns the frame of the world's newest state (waiting
+    while it is being rendered). Without it each `read` renders (lock-step: deterministic)."""
+
+    def __init__(self, world, fast: bool = False, streaming: bool = False):
         self.world = world
+        self.fast = fast
         self._renderer = None
         self.frames_read = 0
+        self._thread: threading.Thread | None = None
+        if streaming:
+            self._frame: tuple[np.ndarray, int] | None = None  # (BGR frame, world version it shows)
+            self._fresh = threading.Condition()
+            self._halt = threading.Event()
+            self._error: BaseException | None = None
+            self._thread = threading.Thread(target=self._stream, name="sim-camera", daemon=True)
+            self._thread.start()
 
     def render_rgb(self) -> np.ndarray:
+        return self._render()[0]
+
+    def _render(self) -> tuple[np.ndarray, int]:
+        """The world's current state rendered (RGB), and its version."""
         import mujoco
 
         env = self.world.env
@@ -136,23 +158,63 @@ class SimCamera(FrameSource):
             self._data = mujoco.MjData(model)
             cam = env.config.camera
             self._renderer = mujoco.Renderer(model, height=cam.height, width=cam.width)
+            if self.fast:
+                for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                             mujoco.mjtRndFlag.mjRND_SKYBOX):
+                    self._renderer.scene.flags[flag] = 0
         snap = self.world.snapshot()
         d = self._data
         d.qpos[:], d.qvel[:] = snap["qpos"], snap["qvel"]
         d.mocap_pos[:], d.mocap_quat[:] = snap["mocap_pos"], snap["mocap_quat"]
         mujoco.mj_forward(model, d)
         self._renderer.update_scene(d, camera=env.robot.tip_camera)
-        return self._renderer.render()
+        return self._renderer.render(), snap["version"]
+
+    def _stream(self) -> None:
+        try:  # the GL context belongs to this thread: made, used and closed here
+            while not self._halt.is_set():
+                if self._frame is not None and self._frame[1] == self.world.version:
+                    time.sleep(0.002)
+                    continue
+                rgb, version = self._render()
+                with self._fresh:
+                    self._frame = (np.ascontiguousarray(rgb[..., ::-1]), version)
+                    self._fresh.notify_all()
+        except BaseException as err:  # noqa: BLE001  read() reports it
+            with self._fresh:
+                self._error = err
+                self._fresh.notify_all()
+        finally:
+            self._close_renderer()
 
     def read(self, timeout_s: float) -> np.ndarray:
-        frame = np.ascontiguousarray(self.render_rgb()[..., ::-1])
+        if self._thread is None:
+            frame = np.ascontiguousarray(self.render_rgb()[..., ::-1])
+        else:
+            wanted = self.world.version
+            with self._fresh:
+                ready = self._fresh.wait_for(
+                    lambda: self._error is not None or (self._frame is not None and self._frame[1] >= wanted), timeout_s)
+                if self._error is not None:
+                    raise CameraError(f"the simulated camera failed: {self._error}")
+                if not ready:
+                    raise FrameTimeout(f"no frame from the simulated camera within {timeout_s:g} s")
+                frame = self._frame[0]
         self.frames_read += 1
         return frame
 
-    def close(self) -> None:
+    def _close_renderer(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+    def close(self) -> None:
+        if self._thread is not None:
+            self._halt.set()
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        else:
+            self._close_renderer()
 
 
 class FaultInjectingCamera(FrameSource):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 from ipk_jax.commands import PriorConfig, RunConfig  # first: importing the commands sets XLA's flags
 
@@ -30,6 +30,9 @@ class SimBackendConfig:
     """Control steps the simulated firmware lets the robot settle after a return to zero."""
     watchdog_s: float = 0.0
     """Simulated firmware watchdog (0: off)."""
+    fast_render: bool = False
+    """Render the simulated camera without shadows, reflections and skybox (about 4x faster);
+    --realtime renders so whatever this says."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,9 +48,22 @@ class RealCommand:
     """Algorithm: basic (the prior's rule), sac, mbpo or ipk (IPK-MBPO)."""
     episodes: int = 3
     """Episodes to run (in total, counting those of a resumed run)."""
+    max_env_steps: int | None = None
+    """Also stop after the episode that brings the env steps (in total) to this many."""
     control_period_s: float = 0.2
-    """Hardware: wall-clock time from a SET to the frame read after it (the paper's 0.2 s step).
-    The simulated firmware is lock-step (one control step of physics per SET), so 'sim' skips the wait."""
+    """Hardware and --realtime: wall-clock time from one SET to the next (the paper's 0.2 s step);
+    each step's frame is read just before its SET, as late as the recent steps' work allows (at
+    least half a period after the previous SET). The lock-step simulator waits for nothing."""
+    realtime: bool = False
+    """With --camera sim --port sim: run the simulated robot in wall-clock time (one control step
+    of physics per control period, the motors holding their last set-point and the target going
+    on while the host is busy), so a slow host shows as it would on hardware. Default: lock-step
+    (one control step per SET, however long the host takes), deterministic for tests."""
+    learner: Literal["auto", "inline", "thread"] = "auto"
+    """Where the algorithm learns: inline (each step's `observe` between its frame and the next
+    SET, as in training on the simulator) or thread (a learner thread consumes the transitions
+    from a queue while the control loop acts with its newest parameters: `ipk_jax.robot.learner`).
+    auto: thread on a robot in real time (hardware, --realtime) for a learning algorithm, else inline."""
     size_distance: float | None = None
     """Measure the detector's size calibration at the start, with the robot at zero and the
     target at this known distance (default: use --detector.calib-radius-px/calib-distance)."""
@@ -76,7 +92,8 @@ class RealCommand:
     steps) and the prior of this run directory: a real run (e.g. Mode II from a Mode I run, as
     the paper did) or a simulator run (`train sim`, same --algo and learner settings)."""
 
-    resume_safe: ClassVar[tuple[str, ...]] = ("episodes", "camera", "port", "run.progress", "run.wandb")
+    resume_safe: ClassVar[tuple[str, ...]] = ("episodes", "max_env_steps", "camera", "port", "realtime", "learner",
+                                              "run.progress", "run.wandb")
     run_length: ClassVar[tuple[str, str, str]] = ("episodes", "episodes", "episodes.csv")
 
     def __post_init__(self):
@@ -89,13 +106,33 @@ class RealCommand:
             raise ValueError(f"--algo {self.algo!r}: unknown, choose one of {offered(RealAlgo)}")
         if self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.max_env_steps is not None and self.max_env_steps < 1:
+            raise ValueError(f"max_env_steps must be >= 1, got {self.max_env_steps}")
         if self.control_period_s < 0:
             raise ValueError(f"control_period_s must be >= 0, got {self.control_period_s}")
         if self.size_distance is not None and self.size_distance <= 0:
             raise ValueError(f"size_distance must be > 0, got {self.size_distance}")
         if self.resume is not None and self.init_from is not None:
             raise ValueError("--resume and --init-from exclude each other")
+        if self.realtime and not self.simulated:
+            raise ValueError("--realtime is for the simulated robot (--camera sim --port sim); hardware always is")
+        if self.realtime and self.control_period_s <= 0:
+            raise ValueError("--realtime needs a control period: control_period_s must be > 0")
+        if self.learner not in ("auto", "inline", "thread"):
+            raise ValueError(f"--learner {self.learner!r}: choose auto, inline or thread")
 
     @property
     def simulated(self) -> bool:
         return self.camera == SIM
+
+    @property
+    def lock_step(self) -> bool:
+        """The simulated robot steps once per SET: the loop has no period to keep."""
+        return self.simulated and not self.realtime
+
+    @property
+    def learner_thread(self) -> bool:
+        """Whether a learner thread learns (see `learner`)."""
+        if self.learner == "auto":
+            return not self.lock_step and self.algo != "basic"
+        return self.learner == "thread"

@@ -5,8 +5,16 @@ the simulated robot, so the real `MotorDriver` is tested over a real serial devi
     with SimFirmware(world) as fw:          # opens the pty, starts the firmware thread
         driver = MotorDriver(fw.port)       # fw.port is the pty's slave path, e.g. /dev/pts/5
 
-Timing is lock-step: a SET runs one control step of physics (the env's jitted step, motors
-moving towards the set-points) before its reply, so the host needs no wait. ZERO is answered at
+Timing is lock-step by default: a SET runs one control step of physics (the env's jitted step,
+motors moving towards the set-points) before its reply, so the host needs no wait. With
+`period_s > 0` the world runs in wall-clock time instead (`--realtime`), as hardware does: one
+control step per `period_s`, whatever the host does. A SET is answered at once and its step runs
+on arrival, unless that would put the world more than half a period ahead of the wall clock (then
+it waits); when no SET comes, the world moves on with the motors held at their last set-point (and
+the target following its route's rule), one step per period once it lags half a period. So a host
+that acts every period sees one step per SET, and a host that stalls finds the world moved on. A
+robot at rest after a return to zero waits for the next command (the rig holds the new target at
+its route's start until the episode begins). ZERO is answered at
 once, as a real controller does; the motors then ramp to 0 at full speed and the robot settles
 for `settle_steps` control steps, one control step whenever no command is waiting, and replies
 carry MOVING until that is over (the host polls ENC). With `rest_after_zero` (the default) the
@@ -65,8 +73,13 @@ class SimFirmware:
     """The controller's firmware, in a thread, on the master side of a pty."""
 
     def __init__(self, world: SimWorld, travel: float | None = None, settle_steps: int = 10,
-                 watchdog_s: float = 0.0, faults: FirmwareFaults | None = None, rest_after_zero: bool = True):
+                 watchdog_s: float = 0.0, faults: FirmwareFaults | None = None, rest_after_zero: bool = True,
+                 period_s: float = 0.0):
         self.world = world
+        self.period_s = float(period_s)  # 0: lock-step; else the world's control period in wall time
+        self._world_time: float | None = None  # wall time the world has been simulated to (None: at rest)
+        self._fresh = False  # a motion command arrived that has had no control step yet
+        self.held_steps = 0  # control steps run with the motors held, no command or motion under way (real time)
         self.travel = float(world.env.config.motor_travel if travel is None else travel)
         self.settle_steps = settle_steps
         self.rest_after_zero = rest_after_zero
@@ -129,13 +142,20 @@ class SimFirmware:
         last_command = time.monotonic()
         try:
             while not self._halt.is_set():
-                ready, _, _ = select.select([self._master], [], [], 0.0 if self._moving() else 0.02)
+                if self.period_s > 0:
+                    due = self._tick_due()
+                    wait = 0.02 if due is None else min(0.02, max(0.0, due - time.monotonic()))
+                else:
+                    wait = 0.0 if self._moving() else 0.02
+                ready, _, _ = select.select([self._master], [], [], wait)
                 if self.watchdog_s > 0 and not self.stopped and time.monotonic() - last_command > self.watchdog_s:
                     self.stopped = self.watchdog_tripped = True
                     self._goal, self._zeroing = None, False
                     self.watchdog_trips += 1
                 if not ready:
-                    if self._moving():
+                    if self.period_s > 0:
+                        self._clock()
+                    elif self._moving():
                         self._motion_step()
                     continue
                 try:
@@ -152,6 +172,8 @@ class SimFirmware:
                         self._send(reply)
                 if len(buffer) > 16 * protocol.MAX_LINE:
                     buffer = b""
+                if self.period_s > 0:
+                    self._clock()  # after the replies: a SET's step does not delay its answer
         except BaseException as err:  # noqa: BLE001  report, do not die silently
             self.error = err
 
@@ -182,8 +204,34 @@ class SimFirmware:
             if self._zeroing:
                 if self.rest_after_zero:
                     self.world.to_rest()
+                    self._world_time = None  # at rest: the world waits for the next command
                 self.zeros_completed += 1
             self._goal, self._zeroing = None, False
+
+    # ------------------------------------------------------------------------------ real time
+    def _tick_due(self) -> float | None:
+        """When the world's next control step is due (monotonic time), None while at rest."""
+        half = self.period_s / 2
+        if self._fresh:
+            return -np.inf if self._world_time is None else self._world_time - half
+        return None if self._world_time is None else self._world_time + half
+
+    def _clock(self) -> None:
+        """Run the world's control step if one is due: a new command's, or the motors held."""
+        due = self._tick_due()
+        now = time.monotonic()
+        if due is None or now < due:
+            return
+        # the step covers the next period of wall time (from rest: from now); a firmware thread
+        # that was starved of the CPU catches up step by step
+        self._world_time = (now if self._world_time is None else self._world_time) + self.period_s
+        fresh, self._fresh = self._fresh, False
+        steps = self.world.physics_steps
+        if self._moving():
+            self._motion_step()
+        if self._world_time is not None and self.world.physics_steps == steps:  # a step with nothing to move
+            self.world.drive(self.world.setpoint)
+            self.held_steps += not fresh
 
     def _flags(self, positions) -> int:
         flags = protocol.FLAG_MOVING if self._moving() else 0
@@ -251,6 +299,7 @@ class SimFirmware:
         if command.name == "ZERO":
             self.stopped = self.watchdog_tripped = False
             self._goal, self._zeroing, self._settle_left = np.zeros(protocol.NUM_MOTORS), True, self.settle_steps
+            self._fresh = self.period_s > 0
             return self._encoders(seq)
         # SET
         if self.stopped:
@@ -261,8 +310,11 @@ class SimFirmware:
         # A new set-point overrides any motion under way. One control step now (lock-step); a
         # set-point beyond one step's reach goes on while idle, with MOVING set.
         self._goal, self._zeroing, self._settle_left = targets.astype(np.float64), False, 0
-        self.world.drive(targets)
         self.sets += 1
+        if self.period_s > 0:  # its control step runs on the world's clock (`_clock`), after this reply
+            self._fresh = True
+            return self._encoders(seq)
+        self.world.drive(targets)
         if np.max(np.abs(self.world.setpoint - self._goal)) <= 1e-6:
             self._goal = None
         return self._encoders(seq)

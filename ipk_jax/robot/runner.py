@@ -18,13 +18,21 @@ unchanged, built by `ipk_jax.agents.registry.make_algo` with the calibrated 4x2 
 Episodes follow docs/method.md §3 on detections: the raw reward and its special cases come from
 `ipk_jax.envs.continuum.reward_and_events`, with "not visible" meaning "no valid blob in the
 frame", `h` relative to the distance detected at the episode's start (the simulator's reset
-reference), and the last transition of a lost target stored as terminal. Every episode ends with
-a return to zero and a checkpoint (networks and buffers included); each run directory holds
+reference), and the last transition of a lost target stored as terminal.
+
+On a robot in real time (hardware, or `--realtime` on the simulator) the loop keeps a fixed
+period from SET to SET (`Pacer`) and, for a learning algorithm, learns in a learner thread
+(`ipk_jax.robot.learner`): an episode never waits on an update, an ensemble training or a
+rollout. Every episode's row records its periods (`period_p50_s`, `period_p99_s`,
+`period_max_s`) and the updates per env step the learner achieved while it ran.
+
+Every episode ends with a return to zero and a checkpoint (networks and buffers included); each run directory holds
 `config.json`, `prior.json` (the calibrated table), `episodes.csv` (+ TensorBoard) and
 `checkpoints/`.
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import pathlib
@@ -43,6 +51,7 @@ from ipk_jax.loops.host import JittedAlgo  # noqa: E402
 from ipk_jax.robot.backends import Backends, open_backends  # noqa: E402
 from ipk_jax.robot.detection import DetectorConfig  # noqa: E402
 from ipk_jax.robot.errors import EncoderOverRange, RobotFault, TargetNotFound  # noqa: E402
+from ipk_jax.robot.learner import Learner, LearnerFailed, LearnerStalled  # noqa: E402
 from ipk_jax.robot.safety import SafetyConfig, clear_watchdog, describe, emergency_stop, return_to_zero  # noqa: E402
 from ipk_jax.resume import resumed_command  # noqa: E402
 from ipk_jax.rundir import CHECKPOINTS, command_run_dir  # noqa: E402
@@ -76,12 +85,55 @@ def find_target(camera, detector: DetectorConfig, safety: SafetyConfig, referenc
             raise TargetNotFound(f"no target in view within {safety.start_timeout_s:g} s with the robot at zero")
 
 
-def _pace(cmd: RealCommand, since: float) -> None:
-    if cmd.simulated or cmd.control_period_s <= 0:
-        return
-    wait = since + cmd.control_period_s - time.monotonic()
-    if wait > 0:
-        time.sleep(wait)
+class Pacer:
+    """The control period, SET to SET: `before_set` waits until a period after the previous SET;
+    `before_read` waits until the frame is due, `lead` before the next SET, where `lead` covers the
+    longest read-to-SET work (frame, detection, acting; inline learning too) of the last `window`
+    steps plus a margin, and at most half a period (the motors move for at least that long before
+    their frame). `period_s = 0` (the lock-step simulator) waits for nothing. Either way the
+    SET-to-SET intervals are recorded in `intervals` (`start` begins an episode's anew)."""
+
+    def __init__(self, period_s: float, window: int = 25, margin_s: float = 0.005):
+        self.period_s = period_s
+        self.margin_s = margin_s
+        self.work: collections.deque = collections.deque(maxlen=window)
+        self.intervals: list[float] = []
+        self._last_set: float | None = None
+        self._read_at: float | None = None
+
+    def start(self) -> None:
+        self._last_set = self._read_at = None
+        self.intervals = []
+
+    @property
+    def lead(self) -> float:
+        work = max(self.work, default=self.period_s / 4)
+        return min(self.period_s / 2, work + self.margin_s)
+
+    @staticmethod
+    def _until(when: float) -> None:
+        wait = when - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+
+    def before_read(self) -> None:
+        if self.period_s > 0 and self._last_set is not None:
+            self._until(self._last_set + self.period_s - self.lead)
+        self._read_at = time.monotonic()
+
+    def before_set(self) -> None:
+        if self._read_at is not None:
+            self.work.append(time.monotonic() - self._read_at)
+        if self.period_s > 0 and self._last_set is not None:
+            self._until(self._last_set + self.period_s)
+        now = time.monotonic()
+        if self._last_set is not None:
+            self.intervals.append(now - self._last_set)
+        self._last_set = now
+
+
+def pacer_for(cmd: RealCommand) -> Pacer:
+    return Pacer(0.0 if cmd.lock_step else cmd.control_period_s)
 
 
 def calibrate_prior(cmd: RealCommand, backends: Backends, detector: DetectorConfig | None = None):
@@ -94,6 +146,7 @@ def calibrate_prior(cmd: RealCommand, backends: Backends, detector: DetectorConf
     detector = detector or cmd.detector
     driver, camera, rig = backends.driver, backends.camera, backends.rig
     held = {"setpoint": np.zeros(ACTION_SIZE), "ref": None, "motor": -1}
+    pacer = pacer_for(cmd)
 
     def observation(found):
         return np.array([found.w, found.l, found.h, *held["setpoint"]], np.float32)
@@ -103,15 +156,16 @@ def calibrate_prior(cmd: RealCommand, backends: Backends, detector: DetectorConf
         rig.start_episode()
         held["setpoint"] = np.zeros(ACTION_SIZE)
         held["motor"] += 1
+        pacer.start()
         found = find_target(camera, detector, cmd.safety)
         held["ref"] = found.distance
         return observation(found)
 
     def step(action):
         held["setpoint"] = driver.clip(held["setpoint"] + cmd.env.action_scale * np.asarray(action, np.float64))
-        since = time.monotonic()
+        pacer.before_set()
         driver.set(held["setpoint"])
-        _pace(cmd, since)
+        pacer.before_read()
         found = detect(camera.read(cmd.safety.frame_timeout_s), detector, held["ref"])
         if found is None:
             raise TargetNotFound(
@@ -162,11 +216,31 @@ class SessionResult:
     state: Any
     rows: list[dict]  # the episodes of this session
     calibration: Any = None
+    periods: list[float] = dataclasses.field(default_factory=list)  # every SET-to-SET interval of its episodes
+
+
+def gradient_updates(agent) -> int:
+    """SAC gradient updates an algorithm's state has run (0 for one that does not learn)."""
+    sac = getattr(agent, "sac", None)
+    return 0 if sac is None else int(sac.step)
+
+
+def period_columns(intervals: list[float]) -> dict:
+    """An episode's SET-to-SET periods: median, 99th percentile and longest (NaN for none)."""
+    if not intervals:
+        return {"period_p50_s": float("nan"), "period_p99_s": float("nan"), "period_max_s": float("nan")}
+    p = np.asarray(intervals)
+    return {"period_p50_s": float(np.median(p)), "period_p99_s": float(np.percentile(p, 99)),
+            "period_max_s": float(p.max())}
 
 
 class HostLoop:
     """Episodes on the robot with the algorithm's jitted act/observe; `self.state` is always
-    the latest state (what a fault saves)."""
+    the latest state (what a fault saves, through `learned_state` when a learner thread learns).
+
+    With `cmd.learner_thread` the loop only acts: each step's transition goes to a `Learner`,
+    whose newest published state the next step acts with; between episodes (during the return to
+    zero, then waiting, for `learner_wait_s` at most) it learns from the rest before the checkpoint."""
 
     def __init__(self, cmd: RealCommand, backends: Backends, algo, detector: DetectorConfig, run_dir, logger):
         import jax
@@ -179,6 +253,9 @@ class HostLoop:
         self.state = None
         self.pending: dict | None = None  # the row of an episode not yet logged
         self.rows: list[dict] = []
+        self.pacer = pacer_for(cmd)
+        self.periods: list[float] = []  # every SET-to-SET interval of this session's episodes
+        self.learner: Learner | None = None
 
     def init_state(self, seed: int):
         import jax
@@ -216,8 +293,11 @@ class HostLoop:
         obs = np.array([found.w, found.l, 0.0, 0.0, 0.0, 0.0, 0.0], np.float32)
         setpoint = np.zeros(ACTION_SIZE)
         agent, key, env_steps = state.agent, state.key, int(state.env_steps)
-        waypoint, errors, updates = 0, [], []
+        learner = self.learner
+        updates_before = gradient_updates(agent if learner is None else learner.agent)
+        waypoint, errors, updates, backlog = 0, [], [], 0
         outcome = "truncated"
+        self.pacer.start()
         for step in range(cmd.env.task_length):
             seen = {}
 
@@ -227,10 +307,10 @@ class HostLoop:
                                              -cmd.env.motor_travel, cmd.env.motor_travel))
                 if step == 0:  # the serial line was idle since the last return to zero (save, compile, detection)
                     row["watchdog_cleared"] = int(clear_watchdog(driver, cmd.safety))
-                since = time.monotonic()
+                self.pacer.before_set()
                 driver.set(target)
                 seen["setpoint"] = target
-                _pace(cmd, since)
+                self.pacer.before_read()
                 found = detect(camera.read(cmd.safety.frame_timeout_s), self.detector, reference)
                 visible = found is not None
                 w, l, h = (found.w, found.l, found.h) if visible else (float(obs[0]), float(obs[1]), float(obs[2]))
@@ -240,8 +320,16 @@ class HostLoop:
                 return np.array([w, l, h, *target], np.float32), reward, terminated
 
             try:
-                agent, key, env_steps, metrics, next_obs, reward, terminated = self.jitted.step(
-                    agent, key, env_steps, obs, env_step)
+                if learner is None:
+                    agent, key, env_steps, metrics, next_obs, reward, terminated = self.jitted.step(
+                        agent, key, env_steps, obs, env_step)
+                    updates.append(metrics)
+                else:  # act with the newest published parameters; the learner learns from the step
+                    agent = learner.latest()[0]
+                    key, env_steps, transition, learn_key, next_obs, reward, terminated = self.jitted.act_step(
+                        agent, key, env_steps, obs, env_step)
+                    learner.put(transition, learn_key, env_steps)
+                    backlog = max(backlog, learner.backlog())
             except EncoderOverRange as err:  # the move was refused: nothing to learn from
                 row["note"] = str(err)
                 outcome = "overrange"
@@ -250,7 +338,6 @@ class HostLoop:
             setpoint = seen["setpoint"]
             w, l, h = seen["w"], seen["l"], seen["h"]
             self.state = state = state.replace(agent=agent, key=key, env_steps=jnp.int32(env_steps))
-            updates.append(metrics)
             row["episode_return"] += float(reward)
             row["last_reward"] = float(reward)
             row["task_length"] += 1
@@ -268,28 +355,74 @@ class HostLoop:
             row.update(mean_abs_w=float(e[:, 0].mean()), mean_abs_l=float(e[:, 1].mean()),
                        mean_abs_h=float(e[:, 2].mean()))
         row["episode_seconds"] = time.perf_counter() - t_start
-        if updates:
-            row.update({k: float(v) for k, v in jax.device_get(learner_metrics(stack(updates))).items()})
+        row.update(period_columns(self.pacer.intervals))
+        self.periods += self.pacer.intervals
+        # updates run while the episode ran (a learner thread goes on with the rest afterwards)
+        row["learner_updates"] = gradient_updates(agent if learner is None else learner.agent) - updates_before
+        if learner is None:
+            self._learning_columns(row, updates)
+        else:
+            row["learner_backlog_max"] = backlog
         self.state = state = state.replace(episodes=jnp.int32(index + 1))
         return state, row
+
+    def _learning_columns(self, row: dict, updates: list[dict]) -> None:
+        """The learner's metrics of the episode's steps, and `updates_per_step`: the gradient
+        updates run while it ran per env step of it that learns (G when learning kept up)."""
+        import jax
+
+        if updates:
+            row.update({k: float(v) for k, v in jax.device_get(learner_metrics(stack(updates))).items()})
+        learning = row.get("update_steps", 0)
+        row["updates_per_step"] = row["learner_updates"] / learning if learning else float("nan")
+
+    def start_learner(self, state) -> None:
+        if self.cmd.learner_thread and self.learner is None:
+            self.learner = Learner(self.jitted.observe, state.agent, int(state.env_steps))
+
+    def close_learner(self) -> None:
+        if self.learner is not None:
+            self.learner.close()
+            self.learner = None
+
+    def learned_state(self, state, row: dict | None = None):
+        """`state` with the learner's state once it has learned from every transition handed over
+        (waiting at most `safety.learner_wait_s`; `row` gets the wait and the learner's metrics).
+        Without a learner thread: `state`."""
+        if self.learner is None:
+            return state
+        waited = self.learner.wait(self.cmd.safety.learner_wait_s)
+        if row is not None:
+            row["learner_wait_s"] = waited
+            self._learning_columns(row, self.learner.take_metrics())
+        return state.replace(agent=self.learner.agent)
+
+    def learned_so_far(self, state):
+        """`state` with what a failed or stalled learner has learned, and the env steps it has."""
+        import jax.numpy as jnp
+
+        agent, env_steps = self.learner.snapshot()
+        return state.replace(agent=agent, env_steps=jnp.int32(env_steps))
 
     def run(self, state, episodes: int):
         """Episodes until `episodes` are done; each ends with a return to zero, a checkpoint and
         a row of episodes.csv. The robot must be at zero with the target in place."""
         cmd, backends = self.cmd, self.backends
         self.state = state
-        while int(state.episodes) < episodes:
+        limit = cmd.max_env_steps
+        while int(state.episodes) < episodes and (limit is None or int(state.env_steps) < limit):
             state, row = self.episode(state)
             t0 = time.perf_counter()
             return_to_zero(backends.driver, cmd.safety)
             row["zero_seconds"] = time.perf_counter() - t0
+            self.state = state = self.learned_state(state, row)
             stats = backends.driver.stats
             row.update(serial_retries=stats.retries, corrupt_replies=stats.corrupt_replies)
             # Logged before it is saved (as the trainer does): the history always reaches the
             # checkpoint, and a row past it (a crash in between) is dropped on resume.
             self.log(row)
             self.save(state, row["outcome"])
-            if int(state.episodes) < episodes:
+            if int(state.episodes) < episodes and (limit is None or int(state.env_steps) < limit):
                 backends.rig.start_episode()
         return state
 
@@ -369,20 +502,26 @@ def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult
         if cmd.run.progress:
             print(f"compiling {cmd.algo}'s act/observe...", flush=True)
         loop.warm_up(state)
+        loop.start_learner(state)
         state = loop.run(state, cmd.episodes)
         if cmd.run.progress:
             returns = [r["episode_return"] for r in loop.rows]
             if returns:
                 print(f"mean return {np.mean(returns):.2f} over {len(returns)} episodes; wrote {logger.csv_path}")
-        return SessionResult(run.path, state, loop.rows, calibration)
+        return SessionResult(run.path, state, loop.rows, calibration, loop.periods)
     except (Exception, KeyboardInterrupt) as err:  # noqa: BLE001  any failure: stop, save, say why
         note = emergency_stop(driver)
         saved = None
         if loop is not None and loop.state is not None:
             try:
-                state = loop.state
+                try:  # the motors are stopped: the learner may finish what it was handed
+                    state = loop.learned_state(loop.state)
+                except (LearnerFailed, LearnerStalled) as learn_err:
+                    state = loop.learned_so_far(loop.state)
+                    note += f"; {learn_err}: saving what it learned up to env step {int(state.env_steps)}"
                 if loop.pending is not None:
                     row = loop.pending
+                    row["env_steps"] = int(state.env_steps)
                     if row["outcome"] == "aborted":  # cut short: it counts as an episode
                         state = state.replace(episodes=jax.numpy.int32(row["episode"] + 1))
                     row["note"] = describe(err)
@@ -396,6 +535,8 @@ def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult
         message = f"stopped: {describe(err)}. {note}; {where}{hint}"
         raise RealRunAborted(message, saved, isinstance(err, KeyboardInterrupt), err) from err
     finally:
+        if loop is not None:
+            loop.close_learner()
         if logger is not None:
             logger.close()
 

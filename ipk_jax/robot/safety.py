@@ -37,9 +37,12 @@ class SafetyConfig:
     settle_s: float = 0.0
     """Wait after a return to zero before the next episode (hardware: let the robot stop swinging;
     the simulated firmware settles the robot itself before it replies)."""
+    learner_wait_s: float = 300.0
+    """With a learner thread: between episodes (and after a fault, the motors stopped) the
+    learner must finish the transitions queued within this, else the run stops."""
 
     def __post_init__(self):
-        for name in ("frame_timeout_s", "start_timeout_s"):
+        for name in ("frame_timeout_s", "start_timeout_s", "learner_wait_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"safety.{name} must be > 0, got {getattr(self, name)}")
         if self.settle_s < 0:

@@ -46,6 +46,7 @@ class SimWorld:
         self._held: int | None = None
         self.physics_steps = 0
         self.routes = 0
+        self.version = 0  # counts every change of the state (what a streaming camera renders anew)
         self.state = env.jit_reset(self._next_key())
         # Compile (or load) the programs here, not in the firmware thread on its first command.
         jax.block_until_ready(env.jit_step(self.state, jnp.zeros(4, jnp.float32)))
@@ -72,6 +73,7 @@ class SimWorld:
                 state = self._pin(state, self._held)
             self.state = state
             self.physics_steps += 1
+            self.version += 1
             return np.asarray(state.setpoint, dtype=np.float64)
 
     def home(self, settle_steps: int = 10, tolerance: float = 1e-6) -> np.ndarray:
@@ -92,6 +94,7 @@ class SimWorld:
             rest = self.env.jit_reset(self._key).data
             data = rest.replace(mocap_pos=self.state.data.mocap_pos, mocap_quat=self.state.data.mocap_quat)
             self.state = self.state.replace(data=data, setpoint=jnp.zeros_like(self.state.setpoint))
+            self.version += 1
 
     def new_route(self) -> None:
         """A fresh target route; the target goes to its start (under the resting tip). The robot
@@ -103,6 +106,7 @@ class SimWorld:
             if self._held is not None:
                 self._held = 0
             self.routes += 1
+            self.version += 1
 
     def hold_target(self, hold: bool) -> None:
         with self.lock:
@@ -114,11 +118,13 @@ class SimWorld:
             self.state = self._pin(self.state, int(waypoint))
             if self._held is not None:
                 self._held = int(waypoint)
+            self.version += 1
 
     def place_target(self, position) -> None:
         """Put the target at a world position (off its route; tests)."""
         with self.lock:
             self.state = self._place(self.state, jnp.asarray(position, jnp.float32))
+            self.version += 1
 
     def truth(self) -> dict:
         """The JAX pinhole projection of the target in the current state (unclipped)."""
@@ -127,7 +133,8 @@ class SimWorld:
         return {"w": float(w), "l": float(l), "distance": float(distance), "visible": bool(visible)}
 
     def snapshot(self) -> dict:
-        """What a renderer needs, copied under the lock."""
+        """What a renderer needs, copied under the lock, and the state's `version`."""
         with self.lock:
             data = self.state.data
-            return {k: np.asarray(getattr(data, k)) for k in ("qpos", "qvel", "mocap_pos", "mocap_quat")}
+            snap = {k: np.asarray(getattr(data, k)) for k in ("qpos", "qvel", "mocap_pos", "mocap_quat")}
+            return dict(snap, version=self.version)

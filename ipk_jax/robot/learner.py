@@ -1,0 +1,142 @@
+"""The learner of the robot's actor/learner split: the control loop (the actor) acts at its fixed
+period with the newest parameters the learner published, and hands each transition to the
+learner's queue; the learner runs the algorithm's jitted `observe` on every transition, in the
+order they were taken (store, G SAC updates, model training and rollouts when due), and publishes
+the state it reaches.
+
+A thread, not a process. XLA runs a compiled program without holding the GIL, so the actor's
+Python (serial I/O, detection, the small jitted `act`) goes on while an update or a 4 s ensemble
+training runs: measured on this 2-core CPU, a pure-Python loop beside a thread of back-to-back
+jitted matrix products kept its p99 at 0.1 ms (max 11 ms). A thread shares the state without
+copies: publishing is one reference assignment to an immutable pytree (the swap is atomic), and
+what a checkpoint saves is the learner's state itself. A process would copy the networks (and,
+for checkpoints, the replay buffers) across at every publication, compile every program twice and
+need its own handling of Ctrl-C and faults. The learner thread runs at a lower priority (nice
++10) so that on a busy CPU the actor's steps come first.
+
+Pacing: the learner takes the transitions one by one, so it is paced by env steps. Each `observe`
+runs the algorithm's G updates, so whenever the queue is empty the learner has done exactly G
+updates per env step, as the lock-step loop does; while it is behind (an ensemble training takes
+seconds), transitions wait in the queue and are learned from when it catches up. None is dropped
+or merged: the replay buffer receives each transition exactly once, in order. The loop reports
+what the learner achieved while each episode ran (`updates_per_step`, the queue's longest backlog)
+and waits between episodes, for a logged time, until the queue is empty before a checkpoint.
+"""
+from __future__ import annotations
+
+import os
+import queue
+import threading
+import time
+from typing import Any, Callable
+
+
+LEARNER_NICE = 10
+
+
+class LearnerFailed(RuntimeError):
+    """The learner's `observe` raised; the actor stops the run with this."""
+
+
+class LearnerStalled(RuntimeError):
+    """The learner did not empty its queue within the allowed wait."""
+
+
+class Learner:
+    """`observe(agent, transition, key, env_steps) -> (agent, metrics)` on every transition `put`,
+    in a daemon thread. `latest()` is the newest published (agent, transitions learned from)."""
+
+    def __init__(self, observe: Callable, agent: Any, env_steps: int, name: str = "learner"):
+        self._observe = observe
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._changed = threading.Condition()
+        self._published = (agent, 0)
+        self.env_steps = int(env_steps)  # of the last transition learned from
+        self.submitted = 0
+        self.learned = 0
+        self.metrics: list[dict] = []  # of each `observe`, until `take_metrics`
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    # ----------------------------------------------------------------------------------- actor
+    def latest(self) -> tuple[Any, int]:
+        """(the newest published agent, how many transitions it has learned from). One read of one
+        reference: the actor never sees a half-swapped state."""
+        self.check()
+        return self._published
+
+    @property
+    def agent(self) -> Any:
+        return self._published[0]
+
+    def snapshot(self) -> tuple[Any, int]:
+        """(the published agent, the env-step count of the last transition it learned from)."""
+        with self._changed:
+            return self._published[0], self.env_steps
+
+    def put(self, transition, key, env_steps: int) -> None:
+        """Queue one transition (with the key and the env-step count its `observe` takes)."""
+        self.check()
+        self.submitted += 1
+        self._queue.put((transition, key, int(env_steps)))
+
+    def backlog(self) -> int:
+        """Transitions handed over and not yet learned from (the one in progress included)."""
+        return self.submitted - self.learned
+
+    def wait(self, timeout_s: float) -> float:
+        """Block until every transition handed over is learned from; the seconds waited.
+        LearnerStalled after `timeout_s`, LearnerFailed if `observe` raised."""
+        t0 = time.perf_counter()
+        with self._changed:
+            done = self._changed.wait_for(lambda: self.error is not None or self.learned == self.submitted, timeout_s)
+        self.check()
+        if not done:
+            raise LearnerStalled(f"the learner did not catch up within {timeout_s:g} s "
+                                 f"({self.backlog()} transitions still queued)")
+        return time.perf_counter() - t0
+
+    def take_metrics(self) -> list[dict]:
+        with self._changed:
+            taken, self.metrics = self.metrics, []
+        return taken
+
+    def check(self) -> None:
+        if self.error is not None:
+            raise LearnerFailed(f"the learner failed: {type(self.error).__name__}: {self.error}") from self.error
+
+    def close(self) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout=30.0)
+
+    # --------------------------------------------------------------------------------- learner
+    def _run(self) -> None:
+        import jax
+
+        try:  # below the actor on a busy CPU (Linux sets a thread's own nice value)
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LEARNER_NICE)
+        except (OSError, AttributeError):
+            pass
+        agent = self._published[0]
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            transition, key, env_steps = item
+            try:
+                agent, metrics = self._observe(agent, transition, key, env_steps)
+                # Publish computed arrays only: an actor handed a state still being computed would
+                # wait on the update in its own `act`.
+                jax.block_until_ready((agent, metrics))
+            except BaseException as err:  # noqa: BLE001  reported to the actor, which stops the run
+                with self._changed:
+                    self.error = err
+                    self._changed.notify_all()
+                return
+            with self._changed:
+                self.learned += 1
+                self._published = (agent, self.learned)
+                self.env_steps = env_steps
+                self.metrics.append(metrics)
+                self._changed.notify_all()
