@@ -36,7 +36,7 @@ import numpy as np  # noqa: E402
 
 from ipk_jax.agents import ensemble  # noqa: E402
 from ipk_jax.agents.ipk.agent import real_part  # noqa: E402
-from ipk_jax.agents.registry import derive, make_algo  # noqa: E402
+from ipk_jax.agents.registry import resolve, make_algo  # noqa: E402
 from ipk_jax.commands import SimCommand  # noqa: E402
 from ipk_jax.envs import ContinuumEnv  # noqa: E402
 from ipk_jax.rundir import read_prior  # noqa: E402
@@ -58,7 +58,7 @@ def main():
     p.add_argument("--full", action="store_true", help="time every epoch of the default run, not only the second")
     args = p.parse_args()
 
-    cmd = derive(SimCommand())
+    cmd = resolve(SimCommand())
     env = ContinuumEnv(cmd.env)
     algo = make_algo(cmd, env.obs_size, env.action_size, TABLE)
     trainer = Trainer(env, algo, cmd.train)

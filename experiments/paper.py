@@ -154,7 +154,7 @@ def parse(argv=None):
 
 def members_of(args, action_size: int):
     """Every run of the comparison as a `family.Member` (variant x mode x seed)."""
-    from ipk_jax.agents.registry import derive
+    from ipk_jax.agents.registry import resolve
     from ipk_jax.commands import SimCommand
     from ipk_jax.envs.continuum import EnvConfig
     from ipk_jax.family import Member, with_overrides
@@ -173,7 +173,7 @@ def members_of(args, action_size: int):
             try:
                 cmd = with_overrides(cmd, {"sac_algo.replay_capacity": args.epochs * args.steps, **args.common,
                                            **overrides})
-                derive(cmd)  # the rules across configs
+                resolve(cmd)  # the rules across configs
             except (AttributeError, TypeError, ValueError) as err:
                 raise SystemExit(f"error: variant {name} with --set {args.common}: {err}") from None
             out += [Member(name, cmd, seed) for seed in range(args.seeds)]
@@ -189,14 +189,14 @@ def program_setup(program) -> list:
 
 def setup_record(member, program, env, table, seeds: int, device: str, revision: str) -> dict:
     """Every resolved setting of a member's run, the program it ran in, device and commit."""
-    from ipk_jax.agents.registry import derive
+    from ipk_jax.agents.registry import resolve
     from ipk_jax.family import own_trainer
     from ipk_jax.rundir import to_jsonable
 
     algo = own_trainer(member, env, table).algo
     resolved = {f.name: to_jsonable(getattr(algo, f.name)) for f in dataclasses.fields(algo)
                 if f.name not in ("table", "obs_size", "action_size", "masked_updates")}
-    return {"variant": member.variant, "mode": member.mode, "seeds": seeds, "command": to_jsonable(derive(member.cmd)),
+    return {"variant": member.variant, "mode": member.mode, "seeds": seeds, "command": to_jsonable(resolve(member.cmd)),
             "algorithm": {"name": member.cmd.algo, **resolved},
             "program": {"name": program.name, "members": len(program.members), "masked_updates": program.masked_updates,
                         "variants": sorted({m.variant for m in program.members})},

@@ -61,7 +61,7 @@ def train(name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None, *
     anything is written."""
     from ipk_jax import compile_cache
     from ipk_jax import runs as cli
-    from ipk_jax.agents.registry import derive
+    from ipk_jax.agents.registry import resolve
 
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {list(POLICIES)}, got {policy!r}")
@@ -73,7 +73,7 @@ def train(name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None, *
     from ipk_jax import validate
 
     validate.check_command(cmd)  # as the command line does, before anything is made
-    cmd = derive(cmd)
+    cmd = resolve(cmd)
     compile_cache.enable()
     if isinstance(cmd, cli.SimCommand) and cmd.algo == "basic":
         run_dir = cli.run_basic(cmd)
@@ -181,13 +181,13 @@ def load(run_dir, policy: str = "fused") -> Policy:
 
     from ipk_jax import checkpoint
     from ipk_jax import runs as cli
-    from ipk_jax.agents.registry import derive, make_algo
+    from ipk_jax.agents.registry import resolve, make_algo
 
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {list(POLICIES)}, got {policy!r}")
     path = pathlib.Path(run_dir)
     name, cmd = saved(path)
-    cmd = derive(cmd)
+    cmd = resolve(cmd)
     if name == "real":
         raise ValueError(f"{path}: a `real` run; load() reads `sim` and `gym` runs")
     if cmd.algo == "pilco":

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from ipk_jax.agents.base import Knobs
-from ipk_jax.agents.registry import derive, make_algo
+from ipk_jax.agents.registry import resolve, make_algo
 from ipk_jax.commands import RunConfig, SimCommand
 from ipk_jax.loops.sim import Trainer
 
@@ -68,7 +68,7 @@ class Member:
 def static_part(cmd: SimCommand) -> SimCommand:
     """`cmd` with the traced fields, the mode, the ζ rule and the run settings blanked: two runs
     whose static parts are equal can share a program (up to the ζ rule, see `group`)."""
-    cmd = derive(cmd)
+    cmd = resolve(cmd)
     blank = {field: None for field in TRACED if field.startswith(("sac", "ipk"))}
     blank["ipk.kl_mode"] = "update"
     for field in ("ipk.zeta.d0", "ipk.zeta.zeta_lr", "ipk.zeta.zeta_init", "ipk.zeta.zeta_fixed"):

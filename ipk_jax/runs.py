@@ -115,8 +115,8 @@ def checked_gym_env(cmd: GymCommand):
         env = make_gym_env(cmd.env, cmd.run.seed)
         validate.check_replay_memory(cmd, env.observation_space.shape[0], env.action_space.shape[0])
         return env
-    except (ValueError, ImportError, AttributeError) as err:  # a registered id whose module or entry point is missing
-        fail(err if isinstance(err, ValueError) else f"--env {cmd.env!r}: cannot be made ({type(err).__name__}: {err})")
+    except ValueError as err:
+        fail(err)
 
 
 def sim_epoch_runner(cmd: SimCommand, run=None):

@@ -256,6 +256,7 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     from jax.experimental import multihost_utils
     from tqdm import tqdm
 
+    from ipk_jax.agents.registry import resolve
     from ipk_jax.loops.epochs import host_scalars
     from ipk_jax.loops.host import calibrated_prior
     from ipk_jax.rundir import PRIOR, MetricsLogger, RunDir, opened_run_dir, read_prior
@@ -270,7 +271,7 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     run = None
     if first:
         run = opened_run_dir(sim, "sweep")
-        run.write_json("config.json", cmd)
+        run.write_json("config.json", dataclasses.replace(cmd, sim=resolve(sim)))  # what ran
         table = calibrated_prior(sim, env, run, jax.random.fold_in(jax.random.key(sim.run.seed), 1))
     if jax.process_count() > 1:  # the others take process 0's directory and, from it, the prior
         run = RunDir(_broadcast_path(run.path if first else None))

@@ -30,6 +30,7 @@ def read_config(path: str, cls: type):
     """The `cls` command a config file holds: JSON as `config.json` saves it, or the same as YAML
     (.yaml/.yml). ValueError naming the file for one that is missing, unreadable or another command's."""
     from ipk_jax import validate
+    from ipk_jax.agents.registry import followers_left_to_follow
     from ipk_jax.rundir import from_jsonable
 
     data = validate.config_file(path)
@@ -37,7 +38,7 @@ def read_config(path: str, cls: type):
         data.pop(key, None)
     try:
         validate.check_data(cls, data)  # each value's type and range, before a config is built from it
-        return from_jsonable(cls, data)
+        return from_jsonable(cls, followers_left_to_follow(data))
     except validate.UnknownSetting as err:
         raise ValueError(f"--config {path}: not a config of this command ({err})") from None
     except (ValueError, TypeError) as err:  # a value its field cannot hold, or the config's own checks
@@ -66,10 +67,10 @@ def main(argv: list[str] | None = None) -> None:
         if cmd.resume is not None:
             cmd = resumed_command(cmd, sys.argv[1:] if argv is None else argv)
         from ipk_jax import validate
-        from ipk_jax.agents.registry import derive
+        from ipk_jax.agents.registry import resolve
 
         validate.check_command(cmd)  # types, NaN/inf, seed, step count, memory: before anything is made
-        cmd = derive(cmd)  # values that follow others, checked before anything compiles
+        cmd = resolve(cmd)  # values that follow others, checked before anything compiles
     except ValueError as err:  # config validation: say which field is wrong, before any compiling
         fail(err)
     compile_cache.enable()

@@ -29,11 +29,11 @@ def test_import_is_cheap_and_the_cli_module_stays_a_module():
 def gym_run(tmp_path, seed=3) -> tuple[pathlib.Path, object]:
     """A gym run directory as `train gym` writes one, its checkpoint a fresh host state (no training)."""
     from ipk_jax import api, checkpoint
-    from ipk_jax.agents.registry import derive, make_algo
+    from ipk_jax.agents.registry import resolve, make_algo
     from ipk_jax.loops.host import init_state
     from ipk_jax.rundir import RunDir
 
-    cmd = derive(api.command("gym", {**TINY_GYM, "run.seed": seed}))
+    cmd = resolve(api.command("gym", {**TINY_GYM, "run.seed": seed}))
     run = RunDir(tmp_path / "gym")
     run.write_json("config.json", cmd)
     state = init_state(make_algo(cmd, 3, 1), jax.random.key(seed))

@@ -17,8 +17,8 @@ from ipk_jax.agents.sac import equations as sac_lib
 from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.agents import registry as factory
 from ipk_jax.agents.base import Transition
-from ipk_jax.agents.ipk.agent import IPK_ROLLOUTS
-from ipk_jax.agents.mbpo.agent import MBPO_ROLLOUTS, MODEL_BASED_UPDATES, MBPOAlgo, MBPOConfig, ModelBranch
+from ipk_jax.agents.registry import IPK_ROLLOUTS, MBPO_ROLLOUTS, MODEL_BASED_UPDATES
+from ipk_jax.agents.mbpo.agent import MBPOAlgo, MBPOConfig, ModelBranch
 from ipk_jax.agents.sac.agent import SACAlgoConfig
 from ipk_jax.envs.continuum import EnvConfig, RewardConfig
 from ipk_jax.commands import SimCommand
@@ -44,7 +44,7 @@ def test_derived_values_follow_their_source_for_every_algorithm():
     with pytest.raises(ValueError, match=r"mbpo\.epoch_length=1000 disagrees with train\.steps_per_epoch=500"):
         build("mbpo", mbpo=MBPOConfig(epoch_length=1000), train=TrainConfig(steps_per_epoch=500))
     with pytest.raises(ValueError, match=r"ipk\.action_scale.*env\.action_scale"):
-        factory.derive(dataclasses.replace(SimCommand(), env=env, ipk=dataclasses.replace(SimCommand().ipk, action_scale=0.1)))
+        factory.resolve(dataclasses.replace(SimCommand(), env=env, ipk=dataclasses.replace(SimCommand().ipk, action_scale=0.1)))
 
 
 def test_rollout_length_and_real_ratio_default_per_algorithm_and_explicit_values_stay():

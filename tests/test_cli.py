@@ -182,3 +182,52 @@ def test_a_bad_config_file_is_one_line_before_anything_is_written(tmp_path, caps
         err = capsys.readouterr().err
         assert stop.value.code == 2 and message in err and len(err.strip().splitlines()) == 1, err
     assert not root.exists()
+
+
+# The settings a resolved command may leave None: None there means "none" or "off", not a default.
+# distance_weight: the mode's c_h (the modes' definition); weight_decay: MBPO's ramp over the layers.
+NONE_MEANS_NONE = {"prior.table", "resume", "mbpo.rollout_schedule", "ensemble.max_steps_per_epoch",
+                   "ensemble.weight_decay", "env.reward.distance_weight"}
+
+
+def null_settings(data: dict, prefix: str = "") -> set[str]:
+    out = set()
+    for key, value in data.items():
+        if isinstance(value, dict):
+            out |= null_settings(value, f"{prefix}{key}.")
+        elif value is None:
+            out.add(prefix + key)
+    return out
+
+
+def test_a_default_run_saves_what_it_runs_and_keeps_it_when_a_default_changes(tmp_path, monkeypatch, capsys):
+    from ipk_jax import resume, runs
+    from ipk_jax.agents import registry
+    from ipk_jax.commands import SimCommand
+    from ipk_jax.train import main, parse_command
+
+    def stop_before_compiling(*args, **kwargs):  # config.json is written before the build
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runs, "sim_epoch_runner", stop_before_compiling)
+    run = tmp_path / "run"
+    with pytest.raises(SystemExit):
+        main(["sim", "--run.dir", str(run)])
+    saved = json.loads((run / "config.json").read_text())
+    unused = {s for s in null_settings(saved) if s.startswith("pilco")}  # an ipk run has no PILCO
+    assert null_settings(saved) - unused <= NONE_MEANS_NONE
+    assert (saved["sac"]["target_entropy"], saved["sac"]["critic_layer_norm"], saved["sac_algo"]["updates_per_step"],
+            saved["mbpo"]["rollout_length"], saved["mbpo"]["real_ratio"]) == (-2.0, True, 5, 20, 0.05)
+
+    monkeypatch.setattr(registry, "IPK_TARGET_ENTROPY", -3.0)  # defaults changed in code, after the run
+    monkeypatch.setattr(registry, "MODEL_BASED_UPDATES", 7)
+    fresh = registry.resolve(SimCommand())
+    assert (fresh.sac.target_entropy, fresh.sac_algo.updates_per_step) == (-3.0, 7)
+    _, old = resume.saved_command(run, runs.COMMANDS)  # what --resume reads back
+    from_file = parse_command(["sim", "--config", str(run / "config.json")])
+    for cmd in (registry.resolve(old), registry.resolve(from_file)):
+        assert (cmd.sac.target_entropy, cmd.sac_algo.updates_per_step) == (-2.0, 5)
+    # a saved run's values that follow another setting follow it when that setting is changed
+    other = registry.resolve(parse_command(["sim", "--config", str(run / "config.json"), "--env.mode", "distance",
+                                            "--train.steps-per-epoch", "500"]))
+    assert (other.env.distance_weight, other.mbpo.epoch_length) == (0.5, 500)  # epoch_length follows

@@ -254,22 +254,22 @@ def test_nonnegative_d0_is_refused(capsys):
 
 def test_settings_checks_follow_the_algorithm():
     from ipk_jax.agents.ipk.equations import ZetaConfig
-    from ipk_jax.agents.registry import derive
+    from ipk_jax.agents.registry import resolve
     from ipk_jax.agents.ipk.agent import IPKConfig
     from ipk_jax.agents.sac.agent import SACAlgoConfig
     from ipk_jax.commands import SimCommand
 
     tiny = SACAlgoConfig(replay_capacity=8)
-    derive(SimCommand(algo="basic", sac_algo=tiny))  # no learner: nothing to refuse
+    resolve(SimCommand(algo="basic", sac_algo=tiny))  # no learner: nothing to refuse
     with pytest.raises(ValueError, match="replay_capacity"):
-        derive(SimCommand(algo="mbpo", sac_algo=tiny))
-    derive(SimCommand(algo="sac", ipk=IPKConfig(zeta=ZetaConfig(d0=1.0))))  # ipk's settings unused
+        resolve(SimCommand(algo="mbpo", sac_algo=tiny))
+    resolve(SimCommand(algo="sac", ipk=IPKConfig(zeta=ZetaConfig(d0=1.0))))  # ipk's settings unused
     with pytest.raises(ValueError, match="ipk.zeta.d0"):
-        derive(SimCommand(algo="ipk", ipk=IPKConfig(zeta=ZetaConfig(d0=1.0))))
+        resolve(SimCommand(algo="ipk", ipk=IPKConfig(zeta=ZetaConfig(d0=1.0))))
 
 
 def test_learning_starts_beyond_the_run_warns():
-    from ipk_jax.agents.registry import SettingsWarning, derive
+    from ipk_jax.agents.registry import SettingsWarning, resolve
     from ipk_jax.agents.sac.agent import SACAlgoConfig
     from ipk_jax.robot.command import RealCommand
     from ipk_jax.commands import SimCommand
@@ -277,14 +277,14 @@ def test_learning_starts_beyond_the_run_warns():
 
     late = SACAlgoConfig(learning_starts=2000)
     with pytest.warns(SettingsWarning, match=r"learning_starts=2000 >= the run's 2000 env steps"):
-        derive(SimCommand(algo="sac", sac_algo=late, train=TrainConfig(epochs=2, steps_per_epoch=1000)))
+        resolve(SimCommand(algo="sac", sac_algo=late, train=TrainConfig(epochs=2, steps_per_epoch=1000)))
     with pytest.warns(SettingsWarning, match="900 env steps"):  # the robot: 3 episodes x 300 steps
-        derive(RealCommand(algo="sac", episodes=3, sac_algo=late))
+        resolve(RealCommand(algo="sac", episodes=3, sac_algo=late))
     import warnings
 
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        derive(SimCommand(algo="sac", sac_algo=late, train=TrainConfig(epochs=3, steps_per_epoch=1000)))
+        resolve(SimCommand(algo="sac", sac_algo=late, train=TrainConfig(epochs=3, steps_per_epoch=1000)))
 
 
 # ------------------------------------------------------------------ one owner per run directory
@@ -522,12 +522,12 @@ def test_a_bad_env_id_stops_before_the_run_directory_is_made(tmp_path, capsys, e
 def gym_run(path: pathlib.Path, epochs_done: int = 2, epochs: int = 5, **changes) -> pathlib.Path:
     """A gym run directory as `train gym` leaves it after `epochs_done` of `epochs` epochs (the
     fake runner's epochs; no env is stepped)."""
-    from ipk_jax.agents.registry import derive
+    from ipk_jax.agents.registry import resolve
     from ipk_jax.agents.sac.agent import SACAlgoConfig
     from ipk_jax.commands import GymCommand, RunConfig
     from ipk_jax.loops.sim import TrainConfig
 
-    cmd = derive(GymCommand(train=TrainConfig(epochs=epochs, steps_per_epoch=10, eval_episodes=0),
+    cmd = resolve(GymCommand(train=TrainConfig(epochs=epochs, steps_per_epoch=10, eval_episodes=0),
                             sac_algo=SACAlgoConfig(initial_exploration=5, learning_starts=5),
                             run=RunConfig(dir=path, progress=False), **changes))
     run = RunDir(path)

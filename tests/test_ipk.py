@@ -13,6 +13,7 @@ from ipk_jax.agents.ensemble import EnsembleConfig
 from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.agents.ipk.agent import IPKAlgo, IPKConfig
 from ipk_jax.agents.mbpo.agent import MBPOConfig
+from ipk_jax.agents.registry import with_algo_defaults
 from ipk_jax.agents.sac.agent import SACAlgoConfig
 from ipk_jax.priors import accuracy
 
@@ -26,7 +27,9 @@ EXPLORE = BASE.initial_exploration
 
 
 def make(zeta=ipk_lib.ZetaConfig(zeta_lr=0.05)):
-    return IPKAlgo(SAC, BASE, ENS, MBPO, IPKConfig(zeta=zeta, action_scale=0.1, motor_travel=1.5), TABLE, 7, 4)
+    c = with_algo_defaults("ipk", 4, sac=SAC, sac_algo=BASE, mbpo=MBPO)
+    return IPKAlgo(c["sac"], c["sac_algo"], ENS, c["mbpo"], IPKConfig(zeta=zeta, action_scale=0.1, motor_travel=1.5),
+                   TABLE, 7, 4)
 
 
 def toy_step(obs, action, key):

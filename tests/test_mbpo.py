@@ -12,6 +12,7 @@ from ipk_jax.agents.base import Transition
 from ipk_jax.agents.ensemble import EnsembleConfig
 from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.agents.mbpo.agent import MBPOAlgo, MBPOConfig, crossed, reached
+from ipk_jax.agents.registry import with_algo_defaults
 from ipk_jax.agents.sac.agent import SACAlgoConfig
 from ipk_jax.loops.host import HostTrainer, make_gym_env
 from ipk_jax.loops.epochs import EpochRunner, run_epochs
@@ -24,7 +25,8 @@ MBPO = MBPOConfig(model_train_freq=20, rollout_length=3, rollout_batch=16, epoch
 
 
 def make(obs_size=3, action_size=1):
-    return MBPOAlgo(SAC, BASE, ENS, MBPO, obs_size, action_size)
+    c = with_algo_defaults("mbpo", action_size, sac=SAC, sac_algo=BASE, mbpo=MBPO)
+    return MBPOAlgo(c["sac"], c["sac_algo"], ENS, c["mbpo"], obs_size, action_size)
 
 
 def synthetic_transition(key, n=1, obs_size=3, action_size=1):

@@ -413,7 +413,7 @@ def test_init_from_a_simulator_run_with_other_settings_is_refused_before_anythin
 def test_init_from_counts_the_source_runs_env_steps_towards_learning_starts(tmp_path):
     import warnings
 
-    from ipk_jax.agents.registry import SettingsWarning, derive
+    from ipk_jax.agents.registry import SettingsWarning, resolve
     from ipk_jax.agents.sac.agent import SACAlgoConfig
     from ipk_jax.robot.runner import init_source
 
@@ -423,10 +423,10 @@ def test_init_from_counts_the_source_runs_env_steps_towards_learning_starts(tmp_
     sim = sim_run_config(tmp_path / "sim", algo="sac", sac_algo=late)
     with warnings.catch_warnings():
         warnings.simplefilter("error", SettingsWarning)
-        init_source(derive(real_cmd(tmp_path, algo="sac", episodes=1, init_from=sim, sac_algo=late)))
+        init_source(resolve(real_cmd(tmp_path, algo="sac", episodes=1, init_from=sim, sac_algo=late)))
     short = sim_run_config(tmp_path / "short", algo="sac", sac_algo=late, train=TrainConfig(epochs=1, steps_per_epoch=500))
     with pytest.warns(SettingsWarning, match="the run's 510 env steps"):  # 500 there + 10 here
-        init_source(derive(real_cmd(tmp_path, algo="sac", episodes=1, init_from=short, sac_algo=late)))
+        init_source(resolve(real_cmd(tmp_path, algo="sac", episodes=1, init_from=short, sac_algo=late)))
 
 
 @pytest.mark.slow  # a simulator training run, then a robot run on the simulated rig

@@ -12,6 +12,7 @@ import pytest
 from ipk_jax import checkpoint
 from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig
+from ipk_jax.agents.registry import with_algo_defaults
 from ipk_jax.loops.epochs import EpochRunner, TrainingDiverged, run_epochs
 from ipk_jax.rundir import CHECKPOINTS
 from ipk_jax.rundir import RunDir
@@ -27,7 +28,8 @@ TIMING = {"steps_per_s", "epoch_seconds"}
 
 @pytest.fixture(scope="module")
 def trainer(env):
-    return Trainer(env, SACAlgo(SAC, ALGO, env.obs_size, env.action_size), TRAIN)
+    c = with_algo_defaults("sac", env.action_size, sac=SAC, sac_algo=ALGO)
+    return Trainer(env, SACAlgo(c["sac"], c["sac_algo"], env.obs_size, env.action_size), TRAIN)
 
 
 @pytest.fixture(scope="module")

@@ -1,17 +1,21 @@
 """The one place that builds an algorithm from a command's configs, for every entry point (train
 sim/gym/real, the sweep, the comparison, the benchmarks), and says which algorithms each offers.
 
-Some config values must agree with others: the model buffer and the rollout schedule follow the
-epoch length, IPK's augmentation uses the env's action scale and motor travel, MBPO's rollouts end
-where the simulator's task ends. They are left None in their own configs and filled here from their
-source; an explicit value that disagrees with its source is refused, naming both fields.
+`resolve` turns a command into the concrete one that runs, saved as the run's config.json:
+- values that must agree with others are left None in their own configs and filled from their
+  source (the model buffer and the rollout schedule follow the epoch length, IPK's augmentation
+  uses the env's action scale and motor travel, MBPO's rollouts end where the simulator's task
+  ends); an explicit value that disagrees with its source is refused, naming both fields;
+- the settings where the algorithms differ are left None and filled from `algo_defaults`, the one
+  table of per-algorithm defaults.
+A resumed run reads its saved values back, so a default changed in code later never changes it.
 """
 from __future__ import annotations
 
 import dataclasses
 from typing import Any, Literal, get_args
 
-from ipk_jax.envs.continuum import EnvConfig
+from ipk_jax.envs.continuum import ACTION_SIZE, EnvConfig
 
 # The algorithms with the interface of `ipk_jax.agents.base`: they run in the jitted epoch, in the
 # gymnasium host loop and on the robot alike.
@@ -40,6 +44,58 @@ def _agree(section: str, field: str, value, source: str, expected):
 
 
 LEARNED = ("sac", "mbpo", "ipk")  # the algorithms with a SAC learner and a replay buffer
+
+MODEL_BASED_UPDATES = 5
+"""G of MBPO and IPK-MBPO. The paper's table gives no G; MBPO's reference implementation (Janner
+et al. 2019) uses 20. On this robot G = 20 made the critics diverge (q_mean 1e4-1e6) with or without
+the model, and G = 5 with LayerNorm critics learned best of the settings measured (docs/measurements.md)."""
+
+MBPO_ROLLOUTS = dict(rollout_length=5, real_ratio=0.5)
+"""MBPO's rollout length and real ratio. With the paper's k = 20 and real ratio 0.05, 95% of each
+batch is model data, wrong exactly where the target jumps (the next waypoint is not in the
+observation); k = 5 with half the batch real learned best of the settings measured."""
+
+IPK_TARGET_ENTROPY = -2.0  # the paper's table
+IPK_ROLLOUTS = dict(rollout_length=20, real_ratio=0.05)
+"""IPK-MBPO's model rollouts: the paper's table (what experiments/results/long_comparison ran)."""
+
+
+def algo_defaults(algo: str, action_size: int) -> dict[str, dict[str, Any]]:
+    """{section: {field: value}}: what `algo` takes where a command leaves a field None. SAC is a
+    standard SAC (as Stable-Baselines3's): G = 1, no LayerNorm, target entropy −dim(A)."""
+    standard_entropy = -float(action_size)
+    return {
+        "sac": {"sac_algo": dict(updates_per_step=1),
+                "sac": dict(critic_layer_norm=False, target_entropy=standard_entropy)},
+        "mbpo": {"sac_algo": dict(updates_per_step=MODEL_BASED_UPDATES),
+                 "sac": dict(critic_layer_norm=True, target_entropy=standard_entropy), "mbpo": MBPO_ROLLOUTS},
+        "ipk": {"sac_algo": dict(updates_per_step=MODEL_BASED_UPDATES),
+                "sac": dict(critic_layer_norm=True, target_entropy=IPK_TARGET_ENTROPY), "mbpo": IPK_ROLLOUTS},
+    }.get(algo, {})
+
+
+def with_algo_defaults(algo: str, action_size: int, **configs) -> dict[str, Any]:
+    """`configs` (section name -> config) with `algo`'s defaults where a field is None."""
+    defaults = algo_defaults(algo, action_size)
+    return {section: dataclasses.replace(config, **{k: v for k, v in defaults.get(section, {}).items()
+                                                    if getattr(config, k) is None})
+            for section, config in configs.items()}
+
+
+FOLLOWING = {"mbpo": ("epoch_length",), "ipk": ("action_scale", "motor_travel")}
+"""The fields that can only equal their source (`resolve` fills them and refuses another value): a
+saved config read back as a new run's settings leaves them out, to follow the new sources."""
+
+
+def followers_left_to_follow(data: dict) -> dict:
+    """A saved config's settings (config.json as data) read back as a new run's: the `FOLLOWING`
+    fields left out, so that a new `--train.steps-per-epoch` or env beside the file is followed."""
+    data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    for section, names in FOLLOWING.items():
+        if isinstance(data.get(section), dict):
+            for name in names:
+                data[section].pop(name, None)
+    return data
 
 
 class SettingsWarning(UserWarning):
@@ -93,13 +149,32 @@ def check(cmd: Any) -> None:
             f"zeta_lr*(KL + D0) is never negative and zeta_bas can only grow (the paper uses -1.5)")
 
 
-def derive(cmd: Any) -> Any:
-    """`cmd` with every derived value filled from its source (idempotent), its cross-field rules
-    checked (`check`).
+def command_action_size(cmd: Any) -> int:
+    """Action dimensions of `cmd`'s env: the robot's motors, or a gymnasium env's Box (made to read it)."""
+    if isinstance(getattr(cmd, "env", None), EnvConfig) or not hasattr(cmd, "env"):
+        return ACTION_SIZE
+    from ipk_jax.loops.host import make_gym_env
+
+    env = make_gym_env(cmd.env, cmd.run.seed)
+    try:
+        return int(env.action_space.shape[0])
+    finally:
+        env.close()
+
+
+def resolve(cmd: Any, action_size: int | None = None) -> Any:
+    """The concrete command `cmd` runs as (idempotent): every derived value filled from its source,
+    the algorithm's defaults where a field is None (`algo_defaults`; `action_size`: the env's, read
+    from it when None), the cross-field rules checked (`check`).
 
     `cmd` is any command dataclass with some of the fields env (an EnvConfig, or a gymnasium id),
-    train, mbpo, ipk; the others are left as they are."""
+    train, sac, sac_algo, mbpo, ipk; the others are left as they are."""
     check(cmd)
+    algo = getattr(cmd, "algo", None)
+    if algo in LEARNED:
+        size = command_action_size(cmd) if action_size is None else action_size
+        cmd = dataclasses.replace(cmd, **with_algo_defaults(
+            algo, size, **{section: getattr(cmd, section) for section in algo_defaults(algo, size)}))
     changes = {}
     sim_env = getattr(cmd, "env", None) if isinstance(getattr(cmd, "env", None), EnvConfig) else None
     mbpo = getattr(cmd, "mbpo", None)
@@ -134,7 +209,7 @@ def make_algo(cmd: Any, obs_size: int, action_size: int, table=None, masked_upda
     from ipk_jax.agents.mbpo.agent import MBPOAlgo
     from ipk_jax.agents.sac.agent import SACAlgo
 
-    cmd = derive(cmd)
+    cmd = resolve(cmd, action_size)
     if cmd.algo == "basic":
         return BasicAlgo(table_tuple(table), obs_size, action_size)
     if cmd.algo == "sac":

@@ -39,6 +39,8 @@ def make_gym_env(env_id: str, seed: int) -> gymnasium.Env:
         env = gymnasium.make(env_id)
     except gymnasium.error.Error as err:
         raise ValueError(f"--env {env_id!r}: not a registered gymnasium id ({err})") from None
+    except (ImportError, AttributeError) as err:  # a registered id whose module or entry point is missing
+        raise ValueError(f"--env {env_id!r}: cannot be made ({type(err).__name__}: {err})") from None
     for name, space in (("observation", env.observation_space), ("action", env.action_space)):
         if not isinstance(space, gymnasium.spaces.Box) or len(space.shape) != 1:
             raise ValueError(f"--env {env_id!r}: the {name} space must be a 1-D Box, got {space}")

@@ -554,7 +554,7 @@ def init_source(cmd: RealCommand):
         return None
     import warnings
 
-    from ipk_jax.agents.registry import LEARNED, SettingsWarning, derive, total_env_steps, warn_if_never_learning
+    from ipk_jax.agents.registry import LEARNED, SettingsWarning, resolve, total_env_steps, warn_if_never_learning
     from ipk_jax.commands import SimCommand
     from ipk_jax.resume import saved_command
     from ipk_jax.rundir import flat_settings, to_jsonable
@@ -563,9 +563,9 @@ def init_source(cmd: RealCommand):
     _, source = saved_command(path, {"real": RealCommand, "sim": SimCommand})
     if source.algo != cmd.algo:
         raise ValueError(f"--init-from {path}: a run of --algo {source.algo}, this one is --algo {cmd.algo}")
-    with warnings.catch_warnings():  # derive's settings warnings were given when the command was made
+    with warnings.catch_warnings():  # resolve's settings warnings were given when the command was made
         warnings.simplefilter("ignore", SettingsWarning)
-        mine, theirs = derive(cmd), derive(source)
+        mine, theirs = resolve(cmd), resolve(source)
     differ = []
     for section in LEARNER_SECTIONS[cmd.algo]:
         here, there = (flat_settings(to_jsonable(getattr(c, section))) for c in (mine, theirs))

@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -24,18 +25,13 @@ from ipk_jax import replay
 from ipk_jax.agents import ensemble
 from ipk_jax.agents.ipk import equations as ipk_lib
 from ipk_jax.agents.sac import equations as sac_lib
-from ipk_jax.agents.mbpo.agent import (MODEL_BASED_UPDATES, MBPOConfig, ModelBranch, crossed, model_metrics_template,
+from ipk_jax.agents.mbpo.agent import (MBPOConfig, ModelBranch, crossed, model_metrics_template,
                                 reached)
 from ipk_jax.agents.base import Knobs, Transition
-from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, with_defaults
+from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, require_resolved
 from ipk_jax.priors import accuracy
 from ipk_jax.priors.basic import basic_action, basic_action_with, motor_choices
 
-IPK_TARGET_ENTROPY = -2.0  # the paper's table
-IPK_ROLLOUTS = dict(rollout_length=20, real_ratio=0.05)
-"""IPK-MBPO's model rollouts where mbpo.rollout_length / mbpo.real_ratio are None: the paper's
-table (what experiments/results/long_comparison ran). MBPO alone defaults to shorter rollouts and
-more real rows (agents/mbpo/agent.py, MBPO_ROLLOUTS)."""
 KL_MODES = ("update", "stored")
 ROLLOUT_POLICIES = ("fused", "actor")
 
@@ -57,10 +53,10 @@ class IPKConfig:
     walk); from 0.3 up Σ̂ is 0.3-0.6 and G_bas tracks as well as the basic controller."""
     action_scale: float | None = None
     """Set-point change per unit action, for the augmented accumulated actions; None: the env's
-    env.action_scale (set by `ipk_jax.agents.registry.derive`; a different value is refused there)."""
+    env.action_scale (set by `ipk_jax.agents.registry.resolve`; a different value is refused there)."""
     motor_travel: float | None = None
     """Set-point limit, for the augmented accumulated actions; None: the env's env.motor_travel
-    (set by `ipk_jax.agents.registry.derive`)."""
+    (set by `ipk_jax.agents.registry.resolve`)."""
 
     kl_mode: str = "update"
     """update (docs/method.md §6.7): KL(G_bas‖G_gau) computed at update time on the batch's states with the
@@ -153,20 +149,13 @@ class IPKAlgo:
     masked_updates: bool = False  # see SACAlgo.masked_updates
 
     def __post_init__(self):
-        object.__setattr__(self, "sac_algo", with_defaults(self.sac_algo, updates_per_step=MODEL_BASED_UPDATES))
-        object.__setattr__(self, "sac_config", with_defaults(self.sac_config, critic_layer_norm=True,
-                                                             target_entropy=IPK_TARGET_ENTROPY))
-        object.__setattr__(self, "mbpo", with_defaults(self.mbpo, **IPK_ROLLOUTS))
-        for name in ("action_scale", "motor_travel"):
-            if getattr(self.config, name) is None:
-                raise ValueError(f"ipk.{name} is unset: build the algorithm with ipk_jax.agents.registry.make_algo, "
-                                 f"which sets it to env.{name}")
+        require_resolved(sac=self.sac_config, sac_algo=self.sac_algo, mbpo=self.mbpo, ipk=self.config)
 
-    @property
+    @functools.cached_property  # built once: a frozen dataclass keeps it in its __dict__
     def base(self) -> SACAlgo:
         return SACAlgo(self.sac_config, self.sac_algo, self.obs_size, self.action_size, self.masked_updates)
 
-    @property
+    @functools.cached_property
     def branch(self) -> ModelBranch:
         return ModelBranch(self.ens_config, self.mbpo)
 

@@ -7,6 +7,7 @@ and G SAC updates per env step on a `real_ratio` mix of the two buffers.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable
 
 import jax
@@ -18,19 +19,7 @@ from ipk_jax.agents import ensemble
 from ipk_jax.agents.mbpo import model_rollout
 from ipk_jax.agents.sac import equations as sac_lib
 from ipk_jax.agents.base import Knobs, Transition
-from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, with_defaults
-
-MODEL_BASED_UPDATES = 5
-"""G of MBPO and IPK-MBPO when sac_algo.updates_per_step is None. The paper's table gives no G;
-MBPO's reference implementation (Janner et al. 2019) uses 20. On this robot G = 20 made the critics diverge (q_mean 1e4-1e6) with or without the model, and G = 5
-with LayerNorm critics learned best of the settings measured (docs/measurements.md, "Choosing the settings")."""
-
-MBPO_ROLLOUTS = dict(rollout_length=5, real_ratio=0.5)
-"""MBPO's rollout length and real ratio where mbpo.rollout_length / mbpo.real_ratio are None. With
-the paper's k = 20 and real ratio 0.05, 95% of each batch is model data, wrong exactly where the
-target jumps (the next waypoint is not in the observation); k = 5 with half the batch real learned
-best of the settings measured (docs/measurements.md, "Choosing the settings")."""
-
+from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, require_resolved
 
 @dataclasses.dataclass(frozen=True)
 class MBPOConfig:
@@ -40,7 +29,7 @@ class MBPOConfig:
     """Env steps between model trainings (each followed by model rollouts)."""
     rollout_length: int | None = None
     """k: model steps per rollout (the maximum, when a schedule is set); None: the algorithm's
-    (MBPO 5, IPK-MBPO 20; see MBPO_ROLLOUTS)."""
+    (MBPO 5, IPK-MBPO 20; `ipk_jax.agents.registry.algo_defaults`)."""
     rollout_schedule: tuple[float, float, float, float] | None = None
     """MBPO's linear schedule (min_epoch, max_epoch, min_length, max_length); None: fixed k."""
     rollout_batch: int = 2_000
@@ -49,14 +38,14 @@ class MBPOConfig:
     """Epochs of model rollouts the model buffer keeps."""
     real_ratio: float | None = None
     """Share of env-buffer transitions in each SAC batch; None: the algorithm's (MBPO 0.5,
-    IPK-MBPO 0.05; see MBPO_ROLLOUTS)."""
+    IPK-MBPO 0.05; `ipk_jax.agents.registry.algo_defaults`)."""
     epoch_length: int | None = None
     """Env steps per epoch, for the schedule and the model-buffer size; None: train.steps_per_epoch
-    (set by `ipk_jax.agents.registry.derive`; a different explicit value is refused there)."""
+    (set by `ipk_jax.agents.registry.resolve`; a different explicit value is refused there)."""
     view_limit: float | None = None
     """A model rollout ends (done = 1, not continued) where the predicted |w| or |l| reaches this,
     as the task ends when the target leaves the view; None: the simulator's
-    env.reward.out_of_view (set by `ipk_jax.agents.registry.derive`), no termination on gym envs."""
+    env.reward.out_of_view (set by `ipk_jax.agents.registry.resolve`), no termination on gym envs."""
 
     def __post_init__(self):
         for name in ("model_train_freq", "rollout_length", "rollout_batch", "model_retain_epochs"):
@@ -173,16 +162,13 @@ class MBPOAlgo:
     masked_updates: bool = False  # see SACAlgo.masked_updates
 
     def __post_init__(self):
-        object.__setattr__(self, "sac_algo", with_defaults(self.sac_algo, updates_per_step=MODEL_BASED_UPDATES))
-        object.__setattr__(self, "sac_config", with_defaults(self.sac_config, critic_layer_norm=True,
-                                                             target_entropy=-float(self.action_size)))
-        object.__setattr__(self, "config", with_defaults(self.config, **MBPO_ROLLOUTS))
+        require_resolved(sac=self.sac_config, sac_algo=self.sac_algo, mbpo=self.config)
 
-    @property
+    @functools.cached_property  # built once: a frozen dataclass keeps it in its __dict__
     def base(self) -> SACAlgo:
         return SACAlgo(self.sac_config, self.sac_algo, self.obs_size, self.action_size, self.masked_updates)
 
-    @property
+    @functools.cached_property
     def branch(self) -> ModelBranch:
         return ModelBranch(self.ens_config, self.config)
 

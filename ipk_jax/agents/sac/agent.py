@@ -22,7 +22,7 @@ class SACAlgoConfig:
     """Env steps of uniform random actions before the policy acts."""
     updates_per_step: int | None = None
     """G: SAC gradient updates per env step (per batch of env steps); None takes the algorithm's
-    default: 1 for SAC (a standard SAC's), MODEL_BASED_UPDATES for MBPO and IPK-MBPO."""
+    (`ipk_jax.agents.registry.algo_defaults`: 1 for SAC, 5 for MBPO and IPK-MBPO)."""
     learning_starts: int = 600
     """Env steps before the first gradient update."""
 
@@ -36,9 +36,23 @@ class SACAlgoConfig:
                 raise ValueError(f"sac_algo.{name} must be >= 0, got {getattr(self, name)}")
 
 
-def with_defaults(config, **defaults):
-    """`config` (a dataclass) with the fields left None set to the algorithm's `defaults`."""
-    return dataclasses.replace(config, **{k: v for k, v in defaults.items() if getattr(config, k) is None})
+def require_resolved(**configs) -> None:
+    """ValueError naming every setting of `configs` (section name -> config) still None: the
+    algorithms take concrete configs, made by `ipk_jax.agents.registry.resolve`."""
+    unset = [f"{section}.{name}" for section, config in configs.items() for name in RESOLVED_FIELDS.get(section, ())
+             if getattr(config, name) is None]
+    if unset:
+        raise ValueError(f"{', '.join(unset)} unset: build the algorithm from a command resolved by "
+                         f"ipk_jax.agents.registry.resolve (or make_algo), which fills the algorithm's defaults")
+
+
+# The settings whose None means "the algorithm's default" (`ipk_jax.agents.registry.algo_defaults`).
+RESOLVED_FIELDS = {
+    "sac": ("target_entropy", "critic_layer_norm"),
+    "sac_algo": ("updates_per_step",),
+    "mbpo": ("rollout_length", "real_ratio", "epoch_length"),
+    "ipk": ("action_scale", "motor_travel"),
+}
 
 
 @struct.dataclass
@@ -63,10 +77,7 @@ class SACAlgo:
     `SACKnobs.updates_per_step` (<= G) count (`ipk_jax.family`)."""
 
     def __post_init__(self):
-        object.__setattr__(self, "config", with_defaults(self.config, updates_per_step=1))
-        # A standard SAC (as Stable-Baselines3's): no LayerNorm, target entropy −dim(A).
-        object.__setattr__(self, "sac_config", with_defaults(self.sac_config, critic_layer_norm=False,
-                                                             target_entropy=-float(self.action_size)))
+        require_resolved(sac=self.sac_config, sac_algo=self.config)
 
     @property
     def exploration_steps(self) -> int:
