@@ -63,6 +63,7 @@ def train(name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None, *
     from ipk_jax import runs as cli
     from ipk_jax.agents.registry import resolve
 
+    compile_cache.configure_xla_flags()  # before JAX starts its backend (validation reads the device's memory)
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {list(POLICIES)}, got {policy!r}")
     cmd = command(name_or_cmd, settings)
@@ -179,12 +180,13 @@ def load(run_dir, policy: str = "fused") -> Policy:
     ValueError, naming what is wrong, for a directory that is no run or holds no checkpoint."""
     import jax
 
-    from ipk_jax import checkpoint
+    from ipk_jax import checkpoint, compile_cache
     from ipk_jax import runs as cli
     from ipk_jax.agents.registry import resolve, make_algo
 
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {list(POLICIES)}, got {policy!r}")
+    compile_cache.configure_xla_flags()  # before JAX starts its backend
     path = pathlib.Path(run_dir)
     name, cmd = saved(path)
     cmd = resolve(cmd)

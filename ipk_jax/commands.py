@@ -13,22 +13,16 @@ import dataclasses
 import pathlib
 from typing import ClassVar
 
-from ipk_jax import compile_cache
-
-# XLA reads its flags when JAX first starts its backend, which importing the configs below does;
-# every entry point imports this module first.
-compile_cache.configure_xla_flags()
-
-from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
-from ipk_jax.agents.ipk.agent import IPKConfig  # noqa: E402
-from ipk_jax.agents.mbpo.agent import MBPOConfig  # noqa: E402
-from ipk_jax.agents.pilco.agent import PilcoAlgoConfig  # noqa: E402
-from ipk_jax.agents.pilco.equations import PilcoConfig  # noqa: E402
-from ipk_jax.agents.sac.agent import SACAlgoConfig  # noqa: E402
-from ipk_jax.agents.sac.equations import SACConfig  # noqa: E402
-from ipk_jax.envs.continuum import EnvConfig  # noqa: E402
-from ipk_jax.agents.registry import GymAlgo, SimAlgo  # noqa: E402
-from ipk_jax.loops.sim import TrainConfig  # noqa: E402
+from ipk_jax.agents.ensemble import EnsembleConfig
+from ipk_jax.agents.ipk.agent import IPKConfig
+from ipk_jax.agents.mbpo.agent import MBPOConfig
+from ipk_jax.agents.pilco.agent import PilcoAlgoConfig
+from ipk_jax.agents.pilco.equations import PilcoConfig
+from ipk_jax.agents.sac.agent import SACAlgoConfig
+from ipk_jax.agents.sac.equations import SACConfig
+from ipk_jax.envs.continuum import EnvConfig
+from ipk_jax.agents.registry import GymAlgo, SimAlgo
+from ipk_jax.loops.sim import TrainConfig
 
 
 @dataclasses.dataclass(frozen=True)

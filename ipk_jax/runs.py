@@ -10,12 +10,11 @@ import pathlib
 import sys
 from typing import NoReturn
 
-from ipk_jax.commands import GymCommand, SimCommand  # first: importing the commands sets XLA's flags
-
-from ipk_jax import resume  # noqa: E402
-from ipk_jax.robot.command import RealCommand  # noqa: E402
-from ipk_jax.checkpoint import CheckpointCorruptError  # noqa: E402
-from ipk_jax.rundir import CHECKPOINTS, DamagedRecord, DiskFull, disk_full, no_space, opened_run_dir  # noqa: E402
+from ipk_jax.commands import GymCommand, SimCommand
+from ipk_jax import resume
+from ipk_jax.robot.command import RealCommand
+from ipk_jax.checkpoint import CheckpointCorruptError
+from ipk_jax.rundir import CHECKPOINTS, DamagedRecord, DiskFull, disk_full, no_space, opened_run_dir
 
 COMMANDS = {"sim": SimCommand, "gym": GymCommand, "real": RealCommand}
 COMMAND_NAMES = {cls: name for name, cls in COMMANDS.items()}

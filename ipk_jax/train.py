@@ -20,10 +20,9 @@ import sys
 
 import tyro
 
-from ipk_jax.runs import (COMMANDS, RECORD_ERRORS, RealCommand, SimCommand, fail,  # first: sets XLA's flags
-                          interrupted_status, resumed_command, run_basic, run_training)
-
-from ipk_jax import compile_cache  # noqa: E402
+from ipk_jax import compile_cache
+from ipk_jax.runs import (COMMANDS, RECORD_ERRORS, RealCommand, SimCommand, fail, interrupted_status,
+                          resumed_command, run_basic, run_training)
 
 
 def read_config(path: str, cls: type):
@@ -62,6 +61,7 @@ def parse_command(argv: list[str] | None = None):
 
 
 def main(argv: list[str] | None = None) -> None:
+    compile_cache.configure_xla_flags()  # before JAX starts its backend (validation reads the device's memory)
     try:
         cmd = parse_command(argv)
         if cmd.resume is not None:

@@ -38,20 +38,16 @@ import dataclasses
 import functools
 from typing import Any
 
-from ipk_jax import compile_cache
+import gymnasium
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
 
-compile_cache.configure_xla_flags()  # before jax initialises its backend; harmless if it already has
-
-import gymnasium  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from gymnasium import spaces  # noqa: E402
-from gymnasium.vector import AutoresetMode, VectorEnv  # noqa: E402
-from gymnasium.vector.utils import batch_space  # noqa: E402
-
-from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, ContinuumEnv, EnvConfig, EnvState  # noqa: E402
+from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, ContinuumEnv, EnvConfig, EnvState
 
 RENDER_MODES = ("rgb_array",)
 RENDER_CAMERAS = ("tip", "side")
@@ -81,6 +77,9 @@ def _check_render_args(render_mode: str | None, render_camera: str) -> None:
 @functools.lru_cache(maxsize=8)
 def _jax_env(config: EnvConfig) -> ContinuumEnv:
     """One `ContinuumEnv` per config and process (the MJX model is constant)."""
+    from ipk_jax import compile_cache
+
+    compile_cache.configure_xla_flags()  # before this process's first env starts JAX; harmless after
     return ContinuumEnv(config)
 
 
