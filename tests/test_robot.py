@@ -709,3 +709,17 @@ def test_short_realtime_run_keeps_the_period_while_a_learner_thread_learns(tmp_p
     fw = seen["b"].firmware
     assert fw.period_s == pytest.approx(0.2) and fw.error is None
     assert checkpoint.read_metadata(run / CHECKPOINTS)["env_steps"] == sum(r["task_length"] for r in rows)
+
+
+def test_ctrl_c_with_a_learner_thread_saves_every_step_learned_and_resumes(tmp_path, env, table_file, capsys):
+    cmd = real_cmd(tmp_path, table_file, episodes=3, task_length=6, learner="thread", **tiny_sac())
+    with pytest.raises(SystemExit) as exit_:
+        run_real(cmd, sim_env=env, setup=lambda b: setattr(b, "camera", FaultInjectingCamera(b.camera, interrupt={9})))
+    assert exit_.value.code == EXIT_INTERRUPTED and "--resume" in capsys.readouterr().err
+    # the motors stopped, the learner finished what it was handed, and the checkpoint holds all of it
+    meta = checkpoint.read_metadata(cmd.run.dir / CHECKPOINTS)
+    rows = read_csv_rows(cmd.run.dir / "episodes.csv")
+    assert meta["outcome"] == "aborted" and rows[-1]["env_steps"] == meta["env_steps"] == 6 + 1
+    run_real(dataclasses.replace(RealCommand(), resume=cmd.run.dir, episodes=3), sim_env=env)
+    rows = read_csv_rows(cmd.run.dir / "episodes.csv")
+    assert [r["episode"] for r in rows] == [0, 1, 2] and rows[2]["env_steps"] == 7 + rows[2]["task_length"]
