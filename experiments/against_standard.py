@@ -16,7 +16,8 @@ import pathlib
 import numpy as np
 
 from ipk_jax.plot import LABELS, figure
-from ipk_jax.rundir import atomic_write_text, mean_spread
+from ipk_jax.plot import mean_spread
+from ipk_jax.records import atomic_write_text
 
 MODES = {"tracking": "Mode I", "distance": "Mode II"}
 

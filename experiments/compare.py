@@ -48,7 +48,10 @@ from ipk_jax.loops.epochs import host_scalars  # noqa: E402
 from ipk_jax.loops.host import calibration_fns  # noqa: E402
 from ipk_jax.loops.sim import TrainConfig, Trainer  # noqa: E402
 from ipk_jax.priors import calibrate  # noqa: E402
-from ipk_jax.rundir import MetricsLogger, atomic_write_text, mean_spread, read_prior, rows_to_csv, to_jsonable  # noqa: E402
+from ipk_jax.metrics_log import MetricsLogger  # noqa: E402
+from ipk_jax.plot import mean_spread  # noqa: E402
+from ipk_jax.records import atomic_write_text, rows_to_csv, to_jsonable  # noqa: E402
+from ipk_jax.rundir import read_prior  # noqa: E402
 
 # name -> (algo, {"section.field": value}) on top of the `sim` defaults.
 VARIANTS = {

@@ -182,7 +182,7 @@ def members_of(args, action_size: int):
 
 def program_setup(program) -> list:
     """What a saved program state was made for: each member's variant, mode, seed and command."""
-    from ipk_jax.rundir import to_jsonable
+    from ipk_jax.records import to_jsonable
 
     return [[m.variant, m.mode, m.seed, to_jsonable(m.cmd)] for m in program.members]
 
@@ -191,7 +191,7 @@ def setup_record(member, program, env, table, seeds: int, device: str, revision:
     """Every resolved setting of a member's run, the program it ran in, device and commit."""
     from ipk_jax.agents.registry import resolve
     from ipk_jax.family import own_trainer
-    from ipk_jax.rundir import to_jsonable
+    from ipk_jax.records import to_jsonable
 
     algo = own_trainer(member, env, table).algo
     resolved = {f.name: to_jsonable(getattr(algo, f.name)) for f in dataclasses.fields(algo)
@@ -235,7 +235,8 @@ def run(args, members, env, table, t_start: float) -> bool:
 
     from ipk_jax import checkpoint, family
     from ipk_jax.loops.epochs import host_scalars
-    from ipk_jax.rundir import MetricsLogger, atomic_write_text
+    from ipk_jax.metrics_log import MetricsLogger
+    from ipk_jax.records import atomic_write_text
 
     groups = family.group(members)
     programs = [family.build(g, table, env, f"{g[0].cmd.algo}{i}") for i, g in enumerate(groups)]

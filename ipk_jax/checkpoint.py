@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ipk_jax.rundir import atomic_write_text, disk_full, no_space, to_jsonable
+from ipk_jax.records import atomic_write_text, disk_full, no_space, to_jsonable
 
 PyTree = Any
 

@@ -240,7 +240,7 @@ def evaluate(run_dir, episodes: int = 3, policy: str = "fused", video=None, came
 
 def run(args) -> list[dict]:
     from ipk_jax import api
-    from ipk_jax.rundir import atomic_write_text, rows_to_csv
+    from ipk_jax.records import atomic_write_text, rows_to_csv
 
     name, _ = api.saved(args.run_dir)
     check_args(args, name)

@@ -17,9 +17,11 @@ import os
 import pathlib
 import re
 import sys
-from typing import Iterable, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
+
+from ipk_jax.records import read_csv_rows
 
 X = "env_steps"
 NAMES = {"ipk": "IPK-MBPO", "sac": "SAC", "mbpo": "MBPO", "basic": "Basic controller", "pilco": "PILCO"}
@@ -96,6 +98,89 @@ def bootstrap_band(values: np.ndarray, n_boot: int = N_BOOT, seed: int = 0, leve
     return values.mean(axis=0), low, high
 
 
+# --------------------------------------------------------------------------------- curves of one run
+# (Agg through matplotlib.figure.Figure: no pyplot global state, no display needed)
+
+
+def save_figure(fig: Any, png_path: str | os.PathLike, dpi: int = 110) -> pathlib.Path:
+    """Write the figure (PNG, or PDF for a .pdf path) to a temporary file, then rename it over the path."""
+    path = pathlib.Path(png_path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        fig.savefig(tmp, format="pdf" if path.suffix == ".pdf" else "png", dpi=dpi, bbox_inches="tight")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def _series(rows: Iterable[Mapping[str, Any]], x: str, y: str) -> tuple[list[float], list[float]]:
+    """(x, y) pairs of the rows where both are finite numbers, sorted by x (an epoch without a
+    value, e.g. no episode ended in it, is left out rather than drawn as a gap)."""
+    pts = sorted(
+        (float(r[x]), float(r[y]))
+        for r in rows
+        if isinstance(r.get(x), (int, float)) and isinstance(r.get(y), (int, float)) and np.isfinite(r[y])
+    )
+    return [p[0] for p in pts], [p[1] for p in pts]
+
+
+def plot_curves(
+    csv_path: str | os.PathLike,
+    png_path: str | os.PathLike,
+    x: str = "env_steps",
+    ys: Iterable[str] = ("eval_return",),
+    title: str | None = None,
+) -> pathlib.Path:
+    """One panel per column of `ys` against `x` (own y scale each). Columns not logged yet are shown
+    as empty panels rather than raising, so this can run every epoch from the start of training."""
+    from matplotlib.figure import Figure
+
+    rows = read_csv_rows(csv_path)
+    ys = [ys] if isinstance(ys, str) else list(ys)
+    fig = Figure(figsize=(6.4, 2.4 * max(len(ys), 1) + 0.6))
+    axes = fig.subplots(max(len(ys), 1), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, y in zip(axes, ys):
+        xs, vs = _series(rows, x, y)
+        if xs:
+            ax.plot(xs, vs, marker="." if len(xs) < 50 else None)
+        else:
+            ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
+        ax.set_ylabel(y)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel(x)
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, png_path)
+
+
+def mean_spread(csv_paths: Iterable[str | os.PathLike], x: str, y: str) -> dict[str, Any]:
+    """Mean, std, min and max of `y` over runs, on the union of their `x` values within the range all
+    runs cover (runs are linearly interpolated onto it). Why: seeds of one config log at the same x
+    except when a run stopped early; the common range keeps every point a mean over all runs."""
+    grid, vals = aligned_runs(csv_paths, x, y)
+    if not len(vals):
+        return {**{k: np.zeros(0) for k in ("x", "mean", "std", "min", "max")}, "n": 0}
+    return {"x": grid, "mean": vals.mean(0), "std": vals.std(0), "min": vals.min(0),
+            "max": vals.max(0), "n": len(vals)}
+
+
+def aligned_runs(csv_paths: Iterable[str | os.PathLike], x: str, y: str) -> tuple[np.ndarray, np.ndarray]:
+    """(grid, values (runs, len(grid))): `y` of every run that logged it, linearly interpolated
+    onto the union of their `x` values within the range all of them cover (see `mean_spread`)."""
+    series = [_series(read_csv_rows(p), x, y) for p in csv_paths]
+    series = [(np.asarray(a), np.asarray(b)) for a, b in series if len(a)]
+    if not series:
+        return np.zeros(0), np.zeros((0, 0))
+    lo = max(a[0] for a, _ in series)
+    hi = min(a[-1] for a, _ in series)
+    grid = np.unique(np.concatenate([a for a, _ in series]))
+    grid = grid[(grid >= lo) & (grid <= hi)]
+    return grid, np.stack([np.interp(grid, a, b) for a, b in series])
+
+
 # --------------------------------------------------------------------------------- finding
 def _d0_of(config: Mapping) -> float | None:
     d0 = config.get("ipk", {}).get("zeta", {}).get("d0") if config.get("algo") == "ipk" else None
@@ -146,9 +231,7 @@ def find_runs(paths: Iterable[str | os.PathLike]) -> tuple[dict[str, list[pathli
 
 def aligned(csv_paths: Sequence[pathlib.Path], y: str, x: str = X):
     """(x grid, values (runs, points)) of `y` on the x values every run covers (see
-    `ipk_jax.rundir.mean_spread`), or None when no run has `y`."""
-    from ipk_jax.rundir import aligned_runs
-
+    `mean_spread`), or None when no run has `y`."""
     grid, vals = aligned_runs(csv_paths, x, y)
     return None if vals.shape[0] == 0 else (grid, vals)
 
@@ -156,9 +239,7 @@ def aligned(csv_paths: Sequence[pathlib.Path], y: str, x: str = X):
 # --------------------------------------------------------------------------------- drawing
 def save(fig, stem: pathlib.Path) -> list[pathlib.Path]:
     """`stem`.pdf and a 200-dpi `stem`.png, each written atomically."""
-    from ipk_jax.rundir import _save_figure
-
-    return [_save_figure(fig, stem.with_suffix(".pdf")), _save_figure(fig, stem.with_suffix(".png"), dpi=200)]
+    return [save_figure(fig, stem.with_suffix(".pdf")), save_figure(fig, stem.with_suffix(".png"), dpi=200)]
 
 
 def figure(series: Sequence[tuple[str, Sequence[pathlib.Path], str]], out: pathlib.Path, ylabel: str,

@@ -8,7 +8,8 @@ import pathlib
 from typing import Any, Mapping
 
 from ipk_jax import checkpoint
-from ipk_jax.rundir import CHECKPOINTS, NO_CHECKPOINT, PRIOR, DamagedRecord, from_jsonable, read_history, read_prior
+from ipk_jax.records import DamagedRecord, from_jsonable, read_history
+from ipk_jax.rundir import CHECKPOINTS, NO_CHECKPOINT, PRIOR, read_prior
 
 
 def leaf_settings(config, prefix: str = "") -> dict[str, Any]:

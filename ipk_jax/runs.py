@@ -14,7 +14,8 @@ from ipk_jax.commands import GymCommand, SimCommand
 from ipk_jax import resume
 from ipk_jax.robot.command import RealCommand
 from ipk_jax.checkpoint import CheckpointCorruptError
-from ipk_jax.rundir import CHECKPOINTS, DamagedRecord, DiskFull, disk_full, no_space, opened_run_dir
+from ipk_jax.records import DamagedRecord, disk_full, DiskFull, no_space
+from ipk_jax.rundir import CHECKPOINTS, opened_run_dir
 
 COMMANDS = {"sim": SimCommand, "gym": GymCommand, "real": RealCommand}
 COMMAND_NAMES = {cls: name for name, cls in COMMANDS.items()}

@@ -259,7 +259,8 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     from ipk_jax.agents.registry import resolve
     from ipk_jax.loops.epochs import host_scalars
     from ipk_jax.loops.host import calibrated_prior
-    from ipk_jax.rundir import PRIOR, MetricsLogger, RunDir, opened_run_dir, read_prior
+    from ipk_jax.metrics_log import MetricsLogger
+    from ipk_jax.rundir import opened_run_dir, PRIOR, read_prior, RunDir
 
     sim = cmd.effective_sim()
     points = cmd.grid()
@@ -311,8 +312,10 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
 
 
 def write_summary(run, points: list[dict]) -> None:
-    """summary.csv and the mean ± spread plots, from every configuration's metrics CSV."""
-    from ipk_jax.rundir import plot_mean_spread, read_csv_rows
+    """summary.csv and the sweep_<y> figures (the mean over seeds with its bootstrap 95% band), from
+    every configuration's metrics CSV."""
+    from ipk_jax.plot import LABELS, figure
+    from ipk_jax.records import read_csv_rows
 
     summary = []
     groups: dict[str, list] = {}
@@ -325,8 +328,9 @@ def write_summary(run, points: list[dict]) -> None:
                         "final_zeta_bas": last.get("zeta_bas"), "final_task_length": last.get("train_task_length")})
     run.write_csv("summary.csv", summary)
     for y in ("train_return", "kl", "zeta_bas", "train_task_length"):
-        plot_mean_spread(groups, run.path / f"sweep_{y}.png", x="env_steps", y=y, title=f"{y}: mean, min-max over seeds")
-    print(f"wrote {run.path / 'summary.csv'} and the sweep_*.png plots")
+        figure([(name, paths, y) for name, paths in groups.items()], run.path / f"sweep_{y}", LABELS.get(y, y),
+               title=f"{y}: mean over seeds, bootstrap 95% band")
+    print(f"wrote {run.path / 'summary.csv'} and the sweep_*.png / .pdf figures")
 
 
 def main(argv: list[str] | None = None) -> None:

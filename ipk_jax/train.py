@@ -30,7 +30,7 @@ def read_config(path: str, cls: type):
     (.yaml/.yml). ValueError naming the file for one that is missing, unreadable or another command's."""
     from ipk_jax import validate
     from ipk_jax.agents.registry import followers_left_to_follow
-    from ipk_jax.rundir import from_jsonable
+    from ipk_jax.records import from_jsonable
 
     data = validate.config_file(path)
     for key in ("resume", "init_from"):  # where a run came from, not a setting of a new one

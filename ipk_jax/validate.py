@@ -119,7 +119,7 @@ def _check_values(cls, data: Mapping, prefix: str) -> None:
 
 
 def check_data(cls, data: Mapping) -> None:
-    """Check the nested settings of a config file (as `ipk_jax.rundir.to_jsonable` writes a command)
+    """Check the nested settings of a config file (as `ipk_jax.records.to_jsonable` writes a command)
     against the command class `cls`, before anything is built from them. UnknownSetting where the
     data is not `cls`'s config at all; ValueError naming the first field with a bad value."""
     if not isinstance(data, Mapping):

@@ -150,7 +150,7 @@ def test_a_config_file_gives_the_settings_and_flags_override_it(tmp_path):
     import yaml
 
     from ipk_jax.commands import SimCommand
-    from ipk_jax.rundir import to_jsonable
+    from ipk_jax.records import to_jsonable
     from ipk_jax.train import parse_command
 
     saved = SimCommand(algo="sac")
@@ -167,7 +167,7 @@ def test_a_config_file_gives_the_settings_and_flags_override_it(tmp_path):
 
 def test_a_bad_config_file_is_one_line_before_anything_is_written(tmp_path, capsys):
     from ipk_jax.commands import GymCommand
-    from ipk_jax.rundir import to_jsonable
+    from ipk_jax.records import to_jsonable
     from ipk_jax.train import main
 
     (tmp_path / "gym.json").write_text(json.dumps(to_jsonable(GymCommand())))

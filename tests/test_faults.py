@@ -642,7 +642,7 @@ def fake_gym(monkeypatch, **kwargs):
 
 
 def test_ctrl_c_exits_130_with_the_resume_command_and_the_run_resumes(tmp_path, capsys, monkeypatch):
-    from ipk_jax.rundir import read_csv_rows
+    from ipk_jax.records import read_csv_rows
 
     path = tmp_path / "run"
     fake_gym(monkeypatch, interrupt_at=3)
@@ -907,7 +907,7 @@ def test_replayed_sets_in_any_order_execute_nothing_old(stub_link):
 
 
 def test_ctrl_c_in_the_first_epoch_resumes_from_the_fresh_state(tmp_path, capsys, monkeypatch):
-    from ipk_jax.rundir import read_csv_rows
+    from ipk_jax.records import read_csv_rows
     from ipk_jax.train import main
 
     path = tmp_path / "run"
@@ -940,7 +940,7 @@ def test_real_resume_keeps_the_saved_episode_count_and_refuses_other_flags(tmp_p
     assert code == 2 and "has done 2 of its 2 episodes; pass --episodes N with N > 2" in err, err
     code, _, err = main_exit(capsys, "real", "--resume", path, "--episodes", "4", "--driver.travel", "1.0")
     assert code == 2 and "--driver.travel 1.0 (the run has 1.5)" in err
-    assert "only --episodes, --camera, --port, --run.progress, --run.wandb may be given" in err
+    assert "only --episodes, --max-env-steps, --camera, --port, --realtime, --learner, --run.progress, --run.wandb may be given" in err
     argv = ["--resume", str(path), "--episodes", "3", "--camera", "0", "--port", "/dev/ttyUSB0"]
     merged = resumed_command(RealCommand(resume=path, episodes=3, camera="0", port="/dev/ttyUSB0"), argv)
     assert (merged.episodes, merged.camera, merged.port, merged.resume) == (3, "0", "/dev/ttyUSB0", path)
@@ -955,7 +955,7 @@ def test_sigterm_keeps_the_last_epoch_exits_143_with_the_resume_command(tmp_path
     import os
     import signal
 
-    from ipk_jax.rundir import read_csv_rows
+    from ipk_jax.records import read_csv_rows
 
     runner = fake_runner()
     epoch = runner.epoch
@@ -1185,7 +1185,7 @@ def no_space_on(target):
 
 @pytest.mark.parametrize("where", ["our file", "orbax's arrays"])
 def test_a_full_disk_during_a_save_is_one_line_and_leaves_the_last_step_intact(tmp_path, monkeypatch, where):
-    from ipk_jax.rundir import DiskFull
+    from ipk_jax.records import DiskFull
 
     two_steps(tmp_path)
     before = digest(tmp_path)
@@ -1209,7 +1209,7 @@ def test_a_full_disk_during_a_save_is_one_line_and_leaves_the_last_step_intact(t
 
 
 def test_a_full_disk_stops_a_run_with_one_line_and_the_run_resumes(tmp_path, capsys, monkeypatch):
-    from ipk_jax.rundir import read_csv_rows
+    from ipk_jax.records import read_csv_rows
 
     path = tmp_path / "run"
     fake_gym(monkeypatch)
@@ -1233,7 +1233,7 @@ def test_a_full_disk_when_a_file_or_the_lock_is_written_is_one_line(tmp_path, ca
     import errno
     import os
 
-    from ipk_jax.rundir import DiskFull, atomic_write_text
+    from ipk_jax.records import atomic_write_text, DiskFull
 
     target = tmp_path / "metrics.csv"
     target.write_text("epoch\n1\n")
@@ -1255,7 +1255,7 @@ def test_a_full_disk_when_a_file_or_the_lock_is_written_is_one_line(tmp_path, ca
 
 
 def test_ctrl_c_during_a_save_keeps_the_epoch_that_had_finished(tmp_path, capsys, monkeypatch):
-    from ipk_jax.rundir import read_csv_rows
+    from ipk_jax.records import read_csv_rows
 
     write = ckpt.atomic_write_text
     pressed = []
@@ -1277,7 +1277,7 @@ def test_ctrl_c_during_a_save_keeps_the_epoch_that_had_finished(tmp_path, capsys
 
 
 def test_what_a_kill_left_half_written_is_removed_when_the_run_is_next_opened(tmp_path, capsys, monkeypatch):
-    from ipk_jax.rundir import read_csv_rows
+    from ipk_jax.records import read_csv_rows
 
     path = gym_run(tmp_path / "run", epochs_done=3, epochs=4)
     (path / ".metrics.csv.tmp-99999").write_text("epoch,env_steps\n1,")  # killed while logging
@@ -1321,7 +1321,7 @@ def test_a_gym_run_resumed_at_an_episode_boundary_equals_one_run_bit_for_bit(tmp
     from ipk_jax.agents.sac.equations import SACConfig
     from ipk_jax.commands import GymCommand
     from ipk_jax.loops.sim import TrainConfig
-    from ipk_jax.rundir import read_csv_rows
+    from ipk_jax.records import read_csv_rows
     from ipk_jax.runs import gym_epoch_runner
 
     cmd = GymCommand(sac=SACConfig(hidden=(8, 8), batch_size=8), train=TrainConfig(steps_per_epoch=20, eval_episodes=0),

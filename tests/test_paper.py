@@ -80,7 +80,7 @@ def test_the_comparison_stops_saves_and_continues_as_one_run(tmp_path):
     eval_prior_* columns; timing.json records both parts."""
     import time
 
-    from ipk_jax.rundir import read_csv_rows
+    from ipk_jax.records import read_csv_rows
     from toy import ToyEnv
 
     small = ["--epochs", "2", "--steps", "60", "--seeds", "2", "--eval-episodes", "2", "--modes", "distance",

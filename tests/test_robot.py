@@ -38,7 +38,8 @@ from ipk_jax.robot.runner import EXIT_FAULT, EXIT_INTERRUPTED, RealRunAborted, r
 from ipk_jax.robot.sim_world import SimWorld
 from ipk_jax.loops.host import calibration_fns
 from ipk_jax.commands import PriorConfig, RunConfig
-from ipk_jax.rundir import CHECKPOINTS, read_csv_rows
+from ipk_jax.records import read_csv_rows
+from ipk_jax.rundir import CHECKPOINTS
 
 TABLE = [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]  # the simulator's calibrated prior
 FAST_DRIVER = DriverConfig(timeout_s=0.3, min_interval_s=0.0)
@@ -390,7 +391,7 @@ def test_basic_real_run_returns_to_zero_between_episodes_and_resumes(tmp_path, e
 def sim_run_config(path, **changes):
     """A simulator run directory as `train sim` leaves it, for --init-from (its config only)."""
     from ipk_jax.commands import SimCommand
-    from ipk_jax.rundir import to_jsonable
+    from ipk_jax.records import to_jsonable
 
     path.mkdir(parents=True)
     (path / "config.json").write_text(json.dumps(to_jsonable(dataclasses.replace(SimCommand(), **changes))))

@@ -11,7 +11,7 @@ import subprocess
 import pytest
 import sys
 
-from ipk_jax.rundir import read_csv_rows
+from ipk_jax.records import read_csv_rows
 
 
 def real(*args, timeout=600, gl=True):

@@ -8,14 +8,10 @@ import struct
 import numpy as np
 import pytest
 
-from ipk_jax.rundir import (
-    MetricsLogger,
-    RunDir,
-    mean_spread,
-    plot_curves,
-    plot_mean_spread,
-    read_csv_rows,
-)
+from ipk_jax.metrics_log import MetricsLogger
+from ipk_jax.plot import mean_spread, plot_curves
+from ipk_jax.records import read_csv_rows
+from ipk_jax.rundir import RunDir
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -72,7 +68,7 @@ def test_metrics_logger_union_keys_and_tensorboard(tmp_path):
 def test_tensorboard_tags_are_grouped_nan_is_absent_and_the_settings_are_hyperparameters(tmp_path):
     from tensorboardX.proto import event_pb2
 
-    from ipk_jax.rundir import tb_tag
+    from ipk_jax.metrics_log import tb_tag
 
     assert [tb_tag(k) for k in ("eval_actor_return", "train_return", "critic_loss", "alpha", "model_holdout_loss",
                                 "rollout_length", "kl", "zeta_bas", "steps_per_s")] == [
@@ -190,7 +186,7 @@ def test_plot_curves(tmp_path):
     assert [p.name for p in png.parent.iterdir()] == ["curves.png"]  # no temp file left
 
 
-def test_mean_spread_and_plot(tmp_path):
+def test_mean_spread_aligns_runs_on_the_x_range_they_share(tmp_path):
     a = [write_run(tmp_path / f"a{s}", [0, 10, 20, 30], np.arange(4) + s) for s in range(3)]
     b = [write_run(tmp_path / "b0", [0, 5, 20], [0.0, 1.0, 4.0]), write_run(tmp_path / "b1", [0, 20], [2.0, 2.0])]
     s = mean_spread(a, "env_steps", "eval_return")
@@ -201,8 +197,3 @@ def test_mean_spread_and_plot(tmp_path):
     assert list(s["x"]) == [0, 5, 20]
     np.testing.assert_allclose(s["mean"], [1.0, 1.5, 3.0])
 
-    for band in ("minmax", "std"):
-        png = plot_mean_spread({"A": a, "B": b}, tmp_path / f"cmp-{band}.png", band=band, title="cmp")
-        assert png.read_bytes().startswith(PNG_MAGIC) and png.stat().st_size > 1000
-    with pytest.raises(ValueError, match="band"):
-        plot_mean_spread({"A": a}, tmp_path / "x.png", band="iqr")

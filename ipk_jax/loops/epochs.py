@@ -14,7 +14,9 @@ import jax
 import numpy as np
 
 from ipk_jax import checkpoint
-from ipk_jax.rundir import CHECKPOINTS, MetricsLogger, RunDir, plot_curves
+from ipk_jax.metrics_log import MetricsLogger
+from ipk_jax.plot import plot_curves
+from ipk_jax.rundir import CHECKPOINTS, RunDir
 
 
 class TrainingDiverged(RuntimeError):

@@ -453,7 +453,8 @@ def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult
 
     from ipk_jax import checkpoint
     from ipk_jax.agents.registry import make_algo
-    from ipk_jax.rundir import MetricsLogger, prior_table
+    from ipk_jax.metrics_log import MetricsLogger
+    from ipk_jax.rundir import prior_table
     from ipk_jax.robot.detection import calibrate_size
 
     run = run if run is not None else command_run_dir(cmd, f"real-{cmd.algo}-{cmd.env.mode}")
@@ -557,7 +558,8 @@ def init_source(cmd: RealCommand):
     from ipk_jax.agents.registry import LEARNED, SettingsWarning, resolve, total_env_steps, warn_if_never_learning
     from ipk_jax.commands import SimCommand
     from ipk_jax.resume import saved_command
-    from ipk_jax.rundir import flat_settings, to_jsonable
+    from ipk_jax.metrics_log import flat_settings
+    from ipk_jax.records import to_jsonable
 
     path = pathlib.Path(cmd.init_from)
     _, source = saved_command(path, {"real": RealCommand, "sim": SimCommand})

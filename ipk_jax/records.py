@@ -1,0 +1,183 @@
+"""A run's record files, written whole or not at all and read back strictly: atomic writes (a
+temporary file, then a rename) that name a full disk, the JSON form of a config dataclass and
+back, and the metrics / episodes CSVs with their checks."""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import errno
+import io
+import os
+import pathlib
+import shutil
+from typing import Any, Iterable, Mapping
+
+
+
+class DiskFull(OSError):
+    """No space left on the device a run writes to (errno ENOSPC)."""
+
+
+def no_space(err: BaseException | None) -> bool:
+    """Whether `err`, or an error that led to it, is a full disk: ENOSPC, or orbax's (TensorStore's)
+    wording of it."""
+    while err is not None:
+        if (isinstance(err, OSError) and err.errno == errno.ENOSPC) or "No space left on device" in str(err):
+            return True
+        err = err.__cause__ or err.__context__
+    return False
+
+
+def disk_full(directory: str | os.PathLike, needed: int | None = None) -> DiskFull:
+    """The one-line DiskFull for writing `needed` bytes (None: not known) into `directory`."""
+    try:
+        free = f"{shutil.disk_usage(directory).free:,} bytes are free"
+    except OSError:
+        free = "the free space is unknown"
+    need = f"needs about {needed:,} bytes" if needed is not None else "could not be written"
+    err = DiskFull(f"no space left on the device of {directory}: what it writes {need}, {free}; "
+                   f"free some space there")
+    err.errno = errno.ENOSPC
+    return err
+
+
+TMP_INFIX = ".tmp-"  # `.<name>.tmp-<pid>`: a file being written by `atomic_write_text`
+
+
+def atomic_write_text(path: pathlib.Path, text: str) -> None:
+    """Write `text` to `path` so that readers see either the old file or the whole new one; on
+    failure the temporary file is removed (a full disk: DiskFull naming the folder and the bytes)."""
+    path = pathlib.Path(path)
+    tmp = path.with_name(f".{path.name}{TMP_INFIX}{os.getpid()}")
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as err:
+        tmp.unlink(missing_ok=True)
+        if no_space(err) and not isinstance(err, DiskFull):
+            raise disk_full(path.parent, len(text.encode("utf-8"))) from None
+        raise
+
+
+def to_jsonable(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, Mapping):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, pathlib.Path):
+        return str(obj)
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    return obj
+
+
+class DamagedRecord(ValueError):
+    """A file of a run's record (prior.json, metrics.csv, episodes.csv) is missing or damaged."""
+
+
+# --------------------------------------------------------------------------------------------
+# configs: a command dataclass to config.json and back
+
+
+def from_jsonable(cls, data: Any):
+    """Rebuild a (nested) config dataclass from its JSON form (`to_jsonable`'s inverse); ValueError
+    for a field `cls` does not have, or a plain value where `cls` has a nested config (the config
+    of another command)."""
+    if dataclasses.is_dataclass(cls) and isinstance(data, dict):
+        hints = {f.name: f for f in dataclasses.fields(cls)}
+        kwargs = {}
+        for name, value in data.items():
+            if name not in hints:
+                raise ValueError(f"saved config has an unknown field {cls.__name__}.{name}")
+            default = getattr(cls(), name)
+            field_cls = type(default) if dataclasses.is_dataclass(default) else None
+            if field_cls is not None:
+                if not isinstance(value, dict):
+                    raise ValueError(f"saved config has {value!r} for {cls.__name__}.{name}, a group of settings")
+                kwargs[name] = from_jsonable(field_cls, value)
+            elif isinstance(value, list):
+                kwargs[name] = tuple(value)
+            elif isinstance(default, pathlib.Path) or (name in ("root", "dir", "resume", "table", "init_from")
+                                                       and value is not None):
+                kwargs[name] = pathlib.Path(value)
+            else:
+                kwargs[name] = value
+        return cls(**kwargs)
+    return data
+
+
+# --------------------------------------------------------------------------------------------
+# metrics: CSV (the record) + TensorBoard (for watching a run live)
+
+
+def scalar(value: Any) -> Any:
+    """A Python scalar for a CSV cell: numpy/jax 0-d arrays unwrapped; anything else must be a scalar."""
+    if hasattr(value, "item") and getattr(value, "size", 1) == 1 and getattr(value, "ndim", 0) == 0:
+        value = value.item()
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise TypeError(f"metrics must be scalars or strings, got {type(value).__name__}: {value!r}")
+
+
+def _parse_cell(text: str) -> Any:
+    """Inverse of how csv writes a scalar: int, float (nan/inf included), bool, else the string."""
+    for parse in (int, float):
+        try:
+            return parse(text)
+        except ValueError:
+            pass
+    if text in ("True", "False"):
+        return text == "True"
+    return text
+
+
+def _union_keys(rows: Iterable[Mapping[str, Any]]) -> list[str]:
+    keys: dict[str, None] = {}
+    for row in rows:
+        keys.update(dict.fromkeys(row))
+    return list(keys)
+
+
+def rows_to_csv(rows: Iterable[Mapping[str, Any]]) -> str:
+    """CSV text whose header is the union of the rows' keys in first-seen order; blank where missing."""
+    rows = list(rows)
+    buf = io.StringIO()
+    if rows:
+        writer = csv.DictWriter(buf, fieldnames=_union_keys(rows), restval="")
+        writer.writeheader()
+        writer.writerows(rows)
+    return buf.getvalue()
+
+
+def read_csv_rows(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """Rows of a metrics CSV with numbers parsed back; blank cells are left out of the row."""
+    with open(path, newline="", encoding="utf-8") as f:
+        return [{k: _parse_cell(v) for k, v in row.items() if v not in ("", None)} for row in csv.DictReader(f)]
+
+
+def read_history(path: str | os.PathLike, step_key: str = "env_steps") -> list[dict[str, Any]]:
+    """The rows of a run's history (metrics.csv: one per epoch; episodes.csv: one per episode),
+    checked as a resume needs them: DamagedRecord naming the file and the rows where it cannot be
+    read, where a row's epoch (episode) or `step_key` is not an integer, or where the count skips
+    or repeats (a row lost, or written twice). Rows are counted from 1, the header not counted."""
+    try:
+        rows = read_csv_rows(path)
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise DamagedRecord(f"{path} is unreadable ({type(err).__name__}: {err})") from None
+    index = next((k for k in ("epoch", "episode") if rows and k in rows[0]), None)
+    for n, row in enumerate(rows, 1):
+        for key in (index, step_key):
+            value = row.get(key) if key is not None else 0
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not float(value).is_integer():
+                raise DamagedRecord(f"{path} row {n}: {key}={row.get(key, '')!r} is not a whole number")
+    for n, (before, after) in enumerate(zip(rows, rows[1:]), 2):
+        if index is not None and after[index] != before[index] + 1:
+            what = (f"{index} {after[index]} twice" if after[index] == before[index] else
+                    f"{index} {before[index]} is followed by {after[index]}")
+            raise DamagedRecord(f"{path} rows {n - 1}-{n}: {what}; the history must hold one row per {index}")
+    return rows
