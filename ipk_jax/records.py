@@ -85,30 +85,18 @@ class DamagedRecord(ValueError):
 
 
 def from_jsonable(cls, data: Any):
-    """Rebuild a (nested) config dataclass from its JSON form (`to_jsonable`'s inverse); ValueError
-    for a field `cls` does not have, or a plain value where `cls` has a nested config (the config
-    of another command)."""
-    if dataclasses.is_dataclass(cls) and isinstance(data, dict):
-        hints = {f.name: f for f in dataclasses.fields(cls)}
-        kwargs = {}
-        for name, value in data.items():
-            if name not in hints:
-                raise ValueError(f"saved config has an unknown field {cls.__name__}.{name}")
-            default = getattr(cls(), name)
-            field_cls = type(default) if dataclasses.is_dataclass(default) else None
-            if field_cls is not None:
-                if not isinstance(value, dict):
-                    raise ValueError(f"saved config has {value!r} for {cls.__name__}.{name}, a group of settings")
-                kwargs[name] = from_jsonable(field_cls, value)
-            elif isinstance(value, list):
-                kwargs[name] = tuple(value)
-            elif isinstance(default, pathlib.Path) or (name in ("root", "dir", "resume", "table", "init_from")
-                                                       and value is not None):
-                kwargs[name] = pathlib.Path(value)
-            else:
-                kwargs[name] = value
-        return cls(**kwargs)
-    return data
+    """Rebuild a (nested) config dataclass from its JSON form (`to_jsonable`'s inverse) with dacite:
+    lists become tuples, strings paths where a field is one. ValueError naming the field for one
+    `cls` does not have or a value of the wrong kind (a plain value where `cls` has a group of
+    settings: the config of another command)."""
+    import dacite
+
+    try:
+        return dacite.from_dict(cls, data, config=dacite.Config(cast=[tuple, pathlib.Path], strict=True))
+    except dacite.UnexpectedDataError as err:
+        raise ValueError(f"saved config has an unknown field {cls.__name__}.{sorted(err.keys)[0]}") from None
+    except dacite.DaciteError as err:
+        raise ValueError(f"saved config: {err}") from None
 
 
 # --------------------------------------------------------------------------------------------
