@@ -35,7 +35,9 @@ import numpy as np  # noqa: E402
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 PRIOR = ROOT / "experiments" / "results" / "prior.json"
-ARMS = {"split": ["--realtime"], "lockstep": ["--sim.fast-render"]}  # the same camera render in both
+# The same camera render in both. The lock-step arm may run at a low priority beside the other
+# (see `compare`): a long serial timeout keeps its starved firmware thread from ending the run.
+ARMS = {"split": ["--realtime"], "lockstep": ["--sim.fast-render", "--driver.timeout-s", "10"]}
 
 
 def load() -> list[float]:

@@ -679,11 +679,12 @@ def test_learner_thread_learns_every_transition_once_in_order_and_its_parameters
 
 
 def test_sac_real_run_with_a_learner_thread_stores_every_step(tmp_path, env, table_file):
-    cmd = real_cmd(tmp_path, table_file, episodes=2, task_length=8, learner="thread", **tiny_sac())
+    cmd = real_cmd(tmp_path, table_file, episodes=5, task_length=8, learner="thread", max_env_steps=9, **tiny_sac())
     with open_backends(cmd, sim_env=env) as b:
         result = run_session(cmd, b)
     rows, state = read_csv_rows(result.run_dir / "episodes.csv"), result.state
     steps = sum(r["task_length"] for r in rows)
+    assert rows[-1]["env_steps"] >= 9 > rows[-2]["env_steps"]  # the episode that reached max_env_steps was the last
     assert checkpoint.read_metadata(result.run_dir / CHECKPOINTS)["env_steps"] == steps
     assert int(state.env_steps) == steps and int(state.agent.buffer.size) == steps
     rewards = np.asarray(state.agent.buffer.data.reward[:steps])

@@ -409,8 +409,11 @@ class HostLoop:
         a row of episodes.csv. The robot must be at zero with the target in place."""
         cmd, backends = self.cmd, self.backends
         self.state = state
-        limit = cmd.max_env_steps
-        while int(state.episodes) < episodes and (limit is None or int(state.env_steps) < limit):
+        def going_on(state) -> bool:
+            return int(state.episodes) < episodes and (cmd.max_env_steps is None
+                                                       or int(state.env_steps) < cmd.max_env_steps)
+
+        while going_on(state):
             state, row = self.episode(state)
             t0 = time.perf_counter()
             return_to_zero(backends.driver, cmd.safety)
@@ -422,7 +425,7 @@ class HostLoop:
             # checkpoint, and a row past it (a crash in between) is dropped on resume.
             self.log(row)
             self.save(state, row["outcome"])
-            if int(state.episodes) < episodes and (limit is None or int(state.env_steps) < limit):
+            if going_on(state):
                 backends.rig.start_episode()
         return state
 
