@@ -119,23 +119,32 @@ def checked_gym_env(cmd: GymCommand):
         fail(err)
 
 
-def sim_epoch_runner(cmd: SimCommand, run=None):
-    """The jitted trainer for `sim --algo ipk|sac|mbpo`, wrapped for the host epoch loop."""
+def recorded_prior(cmd: SimCommand, env, run) -> "np.ndarray | None":
+    """The prior table an IPK run learns with, recorded in its directory: calibrated on `env` (or
+    read from --prior.table) and written to prior.json, or read back on resume; None for the other
+    algorithms, which use none."""
+    import jax
+
+    from ipk_jax.loops.host import calibrated_prior
+
+    if cmd.algo != "ipk":
+        return None
+    return calibrated_prior(cmd, env, run, jax.random.fold_in(jax.random.key(cmd.run.seed), 1))
+
+
+def sim_epoch_runner(cmd: SimCommand, env, table=None):
+    """The jitted trainer for `sim --algo ipk|sac|mbpo|pilco` on `env` (`table`: IPK's prior), wrapped
+    for the host epoch loop; builds only, writes nothing."""
     import jax
 
     from ipk_jax.agents.registry import make_algo
-    from ipk_jax.envs import ContinuumEnv
     from ipk_jax.loops.epochs import EpochRunner
-    from ipk_jax.loops.host import calibrated_prior
     from ipk_jax.loops.sim import Trainer
 
-    env = ContinuumEnv(cmd.env)
     if cmd.algo == "pilco":  # host-side iterations (fit, optimise, one episode), not a jitted epoch
         from ipk_jax.loops.pilco import sim_runner
 
         return sim_runner(env, cmd.pilco, cmd.pilco_algo, cmd.train.eval_episodes)
-    prior_key = jax.random.fold_in(jax.random.key(cmd.run.seed), 1)
-    table = calibrated_prior(cmd, env, run, prior_key) if cmd.algo == "ipk" else None
     trainer = Trainer(env, make_algo(cmd, env.obs_size, env.action_size, table), cmd.train)
     return EpochRunner(
         init=jax.jit(trainer.init),
@@ -182,7 +191,13 @@ def run_training(cmd) -> pathlib.Path:
     try:
         run.write_json("config.json", cmd)
         print(f"run directory: {run.path}", flush=True)
-        runner = sim_epoch_runner(cmd, run) if sim else gym_epoch_runner(cmd, gym_env)
+        if sim:  # the prior is measured and recorded first; the build writes nothing
+            from ipk_jax.envs import ContinuumEnv
+
+            env = ContinuumEnv(cmd.env)
+            runner = sim_epoch_runner(cmd, env, recorded_prior(cmd, env, run))
+        else:
+            runner = gym_epoch_runner(cmd, gym_env)
         if sim:
             print("compiling the training epoch (cached after the first run)...", flush=True)
         state = run_epochs(runner, run, cmd.train.epochs, cmd.run.seed, resume=cmd.resume is not None,
