@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
-import sys
 import numpy as np
 
 CAMERAS = ("tip", "side", "both")
@@ -289,14 +288,14 @@ def main(argv: list[str] | None = None) -> None:
     from ipk_jax import compile_cache
 
     from ipk_jax.checkpoint import CheckpointCorruptError
+    from ipk_jax.exits import fail
 
     args = parse_args(argv)
     compile_cache.enable()
     try:
         run(args)
     except (ValueError, CheckpointCorruptError) as err:  # a bad argument, a damaged prior.json, every checkpoint damaged
-        print(f"error: {err}", file=sys.stderr, flush=True)
-        raise SystemExit(2) from None
+        fail(err)
 
 
 if __name__ == "__main__":

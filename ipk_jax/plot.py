@@ -16,11 +16,11 @@ import json
 import os
 import pathlib
 import re
-import sys
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from ipk_jax.exits import fail
 from ipk_jax.records import read_csv_rows
 
 X = "env_steps"
@@ -333,8 +333,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         written = plot_paths(args.paths, args.y, args.out, args.d0, args.raw, args.title)
     except ValueError as err:
-        print(f"error: {err}", file=sys.stderr, flush=True)
-        raise SystemExit(2) from None
+        fail(err)
     print("wrote " + " ".join(map(str, written)))
 
 

@@ -275,10 +275,9 @@ def command_run_dir(cmd, name: str) -> RunDir:
 def opened_run_dir(cmd, name: str) -> RunDir:
     """`command_run_dir` for a command line: a directory that is busy or (for a fresh run) not
     empty stops the program with exit code 2 and the reason."""
-    import sys
+    from ipk_jax.exits import fail
 
     try:
         return command_run_dir(cmd, name)
     except (ValueError, DiskFull) as err:
-        print(f"error: {err}", file=sys.stderr, flush=True)
-        raise SystemExit(2) from None
+        fail(err)

@@ -11,6 +11,7 @@ import sys
 from typing import NoReturn
 
 from ipk_jax.commands import GymCommand, SimCommand
+from ipk_jax.exits import INTERRUPTED, fail
 from ipk_jax import resume
 from ipk_jax.robot.command import RealCommand
 from ipk_jax.checkpoint import CheckpointCorruptError
@@ -67,21 +68,12 @@ def run_basic(cmd: SimCommand) -> pathlib.Path:
     return run.path
 
 
-def fail(err, code: int = 2) -> NoReturn:
-    """Stop with one line on stderr (a user's error: exit status 2)."""
-    print(f"error: {err}", file=sys.stderr, flush=True)
-    raise SystemExit(code) from None
-
-
-EXIT_INTERRUPTED = 130
-
-
 def interrupted_status(err: BaseException | None) -> int:
     """The exit status after an interrupt: 130 after Ctrl-C, 128 + the signal's number after
     SIGTERM (143) or SIGHUP (129)."""
     from ipk_jax.loops.epochs import Terminated
 
-    return 128 + err.signum if isinstance(err, Terminated) else EXIT_INTERRUPTED
+    return 128 + err.signum if isinstance(err, Terminated) else INTERRUPTED
 
 
 def how_to_go_on(cmd, run_path: pathlib.Path) -> str:
@@ -96,7 +88,7 @@ def how_to_go_on(cmd, run_path: pathlib.Path) -> str:
 
 def stop_interrupted(cmd, run_path: pathlib.Path, err: BaseException | None = None) -> NoReturn:
     """After Ctrl-C (or SIGTERM, SIGHUP: `err`): say so and how to go on (`interrupted_status`)."""
-    what = f"terminated by {err}" if interrupted_status(err) != EXIT_INTERRUPTED else "interrupted"
+    what = f"terminated by {err}" if interrupted_status(err) != INTERRUPTED else "interrupted"
     print(f"{what}; {how_to_go_on(cmd, run_path)}", file=sys.stderr, flush=True)
     raise SystemExit(interrupted_status(err))
 

@@ -336,11 +336,12 @@ def write_summary(run, points: list[dict]) -> None:
 def main(argv: list[str] | None = None) -> None:
     from ipk_jax import compile_cache
 
+    from ipk_jax.exits import fail
+
     try:
         cmd = tyro.cli(SweepCommand, args=argv)
     except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
+        fail(err)
     compile_cache.enable()
     if cmd.distributed:
         import jax
@@ -349,8 +350,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         run_sweep(cmd)
     except SweepSettingsError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
+        fail(err)
 
 
 if __name__ == "__main__":

@@ -56,8 +56,7 @@ from ipk_jax.robot.safety import SafetyConfig, clear_watchdog, describe, emergen
 from ipk_jax.resume import resumed_command  # noqa: E402
 from ipk_jax.rundir import CHECKPOINTS, command_run_dir  # noqa: E402
 
-EXIT_FAULT = 4
-EXIT_INTERRUPTED = 130
+from ipk_jax.exits import INTERRUPTED as EXIT_INTERRUPTED, ROBOT_FAULT as EXIT_FAULT, fail  # noqa: E402
 
 
 @struct.dataclass
@@ -614,19 +613,16 @@ def run_real(cmd: RealCommand, sim_env=None, setup: Callable[[Backends], None] |
         init_source(cmd)  # a bad --init-from stops here, before the run directory is made
         run_dir = command_run_dir(cmd, f"real-{cmd.algo}-{cmd.env.mode}")  # before the hardware is touched
     except ValueError as err:
-        print(f"error: {err}", file=sys.stderr, flush=True)
-        raise SystemExit(2) from None
+        fail(err)
     try:
         with open_backends(cmd, sim_env) as backends:
             if setup is not None:
                 setup(backends)
             result = run_session(cmd, backends, run_dir)
     except RealRunAborted as err:
-        print(f"error: {err}", file=sys.stderr, flush=True)
-        raise SystemExit(EXIT_INTERRUPTED if err.interrupted else EXIT_FAULT) from None
+        fail(err, EXIT_INTERRUPTED if err.interrupted else EXIT_FAULT)
     except RobotFault as err:  # opening the camera or the port
-        print(f"error: {describe(err)}", file=sys.stderr, flush=True)
-        raise SystemExit(EXIT_FAULT) from None
+        fail(describe(err), EXIT_FAULT)
     finally:
         run_dir.unlock()  # the session is over, whichever way: `--resume` may take the run at once
     return result.run_dir
@@ -641,8 +637,7 @@ def main(argv: list[str] | None = None) -> None:
         cmd = tyro.cli(RealCommand, args=argv)
         cmd = resumed_command(cmd, sys.argv[1:] if argv is None else argv, {"real": RealCommand})
     except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
+        fail(err)
     compile_cache.enable()
     run_real(cmd)
 
