@@ -6,9 +6,9 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from ipk_jax.robot.command import RealCommand  # first: importing the commands sets XLA's flags
+from ipk_jax.robot.command import RealCommand
 
-from ipk_jax.envs.continuum import EnvConfig  # noqa: E402
+from ipk_jax.envs.continuum import EnvConfig
 
 
 class StaticRig:

@@ -6,18 +6,18 @@ import dataclasses
 import pathlib
 from typing import ClassVar, Literal
 
-from ipk_jax.commands import PriorConfig, RunConfig  # first: importing the commands sets XLA's flags
+from ipk_jax.commands import PriorConfig, RunConfig
 
-from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
-from ipk_jax.agents.ipk.agent import IPKConfig  # noqa: E402
-from ipk_jax.agents.mbpo.agent import MBPOConfig  # noqa: E402
-from ipk_jax.agents.registry import RealAlgo, offered  # noqa: E402
-from ipk_jax.agents.sac.agent import SACAlgoConfig  # noqa: E402
-from ipk_jax.agents.sac.equations import SACConfig  # noqa: E402
-from ipk_jax.envs.continuum import EnvConfig  # noqa: E402
-from ipk_jax.robot.detection import DetectorConfig  # noqa: E402
-from ipk_jax.robot.driver import DriverConfig  # noqa: E402
-from ipk_jax.robot.safety import SafetyConfig  # noqa: E402
+from ipk_jax.agents.ensemble import EnsembleConfig
+from ipk_jax.agents.ipk.agent import IPKConfig
+from ipk_jax.agents.mbpo.agent import MBPOConfig
+from ipk_jax.agents.registry import RealAlgo, offered
+from ipk_jax.agents.sac.agent import SACAlgoConfig
+from ipk_jax.agents.sac.equations import SACConfig
+from ipk_jax.envs.continuum import EnvConfig
+from ipk_jax.robot.detection import DetectorConfig
+from ipk_jax.robot.driver import DriverConfig
+from ipk_jax.robot.safety import SafetyConfig
 
 SIM = "sim"
 

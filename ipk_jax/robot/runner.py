@@ -43,20 +43,18 @@ from typing import Any, Callable
 import numpy as np
 from flax import struct
 
-from ipk_jax.robot.command import RealCommand  # first: importing the commands sets XLA's flags
-
-from ipk_jax.agents.base import learner_metrics, stack  # noqa: E402
-from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, EnvConfig  # noqa: E402
-from ipk_jax.loops.host import JittedAlgo  # noqa: E402
-from ipk_jax.robot.backends import Backends, open_backends  # noqa: E402
-from ipk_jax.robot.detection import DetectorConfig  # noqa: E402
-from ipk_jax.robot.errors import EncoderOverRange, RobotFault, TargetNotFound  # noqa: E402
-from ipk_jax.robot.learner import Learner, LearnerFailed, LearnerStalled  # noqa: E402
-from ipk_jax.robot.safety import SafetyConfig, clear_watchdog, describe, emergency_stop, return_to_zero  # noqa: E402
-from ipk_jax.resume import resumed_command  # noqa: E402
-from ipk_jax.rundir import CHECKPOINTS, command_run_dir  # noqa: E402
-
-from ipk_jax.exits import INTERRUPTED as EXIT_INTERRUPTED, ROBOT_FAULT as EXIT_FAULT, fail  # noqa: E402
+from ipk_jax.agents.base import learner_metrics, stack
+from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, EnvConfig
+from ipk_jax.loops.host import JittedAlgo
+from ipk_jax.robot.backends import Backends, open_backends
+from ipk_jax.robot.detection import DetectorConfig
+from ipk_jax.robot.errors import EncoderOverRange, RobotFault, TargetNotFound
+from ipk_jax.robot.learner import Learner, LearnerFailed, LearnerStalled
+from ipk_jax.robot.safety import SafetyConfig, clear_watchdog, describe, emergency_stop, return_to_zero
+from ipk_jax.resume import resumed_command
+from ipk_jax.exits import INTERRUPTED as EXIT_INTERRUPTED, ROBOT_FAULT as EXIT_FAULT, fail
+from ipk_jax.robot.command import RealCommand
+from ipk_jax.rundir import CHECKPOINTS, command_run_dir
 
 
 @struct.dataclass
