@@ -9,6 +9,7 @@ program's seconds are XLA's backend compile as JAX reports it (`jax.monitoring`'
 backend_compile_duration, per jitted function name); with the cache warm they are the time to
 load the program from it. `cache_hits` counts the programs loaded rather than compiled.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,8 +44,10 @@ def child(epochs: int, run_dir: str, events_out: str, flags: list[str]) -> None:
     main(["sim", "--train.epochs", str(epochs), "--run.dir", run_dir, "--run.no-progress", *flags])
     wall = time.perf_counter() - t0
     with open(events_out, "w") as f:
-        json.dump({"in_process_s": wall, "compiles": events, "cache_hits": len(hits),
-                   "device": jax.devices()[0].device_kind}, f)
+        json.dump(
+            {"in_process_s": wall, "compiles": events, "cache_hits": len(hits), "device": jax.devices()[0].device_kind},
+            f,
+        )
 
 
 def main():
@@ -68,18 +71,30 @@ def main():
             run_dir, events = os.path.join(tmp, f"run{i}"), os.path.join(tmp, f"events{i}.json")
             env = {**os.environ, "IPK_JAX_CACHE": cache}
             t0 = time.perf_counter()
-            subprocess.run([sys.executable, __file__, "--epochs", str(args.epochs), "--child", run_dir, events, *flags],
-                           env=env, check=True, stdout=subprocess.DEVNULL)
+            subprocess.run(
+                [sys.executable, __file__, "--epochs", str(args.epochs), "--child", run_dir, events, *flags],
+                env=env,
+                check=True,
+                stdout=subprocess.DEVNULL,
+            )
             wall = time.perf_counter() - t0
             row = json.loads(pathlib.Path(events).read_text())
-            row.update(run=i + 1, cache="cold" if i == 0 and args.cache is None else "warm", wall_s=wall,
-                       compile_s=sum(e["seconds"] for e in row["compiles"]), programs=len(row["compiles"]))
+            row.update(
+                run=i + 1,
+                cache="cold" if i == 0 and args.cache is None else "warm",
+                wall_s=wall,
+                compile_s=sum(e["seconds"] for e in row["compiles"]),
+                programs=len(row["compiles"]),
+            )
             rows.append(row)
             meta = {"device": rows[0]["device"], "epochs": args.epochs, "flags": flags, "cpu_count": os.cpu_count()}
             with open(args.out, "w") as f:  # every run as soon as it is measured
                 json.dump({"meta": meta, "rows": rows}, f, indent=2)
-            print(f"run {i + 1} ({row['cache']} cache): {wall:.1f} s wall, {row['programs']} programs, "
-                  f"{row['compile_s']:.1f} s compiling or loading them, {row['cache_hits']} from the cache", flush=True)
+            print(
+                f"run {i + 1} ({row['cache']} cache): {wall:.1f} s wall, {row['programs']} programs, "
+                f"{row['compile_s']:.1f} s compiling or loading them, {row['cache_hits']} from the cache",
+                flush=True,
+            )
             for e in sorted(row["compiles"], key=lambda e: -e["seconds"]):
                 if e["seconds"] >= 0.5:
                     print(f"    {e['seconds']:7.1f} s  {e['program']}")

@@ -18,6 +18,7 @@ model training costs more, and the estimate is a lower bound. With --full every 
 is timed (the programs compiled ahead, so no epoch's time holds a compile) and the whole run's
 measured time, its exploration steps included, is set against the floor: no estimate.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,11 +37,11 @@ import numpy as np  # noqa: E402
 
 from ipk_jax.agents import ensemble  # noqa: E402
 from ipk_jax.agents.ipk.agent import real_part  # noqa: E402
-from ipk_jax.agents.registry import resolve, make_algo  # noqa: E402
+from ipk_jax.agents.registry import make_algo, resolve  # noqa: E402
 from ipk_jax.commands import SimCommand  # noqa: E402
 from ipk_jax.envs import ContinuumEnv  # noqa: E402
-from ipk_jax.rundir import read_prior  # noqa: E402
 from ipk_jax.loops.sim import Trainer  # noqa: E402
+from ipk_jax.rundir import read_prior  # noqa: E402
 
 # the simulator's calibrated prior, as the comparisons use it
 TABLE = read_prior(pathlib.Path(__file__).parents[1] / "experiments" / "results" / "prior.json")
@@ -68,8 +69,9 @@ def main():
         """One epoch's SAC updates (steps x G), nothing else, from `agent`'s buffers."""
         sample, penalty, _ = algo.sac_inputs(agent)
         ready = jax.numpy.bool_(True)
-        return jax.lax.scan(lambda s, k: algo.base.learn(s, sample, k, ready, penalty), agent.sac,
-                            jax.random.split(key, steps))[0]
+        return jax.lax.scan(
+            lambda s, k: algo.base.learn(s, sample, k, ready, penalty), agent.sac, jax.random.split(key, steps)
+        )[0]
 
     def env_alone(env_state):
         """One epoch's env steps alone (zero actions)."""
@@ -107,41 +109,66 @@ def main():
     run_s = learning * epoch_s / steps + cmd.train.epochs * eval_s
     floor_run_s = learning * g / (steps * g / floor_s)
     row = {
-        "updates_per_epoch": steps * g, "updates_in_timed_epoch_mean": float(np.asarray(m["update_steps"])),
-        "epoch_s": epoch_s, "eval_s": eval_s, "updates_alone_s": floor_s,
+        "updates_per_epoch": steps * g,
+        "updates_in_timed_epoch_mean": float(np.asarray(m["update_steps"])),
+        "epoch_s": epoch_s,
+        "eval_s": eval_s,
+        "updates_alone_s": floor_s,
         "updates_per_s_alone": steps * g / floor_s,
         "epoch_plus_eval_vs_floor": (epoch_s + eval_s) / floor_s,
         "epoch_vs_floor": epoch_s / floor_s,
         "full_run_floor_s": floor_run_s,
         "full_run_estimate_s": run_s,
-        "epochs_s": epoch_times, "evals_s": eval_times, "compile_epoch_and_eval_s": compile_s,
-        "env_steps_alone_s": env_s, "one_model_training_s": model_s,
-        "model_epochs_trained": int(fit["epochs_trained"]), "real_rows": int(state.agent.env_buffer.size),
+        "epochs_s": epoch_times,
+        "evals_s": eval_times,
+        "compile_epoch_and_eval_s": compile_s,
+        "env_steps_alone_s": env_s,
+        "one_model_training_s": model_s,
+        "model_epochs_trained": int(fit["epochs_trained"]),
+        "real_rows": int(state.agent.env_buffer.size),
         "model_trainings_per_epoch": steps // algo.mbpo.model_train_freq,
         "updates_alone_first_call_s": floor_first_s,
     }
     if args.full:  # measured, not estimated: every epoch and evaluation of the run
         row["full_run_measured_s"] = sum(epoch_times) + sum(eval_times)
         row["full_run_vs_floor"] = row["full_run_measured_s"] / floor_run_s
-    meta = {"device": jax.devices()[0].device_kind, "platform": platform.platform(), "cpu_count": os.cpu_count(),
-            "jax": jax.__version__, "updates_per_step": g, "steps_per_epoch": steps, "epochs": cmd.train.epochs,
-            "eval_episodes": cmd.train.eval_episodes, "learning_starts": algo.sac_algo.learning_starts}
+    meta = {
+        "device": jax.devices()[0].device_kind,
+        "platform": platform.platform(),
+        "cpu_count": os.cpu_count(),
+        "jax": jax.__version__,
+        "updates_per_step": g,
+        "steps_per_epoch": steps,
+        "epochs": cmd.train.epochs,
+        "eval_episodes": cmd.train.eval_episodes,
+        "learning_starts": algo.sac_algo.learning_starts,
+    }
     with open(args.out, "w") as f:
         json.dump({"meta": meta, "rows": [row]}, f, indent=2)
     print(f"device: {meta['device']}; one learning epoch: {steps} env steps, {steps * g} SAC updates")
-    print(f"  epoch {epoch_s:.1f} s + evaluation {eval_s:.1f} s; its SAC updates alone {floor_s:.1f} s "
-          f"({steps * g / floor_s:.0f} updates/s)")
-    print(f"  timed apart after the epoch: {steps} env steps {env_s:.1f} s; one model training {model_s:.1f} s "
-          f"({row['model_epochs_trained']} epochs on {row['real_rows']} real rows; "
-          f"{row['model_trainings_per_epoch']} trainings an epoch)")
-    print(f"  (epoch + evaluation) / updates alone = {row['epoch_plus_eval_vs_floor']:.2f}x "
-          f"(epoch alone {row['epoch_vs_floor']:.2f}x)")
+    print(
+        f"  epoch {epoch_s:.1f} s + evaluation {eval_s:.1f} s; its SAC updates alone {floor_s:.1f} s "
+        f"({steps * g / floor_s:.0f} updates/s)"
+    )
+    print(
+        f"  timed apart after the epoch: {steps} env steps {env_s:.1f} s; one model training {model_s:.1f} s "
+        f"({row['model_epochs_trained']} epochs on {row['real_rows']} real rows; "
+        f"{row['model_trainings_per_epoch']} trainings an epoch)"
+    )
+    print(
+        f"  (epoch + evaluation) / updates alone = {row['epoch_plus_eval_vs_floor']:.2f}x "
+        f"(epoch alone {row['epoch_vs_floor']:.2f}x)"
+    )
     if not args.full:  # the second epoch's rate: later epochs train the model on more rows
-        print(f"  full default run at the timed epoch's rate (a lower bound), without calibration and compiles: "
-              f"{run_s / 60:.1f} min against a floor of {floor_run_s / 60:.1f} min")
+        print(
+            f"  full default run at the timed epoch's rate (a lower bound), without calibration and compiles: "
+            f"{run_s / 60:.1f} min against a floor of {floor_run_s / 60:.1f} min"
+        )
     else:
-        print(f"  full default run measured, every epoch and evaluation (compiles apart, {compile_s:.0f} s): "
-              f"{row['full_run_measured_s'] / 60:.1f} min = {row['full_run_vs_floor']:.2f}x the floor")
+        print(
+            f"  full default run measured, every epoch and evaluation (compiles apart, {compile_s:.0f} s): "
+            f"{row['full_run_measured_s'] / 60:.1f} min = {row['full_run_vs_floor']:.2f}x the floor"
+        )
     print(f"wrote {args.out}")
 
 

@@ -3,6 +3,7 @@
 One control step = `control_dt` (0.2 s) of simulated time = `substeps` physics steps.
 Usage: python benchmarks/env_sps.py [--batches 1 16 64 256 1024] [--control-steps 10] [--out env_sps.json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -16,7 +17,6 @@ from ipk_jax import compile_cache
 compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import mujoco.rollout  # noqa: E402
 import numpy as np  # noqa: E402
@@ -67,7 +67,12 @@ def bench_mujoco_rollout(config: EnvConfig, batch: int, control_steps: int) -> d
     start = time.perf_counter()
     mujoco.rollout.rollout(m, datas, initial, ctrl)
     elapsed = time.perf_counter() - start
-    return {"backend": f"mujoco.rollout, {threads} threads", "batch": batch, "seconds": elapsed, "control_steps": control_steps}
+    return {
+        "backend": f"mujoco.rollout, {threads} threads",
+        "batch": batch,
+        "seconds": elapsed,
+        "control_steps": control_steps,
+    }
 
 
 def bench_mjx(env: ContinuumEnv, batch: int, control_steps: int) -> dict:
@@ -91,7 +96,13 @@ def bench_mjx(env: ContinuumEnv, batch: int, control_steps: int) -> dict:
     out = compiled(states, actions)
     jax.block_until_ready(out)
     elapsed = time.perf_counter() - start
-    return {"backend": "MJX jit+scan+vmap", "batch": batch, "seconds": elapsed, "control_steps": control_steps, "compile_s": compile_s}
+    return {
+        "backend": "MJX jit+scan+vmap",
+        "batch": batch,
+        "seconds": elapsed,
+        "control_steps": control_steps,
+        "compile_s": compile_s,
+    }
 
 
 def main():
@@ -112,7 +123,9 @@ def main():
         r["control_steps_per_s"] = r["batch"] * r["control_steps"] / r["seconds"]
         r["physics_steps_per_s"] = r["control_steps_per_s"] * config.substeps
     base = rows[0]["physics_steps_per_s"]
-    print(f"\n{'backend':28s} {'batch':>6s} {'control/s':>11s} {'physics/s':>11s} {'vs C 1 thread':>14s} {'compile s':>10s}")
+    print(
+        f"\n{'backend':28s} {'batch':>6s} {'control/s':>11s} {'physics/s':>11s} {'vs C 1 thread':>14s} {'compile s':>10s}"
+    )
     for r in rows:
         comp = f"{r['compile_s']:10.1f}" if "compile_s" in r else f"{'':>10s}"
         print(

@@ -5,6 +5,7 @@
 Uses the default ensemble (7 members, 5 elites, 2x256) on the robot's dims (obs 7, action 4), on
 synthetic data; one training call is timed after a compile call on the same shapes.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -19,7 +20,7 @@ compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from ipk_jax.agents import ensemble
+from ipk_jax.agents import ensemble  # noqa: E402
 from ipk_jax.agents.mbpo import model_rollout  # noqa: E402
 
 
@@ -51,7 +52,9 @@ def main():
     samples = steps * config.batch_size * config.members
 
     policy = lambda o, k: jax.random.uniform(k, (o.shape[0], action_size), minval=-1, maxval=1)
-    roll = jax.jit(lambda s, k: model_rollout.rollout(config, s, policy, obs[: args.rollout_batch], k, length=args.length))
+    roll = jax.jit(
+        lambda s, k: model_rollout.rollout(config, s, policy, obs[: args.rollout_batch], k, length=args.length)
+    )
     jax.block_until_ready(roll(state, jax.random.key(4)))  # compile
     t0 = time.perf_counter()
     jax.block_until_ready(roll(state, jax.random.key(5)))
@@ -60,15 +63,19 @@ def main():
 
     result = {
         "device": jax.devices()[0].device_kind,
-        "train_seconds": train_s, "train_gradient_steps": steps,
+        "train_seconds": train_s,
+        "train_gradient_steps": steps,
         "train_samples_per_s": samples / train_s,
-        "rollout_seconds": roll_s, "rollout_transitions_per_s": transitions / roll_s,
+        "rollout_seconds": roll_s,
+        "rollout_transitions_per_s": transitions / roll_s,
         "args": vars(args),
     }
-    print(f"device {result['device']}: ensemble training {result['train_samples_per_s']:,.0f} samples/s "
-          f"({steps} steps x {config.batch_size} rows x {config.members} members in {train_s:.2f} s); "
-          f"model rollouts {result['rollout_transitions_per_s']:,.0f} transitions/s "
-          f"({transitions} in {roll_s:.2f} s)")
+    print(
+        f"device {result['device']}: ensemble training {result['train_samples_per_s']:,.0f} samples/s "
+        f"({steps} steps x {config.batch_size} rows x {config.members} members in {train_s:.2f} s); "
+        f"model rollouts {result['rollout_transitions_per_s']:,.0f} transitions/s "
+        f"({transitions} in {roll_s:.2f} s)"
+    )
     with open(args.out, "w") as f:
         json.dump(result, f, indent=2)
     print(f"wrote {args.out}")

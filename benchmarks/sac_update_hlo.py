@@ -5,6 +5,7 @@ kernel launch; on the CPU the count is a proxy for that.
 
   python benchmarks/sac_update_hlo.py [--layer-norm] [--out sac_update_hlo.json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,11 +40,14 @@ def count(sac: sac_lib.SAC, batch_size: int) -> dict:
     obs, act = jnp.zeros((batch_size, sac.obs_size)), jnp.zeros((batch_size, sac.action_size))
     batch = Transition(obs, act, jnp.zeros(batch_size), obs, jnp.zeros(batch_size))
     text = jax.jit(lambda s, k: sac_lib.update(sac, s, batch, k)).lower(state, jax.random.key(1)).compile().as_text()
-    entry = text[text.index("ENTRY"):]
-    entry = entry[:entry.index("\n}\n")]
-    kinds = collections.Counter(m.group(1) for line in entry.split("\n")[1:]
-                                if (m := re.search(r"= \S+ ([\w-]+)\(", line)))
-    ops = {k: n for k, n in kinds.items() if k not in ("parameter", "constant", "get-tuple-element", "tuple", "bitcast")}
+    entry = text[text.index("ENTRY") :]
+    entry = entry[: entry.index("\n}\n")]
+    kinds = collections.Counter(
+        m.group(1) for line in entry.split("\n")[1:] if (m := re.search(r"= \S+ ([\w-]+)\(", line))
+    )
+    ops = {
+        k: n for k, n in kinds.items() if k not in ("parameter", "constant", "get-tuple-element", "tuple", "bitcast")
+    }
     return {"ops": sum(ops.values()), "by_kind": dict(kinds.most_common())}
 
 
@@ -53,8 +57,10 @@ def main():
     p.add_argument("--out", default="sac_update_hlo.json")
     args = p.parse_args()
     config = sac_lib.SACConfig(critic_layer_norm=args.layer_norm)
-    rows = {"flattened_adam": count(sac_lib.SAC(config, 7, 4), config.batch_size),
-            "per_array_adam": count(PerArrayAdam(config, 7, 4), config.batch_size)}
+    rows = {
+        "flattened_adam": count(sac_lib.SAC(config, 7, 4), config.batch_size),
+        "per_array_adam": count(PerArrayAdam(config, 7, 4), config.batch_size),
+    }
     meta = {"device": jax.devices()[0].device_kind, "jax": jax.__version__, "layer_norm": args.layer_norm}
     with open(args.out, "w") as f:
         json.dump({"meta": meta, "rows": rows}, f, indent=2)

@@ -52,6 +52,7 @@ Usage: python benchmarks/sac_updates.py [--num-updates 20] [--buffer-size 100000
        [--repeats 7] [--sample-seconds 1.0] [--only ours sbx sb3] [--xla-default-flags]
        [--out sac_updates.json]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -106,9 +107,17 @@ def random_transitions(n: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 def make_bench_sac():
     return sac_lib.SAC(
-        SACConfig(actor_lr=LR, critic_lr=LR, alpha_lr=LR, hidden=HIDDEN, activation="relu",
-                  batch_size=BATCH, target_entropy=-float(ACTION_DIM)),
-        OBS_DIM, ACTION_DIM,
+        SACConfig(
+            actor_lr=LR,
+            critic_lr=LR,
+            alpha_lr=LR,
+            hidden=HIDDEN,
+            activation="relu",
+            batch_size=BATCH,
+            target_entropy=-float(ACTION_DIM),
+        ),
+        OBS_DIM,
+        ACTION_DIM,
     )
 
 
@@ -153,8 +162,13 @@ def xla_update_flops(sac, data) -> float:
 def setup_dots(dots, num_updates: int):
     """The update's dot_generals alone, each on its own operands (so none is merged away)."""
     rng = np.random.default_rng(0)
-    operands = [(jnp.asarray(rng.standard_normal(lhs, dtype=np.float32)),
-                 jnp.asarray(rng.standard_normal(rhs, dtype=np.float32))) for lhs, rhs, _ in dots]
+    operands = [
+        (
+            jnp.asarray(rng.standard_normal(lhs, dtype=np.float32)),
+            jnp.asarray(rng.standard_normal(rhs, dtype=np.float32)),
+        )
+        for lhs, rhs, _ in dots
+    ]
     dims = [d for _, _, d in dots]
 
     @jax.jit
@@ -197,18 +211,20 @@ def setup_ours(data: dict[str, np.ndarray], num_updates: int | None):
     buf = jax.jit(replay.insert)(buf, rows)
 
     if num_updates is None:
+
         def step(state, buf, key):
             key, sample_key, update_key = jax.random.split(key, 3)
             state, metrics = sac_lib.update(sac, state, replay.sample(buf, sample_key, BATCH), update_key)
             return state, metrics, key
+
         per_call = 1
     else:
+
         def step(state, buf, key):
             key, sub = jax.random.split(key)
-            state, metrics = sac_lib.update_many(
-                sac, state, lambda k: replay.sample(buf, k, BATCH), sub, num_updates
-            )
+            state, metrics = sac_lib.update_many(sac, state, lambda k: replay.sample(buf, k, BATCH), sub, num_updates)
             return state, metrics, key
+
         per_call = num_updates
 
     step = jax.jit(step, donate_argnums=0)
@@ -269,6 +285,7 @@ def _sb3_style_run(model, num_updates: int):
         for _ in range(n):
             model.train(gradient_steps=num_updates, batch_size=BATCH)
         # sbx: train() ends with .item() on its losses, so its jitted work is done here.
+
     return run
 
 
@@ -277,13 +294,23 @@ def setup_sbx(data: dict[str, np.ndarray], num_updates: int):
     from stable_baselines3.common.logger import Logger
 
     model = sbx.SAC(
-        "MlpPolicy", _gym_env(), learning_rate=LR, buffer_size=len(data["obs"]),
-        learning_starts=0, batch_size=BATCH, tau=0.005, gamma=0.99, ent_coef="auto",
-        policy_kwargs={"net_arch": list(HIDDEN)}, seed=0, verbose=0,
+        "MlpPolicy",
+        _gym_env(),
+        learning_rate=LR,
+        buffer_size=len(data["obs"]),
+        learning_starts=0,
+        batch_size=BATCH,
+        tau=0.005,
+        gamma=0.99,
+        ent_coef="auto",
+        policy_kwargs={"net_arch": list(HIDDEN)},
+        seed=0,
+        verbose=0,
     )
     _fill_sb3_buffer(model.replay_buffer, data)
     model.set_logger(Logger(None, []))
     import importlib.metadata as md
+
     return _sb3_style_run(model, num_updates), num_updates, {"sbx_version": md.version("sbx-rl")}
 
 
@@ -301,9 +328,19 @@ def setup_sb3(data: dict[str, np.ndarray], num_updates: int, threads: int | None
     n_threads = _TORCH_DEFAULT_THREADS[0] if threads is None else threads
     torch.set_num_threads(n_threads)
     model = sb3.SAC(
-        "MlpPolicy", _gym_env(), learning_rate=LR, buffer_size=len(data["obs"]),
-        learning_starts=0, batch_size=BATCH, tau=0.005, gamma=0.99, ent_coef="auto",
-        policy_kwargs={"net_arch": list(HIDDEN)}, seed=0, verbose=0, device="cpu",
+        "MlpPolicy",
+        _gym_env(),
+        learning_rate=LR,
+        buffer_size=len(data["obs"]),
+        learning_starts=0,
+        batch_size=BATCH,
+        tau=0.005,
+        gamma=0.99,
+        ent_coef="auto",
+        policy_kwargs={"net_arch": list(HIDDEN)},
+        seed=0,
+        verbose=0,
+        device="cpu",
     )
     _fill_sb3_buffer(model.replay_buffer, data)
     model.set_logger(Logger(None, []))
@@ -337,12 +374,19 @@ def main(argv=None) -> int:
     p.add_argument("--buffer-size", type=int, default=100_000)
     p.add_argument("--repeats", type=int, default=7, help="timing samples per contender")
     p.add_argument("--sample-seconds", type=float, default=1.0, help="target length of one sample")
-    p.add_argument("--max-seconds", type=float, default=420.0,
-                   help="stop starting new timing rounds past this wall time (keeps the run bounded)")
+    p.add_argument(
+        "--max-seconds",
+        type=float,
+        default=420.0,
+        help="stop starting new timing rounds past this wall time (keeps the run bounded)",
+    )
     p.add_argument("--warmup-calls", type=int, default=3, help="untimed calls after the first")
     p.add_argument("--only", nargs="*", choices=["ours", "sbx", "sb3"], default=None)
-    p.add_argument("--xla-default-flags", action="store_true",
-                   help="keep XLA's own CPU flags instead of the project's (read before jax starts)")
+    p.add_argument(
+        "--xla-default-flags",
+        action="store_true",
+        help="keep XLA's own CPU flags instead of the project's (read before jax starts)",
+    )
     p.add_argument("--out", default="sac_updates.json")
     args = p.parse_args(argv)
     G = args.num_updates
@@ -353,10 +397,16 @@ def main(argv=None) -> int:
     flops = {}
     if "ours" in wanted:
         dots = update_dots(make_bench_sac(), data)
-        flops = {"xla_flops_per_update": xla_update_flops(make_bench_sac(), data),
-                 "dot_flops_per_update": dot_flops(dots), "dots_per_update": len(dots)}
-        print(f"[flops] one update: {flops['xla_flops_per_update'] / 1e6:.1f} MFLOP (XLA cost analysis), "
-              f"{flops['dot_flops_per_update'] / 1e6:.1f} MFLOP in its {len(dots)} dot_generals", flush=True)
+        flops = {
+            "xla_flops_per_update": xla_update_flops(make_bench_sac(), data),
+            "dot_flops_per_update": dot_flops(dots),
+            "dots_per_update": len(dots),
+        }
+        print(
+            f"[flops] one update: {flops['xla_flops_per_update'] / 1e6:.1f} MFLOP (XLA cost analysis), "
+            f"{flops['dot_flops_per_update'] / 1e6:.1f} MFLOP in its {len(dots)} dot_generals",
+            flush=True,
+        )
     dots_name, square_name = "jnp.dot, one update's shapes", f"jnp.dot {SQUARE}x{SQUARE}x{SQUARE}"
     contenders = [
         ("ours", f"ours update_many G={G}", lambda: setup_ours(data, G)),
@@ -383,8 +433,7 @@ def main(argv=None) -> int:
             n_calls = max(1, math.ceil(args.sample_seconds / per_call_s))
             res.update(info, updates_per_call=per_call, calls_per_sample=n_calls)
             live.append((name, run, n_calls))
-            print(f"[setup] {name}: first call {res['first_call_s']:.2f} s, "
-                  f"{n_calls} calls/sample", flush=True)
+            print(f"[setup] {name}: first call {res['first_call_s']:.2f} s, {n_calls} calls/sample", flush=True)
         except Skipped as e:
             res["status"] = str(e)
             print(f"[setup] {name}: {e}", flush=True)
@@ -429,8 +478,10 @@ def main(argv=None) -> int:
     fmt = lambda x, f: "n/a" if x is None else format(x, f)  # noqa: E731
     print()
     rounds = min((len(s) for s in samples.values()), default=0)
-    print(f"SAC updates/s: batch {BATCH}, {len(HIDDEN)}x{HIDDEN[0]} ReLU, obs {OBS_DIM}, "
-          f"act {ACTION_DIM}, buffer {args.buffer_size}, median of {rounds} interleaved rounds")
+    print(
+        f"SAC updates/s: batch {BATCH}, {len(HIDDEN)}x{HIDDEN[0]} ReLU, obs {OBS_DIM}, "
+        f"act {ACTION_DIM}, buffer {args.buffer_size}, median of {rounds} interleaved rounds"
+    )
     header = f"{'contender':<34} {'updates/s':>10} {'min..max':>17} {'vs SB3':>7} {'vs ours':>8} {'1st call s':>10}"
     print(header)
     print("-" * len(header))
@@ -439,32 +490,53 @@ def main(argv=None) -> int:
             print(f"{name:<34} {res['status']}")
             continue
         s = res["samples_updates_per_s"]
-        print(f"{name:<34} {res['updates_per_s']:>10.0f} {f'{min(s):.0f}..{max(s):.0f}':>17} "
-              f"{fmt(res['ratio_vs_sb3'], '.2f'):>7} {fmt(res['ratio_vs_ours'], '.2f'):>8} "
-              f"{res['first_call_s']:>10.2f}")
+        print(
+            f"{name:<34} {res['updates_per_s']:>10.0f} {f'{min(s):.0f}..{max(s):.0f}':>17} "
+            f"{fmt(res['ratio_vs_sb3'], '.2f'):>7} {fmt(res['ratio_vs_ours'], '.2f'):>8} "
+            f"{res['first_call_s']:>10.2f}"
+        )
     if flops:
-        print(f"\nroofline: matmul GFLOP/s ({flops['dot_flops_per_update'] / 1e6:.1f} MFLOP per update x updates/s; "
-              f"the square dot: 2 n^3 per call), as a share of the update's dots alone and of the square dot")
+        print(
+            f"\nroofline: matmul GFLOP/s ({flops['dot_flops_per_update'] / 1e6:.1f} MFLOP per update x updates/s; "
+            f"the square dot: 2 n^3 per call), as a share of the update's dots alone and of the square dot"
+        )
         for name, res in results.items():
             if "gflop_per_s" in res:
-                print(f"{name:<34} {res['gflop_per_s']:>7.1f} GFLOP/s  {fmt(res['of_dot_roofline'], '.0%'):>5} of "
-                      f"the update's dots  {fmt(res['of_square_dot'], '.0%'):>5} of the square dot")
+                print(
+                    f"{name:<34} {res['gflop_per_s']:>7.1f} GFLOP/s  {fmt(res['of_dot_roofline'], '.0%'):>5} of "
+                    f"the update's dots  {fmt(res['of_square_dot'], '.0%'):>5} of the square dot"
+                )
     sb3_res = results.get(sb3_name, {})
     if "torch_num_threads" in sb3_res:
-        print(f"SB3 row: torch.get_num_threads() = {sb3_res['torch_num_threads']} (torch's default, "
-              "not set); ratios 'vs SB3' are against that row")
+        print(
+            f"SB3 row: torch.get_num_threads() = {sb3_res['torch_num_threads']} (torch's default, "
+            "not set); ratios 'vs SB3' are against that row"
+        )
 
     out = {
-        "config": {"obs_dim": OBS_DIM, "action_dim": ACTION_DIM, "batch_size": BATCH,
-                   "hidden": list(HIDDEN), "activation": "relu", "lr": LR,
-                   "num_updates_per_call": G, "buffer_size": args.buffer_size,
-                   "repeats": args.repeats, "rounds_done": rounds,
-                   "sample_seconds": args.sample_seconds, **flops},
-        "machine": {"platform": platform.platform(), "python": sys.version.split()[0],
-                    "cpu_count": os.cpu_count(), "jax": jax.__version__,
-                    "jax_backend": jax.default_backend(),
-                    "xla_flags": os.environ.get("XLA_FLAGS", ""),
-                    "persistent_compile_cache": jax.config.jax_compilation_cache_dir},
+        "config": {
+            "obs_dim": OBS_DIM,
+            "action_dim": ACTION_DIM,
+            "batch_size": BATCH,
+            "hidden": list(HIDDEN),
+            "activation": "relu",
+            "lr": LR,
+            "num_updates_per_call": G,
+            "buffer_size": args.buffer_size,
+            "repeats": args.repeats,
+            "rounds_done": rounds,
+            "sample_seconds": args.sample_seconds,
+            **flops,
+        },
+        "machine": {
+            "platform": platform.platform(),
+            "python": sys.version.split()[0],
+            "cpu_count": os.cpu_count(),
+            "jax": jax.__version__,
+            "jax_backend": jax.default_backend(),
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "persistent_compile_cache": jax.config.jax_compilation_cache_dir,
+        },
         "results": results,
     }
     with open(args.out, "w") as f:

@@ -15,6 +15,7 @@ DIR), and gets the device's busy fraction (the union of its ops' spans over that
 time) and its top ops by total time, printed too: what a sweep spends its time on, and how much
 of the epoch the device sits idle waiting on the host.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -33,17 +34,17 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
 from ipk_jax.agents.base import Knobs  # noqa: E402
+from ipk_jax.agents.ensemble import EnsembleConfig  # noqa: E402
 from ipk_jax.agents.ipk.equations import ZetaParams  # noqa: E402
-from ipk_jax.agents.registry import make_algo  # noqa: E402
 from ipk_jax.agents.mbpo.agent import MBPOConfig  # noqa: E402
+from ipk_jax.agents.registry import make_algo  # noqa: E402
 from ipk_jax.agents.sac.agent import SACAlgoConfig  # noqa: E402
-from ipk_jax.envs import ContinuumEnv  # noqa: E402
-from ipk_jax.rundir import read_prior  # noqa: E402
 from ipk_jax.commands import SimCommand  # noqa: E402
-from ipk_jax.sweep import layout_for, sweep_programs  # noqa: E402
+from ipk_jax.envs import ContinuumEnv  # noqa: E402
 from ipk_jax.loops.sim import TrainConfig, Trainer  # noqa: E402
+from ipk_jax.rundir import read_prior  # noqa: E402
+from ipk_jax.sweep import layout_for, sweep_programs  # noqa: E402
 
 # the simulator's calibrated prior, as the comparisons use it
 TABLE = read_prior(pathlib.Path(__file__).parents[1] / "experiments" / "results" / "prior.json")
@@ -53,8 +54,12 @@ def make_trainer(args) -> Trainer:
     """IPK-MBPO through the one factory, as `train sim` builds it, at the benchmark's sizes."""
     cmd = SimCommand(
         algo="ipk",
-        sac_algo=SACAlgoConfig(replay_capacity=100_000, initial_exploration=args.explore,
-                               learning_starts=args.explore, updates_per_step=args.updates),
+        sac_algo=SACAlgoConfig(
+            replay_capacity=100_000,
+            initial_exploration=args.explore,
+            learning_starts=args.explore,
+            updates_per_step=args.updates,
+        ),
         ensemble=EnsembleConfig(max_epochs=args.model_epochs),
         mbpo=MBPOConfig(model_train_freq=args.model_freq, rollout_batch=args.rollout_batch),
         train=TrainConfig(steps_per_epoch=args.steps, num_envs=1, eval_episodes=0),
@@ -72,8 +77,11 @@ def time_epochs(init, epoch, args_init, trace_dir: pathlib.Path | None = None, u
     t0 = time.perf_counter()
     state, m = epoch(state)
     jax.block_until_ready(m)
-    row = {"first_epoch_s": first, "timed_epoch_s": time.perf_counter() - t0,
-           "updates_in_timed_epoch": float(np.mean(np.asarray(m["update_steps"])))}
+    row = {
+        "first_epoch_s": first,
+        "timed_epoch_s": time.perf_counter() - t0,
+        "updates_in_timed_epoch": float(np.mean(np.asarray(m["update_steps"]))),
+    }
     if trace_dir is not None:  # one more epoch, traced (the profiler's overhead stays out of the timing)
         jax.profiler.start_trace(trace_dir)
         t0 = time.perf_counter()
@@ -110,9 +118,12 @@ def trace_summary(trace_dir: pathlib.Path, wall_s: float, top: int = 12) -> dict
     for start, stop in sorted(spans):
         busy += max(0.0, stop - max(start, end))
         end = max(end, stop)
-    return {"trace": str(path), "device_busy_fraction": busy * 1e-9 / wall_s if device else None,
-            "kernels": sum(calls.values()),
-            "top_ops": [{"op": n, "seconds": s, "calls": calls[n]} for n, s in totals.most_common(top)]}
+    return {
+        "trace": str(path),
+        "device_busy_fraction": busy * 1e-9 / wall_s if device else None,
+        "kernels": sum(calls.values()),
+        "top_ops": [{"op": n, "seconds": s, "calls": calls[n]} for n, s in totals.most_common(top)],
+    }
 
 
 def main():
@@ -124,11 +135,19 @@ def main():
     p.add_argument("--rollout-batch", type=int, default=2000)
     p.add_argument("--model-epochs", type=int, default=20)
     p.add_argument("--model-freq", type=int, default=250, help="env steps between model trainings")
-    p.add_argument("--chunk", type=int, default=0,
-                   help="configurations per vmapped chunk (0: all on a GPU, the inline-Cholesky limit on the CPU)")
+    p.add_argument(
+        "--chunk",
+        type=int,
+        default=0,
+        help="configurations per vmapped chunk (0: all on a GPU, the inline-Cholesky limit on the CPU)",
+    )
     p.add_argument("--out", default="train_sps.json")
-    p.add_argument("--profile", type=pathlib.Path, default=None,
-                   help="trace each row's timed epoch into this folder and summarise its top ops")
+    p.add_argument(
+        "--profile",
+        type=pathlib.Path,
+        default=None,
+        help="trace each row's timed epoch into this folder and summarise its top ops",
+    )
     args = p.parse_args()
     if args.model_freq < 1 or args.steps % args.model_freq:  # else the timed epoch may train no model
         p.error(f"--model-freq must be a divisor of --steps ({args.steps}), got {args.model_freq}")
@@ -138,8 +157,13 @@ def main():
     trainer = make_trainer(args)
     devices = jax.local_devices()
     device = devices[0].device_kind
-    meta = {"device": device, "devices": len(devices), "platform": platform.platform(), "jax": jax.__version__,
-            "args": vars(args)}
+    meta = {
+        "device": device,
+        "devices": len(devices),
+        "platform": platform.platform(),
+        "jax": jax.__version__,
+        "args": vars(args),
+    }
     rows = []
 
     def record(row):
@@ -147,9 +171,11 @@ def main():
         if rows:
             row["cost_vs_one"] = row["timed_epoch_s"] / rows[0]["timed_epoch_s"]
         rows.append(row)
-        print(f"{row['configs']} configuration(s): epoch {row['timed_epoch_s']:.2f} s, first epoch (compile) "
-              f"{row['first_epoch_s']:.1f} s" + (f", {row['cost_vs_one']:.2f}x one run" if len(rows) > 1 else ""),
-              flush=True)
+        print(
+            f"{row['configs']} configuration(s): epoch {row['timed_epoch_s']:.2f} s, first epoch (compile) "
+            f"{row['first_epoch_s']:.1f} s" + (f", {row['cost_vs_one']:.2f}x one run" if len(rows) > 1 else ""),
+            flush=True,
+        )
         if "top_ops" in row:
             busy = row["device_busy_fraction"]
             print(f"  device busy {busy:.0%} of the epoch" if busy is not None else "  (no device lanes in the trace)")
@@ -160,26 +186,46 @@ def main():
 
     base = ZetaParams.from_config(trainer.algo.config.zeta, trainer.algo.config.kl_mode)
     trace = (lambda name: args.profile / name) if args.profile else (lambda name: None)
-    record(dict(time_epochs(jax.jit(trainer.init), jax.jit(trainer.epoch), (jax.random.key(0),), trace("x1"), args.updates), configs=1))
+    record(
+        dict(
+            time_epochs(jax.jit(trainer.init), jax.jit(trainer.epoch), (jax.random.key(0),), trace("x1"), args.updates),
+            configs=1,
+        )
+    )
     nv, num_envs = trainer.env.mjx_model.nv, trainer.config.num_envs
     for n in args.sweep:
         layout = layout_for(n, devices, args.chunk, nv, num_envs)
         init, epoch, sharding = sweep_programs(trainer, layout, devices)
         keys = jax.random.split(jax.random.key(1), layout.rows)
-        params = Knobs(zeta=jax.tree.map(lambda x: jnp.full((layout.rows,), x), base).replace(
-            d0=jnp.linspace(-3.0, -1.0, layout.rows)))
+        params = Knobs(
+            zeta=jax.tree.map(lambda x: jnp.full((layout.rows,), x), base).replace(
+                d0=jnp.linspace(-3.0, -1.0, layout.rows)
+            )
+        )
         print(f"sweep of {n}: {layout.chunks} chunk(s) of {layout.width} ({layout.rows - n} padding)", flush=True)
         args_init = jax.device_put(layout.grid((keys, params)), sharding)
-        record(dict(time_epochs(init, epoch, args_init, trace(f"x{n}"), args.updates), configs=n, chunks=layout.chunks,
-                    width=layout.width))
+        record(
+            dict(
+                time_epochs(init, epoch, args_init, trace(f"x{n}"), args.updates),
+                configs=n,
+                chunks=layout.chunks,
+                width=layout.width,
+            )
+        )
 
-    print(f"\ndevice: {device} x{len(devices)}   epoch: {args.steps} env steps, G={args.updates}, "
-          f"model training every {args.model_freq} steps")
-    print(f"{'configs':>8s} {'epoch s':>9s} {'env steps/s (all configs)':>26s} {'vs one run':>11s} "
-          f"{'first epoch s (compile)':>24s}")
+    print(
+        f"\ndevice: {device} x{len(devices)}   epoch: {args.steps} env steps, G={args.updates}, "
+        f"model training every {args.model_freq} steps"
+    )
+    print(
+        f"{'configs':>8s} {'epoch s':>9s} {'env steps/s (all configs)':>26s} {'vs one run':>11s} "
+        f"{'first epoch s (compile)':>24s}"
+    )
     for r in rows:
-        print(f"{r['configs']:8d} {r['timed_epoch_s']:9.2f} {r['env_steps_per_s']:26.1f} "
-              f"{r.get('cost_vs_one', 1.0):10.2f}x {r['first_epoch_s']:24.1f}")
+        print(
+            f"{r['configs']:8d} {r['timed_epoch_s']:9.2f} {r['env_steps_per_s']:26.1f} "
+            f"{r.get('cost_vs_one', 1.0):10.2f}x {r['first_epoch_s']:24.1f}"
+        )
     print(f"wrote {args.out}")
 
 

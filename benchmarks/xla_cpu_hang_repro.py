@@ -46,6 +46,7 @@ Issue text for jax-ml/jax (not filed from here):
 
   [the script below]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -67,10 +68,12 @@ def main(argv=None) -> int:
     p.add_argument("--feed", type=int, default=100_000, help="elements of the kernel feeding each factorisation")
     p.add_argument("--stall-s", type=float, default=30.0, help="no progress for this long = hung")
     args = p.parse_args(argv)
-    cost = args.batch * (args.n ** 3 // 3)
-    print(f"jax {jax.__version__}, {len(os.sched_getaffinity(0))} CPUs; {args.branches} x batch {args.batch} "
-          f"of {args.n}x{args.n}: batch * floor(n^3/3) = {cost:,} ({'>=' if cost >= 200_000 else '<'} 200,000)",
-          flush=True)
+    cost = args.batch * (args.n**3 // 3)
+    print(
+        f"jax {jax.__version__}, {len(os.sched_getaffinity(0))} CPUs; {args.branches} x batch {args.batch} "
+        f"of {args.n}x{args.n}: batch * floor(n^3/3) = {cost:,} ({'>=' if cost >= 200_000 else '<'} 200,000)",
+        flush=True,
+    )
 
     a = jax.random.normal(jax.random.key(0), (args.branches, args.batch, args.n, args.n))
     spd = list(a @ jnp.swapaxes(a, -1, -2) + args.n * jnp.eye(args.n))

@@ -8,6 +8,7 @@ Reads <ours>/<mode>/sac/seed*.csv (experiments/compare.py) and <standard>/<mode>
 training return against env steps: every seed's raw curve, mean and bootstrap 95% band) and <standard>/against.md (the
 per-epoch means over the epochs both have).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -15,8 +16,7 @@ import pathlib
 
 import numpy as np
 
-from ipk_jax.plot import LABELS, figure
-from ipk_jax.plot import mean_spread
+from ipk_jax.plot import LABELS, figure, mean_spread
 from ipk_jax.records import atomic_write_text
 
 MODES = {"tracking": "Mode I", "distance": "Mode II"}
@@ -29,17 +29,28 @@ def main():
     args = p.parse_args()
     lines = []
     for mode, label in MODES.items():
-        runs = {"ipk-jax sac": sorted((args.ours / mode / "sac").glob("seed*.csv")),
-                "SB3 SAC": sorted((args.standard / mode).glob("seed*.csv"))}
+        runs = {
+            "ipk-jax sac": sorted((args.ours / mode / "sac").glob("seed*.csv")),
+            "SB3 SAC": sorted((args.standard / mode).glob("seed*.csv")),
+        }
         if not all(runs.values()):
             continue
         for y in ("eval_return", "train_return"):
-            figure([(name, paths, y) for name, paths in runs.items()], args.standard / f"against_{mode}_{y}",
-                   LABELS[y], title=f"ipk-jax SAC vs Stable-Baselines3 SAC ({label})", raw=True)
+            figure(
+                [(name, paths, y) for name, paths in runs.items()],
+                args.standard / f"against_{mode}_{y}",
+                LABELS[y],
+                title=f"ipk-jax SAC vs Stable-Baselines3 SAC ({label})",
+                raw=True,
+            )
             stats = {name: mean_spread(paths, "epoch", y) for name, paths in runs.items()}
             epochs = sorted(set(stats["ipk-jax sac"]["x"]) & set(stats["SB3 SAC"]["x"]))
-            lines += [f"{label}, {y}, mean over seeds (min to max):", "", "| epoch | " +
-                      " | ".join(f"{n} (n={s['n']})" for n, s in stats.items()) + " |", "|---:|---:|---:|"]
+            lines += [
+                f"{label}, {y}, mean over seeds (min to max):",
+                "",
+                "| epoch | " + " | ".join(f"{n} (n={s['n']})" for n, s in stats.items()) + " |",
+                "|---:|---:|---:|",
+            ]
             for e in epochs:
                 cells = []
                 for s in stats.values():

@@ -23,10 +23,10 @@ Writes <out>/<variant>/seed<k>.csv per run and, from all CSVs in <out>, PDF and 
 evaluation; IPK-MBPO's actor alone beside it), eval_actor_return, task_length (evaluation),
 train_return, kl (with −D0) and zeta (IPK variants), q_vs_mc, mc_return, and return_table.md.
 """
+
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import pathlib
@@ -39,17 +39,17 @@ compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ipk_jax.commands import SimCommand  # noqa: E402
-from ipk_jax.family import with_overrides  # noqa: E402
-from ipk_jax.loops.pilco import SimPilco, per_epoch  # noqa: E402
 from ipk_jax.agents.registry import make_algo  # noqa: E402
+from ipk_jax.commands import SimCommand  # noqa: E402
 from ipk_jax.envs import ContinuumEnv, EnvConfig  # noqa: E402
+from ipk_jax.family import with_overrides  # noqa: E402
 from ipk_jax.loops.epochs import host_scalars  # noqa: E402
 from ipk_jax.loops.host import calibration_fns  # noqa: E402
+from ipk_jax.loops.pilco import SimPilco, per_epoch  # noqa: E402
 from ipk_jax.loops.sim import TrainConfig, Trainer  # noqa: E402
-from ipk_jax.priors import calibrate  # noqa: E402
 from ipk_jax.metrics_log import MetricsLogger  # noqa: E402
 from ipk_jax.plot import mean_spread  # noqa: E402
+from ipk_jax.priors import calibrate  # noqa: E402
 from ipk_jax.records import atomic_write_text, rows_to_csv, to_jsonable  # noqa: E402
 from ipk_jax.rundir import read_prior  # noqa: E402
 
@@ -66,16 +66,51 @@ VARIANTS = {
     # and real ratio 0.5; long_comparison's and settings_probe's `mbpo*` runs used them.
     "mbpo_k20_rr005": ("mbpo", {"mbpo.rollout_length": 20, "mbpo.real_ratio": 0.05}),
     "mbpo_ln": ("mbpo", {"sac.critic_layer_norm": True, "mbpo.rollout_length": 20, "mbpo.real_ratio": 0.05}),
-    "mbpo_g5_ln": ("mbpo", {"sac_algo.updates_per_step": 5, "sac.critic_layer_norm": True,
-                            "mbpo.rollout_length": 20, "mbpo.real_ratio": 0.05}),
-    "mbpo_g20": ("mbpo", {"sac_algo.updates_per_step": 20, "sac.critic_layer_norm": False,
-                          "mbpo.rollout_length": 20, "mbpo.real_ratio": 0.05}),
-    "mbpo_g5_ln_k5": ("mbpo", {"sac_algo.updates_per_step": 5, "sac.critic_layer_norm": True,
-                               "mbpo.rollout_length": 5, "mbpo.real_ratio": 0.05}),
-    "mbpo_g5_ln_k1": ("mbpo", {"sac_algo.updates_per_step": 5, "sac.critic_layer_norm": True,
-                               "mbpo.rollout_length": 1, "mbpo.real_ratio": 0.05}),
-    "mbpo_g5_ln_k5_rr05": ("mbpo", {"sac_algo.updates_per_step": 5, "sac.critic_layer_norm": True,
-                                    "mbpo.rollout_length": 5, "mbpo.real_ratio": 0.5}),
+    "mbpo_g5_ln": (
+        "mbpo",
+        {
+            "sac_algo.updates_per_step": 5,
+            "sac.critic_layer_norm": True,
+            "mbpo.rollout_length": 20,
+            "mbpo.real_ratio": 0.05,
+        },
+    ),
+    "mbpo_g20": (
+        "mbpo",
+        {
+            "sac_algo.updates_per_step": 20,
+            "sac.critic_layer_norm": False,
+            "mbpo.rollout_length": 20,
+            "mbpo.real_ratio": 0.05,
+        },
+    ),
+    "mbpo_g5_ln_k5": (
+        "mbpo",
+        {
+            "sac_algo.updates_per_step": 5,
+            "sac.critic_layer_norm": True,
+            "mbpo.rollout_length": 5,
+            "mbpo.real_ratio": 0.05,
+        },
+    ),
+    "mbpo_g5_ln_k1": (
+        "mbpo",
+        {
+            "sac_algo.updates_per_step": 5,
+            "sac.critic_layer_norm": True,
+            "mbpo.rollout_length": 1,
+            "mbpo.real_ratio": 0.05,
+        },
+    ),
+    "mbpo_g5_ln_k5_rr05": (
+        "mbpo",
+        {
+            "sac_algo.updates_per_step": 5,
+            "sac.critic_layer_norm": True,
+            "mbpo.rollout_length": 5,
+            "mbpo.real_ratio": 0.5,
+        },
+    ),
     "mbpo_g1_k5": ("mbpo", {"sac_algo.updates_per_step": 1, "mbpo.rollout_length": 5, "mbpo.real_ratio": 0.05}),
     "ipk_ln": ("ipk", {"sac.critic_layer_norm": True}),
     "ipk_g5_ln": ("ipk", {"sac_algo.updates_per_step": 5, "sac.critic_layer_norm": True}),
@@ -90,8 +125,11 @@ VARIANTS = {
 def variant_command(name: str, args) -> SimCommand:
     """The `sim` command of a variant at the comparison's budget."""
     algo, overrides = VARIANTS[name]
-    cmd = SimCommand(algo=algo, env=EnvConfig(mode=args.mode),
-                     train=TrainConfig(epochs=args.epochs, steps_per_epoch=args.steps, eval_episodes=args.eval_episodes))
+    cmd = SimCommand(
+        algo=algo,
+        env=EnvConfig(mode=args.mode),
+        train=TrainConfig(epochs=args.epochs, steps_per_epoch=args.steps, eval_episodes=args.eval_episodes),
+    )
     cmd = with_overrides(cmd, {"sac_algo.replay_capacity": args.epochs * args.steps})
     return with_overrides(cmd, overrides)
 
@@ -107,11 +145,19 @@ def main():
     p.add_argument("--prior", type=pathlib.Path, default=None, help="prior.json of a calibration (default: calibrate)")
     p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("experiments/results/compare"))
     p.add_argument("--plot-only", action="store_true", help="redraw the figures from the CSVs in --out")
-    p.add_argument("--state", type=pathlib.Path, default=None,
-                   help="checkpoint each variant's trainer state here after every epoch (<state>/<variant>); "
-                        "a later run with the same --state continues each variant from its last epoch")
-    p.add_argument("--only-seed", type=int, default=None,
-                   help="PILCO: run only this seed index (to run PILCO's seeds in parallel processes)")
+    p.add_argument(
+        "--state",
+        type=pathlib.Path,
+        default=None,
+        help="checkpoint each variant's trainer state here after every epoch (<state>/<variant>); "
+        "a later run with the same --state continues each variant from its last epoch",
+    )
+    p.add_argument(
+        "--only-seed",
+        type=int,
+        default=None,
+        help="PILCO: run only this seed index (to run PILCO's seeds in parallel processes)",
+    )
     args = p.parse_args()
     if args.plot_only:
         return plot(args.out, args.mode)
@@ -125,8 +171,11 @@ def main():
     else:
         table = calibrate(*calibration_fns(env, jax.random.key(0))).table
     args.out.mkdir(parents=True, exist_ok=True)
-    setup = {**{k: str(v) for k, v in vars(args).items()}, "table": np.asarray(table).tolist(),
-             "device": jax.devices()[0].device_kind}
+    setup = {
+        **{k: str(v) for k, v in vars(args).items()},
+        "table": np.asarray(table).tolist(),
+        "device": jax.devices()[0].device_kind,
+    }
     atomic_write_text(args.out / f"setup-{'-'.join(args.variants)}.json", json.dumps(setup, indent=2))
     for name, cmd in commands.items():
         if cmd.algo == "pilco":
@@ -151,8 +200,12 @@ def run_variant(name: str, cmd: SimCommand, env, table, args) -> None:
             raise SystemExit(f"--state {args.state}: {name}'s saved state is of another setup; use a fresh --state")
         print(f"{name:10s} continues after epoch {done} from {saved}", flush=True)
     eval_root = jax.random.key(5005)
-    loggers = [MetricsLogger(args.out / name, name=f"seed{s}", step_key="epoch", resume=done > 0,
-                             resume_step=done, tensorboard=False) for s in range(args.seeds)]
+    loggers = [
+        MetricsLogger(
+            args.out / name, name=f"seed{s}", step_key="epoch", resume=done > 0, resume_step=done, tensorboard=False
+        )
+        for s in range(args.seeds)
+    ]
     t0 = time.perf_counter()
     for e in range(done, args.epochs):
         state, metrics = epoch(state)
@@ -162,10 +215,17 @@ def run_variant(name: str, cmd: SimCommand, env, table, args) -> None:
         metrics = jax.device_get(metrics)
         for s, logger in enumerate(loggers):
             logger.log(host_scalars(jax.tree.map(lambda x: x[s], metrics)))
-        shown = {k: np.nanmean(np.asarray(metrics[k])) for k in ("train_return", "eval_return", "eval_actor_return",
-                                                                 "q_mean", "zeta_bas") if k in metrics}
-        print(f"{name:10s} epoch {e + 1:2d}  " + "  ".join(f"{k} {v:8.2f}" for k, v in shown.items())
-              + f"  {time.perf_counter() - t0:6.0f} s", flush=True)
+        shown = {
+            k: np.nanmean(np.asarray(metrics[k]))
+            for k in ("train_return", "eval_return", "eval_actor_return", "q_mean", "zeta_bas")
+            if k in metrics
+        }
+        print(
+            f"{name:10s} epoch {e + 1:2d}  "
+            + "  ".join(f"{k} {v:8.2f}" for k, v in shown.items())
+            + f"  {time.perf_counter() - t0:6.0f} s",
+            flush=True,
+        )
         if saved is not None:
             checkpoint.save(saved, e + 1, state, {"epoch": e + 1, "setup": to_jsonable(cmd)}, keep=1)
     for logger in loggers:
@@ -188,8 +248,11 @@ def run_pilco(cmd: SimCommand, env, args) -> None:
             raw.log(metrics)
             done = min(metrics["env_steps"] // args.steps, args.epochs)
             atomic_write_text(args.out / "pilco" / f"seed{s}.csv", rows_to_csv(per_epoch(iterations, args.steps, done)))
-            print(f"pilco  seed {s} iteration {metrics['epoch']:3d}  env steps {metrics['env_steps']:6d}  "
-                  f"return {metrics['train_return']:8.2f}  {time.perf_counter() - t0:6.0f} s", flush=True)
+            print(
+                f"pilco  seed {s} iteration {metrics['epoch']:3d}  env steps {metrics['env_steps']:6d}  "
+                f"return {metrics['train_return']:8.2f}  {time.perf_counter() - t0:6.0f} s",
+                flush=True,
+            )
         raw.close()
 
 
@@ -199,7 +262,9 @@ def plot(out: pathlib.Path, mode: str = "tracking") -> None:
     from ipk_jax.agents.ipk.equations import ZetaConfig
     from ipk_jax.plot import figure, find_runs, kl_line, series_for
 
-    runs = {p.name: sorted(p.glob("seed*.csv")) for p in sorted(out.iterdir()) if p.is_dir() and list(p.glob("seed*.csv"))}
+    runs = {
+        p.name: sorted(p.glob("seed*.csv")) for p in sorted(out.iterdir()) if p.is_dir() and list(p.glob("seed*.csv"))
+    }
     groups, _ = find_runs([out])  # the same runs, keyed by their legend entries
     label = {"tracking": "Mode I", "distance": "Mode II"}[mode]
     ipk = {name: paths for name, paths in groups.items() if name.startswith("IPK-MBPO")}
@@ -210,22 +275,50 @@ def plot(out: pathlib.Path, mode: str = "tracking") -> None:
             figure(series, out / name, ylabel, title=f"{title} ({label})", raw=True, **kw)  # every seed's curve too
 
     draw("eval_return", series_for(groups, "eval_return"), f"evaluation {ret}", "deterministic evaluation")
-    draw("eval_actor_return", [(f"{n} (actor alone)", p, "eval_actor_return") for n, p in ipk.items()]
-         + [(n, p, "eval_return") for n, p in ipk.items()], f"evaluation {ret}", "IPK-MBPO: fused and actor alone")
-    draw("task_length", series_for(groups, "eval_task_length", actor=False), "evaluation task length (control steps)",
-         "task length")
-    draw("train_return", series_for(groups, "train_return", actor=False), f"training {ret}",
-         "training episodes after the initial exploration")
+    draw(
+        "eval_actor_return",
+        [(f"{n} (actor alone)", p, "eval_actor_return") for n, p in ipk.items()]
+        + [(n, p, "eval_return") for n, p in ipk.items()],
+        f"evaluation {ret}",
+        "IPK-MBPO: fused and actor alone",
+    )
+    draw(
+        "task_length",
+        series_for(groups, "eval_task_length", actor=False),
+        "evaluation task length (control steps)",
+        "task length",
+    )
+    draw(
+        "train_return",
+        series_for(groups, "train_return", actor=False),
+        f"training {ret}",
+        "training episodes after the initial exploration",
+    )
     # The variants run the default ζ rule's D0 (experiments/results/*/setup-*.json hold no other).
-    draw("kl", [(n, p, "kl") for n, p in ipk.items()], "KL(G_bas ‖ G_gau) per epoch (nats)", "IPK-MBPO: KL to the prior",
-         hline=kl_line(ZetaConfig().d0))
+    draw(
+        "kl",
+        [(n, p, "kl") for n, p in ipk.items()],
+        "KL(G_bas ‖ G_gau) per epoch (nats)",
+        "IPK-MBPO: KL to the prior",
+        hline=kl_line(ZetaConfig().d0),
+    )
     draw("zeta", [(n, p, "zeta_bas") for n, p in ipk.items()], "ζ_bas (weight of the prior, 0 to 1)", "IPK-MBPO: ζ_bas")
     learners = {n: p for n, p in groups.items() if n not in ("Basic controller", "PILCO")}
-    draw("q_vs_mc", [(n, p, "eval_q0") for n, p in learners.items()], "Q(s₀, a₀) at evaluation starts (return units)",
-         "critics' estimate at the evaluation starts")
-    draw("mc_return", [(n, p, "eval_mc_return0") for n, p in learners.items()],
-         "discounted return from s₀ (return units)", "what followed the evaluation starts")
-    atomic_write_text(out / "return_table.md", return_table(runs, "eval_return") + "\n" + return_table(runs, "train_return"))
+    draw(
+        "q_vs_mc",
+        [(n, p, "eval_q0") for n, p in learners.items()],
+        "Q(s₀, a₀) at evaluation starts (return units)",
+        "critics' estimate at the evaluation starts",
+    )
+    draw(
+        "mc_return",
+        [(n, p, "eval_mc_return0") for n, p in learners.items()],
+        "discounted return from s₀ (return units)",
+        "what followed the evaluation starts",
+    )
+    atomic_write_text(
+        out / "return_table.md", return_table(runs, "eval_return") + "\n" + return_table(runs, "train_return")
+    )
     print((out / "return_table.md").read_text(), end="")
     print(f"wrote the figures and return_table.md in {out}")
 
@@ -235,9 +328,12 @@ def return_table(runs: dict, y: str) -> str:
     stats = {name: mean_spread(paths, "epoch", y) for name, paths in runs.items()}
     stats = {name: s for name, s in stats.items() if s["n"]}
     epochs = sorted({int(x) for s in stats.values() for x in s["x"]})
-    lines = [f"{y}, mean over seeds (min to max):", "",
-             "| epoch | " + " | ".join(f"{n} (n={s['n']})" for n, s in stats.items()) + " |",
-             "|---:|" + "---:|" * len(stats)]
+    lines = [
+        f"{y}, mean over seeds (min to max):",
+        "",
+        "| epoch | " + " | ".join(f"{n} (n={s['n']})" for n, s in stats.items()) + " |",
+        "|---:|" + "---:|" * len(stats),
+    ]
     for e in epochs:
         cells = []
         for s in stats.values():

@@ -29,6 +29,7 @@ With --state DIR the programs' states are saved after every --state-every epochs
 --time-limit stops the run early); the same command with the same --state continues after the
 last saved epoch, so two shorter runs can finish the comparison.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -44,8 +45,15 @@ from ipk_jax import compile_cache
 
 EXPERIMENTS = pathlib.Path(__file__).resolve().parent
 MODES = ("tracking", "distance")
-MATCHED_LEARNER = ("sac_algo.updates_per_step", "sac.critic_layer_norm", "sac.target_entropy", "sac.hidden",
-                   "sac.batch_size", "sac.activation", "sac.weight_init")
+MATCHED_LEARNER = (
+    "sac_algo.updates_per_step",
+    "sac.critic_layer_norm",
+    "sac.target_entropy",
+    "sac.hidden",
+    "sac.batch_size",
+    "sac.activation",
+    "sac.weight_init",
+)
 MATCHED_ROLLOUTS = ("mbpo.rollout_length", "mbpo.real_ratio")
 
 
@@ -92,10 +100,12 @@ def commit() -> str:
     if os.environ.get("IPK_JAX_COMMIT"):
         return os.environ["IPK_JAX_COMMIT"]
     try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=EXPERIMENTS).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, cwd=EXPERIMENTS).stdout.strip()
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=EXPERIMENTS
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, cwd=EXPERIMENTS
+        ).stdout.strip()
         return head + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
@@ -109,15 +119,28 @@ def parse(argv=None):
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     p.add_argument("--variants", nargs="+", default=None, help="default: all (see --list)")
     p.add_argument("--eval-episodes", type=int, default=4, help="deterministic episodes per run and epoch")
-    p.add_argument("--prior", type=pathlib.Path, default=EXPERIMENTS / "results" / "prior.json",
-                   help="prior.json of the simulator's calibration")
+    p.add_argument(
+        "--prior",
+        type=pathlib.Path,
+        default=EXPERIMENTS / "results" / "prior.json",
+        help="prior.json of the simulator's calibration",
+    )
     p.add_argument("--out", type=pathlib.Path, default=EXPERIMENTS / "results" / "paper")
     p.add_argument("--state", type=pathlib.Path, default=None, help="save and continue the programs' states here")
     p.add_argument("--state-every", type=int, default=1, help="epochs between saved states (with --state)")
-    p.add_argument("--time-limit", type=float, default=None,
-                   help="stop (state saved) before an epoch that would end past this many seconds")
-    p.add_argument("--set", nargs="+", default=[], metavar="SECTION.FIELD=JSON",
-                   help="settings for every variant before its own (e.g. sac_algo.initial_exploration=100)")
+    p.add_argument(
+        "--time-limit",
+        type=float,
+        default=None,
+        help="stop (state saved) before an epoch that would end past this many seconds",
+    )
+    p.add_argument(
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="SECTION.FIELD=JSON",
+        help="settings for every variant before its own (e.g. sac_algo.initial_exploration=100)",
+    )
     p.add_argument("--report-only", action="store_true", help="redraw the tables and figures from the CSVs in --out")
     p.add_argument("--list", action="store_true", help="print the variants and their settings")
     args = p.parse_args(argv)
@@ -167,12 +190,16 @@ def members_of(args, action_size: int):
             if name in DERIVED:
                 continue
             algo, overrides = table[name]
-            cmd = SimCommand(algo=algo, env=EnvConfig(mode=mode), train=TrainConfig(
-                epochs=args.epochs, steps_per_epoch=args.steps, eval_episodes=args.eval_episodes))
+            cmd = SimCommand(
+                algo=algo,
+                env=EnvConfig(mode=mode),
+                train=TrainConfig(epochs=args.epochs, steps_per_epoch=args.steps, eval_episodes=args.eval_episodes),
+            )
             # the buffer holds the whole run (as the default 1M does), sized to it
             try:
-                cmd = with_overrides(cmd, {"sac_algo.replay_capacity": args.epochs * args.steps, **args.common,
-                                           **overrides})
+                cmd = with_overrides(
+                    cmd, {"sac_algo.replay_capacity": args.epochs * args.steps, **args.common, **overrides}
+                )
                 resolve(cmd)  # the rules across configs
             except (AttributeError, TypeError, ValueError) as err:
                 raise SystemExit(f"error: variant {name} with --set {args.common}: {err}") from None
@@ -194,13 +221,26 @@ def setup_record(member, program, env, table, seeds: int, device: str, revision:
     from ipk_jax.records import to_jsonable
 
     algo = own_trainer(member, env, table).algo
-    resolved = {f.name: to_jsonable(getattr(algo, f.name)) for f in dataclasses.fields(algo)
-                if f.name not in ("table", "obs_size", "action_size", "masked_updates")}
-    return {"variant": member.variant, "mode": member.mode, "seeds": seeds, "command": to_jsonable(resolve(member.cmd)),
-            "algorithm": {"name": member.cmd.algo, **resolved},
-            "program": {"name": program.name, "members": len(program.members), "masked_updates": program.masked_updates,
-                        "variants": sorted({m.variant for m in program.members})},
-            "device": device, "commit": revision}
+    resolved = {
+        f.name: to_jsonable(getattr(algo, f.name))
+        for f in dataclasses.fields(algo)
+        if f.name not in ("table", "obs_size", "action_size", "masked_updates")
+    }
+    return {
+        "variant": member.variant,
+        "mode": member.mode,
+        "seeds": seeds,
+        "command": to_jsonable(resolve(member.cmd)),
+        "algorithm": {"name": member.cmd.algo, **resolved},
+        "program": {
+            "name": program.name,
+            "members": len(program.members),
+            "masked_updates": program.masked_updates,
+            "variants": sorted({m.variant for m in program.members}),
+        },
+        "device": device,
+        "commit": revision,
+    }
 
 
 def main(argv=None):
@@ -243,8 +283,11 @@ def run(args, members, env, table, t_start: float) -> bool:
     device, revision = jax.devices()[0].device_kind, commit()
     print(f"{len(members)} runs in {len(programs)} programs on {device} (commit {revision}):", flush=True)
     for p in programs:
-        print(f"  {p.name}: {len(p.members)} runs of {sorted({m.variant for m in p.members})}"
-              f"{' (masked G)' if p.masked_updates else ''}", flush=True)
+        print(
+            f"  {p.name}: {len(p.members)} runs of {sorted({m.variant for m in p.members})}"
+            f"{' (masked G)' if p.masked_updates else ''}",
+            flush=True,
+        )
 
     for mode in args.modes:
         (args.out / mode).mkdir(parents=True, exist_ok=True)
@@ -262,8 +305,12 @@ def run(args, members, env, table, t_start: float) -> bool:
 
     t0 = time.perf_counter()
     compile_s = family.compile_all(programs)
-    print("compiled in " + ", ".join(f"{k} {v:.0f} s" for k, v in compile_s.items())
-          + f" ({time.perf_counter() - t0:.0f} s wall)", flush=True)
+    print(
+        "compiled in "
+        + ", ".join(f"{k} {v:.0f} s" for k, v in compile_s.items())
+        + f" ({time.perf_counter() - t0:.0f} s wall)",
+        flush=True,
+    )
 
     states, done = {}, None
     for p in programs:
@@ -274,23 +321,38 @@ def run(args, members, env, table, t_start: float) -> bool:
         if saved is not None and checkpoint.latest_step(saved) is not None:
             state, meta = checkpoint.restore(saved, state)
             if meta["setup"] != json.loads(json.dumps(setup)):
-                raise SystemExit(f"--state {args.state}: {p.name}'s saved state is of another setup; use a fresh --state")
+                raise SystemExit(
+                    f"--state {args.state}: {p.name}'s saved state is of another setup; use a fresh --state"
+                )
             start = meta["epoch"]
         if done is not None and start != done:
-            raise SystemExit(f"--state {args.state}: the programs stopped at different epochs ({done}, {start}); "
-                             f"use a fresh --state")
+            raise SystemExit(
+                f"--state {args.state}: the programs stopped at different epochs ({done}, {start}); use a fresh --state"
+            )
         states[p.name], done = state, start
     if done:
         print(f"continuing after epoch {done} from {args.state}", flush=True)
 
     def logger(m, variant):
-        return MetricsLogger(args.out / m.mode / variant, name=f"seed{m.seed}", step_key="epoch", resume=done > 0,
-                             resume_step=done, tensorboard=False)
+        return MetricsLogger(
+            args.out / m.mode / variant,
+            name=f"seed{m.seed}",
+            step_key="epoch",
+            resume=done > 0,
+            resume_step=done,
+            tensorboard=False,
+        )
 
     loggers = {p.name: [logger(m, m.variant) for m in p.members] for p in programs}
-    derived = {p.name: [(i, logger(m, name), prefix) for i, m in enumerate(p.members)
-                        for name, (source, prefix) in DERIVED.items() if name in args.variants and m.variant == source]
-               for p in programs}
+    derived = {
+        p.name: [
+            (i, logger(m, name), prefix)
+            for i, m in enumerate(p.members)
+            for name, (source, prefix) in DERIVED.items()
+            if name in args.variants and m.variant == source
+        ]
+        for p in programs
+    }
     epoch_s, state_s, last = [], [], None
     bar = tqdm(total=args.epochs, initial=done, unit="epoch", desc=f"paper x{len(members)}", dynamic_ncols=True)
     stopped = None
@@ -313,14 +375,20 @@ def run(args, members, env, table, t_start: float) -> bool:
                 log.log(host_scalars(jax.tree.map(lambda x: x[i], metrics)))
             for i, log, prefix in derived[p.name]:
                 row = host_scalars(jax.tree.map(lambda x: x[i], metrics))
-                log.log({"epoch": row["epoch"], "env_steps": row["env_steps"],
-                         **{"eval_" + k[len(prefix):]: v for k, v in row.items() if k.startswith(prefix)}})
+                log.log(
+                    {
+                        "epoch": row["epoch"],
+                        "env_steps": row["env_steps"],
+                        **{"eval_" + k[len(prefix) :]: v for k, v in row.items() if k.startswith(prefix)},
+                    }
+                )
         if args.state is not None and ((e + 1) % args.state_every == 0 or e + 1 == args.epochs):
             state_s.append(save_states(programs, states, args.state, e + 1))
         bar.update(1)
-        bar.set_postfix_str("  ".join(
-            f"{p.name} {np.nanmean(np.asarray(results[p.name][1]['eval_return'])):.0f}" for p in programs)
-            + f"  {last:.1f} s/epoch")
+        bar.set_postfix_str(
+            "  ".join(f"{p.name} {np.nanmean(np.asarray(results[p.name][1]['eval_return'])):.0f}" for p in programs)
+            + f"  {last:.1f} s/epoch"
+        )
     bar.close()
     if stopped is not None and args.state is not None and (not state_s or stopped % args.state_every):
         state_s.append(save_states(programs, states, args.state, stopped))
@@ -331,20 +399,37 @@ def run(args, members, env, table, t_start: float) -> bool:
     reached = stopped if stopped is not None else args.epochs
     timing_path = args.out / "timing.json"
     runs = json.loads(timing_path.read_text())["runs"] if done and timing_path.is_file() else []
-    runs.append({"epochs": [done, reached], "wall_s": time.perf_counter() - t_start, "compile_s": compile_s,
-                 "epoch_s_mean": float(np.mean(epoch_s)) if epoch_s else None,
-                 "epoch_s_first": epoch_s[0] if epoch_s else None,
-                 "state_save_s": float(np.sum(state_s)) if state_s else 0.0,
-                 "device": device, "commit": revision})
-    timing = {"wall_s": sum(r["wall_s"] for r in runs), "device": device, "commit": revision,
-              "complete": reached == args.epochs, "epochs_done": reached, "runs_in_one_call": len(runs) == 1,
-              "members": len(members), "programs": {p.name: len(p.members) for p in programs},
-              "command": " ".join(["python", "experiments/paper.py"] + args.argv),
-              "runs": runs}
+    runs.append(
+        {
+            "epochs": [done, reached],
+            "wall_s": time.perf_counter() - t_start,
+            "compile_s": compile_s,
+            "epoch_s_mean": float(np.mean(epoch_s)) if epoch_s else None,
+            "epoch_s_first": epoch_s[0] if epoch_s else None,
+            "state_save_s": float(np.sum(state_s)) if state_s else 0.0,
+            "device": device,
+            "commit": revision,
+        }
+    )
+    timing = {
+        "wall_s": sum(r["wall_s"] for r in runs),
+        "device": device,
+        "commit": revision,
+        "complete": reached == args.epochs,
+        "epochs_done": reached,
+        "runs_in_one_call": len(runs) == 1,
+        "members": len(members),
+        "programs": {p.name: len(p.members) for p in programs},
+        "command": " ".join(["python", "experiments/paper.py"] + args.argv),
+        "runs": runs,
+    }
     atomic_write_text(timing_path, json.dumps(timing, indent=2) + "\n")
     if stopped is not None:
-        print(f"stopped before epoch {stopped + 1} (--time-limit {args.time_limit:g} s); the same command with "
-              f"--state {args.state} continues", flush=True)
+        print(
+            f"stopped before epoch {stopped + 1} (--time-limit {args.time_limit:g} s); the same command with "
+            f"--state {args.state} continues",
+            flush=True,
+        )
         return False
     print(f"the comparison took {timing['wall_s']:.0f} s on {device}", flush=True)
     return True

@@ -28,6 +28,7 @@ Statistics (pure numpy; every random draw from an explicit np.random.default_rng
 
 The script does not import jax or ipk_jax: numpy and matplotlib only.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,9 +53,28 @@ DEFAULT_OUT = pathlib.Path(__file__).resolve().parent / "results" / "paper"
 # Variant (directory) order in tables; unknown variants follow, sorted. "<variant>.actor" is an IPK
 # variant's learned actor alone (its eval_actor_* columns), "<variant>.prior" its prior as executed
 # inside that run (eval_prior_*).
-ORDER = ("basic", "prior", "sac", "sac_te4", "sac_matched", "sac_matched_te4", "mbpo", "mbpo_te4",
-         "mbpo_matched", "mbpo_matched_te4", "ipk", "ipk.actor", "ipk.prior", "ipk_te4", "ipk_te4.actor",
-         "ipk_te4.prior", "ipk_stored", "ipk_stored.actor", "ipk_zeta1", "ipk_zeta1.actor")
+ORDER = (
+    "basic",
+    "prior",
+    "sac",
+    "sac_te4",
+    "sac_matched",
+    "sac_matched_te4",
+    "mbpo",
+    "mbpo_te4",
+    "mbpo_matched",
+    "mbpo_matched_te4",
+    "ipk",
+    "ipk.actor",
+    "ipk.prior",
+    "ipk_te4",
+    "ipk_te4.actor",
+    "ipk_te4.prior",
+    "ipk_stored",
+    "ipk_stored.actor",
+    "ipk_zeta1",
+    "ipk_zeta1.actor",
+)
 LABELS = {
     "basic": "basic controller",
     "prior": "prior as executed",
@@ -78,10 +98,15 @@ LABELS = {
 # "matched" baseline is a lighter shade of its family, a _te4 variant the same colour dashed, the
 # actor alone its fused variant's colour dotted.
 COLOURS = {
-    "ipk": "#d62728", "ipk_stored": "#ff7f0e", "ipk_zeta1": "#e377c2",
-    "sac": "#1f4e99", "sac_matched": "#5aa5e0",
-    "mbpo": "#1b7a1b", "mbpo_matched": "#7cc46a",
-    "basic": "#555555", "prior": "#8c564b",
+    "ipk": "#d62728",
+    "ipk_stored": "#ff7f0e",
+    "ipk_zeta1": "#e377c2",
+    "sac": "#1f4e99",
+    "sac_matched": "#5aa5e0",
+    "mbpo": "#1b7a1b",
+    "mbpo_matched": "#7cc46a",
+    "basic": "#555555",
+    "prior": "#8c564b",
 }
 SPARE = ("#9467bd", "#17becf", "#bcbd22", "#7f7f7f")
 MAIN = ("ipk", "sac", "sac_matched", "mbpo", "mbpo_matched", "basic", "prior")
@@ -109,9 +134,14 @@ def _percentiles(boot: np.ndarray, level: float = LEVEL, axis: int = 0) -> tuple
     return low, high
 
 
-def paired_difference(a: np.ndarray, b: np.ndarray, rng: np.random.Generator, n_boot: int = N_BOOT,
-                      epochs: slice | Sequence[int] | np.ndarray | None = None,
-                      level: float = LEVEL) -> dict[str, Any]:
+def paired_difference(
+    a: np.ndarray,
+    b: np.ndarray,
+    rng: np.random.Generator,
+    n_boot: int = N_BOOT,
+    epochs: slice | Sequence[int] | np.ndarray | None = None,
+    level: float = LEVEL,
+) -> dict[str, Any]:
     """Paired difference of two variants. `a`, `b`: (seeds, epochs) per-seed per-epoch evaluation
     returns, row s of both the same seed; `epochs` (a slice or column indices) restricts both to an
     epoch window. Per seed d_s = mean_e a[s, e] − mean_e b[s, e] (NaN epochs skipped; a seed with
@@ -131,8 +161,14 @@ def paired_difference(a: np.ndarray, b: np.ndarray, rng: np.random.Generator, n_
         return {"mean": math.nan, "low": math.nan, "high": math.nan, "ahead": 0, "n": 0, "per_seed": []}
     boot = d[rng.integers(0, n, size=(n_boot, n))].mean(axis=1)
     low, high = _percentiles(boot, level)
-    return {"mean": float(d.mean()), "low": float(low), "high": float(high), "ahead": int((d > 0).sum()),
-            "n": n, "per_seed": [float(v) for v in d]}
+    return {
+        "mean": float(d.mean()),
+        "low": float(low),
+        "high": float(high),
+        "ahead": int((d > 0).sum()),
+        "n": n,
+        "per_seed": [float(v) for v in d],
+    }
 
 
 def _iqm_weights(n: int) -> np.ndarray:
@@ -157,8 +193,9 @@ def iqm(x: Iterable[float]) -> float:
     return float(_iqm_weights(len(x)) @ x)
 
 
-def iqm_ci(per_seed: Sequence[np.ndarray], rng: np.random.Generator, n_boot: int = N_BOOT,
-           level: float = LEVEL) -> dict[str, Any]:
+def iqm_ci(
+    per_seed: Sequence[np.ndarray], rng: np.random.Generator, n_boot: int = N_BOOT, level: float = LEVEL
+) -> dict[str, Any]:
     """IQM of the pooled episodes of all seeds (`per_seed[s]`: seed s's episode returns over the
     chosen epochs) with a percentile bootstrap CI over seeds: a resample draws seeds with
     replacement and takes the IQM of their pooled episodes. Returns {"iqm", "low", "high", "n"
@@ -177,12 +214,12 @@ def iqm_ci(per_seed: Sequence[np.ndarray], rng: np.random.Generator, n_boot: int
     else:
         boot = np.array([iqm(np.concatenate([seeds[i] for i in row])) for row in picks])
     low, high = _percentiles(boot, level)
-    return {"iqm": value, "low": float(low), "high": float(high), "n": n,
-            "episodes": int(sum(len(v) for v in seeds))}
+    return {"iqm": value, "low": float(low), "high": float(high), "n": n, "episodes": int(sum(len(v) for v in seeds))}
 
 
-def mean_band(values: np.ndarray, rng: np.random.Generator, n_boot: int = N_BOOT,
-              level: float = LEVEL) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def mean_band(
+    values: np.ndarray, rng: np.random.Generator, n_boot: int = N_BOOT, level: float = LEVEL
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(mean, low, high) per column of `values` (seeds, epochs): the mean over seeds and its
     percentile bootstrap band (seeds resampled with replacement; each resample's mean per epoch).
     NaNs are skipped; with one seed the band is the line itself."""
@@ -197,8 +234,9 @@ def mean_band(values: np.ndarray, rng: np.random.Generator, n_boot: int = N_BOOT
     return mean, low, high
 
 
-def seed_mean_ci(values: np.ndarray, rng: np.random.Generator, n_boot: int = N_BOOT,
-                 level: float = LEVEL) -> dict[str, Any]:
+def seed_mean_ci(
+    values: np.ndarray, rng: np.random.Generator, n_boot: int = N_BOOT, level: float = LEVEL
+) -> dict[str, Any]:
     """Mean over seeds of each seed's mean over the epochs (columns) of `values` (seeds, epochs),
     with a percentile bootstrap CI over seeds. Returns {"mean", "low", "high", "n"}."""
     with np.errstate(all="ignore"), _quiet():
@@ -242,14 +280,16 @@ def _episodes(text: str | None) -> np.ndarray:
     """The returns of one epoch's evaluation episodes ("12.5 -3.0 40.1 7.7"; commas and ';' too)."""
     if not text:
         return np.zeros(0)
-    return np.array([v for v in (_float(t) for t in re.split(r"[\s,;]+", text.strip().strip("[]")) if t)
-                     if math.isfinite(v)])
+    return np.array(
+        [v for v in (_float(t) for t in re.split(r"[\s,;]+", text.strip().strip("[]")) if t) if math.isfinite(v)]
+    )
 
 
 @dataclass
 class Seed:
     """One seed's log: its epochs (ints) and per column a value per epoch (the last row of an epoch
     logged twice, as after a resumed run)."""
+
     epochs: list[int]
     columns: dict[str, dict[int, Any]]
 
@@ -316,7 +356,7 @@ class ModeData:
     def window(self) -> list[int]:
         """The last 10 common epochs, or the last third of them (rounded up) when fewer than 30."""
         n = len(self.epochs)
-        return self.epochs[-(10 if n >= 30 else max(1, math.ceil(n / 3))):] if n else []
+        return self.epochs[-(10 if n >= 30 else max(1, math.ceil(n / 3))) :] if n else []
 
 
 def _seed_id(path: pathlib.Path) -> int | None:
@@ -355,7 +395,7 @@ def _order(key: str) -> tuple[int, str]:
 
 # -------------------------------------------------------------------------------- series
 def split(key: str) -> tuple[str, str]:
-    """"ipk.actor" -> ("ipk", "eval_actor_"); "sac" -> ("sac", "eval_")."""
+    """ "ipk.actor" -> ("ipk", "eval_actor_"); "sac" -> ("sac", "eval_")."""
     variant, _, part = key.partition(".")
     return variant, PREFIX[part]
 
@@ -407,8 +447,9 @@ def series_keys(md: ModeData) -> list[str]:
     return sorted(keys, key=_order)
 
 
-def values(md: ModeData, key: str, stat: str, epochs: Sequence[int] | None = None,
-           seeds: Sequence[int] | None = None) -> np.ndarray | None:
+def values(
+    md: ModeData, key: str, stat: str, epochs: Sequence[int] | None = None, seeds: Sequence[int] | None = None
+) -> np.ndarray | None:
     """(seeds, epochs) of a series' statistic ("return", "completion_rate", "waypoints"; or a full
     column name such as "eval_q0" for the variant itself)."""
     variant, prefix = split(key)
@@ -466,8 +507,11 @@ def _ahead(d: Mapping[str, Any] | None) -> str:
 
 
 def _table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
-    return ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|",
-            *("| " + " | ".join(r) + " |" for r in rows)]
+    return [
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join("---" for _ in header) + "|",
+        *("| " + " | ".join(r) + " |" for r in rows),
+    ]
 
 
 def _epoch_note(md: ModeData) -> str:
@@ -477,8 +521,10 @@ def _epoch_note(md: ModeData) -> str:
         if len(md.beyond) <= len(short) or not short:
             past = ", ".join(f"`{k}` to epoch {e}" for k, e in md.beyond.items())
         else:  # most ran longer: name the ones that stopped early
-            past = (", ".join(f"`{k}`" for k in short) + f" logged fewer epochs; the other {len(md.beyond)} "
-                    f"variants ran to epoch {max(md.beyond.values())}")
+            past = (
+                ", ".join(f"`{k}`" for k in short) + f" logged fewer epochs; the other {len(md.beyond)} "
+                f"variants ran to epoch {max(md.beyond.values())}"
+            )
         note += f"; later epochs are left out of every statistic ({past})"
     return note
 
@@ -506,7 +552,9 @@ def headline(md: ModeData, n_boot: int, seed: int) -> dict[str, Any]:
             "n_seeds": len(v.seeds),
             "epochs": [md.epochs[0], md.epochs[-1]] if md.epochs else None,
             "return_all": None if ret_all is None else seed_mean_ci(ret_all, _rng(seed, md.mode, "all", key), n_boot),
-            "return_window": None if ret_win is None else seed_mean_ci(ret_win, _rng(seed, md.mode, "win", key), n_boot),
+            "return_window": None
+            if ret_win is None
+            else seed_mean_ci(ret_win, _rng(seed, md.mode, "win", key), n_boot),
             "iqm_window": None if pooled is None else iqm_ci(pooled, _rng(seed, md.mode, "iqm", key), n_boot),
             "completion_rate_window": _nanmean(values(md, key, "completion_rate", win)),
             "waypoints_window": _nanmean(values(md, key, "waypoints", win)),
@@ -554,14 +602,21 @@ def mode_summary(md: ModeData, n_boot: int, seed: int) -> dict[str, Any]:
         return summary
     summary["headline"] = headline(md, n_boot, seed)
     summary["paired"] = {
-        f"{a} - {b}": {"a": a, "b": b, "label": f"{label(a)} − {label(b)}",
-                       "window": paired(md, a, b, win, n_boot, seed),
-                       "all_epochs": paired(md, a, b, md.epochs, n_boot, seed)}
-        for a, b in comparisons(md)}
+        f"{a} - {b}": {
+            "a": a,
+            "b": b,
+            "label": f"{label(a)} − {label(b)}",
+            "window": paired(md, a, b, win, n_boot, seed),
+            "all_epochs": paired(md, a, b, md.epochs, n_boot, seed),
+        }
+        for a, b in comparisons(md)
+    }
     actor = {}
     for a, b in actor_comparisons(md):
         actor[f"{a} - {b}"] = {
-            "a": a, "b": b, "label": f"{label(a)} − {label(b)}",
+            "a": a,
+            "b": b,
+            "label": f"{label(a)} − {label(b)}",
             "window": paired(md, a, b, win, n_boot, seed),
             "by_epoch": {str(e): paired(md, a, b, [e], n_boot, seed) for e in _every(md.epochs)},
         }
@@ -573,8 +628,11 @@ def mode_summary(md: ModeData, n_boot: int, seed: int) -> dict[str, Any]:
             continue
         with np.errstate(all="ignore"), _quiet():
             col = np.nanmean(vals, axis=0)
-        per_epoch[key] = {"label": label(key), "by_epoch": {str(e): float(m) for e, m in zip(md.epochs, col)},
-                          "mean": _nanmean(vals)}
+        per_epoch[key] = {
+            "label": label(key),
+            "by_epoch": {str(e): float(m) for e, m in zip(md.epochs, col)},
+            "mean": _nanmean(vals),
+        }
     summary["per_epoch"] = per_epoch
     return summary
 
@@ -585,44 +643,86 @@ def render_mode(md: ModeData, s: Mapping[str, Any]) -> list[str]:
         return lines + ["No epoch is logged by every variant: no statistics.", ""]
     win = md.window
     wtext = f"epochs {_range(win)}"
-    lines += [f"Deterministic evaluation after every epoch; {_epoch_note(md)}; last window: {wtext} "
-              f"(the last 10 common epochs, or the last third when fewer than 30). Seeds are paired "
-              f"across variants (seed k saw the same evaluation routes). [brackets]: percentile "
-              f"bootstrap 95% CI over seeds.", ""]
+    lines += [
+        f"Deterministic evaluation after every epoch; {_epoch_note(md)}; last window: {wtext} "
+        f"(the last 10 common epochs, or the last third when fewer than 30). Seeds are paired "
+        f"across variants (seed k saw the same evaluation routes). [brackets]: percentile "
+        f"bootstrap 95% CI over seeds.",
+        "",
+    ]
 
-    lines += [f"### Headline ({md.label}): better = higher return / higher completion rate / more waypoints; "
-              f"epochs {_range(md.epochs)}, window {wtext}", ""]
+    lines += [
+        f"### Headline ({md.label}): better = higher return / higher completion rate / more waypoints; "
+        f"epochs {_range(md.epochs)}, window {wtext}",
+        "",
+    ]
     rows = []
     for key, r in s["headline"].items():
         iq = r["iqm_window"]
         iq_text = "–" if not iq or not iq["n"] else f"{_ci({'mean': iq['iqm'], **iq})} ({iq['episodes']} ep.)"
-        rows.append([label(key), f"`{key}`", _ci(r["return_all"]), _ci(r["return_window"]), iq_text,
-                     _num(r["completion_rate_window"], 2), _num(r["waypoints_window"], 1),
-                     str(r["n_seeds"]), _range(md.epochs)])
-    lines += _table(["variant", "name", f"mean return, epochs {_range(md.epochs)}", f"mean return, {wtext}",
-                     f"IQM return, {wtext}", f"completion rate, {wtext}", f"waypoints, {wtext}", "n seeds",
-                     "epochs"], rows) + [""]
+        rows.append(
+            [
+                label(key),
+                f"`{key}`",
+                _ci(r["return_all"]),
+                _ci(r["return_window"]),
+                iq_text,
+                _num(r["completion_rate_window"], 2),
+                _num(r["waypoints_window"], 1),
+                str(r["n_seeds"]),
+                _range(md.epochs),
+            ]
+        )
+    lines += _table(
+        [
+            "variant",
+            "name",
+            f"mean return, epochs {_range(md.epochs)}",
+            f"mean return, {wtext}",
+            f"IQM return, {wtext}",
+            f"completion rate, {wtext}",
+            f"waypoints, {wtext}",
+            "n seeds",
+            "epochs",
+        ],
+        rows,
+    ) + [""]
 
     if s["paired"]:
-        lines += [f"### Paired differences ({md.label}): IPK-MBPO minus X, evaluation return over {wtext} "
-                  f"(positive = IPK-MBPO better); mean over seeds of the per-seed difference", ""]
+        lines += [
+            f"### Paired differences ({md.label}): IPK-MBPO minus X, evaluation return over {wtext} "
+            f"(positive = IPK-MBPO better); mean over seeds of the per-seed difference",
+            "",
+        ]
         rows = []
         for r in s["paired"].values():
             w, a = r["window"], r["all_epochs"]
             rows.append([r["label"], _ci(w, signed=True), _ahead(w), _ci(a, signed=True), _ahead(a)])
-        lines += _table(["comparison", f"difference, {wtext} [95% CI]", "seeds ahead",
-                         f"difference, epochs {_range(md.epochs)} [95% CI]", "seeds ahead"], rows) + [""]
+        lines += _table(
+            [
+                "comparison",
+                f"difference, {wtext} [95% CI]",
+                "seeds ahead",
+                f"difference, epochs {_range(md.epochs)} [95% CI]",
+                "seeds ahead",
+            ],
+            rows,
+        ) + [""]
 
     if s["actor_alone"]:
         comps = list(s["actor_alone"].values())
-        lines += [f"### The actor alone ({md.label}): IPK-MBPO's learned actor without the prior, minus X, "
-                  f"evaluation return by epoch (positive = actor alone better)", ""]
+        lines += [
+            f"### The actor alone ({md.label}): IPK-MBPO's learned actor without the prior, minus X, "
+            f"evaluation return by epoch (positive = actor alone better)",
+            "",
+        ]
         rows = []
         for e in _every(md.epochs):
-            rows.append([str(e)] + [f"{_ci(c['by_epoch'][str(e)], signed=True)} ({_ahead(c['by_epoch'][str(e)])})"
-                                    for c in comps])
-        rows.append([f"**{wtext}**"] + [f"**{_ci(c['window'], signed=True)} ({_ahead(c['window'])})**"
-                                        for c in comps])
+            rows.append(
+                [str(e)]
+                + [f"{_ci(c['by_epoch'][str(e)], signed=True)} ({_ahead(c['by_epoch'][str(e)])})" for c in comps]
+            )
+        rows.append([f"**{wtext}**"] + [f"**{_ci(c['window'], signed=True)} ({_ahead(c['window'])})**" for c in comps])
         lines += _table(["epoch"] + [f"actor alone − {label(c['b'])}" for c in comps], rows) + [""]
         for c in comps:
             w = c["window"]
@@ -630,16 +730,24 @@ def render_mode(md: ModeData, s: Mapping[str, Any]) -> list[str]:
                 continue
             other = ("the " if c["b"] in NON_LEARNERS else "") + label(c["b"])
             size = _num(abs(w["mean"]))
-            average = ("level with it on average" if size == _num(0.0) else
-                       f"on average {'ahead of' if w['mean'] > 0 else 'behind'} it by {size}")
-            lines.append(f"- Over {wtext}, the actor alone is ahead of {other} in {w['ahead']} of {w['n']} "
-                         f"seeds; {average} (95% CI of the difference {_ci(w, signed=True).split(' ', 1)[1]}).")
+            average = (
+                "level with it on average"
+                if size == _num(0.0)
+                else f"on average {'ahead of' if w['mean'] > 0 else 'behind'} it by {size}"
+            )
+            lines.append(
+                f"- Over {wtext}, the actor alone is ahead of {other} in {w['ahead']} of {w['n']} "
+                f"seeds; {average} (95% CI of the difference {_ci(w, signed=True).split(' ', 1)[1]})."
+            )
         lines.append("")
 
     keys = list(s["per_epoch"])
     if keys:
-        lines += [f"### Mean evaluation return per epoch ({md.label}), mean over seeds; better = higher; "
-                  f"epochs {_range(md.epochs)} only", ""]
+        lines += [
+            f"### Mean evaluation return per epoch ({md.label}), mean over seeds; better = higher; "
+            f"epochs {_range(md.epochs)} only",
+            "",
+        ]
         rows = [[str(e)] + [_num(s["per_epoch"][k]["by_epoch"][str(e)]) for k in keys] for e in md.epochs]
         rows.append(["**mean**"] + [f"**{_num(s['per_epoch'][k]['mean'])}**" for k in keys])
         lines += _table(["epoch"] + [label(k) for k in keys], rows) + [""]
@@ -651,9 +759,8 @@ def _figure(height: float = 4.0, width: float = 7.0):
     import matplotlib
 
     matplotlib.use("Agg")
-    from matplotlib.figure import Figure
-
     from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     fig = Figure(figsize=(width, height))
     FigureCanvasAgg(fig)
@@ -690,8 +797,7 @@ def _style(ax, ylabel: str, xlabel: str = "environment steps") -> None:
 
 
 def _legend_below(ax, n: int) -> None:
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.17), ncol=min(3, max(1, n)), frameon=False,
-              fontsize="small")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.17), ncol=min(3, max(1, n)), frameon=False, fontsize="small")
 
 
 def _has_data(md: ModeData, key: str, stat: str) -> bool:
@@ -700,8 +806,9 @@ def _has_data(md: ModeData, key: str, stat: str) -> bool:
 
 
 class Figures:
-    def __init__(self, data: Mapping[str, ModeData], summary: Mapping[str, Any], out: pathlib.Path,
-                 n_boot: int, seed: int):
+    def __init__(
+        self, data: Mapping[str, ModeData], summary: Mapping[str, Any], out: pathlib.Path, n_boot: int, seed: int
+    ):
         self.data, self.summary, self.out, self.n_boot, self.seed = data, summary, out, n_boot, seed
         self.captions: list[tuple[str, str]] = []
         self.written: list[pathlib.Path] = []
@@ -742,13 +849,26 @@ class Figures:
 
     def _caption(self, stem: str, md: ModeData, text: str, ns: Mapping[str, int]) -> None:
         counts = sorted(set(ns.values()))
-        n_text = f"n = {counts[0]} seeds" if len(counts) == 1 else \
-            "n seeds per series: " + ", ".join(f"{label(k)} {n}" for k, n in ns.items())
-        self.captions.append((stem, f"{md.label} ({md.mode}). {text} {n_text}; epochs {_range(md.epochs)} "
-                                    f"(the common epoch range)."))
+        n_text = (
+            f"n = {counts[0]} seeds"
+            if len(counts) == 1
+            else "n seeds per series: " + ", ".join(f"{label(k)} {n}" for k, n in ns.items())
+        )
+        self.captions.append(
+            (stem, f"{md.label} ({md.mode}). {text} {n_text}; epochs {_range(md.epochs)} (the common epoch range).")
+        )
 
-    def line_figure(self, md: ModeData, name: str, keys: Sequence[str], stat: str, title: str, ylabel: str,
-                    what: str, needs: Sequence[str] | None = None) -> None:
+    def line_figure(
+        self,
+        md: ModeData,
+        name: str,
+        keys: Sequence[str],
+        stat: str,
+        title: str,
+        ylabel: str,
+        what: str,
+        needs: Sequence[str] | None = None,
+    ) -> None:
         """One question: `keys`' curves of `stat`; drawn only if one of `needs` (default: any of the
         keys but the non-learning controllers) has the data."""
         keys = [k for k in keys if split(k)[0] in md.variants]
@@ -764,19 +884,29 @@ class Figures:
         _legend_below(ax, len(drawn))
         stem = f"{md.mode}_{name}"
         self.written += _save(fig, self.out / stem)
-        styles = [("dashed: the H̄=−4 variants", any(k.partition(".")[0].endswith("_te4") for k in drawn)),
-                  ("dashed: the non-learning controllers", any(k in NON_LEARNERS for k in drawn)),
-                  ("dotted: the actor alone", any(k.endswith(".actor") for k in drawn))]
+        styles = [
+            ("dashed: the H̄=−4 variants", any(k.partition(".")[0].endswith("_te4") for k in drawn)),
+            ("dashed: the non-learning controllers", any(k in NON_LEARNERS for k in drawn)),
+            ("dotted: the actor alone", any(k.endswith(".actor") for k in drawn)),
+        ]
         styles_text = "; ".join(s for s, on in styles if on)
-        self._caption(stem, md, f"{what} Lines: the mean over seeds at each epoch's evaluation; shaded: "
-                                f"percentile bootstrap 95% band of that mean (seeds resampled with replacement, "
-                                f"{self.n_boot} resamples)" + (f"; {styles_text}." if styles_text else "."), ns)
+        self._caption(
+            stem,
+            md,
+            f"{what} Lines: the mean over seeds at each epoch's evaluation; shaded: "
+            f"percentile bootstrap 95% band of that mean (seeds resampled with replacement, "
+            f"{self.n_boot} resamples)" + (f"; {styles_text}." if styles_text else "."),
+            ns,
+        )
 
     def q_vs_mc(self, md: ModeData) -> None:
         """One panel per learner variant: the critic's Q(s₀, a₀) (solid) and the discounted return
         that followed (dashed), on one shared symlog y axis."""
-        keys = [k for k in md.variants if k not in NON_LEARNERS
-                and any(_has_data(md, k, c) for c in ("eval_q0", "eval_mc_return0"))]
+        keys = [
+            k
+            for k in md.variants
+            if k not in NON_LEARNERS and any(_has_data(md, k, c) for c in ("eval_q0", "eval_mc_return0"))
+        ]
         if not keys or not md.epochs:
             return
         import matplotlib
@@ -807,29 +937,42 @@ class Figures:
                 if column == "eval_mc_return0":
                     scale.append(np.abs(rows[np.isfinite(rows)]))
             ax.set_title(f"{label(key)} (n = {ns.get(key, 0)})", fontsize="small")
-        for ax in axes[len(keys):]:
+        for ax in axes[len(keys) :]:
             ax.set_visible(False)
         mags = np.concatenate(scale) if scale else np.zeros(0)
         mags = mags[mags > 0]
         linthresh = 10.0 ** math.floor(math.log10(np.median(mags))) if len(mags) else 1.0
         for i, ax in enumerate(axes[: len(keys)]):
             ax.set_yscale("symlog", linthresh=linthresh)
-            _style(ax, "value at the start states\n(symlog)" if i % cols == 0 else "",
-                   xlabel if i >= len(keys) - cols else "")
+            _style(
+                ax,
+                "value at the start states\n(symlog)" if i % cols == 0 else "",
+                xlabel if i >= len(keys) - cols else "",
+            )
             ax.tick_params(labelbottom=i >= len(keys) - cols)
-        fig.suptitle(f"{md.label}: critic estimate Q(s₀, a₀) vs the discounted return that followed "
-                     f"(closer is better)", fontsize="medium")
-        handles = [Line2D([], [], color="0.3", ls="-", label="Q(s₀, a₀), critic estimate"),
-                   Line2D([], [], color="0.3", ls="--", label="discounted return that followed (MC)")]
-        fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=2, frameon=False,
-                   fontsize="small")
+        fig.suptitle(
+            f"{md.label}: critic estimate Q(s₀, a₀) vs the discounted return that followed (closer is better)",
+            fontsize="medium",
+        )
+        handles = [
+            Line2D([], [], color="0.3", ls="-", label="Q(s₀, a₀), critic estimate"),
+            Line2D([], [], color="0.3", ls="--", label="discounted return that followed (MC)"),
+        ]
+        fig.legend(
+            handles=handles, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=2, frameon=False, fontsize="small"
+        )
         stem = f"{md.mode}_q_vs_mc"
         self.written += _save(fig, self.out / stem)
-        self._caption(stem, md, f"One panel per learner variant. Solid: the critic's Q(s₀, a₀) at the evaluation "
-                                f"start states; dashed: the discounted Monte-Carlo return that followed. Shared "
-                                f"symlog y axis (linear within ±{linthresh:g}), since Q can diverge by orders of "
-                                f"magnitude. Mean over seeds with a percentile bootstrap 95% band (seeds "
-                                f"resampled, {self.n_boot} resamples).", ns)
+        self._caption(
+            stem,
+            md,
+            f"One panel per learner variant. Solid: the critic's Q(s₀, a₀) at the evaluation "
+            f"start states; dashed: the discounted Monte-Carlo return that followed. Shared "
+            f"symlog y axis (linear within ±{linthresh:g}), since Q can diverge by orders of "
+            f"magnitude. Mean over seeds with a percentile bootstrap 95% band (seeds "
+            f"resampled, {self.n_boot} resamples).",
+            ns,
+        )
 
     def forest(self, md: ModeData) -> None:
         s = self.summary.get(md.mode, {})
@@ -841,48 +984,100 @@ class Figures:
         fig, ax = _figure(height=0.9 + 0.42 * len(rows), width=7.5)
         ys = np.arange(len(rows))[::-1]
         for y, (text, b, d) in zip(ys, rows):
-            ax.errorbar([d["mean"]], [y], xerr=[[d["mean"] - d["low"]], [d["high"] - d["mean"]]], fmt="o",
-                        color=colour(b), ecolor=colour(b), capsize=3, lw=1.5)
+            ax.errorbar(
+                [d["mean"]],
+                [y],
+                xerr=[[d["mean"] - d["low"]], [d["high"] - d["mean"]]],
+                fmt="o",
+                color=colour(b),
+                ecolor=colour(b),
+                capsize=3,
+                lw=1.5,
+            )
         ax.axvline(0.0, color="k", lw=0.8, ls=":")
         ax.set_yticks(ys, [t for t, _, _ in rows], fontsize="small")
         ax.set_ylim(-0.7, len(rows) - 0.3)
         trans = ax.get_yaxis_transform()
         for y, (_, _, d) in zip(ys, rows):
             ax.text(1.01, y, f"{d['ahead']}/{d['n']} seeds ahead", transform=trans, va="center", fontsize="small")
-        _style(ax, "", f"paired difference in evaluation return (positive = first named better)")
+        _style(ax, "", "paired difference in evaluation return (positive = first named better)")
         ax.grid(axis="y", visible=False)
         win = md.window
         ax.set_title(f"{md.label}: paired differences over epochs {_range(win)}", fontsize="medium", pad=10)
         stem = f"{md.mode}_paired_diff"
         self.written += _save(fig, self.out / stem)
         ns = {b: d["n"] for _, b, d in rows}
-        self._caption(stem, md, f"Per comparison A − B, the mean over seeds of the per-seed difference in "
-                                f"evaluation return averaged over epochs {_range(win)} (seed k of both variants "
-                                f"saw the same evaluation routes), with its percentile bootstrap 95% CI (seeds "
-                                f"resampled, {self.n_boot} resamples); right: seeds with a positive difference.",
-                      ns)
+        self._caption(
+            stem,
+            md,
+            f"Per comparison A − B, the mean over seeds of the per-seed difference in "
+            f"evaluation return averaged over epochs {_range(win)} (seed k of both variants "
+            f"saw the same evaluation routes), with its percentile bootstrap 95% CI (seeds "
+            f"resampled, {self.n_boot} resamples); right: seeds with a positive difference.",
+            ns,
+        )
 
     def draw(self) -> None:
         for md in self.data.values():
-            self.line_figure(md, "return_vs_baselines", MAIN, "return", "IPK-MBPO against the baselines (H̄=−2)",
-                             RETURN_AXIS, "Deterministic evaluation return of IPK-MBPO and the baselines with "
-                                          "target entropy H̄=−2, with the non-learning controllers.")
-            self.line_figure(md, "return_te4", TE4, "return", "IPK-MBPO against the baselines (H̄=−4)",
-                             RETURN_AXIS, "As the H̄=−2 figure, with the target-entropy −4 variants.",
-                             needs=[k for k in TE4 if k.endswith("_te4")])
-            self.line_figure(md, "completion_rate", MAIN, "completion_rate", "share of evaluation routes completed",
-                             "completion rate (0–1, higher is better)",
-                             "Share of evaluation episodes that completed the route.")
-            self.line_figure(md, "waypoints", MAIN, "waypoints", "waypoints centred per evaluation episode",
-                             "waypoints centred (more is better)", "Mean waypoints centred per evaluation episode.")
-            self.line_figure(md, "actor_alone", ("ipk", "ipk.actor", "basic", "prior", "sac", "sac_matched"),
-                             "return", "the learned actor without the prior", RETURN_AXIS,
-                             "IPK-MBPO's fused controller and its learned actor alone (dotted), against the "
-                             "basic controller, the prior as executed and SAC.", needs=("ipk.actor",))
-            self.line_figure(md, "ablations", ("ipk", "ipk_stored", "ipk_zeta1", "ipk_te4"), "return",
-                             "IPK-MBPO ablations", RETURN_AXIS,
-                             "IPK-MBPO against its ablations (stored KL, ζ_bas = 1, H̄=−4).",
-                             needs=("ipk_stored", "ipk_zeta1", "ipk_te4"))
+            self.line_figure(
+                md,
+                "return_vs_baselines",
+                MAIN,
+                "return",
+                "IPK-MBPO against the baselines (H̄=−2)",
+                RETURN_AXIS,
+                "Deterministic evaluation return of IPK-MBPO and the baselines with "
+                "target entropy H̄=−2, with the non-learning controllers.",
+            )
+            self.line_figure(
+                md,
+                "return_te4",
+                TE4,
+                "return",
+                "IPK-MBPO against the baselines (H̄=−4)",
+                RETURN_AXIS,
+                "As the H̄=−2 figure, with the target-entropy −4 variants.",
+                needs=[k for k in TE4 if k.endswith("_te4")],
+            )
+            self.line_figure(
+                md,
+                "completion_rate",
+                MAIN,
+                "completion_rate",
+                "share of evaluation routes completed",
+                "completion rate (0–1, higher is better)",
+                "Share of evaluation episodes that completed the route.",
+            )
+            self.line_figure(
+                md,
+                "waypoints",
+                MAIN,
+                "waypoints",
+                "waypoints centred per evaluation episode",
+                "waypoints centred (more is better)",
+                "Mean waypoints centred per evaluation episode.",
+            )
+            self.line_figure(
+                md,
+                "actor_alone",
+                ("ipk", "ipk.actor", "basic", "prior", "sac", "sac_matched"),
+                "return",
+                "the learned actor without the prior",
+                RETURN_AXIS,
+                "IPK-MBPO's fused controller and its learned actor alone (dotted), against the "
+                "basic controller, the prior as executed and SAC.",
+                needs=("ipk.actor",),
+            )
+            self.line_figure(
+                md,
+                "ablations",
+                ("ipk", "ipk_stored", "ipk_zeta1", "ipk_te4"),
+                "return",
+                "IPK-MBPO ablations",
+                RETURN_AXIS,
+                "IPK-MBPO against its ablations (stored KL, ζ_bas = 1, H̄=−4).",
+                needs=("ipk_stored", "ipk_zeta1", "ipk_te4"),
+            )
             self.q_vs_mc(md)
             self.forest(md)
 
@@ -914,11 +1109,15 @@ def write_report(out: pathlib.Path, n_boot: int = N_BOOT, seed: int = 0, figures
     out = pathlib.Path(out)
     data = load(out)
     summary = {mode: mode_summary(md, n_boot, seed) for mode, md in data.items()}
-    lines = ["# The paper's comparison: tables", "",
-             "Generated by experiments/report.py from the per-seed logs "
-             "(<mode>/<variant>/seed<k>.csv). IQM: interquartile mean of the pooled evaluation episodes of "
-             "all seeds (fractional weighting at the quartiles; rliable's IQM when the count is divisible "
-             "by 4).", ""]
+    lines = [
+        "# The paper's comparison: tables",
+        "",
+        "Generated by experiments/report.py from the per-seed logs "
+        "(<mode>/<variant>/seed<k>.csv). IQM: interquartile mean of the pooled evaluation episodes of "
+        "all seeds (fractional weighting at the quartiles; rliable's IQM when the count is divisible "
+        "by 4).",
+        "",
+    ]
     for mode, md in data.items():
         lines += render_mode(md, summary[mode])
     _write(out / "paper_tables.md", "\n".join(lines))
@@ -932,10 +1131,15 @@ def write_report(out: pathlib.Path, n_boot: int = N_BOOT, seed: int = 0, figures
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=pathlib.Path, default=DEFAULT_OUT,
-                        help="folder with <mode>/<variant>/seed<k>.csv; the report is written there")
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--out",
+        type=pathlib.Path,
+        default=DEFAULT_OUT,
+        help="folder with <mode>/<variant>/seed<k>.csv; the report is written there",
+    )
     parser.add_argument("--n-boot", type=int, default=N_BOOT, help="bootstrap resamples per statistic")
     parser.add_argument("--seed", type=int, default=0, help="seed of the bootstrap generators")
     parser.add_argument("--no-figures", action="store_true", help="tables and summary only")

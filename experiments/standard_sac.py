@@ -17,6 +17,7 @@ Per seed k writes <out>/<mode>/seed<k>.csv, one row per epoch of `--steps` env s
   eval_return, eval_task_length    mean of `--eval-episodes` deterministic episodes on a separate
                                    env instance seeded per epoch (not counted in the budget)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,8 +39,19 @@ from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 import ipk_jax.envs.gym_env  # noqa: E402,F401  (registers the ids)
 
 MODES = {"ipk_jax/ContinuumTracking-v0": "tracking", "ipk_jax/ContinuumDistance-v0": "distance"}
-COLUMNS = ("epoch", "env_steps", "episodes", "train_return", "train_task_length", "eval_return",
-           "eval_task_length", "eval_return_min", "eval_return_max", "ent_coef", "wall_s")
+COLUMNS = (
+    "epoch",
+    "env_steps",
+    "episodes",
+    "train_return",
+    "train_task_length",
+    "eval_return",
+    "eval_task_length",
+    "eval_return_min",
+    "eval_return_max",
+    "ent_coef",
+    "wall_s",
+)
 
 
 def evaluate(model, env, episodes: int, seed: int) -> tuple[list[float], list[int]]:
@@ -81,11 +93,15 @@ class EpochLog(BaseCallback):
         train_r = [r for r, _ in self.episodes]
         train_l = [n for _, n in self.episodes]
         row = dict(
-            epoch=epoch, env_steps=self.num_timesteps, episodes=len(self.episodes),
+            epoch=epoch,
+            env_steps=self.num_timesteps,
+            episodes=len(self.episodes),
             train_return=np.mean(train_r) if train_r else math.nan,
             train_task_length=np.mean(train_l) if train_l else math.nan,
-            eval_return=np.mean(rets), eval_task_length=np.mean(lens),
-            eval_return_min=min(rets), eval_return_max=max(rets),
+            eval_return=np.mean(rets),
+            eval_task_length=np.mean(lens),
+            eval_return_min=min(rets),
+            eval_return_max=max(rets),
             ent_coef=float(torch.exp(self.model.log_ent_coef.detach()).item()),
             wall_s=round(time.time() - self.t0, 1),
         )
@@ -95,10 +111,13 @@ class EpochLog(BaseCallback):
             writer = csv.DictWriter(f, fieldnames=COLUMNS)
             writer.writeheader()
             writer.writerows(self.rows)
-        print(f"seed {self.seed} epoch {epoch:2d} steps {self.num_timesteps:6d} episodes {row['episodes']:2d} "
-              f"train {row['train_return']:8.1f} (len {row['train_task_length']:5.1f}) "
-              f"eval {row['eval_return']:8.1f} (len {row['eval_task_length']:5.1f}) "
-              f"alpha {row['ent_coef']:.3f} {row['wall_s']:7.1f} s", flush=True)
+        print(
+            f"seed {self.seed} epoch {epoch:2d} steps {self.num_timesteps:6d} episodes {row['episodes']:2d} "
+            f"train {row['train_return']:8.1f} (len {row['train_task_length']:5.1f}) "
+            f"eval {row['eval_return']:8.1f} (len {row['eval_task_length']:5.1f}) "
+            f"alpha {row['ent_coef']:.3f} {row['wall_s']:7.1f} s",
+            flush=True,
+        )
 
 
 def main() -> None:

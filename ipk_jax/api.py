@@ -9,6 +9,7 @@ Both build everything through the same pieces as `python -m ipk_jax.train`: the 
 read by `ipk_jax.resume.saved_command`, the algorithm made by `ipk_jax.agents.registry.make_algo`,
 the state restored (and verified) by `ipk_jax.checkpoint.restore`.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -34,17 +35,22 @@ def command(name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None)
     elif type(name_or_cmd) in cli.COMMAND_NAMES:
         cmd = name_or_cmd
     else:
-        raise ValueError(f"command must be one of {list(cli.COMMANDS)} or a command dataclass, "
-                         f"got {type(name_or_cmd).__name__}")
+        raise ValueError(
+            f"command must be one of {list(cli.COMMANDS)} or a command dataclass, got {type(name_or_cmd).__name__}"
+        )
     if settings is not None and not isinstance(settings, Mapping):
-        raise ValueError(f"settings must be a mapping of dotted names to values, such as "
-                         f"{{'train.epochs': 3}}, got {type(settings).__name__}")
+        raise ValueError(
+            f"settings must be a mapping of dotted names to values, such as "
+            f"{{'train.epochs': 3}}, got {type(settings).__name__}"
+        )
     settings = {str(k).replace("-", "_"): v for k, v in (settings or {}).items()}
     known = set(resume.leaf_settings(cmd)) | {"resume"}
     unknown = sorted(set(settings) - known)
     if unknown:
-        raise ValueError(f"unknown setting(s) {unknown} for `{cli.COMMAND_NAMES[type(cmd)]}`; "
-                         f"settings are dotted names such as {sorted(known)[:6]} ...")
+        raise ValueError(
+            f"unknown setting(s) {unknown} for `{cli.COMMAND_NAMES[type(cmd)]}`; "
+            f"settings are dotted names such as {sorted(known)[:6]} ..."
+        )
     from ipk_jax import validate
 
     validate.check_settings(type(cmd), settings)  # each value's type and range, before a config is built
@@ -54,8 +60,9 @@ def command(name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None)
     return resume.with_settings(cmd, settings)  # each config checks its own fields here
 
 
-def train(name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None, *,
-          policy: str = "fused") -> tuple[pathlib.Path, "Policy"]:
+def train(
+    name_or_cmd: Any = "sim", settings: Mapping[str, Any] | None = None, *, policy: str = "fused"
+) -> tuple[pathlib.Path, "Policy"]:
     """Train (or, with the setting "resume", continue) a run as `python -m ipk_jax.train` does;
     returns (run directory, its trained policy, see `load`). A bad setting raises ValueError before
     anything is written."""
@@ -112,7 +119,7 @@ class Policy:
 
     @property
     def label(self) -> str:
-        """"IPK-MBPO (fused)", "IPK-MBPO (actor alone)", "SAC", ... (for captions and legends)."""
+        """ "IPK-MBPO (fused)", "IPK-MBPO (actor alone)", "SAC", ... (for captions and legends)."""
         from ipk_jax.plot import NAMES
 
         name = NAMES.get(self.config.algo, self.config.algo)
@@ -143,8 +150,10 @@ class Policy:
         with np.errstate(over="ignore"):  # a value beyond float32's range becomes inf, refused below
             x = raw.astype(np.float32)
         if not np.all(np.isfinite(x)):
-            raise ValueError(f"obs holds {np.size(x) - np.count_nonzero(np.isfinite(x))} non-finite value(s) "
-                             f"(NaN or inf, or beyond float32's range): a policy cannot act on them")
+            raise ValueError(
+                f"obs holds {np.size(x) - np.count_nonzero(np.isfinite(x))} non-finite value(s) "
+                f"(NaN or inf, or beyond float32's range): a policy cannot act on them"
+            )
         if x.ndim not in (1, 2) or x.shape[-1] != self.obs_size:
             raise ValueError(f"obs must have shape ({self.obs_size},) or (n, {self.obs_size}), got {x.shape}")
         key = jax.random.key(0) if key is None else key
@@ -181,8 +190,7 @@ def load(run_dir, policy: str = "fused") -> Policy:
     import jax
 
     from ipk_jax import checkpoint, compile_cache
-    from ipk_jax import runs as cli
-    from ipk_jax.agents.registry import resolve, make_algo
+    from ipk_jax.agents.registry import make_algo, resolve
 
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {list(POLICIES)}, got {policy!r}")
@@ -193,10 +201,14 @@ def load(run_dir, policy: str = "fused") -> Policy:
     if name == "real":
         raise ValueError(f"{path}: a `real` run; load() reads `sim` and `gym` runs")
     if cmd.algo == "pilco":
-        raise ValueError(f"{path}: a pilco run (GP policy, host-side iterations); load() reads basic, sac, mbpo and ipk runs")
+        raise ValueError(
+            f"{path}: a pilco run (GP policy, host-side iterations); load() reads basic, sac, mbpo and ipk runs"
+        )
     if policy == "actor" and cmd.algo != "ipk":
-        raise ValueError(f"policy='actor' is IPK's learned actor alone; {path} is a `{cmd.algo}` run "
-                         f"(use policy='fused', its one policy)")
+        raise ValueError(
+            f"policy='actor' is IPK's learned actor alone; {path} is a `{cmd.algo}` run "
+            f"(use policy='fused', its one policy)"
+        )
     key = jax.random.key(cmd.run.seed)
     if name == "sim":
         from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE

@@ -23,6 +23,7 @@ and its own errors on a structure mismatch do not say which leaf differs. So the
 here, keys go through `jax.random.key_data` / `jax.random.wrap_key_data`, and the manifest is checked
 against the template before orbax reads anything.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -134,9 +135,7 @@ def _check_template(saved: list[dict], paths: list[str], leaves: list[Any], step
                     f"template {spec['dtype']}{spec['shape']}"
                 )
     if problems:
-        raise CheckpointMismatchError(
-            f"template does not match checkpoint step {step}:\n  " + "\n  ".join(problems)
-        )
+        raise CheckpointMismatchError(f"template does not match checkpoint step {step}:\n  " + "\n  ".join(problems))
 
 
 def _from_host(value: np.ndarray, entry: dict, template_leaf: Any) -> Any:
@@ -198,8 +197,9 @@ def uncommitted_steps(directory: str | os.PathLike) -> list[int]:
     directory = pathlib.Path(directory)
     if not directory.is_dir():
         return []
-    return sorted(int(c.name) for c in directory.iterdir()
-                  if c.name.isdigit() and c.is_dir() and not (c / _COMMITTED).is_file())
+    return sorted(
+        int(c.name) for c in directory.iterdir() if c.name.isdigit() and c.is_dir() and not (c / _COMMITTED).is_file()
+    )
 
 
 def latest_step(directory: str | os.PathLike) -> int | None:
@@ -279,15 +279,17 @@ def save(
     entries: list[dict] = []
     for i, (path, leaf) in enumerate(zip(paths, leaves)):
         host, impl = _to_host(leaf)
-        entries.append({
-            "path": path,
-            **_leaf_spec(leaf),
-            "key_impl": impl,
-            "stored_shape": list(host.shape),
-            "stored_dtype": str(host.dtype),
-            "stored": host.size > 0,  # orbax refuses zero-size arrays; the manifest describes them
-            "sha256": array_sha256(host),
-        })
+        entries.append(
+            {
+                "path": path,
+                **_leaf_spec(leaf),
+                "key_impl": impl,
+                "stored_shape": list(host.shape),
+                "stored_dtype": str(host.dtype),
+                "stored": host.size > 0,  # orbax refuses zero-size arrays; the manifest describes them
+                "sha256": array_sha256(host),
+            }
+        )
         if host.size > 0:
             arrays[_leaf_name(i)] = host
 
@@ -312,8 +314,11 @@ def save(
         manifest_text = json.dumps(manifest, indent=1) + "\n"
         atomic_write_text(tmp / _MANIFEST, manifest_text)
         atomic_write_text(tmp / _METADATA, metadata_text)
-        committed = {"step": step, "manifest_sha256": _sha256(manifest_text.encode("utf-8")),
-                     "metadata_sha256": _sha256(metadata_text.encode("utf-8"))}
+        committed = {
+            "step": step,
+            "manifest_sha256": _sha256(manifest_text.encode("utf-8")),
+            "metadata_sha256": _sha256(metadata_text.encode("utf-8")),
+        }
         atomic_write_text(tmp / _COMMITTED, json.dumps(committed) + "\n")
         _fsync_tree(tmp)
     except BaseException as err:
@@ -373,8 +378,10 @@ def _read_step_files(directory: pathlib.Path, step: int) -> tuple[dict, dict, bo
         committed = _parse_json(committed_bytes, _COMMITTED, directory, step)
         if not isinstance(committed, dict) or committed.get("step") != step:
             raise _damaged(directory, step, f"{_COMMITTED} does not name step {step}")
-        for name, data, key in ((_MANIFEST, manifest_bytes, "manifest_sha256"),
-                                (_METADATA, metadata_bytes, "metadata_sha256")):
+        for name, data, key in (
+            (_MANIFEST, manifest_bytes, "manifest_sha256"),
+            (_METADATA, metadata_bytes, "metadata_sha256"),
+        ):
             if committed.get(key) != _sha256(data):
                 raise _damaged(directory, step, f"{name} does not match its checksum in {_COMMITTED}")
     manifest = _parse_json(manifest_bytes, _MANIFEST, directory, step)
@@ -387,9 +394,7 @@ def _read_step_files(directory: pathlib.Path, step: int) -> tuple[dict, dict, bo
             raise _damaged(directory, step, f"{_COMMITTED} holds no checksums but {_MANIFEST} says format {version}")
         return manifest, metadata, False
     if version != FORMAT_VERSION:  # the checksum matched: a real format difference, not damage
-        raise CheckpointMismatchError(
-            f"checkpoint {folder} has format {version}, expected {FORMAT_VERSION}"
-        )
+        raise CheckpointMismatchError(f"checkpoint {folder} has format {version}, expected {FORMAT_VERSION}")
     return manifest, metadata, True
 
 
@@ -428,7 +433,9 @@ def _load_arrays(directory: pathlib.Path, step: int, entries: list[dict], verifi
         else:
             value = np.zeros(entry["stored_shape"], dtype=jnp.dtype(entry["stored_dtype"]))
         if list(value.shape) != list(entry["stored_shape"]) or str(value.dtype) != entry["stored_dtype"]:
-            raise _damaged(directory, step, f"leaf {entry['path'] or '<root>'} came back as {value.dtype}{list(value.shape)}")
+            raise _damaged(
+                directory, step, f"leaf {entry['path'] or '<root>'} came back as {value.dtype}{list(value.shape)}"
+            )
         if verified and array_sha256(value) != entry.get("sha256"):
             raise _damaged(directory, step, f"leaf {entry['path'] or '<root>'} does not match its checksum")
         values.append(value)
@@ -469,8 +476,12 @@ def _newest_first(directory: pathlib.Path, step: int | None, attempt):
     steps = all_steps(directory)
     for newer in uncommitted_steps(directory):  # named, never passed over in silence
         if not steps or newer > steps[-1]:
-            print(f"warning: checkpoint step {newer} in {directory} has no {_COMMITTED} marker (its save did "
-                  f"not finish); skipped", file=sys.stderr, flush=True)
+            print(
+                f"warning: checkpoint step {newer} in {directory} has no {_COMMITTED} marker (its save did "
+                f"not finish); skipped",
+                file=sys.stderr,
+                flush=True,
+            )
     if not steps:
         raise CheckpointNotFoundError(f"no complete checkpoint in {directory}")
     damaged = []
@@ -482,8 +493,11 @@ def _newest_first(directory: pathlib.Path, step: int | None, attempt):
             print(f"warning: {err}; skipped", file=sys.stderr, flush=True)
             continue
         if damaged:
-            print(f"warning: using checkpoint step {candidate}, the newest intact one in {directory}",
-                  file=sys.stderr, flush=True)
+            print(
+                f"warning: using checkpoint step {candidate}, the newest intact one in {directory}",
+                file=sys.stderr,
+                flush=True,
+            )
         return result
     raise CheckpointCorruptError(f"no intact checkpoint in {directory}; every step is damaged: {'; '.join(damaged)}")
 
@@ -495,9 +509,7 @@ def read_metadata(directory: str | os.PathLike, step: int | None = None) -> dict
     return _newest_first(directory, step, lambda s: _read_step_files(directory, s)[1])
 
 
-def restore(
-    directory: str | os.PathLike, template: PyTree, step: int | None = None
-) -> tuple[PyTree, dict]:
+def restore(directory: str | os.PathLike, template: PyTree, step: int | None = None) -> tuple[PyTree, dict]:
     """Load checkpoint `step` (default: the newest intact one) into the structure of `template`.
 
     `template` is a concrete or abstract (`jax.eval_shape`) pytree of the same structure, e.g. a
@@ -514,8 +526,12 @@ def restore(
     def attempt(step: int):
         manifest, metadata, verified = _read_step_files(directory, step)
         if not verified:
-            print(f"warning: checkpoint step {step} in {directory} is format 1 (no checksums); "
-                  "restored without verification", file=sys.stderr, flush=True)
+            print(
+                f"warning: checkpoint step {step} in {directory} is format 1 (no checksums); "
+                "restored without verification",
+                file=sys.stderr,
+                flush=True,
+            )
         entries = manifest["leaves"]
         _check_template(entries, paths, leaves, step)
         values = _load_arrays(directory, step, entries, verified)

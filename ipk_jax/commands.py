@@ -7,6 +7,7 @@ Each command says which settings a resumed run takes from the new command line (
 every other comes from the run's config.json) and what counts the run's length (`run_length`);
 `ipk_jax.resume.resumed_command` applies them.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -18,10 +19,10 @@ from ipk_jax.agents.ipk.agent import IPKConfig
 from ipk_jax.agents.mbpo.agent import MBPOConfig
 from ipk_jax.agents.pilco.agent import PilcoAlgoConfig
 from ipk_jax.agents.pilco.equations import PilcoConfig
+from ipk_jax.agents.registry import GymAlgo, SimAlgo
 from ipk_jax.agents.sac.agent import SACAlgoConfig
 from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.envs.continuum import EnvConfig
-from ipk_jax.agents.registry import GymAlgo, SimAlgo
 from ipk_jax.loops.sim import TrainConfig
 
 
@@ -138,5 +139,7 @@ class GymCommand:
 
     def __post_init__(self):
         if self.train.num_envs != 1:
-            raise ValueError(f"train.num_envs={self.train.num_envs}: the gym host loop steps one env, so "
-                             f"train.num_envs must be 1 (parallel robots: `train sim --train.num-envs N`)")
+            raise ValueError(
+                f"train.num_envs={self.train.num_envs}: the gym host loop steps one env, so "
+                f"train.num_envs must be 1 (parallel robots: `train sim --train.num-envs N`)"
+            )

@@ -3,6 +3,7 @@
 Compiling one MJX step of the robot takes 30-65 s on a small CPU; the cache makes every later
 process that compiles the same program load it from disk instead.
 """
+
 from __future__ import annotations
 
 import os

@@ -11,11 +11,13 @@ far written on the frame; a gymnasium run's video is the env's own rendering (`r
 "rgb_array"`, which some envs need extra packages for). Bad arguments stop with one line on stderr
 (exit status 2) before anything is written.
 """
+
 from __future__ import annotations
 
 import argparse
 import os
 import pathlib
+
 import numpy as np
 
 CAMERAS = ("tip", "side", "both")
@@ -25,11 +27,14 @@ TEXT = (255, 255, 255)
 
 
 def parse_args(argv: list[str] | None):
-    p = argparse.ArgumentParser(prog="python -m ipk_jax.eval", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m ipk_jax.eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("run_dir", type=pathlib.Path, help="a run directory of `python -m ipk_jax.train sim|gym`")
     p.add_argument("--episodes", type=int, default=3, help="deterministic episodes (default 3)")
-    p.add_argument("--policy", default="fused", help="fused (the run's evaluated policy) or actor (IPK: the actor alone)")
+    p.add_argument(
+        "--policy", default="fused", help="fused (the run's evaluated policy) or actor (IPK: the actor alone)"
+    )
     p.add_argument("--video", type=pathlib.Path, default=None, help="record the episodes to this .mp4")
     p.add_argument("--camera", default=None, help="simulator video: tip, side or both (default both)")
     p.add_argument("--max-steps", type=int, default=None, help="cut each episode after this many steps")
@@ -65,8 +70,13 @@ def put_text(img: np.ndarray, text: str, org: tuple[int, int], scale: float = 0.
     font = cv2.FONT_HERSHEY_SIMPLEX
     (w, h), baseline = cv2.getTextSize(text, font, scale, 1)
     x, y = org
-    cv2.rectangle(img, (max(x - 4, 0), max(y - h - 4, 0)), (min(x + w + 4, img.shape[1] - 1),
-                  min(y + baseline + 2, img.shape[0] - 1)), (0, 0, 0), cv2.FILLED)
+    cv2.rectangle(
+        img,
+        (max(x - 4, 0), max(y - h - 4, 0)),
+        (min(x + w + 4, img.shape[1] - 1), min(y + baseline + 2, img.shape[0] - 1)),
+        (0, 0, 0),
+        cv2.FILLED,
+    )
     cv2.putText(img, text, org, font, scale, TEXT, 1, cv2.LINE_AA)
 
 
@@ -177,8 +187,10 @@ def sim_episodes(policy, env, episodes: int, seed: int, max_steps: int | None, f
             progress["t"] += 1
             progress["ret"] += reward
             if video is not None:
-                caption = (f"{policy.label}  episode {i + 1}/{episodes}  step {progress['t']}  "
-                           f"reward {reward:+.2f}  return {progress['ret']:.1f}")
+                caption = (
+                    f"{policy.label}  episode {i + 1}/{episodes}  step {progress['t']}  "
+                    f"reward {reward:+.2f}  return {progress['ret']:.1f}"
+                )
                 video.write(frames(state, caption))
 
         stats = runner.episode(keys[i], i, watch=watch, max_steps=max_steps)
@@ -197,14 +209,20 @@ def gym_episodes(policy, episodes: int, seed: int, max_steps: int | None, video=
     rows = []
     try:
         for i in range(episodes):
+
             def record(step, reward, total, i=i):
                 frame = np.ascontiguousarray(env.render())
-                put_text(frame, f"episode {i + 1}/{episodes}  step {step}  reward {reward:+.2f}  return {total:.1f}",
-                         (10, 24), scale=0.5)
+                put_text(
+                    frame,
+                    f"episode {i + 1}/{episodes}  step {step}  reward {reward:+.2f}  return {total:.1f}",
+                    (10, 24),
+                    scale=0.5,
+                )
                 video.write(frame)
 
-            total, steps, outcome = gym_episode(env, lambda obs, _: policy(obs), seed + i, max_steps,
-                                                record if video is not None else None)
+            total, steps, outcome = gym_episode(
+                env, lambda obs, _: policy(obs), seed + i, max_steps, record if video is not None else None
+            )
             rows.append({"episode": i, "episode_return": total, "task_length": steps, "outcome": outcome})
     finally:
         env.close()
@@ -229,12 +247,29 @@ def check_gym_render(env_id: str) -> None:
         raise ValueError(f"--video: {env_id} renders no rgb_array frames")
 
 
-def evaluate(run_dir, episodes: int = 3, policy: str = "fused", video=None, camera: str | None = None,
-             max_steps: int | None = None, seed: int = 0, csv=None) -> list[dict]:
+def evaluate(
+    run_dir,
+    episodes: int = 3,
+    policy: str = "fused",
+    video=None,
+    camera: str | None = None,
+    max_steps: int | None = None,
+    seed: int = 0,
+    csv=None,
+) -> list[dict]:
     """What the command does, callable from Python; returns the episodes' rows."""
-    return run(argparse.Namespace(run_dir=pathlib.Path(run_dir), episodes=episodes, policy=policy,
-                                  video=None if video is None else pathlib.Path(video), camera=camera,
-                                  max_steps=max_steps, seed=seed, csv=None if csv is None else pathlib.Path(csv)))
+    return run(
+        argparse.Namespace(
+            run_dir=pathlib.Path(run_dir),
+            episodes=episodes,
+            policy=policy,
+            video=None if video is None else pathlib.Path(video),
+            camera=camera,
+            max_steps=max_steps,
+            seed=seed,
+            csv=None if csv is None else pathlib.Path(csv),
+        )
+    )
 
 
 def run(args) -> list[dict]:
@@ -271,12 +306,16 @@ def run(args) -> list[dict]:
     atomic_write_text(csv, rows_to_csv(rows))
     for r in rows:
         extra = f"  waypoints {r['waypoints']:2d}" if "waypoints" in r else ""
-        print(f"episode {r['episode']}: return {r['episode_return']:8.2f}  task length {r['task_length']:3d}"
-              f"{extra}  ({r['outcome']})")
+        print(
+            f"episode {r['episode']}: return {r['episode_return']:8.2f}  task length {r['task_length']:3d}"
+            f"{extra}  ({r['outcome']})"
+        )
     returns = np.array([r["episode_return"] for r in rows])
     lengths = np.array([r["task_length"] for r in rows])
-    print(f"{pol.label} of {args.run_dir} (epoch {pol.epoch}): mean return {returns.mean():.2f} ± "
-          f"{returns.std():.2f}, mean task length {lengths.mean():.1f} over {len(rows)} episodes")
+    print(
+        f"{pol.label} of {args.run_dir} (epoch {pol.epoch}): mean return {returns.mean():.2f} ± "
+        f"{returns.std():.2f}, mean task length {lengths.mean():.1f} over {len(rows)} episodes"
+    )
     print(f"wrote {csv}" + (f" and {args.video}" if args.video is not None else ""))
     return rows
 
@@ -286,7 +325,6 @@ def main(argv: list[str] | None = None) -> None:
     if not os.environ.get("MUJOCO_GL") and not os.environ.get("DISPLAY"):
         os.environ["MUJOCO_GL"] = "egl"
     from ipk_jax import compile_cache
-
     from ipk_jax.checkpoint import CheckpointCorruptError
     from ipk_jax.exits import fail
 
@@ -294,7 +332,10 @@ def main(argv: list[str] | None = None) -> None:
     compile_cache.enable()
     try:
         run(args)
-    except (ValueError, CheckpointCorruptError) as err:  # a bad argument, a damaged prior.json, every checkpoint damaged
+    except (
+        ValueError,
+        CheckpointCorruptError,
+    ) as err:  # a bad argument, a damaged prior.json, every checkpoint damaged
         fail(err)
 
 

@@ -1,5 +1,6 @@
 """How a command ends when it cannot go on: one line on stderr and a documented exit status
 (the same for `python -m ipk_jax.train`, `.sweep`, `.eval`, `.plot` and the robot)."""
+
 from __future__ import annotations
 
 import sys

@@ -24,6 +24,7 @@ A member's results equal its own run's (`Trainer` of `make_algo(member.cmd)`, wh
 `python -m ipk_jax.train sim` with the same flags trains) up to float reassociation in batched
 kernels: tests/test_family.py checks it configuration by configuration.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -34,13 +35,21 @@ import jax
 import jax.numpy as jnp
 
 from ipk_jax.agents.base import Knobs
-from ipk_jax.agents.registry import resolve, make_algo
+from ipk_jax.agents.registry import make_algo, resolve
 from ipk_jax.commands import RunConfig, SimCommand
 from ipk_jax.loops.sim import Trainer
 
 # The dotted command fields a family program holds as state (see the module docstring).
-TRACED = ("sac.target_entropy", "sac.critic_layer_norm", "sac_algo.updates_per_step", "ipk.kl_mode",
-          "ipk.zeta.d0", "ipk.zeta.zeta_lr", "ipk.zeta.zeta_init", "ipk.zeta.zeta_fixed")
+TRACED = (
+    "sac.target_entropy",
+    "sac.critic_layer_norm",
+    "sac_algo.updates_per_step",
+    "ipk.kl_mode",
+    "ipk.zeta.d0",
+    "ipk.zeta.zeta_lr",
+    "ipk.zeta.zeta_init",
+    "ipk.zeta.zeta_fixed",
+)
 
 
 def with_overrides(obj, overrides: dict):
@@ -73,8 +82,9 @@ def static_part(cmd: SimCommand) -> SimCommand:
     blank["ipk.kl_mode"] = "update"
     for field in ("ipk.zeta.d0", "ipk.zeta.zeta_lr", "ipk.zeta.zeta_init", "ipk.zeta.zeta_fixed"):
         blank[field] = getattr(SimCommand().ipk.zeta, field.rsplit(".", 1)[1])
-    blank.update({"ipk.zeta.zeta_rule": "dual", "env.mode": "tracking", "env.reward.distance_weight": None,
-                  "run": RunConfig()})
+    blank.update(
+        {"ipk.zeta.zeta_rule": "dual", "env.mode": "tracking", "env.reward.distance_weight": None, "run": RunConfig()}
+    )
     return with_overrides(cmd, blank)
 
 
@@ -112,8 +122,9 @@ class Program:
     def eval_keys(self, epoch_index: int) -> jax.Array:
         """Each member's evaluation key after epoch `epoch_index` (0-based), as `train sim` draws
         it: the same routes for every variant of a seed."""
-        return jnp.stack([jax.random.fold_in(jax.random.fold_in(jax.random.key(m.seed), 0x5EED), epoch_index)
-                          for m in self.members])
+        return jnp.stack(
+            [jax.random.fold_in(jax.random.fold_in(jax.random.key(m.seed), 0x5EED), epoch_index) for m in self.members]
+        )
 
 
 def own_trainer(member: Member, env, table) -> Trainer:
@@ -126,22 +137,33 @@ def build(members: list[Member], table, env, name: str) -> Program:
     the members' knobs replace)."""
     first = members[0].cmd
     owns = [make_algo(m.cmd, env.obs_size, env.action_size, table) for m in members]
-    knobs = [own.knobs().replace(distance_weight=jnp.float32(m.cmd.env.distance_weight)) for own, m in zip(owns, members)]
+    knobs = [
+        own.knobs().replace(distance_weight=jnp.float32(m.cmd.env.distance_weight)) for own, m in zip(owns, members)
+    ]
     template = first
     masked = False
     if knobs[0].sac is not None:  # the learners: the largest G, LayerNorm layers if any member has them
         gs = [int(k.sac.updates_per_step) for k in knobs]
         masked = len(set(gs)) > 1
-        template = with_overrides(template, {"sac_algo.updates_per_step": max(gs),
-                                             "sac.critic_layer_norm": any(bool(k.sac.critic_layer_norm) for k in knobs)})
+        template = with_overrides(
+            template,
+            {
+                "sac_algo.updates_per_step": max(gs),
+                "sac.critic_layer_norm": any(bool(k.sac.critic_layer_norm) for k in knobs),
+            },
+        )
     if knobs[0].zeta is not None:
         rules = {m.cmd.ipk.zeta.zeta_rule for m in members} - {"fixed"}
         template = with_overrides(template, {"ipk.zeta.zeta_rule": rules.pop() if rules else "fixed"})
     for m in members[1:]:
         if static_part(m.cmd) != static_part(first):
-            raise ValueError(f"{m.variant} ({m.mode}) and {members[0].variant} differ in a static setting; "
-                             f"group the members with ipk_jax.family.group first")
-    trainer = Trainer(env, make_algo(template, env.obs_size, env.action_size, table, masked_updates=masked), first.train)
+            raise ValueError(
+                f"{m.variant} ({m.mode}) and {members[0].variant} differ in a static setting; "
+                f"group the members with ipk_jax.family.group first"
+            )
+    trainer = Trainer(
+        env, make_algo(template, env.obs_size, env.action_size, table, masked_updates=masked), first.train
+    )
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *knobs)
     keys = jnp.stack([jax.random.key(m.seed) for m in members])
     return Program(name, members, trainer, keys, stacked, masked)

@@ -1,4 +1,5 @@
 """A run's per-epoch (per-episode) metrics: the CSV record, TensorBoard events and W&B."""
+
 from __future__ import annotations
 
 import json
@@ -7,7 +8,6 @@ import pathlib
 from typing import Any, Mapping
 
 import numpy as np
-
 
 from ipk_jax.records import atomic_write_text, read_csv_rows, rows_to_csv, scalar
 from ipk_jax.rundir import RunDir
@@ -32,7 +32,7 @@ def tb_tag(key: str) -> str:
     other per-epoch figure: episodes, speed, ...)."""
     for prefix, group in TB_PREFIXES.items():
         if key.startswith(prefix):
-            return f"{group}/{key[len(prefix):]}"
+            return f"{group}/{key[len(prefix) :]}"
     for group, keys in TB_GROUPS.items():
         if key in keys:
             return f"{group}/{key}"
@@ -111,8 +111,14 @@ class MetricsLogger:
             self._writer.flush()
         if self._wandb is not None:  # the same grouped tags; a value not defined yet is left out
             step = clean.get(self.step_key, len(self.rows) - 1)
-            self._wandb.log({tb_tag(k): float(v) for k, v in clean.items() if k != self.step_key
-                             and isinstance(v, (bool, int, float)) and np.isfinite(v)}, step=int(step))
+            self._wandb.log(
+                {
+                    tb_tag(k): float(v)
+                    for k, v in clean.items()
+                    if k != self.step_key and isinstance(v, (bool, int, float)) and np.isfinite(v)
+                },
+                step=int(step),
+            )
         return clean
 
     def _settings(self) -> dict:
@@ -127,9 +133,11 @@ class MetricsLogger:
         import wandb
 
         run_id = hashlib.sha256(str(self.dir.resolve()).encode()).hexdigest()[:16] + (
-            "" if self.name == "metrics" else f"-{self.name}")
-        return wandb.init(project="ipk-jax", name=self.dir.name, id=run_id, resume="allow", dir=str(self.dir),
-                          config=self._settings())
+            "" if self.name == "metrics" else f"-{self.name}"
+        )
+        return wandb.init(
+            project="ipk-jax", name=self.dir.name, id=run_id, resume="allow", dir=str(self.dir), config=self._settings()
+        )
 
     def _log_hparams(self) -> None:
         """The run's settings (its config.json, flattened) as TensorBoard hyperparameters and as a

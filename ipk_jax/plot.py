@@ -9,6 +9,7 @@ comparison's (<out>/<variant>/seed<k>.csv, experiments/compare.py). Each --y giv
 evaluation return (IPK-MBPO: the fused controller, with the actor alone beside it), not the
 exploration-inclusive training return; the KL plot marks −D0, the KL the ζ rule aims at.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,9 +27,13 @@ from ipk_jax.records import read_csv_rows
 X = "env_steps"
 NAMES = {"ipk": "IPK-MBPO", "sac": "SAC", "mbpo": "MBPO", "basic": "Basic controller", "pilco": "PILCO"}
 VARIANTS = {  # experiments/compare.py's variants that are not an algorithm's defaults
-    "ipk_stored": "IPK-MBPO (stored KL)", "ipk_zeta1": "IPK-MBPO (ζ_bas = 1)", "sac_g20": "SAC (G = 20)",
-    "sac_ln": "SAC (LayerNorm critics)", "mbpo_ln": "MBPO (LayerNorm critics)",
-    "mbpo_k20_rr005": "MBPO (k = 20, real ratio 0.05)", "mbpo_g5_ln_k1": "MBPO (k = 1, real ratio 0.05)",
+    "ipk_stored": "IPK-MBPO (stored KL)",
+    "ipk_zeta1": "IPK-MBPO (ζ_bas = 1)",
+    "sac_g20": "SAC (G = 20)",
+    "sac_ln": "SAC (LayerNorm critics)",
+    "mbpo_ln": "MBPO (LayerNorm critics)",
+    "mbpo_k20_rr005": "MBPO (k = 20, real ratio 0.05)",
+    "mbpo_g5_ln_k1": "MBPO (k = 1, real ratio 0.05)",
     "mbpo_g5_ln_k5_rr05": "MBPO (k = 5, real ratio 0.5)",
 }
 COLOURS = {"IPK-MBPO": "C3", "SAC": "C0", "MBPO": "C2", "Basic controller": "0.45", "PILCO": "C4"}
@@ -163,8 +168,7 @@ def mean_spread(csv_paths: Iterable[str | os.PathLike], x: str, y: str) -> dict[
     grid, vals = aligned_runs(csv_paths, x, y)
     if not len(vals):
         return {**{k: np.zeros(0) for k in ("x", "mean", "std", "min", "max")}, "n": 0}
-    return {"x": grid, "mean": vals.mean(0), "std": vals.std(0), "min": vals.min(0),
-            "max": vals.max(0), "n": len(vals)}
+    return {"x": grid, "mean": vals.mean(0), "std": vals.std(0), "min": vals.min(0), "max": vals.max(0), "n": len(vals)}
 
 
 def aligned_runs(csv_paths: Iterable[str | os.PathLike], x: str, y: str) -> tuple[np.ndarray, np.ndarray]:
@@ -242,9 +246,15 @@ def save(fig, stem: pathlib.Path) -> list[pathlib.Path]:
     return [save_figure(fig, stem.with_suffix(".pdf")), save_figure(fig, stem.with_suffix(".png"), dpi=200)]
 
 
-def figure(series: Sequence[tuple[str, Sequence[pathlib.Path], str]], out: pathlib.Path, ylabel: str,
-           title: str | None = None, hline: tuple[float, str] | None = None, raw: bool = False,
-           seed: int = 0) -> list[pathlib.Path]:
+def figure(
+    series: Sequence[tuple[str, Sequence[pathlib.Path], str]],
+    out: pathlib.Path,
+    ylabel: str,
+    title: str | None = None,
+    hline: tuple[float, str] | None = None,
+    raw: bool = False,
+    seed: int = 0,
+) -> list[pathlib.Path]:
     """One panel: per (legend entry, CSVs of its seeds, y column), the mean over seeds against env
     steps with its bootstrap 95% band (`raw`: every seed's curve too, thin); `hline` (value, label) a
     dashed reference line. Writes `out`.pdf and `out`.png; returns their paths."""
@@ -309,22 +319,35 @@ def plot_paths(paths, ys=("eval_return",), out=None, d0=None, raw=False, title=N
                 columns.update(f.readline().strip().split(","))
     unknown = [y for y in ys if y not in columns]
     if unknown:
-        raise ValueError(f"--y {' '.join(unknown)}: not logged by these runs; they have "
-                         f"{sorted(c for c in columns if c not in ('epoch', X))}")
+        raise ValueError(
+            f"--y {' '.join(unknown)}: not logged by these runs; they have "
+            f"{sorted(c for c in columns if c not in ('epoch', X))}"
+        )
     out = pathlib.Path(out) if out is not None else pathlib.Path(paths[0]) / "figures" / "figure"
     written = []
     for y in ys:
         stem = out if len(ys) == 1 else out.with_name(f"{out.name}-{y}")
-        written += figure(series_for(groups, y), stem, LABELS.get(y, y), title=title,
-                          hline=kl_line(d0) if y == "kl" else None, raw=raw)
+        written += figure(
+            series_for(groups, y),
+            stem,
+            LABELS.get(y, y),
+            title=title,
+            hline=kl_line(d0) if y == "kl" else None,
+            raw=raw,
+        )
     return written
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m ipk_jax.plot", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("paths", nargs="+", type=pathlib.Path, help="run directories, folders of them, sweep or comparison folders")
-    p.add_argument("--out", type=pathlib.Path, default=None, help="figure path without suffix (default: PATH/figures/figure)")
+    p = argparse.ArgumentParser(
+        prog="python -m ipk_jax.plot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "paths", nargs="+", type=pathlib.Path, help="run directories, folders of them, sweep or comparison folders"
+    )
+    p.add_argument(
+        "--out", type=pathlib.Path, default=None, help="figure path without suffix (default: PATH/figures/figure)"
+    )
     p.add_argument("--y", nargs="+", default=["eval_return"], help="metrics columns to plot (default eval_return)")
     p.add_argument("--d0", type=float, default=None, help="D0 for the KL plot's line (default: from the runs' configs)")
     p.add_argument("--raw", action="store_true", help="draw every seed's curve too")

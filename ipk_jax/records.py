@@ -1,6 +1,7 @@
 """A run's record files, written whole or not at all and read back strictly: atomic writes (a
 temporary file, then a rename) that name a full disk, the JSON form of a config dataclass and
 back, and the metrics / episodes CSVs with their checks."""
+
 from __future__ import annotations
 
 import csv
@@ -11,7 +12,6 @@ import os
 import pathlib
 import shutil
 from typing import Any, Iterable, Mapping
-
 
 
 class DiskFull(OSError):
@@ -35,8 +35,7 @@ def disk_full(directory: str | os.PathLike, needed: int | None = None) -> DiskFu
     except OSError:
         free = "the free space is unknown"
     need = f"needs about {needed:,} bytes" if needed is not None else "could not be written"
-    err = DiskFull(f"no space left on the device of {directory}: what it writes {need}, {free}; "
-                   f"free some space there")
+    err = DiskFull(f"no space left on the device of {directory}: what it writes {need}, {free}; free some space there")
     err.errno = errno.ENOSPC
     return err
 
@@ -165,7 +164,10 @@ def read_history(path: str | os.PathLike, step_key: str = "env_steps") -> list[d
                 raise DamagedRecord(f"{path} row {n}: {key}={row.get(key, '')!r} is not a whole number")
     for n, (before, after) in enumerate(zip(rows, rows[1:]), 2):
         if index is not None and after[index] != before[index] + 1:
-            what = (f"{index} {after[index]} twice" if after[index] == before[index] else
-                    f"{index} {before[index]} is followed by {after[index]}")
+            what = (
+                f"{index} {after[index]} twice"
+                if after[index] == before[index]
+                else f"{index} {before[index]} is followed by {after[index]}"
+            )
             raise DamagedRecord(f"{path} rows {n - 1}-{n}: {what}; the history must hold one row per {index}")
     return rows

@@ -43,9 +43,7 @@ def _leading_dim(tree: PyTree, what: str) -> int:
         raise ValueError(f"{what} has no array leaves")
     dims = {jnp.shape(leaf)[0] if jnp.ndim(leaf) > 0 else None for leaf in leaves}
     if len(dims) != 1 or None in dims:
-        raise ValueError(
-            f"{what}: all leaves need the same leading axis, got leading dims {sorted(map(str, dims))}"
-        )
+        raise ValueError(f"{what}: all leaves need the same leading axis, got leading dims {sorted(map(str, dims))}")
     return int(dims.pop())
 
 
@@ -71,9 +69,7 @@ def check_insert_batch(buffer: ReplayBuffer, batch: PyTree) -> int:
     """Rows in an insert batch, after checking (at trace time) that it fits the buffer."""
     n = _leading_dim(batch, "insert batch")
     if n > buffer.capacity:
-        raise ValueError(
-            f"insert batch of {n} transitions is larger than the buffer capacity {buffer.capacity}"
-        )
+        raise ValueError(f"insert batch of {n} transitions is larger than the buffer capacity {buffer.capacity}")
     if jax.tree_util.tree_structure(batch) != jax.tree_util.tree_structure(buffer.data):
         raise ValueError(
             "insert batch structure differs from the buffer's: "
@@ -92,9 +88,7 @@ def insert(buffer: ReplayBuffer, batch: PyTree) -> ReplayBuffer:
     capacity = buffer.capacity
     n = check_insert_batch(buffer, batch)
     slots = (buffer.insert_pos + jnp.arange(n, dtype=jnp.int32)) % capacity
-    data = jax.tree_util.tree_map(
-        lambda d, b: d.at[slots].set(jnp.asarray(b, d.dtype)), buffer.data, batch
-    )
+    data = jax.tree_util.tree_map(lambda d, b: d.at[slots].set(jnp.asarray(b, d.dtype)), buffer.data, batch)
     return ReplayBuffer(
         data=data,
         insert_pos=((buffer.insert_pos + n) % capacity).astype(jnp.int32),

@@ -1,5 +1,6 @@
 """`--resume`: a run's saved command, with what the new command line may change there (each
 command's `resume_safe` settings), checked before anything is written."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -100,16 +101,20 @@ def resumed_command(cmd, argv: list[str] | None, commands: Mapping[str, type], s
     name = next(n for n, cls in commands.items() if cls is type(cmd))
     saved_name, old = saved_command(path, commands)
     if saved_name != name:
-        raise ValueError(f"--resume {path}: that is a `{saved_name}` run, not a `{name}` one; continue it with "
-                         f"`python -m ipk_jax.train {saved_name} --resume {path}`")
+        raise ValueError(
+            f"--resume {path}: that is a `{saved_name}` run, not a `{name}` one; continue it with "
+            f"`python -m ipk_jax.train {saved_name} --resume {path}`"
+        )
     safe = type(cmd).resume_safe
     new, was = leaf_settings(cmd), leaf_settings(old)
     changed = sorted(s for s in given_settings(cmd, argv) | set(stated) if new[s] != was[s])
     refused = [s for s in changed if s not in safe]
     if refused:
         shown = ", ".join(f"{flag(s)} {new[s]!r} (the run has {was[s]!r})" for s in refused)
-        raise ValueError(f"--resume {path}: {shown}: a resumed run keeps its saved settings, only "
-                         f"{', '.join(flag(s) for s in safe)} may be given; start a new run to change others")
+        raise ValueError(
+            f"--resume {path}: {shown}: a resumed run keeps its saved settings, only "
+            f"{', '.join(flag(s) for s in safe)} may be given; start a new run to change others"
+        )
     merged = dataclasses.replace(with_settings(old, {s: new[s] for s in changed}), resume=path)
 
     ckpt_dir = path / CHECKPOINTS
@@ -122,8 +127,10 @@ def resumed_command(cmd, argv: list[str] | None, commands: Mapping[str, type], s
     length, counter, history = type(cmd).run_length
     done, total, unit = int(meta.get(counter, 0)), leaf_settings(merged)[length], length.rpartition(".")[2]
     if done >= total:
-        raise ValueError(f"--resume {path}: the run has done {done} of its {total} {unit}; pass "
-                         f"{flag(length)} N with N > {done} to go on")
+        raise ValueError(
+            f"--resume {path}: the run has done {done} of its {total} {unit}; pass "
+            f"{flag(length)} N with N > {done} to go on"
+        )
     # Every finished epoch (episode) is logged before it is saved, so the history reaches the checkpoint.
     env_steps = int(meta.get("env_steps", 0))
     csv_path = path / history
@@ -135,6 +142,8 @@ def resumed_command(cmd, argv: list[str] | None, commands: Mapping[str, type], s
         raise ValueError(f"--resume {path}: {err}; put the file back, or start a new run") from None
     if env_steps > 0 and max(logged, default=0) < env_steps:
         what = f"ends at env step {max(logged)}" if logged else ("is empty" if csv_path.is_file() else "is missing")
-        raise ValueError(f"--resume {path}: {history} {what}, but the checkpoint is at env step {env_steps} "
-                         f"(after {done} {unit}); resuming would lose that history. Put the file back, or start a new run")
+        raise ValueError(
+            f"--resume {path}: {history} {what}, but the checkpoint is at env step {env_steps} "
+            f"(after {done} {unit}); resuming would lose that history. Put the file back, or start a new run"
+        )
     return merged

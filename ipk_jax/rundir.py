@@ -1,4 +1,5 @@
 """The run directory: config, metrics and prior written atomically (write a temporary file, then rename)."""
+
 from __future__ import annotations
 
 import csv
@@ -13,16 +14,22 @@ from typing import Any, Iterable, Mapping
 
 import numpy as np
 
-
-from ipk_jax.records import (TMP_INFIX, DamagedRecord, DiskFull, atomic_write_text, disk_full, no_space,
-                             to_jsonable)
+from ipk_jax.records import TMP_INFIX, DamagedRecord, DiskFull, atomic_write_text, disk_full, no_space, to_jsonable
 
 CHECKPOINTS = "checkpoints"  # the folder of a run's checkpoints
 PRIOR = "prior.json"  # the calibrated prior: {"table": 4x2 motor image directions, "response": ...}
 LOCK_FILE = ".lock"
 # What a run writes into its directory; `--run.overwrite` removes these (and nothing else).
-RUN_ARTEFACTS = ("config.json", "prior.json", "detector.json", "metrics.csv", "episodes.csv",
-                 "returns.png", "tb", "checkpoints")
+RUN_ARTEFACTS = (
+    "config.json",
+    "prior.json",
+    "detector.json",
+    "metrics.csv",
+    "episodes.csv",
+    "returns.png",
+    "tb",
+    "checkpoints",
+)
 
 
 class RunDirBusy(ValueError):
@@ -127,8 +134,11 @@ class RunDir:
 
             gone += [f"{CHECKPOINTS}/{name}" for name in checkpoint.remove_leftovers(self.path / CHECKPOINTS)]
         if gone:
-            print(f"note: removed what an interrupted run left half-written in {self.path}: {', '.join(sorted(gone))}",
-                  file=sys.stderr, flush=True)
+            print(
+                f"note: removed what an interrupted run left half-written in {self.path}: {', '.join(sorted(gone))}",
+                file=sys.stderr,
+                flush=True,
+            )
         return gone
 
     def unlock(self) -> None:
@@ -188,19 +198,22 @@ def read_prior(path: str | os.PathLike, motors: int = 4) -> np.ndarray:
     except (OSError, UnicodeDecodeError, ValueError) as err:
         raise DamagedRecord(f"{path} is unreadable ({type(err).__name__}: {err})") from None
     if not isinstance(data, dict) or "table" not in data:
-        raise DamagedRecord(f"{path} holds no \"table\" (a prior.json is {{\"table\": {motors}x2 motor image directions}})")
+        raise DamagedRecord(f'{path} holds no "table" (a prior.json is {{"table": {motors}x2 motor image directions}})')
     try:
         table = np.asarray(data["table"], np.float32)
     except (TypeError, ValueError) as err:
         raise DamagedRecord(f"{path}: the prior table is not numbers ({err})") from None
     if table.shape != (motors, 2) or not np.all(np.isfinite(table)):
-        raise DamagedRecord(f"{path}: the prior table must be {motors}x2 finite numbers, got "
-                            f"{table.tolist() if table.size <= 2 * motors else f'shape {table.shape}'}")
+        raise DamagedRecord(
+            f"{path}: the prior table must be {motors}x2 finite numbers, got "
+            f"{table.tolist() if table.size <= 2 * motors else f'shape {table.shape}'}"
+        )
     return table
 
 
-def prior_table(run: RunDir, prior, calibrate, resume: bool = False, init_from=None, progress: bool = True,
-                **source) -> tuple[np.ndarray, Any]:
+def prior_table(
+    run: RunDir, prior, calibrate, resume: bool = False, init_from=None, progress: bool = True, **source
+) -> tuple[np.ndarray, Any]:
     """The run's prior table and its `Calibration` (None where none ran): read back from the run's
     own prior.json on resume, else read from `prior.table` or `init_from`'s run where it has one (and
     copied into the run), else measured by `calibrate()` and written to prior.json with `source`."""
@@ -211,8 +224,10 @@ def prior_table(run: RunDir, prior, calibrate, resume: bool = False, init_from=N
         try:
             return read_prior(own), None
         except DamagedRecord as err:
-            raise DamagedRecord(f"{err}; a resumed run acts on the prior it learned with, so it is not "
-                                f"calibrated again: put the file back, or start a new run") from None
+            raise DamagedRecord(
+                f"{err}; a resumed run acts on the prior it learned with, so it is not "
+                f"calibrated again: put the file back, or start a new run"
+            ) from None
     if given is not None:
         table = read_prior(given)
         if pathlib.Path(given).resolve() != own.resolve():
@@ -226,13 +241,17 @@ def prior_table(run: RunDir, prior, calibrate, resume: bool = False, init_from=N
     calibration = calibrate()
     run.write_prior(calibration, **source)
     if progress:
-        print(f"calibrated the prior in {time.perf_counter() - t0:.1f} s (motor image directions, w l):\n"
-              f"{calibration.table}", flush=True)
+        print(
+            f"calibrated the prior in {time.perf_counter() - t0:.1f} s (motor image directions, w l):\n"
+            f"{calibration.table}",
+            flush=True,
+        )
     return np.asarray(calibration.table, np.float32), calibration
 
 
-def open_run_dir(root: pathlib.Path, explicit: pathlib.Path | None, resume: pathlib.Path | None, name: str,
-                 overwrite: bool = False) -> RunDir:
+def open_run_dir(
+    root: pathlib.Path, explicit: pathlib.Path | None, resume: pathlib.Path | None, name: str, overwrite: bool = False
+) -> RunDir:
     """The run directory, locked by this process (`RunDir.lock`) before anything is written.
 
     resume: that directory, which must hold checkpoints. explicit (--run.dir): used if empty;
@@ -253,9 +272,12 @@ def open_run_dir(root: pathlib.Path, explicit: pathlib.Path | None, resume: path
         shown = ", ".join(held[:6]) + (", ..." if len(held) > 6 else "")
         from ipk_jax import checkpoint
 
-        go_on = (f"continue that run with --resume {run.path}, or pass --run.overwrite to replace it"
-                 if checkpoint.all_steps(run.path / CHECKPOINTS) else f"it holds no checkpoint, so there is "
-                 f"nothing to resume: pass --run.overwrite to replace it, or choose another --run.dir")
+        go_on = (
+            f"continue that run with --resume {run.path}, or pass --run.overwrite to replace it"
+            if checkpoint.all_steps(run.path / CHECKPOINTS)
+            else "it holds no checkpoint, so there is "
+            "nothing to resume: pass --run.overwrite to replace it, or choose another --run.dir"
+        )
         raise RunDirNotEmpty(f"--run.dir {run.path} is not empty ({shown}); {go_on}")
     if held:
         run.clear_run()
@@ -263,8 +285,10 @@ def open_run_dir(root: pathlib.Path, explicit: pathlib.Path | None, resume: path
 
 
 # What every message about a run directory without a checkpoint advises, whichever way it was met.
-NO_CHECKPOINT = ("no checkpoint in that run directory (it stopped before its first was saved), so there is "
-                 "nothing to resume: start a new run, into it with --run.overwrite or into another --run.dir")
+NO_CHECKPOINT = (
+    "no checkpoint in that run directory (it stopped before its first was saved), so there is "
+    "nothing to resume: start a new run, into it with --run.overwrite or into another --run.dir"
+)
 
 
 def command_run_dir(cmd, name: str) -> RunDir:

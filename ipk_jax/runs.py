@@ -3,6 +3,7 @@ basic controller's episodes, a training run of the simulator or a gymnasium env,
 resume, a bad gym id or Ctrl-C end one. `ipk_jax.train` (the command line) and `ipk_jax.api`
 (the Python API) both run commands through these functions.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -10,12 +11,12 @@ import pathlib
 import sys
 from typing import NoReturn
 
+from ipk_jax import resume
+from ipk_jax.checkpoint import CheckpointCorruptError
 from ipk_jax.commands import GymCommand, SimCommand
 from ipk_jax.exits import INTERRUPTED, fail
-from ipk_jax import resume
+from ipk_jax.records import DamagedRecord, DiskFull, disk_full, no_space
 from ipk_jax.robot.command import RealCommand
-from ipk_jax.checkpoint import CheckpointCorruptError
-from ipk_jax.records import DamagedRecord, disk_full, DiskFull, no_space
 from ipk_jax.rundir import CHECKPOINTS, opened_run_dir
 
 COMMANDS = {"sim": SimCommand, "gym": GymCommand, "real": RealCommand}
@@ -82,8 +83,10 @@ def how_to_go_on(cmd, run_path: pathlib.Path) -> str:
 
     if checkpoint.all_steps(run_path / CHECKPOINTS):
         return f"continue with: python -m ipk_jax.train {COMMAND_NAMES[type(cmd)]} --resume {run_path}"
-    return (f"no checkpoint was saved in {run_path}, so there is nothing to resume: start a new run, "
-            f"into it with --run.overwrite or into another --run.dir")
+    return (
+        f"no checkpoint was saved in {run_path}, so there is nothing to resume: start a new run, "
+        f"into it with --run.overwrite or into another --run.dir"
+    )
 
 
 def stop_interrupted(cmd, run_path: pathlib.Path, err: BaseException | None = None) -> NoReturn:
@@ -111,7 +114,7 @@ def checked_gym_env(cmd: GymCommand):
         fail(err)
 
 
-def recorded_prior(cmd: SimCommand, env, run) -> "np.ndarray | None":
+def recorded_prior(cmd: SimCommand, env, run):
     """The prior table an IPK run learns with, recorded in its directory: calibrated on `env` (or
     read from --prior.table) and written to prior.json, or read back on resume; None for the other
     algorithms, which use none."""
@@ -192,9 +195,17 @@ def run_training(cmd) -> pathlib.Path:
             runner = gym_epoch_runner(cmd, gym_env)
         if sim:
             print("compiling the training epoch (cached after the first run)...", flush=True)
-        state = run_epochs(runner, run, cmd.train.epochs, cmd.run.seed, resume=cmd.resume is not None,
-                           progress=cmd.run.progress, desc=name, keep=cmd.run.keep_checkpoints,
-                           wandb=cmd.run.wandb)
+        state = run_epochs(
+            runner,
+            run,
+            cmd.train.epochs,
+            cmd.run.seed,
+            resume=cmd.resume is not None,
+            progress=cmd.run.progress,
+            desc=name,
+            keep=cmd.run.keep_checkpoints,
+            wandb=cmd.run.wandb,
+        )
     except KeyboardInterrupt as err:  # while building or compiling, or SIGTERM/SIGHUP in the epoch loop
         state, interrupt = None, err
     except Exception as err:  # a full disk, wherever it was met (orbax, TensorBoard, a CSV, a plot)

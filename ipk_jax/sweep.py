@@ -17,12 +17,12 @@ it detects, or --coordinator/--num-processes/--process-id) runs its share of the
 on its local devices; the run directory must be on a filesystem they share. Process 0 writes the
 config, the prior, the summary and the plots; each process writes its configurations' CSVs.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import itertools
 import pathlib
-import sys
 import time
 
 import tyro
@@ -71,7 +71,9 @@ class SweepCommand:
             raise ValueError("d0 and zeta need at least one value each")
         # settings of `sim` a sweep would ignore are refused, not dropped
         if self.sim.algo != "ipk":
-            raise ValueError(f"sim.algo={self.sim.algo!r}: a sweep trains IPK-MBPO over D0 and zeta; leave sim.algo at 'ipk'")
+            raise ValueError(
+                f"sim.algo={self.sim.algo!r}: a sweep trains IPK-MBPO over D0 and zeta; leave sim.algo at 'ipk'"
+            )
         if self.sim.resume is not None:
             raise ValueError("sim.resume: a sweep does not resume; run it again into a new --sim.run.dir")
         from ipk_jax.agents.ipk.equations import ZETA_RULES
@@ -138,7 +140,8 @@ def chunk_size(chunk: int, platform: str, nv: int, num_envs: int, per_device: in
         raise SweepSettingsError(
             f"{field}: on the CPU a chunk's MJX batch of {runs} x {num_envs} {nv}x{nv} Cholesky "
             f"factorisations would leave jaxlib's inline path (at most {limit} matrices), which deadlocks "
-            f"(benchmarks/xla_cpu_hang_repro.py); chunk x sim.train.num_envs must be <= {limit}")
+            f"(benchmarks/xla_cpu_hang_repro.py); chunk x sim.train.num_envs must be <= {limit}"
+        )
     return chunk or min(per_device, limit // num_envs)
 
 
@@ -230,10 +233,12 @@ def make_sweep(cmd: SweepCommand, table, layout: Layout):
 def process_share(points: list, index: int, count: int) -> list:
     """Process `index`'s contiguous share of `points` (sizes differ by at most one)."""
     if len(points) < count:
-        raise SweepSettingsError(f"{len(points)} configurations for {count} processes: use at most {len(points)} processes")
+        raise SweepSettingsError(
+            f"{len(points)} configurations for {count} processes: use at most {len(points)} processes"
+        )
     size, extra = divmod(len(points), count)
     start = index * size + min(index, extra)
-    return points[start:start + size + (index < extra)]
+    return points[start : start + size + (index < extra)]
 
 
 def _broadcast_path(path: pathlib.Path | None) -> pathlib.Path:
@@ -244,7 +249,7 @@ def _broadcast_path(path: pathlib.Path | None) -> pathlib.Path:
     raw = np.zeros(4096, np.uint8)
     if path is not None:
         encoded = str(path).encode()
-        raw[:len(encoded)] = np.frombuffer(encoded, np.uint8)
+        raw[: len(encoded)] = np.frombuffer(encoded, np.uint8)
     raw = np.asarray(multihost_utils.broadcast_one_to_all(raw))
     return pathlib.Path(bytes(raw[raw > 0]).decode())
 
@@ -252,7 +257,6 @@ def _broadcast_path(path: pathlib.Path | None) -> pathlib.Path:
 def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     import jax
     import jax.numpy as jnp
-    import numpy as np
     from jax.experimental import multihost_utils
     from tqdm import tqdm
 
@@ -260,7 +264,7 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     from ipk_jax.loops.epochs import host_scalars
     from ipk_jax.loops.host import calibrated_prior
     from ipk_jax.metrics_log import MetricsLogger
-    from ipk_jax.rundir import opened_run_dir, PRIOR, read_prior, RunDir
+    from ipk_jax.rundir import PRIOR, RunDir, opened_run_dir, read_prior
 
     sim = cmd.effective_sim()
     points = cmd.grid()
@@ -278,9 +282,12 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
         run = RunDir(_broadcast_path(run.path if first else None))
         table = read_prior(run.path / PRIOR)
     trainer, init, epoch, sharding = make_sweep(cmd, table, layout)
-    print(f"run directory: {run.path}\n{len(points)} configurations; process {jax.process_index()} of "
-          f"{jax.process_count()} runs {len(mine)} on {jax.local_device_count()} device(s) as "
-          f"{layout.chunks} chunk(s) of {layout.width}", flush=True)
+    print(
+        f"run directory: {run.path}\n{len(points)} configurations; process {jax.process_index()} of "
+        f"{jax.process_count()} runs {len(mine)} on {jax.local_device_count()} device(s) as "
+        f"{layout.chunks} chunk(s) of {layout.width}",
+        flush=True,
+    )
 
     padded = layout.pad(mine)
     keys = jnp.stack([jax.random.key(sim.run.seed + p["seed"]) for p in padded])
@@ -289,8 +296,9 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     state = init(keys, params)
     loggers = [MetricsLogger(run.path / config_name(p) / f"seed{p['seed']}", wandb=cmd.sim.run.wandb) for p in mine]
     steps = sim.train.steps_per_epoch
-    with tqdm(total=sim.train.epochs * steps, unit="step", desc=f"sweep x{len(mine)}",
-              disable=not sim.run.progress) as bar:
+    with tqdm(
+        total=sim.train.epochs * steps, unit="step", desc=f"sweep x{len(mine)}", disable=not sim.run.progress
+    ) as bar:
         for _ in range(sim.train.epochs):
             t0 = time.perf_counter()
             state, metrics = epoch(state)
@@ -323,19 +331,29 @@ def write_summary(run, points: list[dict]) -> None:
         csv_path = run.path / config_name(p) / f"seed{p['seed']}" / "metrics.csv"
         groups.setdefault(config_name(p), []).append(csv_path)
         last = read_csv_rows(csv_path)[-1]
-        summary.append({"config": config_name(p), **{k: v for k, v in p.items() if v is not None},
-                        "final_train_return": last.get("train_return"), "final_kl": last.get("kl"),
-                        "final_zeta_bas": last.get("zeta_bas"), "final_task_length": last.get("train_task_length")})
+        summary.append(
+            {
+                "config": config_name(p),
+                **{k: v for k, v in p.items() if v is not None},
+                "final_train_return": last.get("train_return"),
+                "final_kl": last.get("kl"),
+                "final_zeta_bas": last.get("zeta_bas"),
+                "final_task_length": last.get("train_task_length"),
+            }
+        )
     run.write_csv("summary.csv", summary)
     for y in ("train_return", "kl", "zeta_bas", "train_task_length"):
-        figure([(name, paths, y) for name, paths in groups.items()], run.path / f"sweep_{y}", LABELS.get(y, y),
-               title=f"{y}: mean over seeds, bootstrap 95% band")
+        figure(
+            [(name, paths, y) for name, paths in groups.items()],
+            run.path / f"sweep_{y}",
+            LABELS.get(y, y),
+            title=f"{y}: mean over seeds, bootstrap 95% band",
+        )
     print(f"wrote {run.path / 'summary.csv'} and the sweep_*.png / .pdf figures")
 
 
 def main(argv: list[str] | None = None) -> None:
     from ipk_jax import compile_cache
-
     from ipk_jax.exits import fail
 
     try:

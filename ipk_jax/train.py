@@ -14,6 +14,7 @@ with one line on stderr and exit status 2 before anything is written; a diverged
 Ctrl-C 130, SIGTERM 143 and SIGHUP 129 (each keeps the last finished epoch and prints the command
 that continues the run).
 """
+
 from __future__ import annotations
 
 import sys
@@ -22,8 +23,17 @@ import tyro
 
 from ipk_jax import compile_cache
 from ipk_jax.exits import DIVERGED
-from ipk_jax.runs import (COMMANDS, RECORD_ERRORS, RealCommand, SimCommand, fail, interrupted_status,
-                          resumed_command, run_basic, run_training)
+from ipk_jax.runs import (
+    COMMANDS,
+    RECORD_ERRORS,
+    RealCommand,
+    SimCommand,
+    fail,
+    interrupted_status,
+    resumed_command,
+    run_basic,
+    run_training,
+)
 
 
 def read_config(path: str, cls: type):
@@ -53,7 +63,7 @@ def parse_command(argv: list[str] | None = None):
         i = argv.index("--config")
         if i + 1 >= len(argv):
             raise ValueError("--config needs a file: a run's config.json, or the same as YAML")
-        path, rest = argv[i + 1], argv[1:i] + argv[i + 2:]
+        path, rest = argv[i + 1], argv[1:i] + argv[i + 2 :]
         if "--resume" in rest:
             raise ValueError("--config and --resume: a resumed run keeps its own saved config; give one of them")
         cls = COMMANDS[argv[0]]

@@ -7,6 +7,7 @@ buffer against the memory it would take). Each ValueError names the field and wh
 The configs' own `__post_init__` checks (and `ipk_jax.agents.registry.check`) say what a value
 means; this module says whether it can be one at all, so that they never meet a string where a
 number belongs, and a run never fails on a value after its directory is made."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -100,8 +101,9 @@ def _check_structure(cls, data: Mapping, prefix: str) -> None:
     for key, value in data.items():
         name = prefix + str(key)
         if key not in fields:
-            raise UnknownSetting(f"{name}: no such setting (the settings of {prefix or 'the command'} are "
-                                 f"{sorted(fields)})")
+            raise UnknownSetting(
+                f"{name}: no such setting (the settings of {prefix or 'the command'} are {sorted(fields)})"
+            )
         if _is_group(fields[key]) != isinstance(value, Mapping):
             what = "a group of settings" if _is_group(fields[key]) else "a single value"
             raise UnknownSetting(f"{name}: expected {what}, got {value!r}")
@@ -215,9 +217,11 @@ def check_replay_memory(cmd, obs_size: int, action_size: int) -> None:
     needed = replay_bytes(sac_algo.replay_capacity, obs_size, action_size)
     limit, where = memory_limit()
     if needed > limit:
-        raise ValueError(f"sac_algo.replay_capacity={sac_algo.replay_capacity}: the replay buffer would take "
-                         f"{needed:,} bytes ({obs_size}-value observations, {action_size}-value actions), more than "
-                         f"{where} ({limit:,} bytes); lower sac_algo.replay_capacity")
+        raise ValueError(
+            f"sac_algo.replay_capacity={sac_algo.replay_capacity}: the replay buffer would take "
+            f"{needed:,} bytes ({obs_size}-value observations, {action_size}-value actions), more than "
+            f"{where} ({limit:,} bytes); lower sac_algo.replay_capacity"
+        )
 
 
 def check_command(cmd) -> None:
@@ -232,8 +236,9 @@ def check_command(cmd) -> None:
     total = total_env_steps(cmd)
     if total is not None and total > INT32_MAX:
         length = "train.epochs x train.steps_per_epoch" if hasattr(cmd, "train") else "episodes x env.task_length"
-        raise ValueError(f"{length} = {total:,} env steps: a run counts its env steps in int32, so at most "
-                         f"{INT32_MAX:,}")
+        raise ValueError(
+            f"{length} = {total:,} env steps: a run counts its env steps in int32, so at most {INT32_MAX:,}"
+        )
     from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, EnvConfig
 
     sizes = (OBS_SIZE, ACTION_SIZE) if isinstance(getattr(cmd, "env", None), EnvConfig) else (1, 1)

@@ -1,5 +1,6 @@
 """Shared fixtures. Compiled MJX functions are session-scoped so each compiles once per run,
 and the persistent compilation cache lets later runs skip compiling altogether."""
+
 from __future__ import annotations
 
 import os

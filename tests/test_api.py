@@ -1,5 +1,6 @@
 """The Python API: `import ipk_jax` is cheap, `ipk_jax.load` restores a run's policy exactly, bad
 input is refused before anything is written, and the README's snippet runs."""
+
 from __future__ import annotations
 
 import pathlib
@@ -18,8 +19,10 @@ TINY_GYM = {"env": "Pendulum-v1", "sac.hidden": (16, 16), "sac.batch_size": 16, 
 
 
 def test_import_is_cheap_and_the_cli_module_stays_a_module():
-    code = ("import sys, ipk_jax; assert 'jax' not in sys.modules and 'ipk_jax.api' not in sys.modules, "
-            "sorted(m for m in sys.modules if m.startswith(('jax', 'ipk_jax')))")
+    code = (
+        "import sys, ipk_jax; assert 'jax' not in sys.modules and 'ipk_jax.api' not in sys.modules, "
+        "sorted(m for m in sys.modules if m.startswith(('jax', 'ipk_jax')))"
+    )
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).returncode == 0
     from ipk_jax.train import main
 
@@ -29,7 +32,7 @@ def test_import_is_cheap_and_the_cli_module_stays_a_module():
 def gym_run(tmp_path, seed=3) -> tuple[pathlib.Path, object]:
     """A gym run directory as `train gym` writes one, its checkpoint a fresh host state (no training)."""
     from ipk_jax import api, checkpoint
-    from ipk_jax.agents.registry import resolve, make_algo
+    from ipk_jax.agents.registry import make_algo, resolve
     from ipk_jax.loops.host import init_state
     from ipk_jax.rundir import RunDir
 

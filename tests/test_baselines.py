@@ -1,5 +1,6 @@
 """The baselines' plumbing: derived config values, algorithm defaults, MBPO's rollout termination and
 the provenance of its SAC batches (issue: baselines that learn like their standard implementations)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -11,19 +12,19 @@ import pytest
 
 from ipk_jax import replay
 from ipk_jax.agents import ensemble
-from ipk_jax.agents.mbpo import model_rollout
-from ipk_jax.agents.ensemble import EnsembleConfig
-from ipk_jax.agents.sac import equations as sac_lib
-from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.agents import registry as factory
 from ipk_jax.agents.base import Transition
-from ipk_jax.agents.registry import IPK_ROLLOUTS, MBPO_ROLLOUTS, MODEL_BASED_UPDATES
+from ipk_jax.agents.ensemble import EnsembleConfig
+from ipk_jax.agents.mbpo import model_rollout
 from ipk_jax.agents.mbpo.agent import MBPOAlgo, MBPOConfig, ModelBranch
+from ipk_jax.agents.registry import IPK_ROLLOUTS, MBPO_ROLLOUTS, MODEL_BASED_UPDATES
+from ipk_jax.agents.sac import equations as sac_lib
 from ipk_jax.agents.sac.agent import SACAlgoConfig
-from ipk_jax.envs.continuum import EnvConfig, RewardConfig
+from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.commands import SimCommand
-from ipk_jax.train import main
+from ipk_jax.envs.continuum import EnvConfig, RewardConfig
 from ipk_jax.loops.sim import TrainConfig
+from ipk_jax.train import main
 
 TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))
 
@@ -44,7 +45,9 @@ def test_derived_values_follow_their_source_for_every_algorithm():
     with pytest.raises(ValueError, match=r"mbpo\.epoch_length=1000 disagrees with train\.steps_per_epoch=500"):
         build("mbpo", mbpo=MBPOConfig(epoch_length=1000), train=TrainConfig(steps_per_epoch=500))
     with pytest.raises(ValueError, match=r"ipk\.action_scale.*env\.action_scale"):
-        factory.resolve(dataclasses.replace(SimCommand(), env=env, ipk=dataclasses.replace(SimCommand().ipk, action_scale=0.1)))
+        factory.resolve(
+            dataclasses.replace(SimCommand(), env=env, ipk=dataclasses.replace(SimCommand().ipk, action_scale=0.1))
+        )
 
 
 def test_rollout_length_and_real_ratio_default_per_algorithm_and_explicit_values_stay():
@@ -71,8 +74,11 @@ def test_every_entry_point_builds_what_it_offers_through_the_one_factory():
     kinds = {"basic": BasicAlgo, "sac": SACAlgo, "mbpo": MBPOAlgo, "ipk": IPKAlgo}
     assert set(offered(SimAlgo)) == {*kinds, "pilco"} and set(offered(GymAlgo)) == {"sac", "mbpo", "pilco"}
     assert set(offered(RealAlgo)) == set(kinds)  # the robot runs every algorithm of the common interface
-    for cmd in [SimCommand(algo=a) for a in kinds] + [GymCommand(algo=a) for a in ("sac", "mbpo")] + [
-            RealCommand(algo=a) for a in kinds]:
+    for cmd in (
+        [SimCommand(algo=a) for a in kinds]
+        + [GymCommand(algo=a) for a in ("sac", "mbpo")]
+        + [RealCommand(algo=a) for a in kinds]
+    ):
         assert isinstance(factory.make_algo(cmd, 7, 4, TABLE), kinds[cmd.algo]), cmd
     # the robot's MBPO ends model rollouts where its task does, as the simulator's
     assert factory.make_algo(RealCommand(algo="mbpo"), 7, 4).config.view_limit == EnvConfig().reward.out_of_view
@@ -96,7 +102,10 @@ def test_algorithm_defaults_sac_is_standard_model_based_use_layer_norm():
     g20 = build("sac", sac_algo=SACAlgoConfig(updates_per_step=20), sac=SACConfig(critic_layer_norm=True))
     assert g20.config.updates_per_step == 20 and g20.sac_config.critic_layer_norm is True
     params = sac_lib.init(g20.sac, jax.random.key(0)).critic_params["params"]["critics"]["mlp"]
-    assert "norm_0" in params and "norm_0" not in sac_lib.init(sac.sac, jax.random.key(0)).critic_params["params"]["critics"]["mlp"]
+    assert (
+        "norm_0" in params
+        and "norm_0" not in sac_lib.init(sac.sac, jax.random.key(0)).critic_params["params"]["critics"]["mlp"]
+    )
 
 
 def test_default_initialisation_is_pytorchs_and_keeps_the_fresh_actor_unsaturated():
@@ -108,9 +117,13 @@ def test_default_initialisation_is_pytorchs_and_keeps_the_fresh_actor_unsaturate
             values = np.asarray(params[name][leaf])
             assert 0.5 * bound < np.abs(values).max() <= bound, (name, leaf)
     obs = jnp.tile(jnp.array([[20.0, -15.0, 0.0, 0.5, -0.3, 0.0, 0.0]]), (64, 1))
-    _, log_prob, _ = sac_lib.sample_action(sac, sac_lib.init(sac, jax.random.key(0)).actor_params, obs, jax.random.key(1))
+    _, log_prob, _ = sac_lib.sample_action(
+        sac, sac_lib.init(sac, jax.random.key(0)).actor_params, obs, jax.random.key(1)
+    )
     lecun_sac = sac_lib.SAC(dataclasses.replace(build("sac").sac_config, weight_init="lecun"), 7, 4)
-    _, lecun_log_prob, _ = sac_lib.sample_action(lecun_sac, sac_lib.init(lecun_sac, jax.random.key(0)).actor_params, obs, jax.random.key(1))
+    _, lecun_log_prob, _ = sac_lib.sample_action(
+        lecun_sac, sac_lib.init(lecun_sac, jax.random.key(0)).actor_params, obs, jax.random.key(1)
+    )
     assert float(log_prob.mean()) < 2.0 < float(lecun_log_prob.mean())  # a wide policy, vs a saturated one
 
 
@@ -121,15 +134,24 @@ def drifting_model(delta_w: float) -> tuple[EnsembleConfig, ensemble.EnsembleSta
     state = ensemble.init(config, jax.random.key(0), 7, 4)
     norm = state.normaliser
     mean = jnp.zeros_like(norm.target_mean).at[1].set(delta_w)  # [r, Δw, Δl, ...]
-    return config, state.replace(normaliser=norm.replace(target_mean=mean, target_std=jnp.full_like(norm.target_std, 1e-6)))
+    return config, state.replace(
+        normaliser=norm.replace(target_mean=mean, target_std=jnp.full_like(norm.target_std, 1e-6))
+    )
 
 
 def test_a_rollout_crossing_the_view_limit_is_done_and_not_extended():
     config, model = drifting_model(4.0)
     branch = ModelBranch(config, MBPOConfig(rollout_length=6, epoch_length=1000, view_limit=30.0))
     start = jnp.array([[20.0, 0, 0, 0, 0, 0, 0], [-10.0, 0, 0, 0, 0, 0, 0]])
-    out = model_rollout.rollout(config, model, lambda o, k: jnp.zeros((o.shape[0], 4)), start, jax.random.key(1),
-                                length=6, termination_fn=branch.termination())
+    out = model_rollout.rollout(
+        config,
+        model,
+        lambda o, k: jnp.zeros((o.shape[0], 4)),
+        start,
+        jax.random.key(1),
+        length=6,
+        termination_fn=branch.termination(),
+    )
     w_next = np.asarray(out["next_obs"][:, 0]).reshape(6, 2)
     done = np.asarray(out["done"]).reshape(6, 2)
     valid = np.asarray(out["valid"]).reshape(6, 2)

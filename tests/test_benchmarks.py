@@ -1,4 +1,5 @@
 """The benchmarks' own parsing: what `train_sps.py --profile` reads back from a trace."""
+
 import importlib.util
 import pathlib
 

@@ -1,4 +1,5 @@
 """Checkpoints: bit-identical round trips (typed keys included), pruning, crash safety, clear errors."""
+
 from __future__ import annotations
 
 import os

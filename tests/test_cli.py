@@ -1,6 +1,7 @@
 """The command line as a user runs it: subprocesses (compiled programs come from the shared cache),
 and the same entry point called in-process, where it can share the session's compiled env step.
 Subprocess runs that compile something are slow tests; each has an in-process twin here."""
+
 from __future__ import annotations
 
 import csv
@@ -12,17 +13,33 @@ import sys
 import pytest
 
 TINY_SAC = [
-    "--sac.hidden", "32", "32", "--sac.batch-size", "16",
-    "--sac-algo.replay-capacity", "256", "--sac-algo.initial-exploration", "8",
-    "--sac-algo.learning-starts", "8", "--sac-algo.updates-per-step", "2",
-    "--train.steps-per-epoch", "16", "--train.num-envs", "2", "--train.eval-episodes", "0",
+    "--sac.hidden",
+    "32",
+    "32",
+    "--sac.batch-size",
+    "16",
+    "--sac-algo.replay-capacity",
+    "256",
+    "--sac-algo.initial-exploration",
+    "8",
+    "--sac-algo.learning-starts",
+    "8",
+    "--sac-algo.updates-per-step",
+    "2",
+    "--train.steps-per-epoch",
+    "16",
+    "--train.num-envs",
+    "2",
+    "--train.eval-episodes",
+    "0",
 ]  # the configuration of tests/test_trainer.py, so the epoch program is already cached
 
 
 def train(*args, timeout=900):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.run([sys.executable, "-m", "ipk_jax.train", *args], capture_output=True, text=True,
-                          timeout=timeout, env=env)
+    return subprocess.run(
+        [sys.executable, "-m", "ipk_jax.train", *args], capture_output=True, text=True, timeout=timeout, env=env
+    )
 
 
 def rows(path):
@@ -33,8 +50,16 @@ def rows(path):
 def test_help_lists_every_component():
     out = train("sim", "--help")
     assert out.returncode == 0
-    for field in ("--env.mode", "--env.substeps", "--sac.gamma", "--sac-algo.updates-per-step",
-                  "--train.steps-per-epoch", "--prior.drive-steps", "--run.seed", "--resume"):
+    for field in (
+        "--env.mode",
+        "--env.substeps",
+        "--sac.gamma",
+        "--sac-algo.updates-per-step",
+        "--train.steps-per-epoch",
+        "--prior.drive-steps",
+        "--run.seed",
+        "--resume",
+    ):
         assert field in out.stdout, field
 
 
@@ -121,9 +146,23 @@ def test_sac_on_the_simulator_runs_an_epoch_and_resumes(tmp_path):
 
 
 TINY_IPK = TINY_SAC + [
-    "--ensemble.members", "3", "--ensemble.elites", "2", "--ensemble.hidden", "32", "32",
-    "--ensemble.max-epochs", "3", "--mbpo.model-train-freq", "8", "--mbpo.rollout-length", "2",
-    "--mbpo.rollout-batch", "8", "--mbpo.epoch-length", "16",
+    "--ensemble.members",
+    "3",
+    "--ensemble.elites",
+    "2",
+    "--ensemble.hidden",
+    "32",
+    "32",
+    "--ensemble.max-epochs",
+    "3",
+    "--mbpo.model-train-freq",
+    "8",
+    "--mbpo.rollout-length",
+    "2",
+    "--mbpo.rollout-batch",
+    "8",
+    "--mbpo.epoch-length",
+    "16",
 ]
 
 
@@ -154,8 +193,11 @@ def test_a_config_file_gives_the_settings_and_flags_override_it(tmp_path):
     from ipk_jax.train import parse_command
 
     saved = SimCommand(algo="sac")
-    saved = dataclasses.replace(saved, sac=dataclasses.replace(saved.sac, gamma=0.9, hidden=(32, 32)),
-                                train=dataclasses.replace(saved.train, epochs=3))
+    saved = dataclasses.replace(
+        saved,
+        sac=dataclasses.replace(saved.sac, gamma=0.9, hidden=(32, 32)),
+        train=dataclasses.replace(saved.train, epochs=3),
+    )
     as_json, as_yaml = tmp_path / "config.json", tmp_path / "run.yaml"
     as_json.write_text(json.dumps(to_jsonable(saved)))  # as a run directory saves it
     as_yaml.write_text(yaml.safe_dump(to_jsonable(saved)))
@@ -173,10 +215,12 @@ def test_a_bad_config_file_is_one_line_before_anything_is_written(tmp_path, caps
     (tmp_path / "gym.json").write_text(json.dumps(to_jsonable(GymCommand())))
     (tmp_path / "broken.json").write_text("{not json")
     root = tmp_path / "runs"
-    for args, message in ((["--config", str(tmp_path / "missing.json")], "missing.json: unreadable"),
-                          (["--config", str(tmp_path / "broken.json")], "broken.json: unreadable"),
-                          (["--config", str(tmp_path / "gym.json")], "gym.json: not a config of this command"),
-                          (["--config", str(tmp_path / "gym.json"), "--resume", str(tmp_path)], "--config and --resume")):
+    for args, message in (
+        (["--config", str(tmp_path / "missing.json")], "missing.json: unreadable"),
+        (["--config", str(tmp_path / "broken.json")], "broken.json: unreadable"),
+        (["--config", str(tmp_path / "gym.json")], "gym.json: not a config of this command"),
+        (["--config", str(tmp_path / "gym.json"), "--resume", str(tmp_path)], "--config and --resume"),
+    ):
         with pytest.raises(SystemExit) as stop:
             main(["sim", *args, "--run.root", str(root)])
         err = capsys.readouterr().err
@@ -186,8 +230,14 @@ def test_a_bad_config_file_is_one_line_before_anything_is_written(tmp_path, caps
 
 # The settings a resolved command may leave None: None there means "none" or "off", not a default.
 # distance_weight: the mode's c_h (the modes' definition); weight_decay: MBPO's ramp over the layers.
-NONE_MEANS_NONE = {"prior.table", "resume", "mbpo.rollout_schedule", "ensemble.max_steps_per_epoch",
-                   "ensemble.weight_decay", "env.reward.distance_weight"}
+NONE_MEANS_NONE = {
+    "prior.table",
+    "resume",
+    "mbpo.rollout_schedule",
+    "ensemble.max_steps_per_epoch",
+    "ensemble.weight_decay",
+    "env.reward.distance_weight",
+}
 
 
 def null_settings(data: dict, prefix: str = "") -> set[str]:
@@ -216,8 +266,13 @@ def test_a_default_run_saves_what_it_runs_and_keeps_it_when_a_default_changes(tm
     saved = json.loads((run / "config.json").read_text())
     unused = {s for s in null_settings(saved) if s.startswith("pilco")}  # an ipk run has no PILCO
     assert null_settings(saved) - unused <= NONE_MEANS_NONE
-    assert (saved["sac"]["target_entropy"], saved["sac"]["critic_layer_norm"], saved["sac_algo"]["updates_per_step"],
-            saved["mbpo"]["rollout_length"], saved["mbpo"]["real_ratio"]) == (-2.0, True, 5, 20, 0.05)
+    assert (
+        saved["sac"]["target_entropy"],
+        saved["sac"]["critic_layer_norm"],
+        saved["sac_algo"]["updates_per_step"],
+        saved["mbpo"]["rollout_length"],
+        saved["mbpo"]["real_ratio"],
+    ) == (-2.0, True, 5, 20, 0.05)
 
     monkeypatch.setattr(registry, "IPK_TARGET_ENTROPY", -3.0)  # defaults changed in code, after the run
     monkeypatch.setattr(registry, "MODEL_BASED_UPDATES", 7)
@@ -228,6 +283,9 @@ def test_a_default_run_saves_what_it_runs_and_keeps_it_when_a_default_changes(tm
     for cmd in (registry.resolve(old), registry.resolve(from_file)):
         assert (cmd.sac.target_entropy, cmd.sac_algo.updates_per_step) == (-2.0, 5)
     # a saved run's values that follow another setting follow it when that setting is changed
-    other = registry.resolve(parse_command(["sim", "--config", str(run / "config.json"), "--env.mode", "distance",
-                                            "--train.steps-per-epoch", "500"]))
+    other = registry.resolve(
+        parse_command(
+            ["sim", "--config", str(run / "config.json"), "--env.mode", "distance", "--train.steps-per-epoch", "500"]
+        )
+    )
     assert (other.env.distance_weight, other.mbpo.epoch_length) == (0.5, 500)  # epoch_length follows

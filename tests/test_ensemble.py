@@ -4,6 +4,7 @@ Tiny networks and one data capacity (N rows) so that only a handful of programs 
 train with early stopping (FAST), train to the cap (CAPPED), the vmapped CAPPED train, and a
 rollout.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -23,9 +24,7 @@ N = 4096  # static capacity of every training array in this file
 VALID = 4000  # real rows; rows VALID..N-1 are padding
 NOISE_STD = 0.1
 
-FAST = ens.EnsembleConfig(
-    members=3, elites=2, hidden=(32, 32), batch_size=64, lr=3e-3, max_epochs=200, patience=5
-)
+FAST = ens.EnsembleConfig(members=3, elites=2, hidden=(32, 32), batch_size=64, lr=3e-3, max_epochs=200, patience=5)
 CAPPED = dataclasses.replace(FAST, max_epochs=40, patience=10**6)
 
 train_jit = jax.jit(ens.train, static_argnums=0)
@@ -131,9 +130,7 @@ def test_elites_are_best_holdout_members(linear_data, fast_trained):
     np.testing.assert_allclose(float(metrics["holdout_loss"]), mse[expected].mean(), rtol=1e-4)
     # The normaliser was fitted on the training rows only.
     train_rows = perm[n_hold:VALID]
-    np.testing.assert_allclose(
-        np.asarray(state.normaliser.input_mean), x[train_rows].mean(0), atol=1e-5
-    )
+    np.testing.assert_allclose(np.asarray(state.normaliser.input_mean), x[train_rows].mean(0), atol=1e-5)
 
 
 def test_padding_rows_do_not_matter(linear_data, init_state, fast_trained):
@@ -144,9 +141,7 @@ def test_padding_rows_do_not_matter(linear_data, init_state, fast_trained):
     x_junk[VALID:] = rng.normal(scale=1e6, size=x_junk[VALID:].shape)
     y_junk[VALID:] = rng.normal(scale=1e6, size=y_junk[VALID:].shape)
     x_junk[VALID::7] = np.nan
-    junk_state, junk_metrics = train_jit(
-        FAST, init_state, x_junk, y_junk, jnp.int32(VALID), jax.random.key(1)
-    )
+    junk_state, junk_metrics = train_jit(FAST, init_state, x_junk, y_junk, jnp.int32(VALID), jax.random.key(1))
     np.testing.assert_array_equal(junk_state.elite_indices, state.elite_indices)
     np.testing.assert_allclose(junk_state.holdout_losses, state.holdout_losses, rtol=1e-5)
     assert int(junk_metrics["epochs_trained"]) == int(metrics["epochs_trained"])
@@ -211,9 +206,7 @@ def test_rollout_uses_only_elites(fast_trained):
 
     batch, length = 16, 6
     start = jax.random.uniform(jax.random.key(2), (batch, OBS), minval=-1.0, maxval=1.0)
-    roll = jax.jit(
-        functools.partial(mr.rollout, FAST, policy_fn=_policy, length=length, termination_fn=_terminate)
-    )
+    roll = jax.jit(functools.partial(mr.rollout, FAST, policy_fn=_policy, length=length, termination_fn=_terminate))
     tr = roll(state, start_obs=start, key=jax.random.key(3), valid_length=jnp.int32(4))
     n = length * batch
     assert tr["obs"].shape == tr["next_obs"].shape == (n, OBS)

@@ -1,4 +1,5 @@
 """The simulated robot: physics agreement, timestep accuracy, projection, rewards, routes, batching."""
+
 from __future__ import annotations
 
 import pathlib
@@ -9,12 +10,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import BATCH
 
-from ipk_jax.envs import CameraConfig, ContinuumEnv, EnvConfig, RewardConfig, RouteConfig, project, sample_route
+from ipk_jax.envs import CameraConfig, EnvConfig, RewardConfig, RouteConfig, project, sample_route
 from ipk_jax.envs import model as robot_model
 from ipk_jax.envs.continuum import CameraReading, reward_and_events
-
-from conftest import BATCH
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 LINK = 0.12
@@ -37,7 +37,9 @@ def mujoco_c_tip_trajectory(config: EnvConfig, actions, substeps=None, timestep=
     setpoint = np.zeros(4)
     tips = []
     for a in actions:
-        setpoint = np.clip(setpoint + config.action_scale * np.clip(a, -1, 1), -config.motor_travel, config.motor_travel)
+        setpoint = np.clip(
+            setpoint + config.action_scale * np.clip(a, -1, 1), -config.motor_travel, config.motor_travel
+        )
         d.ctrl[:] = robot_model.tendon_targets(robot, setpoint, config.motor_gain)
         for _ in range(substeps):
             mujoco.mj_step(m, d)

@@ -1,5 +1,6 @@
 """python -m ipk_jax.eval: deterministic playback, its CSV, an MP4 read back frame by frame, and
 arguments refused before anything is written."""
+
 from __future__ import annotations
 
 import csv
@@ -7,7 +8,6 @@ import json
 import pathlib
 
 import pytest
-
 from test_api import gym_run
 
 PRIOR = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "results" / "prior.json"
@@ -33,7 +33,11 @@ def test_video_of_the_tip_camera_and_side_view_reads_back(basic_run, tmp_path, c
     video = tmp_path / "out" / "play.mp4"
     main([str(basic_run), "--episodes", "2", "--max-steps", "3", "--video", str(video)])
     rows = list(csv.DictReader(open(basic_run / "eval-fused.csv")))
-    assert [int(r["task_length"]) for r in rows] == [3, 3] and {r["outcome"] for r in rows} <= {"stopped", "lost", "finished"}
+    assert [int(r["task_length"]) for r in rows] == [3, 3] and {r["outcome"] for r in rows} <= {
+        "stopped",
+        "lost",
+        "finished",
+    }
     assert "mean return" in capsys.readouterr().out
     cap = cv2.VideoCapture(str(video))
     frames = []
@@ -58,12 +62,15 @@ def test_gym_playback_writes_its_csv(tmp_path, capsys):
     assert [r["episode"] for r in rows] == ["0", "1"] and all(r["task_length"] == "5" for r in rows)
 
 
-@pytest.mark.parametrize("args,message", [
-    (["--camera", "top"], "--camera must be one of"),
-    (["--policy", "actor"], "actor"),
-    (["--episodes", "0"], "--episodes must be >= 1"),
-    (["--video", "x.avi"], "--video must name an .mp4"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--camera", "top"], "--camera must be one of"),
+        (["--policy", "actor"], "actor"),
+        (["--episodes", "0"], "--episodes must be >= 1"),
+        (["--video", "x.avi"], "--video must name an .mp4"),
+    ],
+)
 def test_bad_arguments_stop_before_anything_is_written(tmp_path, capsys, args, message):
     from ipk_jax.eval import main
 
@@ -85,7 +92,7 @@ def test_a_caption_is_drawn_once_on_a_dark_box_readable_on_any_background():
         put_text(img, "IPK-MBPO  episode 1/3", (10, 24))
         changed = np.argwhere(np.any(img != background, axis=-1))
         (top, left), (bottom, right) = changed.min(0), changed.max(0)
-        box = img[top:bottom + 1, left:right + 1]
+        box = img[top : bottom + 1, left : right + 1]
         text = np.all(np.abs(box.astype(int) - np.array(TEXT)) < 60, axis=-1)
         dark = np.all(box < 40, axis=-1)
         assert bottom - top < 30 and right > 150  # one line of text, not a second, offset copy

@@ -1,5 +1,6 @@
 """Evaluation that tells the actor from the prior (docs/method.md §6.9) and training returns without the
 exploration steps, on a toy env with the simulator's interface (compiles in seconds)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -8,22 +9,23 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from toy import TABLE, ToyConfig, ToyEnv, assert_batched_epochs_equal_separate_runs
 
-from ipk_jax.agents.ensemble import EnsembleConfig
-from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.agents import registry as factory
+from ipk_jax.agents.ensemble import EnsembleConfig
 from ipk_jax.agents.mbpo.agent import MBPOConfig
 from ipk_jax.agents.sac.agent import SACAlgoConfig
+from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.commands import SimCommand
 from ipk_jax.loops.sim import TrainConfig, Trainer
 
-from toy import TABLE, ToyConfig, ToyEnv, assert_batched_epochs_equal_separate_runs
-
-SMALL = dict(sac=SACConfig(hidden=(16, 16), batch_size=8),
-             sac_algo=SACAlgoConfig(replay_capacity=128, initial_exploration=36, learning_starts=10_000),
-             ensemble=EnsembleConfig(members=3, elites=2, hidden=(8,), batch_size=8, max_epochs=1),
-             mbpo=MBPOConfig(rollout_batch=4, rollout_length=2, model_train_freq=30),
-             train=TrainConfig(steps_per_epoch=60, eval_episodes=3))
+SMALL = dict(
+    sac=SACConfig(hidden=(16, 16), batch_size=8),
+    sac_algo=SACAlgoConfig(replay_capacity=128, initial_exploration=36, learning_starts=10_000),
+    ensemble=EnsembleConfig(members=3, elites=2, hidden=(8,), batch_size=8, max_epochs=1),
+    mbpo=MBPOConfig(rollout_batch=4, rollout_length=2, model_train_freq=30),
+    train=TrainConfig(steps_per_epoch=60, eval_episodes=3),
+)
 
 
 def trainer_for(algo_name, env=ToyEnv(), **changes):
@@ -50,16 +52,28 @@ def test_ipk_evaluation_reports_the_fused_controller_and_the_actor_alone():
     ts = trainer.init(jax.random.key(0))
     key = jax.random.key(7)
     metrics = jax.jit(trainer.evaluate)(ts, key)
-    for name in ("eval_return", "eval_actor_return", "eval_q0", "eval_mc_return0", "eval_actor_q0",
-                 "eval_actor_mc_return0", "eval_task_length", "eval_actor_task_length"):
+    for name in (
+        "eval_return",
+        "eval_actor_return",
+        "eval_q0",
+        "eval_mc_return0",
+        "eval_actor_q0",
+        "eval_actor_mc_return0",
+        "eval_task_length",
+        "eval_actor_task_length",
+    ):
         assert np.isfinite(float(metrics[name])), name
     # the actor alone, tanh(μ_gau), re-run by hand from the same start states
     starts = jax.vmap(env.reset)(jax.random.split(jax.random.split(key)[0], 3))
     gamma = algo.sac_config.gamma
-    runs = [rollout(env, lambda o: algo.eval_actor(ts.agent, o, None), jax.tree.map(lambda x: x[i], starts), gamma)
-            for i in range(3)]
+    runs = [
+        rollout(env, lambda o: algo.eval_actor(ts.agent, o, None), jax.tree.map(lambda x: x[i], starts), gamma)
+        for i in range(3)
+    ]
     np.testing.assert_allclose(float(metrics["eval_actor_return"]), np.mean([r[0] for r in runs]), rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(float(metrics["eval_actor_mc_return0"]), np.mean([r[1] for r in runs]), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(
+        float(metrics["eval_actor_mc_return0"]), np.mean([r[1] for r in runs]), rtol=1e-4, atol=1e-4
+    )
     q0 = algo.q_value(ts.agent, starts.obs, jnp.stack([r[2] for r in runs]))
     np.testing.assert_allclose(float(metrics["eval_actor_q0"]), float(jnp.mean(q0)), rtol=1e-4, atol=1e-5)
     # the policies step as one batch: the fused controller's episodes are those it runs alone
@@ -99,8 +113,11 @@ def test_evaluation_tells_completed_lost_and_timed_out_episodes():
     np.testing.assert_allclose(float(metrics["eval_waypoints"]), rates["completed"])
     assert np.asarray(metrics["eval_episode_returns"]).shape == (8,)
     # a view the targets start outside of: every episode loses its target at the first step
-    narrow = trainer_for("basic", ToyEnv(ToyConfig(task_length=6, view=0.5, finish=0.1)),
-                         train=TrainConfig(steps_per_epoch=60, eval_episodes=8))
+    narrow = trainer_for(
+        "basic",
+        ToyEnv(ToyConfig(task_length=6, view=0.5, finish=0.1)),
+        train=TrainConfig(steps_per_epoch=60, eval_episodes=8),
+    )
     lost = jax.jit(narrow.evaluate)(ts, key)
     assert float(lost["eval_lost_rate"]) == 1.0 and float(lost["eval_task_length"]) == 1.0
 
@@ -115,9 +132,14 @@ def test_ipk_evaluates_the_prior_as_it_executes_it():
     starts = jax.vmap(trainer.env.reset)(jax.random.split(jax.random.split(key)[0], 3))
     basic = trainer_for("basic").algo
     prior_key = jax.random.fold_in(jax.random.split(key)[1], 2)  # the third of IPK's policies
-    by_hand = jax.jit(lambda: trainer._eval_episodes(ts, starts, [lambda s, o, k: jnp.tanh(basic.eval_act(basic.init(k), o, k))],
-                                                     [prior_key], 1.0))()
-    np.testing.assert_allclose(float(fresh["eval_prior_return"]), float(jnp.mean(by_hand["return"])), rtol=1e-5, atol=1e-5)
+    by_hand = jax.jit(
+        lambda: trainer._eval_episodes(
+            ts, starts, [lambda s, o, k: jnp.tanh(basic.eval_act(basic.init(k), o, k))], [prior_key], 1.0
+        )
+    )()
+    np.testing.assert_allclose(
+        float(fresh["eval_prior_return"]), float(jnp.mean(by_hand["return"])), rtol=1e-5, atol=1e-5
+    )
     estimated = ts.replace(agent=ts.agent.replace(mu_hat=jnp.full(4, -0.6)))
     assert abs(float(evaluate(estimated, key)["eval_prior_return"]) - float(fresh["eval_prior_return"])) > 1e-3
 
@@ -127,7 +149,9 @@ def test_each_evaluation_episode_draws_its_own_keys():
     env = trainer.env
     same = jax.vmap(env.reset)(jnp.stack([jax.random.key(3)] * 4))  # four identical start states
     ts = trainer.init(jax.random.key(0))
-    ret = jax.jit(lambda k: trainer._eval_episodes(ts, same, [trainer.algo.eval_act], [k], 1.0))(jax.random.key(0))["return"]
+    ret = jax.jit(lambda k: trainer._eval_episodes(ts, same, [trainer.algo.eval_act], [k], 1.0))(jax.random.key(0))[
+        "return"
+    ]
     # the basic controller picks one of two motors per axis at random (responses 3 and 6): with a
     # fresh key per episode and step, identical starts give different episodes
     assert len(np.unique(np.round(np.asarray(ret[0]), 4))) > 1
@@ -150,6 +174,7 @@ def test_batched_epoch_over_seeds_equals_separate_runs_with_model_training():
     keys = jnp.stack([jax.random.key(1), jax.random.key(2)])
     batched = jax.jit(jax.vmap(trainer.init))(keys)
     single_init = jax.jit(trainer.init)
-    _, bm = assert_batched_epochs_equal_separate_runs(batched, jax.jit(trainer.batched_epoch),
-                                                      [single_init(k) for k in keys], jax.jit(trainer.epoch))
+    _, bm = assert_batched_epochs_equal_separate_runs(
+        batched, jax.jit(trainer.batched_epoch), [single_init(k) for k in keys], jax.jit(trainer.epoch)
+    )
     assert int(bm["model_trainings"][0]) >= 2 and int(bm["update_steps"][0]) == 60  # every step of epoch 2 learned

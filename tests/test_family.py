@@ -1,5 +1,6 @@
 """The family programs (`ipk_jax.family`): every configuration of a batched program gives the
 metrics of its own run, on the toy env (compiles in seconds)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -7,13 +8,12 @@ import dataclasses
 import jax
 import numpy as np
 import pytest
+from test_evaluation import SMALL
+from toy import TABLE, ToyConfig, ToyEnv
 
 from ipk_jax import family
 from ipk_jax.commands import SimCommand
 from ipk_jax.envs.continuum import EnvConfig
-
-from test_evaluation import SMALL
-from toy import TABLE, ToyConfig, ToyEnv
 
 
 def member(variant, algo, mode, seed, **overrides):
@@ -42,15 +42,27 @@ def assert_members_equal_own_runs(members, epochs=2):
             key = jax.random.fold_in(jax.random.fold_in(jax.random.key(m.seed), 0x5EED), e)
             metrics = {**metrics, **jax.jit(own.evaluate)(singles[i], key)}
             for name, value in metrics.items():
-                np.testing.assert_allclose(np.asarray(batched[name])[i], np.asarray(value), rtol=2e-3, atol=2e-3,
-                                           err_msg=f"{m.variant} {m.mode} seed {m.seed}: {name}")
+                np.testing.assert_allclose(
+                    np.asarray(batched[name])[i],
+                    np.asarray(value),
+                    rtol=2e-3,
+                    atol=2e-3,
+                    err_msg=f"{m.variant} {m.mode} seed {m.seed}: {name}",
+                )
     return batched
 
 
 def test_sac_family_runs_g_layernorm_entropy_and_mode_as_data():
-    members = [member("sac", "sac", "tracking", 0, **{"sac_algo.updates_per_step": 1}),
-               member("sac_matched", "sac", "distance", 1, **{"sac_algo.updates_per_step": 3,
-                                                              "sac.critic_layer_norm": True, "sac.target_entropy": -2.0})]
+    members = [
+        member("sac", "sac", "tracking", 0, **{"sac_algo.updates_per_step": 1}),
+        member(
+            "sac_matched",
+            "sac",
+            "distance",
+            1,
+            **{"sac_algo.updates_per_step": 3, "sac.critic_layer_norm": True, "sac.target_entropy": -2.0},
+        ),
+    ]
     program = family.build(family.group(members)[0], TABLE, ToyEnv(), "sac")
     assert program.masked_updates and program.trainer.algo.sac_config.critic_layer_norm
     batched = assert_members_equal_own_runs(members)
@@ -61,10 +73,21 @@ def test_ipk_family_runs_kl_mode_and_the_fixed_rule_as_data():
     """The paper's IPK-MBPO beside one member that differs in every IPK switch at once (the KL
     stored at acting time, ζ_bas fixed, H̄ = −4, Mode II): each equals its own run, model
     training and rollouts included."""
-    members = [member("ipk", "ipk", "tracking", 0),
-               member("ipk_stored_zeta03", "ipk", "distance", 2, **{
-                   "ipk.kl_mode": "stored", "sac.target_entropy": -4.0, "ipk.zeta.zeta_rule": "fixed",
-                   "ipk.zeta.zeta_fixed": 0.3})]
+    members = [
+        member("ipk", "ipk", "tracking", 0),
+        member(
+            "ipk_stored_zeta03",
+            "ipk",
+            "distance",
+            2,
+            **{
+                "ipk.kl_mode": "stored",
+                "sac.target_entropy": -4.0,
+                "ipk.zeta.zeta_rule": "fixed",
+                "ipk.zeta.zeta_fixed": 0.3,
+            },
+        ),
+    ]
     batched = assert_members_equal_own_runs(members)
     # the fixed rule holds ζ_bas at its value; the dual rule starts from 1 and moves
     np.testing.assert_allclose(batched["zeta_bas"][1], 0.3, rtol=1e-6)
@@ -73,16 +96,20 @@ def test_ipk_family_runs_kl_mode_and_the_fixed_rule_as_data():
 
 @pytest.mark.slow
 def test_mbpo_family_equals_own_runs():
-    members = [member("mbpo", "mbpo", "tracking", 0), member("mbpo_te4", "mbpo", "distance", 1,
-                                                            **{"sac.target_entropy": -4.0})]
+    members = [
+        member("mbpo", "mbpo", "tracking", 0),
+        member("mbpo_te4", "mbpo", "distance", 1, **{"sac.target_entropy": -4.0}),
+    ]
     assert_members_equal_own_runs(members)
 
 
 def test_static_differences_split_the_programs():
-    members = [member("mbpo", "mbpo", "tracking", 0, **{"mbpo.rollout_length": 2}),
-               member("mbpo_k1", "mbpo", "tracking", 0, **{"mbpo.rollout_length": 1}),
-               member("mbpo_te4", "mbpo", "distance", 1, **{"mbpo.rollout_length": 2, "sac.target_entropy": -4.0}),
-               member("sac", "sac", "tracking", 0)]
+    members = [
+        member("mbpo", "mbpo", "tracking", 0, **{"mbpo.rollout_length": 2}),
+        member("mbpo_k1", "mbpo", "tracking", 0, **{"mbpo.rollout_length": 1}),
+        member("mbpo_te4", "mbpo", "distance", 1, **{"mbpo.rollout_length": 2, "sac.target_entropy": -4.0}),
+        member("sac", "sac", "tracking", 0),
+    ]
     groups = family.group(members)
     assert [[m.variant for m in g] for g in groups] == [["mbpo", "mbpo_te4"], ["mbpo_k1"], ["sac"]]
     with pytest.raises(ValueError, match="static setting"):

@@ -6,6 +6,7 @@ and the detector on bad input, protocol fuzzing (random frames, valid-CRC random
 replays), the watchdog's timing and over-range episodes through the pty firmware. Everything here
 is cheap: small pytrees, a fake epoch runner, a stub robot and camera (no MJX), CLI validation
 that stops before anything compiles."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -22,9 +23,7 @@ import pytest
 
 from ipk_jax import checkpoint as ckpt
 from ipk_jax.loops.epochs import EpochRunner, TrainingDiverged, run_epochs
-from ipk_jax.rundir import CHECKPOINTS
-from ipk_jax.rundir import RunDir
-
+from ipk_jax.rundir import CHECKPOINTS, RunDir
 
 # ------------------------------------------------------------------------------ checkpoints
 
@@ -167,14 +166,23 @@ def fake_runner(nan_at: int | None = None, interrupt_at: int | None = None) -> E
         new = {"w": w, "epoch": jnp.int32(n), "env_steps": state["env_steps"] + 10}
         return new, {"epoch": n, "env_steps": n * 10, "critic_loss": 0.5, "update_steps": 1.0}
 
-    return EpochRunner(init=init, epoch=epoch, evaluate=None, epoch_of=lambda s: int(s["epoch"]),
-                       steps_per_epoch=10, params_of=lambda s: s["w"],
-                       env_steps_of=lambda s: int(s["env_steps"]))
+    return EpochRunner(
+        init=init,
+        epoch=epoch,
+        evaluate=None,
+        epoch_of=lambda s: int(s["epoch"]),
+        steps_per_epoch=10,
+        params_of=lambda s: s["w"],
+        env_steps_of=lambda s: int(s["env_steps"]),
+    )
 
 
 def digest(folder: pathlib.Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 def test_nan_stop_does_not_rewrite_the_last_good_checkpoint(tmp_path):
@@ -253,9 +261,9 @@ def test_nonnegative_d0_is_refused(capsys):
 
 
 def test_settings_checks_follow_the_algorithm():
+    from ipk_jax.agents.ipk.agent import IPKConfig
     from ipk_jax.agents.ipk.equations import ZetaConfig
     from ipk_jax.agents.registry import resolve
-    from ipk_jax.agents.ipk.agent import IPKConfig
     from ipk_jax.agents.sac.agent import SACAlgoConfig
     from ipk_jax.commands import SimCommand
 
@@ -271,9 +279,9 @@ def test_settings_checks_follow_the_algorithm():
 def test_learning_starts_beyond_the_run_warns():
     from ipk_jax.agents.registry import SettingsWarning, resolve
     from ipk_jax.agents.sac.agent import SACAlgoConfig
-    from ipk_jax.robot.command import RealCommand
     from ipk_jax.commands import SimCommand
     from ipk_jax.loops.sim import TrainConfig
+    from ipk_jax.robot.command import RealCommand
 
     late = SACAlgoConfig(learning_starts=2000)
     with pytest.warns(SettingsWarning, match=r"learning_starts=2000 >= the run's 2000 env steps"):
@@ -303,8 +311,9 @@ def hold_in_subprocess(path: pathlib.Path, seconds: float):
     import subprocess
     import sys
 
-    proc = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(path), str(seconds)],
-                            stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", HOLD_LOCK, str(path), str(seconds)], stdout=subprocess.PIPE, text=True
+    )
     assert proc.stdout.readline().strip() == "locked"
     return proc
 
@@ -350,8 +359,7 @@ def old_run(path: pathlib.Path) -> pathlib.Path:
 
 
 def test_a_fresh_run_into_a_used_directory_is_refused_or_replaced(tmp_path):
-    from ipk_jax.rundir import open_run_dir
-    from ipk_jax.rundir import RunDirNotEmpty
+    from ipk_jax.rundir import RunDirNotEmpty, open_run_dir
 
     path = old_run(tmp_path / "run")
     with pytest.raises(RunDirNotEmpty, match=r"not empty \(checkpoints, config.json.*--resume .*--run.overwrite"):
@@ -381,7 +389,9 @@ def test_the_cli_refuses_a_used_or_busy_run_dir_before_compiling(tmp_path, capsy
     holder.unlock()
 
 
-@pytest.mark.parametrize("name", ["sac-../../escaped", "..", "sac-ipk_jax/ContinuumTracking-v0", "/abs/path", "a\\..\\b"])
+@pytest.mark.parametrize(
+    "name", ["sac-../../escaped", "..", "sac-ipk_jax/ContinuumTracking-v0", "/abs/path", "a\\..\\b"]
+)
 def test_run_directory_names_stay_under_the_root(tmp_path, name):
     root = tmp_path / "runs"
     run = RunDir.create(root, name)
@@ -440,7 +450,9 @@ def test_firmware_refuses_a_replayed_older_set(stub_link):
     old = protocol.set_command(driver._seq, [0.1, 0.0, 0.0, 0.0])
     driver.set([0.2, 0.0, 0.0, 0.0])
     drives = world.drives
-    with pytest.raises(FirmwareError, match=rf"stale seq {old.seq}: not newer than the last executed {driver._seq}") as err:
+    with pytest.raises(
+        FirmwareError, match=rf"stale seq {old.seq}: not newer than the last executed {driver._seq}"
+    ) as err:
         driver.transact(old)  # the line of two commands ago, sent again
     assert err.value.code == "SYNTAX"
     assert world.drives == drives and world.setpoint[0] == pytest.approx(0.2)  # not executed
@@ -479,8 +491,15 @@ def test_sequence_numbers_wrap_and_hello_starts_over(stub_link):
     assert firmware.stale_refused == 1
 
 
-@pytest.mark.parametrize("dtype,words", [(np.float32, r"float32 \(scale 0..1 floats by 255"),
-                                         (np.float64, "float64"), (np.uint16, "uint16"), (bool, "bool")])
+@pytest.mark.parametrize(
+    "dtype,words",
+    [
+        (np.float32, r"float32 \(scale 0..1 floats by 255"),
+        (np.float64, "float64"),
+        (np.uint16, "uint16"),
+        (bool, "bool"),
+    ],
+)
 def test_detection_refuses_frames_that_are_not_uint8(dtype, words):
     from ipk_jax.robot.detection import DetectorConfig, detect
 
@@ -506,12 +525,15 @@ def main_exit(capsys, *argv) -> tuple[int, str, str]:
     return info.value.code, out.out, out.err
 
 
-@pytest.mark.parametrize("env_id,words", [
-    ("NoSuchEnv-v9", "not a registered gymnasium id"),
-    ("CartPole-v1", "action space must be a 1-D Box, got Discrete(2)"),
-    ("nomodule:Foo-v0", "cannot be made (ModuleNotFoundError"),
-    ("../../Pendulum-v1", "not a registered gymnasium id"),
-])
+@pytest.mark.parametrize(
+    "env_id,words",
+    [
+        ("NoSuchEnv-v9", "not a registered gymnasium id"),
+        ("CartPole-v1", "action space must be a 1-D Box, got Discrete(2)"),
+        ("nomodule:Foo-v0", "cannot be made (ModuleNotFoundError"),
+        ("../../Pendulum-v1", "not a registered gymnasium id"),
+    ],
+)
 def test_a_bad_env_id_stops_before_the_run_directory_is_made(tmp_path, capsys, env_id, words):
     code, out, err = main_exit(capsys, "gym", "--env", env_id, "--run.root", tmp_path / "runs")
     assert code == 2 and f"--env {env_id!r}" in err and words in err, err
@@ -527,9 +549,14 @@ def gym_run(path: pathlib.Path, epochs_done: int = 2, epochs: int = 5, **changes
     from ipk_jax.commands import GymCommand, RunConfig
     from ipk_jax.loops.sim import TrainConfig
 
-    cmd = resolve(GymCommand(train=TrainConfig(epochs=epochs, steps_per_epoch=10, eval_episodes=0),
-                            sac_algo=SACAlgoConfig(initial_exploration=5, learning_starts=5),
-                            run=RunConfig(dir=path, progress=False), **changes))
+    cmd = resolve(
+        GymCommand(
+            train=TrainConfig(epochs=epochs, steps_per_epoch=10, eval_episodes=0),
+            sac_algo=SACAlgoConfig(initial_exploration=5, learning_starts=5),
+            run=RunConfig(dir=path, progress=False),
+            **changes,
+        )
+    )
     run = RunDir(path)
     run.write_json("config.json", cmd)
     run_epochs(fake_runner(), run, epochs=epochs_done, seed=0, progress=False)
@@ -615,11 +642,14 @@ def test_resume_with_nothing_left_to_run_is_refused(tmp_path, capsys):
     assert code == 2 and "has done 3 of its 2 epochs" in err
 
 
-@pytest.mark.parametrize("damage,words", [
-    ("delete", "metrics.csv is missing"),
-    ("empty", "metrics.csv is empty"),
-    ("drop the last row", "metrics.csv ends at env step 10"),
-])
+@pytest.mark.parametrize(
+    "damage,words",
+    [
+        ("delete", "metrics.csv is missing"),
+        ("empty", "metrics.csv is empty"),
+        ("drop the last row", "metrics.csv ends at env step 10"),
+    ],
+)
 def test_a_missing_history_on_resume_is_refused(tmp_path, capsys, damage, words):
     path = gym_run(tmp_path / "run")
     csv = path / "metrics.csv"
@@ -646,9 +676,21 @@ def test_ctrl_c_exits_130_with_the_resume_command_and_the_run_resumes(tmp_path, 
 
     path = tmp_path / "run"
     fake_gym(monkeypatch, interrupt_at=3)
-    code, out, err = main_exit(capsys, "gym", "--run.dir", path, "--train.epochs", "4",
-                               "--train.steps-per-epoch", "10", "--run.no-progress",
-                               "--sac-algo.initial-exploration", "5", "--sac-algo.learning-starts", "5")
+    code, out, err = main_exit(
+        capsys,
+        "gym",
+        "--run.dir",
+        path,
+        "--train.epochs",
+        "4",
+        "--train.steps-per-epoch",
+        "10",
+        "--run.no-progress",
+        "--sac-algo.initial-exploration",
+        "5",
+        "--sac-algo.learning-starts",
+        "5",
+    )
     assert code == 130
     assert f"interrupted; continue with: python -m ipk_jax.train gym --resume {path}" in err
     assert "wrote" not in out and "interrupted: saved epoch 2" in out
@@ -689,8 +731,10 @@ def test_zero_brings_back_a_motor_reported_over_range_while_it_moves():
     from ipk_jax.robot.firmware_sim import SimFirmware
 
     world = StubWorld(drive_s=0.02)  # settling 10 steps: the return takes ~0.2 s, polled every 0.02 s
-    with SimFirmware(world, settle_steps=10) as firmware, \
-            MotorDriver(firmware.port, DriverConfig(min_interval_s=0.0, poll_interval_s=0.02)) as driver:
+    with (
+        SimFirmware(world, settle_steps=10) as firmware,
+        MotorDriver(firmware.port, DriverConfig(min_interval_s=0.0, poll_interval_s=0.02)) as driver,
+    ):
         driver.hello()
         firmware.faults.overrange_after_sets = 1
         firmware.faults.overrange_replies = 5  # the SET's, STOP's and ZERO's replies and two polls
@@ -708,8 +752,10 @@ def test_still_over_range_once_the_return_is_done_is_fatal_at_once():
     from ipk_jax.robot.errors import EncoderOverRange
     from ipk_jax.robot.firmware_sim import SimFirmware
 
-    with SimFirmware(StubWorld(), settle_steps=2) as firmware, \
-            MotorDriver(firmware.port, DriverConfig(min_interval_s=0.0, poll_interval_s=0.02)) as driver:
+    with (
+        SimFirmware(StubWorld(), settle_steps=2) as firmware,
+        MotorDriver(firmware.port, DriverConfig(min_interval_s=0.0, poll_interval_s=0.02)) as driver,
+    ):
         driver.hello()
         driver.set([0.3, 0.0, 0.0, 0.0])
         firmware.faults.overrange_after_sets = 0
@@ -741,19 +787,23 @@ class StubCamera:
 def stub_session(tmp_path, firmware_kwargs=None, episodes=2, task_length=5, setup=None):
     """A basic-controller session through the real loop and the pty firmware, on the stub world
     and camera (small jitted functions only, no MJX). Returns (result or the abort, firmware)."""
+    from ipk_jax.commands import PriorConfig, RunConfig
     from ipk_jax.envs import EnvConfig
+    from ipk_jax.robot.backends import Backends, StaticRig
+    from ipk_jax.robot.command import RealCommand
     from ipk_jax.robot.driver import DriverConfig, MotorDriver
     from ipk_jax.robot.firmware_sim import SimFirmware
-    from ipk_jax.commands import PriorConfig, RunConfig
-    from ipk_jax.robot.command import RealCommand
-    from ipk_jax.robot.backends import Backends, StaticRig
     from ipk_jax.robot.runner import RealRunAborted, run_session
 
     table = tmp_path / "prior.json"
     table.write_text(json.dumps({"table": [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]}))
-    cmd = RealCommand(episodes=episodes, env=EnvConfig(task_length=task_length),
-                      driver=DriverConfig(timeout_s=0.3, min_interval_s=0.0, poll_interval_s=0.02),
-                      prior=PriorConfig(table=table), run=RunConfig(dir=tmp_path / "run", progress=False, keep_checkpoints=3))
+    cmd = RealCommand(
+        episodes=episodes,
+        env=EnvConfig(task_length=task_length),
+        driver=DriverConfig(timeout_s=0.3, min_interval_s=0.0, poll_interval_s=0.02),
+        prior=PriorConfig(table=table),
+        run=RunConfig(dir=tmp_path / "run", progress=False, keep_checkpoints=3),
+    )
     world = StubWorld()
     firmware = SimFirmware(world, settle_steps=2, **(firmware_kwargs or {}))
     firmware.start()
@@ -770,6 +820,7 @@ def stub_session(tmp_path, firmware_kwargs=None, episodes=2, task_length=5, setu
 def test_an_over_range_episode_ends_and_the_next_begins(tmp_path):
     """The motor still reads over range when STOP and ZERO answer (a real motor takes a while to
     come back): the episode ends as "overrange", the return to zero completes, the run goes on."""
+
     def setup(b):
         b.firmware.faults.overrange_after_sets = 2
         b.firmware.faults.overrange_replies = 3  # the 2nd SET's reply, the STOP's and the ZERO's
@@ -811,8 +862,10 @@ def test_the_watchdog_trips_only_after_its_period_of_silence():
     from ipk_jax.robot.driver import DriverConfig, MotorDriver
     from ipk_jax.robot.firmware_sim import SimFirmware
 
-    with SimFirmware(StubWorld(), settle_steps=0, watchdog_s=0.3) as firmware, \
-            MotorDriver(firmware.port, DriverConfig(min_interval_s=0.0)) as driver:
+    with (
+        SimFirmware(StubWorld(), settle_steps=0, watchdog_s=0.3) as firmware,
+        MotorDriver(firmware.port, DriverConfig(min_interval_s=0.0)) as driver,
+    ):
         driver.hello()
         for _ in range(8):  # a command every 0.1 s keeps it quiet
             time.sleep(0.1)
@@ -846,8 +899,28 @@ def test_random_lines_are_refused_whole_and_never_move_the_motors():
 
 
 def random_payload(rng) -> str:
-    words = ["SET", "ENC", "ZERO", "STOP", "HELLO", "OK", "ERR", "-", "1e9", "nan", "inf", "-0", "1.5",
-             "0.1", "65535", "65536", "-1", "x", "1.4999", "3"]
+    words = [
+        "SET",
+        "ENC",
+        "ZERO",
+        "STOP",
+        "HELLO",
+        "OK",
+        "ERR",
+        "-",
+        "1e9",
+        "nan",
+        "inf",
+        "-0",
+        "1.5",
+        "0.1",
+        "65535",
+        "65536",
+        "-1",
+        "x",
+        "1.4999",
+        "3",
+    ]
     if rng.random() < 0.3:  # well formed, with set-points up to twice the travel
         return " ".join(["SET", str(int(rng.integers(0, 0x10000))), *(f"{x:.4f}" for x in rng.uniform(-3, 3, 4))])
     fields = [words[i] for i in rng.integers(0, len(words), int(rng.integers(1, 8)))]
@@ -912,8 +985,21 @@ def test_ctrl_c_in_the_first_epoch_resumes_from_the_fresh_state(tmp_path, capsys
 
     path = tmp_path / "run"
     fake_gym(monkeypatch, interrupt_at=1)
-    code, _, err = main_exit(capsys, "gym", "--run.dir", path, "--train.epochs", "2", "--train.steps-per-epoch", "10",
-                             "--run.no-progress", "--sac-algo.initial-exploration", "5", "--sac-algo.learning-starts", "5")
+    code, _, err = main_exit(
+        capsys,
+        "gym",
+        "--run.dir",
+        path,
+        "--train.epochs",
+        "2",
+        "--train.steps-per-epoch",
+        "10",
+        "--run.no-progress",
+        "--sac-algo.initial-exploration",
+        "5",
+        "--sac-algo.learning-starts",
+        "5",
+    )
     assert code == 130 and f"--resume {path}" in err and ckpt.all_steps(path / CHECKPOINTS) == [0]
     fake_gym(monkeypatch)
     main(["gym", "--resume", str(path)])  # no metrics.csv yet, and none needed: no epoch was logged
@@ -940,7 +1026,10 @@ def test_real_resume_keeps_the_saved_episode_count_and_refuses_other_flags(tmp_p
     assert code == 2 and "has done 2 of its 2 episodes; pass --episodes N with N > 2" in err, err
     code, _, err = main_exit(capsys, "real", "--resume", path, "--episodes", "4", "--driver.travel", "1.0")
     assert code == 2 and "--driver.travel 1.0 (the run has 1.5)" in err
-    assert "only --episodes, --max-env-steps, --camera, --port, --realtime, --learner, --run.progress, --run.wandb may be given" in err
+    assert (
+        "only --episodes, --max-env-steps, --camera, --port, --realtime, --learner, --run.progress, --run.wandb may be given"
+        in err
+    )
     argv = ["--resume", str(path), "--episodes", "3", "--camera", "0", "--port", "/dev/ttyUSB0"]
     merged = resumed_command(RealCommand(resume=path, episodes=3, camera="0", port="/dev/ttyUSB0"), argv)
     assert (merged.episodes, merged.camera, merged.port, merged.resume) == (3, "0", "/dev/ttyUSB0", path)
@@ -967,13 +1056,26 @@ def test_sigterm_keeps_the_last_epoch_exits_143_with_the_resume_command(tmp_path
 
     import ipk_jax.runs
 
-    monkeypatch.setattr(ipk_jax.runs, "gym_epoch_runner",
-                        lambda cmd, env: dataclasses.replace(runner, epoch=terminated_at_3))
+    monkeypatch.setattr(
+        ipk_jax.runs, "gym_epoch_runner", lambda cmd, env: dataclasses.replace(runner, epoch=terminated_at_3)
+    )
     path = tmp_path / "run"
     handler = signal.getsignal(signal.SIGTERM)
-    code, out, err = main_exit(capsys, "gym", "--run.dir", path, "--train.epochs", "4",
-                               "--train.steps-per-epoch", "10", "--run.no-progress",
-                               "--sac-algo.initial-exploration", "5", "--sac-algo.learning-starts", "5")
+    code, out, err = main_exit(
+        capsys,
+        "gym",
+        "--run.dir",
+        path,
+        "--train.epochs",
+        "4",
+        "--train.steps-per-epoch",
+        "10",
+        "--run.no-progress",
+        "--sac-algo.initial-exploration",
+        "5",
+        "--sac-algo.learning-starts",
+        "5",
+    )
     assert code == 143, err
     assert f"terminated by SIGTERM; continue with: python -m ipk_jax.train gym --resume {path}" in err
     assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2]
@@ -1000,30 +1102,40 @@ def test_a_step_missing_its_commit_marker_is_named_when_an_older_one_is_used(tmp
 # ------------------------------------------------------------------ input checked before a run directory exists
 
 
-@pytest.mark.parametrize("argv,words", [
-    (["gym", "--train.epochs", str(10**30)], f"train.epochs={10**30}: must be in [-2147483648, 2147483647]"),
-    (["gym", "--sac-algo.replay-capacity", str(10**12)], "sac_algo.replay_capacity=1000000000000: must be in"),
-    (["gym", "--run.seed", "-1"], "run.seed=-1: must be in [0, 4294967295]"),
-    (["gym", "--run.seed", str(2**70)], f"run.seed={2**70}: must be in [0, 4294967295]"),
-    (["sim", "--env.action-scale", "nan"], "env.action_scale=nan: must be a finite number"),
-    (["sim", "--env.reward.final-bonus", "inf"], "env.reward.final_bonus=inf: must be a finite number"),
-    (["gym", "--train.epochs", "100000000"], "train.epochs x train.steps_per_epoch = 100,000,000,000 env steps"),
-])
+@pytest.mark.parametrize(
+    "argv,words",
+    [
+        (["gym", "--train.epochs", str(10**30)], f"train.epochs={10**30}: must be in [-2147483648, 2147483647]"),
+        (["gym", "--sac-algo.replay-capacity", str(10**12)], "sac_algo.replay_capacity=1000000000000: must be in"),
+        (["gym", "--run.seed", "-1"], "run.seed=-1: must be in [0, 4294967295]"),
+        (["gym", "--run.seed", str(2**70)], f"run.seed={2**70}: must be in [0, 4294967295]"),
+        (["sim", "--env.action-scale", "nan"], "env.action_scale=nan: must be a finite number"),
+        (["sim", "--env.reward.final-bonus", "inf"], "env.reward.final_bonus=inf: must be a finite number"),
+        (["gym", "--train.epochs", "100000000"], "train.epochs x train.steps_per_epoch = 100,000,000,000 env steps"),
+    ],
+)
 def test_input_that_would_fail_a_run_stops_before_the_run_directory_is_made(tmp_path, capsys, argv, words):
     code, _, err = main_exit(capsys, *argv, "--run.root", tmp_path / "runs")
     assert code == 2 and words in err and err.count("\n") == 1 and "Traceback" not in err, err
     assert not (tmp_path / "runs").exists()
 
 
-@pytest.mark.parametrize("name,text,words", [
-    ("float.yaml", "train: {epochs: 1.5}\n", "float.yaml: train.epochs=1.5: must be an integer"),
-    ("word.yaml", "train:\n  epochs: ten\n", "word.yaml: train.epochs='ten': must be an integer"),
-    ("syntax.yaml", "train: {epochs: 3\nrun: [\n", "syntax.yaml: YAML syntax error at line 2, column 4"),
-    ("inf.yaml", "sac: {gamma: .inf}\n", "inf.yaml: sac.gamma=inf: must be a finite number"),
-    ("algo.yaml", "algo: dqn\n", "algo.yaml: algo='dqn': must be one of ['sac', 'mbpo', 'pilco']"),
-    ("config.json", '{"run": {"seed": -1}}', "config.json: run.seed=-1: must be in [0, 4294967295]"),
-    ("nan.json", '{"sac": {"hidden": [64, NaN]}}', "nan.json: sac.hidden=[64, nan]: item 1 (nan) must be an integer"),
-])
+@pytest.mark.parametrize(
+    "name,text,words",
+    [
+        ("float.yaml", "train: {epochs: 1.5}\n", "float.yaml: train.epochs=1.5: must be an integer"),
+        ("word.yaml", "train:\n  epochs: ten\n", "word.yaml: train.epochs='ten': must be an integer"),
+        ("syntax.yaml", "train: {epochs: 3\nrun: [\n", "syntax.yaml: YAML syntax error at line 2, column 4"),
+        ("inf.yaml", "sac: {gamma: .inf}\n", "inf.yaml: sac.gamma=inf: must be a finite number"),
+        ("algo.yaml", "algo: dqn\n", "algo.yaml: algo='dqn': must be one of ['sac', 'mbpo', 'pilco']"),
+        ("config.json", '{"run": {"seed": -1}}', "config.json: run.seed=-1: must be in [0, 4294967295]"),
+        (
+            "nan.json",
+            '{"sac": {"hidden": [64, NaN]}}',
+            "nan.json: sac.hidden=[64, nan]: item 1 (nan) must be an integer",
+        ),
+    ],
+)
 def test_a_bad_value_in_a_config_file_is_named_before_the_run_directory_is_made(tmp_path, capsys, name, text, words):
     (tmp_path / name).write_text(text)
     code, _, err = main_exit(capsys, "gym", "--config", tmp_path / name, "--run.root", tmp_path / "runs")
@@ -1040,14 +1152,17 @@ def test_a_bad_value_in_a_resumed_runs_config_is_named(tmp_path, capsys):
     assert code == 2 and "config.json of a `gym` run: sac.gamma='0.9': must be a number" in err, err
 
 
-@pytest.mark.parametrize("settings,words", [
-    ({"train.epochs": "ten"}, "train.epochs='ten': must be an integer"),
-    ({"train.epochs": 1.5}, "train.epochs=1.5: must be an integer"),
-    ([("train.epochs", 3)], "settings must be a mapping of dotted names to values"),
-    ({"run.seed": 2**70}, "run.seed=1180591620717411303424: must be in [0, 4294967295]"),
-    ({"sac.gamma": float("nan")}, "sac.gamma=nan: must be a finite number"),
-    ({"sac.hidden": [64, "x"]}, "sac.hidden=[64, 'x']: item 1 ('x') must be an integer"),
-])
+@pytest.mark.parametrize(
+    "settings,words",
+    [
+        ({"train.epochs": "ten"}, "train.epochs='ten': must be an integer"),
+        ({"train.epochs": 1.5}, "train.epochs=1.5: must be an integer"),
+        ([("train.epochs", 3)], "settings must be a mapping of dotted names to values"),
+        ({"run.seed": 2**70}, "run.seed=1180591620717411303424: must be in [0, 4294967295]"),
+        ({"sac.gamma": float("nan")}, "sac.gamma=nan: must be a finite number"),
+        ({"sac.hidden": [64, "x"]}, "sac.hidden=[64, 'x']: item 1 ('x') must be an integer"),
+    ],
+)
 def test_the_python_api_refuses_the_same_before_the_run_directory_is_made(tmp_path, monkeypatch, settings, words):
     import re
 
@@ -1059,10 +1174,13 @@ def test_the_python_api_refuses_the_same_before_the_run_directory_is_made(tmp_pa
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("argv,words", [
-    (["sim", "--algo", "sac"], "(7-value observations, 4-value actions)"),
-    (["gym", "--env", "Pendulum-v1"], "(3-value observations, 1-value actions)"),  # its sizes, once it is made
-])
+@pytest.mark.parametrize(
+    "argv,words",
+    [
+        (["sim", "--algo", "sac"], "(7-value observations, 4-value actions)"),
+        (["gym", "--env", "Pendulum-v1"], "(3-value observations, 1-value actions)"),  # its sizes, once it is made
+    ],
+)
 def test_a_replay_buffer_larger_than_memory_is_refused(tmp_path, capsys, monkeypatch, argv, words):
     from ipk_jax import validate
 
@@ -1085,9 +1203,14 @@ def sim_run(path: pathlib.Path, epochs_done: int = 2, epochs: int = 5) -> pathli
     from ipk_jax.loops.sim import TrainConfig
 
     run = RunDir(path)
-    run.write_json("config.json", SimCommand(train=TrainConfig(epochs=epochs, steps_per_epoch=10, eval_episodes=0),
-                                             sac_algo=SACAlgoConfig(initial_exploration=5, learning_starts=5),
-                                             run=RunConfig(dir=path, progress=False)))
+    run.write_json(
+        "config.json",
+        SimCommand(
+            train=TrainConfig(epochs=epochs, steps_per_epoch=10, eval_episodes=0),
+            sac_algo=SACAlgoConfig(initial_exploration=5, learning_starts=5),
+            run=RunConfig(dir=path, progress=False),
+        ),
+    )
     run.write_json("prior.json", {"table": [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]], "response": []})
     run_epochs(fake_runner(), run, epochs=epochs_done, seed=0, progress=False)
     return path
@@ -1098,7 +1221,10 @@ PRIOR_DAMAGE = {
     "truncated": (lambda p: truncate(p), " is unreadable (JSONDecodeError"),
     "garbled": (lambda p: p.write_bytes(b"\xff\xfe" + p.read_bytes()[2:]), " is unreadable (UnicodeDecodeError"),
     "keyless": (lambda p: p.write_text('{"tabel": [[0, 1]]}'), ' holds no "table"'),
-    "not 4x2": (lambda p: p.write_text('{"table": [[0, 1]]}'), ": the prior table must be 4x2 finite numbers, got [[0.0, 1.0]]"),
+    "not 4x2": (
+        lambda p: p.write_text('{"table": [[0, 1]]}'),
+        ": the prior table must be 4x2 finite numbers, got [[0.0, 1.0]]",
+    ),
 }
 
 
@@ -1121,8 +1247,12 @@ def test_a_deleted_prior_stops_a_resumed_run_instead_of_calibrating_another(tmp_
     path = sim_run(tmp_path / "run")
     (path / "prior.json").unlink()
     code, _, err = main_exit(capsys, "sim", "--resume", path)
-    assert code == 2 and f"error: {path / 'prior.json'} is missing; a resumed run acts on the prior it learned " \
-                          f"with, so it is not calibrated again" in err, err
+    assert (
+        code == 2
+        and f"error: {path / 'prior.json'} is missing; a resumed run acts on the prior it learned "
+        f"with, so it is not calibrated again"
+        in err
+    ), err
     assert "Traceback" not in err and not (path / "prior.json").exists()
 
 
@@ -1143,12 +1273,15 @@ def rewrite_rows(csv: pathlib.Path, edit) -> None:
     csv.write_text("".join(lines[:1] + edit(lines[1:])))
 
 
-@pytest.mark.parametrize("damage,words", [
-    ("a word for a number", "metrics.csv row 2: env_steps='twenty' is not a whole number"),
-    ("a lost row", "metrics.csv rows 1-2: epoch 1.0 is followed by 3.0; the history must hold one row per epoch"),
-    ("a row twice", "metrics.csv rows 2-3: epoch 2.0 twice"),
-    ("garbled bytes", "metrics.csv is unreadable (UnicodeDecodeError"),
-])
+@pytest.mark.parametrize(
+    "damage,words",
+    [
+        ("a word for a number", "metrics.csv row 2: env_steps='twenty' is not a whole number"),
+        ("a lost row", "metrics.csv rows 1-2: epoch 1.0 is followed by 3.0; the history must hold one row per epoch"),
+        ("a row twice", "metrics.csv rows 2-3: epoch 2.0 twice"),
+        ("garbled bytes", "metrics.csv is unreadable (UnicodeDecodeError"),
+    ],
+)
 def test_a_damaged_history_is_refused_on_resume_naming_the_rows(tmp_path, capsys, damage, words):
     path = gym_run(tmp_path / "run", epochs_done=3)
     csv = path / "metrics.csv"
@@ -1214,8 +1347,21 @@ def test_a_full_disk_stops_a_run_with_one_line_and_the_run_resumes(tmp_path, cap
     path = tmp_path / "run"
     fake_gym(monkeypatch)
     monkeypatch.setattr(ckpt, "atomic_write_text", no_space_on(lambda p: p.parent.name.startswith("tmp-3-")))
-    code, _, err = main_exit(capsys, "gym", "--run.dir", path, "--train.epochs", "4", "--train.steps-per-epoch", "10",
-                             "--run.no-progress", "--sac-algo.initial-exploration", "5", "--sac-algo.learning-starts", "5")
+    code, _, err = main_exit(
+        capsys,
+        "gym",
+        "--run.dir",
+        path,
+        "--train.epochs",
+        "4",
+        "--train.steps-per-epoch",
+        "10",
+        "--run.no-progress",
+        "--sac-algo.initial-exploration",
+        "5",
+        "--sac-algo.learning-starts",
+        "5",
+    )
     assert code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
     assert f"error: no space left on the device of {path / CHECKPOINTS}: what it writes needs about " in err
     assert f"continue with: python -m ipk_jax.train gym --resume {path}" in err
@@ -1233,7 +1379,7 @@ def test_a_full_disk_when_a_file_or_the_lock_is_written_is_one_line(tmp_path, ca
     import errno
     import os
 
-    from ipk_jax.records import atomic_write_text, DiskFull
+    from ipk_jax.records import DiskFull, atomic_write_text
 
     target = tmp_path / "metrics.csv"
     target.write_text("epoch\n1\n")
@@ -1248,7 +1394,9 @@ def test_a_full_disk_when_a_file_or_the_lock_is_written_is_one_line(tmp_path, ca
     assert target.read_text() == "epoch\n1\n" and sorted(p.name for p in tmp_path.iterdir()) == ["metrics.csv"]
     monkeypatch.setattr(os, "pwrite", full)  # the lock file names its holder
     code, _, err = main_exit(capsys, "gym", "--run.dir", tmp_path / "run")
-    assert code == 2 and f"error: no space left on the device of {tmp_path / 'run'}" in err and err.count("\n") == 1, err
+    assert code == 2 and f"error: no space left on the device of {tmp_path / 'run'}" in err and err.count("\n") == 1, (
+        err
+    )
 
 
 # ------------------------------------------------------------------ interrupted saves and leftovers
@@ -1324,8 +1472,11 @@ def test_a_gym_run_resumed_at_an_episode_boundary_equals_one_run_bit_for_bit(tmp
     from ipk_jax.records import read_csv_rows
     from ipk_jax.runs import gym_epoch_runner
 
-    cmd = GymCommand(sac=SACConfig(hidden=(8, 8), batch_size=8), train=TrainConfig(steps_per_epoch=20, eval_episodes=0),
-                     sac_algo=SACAlgoConfig(initial_exploration=10, learning_starts=30, replay_capacity=100))
+    cmd = GymCommand(
+        sac=SACConfig(hidden=(8, 8), batch_size=8),
+        train=TrainConfig(steps_per_epoch=20, eval_episodes=0),
+        sac_algo=SACAlgoConfig(initial_exploration=10, learning_starts=30, replay_capacity=100),
+    )
 
     def epochs(run: RunDir, n: int, resume: bool = False):
         env = gymnasium.make("Pendulum-v1", max_episode_steps=20)
@@ -1337,10 +1488,17 @@ def test_a_gym_run_resumed_at_an_episode_boundary_equals_one_run_bit_for_bit(tmp
     epochs(split, 2)
     epochs(split, 4, resume=True)
     clock = ("steps_per_s", "epoch_seconds")
-    rows = [[{k: v for k, v in r.items() if k not in clock} for r in read_csv_rows(run.path / "metrics.csv")]
-            for run in (whole, split)]
+    rows = [
+        [{k: v for k, v in r.items() if k not in clock} for r in read_csv_rows(run.path / "metrics.csv")]
+        for run in (whole, split)
+    ]
     assert [r["episodes"] for r in rows[0]] == [1.0] * 4 and rows[0][3]["update_steps"] > 0
     assert json.dumps(rows[0]) == json.dumps(rows[1])  # as text: NaN (no update yet) equals NaN
-    leaves = [[(e["path"], e["sha256"]) for e in json.loads((run.path / CHECKPOINTS / "4" / "manifest.json").read_text())["leaves"]]
-              for run in (whole, split)]
+    leaves = [
+        [
+            (e["path"], e["sha256"])
+            for e in json.loads((run.path / CHECKPOINTS / "4" / "manifest.json").read_text())["leaves"]
+        ]
+        for run in (whole, split)
+    ]
     assert leaves[0] == leaves[1]

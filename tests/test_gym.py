@@ -6,6 +6,7 @@ shares it with tests/test_env.py) and the vector env's `jit(vmap(env.step_autore
 for BATCH envs. Resets compile in seconds. Mode II's reward is checked through the vector env, so no
 single-env Mode II step is compiled.
 """
+
 from __future__ import annotations
 
 import os
@@ -22,16 +23,15 @@ import gymnasium  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from conftest import BATCH  # noqa: E402
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 from gymnasium.vector import AutoresetMode  # noqa: E402
 from mujoco.rendering.classic import gl_context  # noqa: E402
 
 from ipk_jax.commands import GymCommand  # noqa: E402
 from ipk_jax.envs import EnvConfig  # noqa: E402
-from ipk_jax.loops.sim import TrainConfig  # noqa: E402
 from ipk_jax.envs.gym_env import ENV_IDS, ContinuumGymEnv, ContinuumVectorEnv  # noqa: E402
-
-from conftest import BATCH  # noqa: E402
+from ipk_jax.loops.sim import TrainConfig  # noqa: E402
 
 # conftest imports mujoco before this module can set MUJOCO_GL; if mujoco then chose a backend
 # other than the one asked for (GLFW, which needs a display), choose again now. A no-op once
@@ -287,9 +287,11 @@ def test_vector_env_renders_each_sub_environment(vec_env):
 
 def test_the_packages_own_ids_work_without_importing_their_module_first():
     # a fresh interpreter: nothing has imported ipk_jax.envs.gym_env, so gymnasium does not know the ids
-    code = ("import sys; from ipk_jax.loops.host import make_gym_env; "
-            "env = make_gym_env('ipk_jax/ContinuumTracking-v0', 0); "
-            "print(env.spec.id, env.action_space.shape, 'ipk_jax.envs.gym_env' in sys.modules)")
+    code = (
+        "import sys; from ipk_jax.loops.host import make_gym_env; "
+        "env = make_gym_env('ipk_jax/ContinuumTracking-v0', 0); "
+        "print(env.spec.id, env.action_space.shape, 'ipk_jax.envs.gym_env' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split() == ["ipk_jax/ContinuumTracking-v0", "(4,)", "True"]

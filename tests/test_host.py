@@ -2,6 +2,7 @@
 episodes of a fixed policy (`EnvRunner`) and PILCO's held-action episodes, each pinned to the
 outputs the separate loops they replaced gave on the same seeds (recorded on CPU: a changed key
 schedule, reset seed or model-row rule moves them far beyond the tolerance)."""
+
 from __future__ import annotations
 
 import gymnasium
@@ -66,10 +67,13 @@ def test_env_runner_splits_its_key_every_step_and_names_the_outcome(env):
     steps, watched, key, stats = [], [], jax.random.key(3), []
     for i in range(2):
         key, sub = jax.random.split(key)
-        stats.append(runner.episode(sub, i, on_step=lambda: steps.append(1),
-                                    watch=lambda s, r: watched.append(r), max_steps=6))
+        stats.append(
+            runner.episode(sub, i, on_step=lambda: steps.append(1), watch=lambda s, r: watched.append(r), max_steps=6)
+        )
     assert [(s.episode, s.task_length, s.waypoints, s.outcome) for s in stats] == [
-        (0, 6, 3, "stopped"), (1, 6, 2, "stopped")]
+        (0, 6, 3, "stopped"),
+        (1, 6, 2, "stopped"),
+    ]
     assert [s.episode_return for s in stats] == pytest.approx([24.279622316360474, 14.985935688018799], rel=REL)
     assert len(steps) == len(watched) == 12 and sum(watched[:6]) == pytest.approx(stats[0].episode_return)
     wild = EnvRunner(env, lambda obs, k: jax.random.uniform(k, (4,), minval=-1.0, maxval=1.0))
@@ -86,8 +90,9 @@ def held_rows_chain(ep):
 
 def test_pilco_episodes_hold_actions_and_keep_full_or_terminal_rows(env):
     # Gym: 23 env steps of 3-step holds, the last hold cut short by the episode's end (no row).
-    gym = GymPilco("Pendulum-v1", PilcoConfig(), PilcoAlgoConfig(capacity=400, episode_steps=23, action_repeat=3),
-                   seed=1)
+    gym = GymPilco(
+        "Pendulum-v1", PilcoConfig(), PilcoAlgoConfig(capacity=400, episode_steps=23, action_repeat=3), seed=1
+    )
     ep = gym.run_episode(None, jax.random.key(3))
     assert (ep.env_steps, ep.x.shape) == (23, (7, 3))
     assert ep.episode_return == pytest.approx(-205.64111168609367, rel=REL)

@@ -1,5 +1,6 @@
 """IPK-MBPO as an algorithm: exploration by the basic controller with the 7-tuple, accuracy
 estimated once, fusion afterwards, ζ following the KL, ζ-weighted batches, vmap over D0."""
+
 from __future__ import annotations
 
 import jax
@@ -8,13 +9,13 @@ import numpy as np
 import pytest
 
 from ipk_jax.agents.base import Transition
-from ipk_jax.agents.ipk import equations as ipk_lib
 from ipk_jax.agents.ensemble import EnsembleConfig
-from ipk_jax.agents.sac.equations import SACConfig
+from ipk_jax.agents.ipk import equations as ipk_lib
 from ipk_jax.agents.ipk.agent import IPKAlgo, IPKConfig
 from ipk_jax.agents.mbpo.agent import MBPOConfig
 from ipk_jax.agents.registry import with_algo_defaults
 from ipk_jax.agents.sac.agent import SACAlgoConfig
+from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.priors import accuracy
 
 TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))  # as calibrated on the simulator
@@ -28,8 +29,9 @@ EXPLORE = BASE.initial_exploration
 
 def make(zeta=ipk_lib.ZetaConfig(zeta_lr=0.05)):
     c = with_algo_defaults("ipk", 4, sac=SAC, sac_algo=BASE, mbpo=MBPO)
-    return IPKAlgo(c["sac"], c["sac_algo"], ENS, c["mbpo"], IPKConfig(zeta=zeta, action_scale=0.1, motor_travel=1.5),
-                   TABLE, 7, 4)
+    return IPKAlgo(
+        c["sac"], c["sac_algo"], ENS, c["mbpo"], IPKConfig(zeta=zeta, action_scale=0.1, motor_travel=1.5), TABLE, 7, 4
+    )
 
 
 def toy_step(obs, action, key):
@@ -53,8 +55,15 @@ def run(algo, key, steps, zeta_params=None):
         action, extras = algo.act(state, obs, act_key, i)
         next_obs, reward = toy_step(obs, action, env_key)
         lost = jnp.any(jnp.abs(next_obs[:, :2]) >= 30, axis=1)
-        transition = Transition(obs=obs, action=action, reward=reward, next_obs=next_obs,
-                                done=lost.astype(jnp.float32), moved_on=jnp.zeros(1), extras=extras)
+        transition = Transition(
+            obs=obs,
+            action=action,
+            reward=reward,
+            next_obs=next_obs,
+            done=lost.astype(jnp.float32),
+            moved_on=jnp.zeros(1),
+            extras=extras,
+        )
         state, metrics = algo.observe(state, transition, learn_key, i + 1)
         fresh = jnp.concatenate([jax.random.uniform(reset_key, (1, 2), minval=-15, maxval=15), jnp.zeros((1, 5))], 1)
         obs = jnp.where(lost[:, None] | ((i + 1) % 25 == 0), fresh, next_obs)
@@ -102,9 +111,15 @@ def test_accuracy_is_estimated_once_at_the_end_of_exploration(ran):
     d = state.env_buffer.data
     rows = np.arange(d["obs"].shape[0])
     valid = (rows < EXPLORE) & (np.asarray(d["done"]) < 0.5)
-    mu_ref, s2_ref = accuracy.estimate_accuracy(d["obs"][:, :2], d["next_real"][:, :2], d["a_real"], jnp.asarray(valid),
-                                               algo.config.eps, table=jnp.asarray(TABLE),
-                                               min_action=algo.config.accuracy_min_action)
+    mu_ref, s2_ref = accuracy.estimate_accuracy(
+        d["obs"][:, :2],
+        d["next_real"][:, :2],
+        d["a_real"],
+        jnp.asarray(valid),
+        algo.config.eps,
+        table=jnp.asarray(TABLE),
+        min_action=algo.config.accuracy_min_action,
+    )
     np.testing.assert_allclose(mu, np.asarray(mu_ref), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(state.sigma2_hat), np.asarray(s2_ref), rtol=1e-5, atol=1e-6)
 
@@ -115,9 +130,9 @@ def test_zeta_follows_the_kl_and_sets_the_batch_shares(ran):
     zeta = np.asarray(metrics["zeta_bas"])
     kl = np.asarray(metrics["kl"])
     d0 = float(state.zeta_params.d0)
-    assert np.all(zeta[:EXPLORE - 1] == 1.0)  # unchanged while exploring
+    assert np.all(zeta[: EXPLORE - 1] == 1.0)  # unchanged while exploring
     steps = np.diff(zeta[EXPLORE:])
-    expected = np.sign(kl[EXPLORE + 1:] + d0)
+    expected = np.sign(kl[EXPLORE + 1 :] + d0)
     moving = (zeta[EXPLORE:-1] > 0) & (zeta[EXPLORE:-1] < 1)
     assert np.all(np.sign(steps[moving]) == expected[moving])  # dual rule: up while KL > -D0
     share = np.asarray(metrics["mbpo_share"])
@@ -137,7 +152,9 @@ def test_fixed_zeta_sweep_vmaps_over_d0_and_zeta(ran):
         one = jax.tree.map(lambda x: x[i], grid)
         single, (sm, _, _) = jax.jit(lambda p: run(algo, key, 60, p))(one)
         np.testing.assert_allclose(np.asarray(bm["zeta_bas"][i]), np.asarray(sm["zeta_bas"]), atol=1e-6)
-        np.testing.assert_allclose(np.asarray(bm["critic_loss"][i]), np.asarray(sm["critic_loss"]), rtol=2e-3, atol=2e-3)
+        np.testing.assert_allclose(
+            np.asarray(bm["critic_loss"][i]), np.asarray(sm["critic_loss"]), rtol=2e-3, atol=2e-3
+        )
     assert float(bm["zeta_bas"][0, -1]) == pytest.approx(0.2) and float(bm["zeta_bas"][1, -1]) == pytest.approx(0.8)
     # the imitation reward of the exploration rows uses each configuration's own D0 (same actions,
     # so the two differ by exactly D0_1 − D0_0 = 2)

@@ -1,5 +1,6 @@
 """IPK-MBPO's learning half (docs/method.md §6.7-6.8): which rows reach a SAC batch, and the KL(G_bas‖G_gau)
 computed at update time that shapes the critic's reward and regularises the actor."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -11,15 +12,15 @@ import numpy as np
 import pytest
 
 from ipk_jax import replay
-from ipk_jax.agents.ipk import equations as ipk_lib
-from ipk_jax.agents.sac import equations as sac_lib
 from ipk_jax.agents import registry as factory
+from ipk_jax.agents.base import Transition
+from ipk_jax.agents.ipk import equations as ipk_lib
 from ipk_jax.agents.ipk.agent import SOURCE_MBPO, SOURCE_MODEL, SOURCE_REAL, example_ipk_transition
 from ipk_jax.agents.mbpo.agent import MBPOConfig
-from ipk_jax.agents.base import Transition
+from ipk_jax.agents.sac import equations as sac_lib
+from ipk_jax.commands import SimCommand
 from ipk_jax.priors import accuracy
 from ipk_jax.priors.basic import basic_action_with, motor_choices
-from ipk_jax.commands import SimCommand
 
 TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))
 
@@ -60,8 +61,9 @@ def test_batch_rows_split_real_mbpo_and_model_as_intended(real_ratio, share):
 
 def test_update_time_kl_is_the_expectation_of_the_closed_form_over_motor_choices():
     algo = ipk_algo()
-    state = algo.init(jax.random.key(0)).replace(mu_hat=jnp.array([0.1, -0.2, 0.05, 0.3]),
-                                                 sigma2_hat=jnp.array([0.2, 0.4, 0.1, 0.3]))
+    state = algo.init(jax.random.key(0)).replace(
+        mu_hat=jnp.array([0.1, -0.2, 0.05, 0.3]), sigma2_hat=jnp.array([0.2, 0.4, 0.1, 0.3])
+    )
     obs = jnp.array([[10.0, -4.0, 0, 0, 0, 0, 0], [-3.0, 20.0, 1, 0.2, 0, 0, 0], [0.5, 0.5, 0, 0, 0, 0, 0]])
     mu_gau, std_gau = sac_lib.actor_gaussian(algo.base.sac, state.sac.actor_params, obs)
     kl = np.asarray(algo.prior_kl(state, obs, mu_gau, std_gau**2))
@@ -73,7 +75,9 @@ def test_update_time_kl_is_the_expectation_of_the_closed_form_over_motor_choices
         mu_bas, var_bas = accuracy.basic_gaussian(a_bas, state.mu_hat, state.sigma2_hat, algo.config.var_floor)
         mb, vb = ipk_lib.merge_motor_pairs(mu_bas, var_bas, state.table)
         mg, vg = ipk_lib.merge_motor_pairs(mu_gau, std_gau**2, state.table)
-        d = distrax.MultivariateNormalDiag(mb, jnp.sqrt(vb)).kl_divergence(distrax.MultivariateNormalDiag(mg, jnp.sqrt(vg)))
+        d = distrax.MultivariateNormalDiag(mb, jnp.sqrt(vb)).kl_divergence(
+            distrax.MultivariateNormalDiag(mg, jnp.sqrt(vg))
+        )
         expected += p * np.asarray(d)
     np.testing.assert_allclose(kl, expected, rtol=1e-4)
     # and it is the KL the acting step reports for the ζ rule
@@ -93,8 +97,13 @@ def kl_to_fixed(actor_params, obs):
 
 def toy_batch(key):
     k1, k2, k3 = jax.random.split(key, 3)
-    return Transition(obs=jax.random.normal(k1, (8, 7)), action=jax.random.uniform(k2, (8, 4), minval=-1, maxval=1),
-                      reward=jax.random.normal(k3, (8,)), next_obs=jax.random.normal(k1, (8, 7)), done=jnp.zeros(8))
+    return Transition(
+        obs=jax.random.normal(k1, (8, 7)),
+        action=jax.random.uniform(k2, (8, 4), minval=-1, maxval=1),
+        reward=jax.random.normal(k3, (8,)),
+        next_obs=jax.random.normal(k1, (8, 7)),
+        done=jnp.zeros(8),
+    )
 
 
 def test_zero_zeta_gives_plain_sac_losses():
@@ -117,7 +126,9 @@ def test_the_critic_learns_the_shaped_reward_on_every_row():
     shaped_batch = batch.replace(reward=batch.reward - zeta * (kl_to_fixed(state.actor_params, batch.obs) + d0))
     np.testing.assert_allclose(
         float(sac_lib.critic_loss(*args, batch, key, sac_lib.PolicyPenalty(kl_to_fixed, zeta, d0))[0]),
-        float(sac_lib.critic_loss(*args, shaped_batch, key)[0]), rtol=1e-6)
+        float(sac_lib.critic_loss(*args, shaped_batch, key)[0]),
+        rtol=1e-6,
+    )
 
 
 def test_with_a_flat_critic_the_actor_moves_towards_g_bas():
@@ -147,27 +158,41 @@ def test_rollouts_follow_the_fused_controller():
     obs = jnp.array([[10.0, -4.0, 0, 0, 0, 0, 0], [-3.0, 20.0, 1, 0.2, 0, 0, 0]])
     key = jax.random.key(5)
     actor_only = state.replace(zeta=state.zeta.replace(zeta=jnp.float32(0.0)))
-    np.testing.assert_array_equal(np.asarray(algo.fused_policy(actor_only, obs, key)),
-                                  np.asarray(sac_lib.sample_action(algo.base.sac, state.sac.actor_params, obs, jax.random.split(key)[1])[0]))
+    np.testing.assert_array_equal(
+        np.asarray(algo.fused_policy(actor_only, obs, key)),
+        np.asarray(sac_lib.sample_action(algo.base.sac, state.sac.actor_params, obs, jax.random.split(key)[1])[0]),
+    )
     prior_only = state.replace(zeta=state.zeta.replace(zeta=jnp.float32(1.0)))
     action = np.asarray(algo.fused_policy(prior_only, obs, key))
     for row in range(2):  # one of the basic controller's motor choices, corrected by μ̂, squashed
-        options = [np.tanh(np.asarray(basic_action_with(state.table, obs[row], m)) * (1 + np.asarray(state.mu_hat)))
-                   for m in motor_choices(TABLE)[0]]
+        options = [
+            np.tanh(np.asarray(basic_action_with(state.table, obs[row], m)) * (1 + np.asarray(state.mu_hat)))
+            for m in motor_choices(TABLE)[0]
+        ]
         assert min(np.abs(action[row] - o).max() for o in options) < 1e-3
     assert algo.config.rollout_policy == "fused"
 
 
 def test_stored_kl_is_an_ablation_and_update_mode_stores_the_real_reward():
     obs = jnp.array([[10.0, -4.0, 0, 0, 0, 0, 0], [-3.0, 20.0, 1, 0.2, 0, 0, 0]])
-    transition = Transition(obs=obs, action=jnp.zeros((2, 4)), reward=jnp.array([1.0, -2.0]), next_obs=obs,
-                            done=jnp.zeros(2), moved_on=jnp.zeros(2),
-                            extras={"a_bas": jnp.zeros((2, 4)), "a_mbpo": jnp.full((2, 4), 0.3), "kl": jnp.array([4.0, 0.5])})
+    transition = Transition(
+        obs=obs,
+        action=jnp.zeros((2, 4)),
+        reward=jnp.array([1.0, -2.0]),
+        next_obs=obs,
+        done=jnp.zeros(2),
+        moved_on=jnp.zeros(2),
+        extras={"a_bas": jnp.zeros((2, 4)), "a_mbpo": jnp.full((2, 4), 0.3), "kl": jnp.array([4.0, 0.5])},
+    )
     for mode in ("update", "stored"):
         algo = ipk_algo(ipk=dataclasses.replace(SimCommand().ipk, kl_mode=mode))
         state = algo.init(jax.random.key(0))
         rows = algo._tuples(state, transition, jax.random.key(1), jnp.bool_(False))  # after exploration
-        expected = (transition.reward if mode == "update" else
-                    ipk_lib.shaped_reward(transition.reward, transition.extras["kl"], state.zeta.zeta,
-                                          state.zeta_params.d0))
+        expected = (
+            transition.reward
+            if mode == "update"
+            else ipk_lib.shaped_reward(
+                transition.reward, transition.extras["kl"], state.zeta.zeta, state.zeta_params.d0
+            )
+        )
         np.testing.assert_allclose(np.asarray(rows["r_mbpo"]), np.asarray(expected), rtol=1e-6)

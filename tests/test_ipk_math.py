@@ -1,4 +1,5 @@
 """IPK-MBPO's math: augmentation, accuracy estimation, fusion, KL, ζ rules (docs/method.md §6.1-6.2, §6.5-6.8)."""
+
 from __future__ import annotations
 
 import distrax
@@ -43,9 +44,7 @@ def random_transitions(seed, n, table=TABLE):
 def test_augmentation_with_the_basic_action_returns_the_real_transition_exactly(table):
     obs, next_obs, a_bas, _, r = random_transitions(0, 256)
     a_bas = a_bas.at[:5, :].set(0.0)  # some with no command at all (the guard)
-    next_uni, r_uni = jax.jit(jax.vmap(augment, in_axes=(0, 0, 0, 0, 0, None)))(
-        obs, next_obs, a_bas, a_bas, r, table
-    )
+    next_uni, r_uni = jax.jit(jax.vmap(augment, in_axes=(0, 0, 0, 0, 0, None)))(obs, next_obs, a_bas, a_bas, r, table)
     np.testing.assert_array_equal(np.asarray(next_uni), np.asarray(next_obs))
     # imitation form: no deviation from the basic command, so only the target divergence remains
     np.testing.assert_allclose(np.asarray(r_uni), np.asarray(r) - D0, rtol=1e-6, atol=1e-6)
@@ -437,8 +436,12 @@ def test_zeta_rules_vmap_over_d0_and_zeta_without_retracing(rule):
     outputs = []
     for d0, fixed in ([-1.5, -1.0, -3.0], [0.2, 0.5, 0.8]), ([-0.5, -2.0, -4.0], [0.1, 0.9, 0.4]):
         params = ipk.ZetaParams.from_config(config, d0=jnp.array(d0), zeta_fixed=jnp.array(fixed))
-        params = params.replace(zeta_lr=jnp.full(3, 0.1), zeta_init=jnp.full(3, 0.5),
-                                fixed_rule=jnp.full(3, params.fixed_rule), kl_at_update=jnp.full(3, params.kl_at_update))
+        params = params.replace(
+            zeta_lr=jnp.full(3, 0.1),
+            zeta_init=jnp.full(3, 0.5),
+            fixed_rule=jnp.full(3, params.fixed_rule),
+            kl_at_update=jnp.full(3, params.kl_at_update),
+        )
         zeta, _, _ = step(params, jnp.full(3, 2.0), jnp.ones(3))
         outputs.append((d0, fixed, np.asarray(zeta)))
     assert len(traces) == 1

@@ -1,5 +1,6 @@
 """The package's import graph: no module reaches itself through imports (lazy ones included),
 and the simulator-only entry points load no robot code."""
+
 from __future__ import annotations
 
 import ast
@@ -48,7 +49,7 @@ def cycle(graph: dict[str, set[str]]) -> list[str] | None:
         path.append(node)
         for nxt in sorted(graph.get(node, ())):
             if state.get(nxt) == 1:
-                return path[path.index(nxt):] + [nxt]
+                return path[path.index(nxt) :] + [nxt]
             if nxt not in state and (found := visit(nxt)):
                 return found
         state[node] = 2
@@ -73,29 +74,47 @@ def test_cycle_finds_a_cycle():
 
 
 def test_the_sweep_loads_no_robot_code():
-    code = ("import sys, ipk_jax.sweep, ipk_jax.commands, ipk_jax.loops.sim, ipk_jax.loops.host, ipk_jax.agents.registry; "
-            "print(sorted(m for m in sys.modules if m.startswith('ipk_jax.robot')))")
+    code = (
+        "import sys, ipk_jax.sweep, ipk_jax.commands, ipk_jax.loops.sim, ipk_jax.loops.host, ipk_jax.agents.registry; "
+        "print(sorted(m for m in sys.modules if m.startswith('ipk_jax.robot')))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300)
     assert out.stdout.strip() == "[]"
 
 
-THIRD_PARTY = ["jax", "flax", "optax", "distrax", "orbax.checkpoint", "gymnasium", "mujoco", "mujoco.mjx", "cv2",
-               "tensorboardX", "matplotlib"]
+THIRD_PARTY = [
+    "jax",
+    "flax",
+    "optax",
+    "distrax",
+    "orbax.checkpoint",
+    "gymnasium",
+    "mujoco",
+    "mujoco.mjx",
+    "cv2",
+    "tensorboardX",
+    "matplotlib",
+]
 
 
 def test_importing_the_modules_changes_nothing():
     """No import-time side effects: XLA's flags are set by each entry point's main, not on import,
     and no module starts JAX's backend."""
-    modules = [f"ipk_jax.{p.relative_to(PACKAGE).with_suffix('').as_posix().replace('/', '.')}"
-               for p in sorted(PACKAGE.rglob("*.py")) if p.name != "__init__.py" and p.name != "__main__.py"]
-    code = ("import importlib, os, sys\n"
-            # the dependencies' own changes (TF_CPP_MIN_LOG_LEVEL, PYGAME_HIDE_SUPPORT_PROMPT, ...) come first
-            f"for m in {THIRD_PARTY!r}: importlib.import_module(m)\n"
-            "before = dict(os.environ)\n"
-            f"for m in {modules!r}: importlib.import_module(m)\n"
-            "import jax._src.xla_bridge as xb\n"
-            "changed = sorted(k for k in set(os.environ) | set(before) if os.environ.get(k) != before.get(k))\n"
-            "print(changed, bool(xb._backends))")
+    modules = [
+        f"ipk_jax.{p.relative_to(PACKAGE).with_suffix('').as_posix().replace('/', '.')}"
+        for p in sorted(PACKAGE.rglob("*.py"))
+        if p.name != "__init__.py" and p.name != "__main__.py"
+    ]
+    code = (
+        "import importlib, os, sys\n"
+        # the dependencies' own changes (TF_CPP_MIN_LOG_LEVEL, PYGAME_HIDE_SUPPORT_PROMPT, ...) come first
+        f"for m in {THIRD_PARTY!r}: importlib.import_module(m)\n"
+        "before = dict(os.environ)\n"
+        f"for m in {modules!r}: importlib.import_module(m)\n"
+        "import jax._src.xla_bridge as xb\n"
+        "changed = sorted(k for k in set(os.environ) | set(before) if os.environ.get(k) != before.get(k))\n"
+        "print(changed, bool(xb._backends))"
+    )
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
     assert out.returncode == 0, out.stderr[-2000:]

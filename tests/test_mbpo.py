@@ -1,4 +1,5 @@
 """MBPO: model training on schedule, rollouts into the model buffer, mixed SAC batches, vmap, host loop."""
+
 from __future__ import annotations
 
 import csv
@@ -10,12 +11,12 @@ import pytest
 
 from ipk_jax.agents.base import Transition
 from ipk_jax.agents.ensemble import EnsembleConfig
-from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.agents.mbpo.agent import MBPOAlgo, MBPOConfig, crossed, reached
 from ipk_jax.agents.registry import with_algo_defaults
 from ipk_jax.agents.sac.agent import SACAlgoConfig
-from ipk_jax.loops.host import HostTrainer, make_gym_env
+from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.loops.epochs import EpochRunner, run_epochs
+from ipk_jax.loops.host import HostTrainer, make_gym_env
 from ipk_jax.rundir import RunDir
 
 SAC = SACConfig(hidden=(32, 32), batch_size=16)
@@ -34,8 +35,9 @@ def synthetic_transition(key, n=1, obs_size=3, action_size=1):
     obs = jax.random.normal(k1, (n, obs_size))
     action = jax.random.uniform(k2, (n, action_size), minval=-1, maxval=1)
     next_obs = 0.9 * obs + 0.1 * action.sum(-1, keepdims=True)
-    return Transition(obs=obs, action=action, reward=-jnp.sum(obs**2, -1), next_obs=next_obs, done=jnp.zeros(n),
-                      extras={})
+    return Transition(
+        obs=obs, action=action, reward=-jnp.sum(obs**2, -1), next_obs=next_obs, done=jnp.zeros(n), extras={}
+    )
 
 
 def run_steps(algo, key, steps):
@@ -92,18 +94,32 @@ def test_vmap_over_seeds_equals_separate_runs(ran):
     batched, bm = jax.jit(jax.vmap(lambda k: run_steps(algo, k, 100)))(keys)
     for i in range(2):
         single, sm = run(keys[i])
-        np.testing.assert_allclose(np.asarray(bm["critic_loss"][i]), np.asarray(sm["critic_loss"]), rtol=2e-3, atol=2e-3)
-        np.testing.assert_allclose(float(batched.model_metrics["model_holdout_loss"][i]),
-                                   float(single.model_metrics["model_holdout_loss"]), rtol=2e-3, atol=1e-4)
-        np.testing.assert_array_equal(np.asarray(batched.model_metrics["elites"][i]), np.asarray(single.model_metrics["elites"]))
+        np.testing.assert_allclose(
+            np.asarray(bm["critic_loss"][i]), np.asarray(sm["critic_loss"]), rtol=2e-3, atol=2e-3
+        )
+        np.testing.assert_allclose(
+            float(batched.model_metrics["model_holdout_loss"][i]),
+            float(single.model_metrics["model_holdout_loss"]),
+            rtol=2e-3,
+            atol=1e-4,
+        )
+        np.testing.assert_array_equal(
+            np.asarray(batched.model_metrics["elites"][i]), np.asarray(single.model_metrics["elites"])
+        )
 
 
 def test_mbpo_through_the_host_loop_logs_model_figures(tmp_path):
     env = make_gym_env("Pendulum-v1", 0)
     algo = make(env.observation_space.shape[0], env.action_space.shape[0])
     trainer = HostTrainer(env, algo, steps_per_epoch=60, eval_episodes=0, seed=0)
-    runner = EpochRunner(init=trainer.init, epoch=trainer.epoch, evaluate=None, epoch_of=lambda s: int(s.epoch),
-                         steps_per_epoch=60, params_of=lambda s: s.agent.sac)
+    runner = EpochRunner(
+        init=trainer.init,
+        epoch=trainer.epoch,
+        evaluate=None,
+        epoch_of=lambda s: int(s.epoch),
+        steps_per_epoch=60,
+        params_of=lambda s: s.agent.sac,
+    )
     run = RunDir(tmp_path / "mbpo")
     run_epochs(runner, run, epochs=2, seed=0, progress=False)
     rows = list(csv.DictReader(open(run.path / "metrics.csv")))

@@ -1,5 +1,6 @@
 """The install is what the README and CI say: ranges in pyproject.toml, the tested pins in
 constraints.txt inside those ranges, and console scripts that resolve to the entry points."""
+
 import importlib
 import pathlib
 import tomllib

@@ -1,5 +1,6 @@
 """experiments/paper.py: the comparison's variants, how they group into programs, and its checks
 of the command line (no program is compiled here)."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -31,7 +32,9 @@ def test_the_matched_baselines_have_ipk_mbpos_learner_exactly():
         assert sac_algo.updates_per_step == ipk.sac_algo.updates_per_step
     mbpo_matched = own(members["mbpo_matched", "tracking", 0])
     assert (mbpo_matched.config.rollout_length, mbpo_matched.config.real_ratio) == (
-        ipk.mbpo.rollout_length, ipk.mbpo.real_ratio)
+        ipk.mbpo.rollout_length,
+        ipk.mbpo.real_ratio,
+    )
     # each baseline at its own best: SAC G = 1 without LayerNorm, MBPO its shorter rollouts
     sac = own(members["sac", "tracking", 0])
     assert sac.config.updates_per_step == 1 and not sac.sac_config.critic_layer_norm
@@ -46,20 +49,28 @@ def test_the_comparison_is_five_programs_with_every_mode_and_seed_inside():
     members = paper.members_of(paper.parse([]), 4)
     groups = family.group(members)
     variants = [sorted({m.variant for m in g}) for g in groups]
-    assert variants == [["basic"], ["sac", "sac_matched", "sac_matched_te4", "sac_te4"], ["mbpo", "mbpo_te4"],
-                        ["mbpo_matched", "mbpo_matched_te4"], ["ipk", "ipk_stored", "ipk_te4", "ipk_zeta1"]]
+    assert variants == [
+        ["basic"],
+        ["sac", "sac_matched", "sac_matched_te4", "sac_te4"],
+        ["mbpo", "mbpo_te4"],
+        ["mbpo_matched", "mbpo_matched_te4"],
+        ["ipk", "ipk_stored", "ipk_te4", "ipk_zeta1"],
+    ]
     for g in groups:  # both modes and all five seeds of each variant in its program
         assert {(m.mode, m.seed) for m in g} == {(mode, s) for mode in ("tracking", "distance") for s in range(5)}
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--variants", "sac", "nope"], "unknown"),
-    (["--variants", "sac", "prior"], "read from the ipk runs"),
-    (["--epochs", "0"], "--epochs must be >= 1"),
-    (["--set", "sac.batch_size"], "SECTION.FIELD=VALUE"),
-    (["--set", "sac.batch_size=abc"], "must be JSON"),
-    (["--time-limit", "-1"], "--time-limit"),
-])
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--variants", "sac", "nope"], "unknown"),
+        (["--variants", "sac", "prior"], "read from the ipk runs"),
+        (["--epochs", "0"], "--epochs must be >= 1"),
+        (["--set", "sac.batch_size"], "SECTION.FIELD=VALUE"),
+        (["--set", "sac.batch_size=abc"], "must be JSON"),
+        (["--time-limit", "-1"], "--time-limit"),
+    ],
+)
 def test_bad_command_lines_stop_before_any_work(argv, message, capsys, tmp_path):
     with pytest.raises(SystemExit) as exc:
         paper.parse(argv + ["--out", str(tmp_path / "out")])
@@ -80,13 +91,36 @@ def test_the_comparison_stops_saves_and_continues_as_one_run(tmp_path):
     eval_prior_* columns; timing.json records both parts."""
     import time
 
-    from ipk_jax.records import read_csv_rows
     from toy import ToyEnv
 
-    small = ["--epochs", "2", "--steps", "60", "--seeds", "2", "--eval-episodes", "2", "--modes", "distance",
-             "--variants", "sac", "ipk", "prior", "--set", "sac_algo.initial_exploration=30",
-             "sac_algo.learning_starts=30", "sac.batch_size=16", "sac.hidden=[16,16]", "mbpo.rollout_batch=8",
-             "mbpo.model_train_freq=30", "ensemble.max_epochs=1", "ensemble.hidden=[8]", "ensemble.batch_size=8"]
+    from ipk_jax.records import read_csv_rows
+
+    small = [
+        "--epochs",
+        "2",
+        "--steps",
+        "60",
+        "--seeds",
+        "2",
+        "--eval-episodes",
+        "2",
+        "--modes",
+        "distance",
+        "--variants",
+        "sac",
+        "ipk",
+        "prior",
+        "--set",
+        "sac_algo.initial_exploration=30",
+        "sac_algo.learning_starts=30",
+        "sac.batch_size=16",
+        "sac.hidden=[16,16]",
+        "mbpo.rollout_batch=8",
+        "mbpo.model_train_freq=30",
+        "ensemble.max_epochs=1",
+        "ensemble.hidden=[8]",
+        "ensemble.batch_size=8",
+    ]
 
     def go(out, *extra):
         args = paper.parse(small + ["--out", str(out), *extra])
@@ -101,10 +135,14 @@ def test_the_comparison_stops_saves_and_continues_as_one_run(tmp_path):
     for variant in ("sac", "ipk", "prior"):
         for seed in (0, 1):
             whole = (tmp_path / "whole" / "distance" / variant / f"seed{seed}.csv").read_text()
-            parts = (tmp_path / "parts" / "distance" / variant / f"seed{seed}.csv").read_text()
             drop = ("steps_per_s", "epoch_seconds")
-            assert [{k: v for k, v in r.items() if k not in drop} for r in read_csv_rows(tmp_path / "whole" / "distance" / variant / f"seed{seed}.csv")] \
-                == [{k: v for k, v in r.items() if k not in drop} for r in read_csv_rows(tmp_path / "parts" / "distance" / variant / f"seed{seed}.csv")], (variant, seed)
+            assert [
+                {k: v for k, v in r.items() if k not in drop}
+                for r in read_csv_rows(tmp_path / "whole" / "distance" / variant / f"seed{seed}.csv")
+            ] == [
+                {k: v for k, v in r.items() if k not in drop}
+                for r in read_csv_rows(tmp_path / "parts" / "distance" / variant / f"seed{seed}.csv")
+            ], (variant, seed)
             assert whole.count("\n") == 3  # header and two epochs
     ipk = read_csv_rows(tmp_path / "whole" / "distance" / "ipk" / "seed0.csv")
     prior = read_csv_rows(tmp_path / "whole" / "distance" / "prior" / "seed0.csv")

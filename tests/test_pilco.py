@@ -6,6 +6,7 @@ The maths runs in float64 inside `jax.enable_x64(True)` (as the PILCO driver doe
 x64 flag is never set. Sizes are small so that each jitted function compiles in seconds; the
 full Pendulum swing-up run is marked slow.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -15,11 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ipk_jax.agents.pilco import gp as gp_lib
 from ipk_jax.agents.pilco import equations as pilco_lib
-from ipk_jax.agents.pilco.gp import GPConfig
-from ipk_jax.agents.pilco.equations import PilcoConfig
+from ipk_jax.agents.pilco import gp as gp_lib
 from ipk_jax.agents.pilco.agent import PilcoAlgoConfig, PilcoLearner, PilcoState
+from ipk_jax.agents.pilco.equations import PilcoConfig
+from ipk_jax.agents.pilco.gp import GPConfig
 from ipk_jax.loops.pilco import GymPilco, SimPilco, per_epoch
 
 gp_lib.limit_blas_threads(1)
@@ -125,6 +126,7 @@ def test_sim_driver_state_and_cost(env):
     np.testing.assert_allclose(driver.learner.weights, [0.01, 0.01, 0, 0, 0, 0])
     assert driver.learner.input_dim == 10
     from ipk_jax.loops.pilco import sim_state_dims
+
     assert sim_state_dims("distance") == (0, 1, 2, 3, 4, 5, 6)
 
 
@@ -136,10 +138,21 @@ def test_moment_matching_has_no_lapack_calls(models):
     with jax.enable_x64(True):
         cfg = PilcoConfig(num_basis=4, horizon=3)
         params = pilco_lib.init_policy(cfg, jax.random.key(0), jnp.zeros((5, 1), F64), 1)
-        one = model.replace(beta=model.beta[:1], iK=model.iK[:1], log_ell=model.log_ell[:1], log_sf2=model.log_sf2[:1],
-                            log_sn2=model.log_sn2[:1], norm=model.norm.replace(y_scale=model.norm.y_scale[:1]))
-        grad = jax.jit(jax.grad(lambda p: pilco_lib.expected_cost(
-            one, p, jnp.zeros((2, 1), F64), jnp.zeros((2, 1, 1), F64), 3, jnp.ones(1, F64), jnp.ones(1, F64))))
+        one = model.replace(
+            beta=model.beta[:1],
+            iK=model.iK[:1],
+            log_ell=model.log_ell[:1],
+            log_sf2=model.log_sf2[:1],
+            log_sn2=model.log_sn2[:1],
+            norm=model.norm.replace(y_scale=model.norm.y_scale[:1]),
+        )
+        grad = jax.jit(
+            jax.grad(
+                lambda p: pilco_lib.expected_cost(
+                    one, p, jnp.zeros((2, 1), F64), jnp.zeros((2, 1, 1), F64), 3, jnp.ones(1, F64), jnp.ones(1, F64)
+                )
+            )
+        )
         text = grad.lower(params).as_text()
     assert "lapack" not in text.lower()
 
@@ -175,7 +188,8 @@ def test_fitc_on_more_rows_than_inducing_points():
         assert method == "fitc"
         params = gp_lib.init_params(jax.random.key(0), 1, 1, 16, F64)
         params, norm, info = jax.jit(gp_lib.fit, static_argnames=("method", "cfg"))(
-            params, xp, yp, mask, jax.random.key(2), method=method, cfg=cfg)
+            params, xp, yp, mask, jax.random.key(2), method=method, cfg=cfg
+        )
         model = gp_lib.posterior(params, norm, info["x"], info["y"], info["mask"], method, cfg)
         xt = np.linspace(-1.9, 1.9, 100)[:, None]
         mean, _ = gp_lib.predict(model, jnp.asarray(xt, F64))
@@ -185,6 +199,7 @@ def test_fitc_on_more_rows_than_inducing_points():
 # ------------------------------------------------------------------------------ moment matching vs MC
 def _mc_stats(x, y, batches=20):
     """Monte-Carlo mean, covariance and cross-covariance with standard errors from batch means."""
+
     def stats(xb, yb):
         xc, yc = xb - xb.mean(0), yb - yb.mean(0)
         return yb.mean(0), yc.T @ yc / len(yb), xc.T @ yc / len(yb)
@@ -250,7 +265,9 @@ def test_rbf_policy_and_sin_squash_moments_agree_with_monte_carlo():
         _assert_close(s_cov, mc_cov, se[1], "sin cov")
         _assert_close(su * g[None, :], mc_cross, se[2], "sin cross-cov")
 
-        lin = pilco_lib.LinearPolicy(A=jnp.asarray([[0.8, -0.5, 0.3], [0.2, 0.9, -0.7]], F64), b=jnp.asarray([0.3, -0.2], F64))
+        lin = pilco_lib.LinearPolicy(
+            A=jnp.asarray([[0.8, -0.5, 0.3], [0.2, 0.9, -0.7]], F64), b=jnp.asarray([0.3, -0.2], F64)
+        )
         mj, sj = pilco_lib.state_action_joint(lin, m, S)
         xu = jnp.concatenate([x, jax.vmap(lambda xi: pilco_lib.policy_action(lin, xi))(x)], 1)
         (mc_mean, mc_cov, _), se = _mc_stats(np.asarray(xu), np.asarray(xu))
@@ -270,8 +287,10 @@ def test_expected_saturating_cost_agrees_with_monte_carlo():
     # a deterministic state: the expectation is the cost itself
     with jax.enable_x64(True):
         zero = jnp.zeros((3, 3), F64)
-        assert np.isclose(float(pilco_lib.expected_saturating_cost(m, zero, target, weights)),
-                          float(pilco_lib.saturating_cost(m, target, weights)))
+        assert np.isclose(
+            float(pilco_lib.expected_saturating_cost(m, zero, target, weights)),
+            float(pilco_lib.saturating_cost(m, target, weights)),
+        )
 
 
 # ------------------------------------------------------------------------------ policy gradient
@@ -282,9 +301,14 @@ def test_policy_gradient_matches_finite_differences(models, policy):
     model, _ = models["exact"]
     with jax.enable_x64(True):
         # a 1-state-dim model: take output 0 of the toy GP as Δx
-        one = model.replace(beta=model.beta[:1], iK=model.iK[:1], log_ell=model.log_ell[:1],
-                            log_sf2=model.log_sf2[:1], log_sn2=model.log_sn2[:1],
-                            norm=model.norm.replace(y_scale=model.norm.y_scale[:1]))
+        one = model.replace(
+            beta=model.beta[:1],
+            iK=model.iK[:1],
+            log_ell=model.log_ell[:1],
+            log_sf2=model.log_sf2[:1],
+            log_sn2=model.log_sn2[:1],
+            norm=model.norm.replace(y_scale=model.norm.y_scale[:1]),
+        )
         cfg = PilcoConfig(policy=policy, num_basis=5, horizon=6)
         states = jax.random.uniform(jax.random.key(3), (20, 1), F64, -2.0, 2.0)
         params = pilco_lib.init_policy(cfg, jax.random.key(4), states, 1)
@@ -294,22 +318,34 @@ def test_policy_gradient_matches_finite_differences(models, policy):
         starts_s = jnp.asarray([[[0.1]], [[0.05]]], F64)
         target, weights = jnp.asarray([2.0], F64), jnp.asarray([0.5], F64)
         loss = jax.jit(lambda p: pilco_lib.expected_cost(one, p, starts_m, starts_s, cfg.horizon, target, weights))
-        grad = jax.grad(lambda p: pilco_lib.expected_cost(one, p, starts_m, starts_s, cfg.horizon, target, weights))(params)
+        grad = jax.grad(lambda p: pilco_lib.expected_cost(one, p, starts_m, starts_s, cfg.horizon, target, weights))(
+            params
+        )
         flat, unravel = jax.flatten_util.ravel_pytree(params)
         g = jax.flatten_util.ravel_pytree(grad)[0]
         # The GP's variance term sf2 - tr(iK Q) cancels (|iK| ~ 500 here), which leaves the objective
         # with ~1e-9 of float64 rounding noise; a step of 1e-3 keeps the difference quotient's
         # rounding error ~1e-9/1e-3 and its truncation error ~eps² below the tolerance.
         eps = 1e-3
-        fd = np.array([(loss(unravel(flat.at[i].add(eps))) - loss(unravel(flat.at[i].add(-eps)))) / (2 * eps)
-                       for i in range(flat.size)])
+        fd = np.array(
+            [
+                (loss(unravel(flat.at[i].add(eps))) - loss(unravel(flat.at[i].add(-eps)))) / (2 * eps)
+                for i in range(flat.size)
+            ]
+        )
     assert np.abs(g).max() > 1e-3  # the check is not vacuous
     np.testing.assert_allclose(np.asarray(g), fd, rtol=1e-4, atol=2e-6)
 
 
 # ------------------------------------------------------------------------------ the loop
-FAST = PilcoConfig(horizon=15, num_basis=10, policy_steps=12, start_samples=3, start_mixture=True,
-                   gp=GPConfig(max_points=64, fit_steps=150))
+FAST = PilcoConfig(
+    horizon=15,
+    num_basis=10,
+    policy_steps=12,
+    start_samples=3,
+    start_mixture=True,
+    gp=GPConfig(max_points=64, fit_steps=150),
+)
 
 
 def _pendulum(cfg=FAST, algo=PilcoAlgoConfig(capacity=400), seed=0):
@@ -397,7 +433,9 @@ def test_pendulum_swings_up_and_balances():
 def test_sim_pilco_iterations(env):
     """Two PILCO iterations on the simulator (Mode I, 20-step episodes): the loop runs through the
     env's shared jitted step, the model and policy stay finite, the counters add up."""
-    cfg = PilcoConfig(horizon=8, num_basis=10, policy_steps=6, start_samples=2, gp=GPConfig(max_points=64, fit_steps=100))
+    cfg = PilcoConfig(
+        horizon=8, num_basis=10, policy_steps=6, start_samples=2, gp=GPConfig(max_points=64, fit_steps=100)
+    )
     driver = SimPilco(env, cfg, PilcoAlgoConfig(episode_steps=20, capacity=128))
     runner = driver.runner(eval_episodes=1)
     state = runner.init(jax.random.key(0))

@@ -1,4 +1,5 @@
 """python -m ipk_jax.plot: the bootstrap band, legends, run discovery and the files it writes."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -23,7 +24,12 @@ def test_bootstrap_band_is_seeded_and_brackets_the_mean():
 
 def test_legends():
     assert [label_of(n) for n in ("ipk", "sac", "ipk_zeta1", "d0-1.5", "d0-2_zeta0.5")] == [
-        "IPK-MBPO", "SAC", "IPK-MBPO (ζ_bas = 1)", "D0 = −1.5", "D0 = −2, ζ = 0.5"]
+        "IPK-MBPO",
+        "SAC",
+        "IPK-MBPO (ζ_bas = 1)",
+        "D0 = −1.5",
+        "D0 = −2, ζ = 0.5",
+    ]
 
 
 def comparison(tmp_path):
@@ -42,7 +48,9 @@ def test_figures_are_written_as_pdf_and_200_dpi_png(tmp_path):
 
     out = tmp_path / "fig" / "f"
     written = plot_paths([comparison(tmp_path / "c")], ys=("eval_return", "kl", "zeta_bas"), out=out, d0=-1.5)
-    assert sorted(p.name for p in written) == sorted(f"f-{y}.{s}" for y in ("eval_return", "kl", "zeta_bas") for s in ("pdf", "png"))
+    assert sorted(p.name for p in written) == sorted(
+        f"f-{y}.{s}" for y in ("eval_return", "kl", "zeta_bas") for s in ("pdf", "png")
+    )
     assert all(p.read_bytes()[:4] == b"%PDF" for p in written if p.suffix == ".pdf")
     with Image.open(out.with_name("f-kl.png")) as png:
         assert round(png.info["dpi"][0]) == 200
@@ -60,8 +68,17 @@ def test_unknown_columns_and_empty_paths_are_refused(tmp_path, capsys):
 
 
 def test_every_series_of_a_figure_gets_its_own_colour():
-    labels = ["Basic controller", "IPK-MBPO", "IPK-MBPO (stored KL)", "IPK-MBPO (ζ_bas = 1)", "MBPO", "PILCO",
-              "SAC", "SAC (G = 20)", "IPK-MBPO (actor alone)"]
+    labels = [
+        "Basic controller",
+        "IPK-MBPO",
+        "IPK-MBPO (stored KL)",
+        "IPK-MBPO (ζ_bas = 1)",
+        "MBPO",
+        "PILCO",
+        "SAC",
+        "SAC (G = 20)",
+        "IPK-MBPO (actor alone)",
+    ]
     colours = colours_for(labels)
     assert colours["IPK-MBPO (actor alone)"] == colours["IPK-MBPO"]  # the actor alone beside its fused series
     assert len({colours[label] for label in labels[:-1]}) == len(labels) - 1

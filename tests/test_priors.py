@@ -1,4 +1,5 @@
 """The inexplicit prior: calibration recovers the motors' image directions; the basic controller centres."""
+
 from __future__ import annotations
 
 import jax
@@ -6,13 +7,12 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-
-from ipk_jax.envs import project
-from ipk_jax.envs import model as robot_model
-from ipk_jax.priors import basic_action, calibrate, direction_table
-from ipk_jax.loops.host import calibration_fns
-
 from conftest import BATCH
+
+from ipk_jax.envs import model as robot_model
+from ipk_jax.envs import project
+from ipk_jax.loops.host import calibration_fns
+from ipk_jax.priors import basic_action, calibrate, direction_table
 
 
 def static_image_response(env, setpoint_value=0.5, settle_steps=400):

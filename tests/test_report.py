@@ -1,5 +1,6 @@
 """experiments/report.py: paired differences, IQM, the common-epoch rule, the files it writes. Synthetic
 logs only (numpy + matplotlib; no jax, no env)."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -30,8 +31,14 @@ def episodes_of(variant: str, seed: int, epoch: int, mode: str) -> np.ndarray:
     sac = base + 7.0 * epoch + rng.normal(0, 20, EPISODES)
     prior = base + 30 + np.random.default_rng([seed, epoch, base, 1]).normal(0, 15, EPISODES)
     basic = base - 20 + np.random.default_rng([seed, epoch, base, 2]).normal(0, 5, EPISODES)
-    return {"sac": sac, "ipk": sac + 10.0, "sac_matched": sac - 3.0, "prior": prior, "basic": basic,
-            "ipk.actor": prior + 5.0}[variant]
+    return {
+        "sac": sac,
+        "ipk": sac + 10.0,
+        "sac_matched": sac - 3.0,
+        "prior": prior,
+        "basic": basic,
+        "ipk.actor": prior + 5.0,
+    }[variant]
 
 
 def write_dataset(root: pathlib.Path, modes=("tracking", "distance"), epochs=None, drop=()) -> pathlib.Path:
@@ -46,22 +53,35 @@ def write_dataset(root: pathlib.Path, modes=("tracking", "distance"), epochs=Non
                 rows = []
                 for epoch in range(1, epochs.get((mode, variant), EPOCHS) + 1):
                     ep = episodes_of(variant, seed, epoch, mode)
-                    row = {"epoch": epoch, "env_steps": 1000 * epoch, "train_return": "" if epoch == 1 else 50.0,
-                           "eval_return": ep.mean(), "eval_completion_rate": 0.25 * (seed % 5),
-                           "eval_lost_rate": 0.0, "eval_timeout_rate": 0.0, "eval_waypoints": 3.0 + seed,
-                           "eval_episode_returns": " ".join(f"{v:.17g}" for v in ep)}
+                    row = {
+                        "epoch": epoch,
+                        "env_steps": 1000 * epoch,
+                        "train_return": "" if epoch == 1 else 50.0,
+                        "eval_return": ep.mean(),
+                        "eval_completion_rate": 0.25 * (seed % 5),
+                        "eval_lost_rate": 0.0,
+                        "eval_timeout_rate": 0.0,
+                        "eval_waypoints": 3.0 + seed,
+                        "eval_episode_returns": " ".join(f"{v:.17g}" for v in ep),
+                    }
                     if variant not in ("basic", "prior"):
                         row["eval_q0"] = 10.0 ** (epoch if variant == "sac" else 1)
                         row["eval_mc_return0"] = 40.0 + seed
                     if variant == "ipk":
                         actor = episodes_of("ipk.actor", seed, epoch, mode)
                         prior = episodes_of("prior", seed, epoch, mode)
-                        row.update({"eval_actor_return": actor.mean(), "eval_actor_completion_rate": 0.5,
-                                    "eval_actor_waypoints": 2.0,
-                                    "eval_actor_episode_returns": " ".join(f"{v:.17g}" for v in actor),
-                                    "eval_prior_return": prior.mean(),
-                                    "eval_prior_episode_returns": " ".join(f"{v:.17g}" for v in prior),
-                                    "kl": 1.0, "zeta_bas": 0.5})
+                        row.update(
+                            {
+                                "eval_actor_return": actor.mean(),
+                                "eval_actor_completion_rate": 0.5,
+                                "eval_actor_waypoints": 2.0,
+                                "eval_actor_episode_returns": " ".join(f"{v:.17g}" for v in actor),
+                                "eval_prior_return": prior.mean(),
+                                "eval_prior_episode_returns": " ".join(f"{v:.17g}" for v in prior),
+                                "kl": 1.0,
+                                "zeta_bas": 0.5,
+                            }
+                        )
                     rows.append({k: v for k, v in row.items() if (variant, k) not in drop})
                 header = list(rows[0])
                 lines = [",".join(header)] + [",".join(str(r[k]) for k in header) for r in rows]
@@ -108,8 +128,10 @@ def test_mean_band_is_seeded_and_brackets_the_mean():
     mean, low, high = report.mean_band(vals, np.random.default_rng(0), n_boot=2000)
     np.testing.assert_allclose(mean, vals.mean(0))
     assert np.all(low < mean) and np.all(mean < high)
-    assert all(np.array_equal(x, y) for x, y in zip((mean, low, high),
-                                                     report.mean_band(vals, np.random.default_rng(0), n_boot=2000)))
+    assert all(
+        np.array_equal(x, y)
+        for x, y in zip((mean, low, high), report.mean_band(vals, np.random.default_rng(0), n_boot=2000))
+    )
 
 
 def test_report_numbers(full):
@@ -127,8 +149,9 @@ def test_report_numbers(full):
         assert set(actor["by_epoch"]) == {str(e) for e in range(1, EPOCHS + 1)}
         assert all(r["mean"] == pytest.approx(5.0) and r["ahead"] == 5 for r in actor["by_epoch"].values())
         # IQM of the pooled 5 seeds × 2 epochs × 4 episodes (40 values: the middle 20 exactly)
-        pooled = np.sort(np.concatenate([episodes_of("sac", k, e, mode) for k in range(SEEDS)
-                                         for e in (EPOCHS - 1, EPOCHS)]))
+        pooled = np.sort(
+            np.concatenate([episodes_of("sac", k, e, mode) for k in range(SEEDS) for e in (EPOCHS - 1, EPOCHS)])
+        )
         iq = s["headline"]["sac"]["iqm_window"]
         assert iq["iqm"] == pytest.approx(pooled[10:30].mean()) and iq["low"] <= iq["iqm"] <= iq["high"]
         assert iq["episodes"] == 40
@@ -187,8 +210,13 @@ def test_only_the_common_epochs_count(tmp_path):
 
 
 def test_missing_columns_are_skipped(tmp_path):
-    drop = {("sac", "eval_episode_returns"), ("sac", "eval_completion_rate"), ("sac", "eval_q0"),
-            ("ipk", "eval_actor_completion_rate"), ("sac_matched", "env_steps")}
+    drop = {
+        ("sac", "eval_episode_returns"),
+        ("sac", "eval_completion_rate"),
+        ("sac", "eval_q0"),
+        ("ipk", "eval_actor_completion_rate"),
+        ("sac_matched", "env_steps"),
+    }
     out = write_dataset(tmp_path, modes=("distance",), drop=drop)
     report.write_report(out, n_boot=300)
     s = json.loads((out / "paper_summary.json").read_text())["distance"]

@@ -9,6 +9,7 @@ Detection tolerance (stated, checked below): over random robot poses with the ta
 (|w|, |l| < 30), every detection agrees with the JAX projection within |Δw|, |Δl| ≤ 0.1 (1 px)
 and |Δh| ≤ 3.0 (0.03 model units of distance, 1.2% at the reference distance 2.6), mean |Δh| ≤ 1.5.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -22,23 +23,27 @@ import numpy as np
 import pytest
 
 from ipk_jax import checkpoint
+from ipk_jax.commands import PriorConfig, RunConfig
 from ipk_jax.envs import EnvConfig
+from ipk_jax.loops.host import calibration_fns
 from ipk_jax.priors import calibrate
+from ipk_jax.records import read_csv_rows
 from ipk_jax.robot import protocol
+from ipk_jax.robot.backends import open_backends
 from ipk_jax.robot.camera import FaultInjectingCamera, OpenCVCamera, SimCamera
+from ipk_jax.robot.command import RealCommand
 from ipk_jax.robot.detection import DetectorConfig, blobs, calibrate_size, detect
 from ipk_jax.robot.driver import DriverConfig, MotorDriver
 from ipk_jax.robot.errors import (
-    CorruptReply, EncoderOverRange, FirmwareError, FrameTimeout, SerialTimeout,
+    CorruptReply,
+    EncoderOverRange,
+    FirmwareError,
+    FrameTimeout,
+    SerialTimeout,
 )
 from ipk_jax.robot.firmware_sim import FirmwareFaults, SimFirmware, corrupt_byte
-from ipk_jax.robot.command import RealCommand
-from ipk_jax.robot.backends import open_backends
 from ipk_jax.robot.runner import EXIT_FAULT, EXIT_INTERRUPTED, RealRunAborted, run_real, run_session
 from ipk_jax.robot.sim_world import SimWorld
-from ipk_jax.loops.host import calibration_fns
-from ipk_jax.commands import PriorConfig, RunConfig
-from ipk_jax.records import read_csv_rows
 from ipk_jax.rundir import CHECKPOINTS
 
 TABLE = [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]  # the simulator's calibrated prior
@@ -98,8 +103,10 @@ def test_detection_agrees_with_the_projection_over_random_poses(world, camera):
         assert found is not None, f"target in view at w={truth['w']:.1f}, l={truth['l']:.1f} not detected"
         errors.append((found.w - truth["w"], found.l - truth["l"], 100 * (found.distance - truth["distance"])))
     e = np.abs(np.asarray(errors))
-    print(f"\ndetection error over {len(e)} poses: mean |dw| {e[:, 0].mean():.3f} max {e[:, 0].max():.3f}; "
-          f"mean |dl| {e[:, 1].mean():.3f} max {e[:, 1].max():.3f}; mean |dh| {e[:, 2].mean():.2f} max {e[:, 2].max():.2f}")
+    print(
+        f"\ndetection error over {len(e)} poses: mean |dw| {e[:, 0].mean():.3f} max {e[:, 0].max():.3f}; "
+        f"mean |dl| {e[:, 1].mean():.3f} max {e[:, 1].max():.3f}; mean |dh| {e[:, 2].mean():.2f} max {e[:, 2].max():.2f}"
+    )
     assert e[:, 0].max() <= 0.1 and e[:, 1].max() <= 0.1
     assert e[:, 2].max() <= 3.0 and e[:, 2].mean() <= 1.5
 
@@ -196,7 +203,9 @@ def test_protocol_round_trip():
     back = protocol.parse_command(protocol.decode(line))
     assert back.name == "SET" and back.seq == 7 and back.setpoints == (0.1, -1.5, 0.0, 1.2346)
     for name in ("HELLO", "ENC", "ZERO", "STOP"):
-        assert protocol.parse_command(protocol.decode(protocol.Command(name, 65535).encode())) == protocol.Command(name, 65535)
+        assert protocol.parse_command(protocol.decode(protocol.Command(name, 65535).encode())) == protocol.Command(
+            name, 65535
+        )
     reply = protocol.enc_reply(9, [0.5, -0.25, 0.0, 1.5], protocol.FLAG_MOVING | protocol.FLAG_LIMIT)
     got = protocol.parse_reply(protocol.decode(reply.encode()))
     assert got.kind == "ENC" and got.seq == 9 and got.encoders == (0.5, -0.25, 0.0, 1.5) and got.flags == 5
@@ -380,11 +389,14 @@ def test_basic_real_run_returns_to_zero_between_episodes_and_resumes(tmp_path, e
     assert checkpoint.read_metadata(run / CHECKPOINTS)["episodes"] == 3
 
     # Mode II from the saved run (the paper's order): its learned state, env steps and prior.
-    mode2 = dataclasses.replace(real_cmd(tmp_path, None, episodes=1, name="mode2"), init_from=run,
-                                env=EnvConfig(mode="distance", task_length=5))
+    mode2 = dataclasses.replace(
+        real_cmd(tmp_path, None, episodes=1, name="mode2"), init_from=run, env=EnvConfig(mode="distance", task_length=5)
+    )
     run2 = run_real(mode2, sim_env=env)
     rows2 = read_csv_rows(run2 / "episodes.csv")
-    assert [r["episode"] for r in rows2] == [0] and rows2[0]["env_steps"] == rows[2]["env_steps"] + rows2[0]["task_length"]
+    assert [r["episode"] for r in rows2] == [0] and rows2[0]["env_steps"] == rows[2]["env_steps"] + rows2[0][
+        "task_length"
+    ]
     assert json.loads((run2 / "prior.json").read_text())["table"] == TABLE
 
 
@@ -402,8 +414,10 @@ def test_init_from_a_simulator_run_with_other_settings_is_refused_before_anythin
     from ipk_jax.agents.sac.equations import SACConfig
 
     sim = sim_run_config(tmp_path / "sim", algo="sac", sac=SACConfig(hidden=(32, 32)))
-    for cmd, message in ((real_cmd(tmp_path, algo="ipk", init_from=sim), "a run of --algo sac, this one is --algo ipk"),
-                         (real_cmd(tmp_path, algo="sac", init_from=sim), "sac.hidden ([32, 32] there, [256, 256] here)")):
+    for cmd, message in (
+        (real_cmd(tmp_path, algo="ipk", init_from=sim), "a run of --algo sac, this one is --algo ipk"),
+        (real_cmd(tmp_path, algo="sac", init_from=sim), "sac.hidden ([32, 32] there, [256, 256] here)"),
+    ):
         with pytest.raises(SystemExit) as stop:
             run_real(cmd)
         err = capsys.readouterr().err
@@ -416,34 +430,53 @@ def test_init_from_counts_the_source_runs_env_steps_towards_learning_starts(tmp_
 
     from ipk_jax.agents.registry import SettingsWarning, resolve
     from ipk_jax.agents.sac.agent import SACAlgoConfig
-    from ipk_jax.robot.runner import init_source
-
     from ipk_jax.loops.sim import TrainConfig
+    from ipk_jax.robot.runner import init_source
 
     late = SACAlgoConfig(learning_starts=2000)  # past this run's 1 x 10 steps, not past 10,000 + 10
     sim = sim_run_config(tmp_path / "sim", algo="sac", sac_algo=late)
     with warnings.catch_warnings():
         warnings.simplefilter("error", SettingsWarning)
         init_source(resolve(real_cmd(tmp_path, algo="sac", episodes=1, init_from=sim, sac_algo=late)))
-    short = sim_run_config(tmp_path / "short", algo="sac", sac_algo=late, train=TrainConfig(epochs=1, steps_per_epoch=500))
+    short = sim_run_config(
+        tmp_path / "short", algo="sac", sac_algo=late, train=TrainConfig(epochs=1, steps_per_epoch=500)
+    )
     with pytest.warns(SettingsWarning, match="the run's 510 env steps"):  # 500 there + 10 here
         init_source(resolve(real_cmd(tmp_path, algo="sac", episodes=1, init_from=short, sac_algo=late)))
 
 
 @pytest.mark.slow  # a simulator training run, then a robot run on the simulated rig
 def test_a_real_run_starts_from_a_simulator_runs_learned_state(tmp_path, env, table_file):
+    from test_cli import TINY_SAC
+
     from ipk_jax.agents.sac.agent import SACAlgoConfig
     from ipk_jax.agents.sac.equations import SACConfig
     from ipk_jax.train import main
-    from test_cli import TINY_SAC
 
-    main(["sim", "--algo", "sac", *TINY_SAC, "--train.epochs", "1", "--run.dir", str(tmp_path / "sim"),
-          "--run.no-progress"])
+    main(
+        [
+            "sim",
+            "--algo",
+            "sac",
+            *TINY_SAC,
+            "--train.epochs",
+            "1",
+            "--run.dir",
+            str(tmp_path / "sim"),
+            "--run.no-progress",
+        ]
+    )
     sim_steps = checkpoint.read_metadata(tmp_path / "sim" / CHECKPOINTS)["env_steps"]
-    cmd = real_cmd(tmp_path, table_file, episodes=1, task_length=8, algo="sac", init_from=tmp_path / "sim",
-                   sac=SACConfig(hidden=(32, 32), batch_size=16),
-                   sac_algo=SACAlgoConfig(replay_capacity=256, initial_exploration=8, learning_starts=8,
-                                          updates_per_step=2))
+    cmd = real_cmd(
+        tmp_path,
+        table_file,
+        episodes=1,
+        task_length=8,
+        algo="sac",
+        init_from=tmp_path / "sim",
+        sac=SACConfig(hidden=(32, 32), batch_size=16),
+        sac_algo=SACAlgoConfig(replay_capacity=256, initial_exploration=8, learning_starts=8, updates_per_step=2),
+    )
     run = run_real(cmd, sim_env=env)
     rows = read_csv_rows(run / "episodes.csv")
     assert rows[0]["env_steps"] == sim_steps + rows[0]["task_length"]  # the simulator's steps carried on
@@ -451,13 +484,18 @@ def test_a_real_run_starts_from_a_simulator_runs_learned_state(tmp_path, env, ta
 
 
 def test_sac_real_run(tmp_path, env, table_file):
-    from ipk_jax.agents.sac.equations import SACConfig
     from ipk_jax.agents.sac.agent import SACAlgoConfig
+    from ipk_jax.agents.sac.equations import SACConfig
 
-    cmd = real_cmd(tmp_path, table_file, episodes=2, task_length=8, algo="sac",
-                   sac=SACConfig(hidden=(16, 16), batch_size=4),
-                   sac_algo=SACAlgoConfig(replay_capacity=64, initial_exploration=4, learning_starts=4,
-                                          updates_per_step=1))
+    cmd = real_cmd(
+        tmp_path,
+        table_file,
+        episodes=2,
+        task_length=8,
+        algo="sac",
+        sac=SACConfig(hidden=(16, 16), batch_size=4),
+        sac_algo=SACAlgoConfig(replay_capacity=64, initial_exploration=4, learning_starts=4, updates_per_step=1),
+    )
     run = run_real(cmd, sim_env=env)
     rows = read_csv_rows(run / "episodes.csv")
     assert len(rows) == 2 and rows[-1]["update_steps"] > 0
@@ -537,8 +575,12 @@ def test_fatal_faults_stop_the_motors_save_and_exit(tmp_path, env, table_file, f
         run_real(cmd, sim_env=env, setup=setup)
     assert exit_.value.code == (EXIT_INTERRUPTED if fault == "ctrl_c" else EXIT_FAULT)
     message = capsys.readouterr().err
-    expected = {"dropped_frame": "FrameTimeout", "corrupt_serial": "CorruptReply", "serial_timeout": "SerialTimeout",
-                "ctrl_c": "interrupted (Ctrl-C)"}[fault]
+    expected = {
+        "dropped_frame": "FrameTimeout",
+        "corrupt_serial": "CorruptReply",
+        "serial_timeout": "SerialTimeout",
+        "ctrl_c": "interrupted (Ctrl-C)",
+    }[fault]
     assert expected in message and "--resume" in message, message
     fw = seen["b"].firmware
     assert fw.log[-1] in ("STOP", "resend") and fw.stopped  # the STOP reached the firmware
@@ -574,9 +616,12 @@ def tiny_sac(**overrides):
     from ipk_jax.agents.sac.agent import SACAlgoConfig
     from ipk_jax.agents.sac.equations import SACConfig
 
-    return dict(algo="sac", sac=SACConfig(hidden=(16, 16), batch_size=4),
-                sac_algo=SACAlgoConfig(replay_capacity=64, initial_exploration=4, learning_starts=4,
-                                       updates_per_step=1), **overrides)
+    return dict(
+        algo="sac",
+        sac=SACConfig(hidden=(16, 16), batch_size=4),
+        sac_algo=SACAlgoConfig(replay_capacity=64, initial_exploration=4, learning_starts=4, updates_per_step=1),
+        **overrides,
+    )
 
 
 def test_lock_step_stays_the_default_and_real_time_learns_in_a_thread():
@@ -654,7 +699,8 @@ def test_learner_thread_learns_every_transition_once_in_order_and_its_parameters
         versions.append(version)
         obs = rng.normal(size=OBS_SIZE).astype(np.float32)
         key, env_steps, transition, learn_key, *_ = jitted.act_step(
-            agent, key, env_steps, obs, lambda a, i=i: (obs + 0.1, float(i), i % 7 == 6))
+            agent, key, env_steps, obs, lambda a, i=i: (obs + 0.1, float(i), i % 7 == 6)
+        )
         learner.put(transition, learn_key, env_steps)
         handed.append((transition, learn_key, env_steps))
         if i % 8 == 7:
@@ -696,8 +742,15 @@ def test_sac_real_run_with_a_learner_thread_stores_every_step(tmp_path, env, tab
 def test_short_realtime_run_keeps_the_period_while_a_learner_thread_learns(tmp_path, env, table_file):
     from ipk_jax.robot.command import SimBackendConfig
 
-    cmd = real_cmd(tmp_path, table_file, episodes=2, task_length=8, realtime=True,
-                   sim=SimBackendConfig(settle_steps=2), **tiny_sac())
+    cmd = real_cmd(
+        tmp_path,
+        table_file,
+        episodes=2,
+        task_length=8,
+        realtime=True,
+        sim=SimBackendConfig(settle_steps=2),
+        **tiny_sac(),
+    )
     assert cmd.learner_thread
     seen = {}
     run = run_real(cmd, sim_env=env, setup=lambda b: seen.update(b=b))

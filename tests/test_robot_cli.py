@@ -2,14 +2,15 @@
 `RealCommand` that `python -m ipk_jax.train real` parses), on the simulated camera and firmware.
 The subprocess renders without MUJOCO_GL set (the loop picks EGL itself) and loads the env step
 from the shared compilation cache."""
+
 from __future__ import annotations
 
 import json
 import os
 import subprocess
+import sys
 
 import pytest
-import sys
 
 from ipk_jax.records import read_csv_rows
 
@@ -19,16 +20,31 @@ def real(*args, timeout=600, gl=True):
     if not gl:
         env.pop("MUJOCO_GL", None)
         env.pop("DISPLAY", None)
-    return subprocess.run([sys.executable, "-m", "ipk_jax.robot.runner", *args], capture_output=True, text=True,
-                          timeout=timeout, env=env)
+    return subprocess.run(
+        [sys.executable, "-m", "ipk_jax.robot.runner", *args], capture_output=True, text=True, timeout=timeout, env=env
+    )
 
 
 def test_help_lists_every_component():
     out = real("--help")
     assert out.returncode == 0, out.stderr
-    for field in ("--camera", "--port", "--algo", "--episodes", "--detector.hue-ranges", "--detector.circularity",
-                  "--driver.timeout-s", "--driver.travel", "--safety.frame-timeout-s", "--prior.drive-steps",
-                  "--env.mode", "--sac.gamma", "--resume", "--init-from", "--calibrate-only"):
+    for field in (
+        "--camera",
+        "--port",
+        "--algo",
+        "--episodes",
+        "--detector.hue-ranges",
+        "--detector.circularity",
+        "--driver.timeout-s",
+        "--driver.travel",
+        "--safety.frame-timeout-s",
+        "--prior.drive-steps",
+        "--env.mode",
+        "--sac.gamma",
+        "--resume",
+        "--init-from",
+        "--calibrate-only",
+    ):
         assert field in out.stdout, field
 
 
@@ -63,8 +79,23 @@ def test_sim_backed_real_run_from_the_command_line(tmp_path):
     prior = tmp_path / "prior.json"
     prior.write_text(json.dumps({"table": [[0, 1], [-1, 0], [0, 1], [-1, 0]]}))
     run = tmp_path / "run"
-    out = real("--camera", "sim", "--port", "sim", "--episodes", "2", "--env.task-length", "5",
-               "--prior.table", str(prior), "--driver.min-interval-s", "0", "--run.dir", str(run), gl=False)
+    out = real(
+        "--camera",
+        "sim",
+        "--port",
+        "sim",
+        "--episodes",
+        "2",
+        "--env.task-length",
+        "5",
+        "--prior.table",
+        str(prior),
+        "--driver.min-interval-s",
+        "0",
+        "--run.dir",
+        str(run),
+        gl=False,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     rows = read_csv_rows(run / "episodes.csv")
     assert [r["episode"] for r in rows] == [0, 1]

@@ -1,4 +1,5 @@
 """Run directory: metrics CSV + TensorBoard logging, resume, and plots."""
+
 from __future__ import annotations
 
 import csv
@@ -70,10 +71,30 @@ def test_tensorboard_tags_are_grouped_nan_is_absent_and_the_settings_are_hyperpa
 
     from ipk_jax.metrics_log import tb_tag
 
-    assert [tb_tag(k) for k in ("eval_actor_return", "train_return", "critic_loss", "alpha", "model_holdout_loss",
-                                "rollout_length", "kl", "zeta_bas", "steps_per_s")] == [
-        "eval/actor_return", "train/return", "sac/critic_loss", "sac/alpha", "model/holdout_loss",
-        "model/rollout_length", "ipk/kl", "ipk/zeta_bas", "train/steps_per_s"]
+    assert [
+        tb_tag(k)
+        for k in (
+            "eval_actor_return",
+            "train_return",
+            "critic_loss",
+            "alpha",
+            "model_holdout_loss",
+            "rollout_length",
+            "kl",
+            "zeta_bas",
+            "steps_per_s",
+        )
+    ] == [
+        "eval/actor_return",
+        "train/return",
+        "sac/critic_loss",
+        "sac/alpha",
+        "model/holdout_loss",
+        "model/rollout_length",
+        "ipk/kl",
+        "ipk/zeta_bas",
+        "train/steps_per_s",
+    ]
     run = RunDir(tmp_path / "run")
     run.write_json("config.json", {"algo": "ipk", "ipk": {"zeta": {"d0": -1.5}}, "sac": {"hidden": [32, 32]}})
     with MetricsLogger(run) as log:
@@ -88,8 +109,8 @@ def test_tensorboard_tags_are_grouped_nan_is_absent_and_the_settings_are_hyperpa
     plugins = set()
     pos = 0
     while pos < len(data):
-        (length,) = struct.unpack("<Q", data[pos: pos + 8])
-        event = event_pb2.Event.FromString(data[pos + 12: pos + 12 + length])
+        (length,) = struct.unpack("<Q", data[pos : pos + 8])
+        event = event_pb2.Event.FromString(data[pos + 12 : pos + 12 + length])
         pos += 12 + length + 4
         plugins |= {v.metadata.plugin_data.plugin_name for v in event.summary.value}
     assert {"hparams", "text"} <= plugins
@@ -196,4 +217,3 @@ def test_mean_spread_aligns_runs_on_the_x_range_they_share(tmp_path):
     s = mean_spread(b, "env_steps", "eval_return")  # different x grids: interpolated
     assert list(s["x"]) == [0, 5, 20]
     np.testing.assert_allclose(s["mean"], [1.0, 1.5, 3.0])
-

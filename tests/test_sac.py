@@ -20,9 +20,7 @@ from ipk_jax.agents.sac import equations as sac_lib
 OBS, ACT, B = 5, 2, 16
 # target_entropy 5 nats is above any tanh-Gaussian entropy on 2 actions (<= 2 log 2),
 # so one update must raise alpha; the opposite sign is checked on alpha_loss alone.
-CONFIG = sac_lib.SACConfig(
-    hidden=(32, 32), batch_size=B, critic_lr=1e-3, actor_lr=1e-3, target_entropy=5.0
-)
+CONFIG = sac_lib.SACConfig(hidden=(32, 32), batch_size=B, critic_lr=1e-3, actor_lr=1e-3, target_entropy=5.0)
 
 
 @pytest.fixture(scope="module")
@@ -180,9 +178,7 @@ def test_critic_loss_matches_hand_computed_td_target(sac, state, act, q_apply):
     next_a, next_lp, _ = act(state.actor_params, batch.next_obs, key)
     next_q = np.asarray(q_apply(state.target_critic_params, batch.next_obs, next_a))
     q = np.asarray(q_apply(state.critic_params, batch.obs, batch.action))
-    y = batch.reward + CONFIG.gamma * (1 - batch.done) * (
-        np.minimum(next_q[0], next_q[1]) - 0.3 * np.asarray(next_lp)
-    )
+    y = batch.reward + CONFIG.gamma * (1 - batch.done) * (np.minimum(next_q[0], next_q[1]) - 0.3 * np.asarray(next_lp))
     expected = 0.5 * np.mean((q[0] - y) ** 2) + 0.5 * np.mean((q[1] - y) ** 2)
     np.testing.assert_allclose(loss, expected, rtol=1e-5)
 
@@ -244,10 +240,13 @@ def test_update_step_target_polyak_and_alpha_direction(sac, state, jit_update):
         lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), new.target_critic_params, expected
     )
     # Actor and critic changed.
-    assert not np.allclose(new.critic_params["params"]["critics"]["mlp"]["out"]["kernel"],
-                           state.critic_params["params"]["critics"]["mlp"]["out"]["kernel"])
-    assert not np.allclose(new.actor_params["params"]["trunk"]["out"]["kernel"],
-                           state.actor_params["params"]["trunk"]["out"]["kernel"])
+    assert not np.allclose(
+        new.critic_params["params"]["critics"]["mlp"]["out"]["kernel"],
+        state.critic_params["params"]["critics"]["mlp"]["out"]["kernel"],
+    )
+    assert not np.allclose(
+        new.actor_params["params"]["trunk"]["out"]["kernel"], state.actor_params["params"]["trunk"]["out"]["kernel"]
+    )
     # Entropy below the target: the alpha step must raise alpha.
     assert float(metrics["entropy"]) < CONFIG.target_entropy
     assert float(new.log_alpha) > float(state.log_alpha)
@@ -286,18 +285,20 @@ def test_update_many_samples_a_fresh_batch_each_step(sac, state):
 
 def test_vmap_over_seeds_matches_separate_runs(sac, states, jit_update):
     assert states.log_alpha.shape == (2,)
-    assert not np.allclose(states.actor_params["params"]["trunk"]["out"]["kernel"][0],
-                           states.actor_params["params"]["trunk"]["out"]["kernel"][1])
+    assert not np.allclose(
+        states.actor_params["params"]["trunk"]["out"]["kernel"][0],
+        states.actor_params["params"]["trunk"]["out"]["kernel"][1],
+    )
     batches = jax.tree_util.tree_map(lambda a, b: np.stack([a, b]), _batch(10), _batch(11))
     ukeys = jax.random.split(jax.random.key(12), 2)
-    v_state, v_metrics = jax.device_get(jax.jit(jax.vmap(functools.partial(sac_lib.update, sac)))(states, batches, ukeys))
+    v_state, v_metrics = jax.device_get(
+        jax.jit(jax.vmap(functools.partial(sac_lib.update, sac)))(states, batches, ukeys)
+    )
     for i in range(2):
         s_i = jax.tree_util.tree_map(lambda x: x[i], states)  # numpy slices: no eager compiles
         b_i = jax.tree_util.tree_map(lambda x: x[i], batches)
         new_i, m_i = jax.device_get(jit_update(s_i, b_i, ukeys[i]))
-        jax.tree_util.tree_map(
-            lambda v, s: np.testing.assert_allclose(v[i], s, rtol=1e-4, atol=1e-6), v_state, new_i
-        )
+        jax.tree_util.tree_map(lambda v, s: np.testing.assert_allclose(v[i], s, rtol=1e-4, atol=1e-6), v_state, new_i)
         for k in m_i:
             np.testing.assert_allclose(v_metrics[k][i], m_i[k], rtol=1e-4, atol=1e-6)
     # Different seeds really are different.

@@ -1,5 +1,6 @@
 """The sweep: one vmapped, sharded program equals the separate runs; on the CPU a lax.map over
 chunks that keeps jaxlib's batched Cholesky inline (the MJX tests are slow: they compile MJX)."""
+
 from __future__ import annotations
 
 import csv
@@ -14,15 +15,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
-from ipk_jax.commands import SimCommand
-from ipk_jax.loops.sim import TrainConfig
-from ipk_jax.sweep import (Layout, SweepCommand, chunk_size, config_name, lapack_inline_batch, make_sweep,
-                           process_share, run_sweep, stack_params, sweep_programs)
-
 from test_cli import TINY_IPK
 from test_evaluation import SMALL, trainer_for
 from toy import ToyEnv
+
+from ipk_jax.commands import SimCommand
+from ipk_jax.loops.sim import TrainConfig
+from ipk_jax.sweep import (
+    Layout,
+    SweepCommand,
+    chunk_size,
+    config_name,
+    lapack_inline_batch,
+    make_sweep,
+    process_share,
+    run_sweep,
+    stack_params,
+    sweep_programs,
+)
 
 NV = 40  # the robot's MJX nv: every env step factors NV x NV matrices
 
@@ -45,7 +55,9 @@ def test_two_by_two_sweep_in_two_chunks_equals_four_separate_runs(tmp_path):
     assert len(points) == 4
     params = stack_params(trainer.algo, points)
     for i, p in enumerate(points):
-        state = jax.jit(trainer.init)(jax.random.key(cmd.sim.run.seed + p["seed"]), jax.tree.map(lambda x: x[i], params))
+        state = jax.jit(trainer.init)(
+            jax.random.key(cmd.sim.run.seed + p["seed"]), jax.tree.map(lambda x: x[i], params)
+        )
         _, metrics = single_epoch(state)
         row = next(csv.DictReader(open(tmp_path / config_name(p) / f"seed{p['seed']}" / "metrics.csv")))
         for name in ("train_return", "zeta_bas", "kl", "critic_loss", "mean_reward"):
@@ -57,9 +69,24 @@ def test_two_by_two_sweep_in_two_chunks_equals_four_separate_runs(tmp_path):
 @pytest.mark.slow
 def test_sweep_shards_across_two_host_devices(tmp_path):
     env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
-    args = [sys.executable, "-m", "ipk_jax.sweep", "--d0", "-3", "-1", "--zeta-rule", "fixed", "--zeta", "0.5",
-            "--seeds", "1"] + [f"--sim.{a[2:]}" if a.startswith("--") else a for a in TINY_IPK] + [
-            "--sim.train.epochs", "1", "--sim.run.dir", str(tmp_path), "--sim.run.no-progress"]
+    args = (
+        [
+            sys.executable,
+            "-m",
+            "ipk_jax.sweep",
+            "--d0",
+            "-3",
+            "-1",
+            "--zeta-rule",
+            "fixed",
+            "--zeta",
+            "0.5",
+            "--seeds",
+            "1",
+        ]
+        + [f"--sim.{a[2:]}" if a.startswith("--") else a for a in TINY_IPK]
+        + ["--sim.train.epochs", "1", "--sim.run.dir", str(tmp_path), "--sim.run.no-progress"]
+    )
     out = subprocess.run(args, capture_output=True, text=True, env=env, timeout=1200)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "on 2 device(s)" in out.stdout
@@ -140,8 +167,9 @@ def test_cpu_sweep_runs_in_chunks_that_keep_the_cholesky_inline_and_equals_separ
     layout is 3 chunks of 4 (one row of padding), 8 matrices a call, and each run's epoch equals
     its separate run."""
     learn = dataclasses.replace(SMALL["sac_algo"], initial_exploration=4, learning_starts=4)
-    trainer = trainer_for("sac", env=FactoringToyEnv(), sac_algo=learn,
-                          train=TrainConfig(steps_per_epoch=8, num_envs=2, eval_episodes=0))
+    trainer = trainer_for(
+        "sac", env=FactoringToyEnv(), sac_algo=learn, train=TrainConfig(steps_per_epoch=8, num_envs=2, eval_episodes=0)
+    )
     runs, devices = 11, jax.local_devices()[:1]
     layout = Layout.of(runs, 1, chunk_size(0, "cpu", NV, 2, runs))
     assert layout == Layout(3, 4)
@@ -174,12 +202,35 @@ def free_port() -> int:
 def test_two_processes_each_run_their_share_and_process_zero_writes_the_summary(tmp_path):
     port = free_port()
     sim = [f"--sim.{a[2:]}" if a.startswith("--") else a for a in TINY_IPK]
-    args = [sys.executable, "-m", "ipk_jax.sweep", "--d0", "-3", "-2", "-1", "--seeds", "1", "--distributed",
-            "--coordinator", f"localhost:{port}", "--num-processes", "2", *sim,
-            "--sim.train.epochs", "1", "--sim.run.dir", str(tmp_path), "--sim.run.no-progress"]
+    args = [
+        sys.executable,
+        "-m",
+        "ipk_jax.sweep",
+        "--d0",
+        "-3",
+        "-2",
+        "-1",
+        "--seeds",
+        "1",
+        "--distributed",
+        "--coordinator",
+        f"localhost:{port}",
+        "--num-processes",
+        "2",
+        *sim,
+        "--sim.train.epochs",
+        "1",
+        "--sim.run.dir",
+        str(tmp_path),
+        "--sim.run.no-progress",
+    ]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    procs = [subprocess.Popen(args + ["--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True, env=env) for i in range(2)]
+    procs = [
+        subprocess.Popen(
+            args + ["--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+        )
+        for i in range(2)
+    ]
     outs = [p.communicate(timeout=1800) for p in procs]
     for p, (out, err) in zip(procs, outs):
         assert p.returncode == 0, err[-3000:]

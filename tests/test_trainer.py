@@ -1,23 +1,22 @@
 """The jitted trainer on the simulator: vmap over seeds, exact resume, NaN stop, Ctrl-C, CLI."""
+
 from __future__ import annotations
 
 import csv
-import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from toy import assert_batched_epochs_equal_separate_runs
 
 from ipk_jax import checkpoint
-from ipk_jax.agents.sac.equations import SACConfig
-from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig
 from ipk_jax.agents.registry import with_algo_defaults
+from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig
+from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.loops.epochs import EpochRunner, TrainingDiverged, run_epochs
-from ipk_jax.rundir import CHECKPOINTS
-from ipk_jax.rundir import RunDir
 from ipk_jax.loops.sim import TrainConfig, Trainer
-from toy import assert_batched_epochs_equal_separate_runs
+from ipk_jax.rundir import CHECKPOINTS, RunDir
 
 # One small configuration for every test here, so the epoch compiles once (single) and once (vmapped).
 SAC = SACConfig(hidden=(32, 32), batch_size=16)

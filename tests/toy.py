@@ -1,5 +1,6 @@
 """A linear stand-in for the robot with the simulator's interface (reset / step / step_autoreset,
 config.task_length): trainer and evaluation tests compile in seconds instead of minutes."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -43,8 +44,12 @@ class ToyEnv:
         wl_key, key = jax.random.split(key)
         wl = jax.random.uniform(wl_key, (2,), minval=-15.0, maxval=15.0)
         h = jax.random.uniform(jax.random.fold_in(wl_key, 1), (1,), minval=-5.0, maxval=5.0)
-        return ToyState(obs=jnp.concatenate([wl, h, jnp.zeros(4)]), t=jnp.int32(0), key=key,
-                        distance_weight=jnp.float32(self.config.distance_weight))
+        return ToyState(
+            obs=jnp.concatenate([wl, h, jnp.zeros(4)]),
+            t=jnp.int32(0),
+            key=key,
+            distance_weight=jnp.float32(self.config.distance_weight),
+        )
 
     def step(self, state, action):
         action = jnp.clip(action, -1.0, 1.0)
@@ -75,5 +80,7 @@ def assert_batched_epochs_equal_separate_runs(batched, vepoch, singles, epoch, e
         singles = [o[0] for o in outs]
         for i, (_, sm) in enumerate(outs):
             for name, value in sm.items():
-                np.testing.assert_allclose(np.asarray(bm[name])[i], np.asarray(value), rtol=2e-3, atol=2e-3, err_msg=name)
+                np.testing.assert_allclose(
+                    np.asarray(bm[name])[i], np.asarray(value), rtol=2e-3, atol=2e-3, err_msg=name
+                )
     return batched, bm

@@ -15,6 +15,7 @@ exploration_steps (env steps left out of the comparison's training return), summ
 `transition` is a `Transition` of batched arrays; `metrics` holds scalars and an `updated` flag
 (1.0 where gradient updates ran), averaged over the steps that updated by `learner_metrics`.
 """
+
 from __future__ import annotations
 
 from typing import Any

@@ -1,5 +1,6 @@
 """The basic controller as an algorithm of the trainer: it acts by the prior's rule and learns
 nothing, so it runs through the same jitted, vmapped loop as the learners (same budget, same logs)."""
+
 from __future__ import annotations
 
 import dataclasses

@@ -145,8 +145,7 @@ class EnsembleConfig:
             object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
         if isinstance(self.weight_decay, (list, tuple)) and all(_is_real(d) for d in self.weight_decay):
             object.__setattr__(self, "weight_decay", tuple(float(d) for d in self.weight_decay))
-        for name in ("members", "elites", "batch_size", "max_holdout", "max_epochs", "patience",
-                     "max_steps_per_epoch"):
+        for name in ("members", "elites", "batch_size", "max_holdout", "max_epochs", "patience", "max_steps_per_epoch"):
             value = getattr(self, name)
             if _is_int(value):
                 object.__setattr__(self, name, int(value))
@@ -157,17 +156,13 @@ class EnsembleConfig:
         for name in ("members", "elites", "batch_size", "max_holdout", "max_epochs", "patience"):
             _positive_int(name, getattr(self, name))
         if self.elites > self.members:
-            raise ValueError(
-                f"ensemble.elites must be <= ensemble.members ({self.members}), got {self.elites!r}"
-            )
+            raise ValueError(f"ensemble.elites must be <= ensemble.members ({self.members}), got {self.elites!r}")
         if (
             not isinstance(self.hidden, tuple)
             or len(self.hidden) == 0
             or not all(_is_int(h) and h > 0 for h in self.hidden)
         ):
-            raise ValueError(
-                f"ensemble.hidden must be a non-empty tuple of positive ints, got {self.hidden!r}"
-            )
+            raise ValueError(f"ensemble.hidden must be a non-empty tuple of positive ints, got {self.hidden!r}")
         choices = sorted(set(ACTIVATIONS) | set(ACTIVATION_ALIASES))
         if not isinstance(self.activation, str) or self.activation_name not in ACTIVATIONS:
             raise ValueError(f"ensemble.activation must be one of {choices}, got {self.activation!r}")
@@ -182,9 +177,7 @@ class EnsembleConfig:
                     f"(len(hidden) + 1 = {len(self.hidden) + 1}), got {wd!r}"
                 )
         elif not _is_real(wd) or wd < 0:
-            raise ValueError(
-                f"ensemble.weight_decay must be None, a finite number >= 0 or a tuple, got {wd!r}"
-            )
+            raise ValueError(f"ensemble.weight_decay must be None, a finite number >= 0 or a tuple, got {wd!r}")
         if not _is_real(self.holdout_ratio) or not 0.0 < self.holdout_ratio < 1.0:
             raise ValueError(f"ensemble.holdout_ratio must be in (0, 1), got {self.holdout_ratio!r}")
         if not _is_real(self.improvement) or not 0.0 <= self.improvement < 1.0:
@@ -200,9 +193,7 @@ class EnsembleConfig:
                 f"got {self.init_min_logvar!r} >= {self.init_max_logvar!r}"
             )
         if not _is_real(self.logvar_bound_coef) or self.logvar_bound_coef < 0:
-            raise ValueError(
-                f"ensemble.logvar_bound_coef must be a finite number >= 0, got {self.logvar_bound_coef!r}"
-            )
+            raise ValueError(f"ensemble.logvar_bound_coef must be a finite number >= 0, got {self.logvar_bound_coef!r}")
         _positive_real("min_std", self.min_std)
 
     @property
@@ -280,12 +271,8 @@ class GaussianMember(nn.Module):
     def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
         out = MLP(self.hidden, 2 * self.out_size, self.activation, name="mlp")(x)
         mean, raw_logvar = jnp.split(out, 2, axis=-1)
-        max_logvar = self.param(
-            "max_logvar", nn.initializers.constant(self.init_max_logvar), (self.out_size,)
-        )
-        min_logvar = self.param(
-            "min_logvar", nn.initializers.constant(self.init_min_logvar), (self.out_size,)
-        )
+        max_logvar = self.param("max_logvar", nn.initializers.constant(self.init_max_logvar), (self.out_size,))
+        min_logvar = self.param("min_logvar", nn.initializers.constant(self.init_min_logvar), (self.out_size,))
         logvar = max_logvar - nn.softplus(max_logvar - raw_logvar)
         logvar = min_logvar + nn.softplus(logvar - min_logvar)
         return mean, logvar
@@ -401,9 +388,7 @@ def _nll(mean: jax.Array, logvar: jax.Array, y: jax.Array) -> jax.Array:
     return jnp.mean((mean - y) ** 2 * jnp.exp(-logvar) + logvar, axis=-1)
 
 
-def loss_fn(
-    config: EnsembleConfig, params: PyTree, x: jax.Array, y: jax.Array
-) -> tuple[jax.Array, jax.Array]:
+def loss_fn(config: EnsembleConfig, params: PyTree, x: jax.Array, y: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Training loss over all members, and each member's mean NLL (M,).
 
     ``x`` (M, B, D), ``y`` (M, B, T) are normalised; the total is
@@ -414,16 +399,12 @@ def loss_fn(
     p = params["params"]
     bound = config.logvar_bound_coef * (jnp.sum(p["max_logvar"]) - jnp.sum(p["min_logvar"]))
     decay = sum(
-        d * 0.5 * jnp.sum(w**2)
-        for d, w in zip(config.layer_decays, _kernels(params, len(config.hidden)))
-        if d > 0
+        d * 0.5 * jnp.sum(w**2) for d, w in zip(config.layer_decays, _kernels(params, len(config.hidden))) if d > 0
     )
     return jnp.sum(nll) + bound + decay, nll
 
 
-def holdout_mse(
-    config: EnsembleConfig, params: PyTree, x: jax.Array, y: jax.Array, mask: jax.Array
-) -> jax.Array:
+def holdout_mse(config: EnsembleConfig, params: PyTree, x: jax.Array, y: jax.Array, mask: jax.Array) -> jax.Array:
     """Per-member MSE (M,) of the mean over the masked rows of normalised ``x`` (H, D), ``y``."""
     m = config.members
     mean, _ = apply_members(config, params, jnp.broadcast_to(x, (m,) + x.shape))
@@ -512,7 +493,9 @@ def train(
     def epoch_body(carry):
         epoch, since, params, opt_state, best_params, best_loss, best_epoch, key, _ = carry
         params, opt_state, key, nll_sum = jax.lax.fori_loop(
-            0, steps_per_epoch, grad_step,
+            0,
+            steps_per_epoch,
+            grad_step,
             (params, opt_state, key, jnp.zeros((m,), jnp.float32)),
         )
         loss = holdout_mse(config, params, x_hold, y_hold, hold_mask)

@@ -32,8 +32,12 @@ def dense(width: int, init: str, fan_in: int, name: str) -> nn.Dense:
     if init == "lecun":
         return nn.Dense(width, name=name)
     bound = 1.0 / fan_in**0.5
-    return nn.Dense(width, name=name, kernel_init=nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform"),
-                    bias_init=lambda key, shape, dtype=jnp.float32: jax.random.uniform(key, shape, dtype, -bound, bound))
+    return nn.Dense(
+        width,
+        name=name,
+        kernel_init=nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform"),
+        bias_init=lambda key, shape, dtype=jnp.float32: jax.random.uniform(key, shape, dtype, -bound, bound),
+    )
 
 
 def get_activation(name: str, field: str = "activation") -> Callable[[jax.Array], jax.Array]:
@@ -41,9 +45,7 @@ def get_activation(name: str, field: str = "activation") -> Callable[[jax.Array]
     try:
         return ACTIVATIONS[name]
     except (KeyError, TypeError):
-        raise ValueError(
-            f"{field} must be one of {sorted(ACTIVATIONS)}, got {name!r}"
-        ) from None
+        raise ValueError(f"{field} must be one of {sorted(ACTIVATIONS)}, got {name!r}") from None
 
 
 class MLP(nn.Module):
@@ -129,4 +131,6 @@ class TwinQ(nn.Module):
             out_axes=0,
             axis_size=self.num_critics,
         )
-        return ensemble(self.hidden, self.activation, self.layer_norm, self.weight_init, name="critics")(obs, action, norm_on)
+        return ensemble(self.hidden, self.activation, self.layer_norm, self.weight_init, name="critics")(
+            obs, action, norm_on
+        )

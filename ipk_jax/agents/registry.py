@@ -10,6 +10,7 @@ sim/gym/real, the sweep, the comparison, the benchmarks), and says which algorit
   table of per-algorithm defaults.
 A resumed run reads its saved values back, so a default changed in code later never changes it.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -38,8 +39,10 @@ def _agree(section: str, field: str, value, source: str, expected):
     if value is None:
         return expected
     if value != expected:
-        raise ValueError(f"{section}.{field}={value!r} disagrees with {source}={expected!r}; "
-                         f"leave {section}.{field} unset (it follows {source})")
+        raise ValueError(
+            f"{section}.{field}={value!r} disagrees with {source}={expected!r}; "
+            f"leave {section}.{field} unset (it follows {source})"
+        )
     return value
 
 
@@ -65,21 +68,32 @@ def algo_defaults(algo: str, action_size: int) -> dict[str, dict[str, Any]]:
     standard SAC (as Stable-Baselines3's): G = 1, no LayerNorm, target entropy −dim(A)."""
     standard_entropy = -float(action_size)
     return {
-        "sac": {"sac_algo": dict(updates_per_step=1),
-                "sac": dict(critic_layer_norm=False, target_entropy=standard_entropy)},
-        "mbpo": {"sac_algo": dict(updates_per_step=MODEL_BASED_UPDATES),
-                 "sac": dict(critic_layer_norm=True, target_entropy=standard_entropy), "mbpo": MBPO_ROLLOUTS},
-        "ipk": {"sac_algo": dict(updates_per_step=MODEL_BASED_UPDATES),
-                "sac": dict(critic_layer_norm=True, target_entropy=IPK_TARGET_ENTROPY), "mbpo": IPK_ROLLOUTS},
+        "sac": {
+            "sac_algo": dict(updates_per_step=1),
+            "sac": dict(critic_layer_norm=False, target_entropy=standard_entropy),
+        },
+        "mbpo": {
+            "sac_algo": dict(updates_per_step=MODEL_BASED_UPDATES),
+            "sac": dict(critic_layer_norm=True, target_entropy=standard_entropy),
+            "mbpo": MBPO_ROLLOUTS,
+        },
+        "ipk": {
+            "sac_algo": dict(updates_per_step=MODEL_BASED_UPDATES),
+            "sac": dict(critic_layer_norm=True, target_entropy=IPK_TARGET_ENTROPY),
+            "mbpo": IPK_ROLLOUTS,
+        },
     }.get(algo, {})
 
 
 def with_algo_defaults(algo: str, action_size: int, **configs) -> dict[str, Any]:
     """`configs` (section name -> config) with `algo`'s defaults where a field is None."""
     defaults = algo_defaults(algo, action_size)
-    return {section: dataclasses.replace(config, **{k: v for k, v in defaults.get(section, {}).items()
-                                                    if getattr(config, k) is None})
-            for section, config in configs.items()}
+    return {
+        section: dataclasses.replace(
+            config, **{k: v for k, v in defaults.get(section, {}).items() if getattr(config, k) is None}
+        )
+        for section, config in configs.items()
+    }
 
 
 FOLLOWING = {"mbpo": ("epoch_length",), "ipk": ("action_scale", "motor_travel")}
@@ -120,9 +134,12 @@ def warn_if_never_learning(cmd: Any, last_step: int | None, stacklevel: int = 2)
     if last_step is not None and starts >= last_step:
         import warnings
 
-        warnings.warn(f"sac_algo.learning_starts={starts} >= the run's {last_step} env steps: no gradient "
-                      f"update will run (lower sac_algo.learning_starts or train longer)",
-                      SettingsWarning, stacklevel=stacklevel)
+        warnings.warn(
+            f"sac_algo.learning_starts={starts} >= the run's {last_step} env steps: no gradient "
+            f"update will run (lower sac_algo.learning_starts or train longer)",
+            SettingsWarning,
+            stacklevel=stacklevel,
+        )
 
 
 def check(cmd: Any) -> None:
@@ -137,7 +154,8 @@ def check(cmd: Any) -> None:
             raise ValueError(
                 f"sac_algo.replay_capacity={sac_algo.replay_capacity} is below sac.batch_size={sac.batch_size}: "
                 f"the buffer never holds a batch, so no update would run; sac_algo.replay_capacity must be "
-                f">= sac.batch_size")
+                f">= sac.batch_size"
+            )
         # a run seeded --init-from another starts at that run's env steps: init_source checks it
         if getattr(cmd, "init_from", None) is None:
             warn_if_never_learning(cmd, total_env_steps(cmd), stacklevel=4)
@@ -146,7 +164,8 @@ def check(cmd: Any) -> None:
     if algo == "ipk" and zeta is not None and not zeta.d0 < 0:
         raise ValueError(
             f"ipk.zeta.d0={zeta.d0!r} must be < 0: the KL is >= 0, so with D0 >= 0 the dual step "
-            f"zeta_lr*(KL + D0) is never negative and zeta_bas can only grow (the paper uses -1.5)")
+            f"zeta_lr*(KL + D0) is never negative and zeta_bas can only grow (the paper uses -1.5)"
+        )
 
 
 def command_action_size(cmd: Any) -> int:
@@ -173,15 +192,22 @@ def resolve(cmd: Any, action_size: int | None = None) -> Any:
     algo = getattr(cmd, "algo", None)
     if algo in LEARNED:
         size = command_action_size(cmd) if action_size is None else action_size
-        cmd = dataclasses.replace(cmd, **with_algo_defaults(
-            algo, size, **{section: getattr(cmd, section) for section in algo_defaults(algo, size)}))
+        cmd = dataclasses.replace(
+            cmd,
+            **with_algo_defaults(
+                algo, size, **{section: getattr(cmd, section) for section in algo_defaults(algo, size)}
+            ),
+        )
     changes = {}
     sim_env = getattr(cmd, "env", None) if isinstance(getattr(cmd, "env", None), EnvConfig) else None
     mbpo = getattr(cmd, "mbpo", None)
     if mbpo is not None:
         steps = cmd.train.steps_per_epoch if hasattr(cmd, "train") else None
-        epoch_length = mbpo.epoch_length if steps is None else _agree(
-            "mbpo", "epoch_length", mbpo.epoch_length, "train.steps_per_epoch", steps)
+        epoch_length = (
+            mbpo.epoch_length
+            if steps is None
+            else _agree("mbpo", "epoch_length", mbpo.epoch_length, "train.steps_per_epoch", steps)
+        )
         view_limit = mbpo.view_limit
         if view_limit is None and sim_env is not None:
             view_limit = sim_env.reward.out_of_view
@@ -217,6 +243,15 @@ def make_algo(cmd: Any, obs_size: int, action_size: int, table=None, masked_upda
     if cmd.algo == "mbpo":
         return MBPOAlgo(cmd.sac, cmd.sac_algo, cmd.ensemble, cmd.mbpo, obs_size, action_size, masked_updates)
     if cmd.algo == "ipk":
-        return IPKAlgo(cmd.sac, cmd.sac_algo, cmd.ensemble, cmd.mbpo, cmd.ipk, table_tuple(table), obs_size,
-                       action_size, masked_updates)
+        return IPKAlgo(
+            cmd.sac,
+            cmd.sac_algo,
+            cmd.ensemble,
+            cmd.mbpo,
+            cmd.ipk,
+            table_tuple(table),
+            obs_size,
+            action_size,
+            masked_updates,
+        )
     raise ValueError(f"algo {cmd.algo!r} has no jitted trainer; choose one of {list(ALGOS)}")

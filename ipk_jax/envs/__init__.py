@@ -1,4 +1,5 @@
 """The simulated continuum robot: MJX model, pure-JAX environment, gymnasium wrappers."""
+
 import contextlib
 import io
 
@@ -11,6 +12,15 @@ from ipk_jax.envs.continuum import ACTION_SIZE, MODES, OBS_SIZE, ContinuumEnv, E
 from ipk_jax.envs.routes import RouteConfig, sample_route
 
 __all__ = [
-    "ACTION_SIZE", "MODES", "OBS_SIZE", "CameraConfig", "ContinuumEnv", "EnvConfig", "EnvState",
-    "RewardConfig", "RouteConfig", "project", "sample_route",
+    "ACTION_SIZE",
+    "MODES",
+    "OBS_SIZE",
+    "CameraConfig",
+    "ContinuumEnv",
+    "EnvConfig",
+    "EnvState",
+    "RewardConfig",
+    "RouteConfig",
+    "project",
+    "sample_route",
 ]

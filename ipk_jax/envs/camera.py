@@ -1,4 +1,5 @@
 """Pinhole projection of the target into the tip camera (docs/method.md §3), pure JAX and differentiable."""
+
 from __future__ import annotations
 
 import dataclasses

@@ -4,6 +4,7 @@
 `EnvState`s. One control step is `config.control_dt` seconds of simulated time, run as
 `config.substeps` MJX steps inside a `lax.scan`.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -194,8 +195,9 @@ class ContinuumEnv:
         finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
         target = state.route[state.waypoint]
         seen = self._observe(data, target, state.ref_distance)
-        outcome = reward_and_events(cfg, state.obs[0], state.obs[1], seen, state.waypoint, state.route.shape[0],
-                                    state.distance_weight)
+        outcome = reward_and_events(
+            cfg, state.obs[0], state.obs[1], seen, state.waypoint, state.route.shape[0], state.distance_weight
+        )
 
         # A centred target moves on to the next waypoint before the next observation.
         waypoint = jnp.where(outcome.advance, jnp.minimum(state.waypoint + 1, state.route.shape[0] - 1), state.waypoint)
@@ -208,7 +210,9 @@ class ContinuumEnv:
         # cannot poison a batch.
         reward = jnp.where(finite, outcome.reward, -cfg.reward.failure_penalty)
         terminated = outcome.terminated | ~finite
-        data = jax.tree.map(lambda bad, good: jnp.where(finite, bad, good), data, self._place_target(self._rest_data, new_target))
+        data = jax.tree.map(
+            lambda bad, good: jnp.where(finite, bad, good), data, self._place_target(self._rest_data, new_target)
+        )
         obs = jnp.where(finite, obs, self._obs_vector(0.0, 0.0, 0.0, jnp.zeros(ACTION_SIZE)))
         setpoint = jnp.where(finite, setpoint, 0.0)
 
@@ -308,8 +312,9 @@ class StepOutcome:
     finished: jax.Array  # last waypoint centred
 
 
-def reward_and_events(cfg: EnvConfig, w_prev, l_prev, seen: CameraReading, waypoint, num_waypoints,
-                      distance_weight=None) -> StepOutcome:
+def reward_and_events(
+    cfg: EnvConfig, w_prev, l_prev, seen: CameraReading, waypoint, num_waypoints, distance_weight=None
+) -> StepOutcome:
     """Raw reward and the special cases of the paper's reward table (docs/method.md §3); `distance_weight`
     (c_h, possibly traced) defaults to the config's."""
     rc = cfg.reward
@@ -323,4 +328,6 @@ def reward_and_events(cfg: EnvConfig, w_prev, l_prev, seen: CameraReading, waypo
     centred = ~lost & (jnp.abs(w) <= rc.centred) & (jnp.abs(l) <= rc.centred)
     finished = centred & (waypoint >= num_waypoints - 1)
     reward = reward - rc.failure_penalty * lost + rc.centred_bonus * centred + rc.final_bonus * finished
-    return StepOutcome(reward=reward, terminated=lost | finished, advance=centred & ~finished, lost=lost, finished=finished)
+    return StepOutcome(
+        reward=reward, terminated=lost | finished, advance=centred & ~finished, lost=lost, finished=finished
+    )

@@ -32,6 +32,7 @@ every instance with an equal config. The first build compiles the MJX step (a mi
 small CPU); enable the persistent compilation cache (`ipk_jax.compile_cache.enable()`) before
 creating environments to load it from disk in later processes.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -230,9 +231,7 @@ class ContinuumGymEnv(gymnasium.Env):
 
     def render(self):
         if self.render_mode is None:
-            gymnasium.logger.warn(
-                "render() called without a render_mode; create the env with render_mode='rgb_array'"
-            )
+            gymnasium.logger.warn("render() called without a render_mode; create the env with render_mode='rgb_array'")
             return None
         if self.state is None:
             raise RuntimeError("call reset() before render()")
@@ -350,9 +349,7 @@ class ContinuumVectorEnv(VectorEnv):
     def render(self):
         """One frame per sub-environment (a tuple), or None without a render_mode."""
         if self.render_mode is None:
-            gymnasium.logger.warn(
-                "render() called without a render_mode; create the env with render_mode='rgb_array'"
-            )
+            gymnasium.logger.warn("render() called without a render_mode; create the env with render_mode='rgb_array'")
             return None
         if self.state is None:
             raise RuntimeError("call reset() before render()")

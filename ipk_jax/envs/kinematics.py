@@ -4,6 +4,7 @@
 `mjx.kinematics` doubles the compile time of the env step on CPU. The chain from the base to the
 tip is a plain product of rotations, so computing just that is cheap and exact.
 """
+
 from __future__ import annotations
 
 import dataclasses

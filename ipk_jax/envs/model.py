@@ -1,4 +1,5 @@
 """Loading the continuum robot's MJCF and the constants the environment needs from it."""
+
 from __future__ import annotations
 
 import dataclasses

@@ -1,4 +1,5 @@
 """Random target routes: uniform cubic B-splines through random polar points (docs/method.md §4)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -9,9 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 # Uniform cubic B-spline basis: point(t) = [t^3, t^2, t, 1] @ _BSPLINE @ [p0, p1, p2, p3].
-_BSPLINE = np.array(
-    [[-1.0, 3.0, -3.0, 1.0], [3.0, -6.0, 3.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [1.0, 4.0, 1.0, 0.0]]
-) / 6.0
+_BSPLINE = np.array([[-1.0, 3.0, -3.0, 1.0], [3.0, -6.0, 3.0, 0.0], [-3.0, 0.0, 3.0, 0.0], [1.0, 4.0, 1.0, 0.0]]) / 6.0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,5 +1,6 @@
 """The host side of a training run: run directory, epochs, evaluation, checkpoints, resume,
 divergence checks and Ctrl-C. Shared by the simulator trainer and the gymnasium host loop."""
+
 from __future__ import annotations
 
 import contextlib
@@ -78,6 +79,7 @@ def host_scalars(metrics: dict) -> dict:
     """Scalars as floats; small arrays (e.g. the elite indices) as space-separated text. The
     columns a reader looks for first come first (pytrees come back with sorted keys)."""
     order = [k for k in FIRST_COLUMNS if k in metrics] + [k for k in metrics if k not in FIRST_COLUMNS]
+
     def cell(v):
         if isinstance(v, str):
             return v
@@ -135,15 +137,24 @@ def run_epochs(
         state, _ = checkpoint.restore(ckpt_dir, state)
         problem = first_nonfinite(runner.params_of(state), "params")
         if problem:  # saved so by an older version; resuming would only stop again
-            raise TrainingDiverged(f"{problem} is NaN/Inf in the checkpoint of epoch {runner.epoch_of(state)} "
-                                   f"restored from {ckpt_dir}; not resuming from it")
+            raise TrainingDiverged(
+                f"{problem} is NaN/Inf in the checkpoint of epoch {runner.epoch_of(state)} "
+                f"restored from {ckpt_dir}; not resuming from it"
+            )
     start_epoch = runner.epoch_of(state)
     # On resume, rows logged after the checkpoint (an epoch cut short by a crash) are dropped.
-    logger = MetricsLogger(run_dir.path, resume=resume, resume_step=runner.env_steps_of(state) if resume else None,
-                           wandb=wandb)
+    logger = MetricsLogger(
+        run_dir.path, resume=resume, resume_step=runner.env_steps_of(state) if resume else None, wandb=wandb
+    )
     eval_key_root = jax.random.fold_in(jax.random.key(seed), 0x5EED)
-    bar = tqdm(total=epochs * runner.steps_per_epoch, initial=start_epoch * runner.steps_per_epoch,
-               disable=not progress, unit="step", desc=desc, dynamic_ncols=True)
+    bar = tqdm(
+        total=epochs * runner.steps_per_epoch,
+        initial=start_epoch * runner.steps_per_epoch,
+        disable=not progress,
+        unit="step",
+        desc=desc,
+        dynamic_ncols=True,
+    )
     good = state
     # Whether `good` is a checkpoint on disk: a restored state was verified against its checksums,
     # and every finished epoch is saved before it becomes `good`. Such a state is never re-saved
@@ -159,12 +170,17 @@ def run_epochs(
                 elapsed = time.perf_counter() - t0
                 problem = bad_metric(metrics, runner.loss_names) or first_nonfinite(runner.params_of(state), "params")
                 if problem:
-                    where = (f"last good state (epoch {runner.epoch_of(good)}) is the checkpoint "
-                             f"{ckpt_dir / str(runner.epoch_of(good))}" if good_on_disk
-                             else "no epoch finished before it, nothing saved")
+                    where = (
+                        f"last good state (epoch {runner.epoch_of(good)}) is the checkpoint "
+                        f"{ckpt_dir / str(runner.epoch_of(good))}"
+                        if good_on_disk
+                        else "no epoch finished before it, nothing saved"
+                    )
                     raise TrainingDiverged(f"{problem} became NaN/Inf in epoch {epoch + 1}; stopped, {where}")
                 if runner.evaluate is not None:
-                    metrics.update(host_scalars(jax.device_get(runner.evaluate(state, jax.random.fold_in(eval_key_root, epoch)))))
+                    metrics.update(
+                        host_scalars(jax.device_get(runner.evaluate(state, jax.random.fold_in(eval_key_root, epoch))))
+                    )
                 metrics["steps_per_s"] = runner.steps_per_epoch / elapsed
                 metrics["epoch_seconds"] = elapsed
                 logger.log(metrics)
@@ -174,13 +190,20 @@ def run_epochs(
                 bar.update(runner.steps_per_epoch)
                 shown = {k: metrics[k] for k in ("train_return", "eval_return") if k in metrics}
                 bar.set_postfix({**{k: f"{v:.1f}" for k, v in shown.items()}, "sps": f"{metrics['steps_per_s']:.0f}"})
-                plot_curves(logger.csv_path, run_dir.path / "returns.png", x="env_steps",
-                            ys=tuple(y for y in plot_ys if y in metrics), title=desc)
+                plot_curves(
+                    logger.csv_path,
+                    run_dir.path / "returns.png",
+                    x="env_steps",
+                    ys=tuple(y for y in plot_ys if y in metrics),
+                    title=desc,
+                )
         except KeyboardInterrupt as err:
             if finished is not None:  # Ctrl-C during its save: the half-written copy is gone, write it whole
                 good, good_on_disk = finished, False
             path = ckpt_dir / str(runner.epoch_of(good)) if good_on_disk else save(good)
-            print(f"\ninterrupted: saved epoch {runner.epoch_of(good)} at {path}; continue with --resume {run_dir.path}")
+            print(
+                f"\ninterrupted: saved epoch {runner.epoch_of(good)} at {path}; continue with --resume {run_dir.path}"
+            )
             if isinstance(err, Terminated):
                 raise
             return good

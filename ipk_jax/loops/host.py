@@ -2,6 +2,7 @@
 jitted act and observe functions as the simulator trainer), the one episode loop (`run_episode`:
 gymnasium episodes, episodes of a fixed policy on the simulator such as the basic controller's
 runs, PILCO's episodes), and the prior's calibration on the simulator."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -87,10 +88,14 @@ class JittedAlgo:
         action, extras = self.act(agent, obs, act_key, env_steps)
         action = np.clip(np.asarray(action)[0], -1.0, 1.0)
         next_obs, reward, terminated = env_step(action)
-        transition = Transition(obs=obs, action=jnp.asarray(action, jnp.float32)[None],
-                                reward=jnp.asarray([reward], jnp.float32),
-                                next_obs=jnp.asarray(next_obs, jnp.float32)[None],
-                                done=jnp.asarray([float(terminated)], jnp.float32), extras=extras)
+        transition = Transition(
+            obs=obs,
+            action=jnp.asarray(action, jnp.float32)[None],
+            reward=jnp.asarray([reward], jnp.float32),
+            next_obs=jnp.asarray(next_obs, jnp.float32)[None],
+            done=jnp.asarray([float(terminated)], jnp.float32),
+            extras=extras,
+        )
         return key, env_steps + 1, transition, learn_key, next_obs, reward, terminated
 
     def step(self, agent, key: jax.Array, env_steps: int, obs: np.ndarray, env_step):
@@ -98,7 +103,8 @@ class JittedAlgo:
         transition handed to `observe`. Returns (agent, key, env_steps, metrics, next_obs, reward,
         terminated)."""
         key, env_steps, transition, learn_key, next_obs, reward, terminated = self.act_step(
-            agent, key, env_steps, obs, env_step)
+            agent, key, env_steps, obs, env_step
+        )
         agent, metrics = self.observe(agent, transition, learn_key, env_steps)
         return agent, key, env_steps, metrics, next_obs, reward, terminated
 
@@ -146,7 +152,8 @@ class HostTrainer:
             if self._obs is None:  # an episode's first step (of a fresh or resumed run, or after one ended)
                 key = self._new_episode(key)
             agent, key, env_steps, metrics, next_obs, reward, terminated = self.jitted.step(
-                agent, key, env_steps, self._obs, self._env_step)
+                agent, key, env_steps, self._obs, self._env_step
+            )
             updates.append(metrics)
             self._ep_return += float(reward)
             self._ep_length += 1
@@ -177,20 +184,29 @@ class HostTrainer:
             episode_key = jax.random.fold_in(key, i)
 
             def act(obs, step):
-                action = self.jitted.eval_act(state.agent, jnp.asarray(obs, jnp.float32)[None],
-                                              jax.random.fold_in(episode_key, step))
+                action = self.jitted.eval_act(
+                    state.agent, jnp.asarray(obs, jnp.float32)[None], jax.random.fold_in(episode_key, step)
+                )
                 return self.to_env_action(np.asarray(action)[0])
 
             total, steps, _ = gym_episode(env, act, seed + i)
             returns.append(total)
             lengths.append(steps)
         env.close()
-        return {"eval_return": float(np.mean(returns)), "eval_return_std": float(np.std(returns)),
-                "eval_task_length": float(np.mean(lengths))}
+        return {
+            "eval_return": float(np.mean(returns)),
+            "eval_return_std": float(np.std(returns)),
+            "eval_task_length": float(np.mean(lengths)),
+        }
 
 
-def run_episode(reset: Callable[[], Any], step: Callable[[Any], tuple], act: Callable[[Any, int], Any],
-                max_steps: int | None = None, on_step: Callable[[int, float, float], None] | None = None):
+def run_episode(
+    reset: Callable[[], Any],
+    step: Callable[[Any], tuple],
+    act: Callable[[Any, int], Any],
+    max_steps: int | None = None,
+    on_step: Callable[[int, float, float], None] | None = None,
+):
     """The one episode loop of every env stepped from the host, so that episodes end and count
     alike everywhere: `reset() -> obs`, then `act(obs, step) -> action` and `step(action) ->
     (obs, reward, terminated, truncated, info)` (gymnasium's order) until the episode ends or
@@ -207,8 +223,13 @@ def run_episode(reset: Callable[[], Any], step: Callable[[Any], tuple], act: Cal
     return total, steps, outcome, info
 
 
-def gym_episode(env: gymnasium.Env, act: Callable[[np.ndarray, int], np.ndarray], seed: int,
-                max_steps: int | None = None, on_step: Callable[[int, float, float], None] | None = None):
+def gym_episode(
+    env: gymnasium.Env,
+    act: Callable[[np.ndarray, int], np.ndarray],
+    seed: int,
+    max_steps: int | None = None,
+    on_step: Callable[[int, float, float], None] | None = None,
+):
     """`run_episode` of `act(obs, step) -> env action` on a gymnasium env reset with `seed`.
     Returns (return, steps, outcome)."""
     return run_episode(lambda: env.reset(seed=seed)[0], env.step, act, max_steps, on_step)[:3]
@@ -236,8 +257,14 @@ class EnvRunner:
         # them here would bake a trained agent's buffers into the program as constants).
         self.policy = jax.jit(policy) if jit else policy
 
-    def episode(self, key: jax.Array, index: int = 0, on_step: Callable[[], None] | None = None,
-                watch: Callable[[EnvState, float], None] | None = None, max_steps: int | None = None) -> EpisodeStats:
+    def episode(
+        self,
+        key: jax.Array,
+        index: int = 0,
+        on_step: Callable[[], None] | None = None,
+        watch: Callable[[EnvState, float], None] | None = None,
+        max_steps: int | None = None,
+    ) -> EpisodeStats:
         """One `run_episode`; the policy's key is split off anew before every action.
         `watch(state, reward)` sees every step's new state, `max_steps` cuts the episode short
         (outcome "stopped"); an ended episode's outcome is the env's reason for it."""
@@ -315,7 +342,11 @@ def calibrated_prior(cmd, env: ContinuumEnv, run, key: jax.Array) -> np.ndarray:
     from ipk_jax.rundir import prior_table
 
     def measure():
-        return calibrate(*calibration_fns(env, key), drive_steps=cmd.prior.drive_steps,
-                         magnitude=cmd.prior.magnitude, threshold=cmd.prior.threshold)
+        return calibrate(
+            *calibration_fns(env, key),
+            drive_steps=cmd.prior.drive_steps,
+            magnitude=cmd.prior.magnitude,
+            threshold=cmd.prior.threshold,
+        )
 
     return prior_table(run, cmd.prior, measure, resume=cmd.resume is not None, progress=cmd.run.progress)[0]

@@ -26,7 +26,10 @@ beat the warm-started one), ``real_cost`` (the real episode's saturating cost av
 ``optimise_seconds`` (compiles included the first time). All metrics are numbers (the run loop
 casts every one to float).
 """
+
 from __future__ import annotations
+
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -134,10 +137,15 @@ class _PilcoDriver:
 
     def evaluate(self, state: PilcoState, key: jax.Array) -> dict:
         """`eval_episodes` episodes of the current policy (not stored, not counted)."""
-        eps = [self.run_episode(state.policy, jax.random.fold_in(key, i), count=False) for i in range(self.eval_episodes)]
+        eps = [
+            self.run_episode(state.policy, jax.random.fold_in(key, i), count=False) for i in range(self.eval_episodes)
+        ]
         returns = [ep.episode_return for ep in eps]
-        return {"eval_return": float(np.mean(returns)), "eval_return_std": float(np.std(returns)),
-                "eval_task_length": float(np.mean([ep.env_steps for ep in eps]))}
+        return {
+            "eval_return": float(np.mean(returns)),
+            "eval_return_std": float(np.std(returns)),
+            "eval_task_length": float(np.mean([ep.env_steps for ep in eps])),
+        }
 
     def runner(self, eval_episodes: int = 0):
         """The object `ipk_jax.loops.epochs.run_epochs` drives: one epoch = one PILCO iteration."""
@@ -206,8 +214,13 @@ class GymPilco(_PilcoDriver):
     """PILCO on a gymnasium env with a flat Box observation (the GP state) and a bounded Box action
     (PILCO acts in [-1, 1], mapped linearly onto the env's bounds)."""
 
-    def __init__(self, env_id: str, config: PilcoConfig = PilcoConfig(),
-                 algo_config: PilcoAlgoConfig = PilcoAlgoConfig(), seed: int = 0):
+    def __init__(
+        self,
+        env_id: str,
+        config: PilcoConfig = PilcoConfig(),
+        algo_config: PilcoAlgoConfig = PilcoAlgoConfig(),
+        seed: int = 0,
+    ):
         self.env_id = env_id
         self.env = make_gym_env(env_id, seed)
         self.start_env = make_gym_env(env_id, seed + 1)
@@ -261,18 +274,31 @@ def per_epoch(iterations: list[dict], steps_per_epoch: int, epochs: int) -> list
         inside = [r for r in iterations if low < r["env_steps"] <= high]
         n = sum(r["episodes"] for r in inside)
         mean = (lambda k: sum(r[k] * r["episodes"] for r in inside) / n) if n else (lambda k: float("nan"))
-        rows.append({"epoch": e, "env_steps": high, "episodes": n, "train_return": mean("train_return"),
-                     "train_task_length": mean("train_task_length")})
+        rows.append(
+            {
+                "epoch": e,
+                "env_steps": high,
+                "episodes": n,
+                "train_return": mean("train_return"),
+                "train_task_length": mean("train_task_length"),
+            }
+        )
     return rows
 
 
-def sim_runner(env, config: PilcoConfig = PilcoConfig(), algo_config: PilcoAlgoConfig = PilcoAlgoConfig(),
-               eval_episodes: int = 0):
+def sim_runner(
+    env, config: PilcoConfig = PilcoConfig(), algo_config: PilcoAlgoConfig = PilcoAlgoConfig(), eval_episodes: int = 0
+):
     """EpochRunner for `train sim --algo pilco`."""
     return SimPilco(env, config, algo_config).runner(eval_episodes)
 
 
-def gym_runner(env_id: str, config: PilcoConfig = PilcoConfig(), algo_config: PilcoAlgoConfig = PilcoAlgoConfig(),
-               seed: int = 0, eval_episodes: int = 0):
+def gym_runner(
+    env_id: str,
+    config: PilcoConfig = PilcoConfig(),
+    algo_config: PilcoAlgoConfig = PilcoAlgoConfig(),
+    seed: int = 0,
+    eval_episodes: int = 0,
+):
     """EpochRunner for `train gym --env ENV --algo pilco`."""
     return GymPilco(env_id, config, algo_config, seed).runner(eval_episodes)

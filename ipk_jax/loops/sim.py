@@ -5,6 +5,7 @@ learn (the algorithm's `observe`, e.g. G SAC updates). `init(key)` and `epoch(st
 `jax.vmap` runs several seeds or hyperparameters at once; the host loops over epochs for logging,
 evaluation and checkpoints.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -90,9 +91,15 @@ class Trainer:
         obs = ts.env_state.obs
         action, extras = self.algo.act(ts.agent, obs, act_key, ts.env_steps)
         env_state, _, reward, terminated, truncated, info = jax.vmap(self.env.step_autoreset)(ts.env_state, action)
-        transition = Transition(obs=obs, action=action, reward=reward, next_obs=info["final_obs"],
-                                done=terminated.astype(jnp.float32), extras=extras,
-                                moved_on=info["centred"].astype(jnp.float32))
+        transition = Transition(
+            obs=obs,
+            action=action,
+            reward=reward,
+            next_obs=info["final_obs"],
+            done=terminated.astype(jnp.float32),
+            extras=extras,
+            moved_on=info["centred"].astype(jnp.float32),
+        )
         env_steps = ts.env_steps + self.config.num_envs
         agent, metrics = self.algo.observe(ts.agent, transition, learn_key, env_steps)
         done = terminated | truncated
@@ -159,6 +166,7 @@ class Trainer:
         share `env_steps` and `epoch` (same schedule), so they are passed unbatched; conditions on
         the step count stay real branches. Results equal a plain vmap's.
         """
+
         def one(run: TrainState, env_steps, epoch):
             return self.epoch(run.replace(env_steps=env_steps, epoch=epoch))
 
@@ -191,16 +199,18 @@ class Trainer:
         metrics = {}
         for index, prefix in enumerate(policies):
             ret = out["return"][index]
-            metrics.update({
-                f"eval_{prefix}return": jnp.mean(ret),
-                f"eval_{prefix}return_std": jnp.std(ret),
-                f"eval_{prefix}task_length": jnp.mean(out["length"][index]),
-                f"eval_{prefix}waypoints": jnp.mean(out["waypoints"][index]),
-                f"eval_{prefix}completion_rate": jnp.mean(out["completed"][index]),
-                f"eval_{prefix}lost_rate": jnp.mean(out["lost"][index]),
-                f"eval_{prefix}timeout_rate": jnp.mean(~(out["completed"][index] | out["lost"][index])),
-                f"eval_{prefix}episode_returns": ret,
-            })
+            metrics.update(
+                {
+                    f"eval_{prefix}return": jnp.mean(ret),
+                    f"eval_{prefix}return_std": jnp.std(ret),
+                    f"eval_{prefix}task_length": jnp.mean(out["length"][index]),
+                    f"eval_{prefix}waypoints": jnp.mean(out["waypoints"][index]),
+                    f"eval_{prefix}completion_rate": jnp.mean(out["completed"][index]),
+                    f"eval_{prefix}lost_rate": jnp.mean(out["lost"][index]),
+                    f"eval_{prefix}timeout_rate": jnp.mean(~(out["completed"][index] | out["lost"][index])),
+                    f"eval_{prefix}episode_returns": ret,
+                }
+            )
             if "q0" in out:
                 metrics[f"eval_{prefix}q0"] = jnp.mean(out["q0"][index])
                 metrics[f"eval_{prefix}mc_return0"] = jnp.mean(out["discounted"][index])
@@ -219,7 +229,9 @@ class Trainer:
             for i, policy in enumerate(policies):
                 step_keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(episode_keys[i], t)
                 # One key per episode: the policy sees a batch of one row per call.
-                actions.append(jax.vmap(lambda o, k: policy(ts.agent, o[None], k)[0])(obs[i * n:(i + 1) * n], step_keys))
+                actions.append(
+                    jax.vmap(lambda o, k: policy(ts.agent, o[None], k)[0])(obs[i * n : (i + 1) * n], step_keys)
+                )
             return jnp.concatenate(actions)
 
         states = jax.tree.map(lambda x: jnp.concatenate([x] * p), starts)
@@ -241,8 +253,14 @@ class Trainer:
             return (states, alive & ~(terminated | truncated), tally), None
 
         zeros, never = jnp.zeros(p * n), jnp.zeros(p * n, bool)
-        tally = {"return": zeros, "discounted": zeros, "length": jnp.zeros(p * n, jnp.int32),
-                 "waypoints": jnp.zeros(p * n, jnp.int32), "completed": never, "lost": never}
+        tally = {
+            "return": zeros,
+            "discounted": zeros,
+            "length": jnp.zeros(p * n, jnp.int32),
+            "waypoints": jnp.zeros(p * n, jnp.int32),
+            "completed": never,
+            "lost": never,
+        }
         steps = jnp.arange(self.env.config.task_length)
         (_, _, tally), _ = jax.lax.scan(body, (states, jnp.ones(p * n, bool), tally), steps)
         out = {k: v.reshape(p, n) for k, v in tally.items()}

@@ -12,6 +12,7 @@ and ``table[i, k]`` is the sign (+1, -1, 0) of the image motion along axis k (0:
 motor i turns '+'. The *image-direction command* of an action along axis k is
 ``Σ_i table[i, k] a_i``: the signed sum over the motors that drive axis k (for this robot, a pair).
 """
+
 from __future__ import annotations
 
 import jax

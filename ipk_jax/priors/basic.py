@@ -1,4 +1,5 @@
 """The basic controller (docs/method.md §5): a rule on (w, l) that only knows each motor's image direction."""
+
 from __future__ import annotations
 
 import itertools

@@ -3,6 +3,7 @@
 Host-level on purpose: the same routine calibrates the simulator (through the jitted env step)
 and the real robot (through the serial driver and the camera), given two callables.
 """
+
 from __future__ import annotations
 
 import dataclasses

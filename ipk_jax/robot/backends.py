@@ -1,14 +1,14 @@
 """The hardware the robot's session talks to: a camera, the serial motor driver and what places
 the target, or their simulated stand-ins of `--camera sim --port sim` (the simulator's tip camera
 and the simulated firmware on a pseudo-terminal, on one simulated robot)."""
+
 from __future__ import annotations
 
 import dataclasses
 from typing import Any
 
-from ipk_jax.robot.command import RealCommand
-
 from ipk_jax.envs.continuum import EnvConfig
+from ipk_jax.robot.command import RealCommand
 
 
 class StaticRig:
@@ -80,8 +80,13 @@ def open_backends(cmd: RealCommand, sim_env=None) -> Backends:
 
         env = sim_env if sim_env is not None else ContinuumEnv(sim_env_config(cmd.env))
         world = SimWorld(env, seed=cmd.run.seed)
-        firmware = SimFirmware(world, travel=cmd.env.motor_travel, settle_steps=cmd.sim.settle_steps,
-                               watchdog_s=cmd.sim.watchdog_s, period_s=cmd.control_period_s if cmd.realtime else 0.0)
+        firmware = SimFirmware(
+            world,
+            travel=cmd.env.motor_travel,
+            settle_steps=cmd.sim.settle_steps,
+            watchdog_s=cmd.sim.watchdog_s,
+            period_s=cmd.control_period_s if cmd.realtime else 0.0,
+        )
         port = firmware.start()
         try:
             driver = MotorDriver(port, cmd.driver)

@@ -1,6 +1,7 @@
 """Frame sources behind one small interface: a USB/IP camera or video file through OpenCV, and
 the simulator's tip camera. `read(timeout_s)` returns a BGR uint8 frame or raises
 `FrameTimeout`; the host loop treats that as a fault (stop, save, exit)."""
+
 from __future__ import annotations
 
 import abc
@@ -47,8 +48,9 @@ class OpenCVCamera(FrameSource):
     or a camera that stops delivering is a FrameTimeout on `read`.
     """
 
-    def __init__(self, source: str | int, width: int | None = None, height: int | None = None,
-                 live: bool | None = None):
+    def __init__(
+        self, source: str | int, width: int | None = None, height: int | None = None, live: bool | None = None
+    ):
         import cv2
 
         self.source = parse_source(source)
@@ -159,8 +161,11 @@ class SimCamera(FrameSource):
             cam = env.config.camera
             self._renderer = mujoco.Renderer(model, height=cam.height, width=cam.width)
             if self.fast:
-                for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
-                             mujoco.mjtRndFlag.mjRND_SKYBOX):
+                for flag in (
+                    mujoco.mjtRndFlag.mjRND_SHADOW,
+                    mujoco.mjtRndFlag.mjRND_REFLECTION,
+                    mujoco.mjtRndFlag.mjRND_SKYBOX,
+                ):
                     self._renderer.scene.flags[flag] = 0
         snap = self.world.snapshot()
         d = self._data
@@ -194,7 +199,8 @@ class SimCamera(FrameSource):
             wanted = self.world.version
             with self._fresh:
                 ready = self._fresh.wait_for(
-                    lambda: self._error is not None or (self._frame is not None and self._frame[1] >= wanted), timeout_s)
+                    lambda: self._error is not None or (self._frame is not None and self._frame[1] >= wanted), timeout_s
+                )
                 if self._error is not None:
                     raise CameraError(f"the simulated camera failed: {self._error}")
                 if not ready:

@@ -1,12 +1,11 @@
 """The real robot's command: the task, the hardware's configs (detector, driver, safety, the
 simulated stand-ins of 'sim') and the learner's, for `python -m ipk_jax.train real`."""
+
 from __future__ import annotations
 
 import dataclasses
 import pathlib
 from typing import ClassVar, Literal
-
-from ipk_jax.commands import PriorConfig, RunConfig
 
 from ipk_jax.agents.ensemble import EnsembleConfig
 from ipk_jax.agents.ipk.agent import IPKConfig
@@ -14,6 +13,7 @@ from ipk_jax.agents.mbpo.agent import MBPOConfig
 from ipk_jax.agents.registry import RealAlgo, offered
 from ipk_jax.agents.sac.agent import SACAlgoConfig
 from ipk_jax.agents.sac.equations import SACConfig
+from ipk_jax.commands import PriorConfig, RunConfig
 from ipk_jax.envs.continuum import EnvConfig
 from ipk_jax.robot.detection import DetectorConfig
 from ipk_jax.robot.driver import DriverConfig
@@ -92,14 +92,24 @@ class RealCommand:
     steps) and the prior of this run directory: a real run (e.g. Mode II from a Mode I run, as
     the paper did) or a simulator run (`train sim`, same --algo and learner settings)."""
 
-    resume_safe: ClassVar[tuple[str, ...]] = ("episodes", "max_env_steps", "camera", "port", "realtime", "learner",
-                                              "run.progress", "run.wandb")
+    resume_safe: ClassVar[tuple[str, ...]] = (
+        "episodes",
+        "max_env_steps",
+        "camera",
+        "port",
+        "realtime",
+        "learner",
+        "run.progress",
+        "run.wandb",
+    )
     run_length: ClassVar[tuple[str, str, str]] = ("episodes", "episodes", "episodes.csv")
 
     def __post_init__(self):
         if (self.camera == SIM) != (self.port == SIM):
-            raise ValueError("--camera sim and --port sim go together (the simulated camera shows the "
-                             "robot that the simulated firmware moves)")
+            raise ValueError(
+                "--camera sim and --port sim go together (the simulated camera shows the "
+                "robot that the simulated firmware moves)"
+            )
         if not self.camera or not self.port:
             raise ValueError("--camera and --port must not be empty")
         if self.algo not in offered(RealAlgo):

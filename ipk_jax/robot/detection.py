@@ -17,6 +17,7 @@ f/(d cosθ), radial f/(d cos²θ)). With α ≈ R/d and one calibration (radius 
 straight ahead at a known distance d0) this gives d = r0·d0 / (r·cos^1.5 θ); f (`focal_px`) is
 only needed for θ. Residual model error is O(α²), well below pixel quantisation here.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -175,8 +176,9 @@ def off_axis_cos(dx_px: float, dy_px: float, focal_px: float) -> float:
     return focal_px / math.sqrt(focal_px**2 + dx_px**2 + dy_px**2)
 
 
-def detect(frame_bgr: np.ndarray, config: DetectorConfig = DetectorConfig(),
-           reference_distance: float | None = None) -> Detection | None:
+def detect(
+    frame_bgr: np.ndarray, config: DetectorConfig = DetectorConfig(), reference_distance: float | None = None
+) -> Detection | None:
     """The target in a BGR frame, or None when no blob passes the tests.
 
     `reference_distance` (default `config.reference`) is the distance of h = 0. A frame that is
@@ -207,8 +209,9 @@ def detect(frame_bgr: np.ndarray, config: DetectorConfig = DetectorConfig(),
     return None
 
 
-def calibrate_size(frame_bgr: np.ndarray, known_distance: float,
-                   config: DetectorConfig = DetectorConfig()) -> DetectorConfig:
+def calibrate_size(
+    frame_bgr: np.ndarray, known_distance: float, config: DetectorConfig = DetectorConfig()
+) -> DetectorConfig:
     """The config with its size calibration measured on a frame of the target at `known_distance`
     (anywhere in the image: the off-axis factor is taken out)."""
     if known_distance <= 0:
@@ -217,7 +220,9 @@ def calibrate_size(frame_bgr: np.ndarray, known_distance: float,
     if found is None:
         raise ValueError("size calibration: no target found in the frame")
     height, width = frame_bgr.shape[:2]
-    cos_theta = off_axis_cos(found.centroid[0] - (width - 1) / 2.0, found.centroid[1] - (height - 1) / 2.0,
-                             config.focal_px)
-    return dataclasses.replace(config, calib_radius_px=found.radius_px * cos_theta**1.5,
-                               calib_distance=float(known_distance))
+    cos_theta = off_axis_cos(
+        found.centroid[0] - (width - 1) / 2.0, found.centroid[1] - (height - 1) / 2.0, config.focal_px
+    )
+    return dataclasses.replace(
+        config, calib_radius_px=found.radius_px * cos_theta**1.5, calib_distance=float(known_distance)
+    )

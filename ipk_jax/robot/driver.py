@@ -13,6 +13,7 @@
   way back (ZERO is how an over-range motor returns); one still over range once the firmware
   reports the return done raises it there.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -22,7 +23,12 @@ import numpy as np
 
 from ipk_jax.robot import protocol
 from ipk_jax.robot.errors import (
-    CorruptReply, EncoderOverRange, FirmwareError, RobotFault, SerialFault, SerialTimeout,
+    CorruptReply,
+    EncoderOverRange,
+    FirmwareError,
+    RobotFault,
+    SerialFault,
+    SerialTimeout,
 )
 
 
@@ -106,8 +112,9 @@ class MotorDriver:
             import serial
 
             try:
-                link = serial.serial_for_url(port, baudrate=config.baudrate, timeout=config.timeout_s,
-                                             write_timeout=config.timeout_s)
+                link = serial.serial_for_url(
+                    port, baudrate=config.baudrate, timeout=config.timeout_s, write_timeout=config.timeout_s
+                )
             except (serial.SerialException, ValueError, OSError) as err:
                 raise SerialFault(f"cannot open serial port {port!r}: {err}") from None
         self._link = link

@@ -1,6 +1,7 @@
 """Faults of the real-robot path. The host loop maps each class to one documented behaviour
 (see `ipk_jax.robot.runner`): recoverable ones end the episode, the others stop the motors, save
 the run's state and exit."""
+
 from __future__ import annotations
 
 

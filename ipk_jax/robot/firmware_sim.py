@@ -27,6 +27,7 @@ when no command arrives for that long, as a real one should.
 Fault injection (`firmware.faults`, may be changed while running) for the host's safety tests:
 corrupt replies (one byte changed), dropped replies, and encoders reading over range.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -72,9 +73,16 @@ class FirmwareFaults:
 class SimFirmware:
     """The controller's firmware, in a thread, on the master side of a pty."""
 
-    def __init__(self, world: SimWorld, travel: float | None = None, settle_steps: int = 10,
-                 watchdog_s: float = 0.0, faults: FirmwareFaults | None = None, rest_after_zero: bool = True,
-                 period_s: float = 0.0):
+    def __init__(
+        self,
+        world: SimWorld,
+        travel: float | None = None,
+        settle_steps: int = 10,
+        watchdog_s: float = 0.0,
+        faults: FirmwareFaults | None = None,
+        rest_after_zero: bool = True,
+        period_s: float = 0.0,
+    ):
         self.world = world
         self.period_s = float(period_s)  # 0: lock-step; else the world's control period in wall time
         self._world_time: float | None = None  # wall time the world has been simulated to (None: at rest)
@@ -273,7 +281,8 @@ class SimFirmware:
             self.log.append("stale")
             self.stale_refused += 1
             return protocol.err_reply(
-                command.seq, "SYNTAX",
+                command.seq,
+                "SYNTAX",
                 f"stale seq {command.seq}: not newer than the last executed {self._last_seq}; HELLO starts over",
             ).encode()
         self.log.append(command.name)

@@ -22,6 +22,7 @@ or merged: the replay buffer receives each transition exactly once, in order. Th
 what the learner achieved while each episode ran (`updates_per_step`, the queue's longest backlog)
 and waits between episodes, for a logged time, until the queue is empty before a checkpoint.
 """
+
 from __future__ import annotations
 
 import os
@@ -29,7 +30,6 @@ import queue
 import threading
 import time
 from typing import Any, Callable
-
 
 LEARNER_NICE = 10
 
@@ -93,8 +93,9 @@ class Learner:
             done = self._changed.wait_for(lambda: self.error is not None or self.learned == self.submitted, timeout_s)
         self.check()
         if not done:
-            raise LearnerStalled(f"the learner did not catch up within {timeout_s:g} s "
-                                 f"({self.backlog()} transitions still queued)")
+            raise LearnerStalled(
+                f"the learner did not catch up within {timeout_s:g} s ({self.backlog()} transitions still queued)"
+            )
         return time.perf_counter() - t0
 
     def take_metrics(self) -> list[dict]:

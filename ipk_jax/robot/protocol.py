@@ -35,6 +35,7 @@ replies at once, while moving: MOVING set; the simulated one runs one control st
 first). Resending a command with the same `seq` is answered with the cached reply and not
 executed twice, so the host may retry safely.
 """
+
 from __future__ import annotations
 
 import dataclasses

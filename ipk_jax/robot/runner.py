@@ -30,6 +30,7 @@ Every episode ends with a return to zero and a checkpoint (networks and buffers 
 `config.json`, `prior.json` (the calibrated table), `episodes.csv` (+ TensorBoard) and
 `checkpoints/`.
 """
+
 from __future__ import annotations
 
 import collections
@@ -45,15 +46,17 @@ from flax import struct
 
 from ipk_jax.agents.base import learner_metrics, stack
 from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, EnvConfig
+from ipk_jax.exits import INTERRUPTED as EXIT_INTERRUPTED
+from ipk_jax.exits import ROBOT_FAULT as EXIT_FAULT
+from ipk_jax.exits import fail
 from ipk_jax.loops.host import JittedAlgo
+from ipk_jax.resume import resumed_command
 from ipk_jax.robot.backends import Backends, open_backends
+from ipk_jax.robot.command import RealCommand
 from ipk_jax.robot.detection import DetectorConfig
 from ipk_jax.robot.errors import EncoderOverRange, RobotFault, TargetNotFound
 from ipk_jax.robot.learner import Learner, LearnerFailed, LearnerStalled
 from ipk_jax.robot.safety import SafetyConfig, clear_watchdog, describe, emergency_stop, return_to_zero
-from ipk_jax.resume import resumed_command
-from ipk_jax.exits import INTERRUPTED as EXIT_INTERRUPTED, ROBOT_FAULT as EXIT_FAULT, fail
-from ipk_jax.robot.command import RealCommand
 from ipk_jax.rundir import CHECKPOINTS, command_run_dir
 
 
@@ -173,8 +176,14 @@ def calibrate_prior(cmd: RealCommand, backends: Backends, detector: DetectorConf
 
     rig.hold_target(True)
     try:
-        return calibrate(reset, step, num_motors=ACTION_SIZE, drive_steps=cmd.prior.drive_steps,
-                         magnitude=cmd.prior.magnitude, threshold=cmd.prior.threshold)
+        return calibrate(
+            reset,
+            step,
+            num_motors=ACTION_SIZE,
+            drive_steps=cmd.prior.drive_steps,
+            magnitude=cmd.prior.magnitude,
+            threshold=cmd.prior.threshold,
+        )
     finally:
         rig.hold_target(False)
 
@@ -182,8 +191,7 @@ def calibrate_prior(cmd: RealCommand, backends: Backends, detector: DetectorConf
 def _events_fn(cfg: EnvConfig, num_waypoints: int, w_prev, l_prev, w, l, h, visible, waypoint):
     from ipk_jax.envs.continuum import CameraReading, reward_and_events
 
-    out = reward_and_events(cfg, w_prev, l_prev, CameraReading(w=w, l=l, h=h, visible=visible), waypoint,
-                            num_waypoints)
+    out = reward_and_events(cfg, w_prev, l_prev, CameraReading(w=w, l=l, h=h, visible=visible), waypoint, num_waypoints)
     return out.reward, out.terminated, out.advance, out.finished
 
 
@@ -227,8 +235,11 @@ def period_columns(intervals: list[float]) -> dict:
     if not intervals:
         return {"period_p50_s": float("nan"), "period_p99_s": float("nan"), "period_max_s": float("nan")}
     p = np.asarray(intervals)
-    return {"period_p50_s": float(np.median(p)), "period_p99_s": float(np.percentile(p, 99)),
-            "period_max_s": float(p.max())}
+    return {
+        "period_p50_s": float(np.median(p)),
+        "period_p99_s": float(np.percentile(p, 99)),
+        "period_max_s": float(p.max()),
+    }
 
 
 class HostLoop:
@@ -265,11 +276,13 @@ class HostLoop:
     def warm_up(self, state) -> None:
         """Compile act/observe/events before the motors move (no compile pause mid-episode)."""
         import jax
-        import jax.numpy as jnp
 
         zeros = np.zeros(OBS_SIZE, np.float32)
-        jax.block_until_ready(self.jitted.step(state.agent, state.key, int(state.env_steps), zeros,
-                                               lambda action: (zeros, 0.0, False))[:4])
+        jax.block_until_ready(
+            self.jitted.step(state.agent, state.key, int(state.env_steps), zeros, lambda action: (zeros, 0.0, False))[
+                :4
+            ]
+        )
         jax.block_until_ready(self._events(0.0, 0.0, 0.0, 0.0, 0.0, True, 0))
 
     # ------------------------------------------------------------------------------ episodes
@@ -281,8 +294,14 @@ class HostLoop:
 
         cmd, driver, camera = self.cmd, self.backends.driver, self.backends.camera
         index = int(state.episodes)
-        row = {"episode": index, "env_steps": int(state.env_steps), "episode_return": 0.0, "task_length": 0,
-               "waypoints": 0, "outcome": "aborted"}
+        row = {
+            "episode": index,
+            "env_steps": int(state.env_steps),
+            "episode_return": 0.0,
+            "task_length": 0,
+            "waypoints": 0,
+            "outcome": "aborted",
+        }
         self.pending = row
         t_start = time.perf_counter()
         found = find_target(camera, self.detector, cmd.safety)
@@ -300,8 +319,13 @@ class HostLoop:
 
             def env_step(a):
                 """Move the motors by `a`, read the camera; the task's reward and events."""
-                target = driver.clip(np.clip(setpoint + cmd.env.action_scale * np.asarray(a, np.float64),
-                                             -cmd.env.motor_travel, cmd.env.motor_travel))
+                target = driver.clip(
+                    np.clip(
+                        setpoint + cmd.env.action_scale * np.asarray(a, np.float64),
+                        -cmd.env.motor_travel,
+                        cmd.env.motor_travel,
+                    )
+                )
                 if step == 0:  # the serial line was idle since the last return to zero (save, compile, detection)
                     row["watchdog_cleared"] = int(clear_watchdog(driver, cmd.safety))
                 self.pacer.before_set()
@@ -312,19 +336,22 @@ class HostLoop:
                 visible = found is not None
                 w, l, h = (found.w, found.l, found.h) if visible else (float(obs[0]), float(obs[1]), float(obs[2]))
                 reward, terminated, advance, finished = jax.device_get(
-                    self._events(float(obs[0]), float(obs[1]), w, l, h, visible, waypoint))
+                    self._events(float(obs[0]), float(obs[1]), w, l, h, visible, waypoint)
+                )
                 seen.update(w=w, l=l, h=h, advance=advance, finished=finished)
                 return np.array([w, l, h, *target], np.float32), reward, terminated
 
             try:
                 if learner is None:
                     agent, key, env_steps, metrics, next_obs, reward, terminated = self.jitted.step(
-                        agent, key, env_steps, obs, env_step)
+                        agent, key, env_steps, obs, env_step
+                    )
                     updates.append(metrics)
                 else:  # act with the newest published parameters; the learner learns from the step
                     agent = learner.latest()[0]
                     key, env_steps, transition, learn_key, next_obs, reward, terminated = self.jitted.act_step(
-                        agent, key, env_steps, obs, env_step)
+                        agent, key, env_steps, obs, env_step
+                    )
                     learner.put(transition, learn_key, env_steps)
                     backlog = max(backlog, learner.backlog())
             except EncoderOverRange as err:  # the move was refused: nothing to learn from
@@ -349,8 +376,9 @@ class HostLoop:
         row.update(outcome=outcome, waypoints=waypoint)
         if errors:
             e = np.asarray(errors)
-            row.update(mean_abs_w=float(e[:, 0].mean()), mean_abs_l=float(e[:, 1].mean()),
-                       mean_abs_h=float(e[:, 2].mean()))
+            row.update(
+                mean_abs_w=float(e[:, 0].mean()), mean_abs_l=float(e[:, 1].mean()), mean_abs_h=float(e[:, 2].mean())
+            )
         row["episode_seconds"] = time.perf_counter() - t_start
         row.update(period_columns(self.pacer.intervals))
         self.periods += self.pacer.intervals
@@ -406,9 +434,11 @@ class HostLoop:
         a row of episodes.csv. The robot must be at zero with the target in place."""
         cmd, backends = self.cmd, self.backends
         self.state = state
+
         def going_on(state) -> bool:
-            return int(state.episodes) < episodes and (cmd.max_env_steps is None
-                                                       or int(state.env_steps) < cmd.max_env_steps)
+            return int(state.episodes) < episodes and (
+                cmd.max_env_steps is None or int(state.env_steps) < cmd.max_env_steps
+            )
 
         while going_on(state):
             state, row = self.episode(state)
@@ -430,16 +460,20 @@ class HostLoop:
         from ipk_jax import checkpoint
 
         meta = {"episodes": int(state.episodes), "env_steps": int(state.env_steps), "outcome": outcome}
-        return checkpoint.save(self.run_dir / CHECKPOINTS, int(state.episodes), state, meta,
-                               keep=self.cmd.run.keep_checkpoints)
+        return checkpoint.save(
+            self.run_dir / CHECKPOINTS, int(state.episodes), state, meta, keep=self.cmd.run.keep_checkpoints
+        )
 
     def log(self, row: dict) -> None:
         self.pending = None
         self.rows.append(row)
         self.logger.log(row)
         if self.cmd.run.progress:
-            print(f"episode {row['episode']}: return {row['episode_return']:8.2f}  task length "
-                  f"{row['task_length']:3d}  waypoints {row['waypoints']:2d}  ({row['outcome']})", flush=True)
+            print(
+                f"episode {row['episode']}: return {row['episode_return']:8.2f}  task length "
+                f"{row['task_length']:3d}  waypoints {row['waypoints']:2d}  ({row['outcome']})",
+                flush=True,
+            )
 
 
 # ---------------------------------------------------------------------------------- session
@@ -454,8 +488,8 @@ def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult
     from ipk_jax import checkpoint
     from ipk_jax.agents.registry import make_algo
     from ipk_jax.metrics_log import MetricsLogger
-    from ipk_jax.rundir import prior_table
     from ipk_jax.robot.detection import calibrate_size
+    from ipk_jax.rundir import prior_table
 
     run = run if run is not None else command_run_dir(cmd, f"real-{cmd.algo}-{cmd.env.mode}")
     run.write_json("config.json", cmd)
@@ -466,8 +500,11 @@ def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult
     try:
         info = driver.hello()
         if cmd.run.progress:
-            print(f"run directory: {run.path}\nmotor controller on {driver.port}: firmware {info.version}, "
-                  f"travel ±{info.travel:g}", flush=True)
+            print(
+                f"run directory: {run.path}\nmotor controller on {driver.port}: firmware {info.version}, "
+                f"travel ±{info.travel:g}",
+                flush=True,
+            )
         return_to_zero(driver, cmd.safety)
         backends.rig.start_episode()
 
@@ -481,8 +518,14 @@ def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult
             run.write_json("detector.json", detector)
 
         table, calibration = prior_table(
-            run, cmd.prior, lambda: calibrate_prior(cmd, backends, detector), resume=cmd.resume is not None,
-            init_from=cmd.init_from, progress=cmd.run.progress, source=f"camera {cmd.camera}, port {cmd.port}")
+            run,
+            cmd.prior,
+            lambda: calibrate_prior(cmd, backends, detector),
+            resume=cmd.resume is not None,
+            init_from=cmd.init_from,
+            progress=cmd.run.progress,
+            source=f"camera {cmd.camera}, port {cmd.port}",
+        )
         if calibration is not None:
             backends.rig.start_episode()
         if cmd.calibrate_only:
@@ -497,8 +540,13 @@ def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult
             other, _ = checkpoint.restore(pathlib.Path(cmd.init_from) / CHECKPOINTS, init_template(cmd, state, table))
             state = state.replace(agent=other.agent, env_steps=other.env_steps)
         loop.state = state
-        logger = MetricsLogger(run.path, name="episodes", resume=cmd.resume is not None, wandb=cmd.run.wandb,
-                               resume_step=int(state.env_steps) if cmd.resume is not None else None)
+        logger = MetricsLogger(
+            run.path,
+            name="episodes",
+            resume=cmd.resume is not None,
+            wandb=cmd.run.wandb,
+            resume_step=int(state.env_steps) if cmd.resume is not None else None,
+        )
         loop.logger = logger
         if cmd.run.progress:
             print(f"compiling {cmd.algo}'s act/observe...", flush=True)
@@ -543,8 +591,12 @@ def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult
 
 
 # the configs that shape each algorithm's learned state
-LEARNER_SECTIONS = {"basic": (), "sac": ("sac", "sac_algo"), "mbpo": ("sac", "sac_algo", "ensemble", "mbpo"),
-                    "ipk": ("sac", "sac_algo", "ensemble", "mbpo", "ipk")}
+LEARNER_SECTIONS = {
+    "basic": (),
+    "sac": ("sac", "sac_algo"),
+    "mbpo": ("sac", "sac_algo", "ensemble", "mbpo"),
+    "ipk": ("sac", "sac_algo", "ensemble", "mbpo", "ipk"),
+}
 
 
 def init_source(cmd: RealCommand):
@@ -557,9 +609,9 @@ def init_source(cmd: RealCommand):
 
     from ipk_jax.agents.registry import LEARNED, SettingsWarning, resolve, total_env_steps, warn_if_never_learning
     from ipk_jax.commands import SimCommand
-    from ipk_jax.resume import saved_command
     from ipk_jax.metrics_log import flat_settings
     from ipk_jax.records import to_jsonable
+    from ipk_jax.resume import saved_command
 
     path = pathlib.Path(cmd.init_from)
     _, source = saved_command(path, {"real": RealCommand, "sim": SimCommand})
@@ -571,11 +623,16 @@ def init_source(cmd: RealCommand):
     differ = []
     for section in LEARNER_SECTIONS[cmd.algo]:
         here, there = (flat_settings(to_jsonable(getattr(c, section))) for c in (mine, theirs))
-        differ += [f"{section}.{name} ({value} there, {here.get(name)} here)"
-                   for name, value in there.items() if here.get(name) != value]
+        differ += [
+            f"{section}.{name} ({value} there, {here.get(name)} here)"
+            for name, value in there.items()
+            if here.get(name) != value
+        ]
     if differ:
-        raise ValueError(f"--init-from {path}: its learned state does not fit these settings; give the same "
-                         f"values as that run: " + "; ".join(differ))
+        raise ValueError(
+            f"--init-from {path}: its learned state does not fit these settings; give the same "
+            f"values as that run: " + "; ".join(differ)
+        )
     if cmd.algo in LEARNED:  # this run goes on from the source's env steps (all of them, for a finished run)
         warn_if_never_learning(cmd, total_env_steps(source) + total_env_steps(cmd), stacklevel=3)
     return source

@@ -18,6 +18,7 @@
 counters) through `ipk_jax.checkpoint`, the same as at every episode end, so `--resume` goes on
 from the aborted episode's end.
 """
+
 from __future__ import annotations
 
 import dataclasses

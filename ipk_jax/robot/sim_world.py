@@ -1,6 +1,7 @@
 """The simulated robot and target that stand in for hardware: one `ContinuumEnv` state that the
 simulated firmware moves (motor set-points -> the env's jitted step) and the simulated camera
 renders. Thread-safe: the firmware runs in its own thread."""
+
 from __future__ import annotations
 
 import functools

@@ -11,6 +11,7 @@
 - ζ_bas follows the KL(G_bas‖G_gau) of the visited states (dual, tanh or fixed rule); SAC batches
   mix the MBPO and real halves by ζ, and env and model data by MBPO's real ratio.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -23,11 +24,10 @@ from flax import struct
 
 from ipk_jax import replay
 from ipk_jax.agents import ensemble
-from ipk_jax.agents.ipk import equations as ipk_lib
-from ipk_jax.agents.sac import equations as sac_lib
-from ipk_jax.agents.mbpo.agent import (MBPOConfig, ModelBranch, crossed, model_metrics_template,
-                                reached)
 from ipk_jax.agents.base import Knobs, Transition
+from ipk_jax.agents.ipk import equations as ipk_lib
+from ipk_jax.agents.mbpo.agent import MBPOConfig, ModelBranch, crossed, model_metrics_template, reached
+from ipk_jax.agents.sac import equations as sac_lib
 from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, require_resolved
 from ipk_jax.priors import accuracy
 from ipk_jax.priors.basic import basic_action, basic_action_with, motor_choices
@@ -82,8 +82,17 @@ class IPKConfig:
 def example_ipk_transition(obs_size: int, action_size: int) -> dict:
     """One row of D_env: the 7-tuple plus the episode-end flag."""
     o, a, r = jnp.zeros(obs_size), jnp.zeros(action_size), jnp.zeros(())
-    return {"obs": o, "a_mbpo": a, "r_mbpo": r, "next_mbpo": o, "a_real": a, "r_real": r, "next_real": o,
-            "done": r, "moved_on": r}
+    return {
+        "obs": o,
+        "a_mbpo": a,
+        "r_mbpo": r,
+        "next_mbpo": o,
+        "a_real": a,
+        "r_real": r,
+        "next_real": o,
+        "done": r,
+        "moved_on": r,
+    }
 
 
 @struct.dataclass
@@ -112,6 +121,7 @@ def mbpo_part(rows: dict) -> Transition:
 
 def select_rows(mask, a: Transition, b: Transition) -> Transition:
     """Row-wise choice between two batches of the same structure."""
+
     def pick(x, y):
         return jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y)
 
@@ -121,7 +131,9 @@ def select_rows(mask, a: Transition, b: Transition) -> Transition:
 SOURCE_REAL, SOURCE_MBPO, SOURCE_MODEL = 0, 1, 2
 
 
-def compose_batch(env_rows: dict, model_rows: Transition, real_ratio: float, mbpo_share) -> tuple[Transition, jax.Array]:
+def compose_batch(
+    env_rows: dict, model_rows: Transition, real_ratio: float, mbpo_share
+) -> tuple[Transition, jax.Array]:
     """One SAC batch (docs/method.md §6.8): its leading round(real_ratio·B) rows are env rows, of which the
     leading round(mbpo_share·n_env) are MBPO halves (o, a_mbpo, r_mbpo, o'_mbpo) and the rest real
     halves (o, a_real, r_real, o'_real); the remaining rows are model rows. `env_rows` (7-tuples)
@@ -174,7 +186,9 @@ class IPKAlgo:
         params = self.knobs().zeta if knobs is None or knobs.zeta is None else knobs.zeta
         return IPKState(
             sac=self.base.init_sac(sac_key, knobs),
-            env_buffer=replay.init(example_ipk_transition(self.obs_size, self.action_size), self.sac_algo.replay_capacity),
+            env_buffer=replay.init(
+                example_ipk_transition(self.obs_size, self.action_size), self.sac_algo.replay_capacity
+            ),
             model_buffer=replay.init(Transition.example(self.obs_size, self.action_size), self.mbpo.model_capacity),
             model=ensemble.init(self.ens_config, model_key, self.obs_size, self.action_size),
             model_metrics=model_metrics_template(self.ens_config),
@@ -265,8 +279,16 @@ class IPKAlgo:
         obs, a_real, r_real, next_real = transition.obs, transition.action, transition.reward, transition.next_obs
         extras = transition.extras
         next_uni, r_uni = accuracy.local_linear_augmentation(
-            obs, next_real, extras["a_bas"], extras["a_mbpo"], r_real, state.table, self.config.eps,
-            action_scale=self.config.action_scale, travel=self.config.motor_travel, d0=state.zeta_params.d0,
+            obs,
+            next_real,
+            extras["a_bas"],
+            extras["a_mbpo"],
+            r_real,
+            state.table,
+            self.config.eps,
+            action_scale=self.config.action_scale,
+            travel=self.config.motor_travel,
+            d0=state.zeta_params.d0,
         )
         next_gau, _, _ = ensemble.predict(self.ens_config, state.model, obs, extras["a_mbpo"], key)
         # kl_mode "update": the KL is applied at update time, on every row (`sac_inputs`); "stored"
@@ -290,8 +312,12 @@ class IPKAlgo:
         """One SAC batch from D_env's 7-tuples and D_model (see `compose_batch`), with its rows' sources."""
         env_key, model_key = jax.random.split(key)
         batch = self.sac_config.batch_size
-        return compose_batch(replay.sample(env_buffer, env_key, batch), replay.sample(model_buffer, model_key, batch),
-                             self.mbpo.real_ratio, mbpo_share)
+        return compose_batch(
+            replay.sample(env_buffer, env_key, batch),
+            replay.sample(model_buffer, model_key, batch),
+            self.mbpo.real_ratio,
+            mbpo_share,
+        )
 
     def _estimate_accuracy(self, buffer: replay.ReplayBuffer, table):
         """μ̂, Σ̂ of the basic controller from the exploration rows (docs/method.md §6.2). Steps where the
@@ -299,8 +325,15 @@ class IPKAlgo:
         d = buffer.data
         rows = jnp.arange(buffer.capacity)
         valid = (rows < buffer.size) & (d["done"] < 0.5) & (d["moved_on"] < 0.5)
-        return accuracy.estimate_accuracy(d["obs"][:, :2], d["next_real"][:, :2], d["a_real"], valid,
-                                          self.config.eps, table=table, min_action=self.config.accuracy_min_action)
+        return accuracy.estimate_accuracy(
+            d["obs"][:, :2],
+            d["next_real"][:, :2],
+            d["a_real"],
+            valid,
+            self.config.eps,
+            table=table,
+            min_action=self.config.accuracy_min_action,
+        )
 
     def observe(self, state: IPKState, transition: Transition, key, env_steps):
         tuple_key, model_key, learn_key = jax.random.split(key, 3)
@@ -312,7 +345,9 @@ class IPKAlgo:
         # End of exploration: estimate the basic controller's accuracy, once.
         ends_exploration = reached(env_steps, n, explore_steps)
         mu_hat, sigma2_hat = jax.lax.cond(
-            ends_exploration, lambda: self._estimate_accuracy(env_buffer, state.table), lambda: (state.mu_hat, state.sigma2_hat)
+            ends_exploration,
+            lambda: self._estimate_accuracy(env_buffer, state.table),
+            lambda: (state.mu_hat, state.sigma2_hat),
         )
 
         # ζ follows the KL of the states the fusion controller visits.
@@ -321,7 +356,9 @@ class IPKAlgo:
         zeta = jax.tree.map(lambda new, old: jnp.where(exploring, old, new), zeta, state.zeta)
 
         # Model on the real halves; rollouts of the executed (fused) controller from env-buffer states.
-        train_model = (env_steps >= explore_steps) & (crossed(env_steps, n, self.mbpo.model_train_freq) | ends_exploration)
+        train_model = (env_steps >= explore_steps) & (
+            crossed(env_steps, n, self.mbpo.model_train_freq) | ends_exploration
+        )
 
         def fit(args):
             model, model_buffer, metrics = args
@@ -331,16 +368,30 @@ class IPKAlgo:
             else:
                 policy = lambda obs, k: sac_lib.sample_action(self.base.sac, state.sac.actor_params, obs, k)[0]
             return self.branch.train_and_rollout(
-                model, model_buffer, real_part(env_buffer.data), env_buffer.size,
-                lambda k, b: replay.sample(env_buffer, k, b)["obs"], policy, model_key, env_steps, metrics,
+                model,
+                model_buffer,
+                real_part(env_buffer.data),
+                env_buffer.size,
+                lambda k, b: replay.sample(env_buffer, k, b)["obs"],
+                policy,
+                model_key,
+                env_steps,
+                metrics,
             )
 
         model, model_buffer, model_metrics = jax.lax.cond(
             train_model, fit, lambda args: args, (state.model, state.model_buffer, state.model_metrics)
         )
 
-        new = state.replace(env_buffer=env_buffer, model_buffer=model_buffer, model=model,
-                            model_metrics=model_metrics, zeta=zeta, mu_hat=mu_hat, sigma2_hat=sigma2_hat)
+        new = state.replace(
+            env_buffer=env_buffer,
+            model_buffer=model_buffer,
+            model=model,
+            model_metrics=model_metrics,
+            zeta=zeta,
+            mu_hat=mu_hat,
+            sigma2_hat=sigma2_hat,
+        )
         sample, penalty, share = self.sac_inputs(new)
         ready = (model_buffer.size > 0) & (env_steps >= self.sac_algo.learning_starts)
         sac_state, metrics = self.base.learn(state.sac, sample, learn_key, ready, penalty)
@@ -351,9 +402,11 @@ class IPKAlgo:
         """(sample_fn, penalty, MBPO share) of the SAC updates at `state`: ζ-weighted env batches
         mixed with model rows, and the update-time KL to the prior in policy improvement (weight 0
         with kl_mode "stored", whose KL is in the stored reward)."""
-        share = ipk_lib.mbpo_share(state.zeta.zeta, self.config.zeta.sampling_rule, self.config.zeta.share_min,
-                                   self.config.zeta.share_max)
+        share = ipk_lib.mbpo_share(
+            state.zeta.zeta, self.config.zeta.sampling_rule, self.config.zeta.share_min, self.config.zeta.share_max
+        )
         sample = lambda k: self.sample_batch(state.env_buffer, state.model_buffer, k, share)[0]
+
         def kl_of(actor_params, obs):
             mu_gau, std_gau = sac_lib.actor_gaussian(self.base.sac, actor_params, obs)
             return self.prior_kl(state, obs, mu_gau, std_gau**2)
@@ -362,6 +415,10 @@ class IPKAlgo:
         return sample, sac_lib.PolicyPenalty(kl_of, weight, state.zeta_params.d0), share
 
     def summary(self, state: IPKState) -> dict:
-        return dict(state.model_metrics, model_buffer_size=state.model_buffer.size, zeta_bas_end=state.zeta.zeta,
-                    mu_hat=state.mu_hat, sigma2_hat=state.sigma2_hat)
-
+        return dict(
+            state.model_metrics,
+            model_buffer_size=state.model_buffer.size,
+            zeta_bas_end=state.zeta.zeta,
+            mu_hat=state.mu_hat,
+            sigma2_hat=state.sigma2_hat,
+        )

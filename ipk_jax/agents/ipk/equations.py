@@ -21,6 +21,7 @@ Spaces: G_gau is the actor's Gaussian *before* the tanh (:func:`ipk_jax.agents.s
 and G_bas (:func:`ipk_jax.priors.accuracy.basic_gaussian`) is built from the basic action in
 [-1, 1]; as in the paper, the two are fused as they are and the sample is squashed afterwards.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -93,9 +94,7 @@ def fused_action(
 # --------------------------------------------------------------------------- KL
 
 
-def merge_motor_pairs(
-    mean: jax.Array, var: jax.Array, table: jax.Array
-) -> tuple[jax.Array, jax.Array]:
+def merge_motor_pairs(mean: jax.Array, var: jax.Array, table: jax.Array) -> tuple[jax.Array, jax.Array]:
     """A diagonal Gaussian over the 4 motors as one over the 2 image axes (paper §"Implementation
     Details": "merge the two of same direction action distributions by sum up their means and
     average their variances"; docs/method.md §6.6). ``mean``, ``var``: (..., 4) -> (..., 2).
@@ -115,12 +114,10 @@ def merge_motor_pairs(
     return merged_mean, merged_var
 
 
-def kl_diag_gaussians(
-    mu_p: jax.Array, var_p: jax.Array, mu_q: jax.Array, var_q: jax.Array
-) -> jax.Array:
+def kl_diag_gaussians(mu_p: jax.Array, var_p: jax.Array, mu_q: jax.Array, var_q: jax.Array) -> jax.Array:
     """KL(p‖q) of diagonal Gaussians over the last axis, paper eq. KL (p = 1 = G_bas, q = 2 = G_gau)::
 
-        ½ [log |Σ_q|/|Σ_p| − n + tr(Σ_q⁻¹ Σ_p) + (μ_q − μ_p)ᵀ Σ_q⁻¹ (μ_q − μ_p)]
+    ½ [log |Σ_q|/|Σ_p| − n + tr(Σ_q⁻¹ Σ_p) + (μ_q − μ_p)ᵀ Σ_q⁻¹ (μ_q − μ_p)]
     """
     ratio = var_p / var_q
     diff = mu_q - mu_p
@@ -136,9 +133,7 @@ def prior_kl(
 ) -> jax.Array:
     """KL(G_bas ‖ G_gau) between the motor-pair-merged 2-D Gaussians (docs/method.md §6.6): the KL that
     drives ζ and shapes the MBPO reward."""
-    return kl_diag_gaussians(
-        *merge_motor_pairs(mu_bas, var_bas, table), *merge_motor_pairs(mu_gau, var_gau, table)
-    )
+    return kl_diag_gaussians(*merge_motor_pairs(mu_bas, var_bas, table), *merge_motor_pairs(mu_gau, var_gau, table))
 
 
 # --------------------------------------------------------------------------- ζ
@@ -188,9 +183,7 @@ class ZetaConfig:
         if self.zeta_rule not in ZETA_RULES:
             raise ValueError(f"ipk.zeta_rule must be one of {list(ZETA_RULES)}, got {self.zeta_rule!r}")
         if self.sampling_rule not in SAMPLING_RULES:
-            raise ValueError(
-                f"ipk.sampling_rule must be one of {list(SAMPLING_RULES)}, got {self.sampling_rule!r}"
-            )
+            raise ValueError(f"ipk.sampling_rule must be one of {list(SAMPLING_RULES)}, got {self.sampling_rule!r}")
         _finite("d0", self.d0)
         _finite("zeta_lr", self.zeta_lr)
         if self.zeta_lr <= 0:
@@ -198,9 +191,7 @@ class ZetaConfig:
         for name in ("zeta_init", "zeta_fixed", "share_min", "share_max"):
             _finite(name, getattr(self, name), 0.0, 1.0)
         if self.share_min > self.share_max:
-            raise ValueError(
-                f"ipk.share_min must be <= ipk.share_max, got {self.share_min!r} > {self.share_max!r}"
-            )
+            raise ValueError(f"ipk.share_min must be <= ipk.share_max, got {self.share_min!r} > {self.share_max!r}")
 
 
 NUMBERS = ("d0", "zeta_lr", "zeta_init", "zeta_fixed")  # ZetaConfig's fields that ZetaParams carries
@@ -223,7 +214,9 @@ class ZetaParams:
         """The config's numbers as float32 arrays and its rule and `kl_mode` as switches;
         ``overrides`` (e.g. ``d0=jnp.array([...])``) replace some, for a vmapped sweep."""
         values = {name: jnp.asarray(getattr(config, name), jnp.float32) for name in NUMBERS}
-        values.update(fixed_rule=jnp.asarray(config.zeta_rule == "fixed"), kl_at_update=jnp.asarray(kl_mode == "update"))
+        values.update(
+            fixed_rule=jnp.asarray(config.zeta_rule == "fixed"), kl_at_update=jnp.asarray(kl_mode == "update")
+        )
         values.update({k: jnp.asarray(v, values[k].dtype) for k, v in overrides.items()})
         return cls(**values)
 
@@ -293,17 +286,13 @@ def zeta_update(
 # --------------------------------------------------------------------------- reward, sampling
 
 
-def shaped_reward(
-    r_real: jax.Array, kl: jax.Array, zeta_bas: jax.Array, d0: jax.Array
-) -> jax.Array:
+def shaped_reward(r_real: jax.Array, kl: jax.Array, zeta_bas: jax.Array, d0: jax.Array) -> jax.Array:
     """The MBPO branch's reward (docs/method.md §6.7, paper eq. r_gau):
     r_gau = ζ_bas (−KL − D0 + r_real) + ζ_real r_real  (= r_real − ζ_bas (KL + D0))."""
     return zeta_bas * (-kl - d0 + r_real) + (1.0 - zeta_bas) * r_real
 
 
-def mbpo_share(
-    zeta_bas: jax.Array, rule: str = "zeta", low: float = 0.1, high: float = 0.9
-) -> jax.Array:
+def mbpo_share(zeta_bas: jax.Array, rule: str = "zeta", low: float = 0.1, high: float = 0.9) -> jax.Array:
     """Fraction of each SAC batch drawn from the MBPO tuples (o, a_mbpo, r_mbpo, o'_mbpo) (docs/method.md §6.8):
     ζ_real = 1 − ζ_bas clipped to [low, high] ("zeta"), or 0.5 ("fixed_half", the reference's)."""
     if rule == "zeta":

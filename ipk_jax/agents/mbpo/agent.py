@@ -4,6 +4,7 @@ Uniform random initial exploration, an ensemble trained on the env buffer every
 `model_train_freq` env steps, k-step model rollouts from env-buffer states into a model buffer,
 and G SAC updates per env step on a `real_ratio` mix of the two buffers.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -16,10 +17,11 @@ from flax import struct
 
 from ipk_jax import replay
 from ipk_jax.agents import ensemble
+from ipk_jax.agents.base import Knobs, Transition
 from ipk_jax.agents.mbpo import model_rollout
 from ipk_jax.agents.sac import equations as sac_lib
-from ipk_jax.agents.base import Knobs, Transition
 from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, require_resolved
+
 
 @dataclasses.dataclass(frozen=True)
 class MBPOConfig:
@@ -58,8 +60,9 @@ class MBPOConfig:
         if self.real_ratio is not None and not 0.0 <= self.real_ratio <= 1.0:
             raise ValueError(f"mbpo.real_ratio must be in [0, 1], got {self.real_ratio}")
         if self.rollout_schedule is not None:
-            if len(self.rollout_schedule) != 4 or (self.rollout_length is not None
-                                                   and self.rollout_schedule[3] > self.rollout_length):
+            if len(self.rollout_schedule) != 4 or (
+                self.rollout_length is not None and self.rollout_schedule[3] > self.rollout_length
+            ):
                 raise ValueError(
                     "mbpo.rollout_schedule must be (min_epoch, max_epoch, min_length, max_length) "
                     f"with max_length <= mbpo.rollout_length={self.rollout_length}, got {self.rollout_schedule}"
@@ -68,8 +71,10 @@ class MBPOConfig:
     @property
     def model_capacity(self) -> int:
         if self.epoch_length is None:
-            raise ValueError("mbpo.epoch_length is unset: build the algorithm with "
-                             "ipk_jax.agents.registry.make_algo, which sets it to train.steps_per_epoch")
+            raise ValueError(
+                "mbpo.epoch_length is unset: build the algorithm with "
+                "ipk_jax.agents.registry.make_algo, which sets it to train.steps_per_epoch"
+            )
         trainings = max(1, self.epoch_length // self.model_train_freq)
         return self.rollout_batch * self.rollout_length * trainings * self.model_retain_epochs
 
@@ -127,7 +132,9 @@ class ModelBranch:
             return jnp.int32(self.config.rollout_length)
         return model_rollout.rollout_length(self.config.rollout_schedule, env_steps // self.config.epoch_length)
 
-    def train_and_rollout(self, model, model_buffer, data, valid_count, start_obs_fn, policy_fn, key, env_steps, metrics):
+    def train_and_rollout(
+        self, model, model_buffer, data, valid_count, start_obs_fn, policy_fn, key, env_steps, metrics
+    ):
         """Fit the ensemble on `data` (a Transition-like pytree; rows < valid_count real),
         then roll `rollout_batch` model trajectories of the policy into the model buffer."""
         train_key, start_key, roll_key = jax.random.split(key, 3)
@@ -135,8 +142,14 @@ class ModelBranch:
         model, fit = ensemble.train(self.ens_config, model, inputs, targets, valid_count, train_key)
         length = self.rollout_length(env_steps)
         rollout = model_rollout.rollout(
-            self.ens_config, model, policy_fn, start_obs_fn(start_key, self.config.rollout_batch), roll_key,
-            length=self.config.rollout_length, termination_fn=self.termination(), valid_length=length,
+            self.ens_config,
+            model,
+            policy_fn,
+            start_obs_fn(start_key, self.config.rollout_batch),
+            roll_key,
+            length=self.config.rollout_length,
+            termination_fn=self.termination(),
+            valid_length=length,
         )
         rows = Transition(rollout["obs"], rollout["action"], rollout["reward"], rollout["next_obs"], rollout["done"])
         model_buffer = replay.insert_valid(model_buffer, rows, rollout["valid"])
@@ -207,15 +220,23 @@ class MBPOAlgo:
         env_buffer = replay.insert(state.env_buffer, transition.row())
         n = transition.reward.shape[0]
         explored = env_steps >= self.sac_algo.initial_exploration
-        train_model = explored & (crossed(env_steps, n, self.config.model_train_freq)
-                                  | reached(env_steps, n, self.sac_algo.initial_exploration))
+        train_model = explored & (
+            crossed(env_steps, n, self.config.model_train_freq)
+            | reached(env_steps, n, self.sac_algo.initial_exploration)
+        )
 
         def fit(args):
             model, model_buffer, metrics = args
             return self.branch.train_and_rollout(
-                model, model_buffer, env_buffer.data, env_buffer.size,
-                lambda k, b: replay.sample(env_buffer, k, b).obs, self.policy_fn(state.sac), model_key,
-                env_steps, metrics,
+                model,
+                model_buffer,
+                env_buffer.data,
+                env_buffer.size,
+                lambda k, b: replay.sample(env_buffer, k, b).obs,
+                self.policy_fn(state.sac),
+                model_key,
+                env_steps,
+                metrics,
             )
 
         model, model_buffer, model_metrics = jax.lax.cond(
@@ -224,8 +245,9 @@ class MBPOAlgo:
         ready = (model_buffer.size > 0) & (env_steps >= self.sac_algo.learning_starts)
         sample = lambda k: self.sample_batch(env_buffer, model_buffer, k)[0]
         sac_state, metrics = self.base.learn(state.sac, sample, learn_key, ready)
-        new = MBPOState(sac=sac_state, env_buffer=env_buffer, model_buffer=model_buffer, model=model,
-                        model_metrics=model_metrics)
+        new = MBPOState(
+            sac=sac_state, env_buffer=env_buffer, model_buffer=model_buffer, model=model, model_metrics=model_metrics
+        )
         return new, metrics
 
     def sample_batch(self, env_buffer, model_buffer, key):

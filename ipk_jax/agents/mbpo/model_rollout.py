@@ -30,9 +30,7 @@ def rollout_length(schedule: Sequence[float], epoch) -> jax.Array:
     truncated to an int (MBPO's ``int(y)``). ``epoch`` may be traced; returns int32.
     """
     if len(schedule) != 4:
-        raise ValueError(
-            f"rollout schedule must be (min_epoch, max_epoch, min_length, max_length), got {schedule!r}"
-        )
+        raise ValueError(f"rollout schedule must be (min_epoch, max_epoch, min_length, max_length), got {schedule!r}")
     min_epoch, max_epoch, min_length, max_length = (float(v) for v in schedule)
     if max_epoch <= min_epoch:
         frac = jnp.where(jnp.asarray(epoch, jnp.float32) <= min_epoch, 0.0, 1.0)

@@ -12,6 +12,7 @@ Python. A PILCO step may hold its action for ``action_repeat`` env steps; all en
 
 The episodes are run by the drivers of `ipk_jax.loops.pilco`.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -24,8 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from ipk_jax.agents.pilco import gp as gp_lib
 from ipk_jax.agents.pilco import equations as pilco_lib
+from ipk_jax.agents.pilco import gp as gp_lib
 from ipk_jax.agents.pilco.equations import PilcoConfig
 
 
@@ -118,7 +119,9 @@ class Episode:
 
 
 def _cast(tree, dtype):
-    return jax.tree.map(lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, tree)
+    return jax.tree.map(
+        lambda a: jnp.asarray(a, dtype) if jnp.issubdtype(jnp.asarray(a).dtype, jnp.floating) else a, tree
+    )
 
 
 class PilcoLearner:
@@ -132,8 +135,10 @@ class PilcoLearner:
         self.target = np.asarray(target, np.float64)
         self.weights = np.asarray(weights, np.float64)
         if self.target.shape != (state_dim,) or self.weights.shape != (state_dim,):
-            raise ValueError(f"the cost needs {state_dim} target and weight entries (one per state dim), got "
-                             f"{self.target.shape[0]} and {self.weights.shape[0]}")
+            raise ValueError(
+                f"the cost needs {state_dim} target and weight entries (one per state dim), got "
+                f"{self.target.shape[0]} and {self.weights.shape[0]}"
+            )
         self._fit: dict[str, Callable] = {}
         self._optimise_fn = None
         self.act = jax.jit(pilco_lib.policy_action)
@@ -226,7 +231,8 @@ class PilcoLearner:
             dt = cfg.dtype
             x = jnp.concatenate([state.x[:rows], state.u[:rows]], 1).astype(dt)
             gp_params, model, metrics = self._fit_fn(method)(
-                _cast(state.gp, dt), x, state.dx[:rows].astype(dt), jnp.asarray(mask, dt), key)
+                _cast(state.gp, dt), x, state.dx[:rows].astype(dt), jnp.asarray(mask, dt), key
+            )
             jax.block_until_ready(model)
             t1 = time.perf_counter()
             starts_m, starts_s = pilco_lib.start_distribution(cfg, jnp.asarray(start_samples, dt))

@@ -36,6 +36,7 @@ run state stays float32). float64 is needed: the GP variance term ``sf2 - tr(iK 
 leaves ~1e-9 of rounding noise in float64 and swamps float32 -- on the tests' toy GP the first
 predicted variance is 0.28 in float64 and -0.87 in float32, and the float32 rollout turns NaN.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -46,7 +47,6 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from ipk_jax.agents.pilco import gp as gp_lib
 from ipk_jax.agents.pilco.gp import GPConfig, GPModel
 
 POLICIES = ("rbf", "linear")
@@ -269,8 +269,9 @@ def gp_moments(model: GPModel, m, S):
     norm = model.norm
     mn = (m - norm.x_mean) / norm.x_std
     sn = S / (norm.x_std[:, None] * norm.x_std[None, :])
-    mean, cov, cross = se_moments(model.inputs, model.beta, model.log_ell, model.log_sf2, mn, sn,
-                                  iK=model.iK, sn2=jnp.exp(model.log_sn2))
+    mean, cov, cross = se_moments(
+        model.inputs, model.beta, model.log_ell, model.log_sf2, mn, sn, iK=model.iK, sn2=jnp.exp(model.log_sn2)
+    )
     s = norm.y_scale
     return mean * s, cov * s[:, None] * s[None, :], cross * norm.x_std[:, None] * s[None, :]
 
@@ -288,8 +289,10 @@ def sin_moments(mu, su):
     v = jnp.diag(su)
     mean = jnp.exp(-0.5 * v) * jnp.sin(mu)
     vsum = 0.5 * (v[:, None] + v[None, :])
-    cov = 0.5 * (jnp.exp(su - vsum) * jnp.cos(mu[:, None] - mu[None, :])
-                 - jnp.exp(-su - vsum) * jnp.cos(mu[:, None] + mu[None, :])) - jnp.outer(mean, mean)
+    cov = 0.5 * (
+        jnp.exp(su - vsum) * jnp.cos(mu[:, None] - mu[None, :])
+        - jnp.exp(-su - vsum) * jnp.cos(mu[:, None] + mu[None, :])
+    ) - jnp.outer(mean, mean)
     g = jnp.exp(-0.5 * v) * jnp.cos(mu)
     return mean, 0.5 * (cov + cov.T), g
 
@@ -349,8 +352,11 @@ def expected_cost(model: GPModel, params, starts_m, starts_s, horizon: int, targ
     # intermediates stay in cache: all at once for small models, one at a time for big ones.
     e, n = model.beta.shape
     batch = max(1, min(starts_m.shape[0], _CHUNK_ELEMENTS // (e * (e + 1) // 2 * n * n)))
-    costs = jax.lax.map(lambda ms: rollout(model, params, ms[0], ms[1], horizon, target, weights)[0],
-                        (starts_m, starts_s), batch_size=batch)
+    costs = jax.lax.map(
+        lambda ms: rollout(model, params, ms[0], ms[1], horizon, target, weights)[0],
+        (starts_m, starts_s),
+        batch_size=batch,
+    )
     return jnp.mean(costs)
 
 

@@ -45,6 +45,7 @@ not ``vmap``), because jaxlib 0.10.2 splits batched CPU LAPACK calls over XLA's 
 pool and blocks on them, which deadlocks when two run at once on a small pool (seen on 2 cores);
 and :func:`limit_blas_threads` stops OpenBLAS's own threads from fighting XLA's.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -294,7 +295,9 @@ def fit(params: GPParams, x, y, mask, key: jax.Array, method: str, cfg: GPConfig
     xn, yn = normalise(norm, x, y, mask)
     if method == "fitc":  # pseudo-inputs start at a random subset of the data (no k-means)
         rows = select_rows(induce_key, mask, params.inducing.shape[0])
-        params = params.replace(inducing=xn[rows] + 1e-3 * jax.random.normal(induce_key, params.inducing.shape, xn.dtype))
+        params = params.replace(
+            inducing=xn[rows] + 1e-3 * jax.random.normal(induce_key, params.inducing.shape, xn.dtype)
+        )
     opt = optax.adam(cfg.learning_rate)
     loss = lambda p: objective(p, xn, yn, mask, method, cfg)  # noqa: E731
 
@@ -340,8 +343,15 @@ def posterior(params: GPParams, norm: Normaliser, xn, yn, mask, method: str, cfg
 
         beta, ik = _per_output(one, params.log_ell, params.log_sf2, noise, yn.T)
         inputs = params.inducing
-    return GPModel(inputs=inputs, beta=beta, iK=ik, log_ell=params.log_ell, log_sf2=params.log_sf2,
-                   log_sn2=jnp.log(noise), norm=norm)
+    return GPModel(
+        inputs=inputs,
+        beta=beta,
+        iK=ik,
+        log_ell=params.log_ell,
+        log_sf2=params.log_sf2,
+        log_sn2=jnp.log(noise),
+        norm=norm,
+    )
 
 
 def predict(model: GPModel, x: jax.Array, noise: bool = True):

@@ -1,4 +1,5 @@
 """SAC as an algorithm of the trainer: a replay buffer plus G gradient updates per env step."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -39,11 +40,17 @@ class SACAlgoConfig:
 def require_resolved(**configs) -> None:
     """ValueError naming every setting of `configs` (section name -> config) still None: the
     algorithms take concrete configs, made by `ipk_jax.agents.registry.resolve`."""
-    unset = [f"{section}.{name}" for section, config in configs.items() for name in RESOLVED_FIELDS.get(section, ())
-             if getattr(config, name) is None]
+    unset = [
+        f"{section}.{name}"
+        for section, config in configs.items()
+        for name in RESOLVED_FIELDS.get(section, ())
+        if getattr(config, name) is None
+    ]
     if unset:
-        raise ValueError(f"{', '.join(unset)} unset: build the algorithm from a command resolved by "
-                         f"ipk_jax.agents.registry.resolve (or make_algo), which fills the algorithm's defaults")
+        raise ValueError(
+            f"{', '.join(unset)} unset: build the algorithm from a command resolved by "
+            f"ipk_jax.agents.registry.resolve (or make_algo), which fills the algorithm's defaults"
+        )
 
 
 # The settings whose None means "the algorithm's default" (`ipk_jax.agents.registry.algo_defaults`).
@@ -118,8 +125,9 @@ class SACAlgo:
         """G updates when `ready`, else nothing; returns the state and the mean metrics."""
 
         def run(s):
-            s, metrics = sac_lib.update_many(self.sac, s, sample_fn, key, self.config.updates_per_step, penalty,
-                                             self.masked_updates)
+            s, metrics = sac_lib.update_many(
+                self.sac, s, sample_fn, key, self.config.updates_per_step, penalty, self.masked_updates
+            )
             return s, mean_metrics(metrics, self.masked_updates)
 
         def skip(s):

@@ -46,12 +46,7 @@ Metrics = dict[str, jax.Array]
 
 
 def _positive_finite(name: str, value: float) -> None:
-    if (
-        not isinstance(value, numbers.Real)
-        or isinstance(value, bool)
-        or not math.isfinite(value)
-        or value <= 0
-    ):
+    if not isinstance(value, numbers.Real) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
         raise ValueError(f"SACConfig.{name} must be a finite number > 0, got {value!r}")
 
 
@@ -114,15 +109,11 @@ class SACConfig:
             or len(self.hidden) == 0
             or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in self.hidden)
         ):
-            raise ValueError(
-                f"SACConfig.hidden must be a non-empty tuple of positive ints, got {self.hidden!r}"
-            )
+            raise ValueError(f"SACConfig.hidden must be a non-empty tuple of positive ints, got {self.hidden!r}")
         if self.weight_init not in INITS:
             raise ValueError(f"SACConfig.weight_init must be one of {list(INITS)}, got {self.weight_init!r}")
         if self.activation not in ACTIVATIONS:
-            raise ValueError(
-                f"SACConfig.activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}"
-            )
+            raise ValueError(f"SACConfig.activation must be one of {sorted(ACTIVATIONS)}, got {self.activation!r}")
         if not isinstance(self.gamma, (int, float)) or not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"SACConfig.gamma must be in (0, 1], got {self.gamma!r}")
         if not isinstance(self.tau, (int, float)) or not 0.0 < self.tau <= 1.0:
@@ -130,19 +121,12 @@ class SACConfig:
         if self.target_entropy is not None and (
             not isinstance(self.target_entropy, (int, float)) or not math.isfinite(self.target_entropy)
         ):
-            raise ValueError(
-                f"SACConfig.target_entropy must be a finite number, got {self.target_entropy!r}"
-            )
-        if (
-            not isinstance(self.batch_size, int)
-            or isinstance(self.batch_size, bool)
-            or self.batch_size <= 0
-        ):
+            raise ValueError(f"SACConfig.target_entropy must be a finite number, got {self.target_entropy!r}")
+        if not isinstance(self.batch_size, int) or isinstance(self.batch_size, bool) or self.batch_size <= 0:
             raise ValueError(f"SACConfig.batch_size must be an int > 0, got {self.batch_size!r}")
         if not self.log_std_min < self.log_std_max:
             raise ValueError(
-                "SACConfig.log_std_min must be < log_std_max, "
-                f"got {self.log_std_min!r} >= {self.log_std_max!r}"
+                f"SACConfig.log_std_min must be < log_std_max, got {self.log_std_min!r} >= {self.log_std_max!r}"
             )
 
 
@@ -179,8 +163,9 @@ class SACKnobs:
 
     @classmethod
     def of(cls, sac: "SAC", updates_per_step: int = 1) -> "SACKnobs":
-        return cls(jnp.float32(sac.target_entropy), jnp.bool_(bool(sac.config.critic_layer_norm)),
-                   jnp.int32(updates_per_step))
+        return cls(
+            jnp.float32(sac.target_entropy), jnp.bool_(bool(sac.config.critic_layer_norm)), jnp.int32(updates_per_step)
+        )
 
 
 @struct.dataclass
@@ -229,8 +214,12 @@ class SAC:
 
     @property
     def critic(self) -> TwinQ:
-        return TwinQ(self.config.hidden, self.config.activation, layer_norm=bool(self.config.critic_layer_norm),
-                     weight_init=self.config.weight_init)
+        return TwinQ(
+            self.config.hidden,
+            self.config.activation,
+            layer_norm=bool(self.config.critic_layer_norm),
+            weight_init=self.config.weight_init,
+        )
 
     # Adam on the parameters raveled into one vector (optax.flatten): the same arithmetic, one fused
     # step instead of one a parameter array (fewer kernels per update on a GPU).
@@ -287,9 +276,7 @@ def squashed_gaussian(mean: jax.Array, std: jax.Array) -> distrax.Distribution:
 
     Shared with the fusion controller, which squashes a fused Gaussian the same way.
     """
-    return distrax.Transformed(
-        distrax.MultivariateNormalDiag(mean, std), distrax.Block(distrax.Tanh(), 1)
-    )
+    return distrax.Transformed(distrax.MultivariateNormalDiag(mean, std), distrax.Block(distrax.Tanh(), 1))
 
 
 def sample_action(
@@ -360,9 +347,7 @@ def critic_loss(
     knobs = SACKnobs.of(sac) if knobs is None else knobs
     next_q = q_values(sac, target_critic_params, knobs, batch.next_obs, next_action)
     alpha = jnp.exp(log_alpha)
-    target = jax.lax.stop_gradient(
-        soft_td_target(reward, done, next_q, next_log_prob, alpha, sac.config.gamma)
-    )
+    target = jax.lax.stop_gradient(soft_td_target(reward, done, next_q, next_log_prob, alpha, sac.config.gamma))
     q = q_values(sac, critic_params, knobs, batch.obs, batch.action)
     loss = 0.5 * jnp.sum(jnp.mean((q - target[None]) ** 2, axis=-1))
     return loss, {"q_mean": jnp.mean(q), "target_mean": jnp.mean(target)}
@@ -412,8 +397,9 @@ def polyak_update(target: PyTree, online: PyTree, tau: float) -> PyTree:
 # --------------------------------------------------------------------------- update
 
 
-def optimiser_step(optimizer: optax.GradientTransformation, loss_fn, params: PyTree, opt_state: optax.OptState,
-                   has_aux: bool = True):
+def optimiser_step(
+    optimizer: optax.GradientTransformation, loss_fn, params: PyTree, opt_state: optax.OptState, has_aux: bool = True
+):
     """One gradient step on `loss_fn(params)` (-> (loss, aux), or the loss alone without `has_aux`):
     returns (what `loss_fn` returned, the new params, the new optimiser state)."""
     out, grads = jax.value_and_grad(loss_fn, has_aux=has_aux)(params)
@@ -433,26 +419,38 @@ def update(
 
     (c_loss, c_aux), critic_params, critic_opt_state = optimiser_step(
         sac.critic_optimizer,
-        lambda p: critic_loss(sac, p, state.target_critic_params, state.actor_params, state.log_alpha, batch,
-                              critic_key, penalty, state.knobs),
-        state.critic_params, state.critic_opt_state,
+        lambda p: critic_loss(
+            sac,
+            p,
+            state.target_critic_params,
+            state.actor_params,
+            state.log_alpha,
+            batch,
+            critic_key,
+            penalty,
+            state.knobs,
+        ),
+        state.critic_params,
+        state.critic_opt_state,
     )
     (a_loss, a_aux), actor_params, actor_opt_state = optimiser_step(
         sac.actor_optimizer,
         lambda p: actor_loss(sac, p, critic_params, state.log_alpha, batch.obs, actor_key, penalty, state.knobs),
-        state.actor_params, state.actor_opt_state,
+        state.actor_params,
+        state.actor_opt_state,
     )
     al_loss, log_alpha, alpha_opt_state = optimiser_step(
-        sac.alpha_optimizer, lambda p: alpha_loss(p, a_aux["log_prob"], state.knobs.target_entropy),
-        state.log_alpha, state.alpha_opt_state, has_aux=False,
+        sac.alpha_optimizer,
+        lambda p: alpha_loss(p, a_aux["log_prob"], state.knobs.target_entropy),
+        state.log_alpha,
+        state.alpha_opt_state,
+        has_aux=False,
     )
 
     new_state = SACState(
         actor_params=actor_params,
         critic_params=critic_params,
-        target_critic_params=polyak_update(
-            state.target_critic_params, critic_params, sac.config.tau
-        ),
+        target_critic_params=polyak_update(state.target_critic_params, critic_params, sac.config.tau),
         log_alpha=log_alpha,
         actor_opt_state=actor_opt_state,
         critic_opt_state=critic_opt_state,
