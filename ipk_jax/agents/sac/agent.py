@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -91,7 +92,7 @@ class SACAlgo:
         """Env steps of uniform actions first (left out of the comparison's returns)."""
         return self.config.initial_exploration
 
-    @property
+    @functools.cached_property  # built once: a frozen dataclass keeps it in its __dict__
     def sac(self) -> sac_lib.SAC:
         return sac_lib.SAC(self.sac_config, self.obs_size, self.action_size)
 
