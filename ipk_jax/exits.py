@@ -12,6 +12,12 @@ ROBOT_FAULT = 4  # the robot's safety rules stopped a real run
 INTERRUPTED = 130  # Ctrl-C; SIGTERM and SIGHUP end with 128 + the signal's number (143, 129)
 
 
+class UserError(ValueError):
+    """What was asked cannot be done, found once the command was checked (a gymnasium env that
+    cannot be made, a run directory that is busy or not empty, a full disk): on the command line
+    one line and status 2, from the Python API this ValueError."""
+
+
 def fail(err, code: int = USER_ERROR) -> NoReturn:
     """Stop with `error: <err>` on stderr and exit status `code`."""
     print(f"error: {err}", file=sys.stderr, flush=True)

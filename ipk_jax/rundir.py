@@ -297,11 +297,11 @@ def command_run_dir(cmd, name: str) -> RunDir:
 
 
 def opened_run_dir(cmd, name: str) -> RunDir:
-    """`command_run_dir` for a command line: a directory that is busy or (for a fresh run) not
-    empty stops the program with exit code 2 and the reason."""
-    from ipk_jax.exits import fail
+    """`command_run_dir`, a directory that is busy, (for a fresh run) not empty, or on a full disk
+    raising `ipk_jax.exits.UserError` with the reason."""
+    from ipk_jax.exits import UserError
 
     try:
         return command_run_dir(cmd, name)
     except (ValueError, DiskFull) as err:
-        fail(err)
+        raise UserError(str(err)) from None

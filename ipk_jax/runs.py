@@ -14,7 +14,7 @@ from typing import NoReturn
 from ipk_jax import resume
 from ipk_jax.checkpoint import CheckpointCorruptError
 from ipk_jax.commands import GymCommand, SimCommand
-from ipk_jax.exits import INTERRUPTED, fail
+from ipk_jax.exits import INTERRUPTED, UserError
 from ipk_jax.records import DamagedRecord, DiskFull, disk_full, no_space
 from ipk_jax.robot.command import RealCommand
 from ipk_jax.rundir import CHECKPOINTS, opened_run_dir
@@ -102,7 +102,7 @@ RECORD_ERRORS = (DamagedRecord, CheckpointCorruptError)
 
 def checked_gym_env(cmd: GymCommand):
     """The gymnasium env of `cmd`, made (and its spaces checked) before the run directory exists;
-    an id that cannot be made, or whose sizes make the replay buffer too large, stops with exit 2."""
+    an id that cannot be made, or whose sizes make the replay buffer too large, raises UserError."""
     from ipk_jax import validate
     from ipk_jax.loops.host import make_gym_env
 
@@ -111,7 +111,7 @@ def checked_gym_env(cmd: GymCommand):
         validate.check_replay_memory(cmd, env.observation_space.shape[0], env.action_space.shape[0])
         return env
     except ValueError as err:
-        fail(err)
+        raise UserError(str(err)) from None
 
 
 def recorded_prior(cmd: SimCommand, env, run):
@@ -215,7 +215,7 @@ def run_training(cmd) -> pathlib.Path:
     finally:
         run.unlock()  # the run is over, whichever way: `--resume` may take it at once
     if full is not None:  # the temporaries are gone, the last finished epoch's checkpoint is intact
-        fail(f"{full}, then {how_to_go_on(cmd, run.path)}")
+        raise UserError(f"{full}, then {how_to_go_on(cmd, run.path)}")
     if state is None or runner.epoch_of(state) < cmd.train.epochs:  # run_epochs returns early only after Ctrl-C
         stop_interrupted(cmd, run.path, interrupt)
     print(f"wrote {run.path / 'metrics.csv'} and {run.path / 'returns.png'}")

@@ -354,7 +354,7 @@ def write_summary(run, points: list[dict]) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     from ipk_jax import compile_cache
-    from ipk_jax.exits import fail
+    from ipk_jax.exits import UserError, fail
 
     try:
         cmd = tyro.cli(SweepCommand, args=argv)
@@ -367,7 +367,7 @@ def main(argv: list[str] | None = None) -> None:
         jax.distributed.initialize(cmd.coordinator, cmd.num_processes, cmd.process_id)
     try:
         run_sweep(cmd)
-    except SweepSettingsError as err:
+    except (SweepSettingsError, UserError) as err:
         fail(err)
 
 

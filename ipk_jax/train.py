@@ -22,13 +22,12 @@ import sys
 import tyro
 
 from ipk_jax import compile_cache
-from ipk_jax.exits import DIVERGED
+from ipk_jax.exits import DIVERGED, UserError, fail
 from ipk_jax.runs import (
     COMMANDS,
     RECORD_ERRORS,
     RealCommand,
     SimCommand,
-    fail,
     interrupted_status,
     resumed_command,
     run_basic,
@@ -98,7 +97,7 @@ def main(argv: list[str] | None = None) -> None:
             run_training(cmd)
     except TrainingDiverged as err:
         fail(err, DIVERGED)
-    except RECORD_ERRORS as err:  # a damaged prior.json or every checkpoint, met once the run reads them
+    except (UserError, *RECORD_ERRORS) as err:  # a damaged prior.json or every checkpoint, met once the run reads them
         fail(err)
     except KeyboardInterrupt as err:  # before a run directory was made, or in a basic run (no checkpoints)
         print("interrupted", file=sys.stderr, flush=True)

@@ -81,7 +81,11 @@ def test_load_and_train_refuse_bad_input_naming_it(tmp_path):
         ipk_jax.train("gym", {"train.epochs": 0, "run.root": str(tmp_path)})
     with pytest.raises(ValueError, match="command must be one of"):
         ipk_jax.train("simulator")
+    with pytest.raises(ValueError, match="not a registered gymnasium id"):  # a ValueError, not an exit
+        ipk_jax.train("gym", {"env": "NoSuchEnv-v9", "run.root": str(tmp_path)})
     assert sorted(tmp_path.rglob("*")) == before  # nothing written
+    with pytest.raises(ValueError, match=r"is not empty \(checkpoints"):  # found once the command is checked
+        ipk_jax.train("gym", {**TINY_GYM, "run.dir": str(path)})
 
 
 def readme_snippet() -> str:
