@@ -3,6 +3,7 @@ period with learning inline or in a learner thread, and learning with the split 
 lock-step loop.
 
     python benchmarks/realtime.py render
+    python benchmarks/realtime.py gil
     python benchmarks/realtime.py timing --name after -- --algo ipk --realtime --max-env-steps 2000
     python benchmarks/realtime.py timing --name before -- --algo ipk --realtime --learner inline --max-env-steps 2000
     python benchmarks/realtime.py compare --arms split --seeds 0 1 2 --steps 4000 &
@@ -82,6 +83,52 @@ def render(args) -> dict:
                                                               "h": float(d[:, 2].max())}}
 
 
+# -------------------------------------------------------------------------------------- gil
+def gil(args) -> dict:
+    """Whether a thread running compiled JAX code holds the GIL: the step time of a pure-Python
+    loop alone and beside a thread of back-to-back jitted matrix products."""
+    import threading
+
+    import jax
+    import jax.numpy as jnp
+
+    @jax.jit
+    def heavy(x):
+        for _ in range(20):
+            x = jnp.tanh(x @ x.T @ x)
+        return x
+
+    x = jnp.ones((600, 600)) / 600
+    heavy(x).block_until_ready()
+
+    def python_steps():
+        out, end = [], time.perf_counter() + args.seconds
+        while time.perf_counter() < end:
+            t0 = time.perf_counter()
+            sum(range(2000))
+            out.append(time.perf_counter() - t0)
+        return out
+
+    alone = python_steps()
+    stop = threading.Event()
+    calls = [0]
+
+    def work():
+        while not stop.is_set():
+            heavy(x).block_until_ready()
+            calls[0] += 1
+
+    thread = threading.Thread(target=work)
+    thread.start()
+    beside = python_steps()
+    stop.set()
+    thread.join()
+    t0 = time.perf_counter()
+    heavy(x).block_until_ready()
+    return {"python_step_s": {"alone": quantiles(alone), "beside_jitted_thread": quantiles(beside)},
+            "jitted_calls_meanwhile": calls[0], "jitted_call_s": time.perf_counter() - t0, "load": load()}
+
+
 # ------------------------------------------------------------------------------------- runs
 def session(flags: list[str], run_dir: pathlib.Path) -> dict:
     """One `train real` session on the simulated robot; its rows, periods and learning figures."""
@@ -136,15 +183,18 @@ def compare(args) -> dict:
     """IPK-MBPO for `steps` env steps per seed, in each arm; one file per arm, so that the arms can
     run as separate processes (the lock-step one under `nice`, beside the real-time one)."""
     for arm in args.arms:
-        out = RESULTS / f"realtime_compare_{arm}.json"
+        out = RESULTS / f"realtime_compare_{arm}{args.tag}.json"
         done = json.loads(out.read_text()) if out.exists() else {}
         for seed in args.seeds:
             if str(seed) in done:
                 continue
             flags = ["--algo", "ipk", "--max-env-steps", str(args.steps), "--run.seed", str(seed), *ARMS[arm]]
-            done[str(seed)] = session(flags, pathlib.Path(args.runs) / f"compare-{arm}-{seed}")
-            out.write_text(json.dumps(done, indent=1))  # after each run: a stopped comparison goes on from there
-            print(arm, seed, summary_line(done[str(seed)], args.steps), flush=True)
+            result = session(flags, pathlib.Path(args.runs) / f"compare-{arm}-{seed}")
+            # after each run (a stopped comparison goes on from there), merged with what other
+            # processes running other seeds of the arm wrote meanwhile
+            done = dict(json.loads(out.read_text()) if out.exists() else {}, **{str(seed): result})
+            out.write_text(json.dumps(done, indent=1))
+            print(arm, seed, summary_line(result, args.steps), flush=True)
     return {}
 
 
@@ -158,6 +208,8 @@ def main() -> None:
     sub = parser.add_subparsers(dest="what", required=True)
     p = sub.add_parser("render")
     p.add_argument("--poses", type=int, default=40)
+    p = sub.add_parser("gil")
+    p.add_argument("--seconds", type=float, default=3.0)
     p = sub.add_parser("timing")
     p.add_argument("--name", required=True)
     p.add_argument("flags", nargs="*")
@@ -165,6 +217,7 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--steps", type=int, default=4000)
     p.add_argument("--arms", nargs="+", choices=list(ARMS), default=list(ARMS))
+    p.add_argument("--tag", default="", help="added to the result file's name (processes that run seeds side by side)")
     for p in sub.choices.values():
         p.add_argument("--runs", default="/tmp/ipk_realtime_runs", help="where the run directories go")
     args = parser.parse_args()
@@ -173,8 +226,8 @@ def main() -> None:
     if args.what == "compare":
         compare(args)
         return
-    result = dict(header, **(render(args) if args.what == "render" else timing(args)))
-    name = "render" if args.what == "render" else f"timing_{args.name}"
+    result = dict(header, **{"render": render, "gil": gil, "timing": timing}[args.what](args))
+    name = f"timing_{args.name}" if args.what == "timing" else args.what
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"realtime_{name}.json").write_text(json.dumps(result, indent=1))
     print(json.dumps({k: v for k, v in result.items() if k not in ("returns", "lengths", "row_env_steps")}, indent=1))

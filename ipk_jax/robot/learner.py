@@ -5,9 +5,9 @@ order they were taken (store, G SAC updates, model training and rollouts when du
 the state it reaches.
 
 A thread, not a process. XLA runs a compiled program without holding the GIL, so the actor's
-Python (serial I/O, detection, the small jitted `act`) goes on while an update or a 4 s ensemble
-training runs: measured on this 2-core CPU, a pure-Python loop beside a thread of back-to-back
-jitted matrix products kept its p99 at 0.1 ms (max 11 ms). A thread shares the state without
+Python (serial I/O, detection, the small jitted `act`) goes on while an update or an ensemble
+training runs: on this 2-core CPU a pure-Python loop beside a thread running ten 0.17 s jitted
+calls kept its steps at p99 0.09 ms, max 12 ms (`benchmarks/realtime.py gil`). A thread shares the state without
 copies: publishing is one reference assignment to an immutable pytree (the swap is atomic), and
 what a checkpoint saves is the learner's state itself. A process would copy the networks (and,
 for checkpoints, the replay buffers) across at every publication, compile every program twice and
