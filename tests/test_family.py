@@ -69,6 +69,7 @@ def test_sac_family_runs_g_layernorm_entropy_and_mode_as_data():
     assert int(batched["update_steps"][0]) == 60  # both learned in epoch 2, each at its own G
 
 
+@pytest.mark.slow  # the whole IPK epoch, vmapped (about 30 s on 2 cores); the SAC family test covers the mechanism
 def test_ipk_family_runs_kl_mode_and_the_fixed_rule_as_data():
     """The paper's IPK-MBPO beside one member that differs in every IPK switch at once (the KL
     stored at acting time, ζ_bas fixed, H̄ = −4, Mode II): each equals its own run, model

@@ -294,7 +294,7 @@ def test_expected_saturating_cost_agrees_with_monte_carlo():
 
 
 # ------------------------------------------------------------------------------ policy gradient
-@pytest.mark.parametrize("policy", ["rbf", "linear"])
+@pytest.mark.parametrize("policy", [pytest.param("rbf", marks=pytest.mark.slow), "linear"])  # rbf: 16 s of compile
 def test_policy_gradient_matches_finite_differences(models, policy):
     """jax.grad of the expected cost through a 6-step analytic rollout (a 1-D state with a 1-D
     action: the toy GP's inputs are [x, u], its first output is Δx) vs central differences."""
