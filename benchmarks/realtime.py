@@ -15,6 +15,7 @@ the SET-to-SET periods of every step are at hand, not only each episode's percen
 (with the machine's load average before and after) go to benchmarks/results/realtime_*.json; a
 `compare` run already there is not run again.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -78,9 +79,11 @@ def render(args) -> dict:
         if found[0] is not None and found[1] is not None:
             diffs.append([abs(found[0].w - found[1].w), abs(found[0].l - found[1].l), abs(found[0].h - found[1].h)])
     d = np.asarray(diffs)
-    return {"frame_s": {k: quantiles(v[2:]) for k, v in times.items()},  # the first reads set up the renderers
-            "detected_in_both": len(diffs), "max_abs_diff": {"w": float(d[:, 0].max()), "l": float(d[:, 1].max()),
-                                                              "h": float(d[:, 2].max())}}
+    return {
+        "frame_s": {k: quantiles(v[2:]) for k, v in times.items()},  # the first reads set up the renderers
+        "detected_in_both": len(diffs),
+        "max_abs_diff": {"w": float(d[:, 0].max()), "l": float(d[:, 1].max()), "h": float(d[:, 2].max())},
+    }
 
 
 # -------------------------------------------------------------------------------------- gil
@@ -125,8 +128,12 @@ def gil(args) -> dict:
     thread.join()
     t0 = time.perf_counter()
     heavy(x).block_until_ready()
-    return {"python_step_s": {"alone": quantiles(alone), "beside_jitted_thread": quantiles(beside)},
-            "jitted_calls_meanwhile": calls[0], "jitted_call_s": time.perf_counter() - t0, "load": load()}
+    return {
+        "python_step_s": {"alone": quantiles(alone), "beside_jitted_thread": quantiles(beside)},
+        "jitted_calls_meanwhile": calls[0],
+        "jitted_call_s": time.perf_counter() - t0,
+        "load": load(),
+    }
 
 
 # ------------------------------------------------------------------------------------- runs
@@ -140,9 +147,23 @@ def session(flags: list[str], run_dir: pathlib.Path) -> dict:
 
     if run_dir.exists():
         shutil.rmtree(run_dir)
-    cmd = tyro.cli(RealCommand, args=["--camera", "sim", "--port", "sim", "--episodes", "100000",
-                                      "--prior.table", str(PRIOR), "--run.dir", str(run_dir), "--run.no-progress",
-                                      *flags])
+    cmd = tyro.cli(
+        RealCommand,
+        args=[
+            "--camera",
+            "sim",
+            "--port",
+            "sim",
+            "--episodes",
+            "100000",
+            "--prior.table",
+            str(PRIOR),
+            "--run.dir",
+            str(run_dir),
+            "--run.no-progress",
+            *flags,
+        ],
+    )
     before = load()
     t0 = time.perf_counter()
     with open_backends(cmd) as backends:
@@ -153,18 +174,28 @@ def session(flags: list[str], run_dir: pathlib.Path) -> dict:
     learned = sum(r.get("update_steps", 0) or 0 for r in rows)
     updates = sum(r.get("learner_updates", 0) for r in rows)
     return {
-        "flags": flags, "load_before": before, "load_after": load(), "wall_s": time.perf_counter() - t0,
-        "env_steps": int(result.state.env_steps), "episodes": len(rows),
+        "flags": flags,
+        "load_before": before,
+        "load_after": load(),
+        "wall_s": time.perf_counter() - t0,
+        "env_steps": int(result.state.env_steps),
+        "episodes": len(rows),
         "period_s": quantiles(result.periods) if result.periods else None,
-        "episode_p99_max_s": max(r["period_p99_s"] for r in rows), "episode_max_s": max(r["period_max_s"] for r in rows),
+        "episode_p99_max_s": max(r["period_p99_s"] for r in rows),
+        "episode_max_s": max(r["period_max_s"] for r in rows),
         # G achieved while the episodes ran: updates done during them per env step that learns
         "achieved_updates_per_step": updates / learned if learned else None,
-        "learning_env_steps": learned, "updates_during_episodes": updates,
-        "learner_wait_s": {"total": sum(r.get("learner_wait_s", 0.0) for r in rows),
-                           "max": max((r.get("learner_wait_s", 0.0) for r in rows), default=0.0)},
+        "learning_env_steps": learned,
+        "updates_during_episodes": updates,
+        "learner_wait_s": {
+            "total": sum(r.get("learner_wait_s", 0.0) for r in rows),
+            "max": max((r.get("learner_wait_s", 0.0) for r in rows), default=0.0),
+        },
         "backlog_max": max((r.get("learner_backlog_max", 0) for r in rows), default=0),
-        "physics_steps": physics, "held_steps": held,
-        "returns": [r["episode_return"] for r in rows], "lengths": [r["task_length"] for r in rows],
+        "physics_steps": physics,
+        "held_steps": held,
+        "returns": [r["episode_return"] for r in rows],
+        "lengths": [r["task_length"] for r in rows],
         "row_env_steps": [r["env_steps"] for r in rows],
     }
 
@@ -199,8 +230,10 @@ def compare(args) -> dict:
 
 
 def summary_line(r: dict, steps: int) -> str:
-    return (f"{r['env_steps']} steps, {r['episodes']} episodes, mean return {np.mean(r['returns']):.1f}, "
-            f"last quarter {window_mean(r, 3 * steps // 4, 10**9):.1f}; load {r['load_before']} -> {r['load_after']}")
+    return (
+        f"{r['env_steps']} steps, {r['episodes']} episodes, mean return {np.mean(r['returns']):.1f}, "
+        f"last quarter {window_mean(r, 3 * steps // 4, 10**9):.1f}; load {r['load_before']} -> {r['load_after']}"
+    )
 
 
 def main() -> None:
@@ -221,8 +254,11 @@ def main() -> None:
     for p in sub.choices.values():
         p.add_argument("--runs", default="/tmp/ipk_realtime_runs", help="where the run directories go")
     args = parser.parse_args()
-    header = {"machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-              "date": time.strftime("%Y-%m-%d %H:%M")}
+    header = {
+        "machine": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+    }
     if args.what == "compare":
         compare(args)
         return
