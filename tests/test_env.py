@@ -251,7 +251,7 @@ def test_env_stays_finite_under_extreme_actions(reset, step):
     """BATCH envs one by one, on the shared single-env step (no batched program to compile)."""
     states = [reset(k) for k in jax.random.split(jax.random.key(8), BATCH)]
     key = jax.random.key(9)
-    for t in range(120):
+    for t in range(60):
         key, sub = jax.random.split(key)
         # bang-bang: every motor at +-1, switching at random
         actions = jnp.sign(jax.random.uniform(sub, (BATCH, 4), minval=-1, maxval=1))

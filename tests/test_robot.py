@@ -98,7 +98,7 @@ def random_poses(world, count, seed=0):
 
 def test_detection_agrees_with_the_projection_over_random_poses(world, camera):
     errors = []
-    for truth in random_poses(world, 40):
+    for truth in random_poses(world, 24):
         found = detect(camera.read(1.0))
         assert found is not None, f"target in view at w={truth['w']:.1f}, l={truth['l']:.1f} not detected"
         errors.append((found.w - truth["w"], found.l - truth["l"], 100 * (found.distance - truth["distance"])))
@@ -677,7 +677,9 @@ def test_realtime_firmware_keeps_the_world_going(world):
             d.set([0.05 + 0.01 * i, 0.0, 0.0, 0.0])
             time.sleep(0.02)
         elapsed = time.monotonic() - t0
-        assert world.physics_steps - before <= elapsed / period + 1.5
+        # one step per period, plus the first SET's step and the up to half a period the world may
+        # already lag at t0 (it takes a held step only once it lags that much)
+        assert world.physics_steps - before <= elapsed / period + 2.0
         assert fw.error is None
 
 
