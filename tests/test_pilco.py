@@ -236,6 +236,7 @@ def test_gp_moment_matching_agrees_with_monte_carlo(models, method):
     assert np.all(np.linalg.eigvalsh(np.asarray(cov)) > 0)
 
 
+@pytest.mark.slow  # the RBF policy's programs (about 9 s of compile), as its gradient test
 def test_rbf_policy_and_sin_squash_moments_agree_with_monte_carlo():
     """The RBF network's output moments are exact (SE-kernel integrals); sin-squash moments are
     exact for a Gaussian argument; the linear controller through sin is exact end to end."""
