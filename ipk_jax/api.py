@@ -197,7 +197,6 @@ def load(run_dir, policy: str = "fused") -> Policy:
     compile_cache.configure_xla_flags()  # before JAX starts its backend
     path = pathlib.Path(run_dir)
     name, cmd = saved(path)
-    cmd = resolve(cmd)
     if name == "real":
         raise ValueError(f"{path}: a `real` run; load() reads `sim` and `gym` runs")
     if cmd.algo == "pilco":
@@ -222,6 +221,7 @@ def load(run_dir, policy: str = "fused") -> Policy:
         obs_size, action_size = env.observation_space.shape[0], env.action_space.shape[0]
         low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
         env.close()
+    cmd = resolve(cmd, action_size)  # with the env's action size: no second env made to read it
     table = _prior_table(path) if cmd.algo in ("ipk", "basic") else None
     algo = make_algo(cmd, obs_size, action_size, table)
     if cmd.algo == "basic":  # no learned state: the calibrated prior is the policy
