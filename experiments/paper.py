@@ -41,6 +41,8 @@ import subprocess
 import sys
 import time
 
+import numpy as np
+
 from ipk_jax import compile_cache
 
 EXPERIMENTS = pathlib.Path(__file__).resolve().parent
@@ -267,15 +269,14 @@ def main(argv=None):
 
 
 def run(args, members, env, table, t_start: float) -> bool:
-    """Train and evaluate every member (grouped into family programs) on `env`, writing the CSVs,
-    setups and timing.json into args.out; True when every epoch is done."""
+    """Train and evaluate every member (grouped into family programs) on `env` through
+    `ipk_jax.experiment.run`, writing the CSVs, setups and timing.json into args.out
+    (`ComparisonSink`); True when every epoch is done."""
     import jax
-    import numpy as np
-    from tqdm import tqdm
 
     from ipk_jax import checkpoint, family
-    from ipk_jax.loops.epochs import host_scalars
-    from ipk_jax.metrics_log import MetricsLogger
+    from ipk_jax.experiment import Experiment
+    from ipk_jax.experiment import run as run_experiment
     from ipk_jax.records import atomic_write_text
 
     groups = family.group(members)
@@ -288,21 +289,7 @@ def run(args, members, env, table, t_start: float) -> bool:
             f"{' (masked G)' if p.masked_updates else ''}",
             flush=True,
         )
-
-    for mode in args.modes:
-        (args.out / mode).mkdir(parents=True, exist_ok=True)
-    for p in programs:
-        for m in {(m.variant, m.mode): m for m in p.members}.values():
-            record = setup_record(m, p, env, table, args.seeds, device, revision)
-            atomic_write_text(args.out / m.mode / f"setup-{m.variant}.json", json.dumps(record, indent=2) + "\n")
-    for name in args.variants:
-        if name in DERIVED:
-            source, prefix = DERIVED[name]
-            for mode in args.modes:
-                src = json.loads((args.out / mode / f"setup-{source}.json").read_text())
-                src.update(variant=name, derived_from={"variant": source, "columns": prefix + "*"})
-                atomic_write_text(args.out / mode / f"setup-{name}.json", json.dumps(src, indent=2) + "\n")
-
+    sink = ComparisonSink(args, programs, env, table, device, revision)
     t0 = time.perf_counter()
     compile_s = family.compile_all(programs)
     print(
@@ -311,102 +298,21 @@ def run(args, members, env, table, t_start: float) -> bool:
         + f" ({time.perf_counter() - t0:.0f} s wall)",
         flush=True,
     )
+    saved = args.state is not None and any(checkpoint.latest_step(args.state / p.name) is not None for p in programs)
+    deadline = None if args.time_limit is None else t_start + args.time_limit
+    experiment = Experiment("paper", programs_runner(programs), args.epochs, 0, resume=saved, deadline=deadline)
+    reached = programs_epoch(run_experiment(experiment, sink))
 
-    states, done = {}, None
-    for p in programs:
-        state = p.init(p.keys, p.knobs)
-        setup = program_setup(p)
-        saved = args.state / p.name if args.state else None
-        start = 0
-        if saved is not None and checkpoint.latest_step(saved) is not None:
-            state, meta = checkpoint.restore(saved, state)
-            if meta["setup"] != json.loads(json.dumps(setup)):
-                raise SystemExit(
-                    f"--state {args.state}: {p.name}'s saved state is of another setup; use a fresh --state"
-                )
-            start = meta["epoch"]
-        if done is not None and start != done:
-            raise SystemExit(
-                f"--state {args.state}: the programs stopped at different epochs ({done}, {start}); use a fresh --state"
-            )
-        states[p.name], done = state, start
-    if done:
-        print(f"continuing after epoch {done} from {args.state}", flush=True)
-
-    def logger(m, variant):
-        return MetricsLogger(
-            args.out / m.mode / variant,
-            name=f"seed{m.seed}",
-            step_key="epoch",
-            resume=done > 0,
-            resume_step=done,
-            tensorboard=False,
-        )
-
-    loggers = {p.name: [logger(m, m.variant) for m in p.members] for p in programs}
-    derived = {
-        p.name: [
-            (i, logger(m, name), prefix)
-            for i, m in enumerate(p.members)
-            for name, (source, prefix) in DERIVED.items()
-            if name in args.variants and m.variant == source
-        ]
-        for p in programs
-    }
-    epoch_s, state_s, last = [], [], None
-    bar = tqdm(total=args.epochs, initial=done, unit="epoch", desc=f"paper x{len(members)}", dynamic_ncols=True)
-    stopped = None
-    for e in range(done, args.epochs):
-        elapsed = time.perf_counter() - t_start
-        if args.time_limit is not None and last is not None and elapsed + last > args.time_limit:
-            stopped = e
-            break
-        t1 = time.perf_counter()
-        results = {}
-        for p in programs:  # dispatched one after another: the device runs them back to back
-            states[p.name], metrics = p.epoch(states[p.name])
-            results[p.name] = (metrics, p.evaluate(states[p.name], p.eval_keys(e)))
-        results = jax.device_get(results)
-        last = time.perf_counter() - t1
-        epoch_s.append(last)
-        for p in programs:
-            metrics = {**results[p.name][0], **results[p.name][1]}
-            for i, log in enumerate(loggers[p.name]):
-                log.log(host_scalars(jax.tree.map(lambda x: x[i], metrics)))
-            for i, log, prefix in derived[p.name]:
-                row = host_scalars(jax.tree.map(lambda x: x[i], metrics))
-                log.log(
-                    {
-                        "epoch": row["epoch"],
-                        "env_steps": row["env_steps"],
-                        **{"eval_" + k[len(prefix) :]: v for k, v in row.items() if k.startswith(prefix)},
-                    }
-                )
-        if args.state is not None and ((e + 1) % args.state_every == 0 or e + 1 == args.epochs):
-            state_s.append(save_states(programs, states, args.state, e + 1))
-        bar.update(1)
-        bar.set_postfix_str(
-            "  ".join(f"{p.name} {np.nanmean(np.asarray(results[p.name][1]['eval_return'])):.0f}" for p in programs)
-            + f"  {last:.1f} s/epoch"
-        )
-    bar.close()
-    if stopped is not None and args.state is not None and (not state_s or stopped % args.state_every):
-        state_s.append(save_states(programs, states, args.state, stopped))
-    for logs in list(loggers.values()) + [[log for _, log, _ in d] for d in derived.values()]:
-        for log in logs:
-            log.close()
-
-    reached = stopped if stopped is not None else args.epochs
     timing_path = args.out / "timing.json"
-    runs = json.loads(timing_path.read_text())["runs"] if done and timing_path.is_file() else []
+    runs = json.loads(timing_path.read_text())["runs"] if sink.done and timing_path.is_file() else []
     runs.append(
         {
-            "epochs": [done, reached],
+            "epochs": [sink.done, reached],
             "wall_s": time.perf_counter() - t_start,
             "compile_s": compile_s,
-            "epoch_s_mean": float(np.mean(epoch_s)) if epoch_s else None,
-            "epoch_s_first": epoch_s[0] if epoch_s else None,
-            "state_save_s": float(np.sum(state_s)) if state_s else 0.0,
+            "epoch_s_mean": float(np.mean(sink.epoch_s)) if sink.epoch_s else None,
+            "epoch_s_first": sink.epoch_s[0] if sink.epoch_s else None,
+            "state_save_s": float(np.sum(sink.state_s)) if sink.state_s else 0.0,
             "device": device,
             "commit": revision,
         }
@@ -424,15 +330,185 @@ def run(args, members, env, table, t_start: float) -> bool:
         "runs": runs,
     }
     atomic_write_text(timing_path, json.dumps(timing, indent=2) + "\n")
-    if stopped is not None:
+    if reached < args.epochs:
         print(
-            f"stopped before epoch {stopped + 1} (--time-limit {args.time_limit:g} s); the same command with "
-            f"--state {args.state} continues",
+            f"stopped before epoch {reached + 1}; the same command with --state {args.state} continues",
             flush=True,
         )
         return False
     print(f"the comparison took {timing['wall_s']:.0f} s on {device}", flush=True)
     return True
+
+
+def programs_epoch(states) -> int:
+    """Epochs done in the programs' states (they move together)."""
+    return int(np.asarray(next(iter(states.values())).epoch).ravel()[0])
+
+
+def programs_runner(programs):
+    """Every program as one `EpochRunner` over the dict of their states: an epoch runs each
+    program's epoch and then its evaluation, dispatched one after another so the device runs them
+    back to back. The evaluation routes of epoch e are each member's `eval_key(seed, e)`, as
+    `train sim` draws them."""
+    from ipk_jax.loops.epochs import EpochRunner
+
+    def epoch(states):
+        e = programs_epoch(states)
+        new, metrics = {}, {}
+        for p in programs:
+            new[p.name], trained = p.epoch(states[p.name])
+            metrics[p.name] = {**trained, **p.evaluate(new[p.name], p.eval_keys(e))}
+        return new, metrics
+
+    return EpochRunner(
+        init=lambda key: {p.name: p.init(p.keys, p.knobs) for p in programs},  # each member's own key
+        epoch=epoch,
+        evaluate=None,  # in `epoch`, with each member's keys
+        epoch_of=programs_epoch,
+        steps_per_epoch=1,
+        loss_names=(),  # one member's NaN does not stop the comparison
+        params_of=lambda states: None,
+        env_steps_of=lambda states: 0,
+        commit=False,
+    )
+
+
+class ComparisonSink:
+    """The comparison's records (the sink of `ipk_jax.experiment.run`): setup-<variant>.json per
+    mode when it starts; per epoch each member's row in <out>/<mode>/<variant>/seed<k>.csv and
+    the derived variants' rows; with --state the programs' states every --state-every epochs and
+    when the run stops early, restored when the same command runs again."""
+
+    def __init__(self, args, programs, env, table, device: str, revision: str):
+        self.args, self.programs = args, programs
+        self.env, self.table, self.device, self.revision = env, table, device, revision
+        self.done = 0  # the epochs done when this run started
+        self.epoch_s, self.state_s, self.last = [], [], {}
+        self.loggers, self.derived, self.bar = {}, {}, None
+
+    def start(self, experiment, states):
+        from tqdm import tqdm
+
+        from ipk_jax import checkpoint
+        from ipk_jax.metrics_log import MetricsLogger
+        from ipk_jax.records import atomic_write_text
+
+        args = self.args
+        for mode in args.modes:
+            (args.out / mode).mkdir(parents=True, exist_ok=True)
+        for p in self.programs:
+            for m in {(m.variant, m.mode): m for m in p.members}.values():
+                record = setup_record(m, p, self.env, self.table, args.seeds, self.device, self.revision)
+                atomic_write_text(args.out / m.mode / f"setup-{m.variant}.json", json.dumps(record, indent=2) + "\n")
+        for name in args.variants:
+            if name in DERIVED:
+                source, prefix = DERIVED[name]
+                for mode in args.modes:
+                    src = json.loads((args.out / mode / f"setup-{source}.json").read_text())
+                    src.update(variant=name, derived_from={"variant": source, "columns": prefix + "*"})
+                    atomic_write_text(args.out / mode / f"setup-{name}.json", json.dumps(src, indent=2) + "\n")
+        if experiment.resume:
+            states = dict(states)
+            starts = set()
+            for p in self.programs:
+                saved = args.state / p.name
+                if checkpoint.latest_step(saved) is None:
+                    starts.add(0)
+                    continue
+                states[p.name], meta = checkpoint.restore(saved, states[p.name])
+                if meta["setup"] != json.loads(json.dumps(program_setup(p))):
+                    raise SystemExit(
+                        f"--state {args.state}: {p.name}'s saved state is of another setup; use a fresh --state"
+                    )
+                starts.add(meta["epoch"])
+            if len(starts) > 1:
+                raise SystemExit(
+                    f"--state {args.state}: the programs stopped at different epochs ({sorted(starts)}); "
+                    f"use a fresh --state"
+                )
+            self.done = starts.pop()
+            print(f"continuing after epoch {self.done} from {args.state}", flush=True)
+
+        def logger(m, variant):
+            return MetricsLogger(
+                args.out / m.mode / variant,
+                name=f"seed{m.seed}",
+                step_key="epoch",
+                resume=self.done > 0,
+                resume_step=self.done,
+                tensorboard=False,
+            )
+
+        self.loggers = {p.name: [logger(m, m.variant) for m in p.members] for p in self.programs}
+        self.derived = {
+            p.name: [
+                (i, logger(m, name), prefix)
+                for i, m in enumerate(p.members)
+                for name, (source, prefix) in DERIVED.items()
+                if name in args.variants and m.variant == source
+            ]
+            for p in self.programs
+        }
+        total = sum(len(p.members) for p in self.programs)
+        self.bar = tqdm(total=args.epochs, initial=self.done, unit="epoch", desc=f"paper x{total}", dynamic_ncols=True)
+        return states
+
+    def log(self, states, metrics: dict, seconds: float) -> None:
+        import jax
+
+        from ipk_jax.loops.epochs import host_scalars
+
+        self.epoch_s.append(seconds)
+        self.last = metrics
+        for p in self.programs:
+            for i, log in enumerate(self.loggers[p.name]):
+                log.log(host_scalars(jax.tree.map(lambda x: x[i], metrics[p.name])))
+            for i, log, prefix in self.derived[p.name]:
+                row = host_scalars(jax.tree.map(lambda x: x[i], metrics[p.name]))
+                log.log(
+                    {
+                        "epoch": row["epoch"],
+                        "env_steps": row["env_steps"],
+                        **{"eval_" + k[len(prefix) :]: v for k, v in row.items() if k.startswith(prefix)},
+                    }
+                )
+
+    def save(self, states) -> bool:
+        e, args = programs_epoch(states), self.args
+        if args.state is None or (e % args.state_every and e != args.epochs):
+            return False
+        self.state_s.append(save_states(self.programs, states, args.state, e))
+        return True
+
+    def show(self, states) -> None:
+        self.bar.update(1)
+        self.bar.set_postfix_str(
+            "  ".join(f"{p.name} {np.nanmean(np.asarray(self.last[p.name]['eval_return'])):.0f}" for p in self.programs)
+            + f"  {self.epoch_s[-1]:.1f} s/epoch"
+        )
+
+    def where(self, states) -> str:
+        return f"{self.args.state}/<program>/{programs_epoch(states)}"
+
+    def keep(self, states, saved: bool, why: str) -> None:
+        import jax
+
+        # An epoch cut short may have taken (donated) the buffers of the states before it.
+        intact = not any(x.is_deleted() for x in jax.tree.leaves(states))
+        if not saved and self.args.state is not None and intact:
+            self.state_s.append(save_states(self.programs, states, self.args.state, programs_epoch(states)))
+            saved = True
+        if saved:
+            print(f"\n{why}: the states after epoch {programs_epoch(states)} are in {self.args.state}", flush=True)
+        else:
+            print(f"\n{why}: nothing newer than the states already in --state {self.args.state} is saved", flush=True)
+
+    def close(self) -> None:
+        for logs in list(self.loggers.values()) + [[log for _, log, _ in d] for d in self.derived.values()]:
+            for log in logs:
+                log.close()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def save_states(programs, states, root: pathlib.Path, epoch: int) -> float:

@@ -68,7 +68,6 @@ def train(
     anything is written."""
     from ipk_jax import compile_cache
     from ipk_jax import runs as cli
-    from ipk_jax.agents.registry import resolve
 
     compile_cache.configure_xla_flags()  # before JAX starts its backend (validation reads the device's memory)
     if policy not in POLICIES:
@@ -76,17 +75,9 @@ def train(
     cmd = command(name_or_cmd, settings)
     if isinstance(cmd, cli.RealCommand):
         raise ValueError("the `real` command runs the robot loop; start it with `python -m ipk_jax.train real`")
-    if cmd.resume is not None:
-        cmd = cli.resumed_command(cmd)
-    from ipk_jax import validate
-
-    validate.check_command(cmd)  # as the command line does, before anything is made
-    cmd = resolve(cmd)
+    cmd, env = cli.prepared(cmd)  # as the command line does, before anything is written
     compile_cache.enable()
-    if isinstance(cmd, cli.SimCommand) and cmd.algo == "basic":
-        run_dir = cli.run_basic(cmd)
-    else:
-        run_dir = cli.run_training(cmd)
+    run_dir = cli.execute(cmd, env)
     return run_dir, load(run_dir, policy=policy)
 
 

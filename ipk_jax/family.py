@@ -122,9 +122,9 @@ class Program:
     def eval_keys(self, epoch_index: int) -> jax.Array:
         """Each member's evaluation key after epoch `epoch_index` (0-based), as `train sim` draws
         it: the same routes for every variant of a seed."""
-        return jnp.stack(
-            [jax.random.fold_in(jax.random.fold_in(jax.random.key(m.seed), 0x5EED), epoch_index) for m in self.members]
-        )
+        from ipk_jax.experiment import eval_key
+
+        return jnp.stack([eval_key(m.seed, epoch_index) for m in self.members])
 
 
 def own_trainer(member: Member, env, table) -> Trainer:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import datetime as _dt
 import io
 import json
@@ -172,9 +173,15 @@ class RunDir:
         atomic_write_text(target, json.dumps(to_jsonable(obj), indent=2) + "\n")
         return target
 
-    def write_prior(self, calibration, **extra) -> pathlib.Path:
-        """prior.json from a `ipk_jax.priors.Calibration` (and `extra` fields, e.g. its source)."""
-        return self.write_json(PRIOR, {"table": calibration.table, "response": calibration.response, **extra})
+    def record_prior(self, prior: "Prior") -> None:
+        """prior.json of `prior`: its calibration with its source, or a copy of the file it was
+        read from; nothing for a run's own prior.json (read back on resume)."""
+        own = self.path / PRIOR
+        if prior.calibration is not None:
+            c = prior.calibration
+            self.write_json(PRIOR, {"table": c.table, "response": c.response, **prior.source})
+        elif prior.path is not None and prior.path.resolve() != own.resolve():
+            atomic_write_text(own, prior.path.read_text(encoding="utf-8"))
 
     def write_csv(self, name: str, rows: Iterable[Mapping[str, Any]]) -> pathlib.Path:
         rows = list(rows)
@@ -211,42 +218,49 @@ def read_prior(path: str | os.PathLike, motors: int = 4) -> np.ndarray:
     return table
 
 
-def prior_table(
-    run: RunDir, prior, calibrate, resume: bool = False, init_from=None, progress: bool = True, **source
-) -> tuple[np.ndarray, Any]:
-    """The run's prior table and its `Calibration` (None where none ran): read back from the run's
-    own prior.json on resume, else read from `prior.table` or `init_from`'s run where it has one (and
-    copied into the run), else measured by `calibrate()` and written to prior.json with `source`."""
-    own = run.path / PRIOR
+@dataclasses.dataclass(frozen=True)
+class Prior:
+    """A run's prior table and where it came from: `calibration` measured for this run (recorded
+    in prior.json with `source`), or `path`, a prior.json read (copied into the run); neither for
+    the run's own prior.json read back on resume."""
+
+    table: np.ndarray
+    calibration: Any = None
+    path: pathlib.Path | None = None
+    source: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+
+def find_prior(
+    prior, calibrate, resume: str | os.PathLike | None = None, init_from=None, progress: bool = True, **source
+) -> Prior:
+    """The prior a run acts on, found and measured but not recorded (`RunDir.record_prior` does):
+    on resume the run's own prior.json, else `prior.table` or `init_from`'s run where it has one,
+    else measured by `calibrate()` (a `ipk_jax.priors.Calibration`)."""
     theirs = pathlib.Path(init_from) / PRIOR if init_from else None
     given = prior.table or (theirs if theirs is not None and theirs.exists() else None)  # a sac run may have none
-    if resume:  # the prior it learned with, never another one: a missing or damaged file stops the run
+    if resume is not None:  # the prior it learned with, never another one: a missing or damaged file stops the run
         try:
-            return read_prior(own), None
+            return Prior(read_prior(pathlib.Path(resume) / PRIOR))
         except DamagedRecord as err:
             raise DamagedRecord(
                 f"{err}; a resumed run acts on the prior it learned with, so it is not "
                 f"calibrated again: put the file back, or start a new run"
             ) from None
     if given is not None:
-        table = read_prior(given)
-        if pathlib.Path(given).resolve() != own.resolve():
-            shutil.copyfile(given, own)
-        return table, None
+        return Prior(read_prior(given), path=pathlib.Path(given))
     import time
 
     if progress:
         print("calibrating the prior (MuJoCo C, a few seconds)...", flush=True)
     t0 = time.perf_counter()
     calibration = calibrate()
-    run.write_prior(calibration, **source)
     if progress:
         print(
             f"calibrated the prior in {time.perf_counter() - t0:.1f} s (motor image directions, w l):\n"
             f"{calibration.table}",
             flush=True,
         )
-    return np.asarray(calibration.table, np.float32), calibration
+    return Prior(np.asarray(calibration.table, np.float32), calibration, source=source)
 
 
 def open_run_dir(

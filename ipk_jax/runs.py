@@ -29,25 +29,55 @@ def resumed_command(cmd, argv: list[str] | None = None):
     return resume.resumed_command(cmd, argv, COMMANDS)
 
 
-def run_basic(cmd: SimCommand) -> pathlib.Path:
+def prepared(cmd, argv: list[str] | None = None):
+    """(command, env) of a run, for the command line and the Python API alike: a `--resume`d run's
+    saved command with the settings it may change (`resumed_command`; `argv`: the command line
+    that gave them), checked (types, NaN/inf, the seed, the step count, memory) and resolved
+    (`ipk_jax.agents.registry.resolve`) with its env's action size, before anything is written.
+    The env (`ipk_jax.experiment.made_env`; None for `real`) is made once, here. ValueError names a
+    bad setting, UserError an env that cannot be made."""
+    from ipk_jax import validate
+    from ipk_jax.agents.registry import resolve
+    from ipk_jax.experiment import action_size, made_env
+
+    if cmd.resume is not None:
+        cmd = resumed_command(cmd, argv)
+    validate.check_command(cmd)
+    if isinstance(cmd, RealCommand):
+        return resolve(cmd), None
+    env = made_env(cmd)
+    return resolve(cmd, action_size(env)), env  # values that follow others, checked before anything compiles
+
+
+def execute(cmd, env=None) -> pathlib.Path:
+    """Run a `prepared` command on its env: the robot loop, the basic controller's episodes or a
+    training run; returns its run directory."""
+    if isinstance(cmd, RealCommand):
+        from ipk_jax.robot.runner import run_real
+
+        return run_real(cmd)
+    if isinstance(cmd, SimCommand) and cmd.algo == "basic":
+        return run_basic(cmd, env)
+    return run_training(cmd, env)
+
+
+def run_basic(cmd: SimCommand, env) -> pathlib.Path:
     """Calibrate the prior on the simulator, then run the basic controller; returns the run dir."""
     import jax
     import numpy as np
     from tqdm import tqdm
 
-    from ipk_jax.envs import ContinuumEnv
-    from ipk_jax.loops.host import EnvRunner, calibrated_prior
+    from ipk_jax.loops.host import EnvRunner, simulator_prior
     from ipk_jax.priors import basic_action
 
     run = opened_run_dir(cmd, f"basic-sim-{cmd.env.mode}")
     run.write_json("config.json", cmd)
     key = jax.random.key(cmd.run.seed)
     calib_key, key = jax.random.split(key)
-
-    env = ContinuumEnv(cmd.env)
     print(f"run directory: {run.path}", flush=True)
-    table = calibrated_prior(cmd, env, run, calib_key)
-    table = jax.numpy.asarray(table)
+    prior = simulator_prior(cmd, env, calib_key)
+    run.record_prior(prior)
+    table = jax.numpy.asarray(prior.table)
     runner = EnvRunner(env, lambda obs, k: basic_action(table, obs, k))
     rows = []
     total_steps = cmd.run.episodes * cmd.env.task_length
@@ -100,123 +130,32 @@ def stop_interrupted(cmd, run_path: pathlib.Path, err: BaseException | None = No
 RECORD_ERRORS = (DamagedRecord, CheckpointCorruptError)
 
 
-def checked_gym_env(cmd: GymCommand):
-    """The gymnasium env of `cmd`, made (and its spaces checked) before the run directory exists;
-    an id that cannot be made, or whose sizes make the replay buffer too large, raises UserError."""
-    from ipk_jax import validate
-    from ipk_jax.loops.host import make_gym_env
+def run_training(cmd, env) -> pathlib.Path:
+    """Train `cmd` on `env` (both `prepared`) as `ipk_jax.experiment` lays out, into its run
+    directory (`ipk_jax.sink.RunSink`); returns that directory."""
+    from ipk_jax.experiment import build, prior_of, run, run_name
+    from ipk_jax.sink import RunSink
 
+    run_dir = opened_run_dir(cmd, run_name(cmd))
+    state = experiment = interrupt = full = None
     try:
-        env = make_gym_env(cmd.env, cmd.run.seed)
-        validate.check_replay_memory(cmd, env.observation_space.shape[0], env.action_space.shape[0])
-        return env
-    except ValueError as err:
-        raise UserError(str(err)) from None
-
-
-def recorded_prior(cmd: SimCommand, env, run):
-    """The prior table an IPK run learns with, recorded in its directory: calibrated on `env` (or
-    read from --prior.table) and written to prior.json, or read back on resume; None for the other
-    algorithms, which use none."""
-    import jax
-
-    from ipk_jax.loops.host import calibrated_prior
-
-    if cmd.algo != "ipk":
-        return None
-    return calibrated_prior(cmd, env, run, jax.random.fold_in(jax.random.key(cmd.run.seed), 1))
-
-
-def sim_epoch_runner(cmd: SimCommand, env, table=None):
-    """The jitted trainer for `sim --algo ipk|sac|mbpo|pilco` on `env` (`table`: IPK's prior), wrapped
-    for the host epoch loop; builds only, writes nothing."""
-    import jax
-
-    from ipk_jax.agents.registry import make_algo
-    from ipk_jax.loops.epochs import EpochRunner
-    from ipk_jax.loops.sim import Trainer
-
-    if cmd.algo == "pilco":  # host-side iterations (fit, optimise, one episode), not a jitted epoch
-        from ipk_jax.loops.pilco import sim_runner
-
-        return sim_runner(env, cmd.pilco, cmd.pilco_algo, cmd.train.eval_episodes)
-    trainer = Trainer(env, make_algo(cmd, env.obs_size, env.action_size, table), cmd.train)
-    return EpochRunner(
-        init=jax.jit(trainer.init),
-        epoch=jax.jit(trainer.epoch),
-        evaluate=jax.jit(trainer.evaluate) if cmd.train.eval_episodes else None,
-        epoch_of=lambda s: int(s.epoch),
-        steps_per_epoch=cmd.train.steps_per_epoch,
-        params_of=lambda s: s.agent.sac,
-    )
-
-
-def gym_epoch_runner(cmd: GymCommand, env):
-    """The host-loop trainer on `env` (`checked_gym_env(cmd)`)."""
-    from ipk_jax.agents.registry import make_algo
-    from ipk_jax.loops.epochs import EpochRunner
-    from ipk_jax.loops.host import HostTrainer
-
-    if cmd.algo == "pilco":
-        from ipk_jax.loops.pilco import gym_runner
-
-        env.close()  # PILCO makes its own
-        return gym_runner(cmd.env, cmd.pilco, cmd.pilco_algo, cmd.run.seed, cmd.train.eval_episodes)
-    algo = make_algo(cmd, env.observation_space.shape[0], env.action_space.shape[0])
-    trainer = HostTrainer(env, algo, cmd.train.steps_per_epoch, cmd.train.eval_episodes, cmd.run.seed)
-    return EpochRunner(
-        init=trainer.init,
-        epoch=trainer.epoch,
-        evaluate=trainer.evaluate if cmd.train.eval_episodes else None,
-        epoch_of=lambda s: int(s.epoch),
-        steps_per_epoch=cmd.train.steps_per_epoch,
-        params_of=lambda s: s.agent.sac,
-    )
-
-
-def run_training(cmd) -> pathlib.Path:
-    """Train `cmd` (resumed already, see `resumed_command`); returns the run dir."""
-    from ipk_jax.loops.epochs import run_epochs
-
-    sim = isinstance(cmd, SimCommand)
-    name = f"{cmd.algo}-sim-{cmd.env.mode}" if sim else f"{cmd.algo}-{cmd.env}"
-    gym_env = None if sim else checked_gym_env(cmd)
-    run = opened_run_dir(cmd, name)
-    interrupt = full = None
-    try:
-        run.write_json("config.json", cmd)
-        print(f"run directory: {run.path}", flush=True)
-        if sim:  # the prior is measured and recorded first; the build writes nothing
-            from ipk_jax.envs import ContinuumEnv
-
-            env = ContinuumEnv(cmd.env)
-            runner = sim_epoch_runner(cmd, env, recorded_prior(cmd, env, run))
-        else:
-            runner = gym_epoch_runner(cmd, gym_env)
-        if sim:
+        print(f"run directory: {run_dir.path}", flush=True)
+        experiment = build(cmd, env, prior_of(cmd, env))
+        if isinstance(cmd, SimCommand):
             print("compiling the training epoch (cached after the first run)...", flush=True)
-        state = run_epochs(
-            runner,
-            run,
-            cmd.train.epochs,
-            cmd.run.seed,
-            resume=cmd.resume is not None,
-            progress=cmd.run.progress,
-            desc=name,
-            keep=cmd.run.keep_checkpoints,
-            wandb=cmd.run.wandb,
-        )
+        sink = RunSink(run_dir, keep=cmd.run.keep_checkpoints, wandb=cmd.run.wandb, progress=cmd.run.progress)
+        state = run(experiment, sink)
     except KeyboardInterrupt as err:  # while building or compiling, or SIGTERM/SIGHUP in the epoch loop
-        state, interrupt = None, err
+        interrupt = err
     except Exception as err:  # a full disk, wherever it was met (orbax, TensorBoard, a CSV, a plot)
         if not no_space(err):
             raise
-        full = err if isinstance(err, DiskFull) else disk_full(run.path)
+        full = err if isinstance(err, DiskFull) else disk_full(run_dir.path)
     finally:
-        run.unlock()  # the run is over, whichever way: `--resume` may take it at once
+        run_dir.unlock()  # the run is over, whichever way: `--resume` may take it at once
     if full is not None:  # the temporaries are gone, the last finished epoch's checkpoint is intact
-        raise UserError(f"{full}, then {how_to_go_on(cmd, run.path)}")
-    if state is None or runner.epoch_of(state) < cmd.train.epochs:  # run_epochs returns early only after Ctrl-C
-        stop_interrupted(cmd, run.path, interrupt)
-    print(f"wrote {run.path / 'metrics.csv'} and {run.path / 'returns.png'}")
-    return run.path
+        raise UserError(f"{full}, then {how_to_go_on(cmd, run_dir.path)}")
+    if state is None or experiment.runner.epoch_of(state) < cmd.train.epochs:  # `run` returns early only after Ctrl-C
+        stop_interrupted(cmd, run_dir.path, interrupt)
+    print(f"wrote {run_dir.path / 'metrics.csv'} and {run_dir.path / 'returns.png'}")
+    return run_dir.path

@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import pathlib
-import time
 
 import tyro
 
@@ -241,30 +240,99 @@ def process_share(points: list, index: int, count: int) -> list:
     return points[start : start + size + (index < extra)]
 
 
-def _broadcast_path(path: pathlib.Path | None) -> pathlib.Path:
-    """Process 0's path, on every process."""
+def _broadcast(value, size: int):
+    """Process 0's `value` (a float32 array of `size` numbers), on every process."""
     import numpy as np
     from jax.experimental import multihost_utils
 
-    raw = np.zeros(4096, np.uint8)
+    raw = np.zeros(size, np.float32) if value is None else np.asarray(value, np.float32).ravel()
+    return np.asarray(multihost_utils.broadcast_one_to_all(raw))
+
+
+def _broadcast_path(path: pathlib.Path | None) -> pathlib.Path:
+    """Process 0's path, on every process."""
+    import numpy as np
+
+    raw = np.zeros(4096, np.float32)
     if path is not None:
         encoded = str(path).encode()
         raw[: len(encoded)] = np.frombuffer(encoded, np.uint8)
-    raw = np.asarray(multihost_utils.broadcast_one_to_all(raw))
+    raw = _broadcast(raw, 4096).astype(np.uint8)
     return pathlib.Path(bytes(raw[raw > 0]).decode())
+
+
+class SweepSink:
+    """A sweep's records (the sink of `ipk_jax.experiment.run`): process 0 writes the config (the
+    sweep with its resolved run config) and the prior; each process writes its configurations'
+    metrics rows, <dir>/<config>/seed<k>/metrics.csv. A sweep keeps no checkpoints."""
+
+    def __init__(self, run, points: list[dict], first: bool, wandb: bool, progress: bool):
+        self.run, self.points, self.first, self.wandb, self.progress = run, points, first, wandb, progress
+        self.loggers, self.bar, self.done = [], None, 0
+
+    def start(self, experiment, state):
+        from tqdm import tqdm
+
+        from ipk_jax.metrics_log import MetricsLogger
+
+        if self.first:
+            self.run.write_json("config.json", experiment.cmd)
+            self.run.record_prior(experiment.prior)
+        self.loggers = [
+            MetricsLogger(self.run.path / config_name(p) / f"seed{p['seed']}", wandb=self.wandb) for p in self.points
+        ]
+        self.steps = experiment.runner.steps_per_epoch
+        self.bar = tqdm(
+            total=experiment.epochs * self.steps,
+            unit="step",
+            desc=f"sweep x{len(self.points)}",
+            disable=not self.progress,
+        )
+        return state
+
+    def log(self, state, metrics: dict, seconds: float) -> None:
+        import jax
+
+        from ipk_jax.loops.epochs import host_scalars
+
+        metrics = Layout.flat(metrics)
+        for i, logger in enumerate(self.loggers):
+            row = host_scalars(jax.tree.map(lambda x: x[i], metrics))
+            row.update(self.points[i], steps_per_s=self.steps * len(self.points) / seconds)
+            row.pop("zeta") if row["zeta"] is None else None
+            logger.log(row)
+        self.done += 1
+
+    def save(self, state) -> bool:
+        return False
+
+    def show(self, state) -> None:
+        self.bar.update(self.steps)
+
+    def where(self, state) -> str:
+        return "not saved (a sweep keeps no checkpoints)"
+
+    def keep(self, state, saved: bool, why: str) -> None:
+        print(f"\n{why} after epoch {self.done}: its rows are written; a sweep keeps no checkpoints", flush=True)
+
+    def close(self) -> None:
+        for logger in self.loggers:
+            logger.close()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     import jax
     import jax.numpy as jnp
+    import numpy as np
     from jax.experimental import multihost_utils
-    from tqdm import tqdm
 
     from ipk_jax.agents.registry import resolve
-    from ipk_jax.loops.epochs import host_scalars
-    from ipk_jax.loops.host import calibrated_prior
-    from ipk_jax.metrics_log import MetricsLogger
-    from ipk_jax.rundir import PRIOR, RunDir, opened_run_dir, read_prior
+    from ipk_jax.exits import INTERRUPTED
+    from ipk_jax.experiment import Experiment, prior_of, run
+    from ipk_jax.loops.epochs import EpochRunner
+    from ipk_jax.rundir import Prior, RunDir, opened_run_dir
 
     sim = cmd.effective_sim()
     points = cmd.grid()
@@ -273,56 +341,51 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     env = local_env(sim.env)
     layout = layout_for(len(mine), jax.local_devices(), cmd.chunk, env.mjx_model.nv, sim.train.num_envs)
     first = jax.process_index() == 0
-    run = None
-    if first:
-        run = opened_run_dir(sim, "sweep")
-        run.write_json("config.json", dataclasses.replace(cmd, sim=resolve(sim)))  # what ran
-        table = calibrated_prior(sim, env, run, jax.random.fold_in(jax.random.key(sim.run.seed), 1))
-    if jax.process_count() > 1:  # the others take process 0's directory and, from it, the prior
-        run = RunDir(_broadcast_path(run.path if first else None))
-        table = read_prior(run.path / PRIOR)
-    trainer, init, epoch, sharding = make_sweep(cmd, table, layout)
+    run_dir = opened_run_dir(sim, "sweep") if first else None
+    prior = prior_of(sim, env) if first else None
+    if jax.process_count() > 1:  # the others take process 0's directory and prior
+        run_dir = RunDir(_broadcast_path(run_dir.path if first else None))
+        table = _broadcast(None if prior is None else prior.table, 8).reshape(4, 2)
+        prior = prior if first else Prior(table)
+    trainer, init, epoch, sharding = make_sweep(cmd, prior.table, layout)
     print(
-        f"run directory: {run.path}\n{len(points)} configurations; process {jax.process_index()} of "
+        f"run directory: {run_dir.path}\n{len(points)} configurations; process {jax.process_index()} of "
         f"{jax.process_count()} runs {len(mine)} on {jax.local_device_count()} device(s) as "
         f"{layout.chunks} chunk(s) of {layout.width}",
         flush=True,
     )
-
     padded = layout.pad(mine)
     keys = jnp.stack([jax.random.key(sim.run.seed + p["seed"]) for p in padded])
     keys, params = jax.device_put(layout.grid((keys, stack_params(trainer.algo, padded))), sharding)
+    runner = EpochRunner(
+        init=lambda key: init(keys, params),  # each configuration's own key, from its seed
+        epoch=epoch,
+        evaluate=None,
+        epoch_of=lambda s: int(np.asarray(s.epoch).ravel()[0]),
+        steps_per_epoch=sim.train.steps_per_epoch,
+        loss_names=(),  # one configuration's NaN does not stop the others
+        params_of=lambda s: None,
+        env_steps_of=lambda s: int(np.asarray(s.env_steps).ravel()[0]),
+        commit=False,  # the states are sharded across the local devices
+    )
+    recorded = dataclasses.replace(cmd, sim=resolve(sim))  # what ran
+    experiment = Experiment("sweep", runner, sim.train.epochs, sim.run.seed, cmd=recorded, prior=prior)
+    sink = SweepSink(run_dir, mine, first, wandb=sim.run.wandb, progress=sim.run.progress)
     print("compiling the batched training epoch...", flush=True)
-    state = init(keys, params)
-    loggers = [MetricsLogger(run.path / config_name(p) / f"seed{p['seed']}", wandb=cmd.sim.run.wandb) for p in mine]
-    steps = sim.train.steps_per_epoch
-    with tqdm(
-        total=sim.train.epochs * steps, unit="step", desc=f"sweep x{len(mine)}", disable=not sim.run.progress
-    ) as bar:
-        for _ in range(sim.train.epochs):
-            t0 = time.perf_counter()
-            state, metrics = epoch(state)
-            metrics = Layout.flat(jax.device_get(metrics))
-            elapsed = time.perf_counter() - t0
-            for i, logger in enumerate(loggers):
-                row = host_scalars(jax.tree.map(lambda x: x[i], metrics))
-                row.update(mine[i], steps_per_s=steps * len(mine) / elapsed)
-                row.pop("zeta") if row["zeta"] is None else None
-                logger.log(row)
-            bar.update(steps)
-    for logger in loggers:
-        logger.close()
+    state = run(experiment, sink)
+    if runner.epoch_of(state) < sim.train.epochs:  # Ctrl-C
+        raise SystemExit(INTERRUPTED)
     if jax.process_count() > 1:
         multihost_utils.sync_global_devices("ipk_jax.sweep: every configuration written")
     if first:
-        write_summary(run, points)
-    return run.path
+        write_summary(run_dir, points)
+    return run_dir.path
 
 
 def write_summary(run, points: list[dict]) -> None:
     """summary.csv and the sweep_<y> figures (the mean over seeds with its bootstrap 95% band), from
     every configuration's metrics CSV."""
-    from ipk_jax.plot import LABELS, figure
+    from ipk_jax.plot import LABELS, aligned, figure
     from ipk_jax.records import read_csv_rows
 
     summary = []
@@ -343,6 +406,9 @@ def write_summary(run, points: list[dict]) -> None:
         )
     run.write_csv("summary.csv", summary)
     for y in ("train_return", "kl", "zeta_bas", "train_task_length"):
+        if all(aligned(paths, y) is None for paths in groups.values()):  # e.g. no episode ended yet
+            print(f"note: no configuration logged a {y}, so there is no sweep_{y} figure")
+            continue
         figure(
             [(name, paths, y) for name, paths in groups.items()],
             run.path / f"sweep_{y}",

@@ -23,16 +23,7 @@ import tyro
 
 from ipk_jax import compile_cache
 from ipk_jax.exits import DIVERGED, UserError, fail
-from ipk_jax.runs import (
-    COMMANDS,
-    RECORD_ERRORS,
-    RealCommand,
-    SimCommand,
-    interrupted_status,
-    resumed_command,
-    run_basic,
-    run_training,
-)
+from ipk_jax.runs import COMMANDS, RECORD_ERRORS, execute, interrupted_status, prepared
 
 
 def read_config(path: str, cls: type):
@@ -73,28 +64,14 @@ def parse_command(argv: list[str] | None = None):
 def main(argv: list[str] | None = None) -> None:
     compile_cache.configure_xla_flags()  # before JAX starts its backend (validation reads the device's memory)
     try:
-        cmd = parse_command(argv)
-        if cmd.resume is not None:
-            cmd = resumed_command(cmd, sys.argv[1:] if argv is None else argv)
-        from ipk_jax import validate
-        from ipk_jax.agents.registry import resolve
-
-        validate.check_command(cmd)  # types, NaN/inf, seed, step count, memory: before anything is made
-        cmd = resolve(cmd)  # values that follow others, checked before anything compiles
+        cmd, env = prepared(parse_command(argv), sys.argv[1:] if argv is None else argv)
     except ValueError as err:  # config validation: say which field is wrong, before any compiling
         fail(err)
     compile_cache.enable()
     from ipk_jax.loops.epochs import TrainingDiverged
 
     try:
-        if isinstance(cmd, RealCommand):
-            from ipk_jax.robot.runner import run_real
-
-            run_real(cmd)
-        elif isinstance(cmd, SimCommand) and cmd.algo == "basic":
-            run_basic(cmd)
-        else:
-            run_training(cmd)
+        execute(cmd, env)
     except TrainingDiverged as err:
         fail(err, DIVERGED)
     except (UserError, *RECORD_ERRORS) as err:  # a damaged prior.json or every checkpoint, met once the run reads them

@@ -251,15 +251,28 @@ def null_settings(data: dict, prefix: str = "") -> set[str]:
 
 
 def test_a_default_run_saves_what_it_runs_and_keeps_it_when_a_default_changes(tmp_path, monkeypatch, capsys):
-    from ipk_jax import resume, runs
+    import jax.numpy as jnp
+
+    from ipk_jax import experiment, resume, runs
     from ipk_jax.agents import registry
     from ipk_jax.commands import SimCommand
+    from ipk_jax.loops.epochs import EpochRunner
     from ipk_jax.train import main, parse_command
 
-    def stop_before_compiling(*args, **kwargs):  # config.json is written before the build
-        raise KeyboardInterrupt
+    def stop_in_the_first_epoch(cmd, env, table=None):  # the sink records config.json before it
+        def epoch(state):
+            raise KeyboardInterrupt
 
-    monkeypatch.setattr(runs, "sim_epoch_runner", stop_before_compiling)
+        return EpochRunner(
+            init=lambda key: {"epoch": jnp.int32(0), "env_steps": jnp.int32(0)},
+            epoch=epoch,
+            evaluate=None,
+            epoch_of=lambda s: int(s["epoch"]),
+            steps_per_epoch=1,
+            env_steps_of=lambda s: int(s["env_steps"]),
+        )
+
+    monkeypatch.setattr(experiment, "sim_epoch_runner", stop_in_the_first_epoch)
     run = tmp_path / "run"
     with pytest.raises(SystemExit):
         main(["sim", "--run.dir", str(run)])

@@ -20,9 +20,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from toy import run_epochs
 
 from ipk_jax import checkpoint as ckpt
-from ipk_jax.loops.epochs import EpochRunner, TrainingDiverged, run_epochs
+from ipk_jax.loops.epochs import EpochRunner, TrainingDiverged
 from ipk_jax.rundir import CHECKPOINTS, RunDir
 
 # ------------------------------------------------------------------------------ checkpoints
@@ -621,7 +622,7 @@ def test_resume_refuses_flags_it_would_ignore(tmp_path, capsys):
 
 def test_resume_applies_the_safe_flags_and_keeps_the_saved_epoch_count(tmp_path):
     from ipk_jax.commands import GymCommand, RunConfig
-    from ipk_jax.train import resumed_command
+    from ipk_jax.runs import resumed_command
 
     path = gym_run(tmp_path / "run", epochs_done=2, epochs=5)
     plain = GymCommand(resume=path)
@@ -666,9 +667,9 @@ def test_a_missing_history_on_resume_is_refused(tmp_path, capsys, damage, words)
 
 def fake_gym(monkeypatch, **kwargs):
     """`train gym` with the fake epoch runner in place of the host loop (Pendulum is still made)."""
-    import ipk_jax.runs
+    import ipk_jax.experiment
 
-    monkeypatch.setattr(ipk_jax.runs, "gym_epoch_runner", lambda cmd, env: fake_runner(**kwargs))
+    monkeypatch.setattr(ipk_jax.experiment, "gym_epoch_runner", lambda cmd, env: fake_runner(**kwargs))
 
 
 def test_ctrl_c_exits_130_with_the_resume_command_and_the_run_resumes(tmp_path, capsys, monkeypatch):
@@ -705,12 +706,12 @@ def test_ctrl_c_exits_130_with_the_resume_command_and_the_run_resumes(tmp_path, 
 
 
 def test_ctrl_c_before_the_first_checkpoint_says_there_is_nothing_to_resume(tmp_path, capsys, monkeypatch):
-    import ipk_jax.runs
+    import ipk_jax.experiment
 
     def compiling(cmd, env):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(ipk_jax.runs, "gym_epoch_runner", compiling)
+    monkeypatch.setattr(ipk_jax.experiment, "gym_epoch_runner", compiling)
     path = tmp_path / "run"
     code, out, err = main_exit(capsys, "gym", "--run.dir", path, "--run.no-progress")
     assert code == 130 and "interrupted; no checkpoint was saved" in err and "wrote" not in out
@@ -1019,7 +1020,7 @@ def real_run(path: pathlib.Path, episodes_done: int = 2, episodes: int = 2) -> p
 
 def test_real_resume_keeps_the_saved_episode_count_and_refuses_other_flags(tmp_path, capsys):
     from ipk_jax.robot.command import RealCommand
-    from ipk_jax.train import resumed_command
+    from ipk_jax.runs import resumed_command
 
     path = real_run(tmp_path / "run", episodes_done=2, episodes=2)
     code, _, err = main_exit(capsys, "real", "--resume", path)  # not raised to the default 3
@@ -1054,10 +1055,10 @@ def test_sigterm_keeps_the_last_epoch_exits_143_with_the_resume_command(tmp_path
             os.kill(os.getpid(), signal.SIGTERM)
         return epoch(state)
 
-    import ipk_jax.runs
+    import ipk_jax.experiment
 
     monkeypatch.setattr(
-        ipk_jax.runs, "gym_epoch_runner", lambda cmd, env: dataclasses.replace(runner, epoch=terminated_at_3)
+        ipk_jax.experiment, "gym_epoch_runner", lambda cmd, env: dataclasses.replace(runner, epoch=terminated_at_3)
     )
     path = tmp_path / "run"
     handler = signal.getsignal(signal.SIGTERM)
@@ -1468,9 +1469,9 @@ def test_a_gym_run_resumed_at_an_episode_boundary_equals_one_run_bit_for_bit(tmp
     from ipk_jax.agents.sac.agent import SACAlgoConfig
     from ipk_jax.agents.sac.equations import SACConfig
     from ipk_jax.commands import GymCommand
+    from ipk_jax.experiment import gym_epoch_runner
     from ipk_jax.loops.sim import TrainConfig
     from ipk_jax.records import read_csv_rows
-    from ipk_jax.runs import gym_epoch_runner
 
     cmd = GymCommand(
         sac=SACConfig(hidden=(8, 8), batch_size=8),

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from toy import run_epochs
 
 from ipk_jax.agents.base import Transition
 from ipk_jax.agents.ensemble import EnsembleConfig
@@ -15,7 +16,7 @@ from ipk_jax.agents.mbpo.agent import MBPOAlgo, MBPOConfig, crossed, reached
 from ipk_jax.agents.registry import with_algo_defaults
 from ipk_jax.agents.sac.agent import SACAlgoConfig
 from ipk_jax.agents.sac.equations import SACConfig
-from ipk_jax.loops.epochs import EpochRunner, run_epochs
+from ipk_jax.loops.epochs import EpochRunner
 from ipk_jax.loops.host import HostTrainer, make_gym_env
 from ipk_jax.rundir import RunDir
 

@@ -63,7 +63,8 @@ def test_two_by_two_sweep_in_two_chunks_equals_four_separate_runs(tmp_path):
         for name in ("train_return", "zeta_bas", "kl", "critic_loss", "mean_reward"):
             assert float(row[name]) == pytest.approx(float(metrics[name]), rel=2e-3, abs=2e-3, nan_ok=True), (p, name)
         assert float(row["zeta_bas"]) == pytest.approx(p["zeta"])
-    assert (tmp_path / "summary.csv").exists() and (tmp_path / "sweep_train_return.png").stat().st_size > 0
+    assert (tmp_path / "summary.csv").exists() and (tmp_path / "sweep_kl.png").stat().st_size > 0
+    assert not (tmp_path / "sweep_train_return.png").exists()  # no episode ends in one 16-step epoch
 
 
 @pytest.mark.slow

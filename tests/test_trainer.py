@@ -8,13 +8,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from toy import assert_batched_epochs_equal_separate_runs
+from toy import assert_batched_epochs_equal_separate_runs, run_epochs
 
 from ipk_jax import checkpoint
 from ipk_jax.agents.registry import with_algo_defaults
 from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig
 from ipk_jax.agents.sac.equations import SACConfig
-from ipk_jax.loops.epochs import EpochRunner, TrainingDiverged, run_epochs
+from ipk_jax.loops.epochs import EpochRunner, TrainingDiverged
 from ipk_jax.loops.sim import TrainConfig, Trainer
 from ipk_jax.rundir import CHECKPOINTS, RunDir
 

@@ -84,3 +84,13 @@ def assert_batched_epochs_equal_separate_runs(batched, vepoch, singles, epoch, e
                     np.asarray(bm[name])[i], np.asarray(value), rtol=2e-3, atol=2e-3, err_msg=name
                 )
     return batched, bm
+
+
+def run_epochs(runner, run, epochs: int, seed: int, resume: bool = False, progress: bool = False):
+    """`ipk_jax.experiment.run` of `runner` into the run directory `run` through its `RunSink`, as a
+    training run goes (without a command or a prior to record)."""
+    from ipk_jax.experiment import Experiment
+    from ipk_jax.experiment import run as run_experiment
+    from ipk_jax.sink import RunSink
+
+    return run_experiment(Experiment("test", runner, epochs, seed, resume=resume), RunSink(run, progress=progress))

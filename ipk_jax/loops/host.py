@@ -335,11 +335,12 @@ def calibration_fns(env: ContinuumEnv, key: jax.Array):
     return do_reset, do_step
 
 
-def calibrated_prior(cmd, env: ContinuumEnv, run, key: jax.Array) -> np.ndarray:
-    """The prior table of a simulator run (`cmd`: a SimCommand): read back on resume or from
-    --prior.table, else calibrated on `env` with `key` and written to the run's prior.json."""
+def simulator_prior(cmd, env: ContinuumEnv, key: jax.Array):
+    """The prior a simulator run (`cmd`: a SimCommand) acts on, as a `ipk_jax.rundir.Prior`: read
+    back on resume or from --prior.table, else calibrated on `env` with `key`. Writes nothing (the
+    run's sink records it)."""
     from ipk_jax.priors import calibrate
-    from ipk_jax.rundir import prior_table
+    from ipk_jax.rundir import find_prior
 
     def measure():
         return calibrate(
@@ -349,4 +350,4 @@ def calibrated_prior(cmd, env: ContinuumEnv, run, key: jax.Array) -> np.ndarray:
             threshold=cmd.prior.threshold,
         )
 
-    return prior_table(run, cmd.prior, measure, resume=cmd.resume is not None, progress=cmd.run.progress)[0]
+    return find_prior(cmd.prior, measure, resume=cmd.resume, progress=cmd.run.progress)

@@ -148,7 +148,7 @@ class _PilcoDriver:
         }
 
     def runner(self, eval_episodes: int = 0):
-        """The object `ipk_jax.loops.epochs.run_epochs` drives: one epoch = one PILCO iteration."""
+        """The object `ipk_jax.experiment.run` drives: one epoch = one PILCO iteration."""
         self.eval_episodes = eval_episodes
         return EpochRunner(
             init=self.init,

@@ -489,7 +489,7 @@ def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult
     from ipk_jax.agents.registry import make_algo
     from ipk_jax.metrics_log import MetricsLogger
     from ipk_jax.robot.detection import calibrate_size
-    from ipk_jax.rundir import prior_table
+    from ipk_jax.rundir import find_prior
 
     run = run if run is not None else command_run_dir(cmd, f"real-{cmd.algo}-{cmd.env.mode}")
     run.write_json("config.json", cmd)
@@ -517,15 +517,16 @@ def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult
                 raise TargetNotFound(f"size calibration: {err}") from None
             run.write_json("detector.json", detector)
 
-        table, calibration = prior_table(
-            run,
+        prior = find_prior(
             cmd.prior,
             lambda: calibrate_prior(cmd, backends, detector),
-            resume=cmd.resume is not None,
+            resume=cmd.resume,
             init_from=cmd.init_from,
             progress=cmd.run.progress,
             source=f"camera {cmd.camera}, port {cmd.port}",
         )
+        run.record_prior(prior)
+        table, calibration = prior.table, prior.calibration
         if calibration is not None:
             backends.rig.start_episode()
         if cmd.calibrate_only:
