@@ -16,8 +16,8 @@ PRIOR = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "results" 
 @pytest.fixture
 def basic_run(tmp_path, env):
     """A basic run on the session's env (its config, so the eval shares the compiled step)."""
-    from ipk_jax.rundir import RunDir
     from ipk_jax.commands import SimCommand
+    from ipk_jax.rundir import RunDir
 
     run = RunDir(tmp_path / "basic")
     run.write_json("config.json", SimCommand(algo="basic", env=env.config))
