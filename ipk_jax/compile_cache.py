@@ -19,7 +19,7 @@ def _jaxlib_version() -> tuple[int, int]:
     return int(major), int(minor)
 
 
-def configure_xla_flags(fast_compile: bool | None = None) -> None:
+def configure_xla_flags(fast_compile: bool | None = None, robot: bool = False) -> None:
     """Set XLA CPU flags before jax initialises its backend.
 
     The fusion emitters of XLA:CPU compile the MJX step far more slowly (and batched MJX
@@ -30,7 +30,11 @@ def configure_xla_flags(fast_compile: bool | None = None) -> None:
     normally learned (`IPK_JAX_FAST_COMPILE=1 python experiments/compare.py --variants sac
     --epochs 1 --seeds 1 --prior experiments/results/prior.json --out /tmp/x`). None reads the
     environment variable IPK_JAX_FAST_COMPILE (1 to turn it on).
+
+    `robot`: a process that drives the robot (`train real`); see `configure_robot_dispatch`.
     """
+    if robot:
+        configure_robot_dispatch()
     if fast_compile is None:
         fast_compile = os.environ.get("IPK_JAX_FAST_COMPILE", "0") == "1"
     flags = os.environ.get("XLA_FLAGS", "")
@@ -39,6 +43,26 @@ def configure_xla_flags(fast_compile: bool | None = None) -> None:
     if fast_compile and "xla_backend_optimization_level" not in flags:
         flags += " --xla_backend_optimization_level=0"
     os.environ["XLA_FLAGS"] = flags.strip()
+
+
+def configure_robot_dispatch() -> None:
+    """Synchronous CPU dispatch, for the robot's actor/learner split (docs/realtime.md): each jitted
+    program then runs on the thread that calls it, so the learner thread's lower priority reaches
+    its programs and the actor's `act` runs on the control loop's own thread, instead of both
+    queuing on JAX's dispatch threads at normal priority. Only before JAX's backend starts (the
+    client is made with it); afterwards it is left as it is, so that the setting still says what the
+    client does (a test process that calls `train real`'s main after other tests)."""
+    import jax
+
+    try:
+        from jax._src.xla_bridge import backends_are_initialized
+    except ImportError:  # moved in another JAX: set it regardless
+
+        def backends_are_initialized() -> bool:
+            return False
+
+    if not backends_are_initialized():
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 
 def enable(cache_dir: str | os.PathLike | None = None, fast_compile: bool | None = None) -> pathlib.Path:

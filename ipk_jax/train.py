@@ -62,7 +62,8 @@ def parse_command(argv: list[str] | None = None):
 
 
 def main(argv: list[str] | None = None) -> None:
-    compile_cache.configure_xla_flags()  # before JAX starts its backend (validation reads the device's memory)
+    robot = (sys.argv[1:] if argv is None else argv)[:1] == ["real"]  # synchronous dispatch for the robot
+    compile_cache.configure_xla_flags(robot=robot)  # before JAX starts its backend (validation reads the device memory)
     try:
         cmd, env = prepared(parse_command(argv), sys.argv[1:] if argv is None else argv)
     except ValueError as err:  # config validation: say which field is wrong, before any compiling

@@ -780,3 +780,84 @@ def test_ctrl_c_with_a_learner_thread_saves_every_step_learned_and_resumes(tmp_p
     run_real(dataclasses.replace(RealCommand(), resume=cmd.run.dir, episodes=3), sim_env=env)
     rows = read_csv_rows(cmd.run.dir / "episodes.csv")
     assert [r["episode"] for r in rows] == [0, 1, 2] and rows[2]["env_steps"] == 7 + rows[2]["task_length"]
+
+
+def test_the_learner_lowers_xlas_pool_to_its_own_nice_while_it_runs():
+    import os
+
+    from ipk_jax.robot import learner as learner_mod
+
+    jax.block_until_ready(jax.numpy.zeros(1) + 1)  # JAX's backend (and XLA's pool) up
+    pool = learner_mod.xla_pool_threads()
+    assert pool, "XLA:CPU's intra-op pool threads not found by name"
+    before = {tid: os.getpriority(os.PRIO_PROCESS, tid) for tid in pool}
+    learner = learner_mod.Learner(lambda agent, *_: (agent, {}), jax.numpy.zeros(1), 0)
+    learner.put(None, None, 1)
+    learner.wait(10.0)
+    assert os.getpriority(os.PRIO_PROCESS, learner.native_id) == learner_mod.LEARNER_NICE
+    assert all(os.getpriority(os.PRIO_PROCESS, tid) >= learner_mod.LEARNER_NICE for tid in pool)
+    learner.close()
+    if os.geteuid() == 0:  # raising a priority again needs the privilege
+        assert {tid: os.getpriority(os.PRIO_PROCESS, tid) for tid in pool} == before
+
+
+def test_robot_dispatch_is_set_only_before_jax_starts():
+    from ipk_jax import compile_cache
+
+    jax.block_until_ready(jax.numpy.zeros(1) + 1)
+    compile_cache.configure_xla_flags(robot=True)  # too late here: the setting keeps saying what the client does
+    assert jax.config.read("jax_cpu_enable_async_dispatch")
+
+
+# A learner thread runs large jitted programs; how the process's CPU time splits by nice value.
+PRIORITY_SCRIPT = """
+import os, sys, threading
+from ipk_jax import compile_cache
+compile_cache.configure_xla_flags(robot=sys.argv[1] == "robot")
+import jax, jax.numpy as jnp
+from ipk_jax.robot.learner import Learner
+if sys.argv[1] != "robot":
+    Learner.lower_pool = False
+
+@jax.jit
+def heavy(x, w):
+    for _ in range(20):
+        x = jnp.tanh(x @ w)
+    return x
+
+def cpu_by_nice():
+    out = {}
+    for tid in os.listdir("/proc/self/task"):
+        stat = open(f"/proc/self/task/{tid}/stat").read()
+        f = stat[stat.rindex(")") + 2 :].split()
+        out[int(f[16])] = out.get(int(f[16]), 0) + int(f[11]) + int(f[12])
+    return out
+
+w = jnp.full((384, 384), 1e-3)
+heavy(w, w).block_until_ready()
+learner = Learner(lambda x, t, k, s: (heavy(x, w), {}), w, 0)
+before = cpu_by_nice()
+for i in range(40):
+    learner.put(None, None, i)
+learner.wait(60.0)
+after = cpu_by_nice()  # the learner thread is alive still, waiting on its queue
+learner.close()
+ticks = {n: after.get(n, 0) - before.get(n, 0) for n in after}
+print(jax.config.read("jax_cpu_enable_async_dispatch"), sum(v for n, v in ticks.items() if n >= 10) / max(1, sum(ticks.values())))
+"""
+
+
+@pytest.mark.parametrize("setup", ["robot", "default"])
+def test_a_robot_process_runs_the_learners_programs_at_the_learners_priority(setup):
+    """`train real` turns asynchronous dispatch off and the learner lowers XLA's pool: the CPU time
+    of the learner's programs is then spent at its nice. With JAX as it comes, almost none is."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", PRIORITY_SCRIPT, setup], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    async_dispatch, share = out.stdout.split()
+    if setup == "robot":
+        assert async_dispatch == "False" and float(share) >= 0.9
+    else:
+        assert async_dispatch == "True" and float(share) <= 0.2

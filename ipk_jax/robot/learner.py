@@ -11,8 +11,18 @@ calls kept its steps at p99 0.09 ms, max 12 ms (`benchmarks/realtime.py gil`). A
 copies: publishing is one reference assignment to an immutable pytree (the swap is atomic), and
 what a checkpoint saves is the learner's state itself. A process would copy the networks (and,
 for checkpoints, the replay buffers) across at every publication, compile every program twice and
-need its own handling of Ctrl-C and faults. The learner thread runs at a lower priority (nice
-+10) so that on a busy CPU the actor's steps come first.
+need its own handling of Ctrl-C and faults. The learner's work runs at a lower priority (nice
++10) so that on a busy CPU the actor's steps come first; see "Priority" below.
+
+Priority. XLA:CPU runs a program's large operations (the ensemble training's and the SAC
+updates' matrix products) on its intra-op thread pool, threads of its own (`tf_XLAEigen`, one per
+core) that the learner thread's nice does not reach; with asynchronous dispatch (JAX's default on
+the CPU) even the rest of each program runs on a dispatch thread at normal priority, not on the
+thread that called it. So the learner lowers XLA's pool to its own nice while it runs
+(`lower_xla_pool`, undone by `close` where the OS allows), and a robot process turns asynchronous
+dispatch off before JAX starts (`compile_cache.configure_xla_flags(robot=True)`): each program
+then runs on the thread that calls it, the learner's at nice +10, the actor's small `act` on the
+control loop's thread at normal priority, with no parallel work of its own left on the pool.
 
 Pacing: the learner takes the transitions one by one, so it is paced by env steps. Each `observe`
 runs the algorithm's G updates, so whenever the queue is empty the learner has done exactly G
@@ -32,6 +42,49 @@ import time
 from typing import Any, Callable
 
 LEARNER_NICE = 10
+XLA_POOL_THREAD = "tf_XLAEigen"  # the name XLA:CPU gives the threads of its intra-op pool
+
+
+def xla_pool_threads() -> list[int]:
+    """Native ids of XLA:CPU's intra-op pool threads in this process (Linux /proc; [] elsewhere or
+    before JAX's backend starts)."""
+    tids = []
+    try:
+        names = os.listdir("/proc/self/task")
+    except OSError:
+        return tids
+    for tid in names:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                if f.read().strip() == XLA_POOL_THREAD:
+                    tids.append(int(tid))
+        except (OSError, ValueError):
+            pass  # a thread that ended meanwhile
+    return tids
+
+
+def lower_xla_pool(nice: int) -> dict[int, int]:
+    """Set XLA's pool threads to at least `nice`; {thread: its previous nice} of those changed."""
+    changed = {}
+    for tid in xla_pool_threads():
+        try:
+            before = os.getpriority(os.PRIO_PROCESS, tid)
+            if before < nice:
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
+                changed[tid] = before
+        except OSError:
+            pass
+    return changed
+
+
+def restore_nice(previous: dict[int, int]) -> None:
+    """Put threads back to their previous nice (raising priority again needs CAP_SYS_NICE or
+    RLIMIT_NICE: without them the pool stays lowered, which only matters on a busy CPU)."""
+    for tid, nice in previous.items():
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        except OSError:
+            pass
 
 
 class LearnerFailed(RuntimeError):
@@ -44,7 +97,10 @@ class LearnerStalled(RuntimeError):
 
 class Learner:
     """`observe(agent, transition, key, env_steps) -> (agent, metrics)` on every transition `put`,
-    in a daemon thread. `latest()` is the newest published (agent, transitions learned from)."""
+    in a daemon thread. `latest()` is the newest published (agent, transitions learned from).
+    While it runs, XLA's pool threads are at the learner's nice (`lower_pool=False`: left as they are)."""
+
+    lower_pool = True
 
     def __init__(self, observe: Callable, agent: Any, env_steps: int, name: str = "learner"):
         self._observe = observe
@@ -56,6 +112,8 @@ class Learner:
         self.learned = 0
         self.metrics: list[dict] = []  # of each `observe`, until `take_metrics`
         self.error: BaseException | None = None
+        self.native_id: int | None = None  # the learner thread's, once it runs
+        self._pool_nice = lower_xla_pool(LEARNER_NICE) if self.lower_pool else {}
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -110,13 +168,16 @@ class Learner:
     def close(self) -> None:
         self._queue.put(None)
         self._thread.join(timeout=30.0)
+        restore_nice(self._pool_nice)
+        self._pool_nice = {}
 
     # --------------------------------------------------------------------------------- learner
     def _run(self) -> None:
         import jax
 
+        self.native_id = threading.get_native_id()
         try:  # below the actor on a busy CPU (Linux sets a thread's own nice value)
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LEARNER_NICE)
+            os.setpriority(os.PRIO_PROCESS, self.native_id, LEARNER_NICE)
         except (OSError, AttributeError):
             pass
         agent = self._published[0]

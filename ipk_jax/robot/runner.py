@@ -694,6 +694,7 @@ def main(argv: list[str] | None = None) -> None:
         cmd = resumed_command(cmd, sys.argv[1:] if argv is None else argv, {"real": RealCommand})
     except ValueError as err:
         fail(err)
+    compile_cache.configure_xla_flags(robot=True)  # synchronous dispatch for the learner (learner.py)
     compile_cache.enable()
     run_real(cmd)
 
