@@ -6,6 +6,7 @@ lock-step loop.
     python benchmarks/realtime.py gil
     python benchmarks/realtime.py timing --name after -- --algo ipk --realtime --max-env-steps 2000
     python benchmarks/realtime.py timing --name before -- --algo ipk --realtime --learner inline --max-env-steps 2000
+    python benchmarks/realtime.py timing --name xla-default --xla-default -- --algo ipk --realtime --max-env-steps 2000
     python benchmarks/realtime.py compare --arms split --seeds 0 1 2 --steps 4000 &
     nice -n 19 python benchmarks/realtime.py compare --arms lockstep --seeds 0 1 2 --steps 4000
 
@@ -14,6 +15,10 @@ episode count are added). Each run goes in-process through `open_backends` + `ru
 the SET-to-SET periods of every step are at hand, not only each episode's percentiles. Results
 (with the machine's load average before and after) go to benchmarks/results/realtime_*.json; a
 `compare` run already there is not run again.
+
+`timing` and `compare` set JAX up as `train real` does (synchronous CPU dispatch, XLA's pool
+lowered to the learner's nice while it runs); `--xla-default` leaves both as JAX has them
+(asynchronous dispatch, the pool at normal priority), the split as it was first measured.
 """
 
 from __future__ import annotations
@@ -137,12 +142,29 @@ def gil(args) -> dict:
 
 
 # ------------------------------------------------------------------------------------- runs
+def thread_cpu_s() -> dict[str, float]:
+    """CPU seconds of this process's living threads, by name and nice ("tf_XLAEigen@10")."""
+    out: dict[str, float] = {}
+    tick = os.sysconf("SC_CLK_TCK")
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                stat = f.read()
+        except OSError:
+            continue
+        name, fields = stat[stat.index("(") + 1 : stat.rindex(")")], stat[stat.rindex(")") + 2 :].split()
+        key = f"{name}@{fields[16]}"
+        out[key] = out.get(key, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
 def session(flags: list[str], run_dir: pathlib.Path) -> dict:
     """One `train real` session on the simulated robot; its rows, periods and learning figures."""
     import tyro
 
     from ipk_jax.robot.backends import open_backends
     from ipk_jax.robot.command import RealCommand
+    from ipk_jax.robot.learner import Learner
     from ipk_jax.robot.runner import run_session
 
     if run_dir.exists():
@@ -164,7 +186,10 @@ def session(flags: list[str], run_dir: pathlib.Path) -> dict:
             *flags,
         ],
     )
+    import jax
+
     before = load()
+    cpu_before = thread_cpu_s()
     t0 = time.perf_counter()
     with open_backends(cmd) as backends:
         result = run_session(cmd, backends)
@@ -173,8 +198,16 @@ def session(flags: list[str], run_dir: pathlib.Path) -> dict:
     rows = result.rows
     learned = sum(r.get("update_steps", 0) or 0 for r in rows)
     updates = sum(r.get("learner_updates", 0) for r in rows)
+    cpu_after = thread_cpu_s()
     return {
         "flags": flags,
+        "async_dispatch": bool(jax.config.read("jax_cpu_enable_async_dispatch")),
+        "xla_pool_lowered": Learner.lower_pool,
+        # CPU time of the threads still alive at the end (the learner's has ended), by name@nice at the
+        # end (the learner has put XLA's pool back by then)
+        "thread_cpu_s": {
+            k: round(v - cpu_before.get(k, 0.0), 1) for k, v in cpu_after.items() if v - cpu_before.get(k, 0.0) >= 0.1
+        },
         "load_before": before,
         "load_after": load(),
         "wall_s": time.perf_counter() - t0,
@@ -253,7 +286,20 @@ def main() -> None:
     p.add_argument("--tag", default="", help="added to the result file's name (processes that run seeds side by side)")
     for p in sub.choices.values():
         p.add_argument("--runs", default="/tmp/ipk_realtime_runs", help="where the run directories go")
+    for name in ("timing", "compare"):
+        sub.choices[name].add_argument(
+            "--xla-default",
+            action="store_true",
+            help="JAX's asynchronous CPU dispatch and XLA's pool at normal priority (not as `train real` sets them)",
+        )
     args = parser.parse_args()
+    if args.what in ("timing", "compare"):  # before anything starts JAX's backend
+        if args.xla_default:
+            from ipk_jax.robot.learner import Learner
+
+            Learner.lower_pool = False
+        else:
+            compile_cache.configure_robot_dispatch()
     header = {
         "machine": platform.processor() or platform.machine(),
         "cpus": os.cpu_count(),
