@@ -96,9 +96,9 @@ def test_bad_input_fails_fast_naming_the_field_in_process(args, field, tmp_path,
     assert "compiling" not in out.out
 
 
-def check_basic_run(run, stdout):
-    episodes = rows(run / "episodes.csv")
-    assert len(episodes) == 2 and all(1 <= int(r["task_length"]) <= 300 for r in episodes)
+def check_basic_run(run, stdout, episodes: int = 2):
+    rows_ = rows(run / "episodes.csv")
+    assert len(rows_) == episodes and all(1 <= int(r["task_length"]) <= 300 for r in rows_)
     prior = json.loads((run / "prior.json").read_text())
     assert len(prior["table"]) == 4
     assert "mean return" in stdout
@@ -125,9 +125,9 @@ def test_basic_controller_main_job_writes_episodes_in_process(tmp_path, env, cap
         return env
 
     monkeypatch.setattr(ipk_jax.envs, "ContinuumEnv", shared_env)
-    main(["sim", "--algo", "basic", "--run.episodes", "2", "--run.dir", str(tmp_path / "basic")])
+    main(["sim", "--algo", "basic", "--run.episodes", "1", "--run.dir", str(tmp_path / "basic")])
     assert made, "the job did not build its env through ipk_jax.envs.ContinuumEnv"
-    check_basic_run(tmp_path / "basic", capsys.readouterr().out)
+    check_basic_run(tmp_path / "basic", capsys.readouterr().out, episodes=1)  # two: the slow test above
 
 
 @pytest.mark.slow  # resume equality itself is tested in-process in test_trainer.py

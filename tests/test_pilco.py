@@ -216,7 +216,7 @@ def _assert_close(analytic, mc, se, name, k=5.0, floor=1e-4):
     assert not bad.any(), f"{name}: analytic {analytic} vs MC {mc} (se {se})"
 
 
-@pytest.mark.parametrize("method", ["exact", "fitc"])
+@pytest.mark.parametrize("method", [pytest.param("exact", marks=pytest.mark.slow), "fitc"])  # the default run: fitc
 def test_gp_moment_matching_agrees_with_monte_carlo(models, method):
     """Mean, covariance and input-output covariance of the GP predictive distribution at an
     uncertain input: samples x ~ N(m, S), y ~ N(mean(x), var(x)) (independent output GPs)."""
