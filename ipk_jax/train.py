@@ -62,10 +62,11 @@ def parse_command(argv: list[str] | None = None):
 
 
 def main(argv: list[str] | None = None) -> None:
-    robot = (sys.argv[1:] if argv is None else argv)[:1] == ["real"]  # synchronous dispatch for the robot
-    compile_cache.configure_xla_flags(robot=robot)  # before JAX starts its backend (validation reads the device memory)
+    args = sys.argv[1:] if argv is None else list(argv)
+    # before JAX starts its backend (validation reads the device's memory); a robot process dispatches synchronously
+    compile_cache.configure_xla_flags(robot=args[:1] == ["real"])
     try:
-        cmd, env = prepared(parse_command(argv), sys.argv[1:] if argv is None else argv)
+        cmd, env = prepared(parse_command(args), args)
     except ValueError as err:  # config validation: say which field is wrong, before any compiling
         fail(err)
     compile_cache.enable()

@@ -33,7 +33,7 @@ def trainer(env):
 
 @pytest.fixture(scope="module")
 def jitted(trainer):
-    """`init` commits its state to the device, as `run_epochs` does (and a restored state is), so
+    """`init` commits its state to the device, as `ipk_jax.experiment.run` does (and a restored state is), so
     every test here runs the one compiled epoch: committed and uncommitted arguments compile apart."""
     jit_init = jax.jit(trainer.init)
     device = jax.devices()[0]
