@@ -4,9 +4,11 @@ lock-step loop.
 
     python benchmarks/realtime.py render
     python benchmarks/realtime.py gil
+    python benchmarks/realtime.py inversion --hogs 2 --seconds 15
     python benchmarks/realtime.py timing --name after -- --algo ipk --realtime --max-env-steps 2000
     python benchmarks/realtime.py timing --name before -- --algo ipk --realtime --learner inline --max-env-steps 2000
     python benchmarks/realtime.py timing --name xla-default --xla-default -- --algo ipk --realtime --max-env-steps 2000
+    python benchmarks/realtime.py timing --name gc-default --gc-default -- --algo ipk --realtime --max-env-steps 2000
     python benchmarks/realtime.py compare --arms split --seeds 0 1 2 --steps 4000 &
     nice -n 19 python benchmarks/realtime.py compare --arms lockstep --seeds 0 1 2 --steps 4000
 
@@ -19,11 +21,18 @@ the SET-to-SET periods of every step are at hand, not only each episode's percen
 `timing` and `compare` set JAX up as `train real` does (synchronous CPU dispatch, XLA's pool
 lowered to the learner's nice while it runs); `--xla-default` leaves both as JAX has them
 (asynchronous dispatch, the pool at normal priority), the split as it was first measured.
+`--gc-default` leaves Python's garbage collector on during the episodes (`train real` pauses it
+then and collects after each return to zero). Every `timing` result counts the collections by
+generation, gives the frame reads and the read-to-SET work of the steps, and lists each
+SET-to-SET interval over 1.05 periods with the collection time inside it and its step's frame
+read, work and lead (`StepTrace`).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import gc
 import json
 import os
 import pathlib
@@ -141,6 +150,82 @@ def gil(args) -> dict:
     }
 
 
+# -------------------------------------------------------------------------------- inversion
+def inversion(args) -> dict:
+    """Whether a learner thread below the actor can hold the actor up through the GIL: a periodic
+    Python step (the actor, at the process's nice) beside a thread that alternates jitted matrix
+    products (the GIL released) with calls of a jitted function of 400 small arrays (the GIL held
+    while they are flattened and dispatched), with that thread at nice +0 and at +10, alone and
+    beside `hogs` busy processes at normal priority (other jobs on the host)."""
+    import subprocess
+    import sys
+    import threading
+
+    import jax
+    import jax.numpy as jnp
+
+    from ipk_jax.robot.learner import Learner, lower_xla_pool
+
+    @jax.jit
+    def heavy(x):
+        for _ in range(10):
+            x = jnp.tanh(x @ x.T @ x)
+        return x
+
+    many = jax.jit(lambda tree: jax.tree.map(lambda a: a + 1, tree))
+    x, tree = jnp.ones((400, 400)) / 400, {str(i): jnp.zeros(4) for i in range(400)}
+    heavy(x).block_until_ready()
+    jax.block_until_ready(many(tree))
+    period = 0.05
+
+    def actor_steps() -> list[float]:
+        """Each step's lateness: from when it was due to when its work was done."""
+        late, due, end = [], time.monotonic(), time.monotonic() + args.seconds
+        while due < end:
+            due += period
+            wait = due - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            sum(range(20000))
+            late.append(time.monotonic() - due)
+        return late
+
+    def measured(nice: int) -> dict:
+        stop, calls = threading.Event(), [0]
+
+        def learner():  # as `Learner` runs: the thread and, unless --xla-default, XLA's pool at its nice
+            mine = os.getpriority(os.PRIO_PROCESS, 0) + nice
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), mine)
+            if Learner.lower_pool:
+                lower_xla_pool(mine)
+            t = tree
+            while not stop.is_set():
+                heavy(x).block_until_ready()
+                for _ in range(5):
+                    t = many(t)
+                jax.block_until_ready(t)
+                calls[0] += 1
+
+        thread = threading.Thread(target=learner)
+        thread.start()
+        late = actor_steps()
+        stop.set()
+        thread.join()
+        return {"actor_late_s": quantiles(late), "learner_rounds": calls[0]}
+
+    out = {"load_before": load()}
+    for nice in (0, 10):  # +0 first: XLA's pool, lowered with the learner, may not be raised again
+        for hogs in sorted({0, args.hogs}):
+            procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(hogs)]
+            try:
+                out[f"hogs{hogs}_learner_nice+{nice}"] = measured(nice)
+            finally:
+                for p in procs:
+                    p.kill()
+    out["load_after"] = load()
+    return out
+
+
 # ------------------------------------------------------------------------------------- runs
 def thread_cpu_s() -> dict[str, float]:
     """CPU seconds of this process's living threads, by name and nice ("tf_XLAEigen@10")."""
@@ -158,10 +243,122 @@ def thread_cpu_s() -> dict[str, float]:
     return out
 
 
+class StepTrace:
+    """What each control step of the robot loop spent, while installed: Python's garbage
+    collections (generation, start, seconds), and per SET its time, the step's read-to-SET work
+    and the lead it had (`Pacer`), and each camera read's start and seconds. A long SET-to-SET
+    interval is then matched with the collections inside it (a collection holds the GIL, so it
+    stops the actor whichever thread started it) and with the frame wait of its step."""
+
+    def __init__(self):
+        from ipk_jax.robot.runner import Pacer
+
+        self.collections: list[tuple[int, float, float]] = []
+        self.episodes: list[list[tuple[float, float, float]]] = []  # per SET: (time, work, lead)
+        self.reads: list[tuple[float, float]] = []
+        self._started: float | None = None
+        self._lead = 0.0
+        self._pacer = Pacer
+        self._patched = {name: getattr(Pacer, name) for name in ("start", "before_read", "before_set")}
+        trace, patched = self, self._patched
+
+        def start(pacer):
+            patched["start"](pacer)
+            trace.episodes.append([])
+
+        def before_read(pacer):
+            trace._lead = pacer.lead
+            patched["before_read"](pacer)
+
+        def before_set(pacer):
+            worked = pacer._read_at is not None
+            patched["before_set"](pacer)
+            trace.episodes[-1].append((pacer._last_set, pacer.work[-1] if worked else 0.0, trace._lead))
+
+        Pacer.start, Pacer.before_read, Pacer.before_set = start, before_read, before_set
+        gc.callbacks.append(self._callback)
+
+    def camera(self, camera):
+        """`camera` with its reads timed."""
+        trace = self
+
+        class Timed:
+            def read(self, timeout_s):
+                t0 = time.monotonic()
+                try:
+                    return camera.read(timeout_s)
+                finally:
+                    trace.reads.append((t0, time.monotonic() - t0))
+
+            def __getattr__(self, name):
+                return getattr(camera, name)
+
+        return Timed()
+
+    def _callback(self, phase: str, info: dict) -> None:
+        now = time.monotonic()
+        if phase == "start":
+            self._started = now
+        elif self._started is not None:
+            self.collections.append((info["generation"], self._started, now - self._started))
+
+    def close(self) -> None:
+        gc.callbacks.remove(self._callback)
+        for name, fn in self._patched.items():
+            setattr(self._pacer, name, fn)
+
+    def summary(self, long_s: float) -> dict:
+        """Collections by generation (count, total, max seconds; those that started between an
+        episode's first and last SET apart); the frame reads and read-to-SET work of the episodes'
+        steps; and each SET-to-SET interval longer than `long_s` (within an episode) with the
+        collection time inside it, its step's frame read, work and lead."""
+        spans = [(sets[0][0], sets[-1][0]) for sets in self.episodes if sets]
+
+        def in_episodes(t):
+            return any(a <= t <= b for a, b in spans)
+
+        by_gen = {}
+        for gen in (0, 1, 2):
+            d = [s for g, _, s in self.collections if g == gen]
+            inside = [s for g, t, s in self.collections if g == gen and in_episodes(t)]
+            by_gen[str(gen)] = {
+                "n": len(d),
+                "total_s": round(sum(d), 4),
+                "max_s": round(max(d, default=0.0), 4),
+                "n_in_episodes": len(inside),
+                "max_in_episodes_s": round(max(inside, default=0.0), 4),
+            }
+        long = []
+        for (a, _, _), (b, work, lead) in ((x, y) for sets in self.episodes for x, y in zip(sets, sets[1:])):
+            if b - a > long_s:
+                inside = [(g, s) for g, t, s in self.collections if t < b and t + s > a]
+                read = sum(s for t, s in self.reads if a < t < b)
+                long.append(
+                    {
+                        "interval_s": round(b - a, 4),
+                        "gc_s": round(sum(s for _, s in inside), 4),
+                        "gc_generations": sorted({g for g, _ in inside}),
+                        "frame_read_s": round(read, 4),
+                        "work_s": round(work, 4),
+                        "lead_s": round(lead, 4),
+                    }
+                )
+        steps = [step for sets in self.episodes for step in sets[1:]]
+        return {
+            "by_generation": by_gen,
+            "frame_read_s": quantiles([s for t, s in self.reads if in_episodes(t)]) if spans else None,
+            "work_s": quantiles([w for _, w, _ in steps]) if steps else None,
+            "long_intervals": long,
+            "long_with_gen2": sum(2 in x["gc_generations"] for x in long),
+        }
+
+
 def session(flags: list[str], run_dir: pathlib.Path) -> dict:
     """One `train real` session on the simulated robot; its rows, periods and learning figures."""
     import tyro
 
+    from ipk_jax.robot import learner as learner_mod
+    from ipk_jax.robot import runner
     from ipk_jax.robot.backends import open_backends
     from ipk_jax.robot.command import RealCommand
     from ipk_jax.robot.learner import Learner
@@ -191,10 +388,15 @@ def session(flags: list[str], run_dir: pathlib.Path) -> dict:
     before = load()
     cpu_before = thread_cpu_s()
     t0 = time.perf_counter()
-    with open_backends(cmd) as backends:
-        result = run_session(cmd, backends)
-        physics = backends.world.physics_steps
-        held = backends.firmware.held_steps
+    trace = StepTrace()
+    try:
+        with open_backends(cmd) as backends:
+            backends.camera = trace.camera(backends.camera)
+            result = run_session(cmd, backends)
+            physics = backends.world.physics_steps
+            held = backends.firmware.held_steps
+    finally:
+        trace.close()
     rows = result.rows
     learned = sum(r.get("update_steps", 0) or 0 for r in rows)
     updates = sum(r.get("learner_updates", 0) for r in rows)
@@ -203,6 +405,8 @@ def session(flags: list[str], run_dir: pathlib.Path) -> dict:
         "flags": flags,
         "async_dispatch": bool(jax.config.read("jax_cpu_enable_async_dispatch")),
         "xla_pool_lowered": Learner.lower_pool,
+        "learner_nice_below": learner_mod.LEARNER_NICE_BELOW,
+        "collector_paused_in_episodes": runner.collector_paused is not contextlib.nullcontext,
         # CPU time of the threads still alive at the end (the learner's has ended), by name@nice at the
         # end (the learner has put XLA's pool back by then)
         "thread_cpu_s": {
@@ -225,6 +429,7 @@ def session(flags: list[str], run_dir: pathlib.Path) -> dict:
             "max": max((r.get("learner_wait_s", 0.0) for r in rows), default=0.0),
         },
         "backlog_max": max((r.get("learner_backlog_max", 0) for r in rows), default=0),
+        "steps": trace.summary(long_s=1.05 * cmd.control_period_s),
         "physics_steps": physics,
         "held_steps": held,
         "returns": [r["episode_return"] for r in rows],
@@ -276,6 +481,9 @@ def main() -> None:
     p.add_argument("--poses", type=int, default=40)
     p = sub.add_parser("gil")
     p.add_argument("--seconds", type=float, default=3.0)
+    p = sub.add_parser("inversion")
+    p.add_argument("--hogs", type=int, default=2)
+    p.add_argument("--seconds", type=float, default=3.0)
     p = sub.add_parser("timing")
     p.add_argument("--name", required=True)
     p.add_argument("flags", nargs="*")
@@ -286,14 +494,31 @@ def main() -> None:
     p.add_argument("--tag", default="", help="added to the result file's name (processes that run seeds side by side)")
     for p in sub.choices.values():
         p.add_argument("--runs", default="/tmp/ipk_realtime_runs", help="where the run directories go")
-    for name in ("timing", "compare"):
+    for name in ("timing", "compare", "inversion"):
         sub.choices[name].add_argument(
             "--xla-default",
             action="store_true",
             help="JAX's asynchronous CPU dispatch and XLA's pool at normal priority (not as `train real` sets them)",
         )
+    for name in ("timing", "compare"):
+        sub.choices[name].add_argument(
+            "--gc-default",
+            action="store_true",
+            help="Python's garbage collector left on during episodes (not as `train real` runs them)",
+        )
+        sub.choices[name].add_argument(
+            "--learner-nice-below", type=int, help="nice levels the learner runs below the actor (default: 10)"
+        )
     args = parser.parse_args()
-    if args.what in ("timing", "compare"):  # before anything starts JAX's backend
+    if getattr(args, "learner_nice_below", None) is not None:
+        from ipk_jax.robot import learner
+
+        learner.LEARNER_NICE_BELOW = args.learner_nice_below
+    if getattr(args, "gc_default", False):
+        from ipk_jax.robot import runner
+
+        runner.collector_paused = contextlib.nullcontext
+    if args.what in ("timing", "compare", "inversion"):  # before anything starts JAX's backend
         if args.xla_default:
             from ipk_jax.robot.learner import Learner
 
@@ -308,7 +533,7 @@ def main() -> None:
     if args.what == "compare":
         compare(args)
         return
-    result = dict(header, **{"render": render, "gil": gil, "timing": timing}[args.what](args))
+    result = dict(header, **{"render": render, "gil": gil, "inversion": inversion, "timing": timing}[args.what](args))
     name = f"timing_{args.name}" if args.what == "timing" else args.what
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / f"realtime_{name}.json").write_text(json.dumps(result, indent=1))

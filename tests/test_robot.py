@@ -13,6 +13,7 @@ and |Δh| ≤ 3.0 (0.03 model units of distance, 1.2% at the reference distance 
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import math
 import time
@@ -726,10 +727,27 @@ def test_learner_thread_learns_every_transition_once_in_order_and_its_parameters
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+class CollectorWatchingCamera:
+    """A camera that notes, at every frame read, whether Python's garbage collector is on."""
+
+    def __init__(self, camera):
+        self.camera, self.collector_on = camera, []
+
+    def read(self, timeout_s):
+        self.collector_on.append(gc.isenabled())
+        return self.camera.read(timeout_s)
+
+    def __getattr__(self, name):
+        return getattr(self.camera, name)
+
+
 def test_sac_real_run_with_a_learner_thread_stores_every_step(tmp_path, env, table_file):
     cmd = real_cmd(tmp_path, table_file, episodes=5, task_length=8, learner="thread", max_env_steps=9, **tiny_sac())
     with open_backends(cmd, sim_env=env) as b:
+        b.camera = watched = CollectorWatchingCamera(b.camera)
         result = run_session(cmd, b)
+    # no collection in an episode (it would stop the actor): each is collected after its return to zero
+    assert len(watched.collector_on) >= 9 and not any(watched.collector_on) and gc.isenabled()
     rows, state = read_csv_rows(result.run_dir / "episodes.csv"), result.state
     steps = sum(r["task_length"] for r in rows)
     assert rows[-1]["env_steps"] >= 9 > rows[-2]["env_steps"]  # the episode that reached max_env_steps was the last
@@ -739,6 +757,7 @@ def test_sac_real_run_with_a_learner_thread_stores_every_step(tmp_path, env, tab
     assert rewards.sum() == pytest.approx(sum(r["episode_return"] for r in rows), abs=1e-3)
     assert rows[-1]["update_steps"] > 0 and 0 < rows[-1]["updates_per_step"] <= 1.0
     assert all(r["learner_wait_s"] >= 0 and r["period_max_s"] >= r["period_p50_s"] > 0 for r in rows)
+    assert all(r["gc_s"] > 0 for r in rows)
 
 
 def test_short_realtime_run_keeps_the_period_while_a_learner_thread_learns(tmp_path, env, table_file):
@@ -794,8 +813,10 @@ def test_the_learner_lowers_xlas_pool_to_its_own_nice_while_it_runs():
     learner = learner_mod.Learner(lambda agent, *_: (agent, {}), jax.numpy.zeros(1), 0)
     learner.put(None, None, 1)
     learner.wait(10.0)
-    assert os.getpriority(os.PRIO_PROCESS, learner.native_id) == learner_mod.LEARNER_NICE
-    assert all(os.getpriority(os.PRIO_PROCESS, tid) >= learner_mod.LEARNER_NICE for tid in pool)
+    # 10 below this (the actor's) thread, however niced the test run is
+    assert learner.nice == min(19, os.getpriority(os.PRIO_PROCESS, 0) + 10)
+    assert os.getpriority(os.PRIO_PROCESS, learner.native_id) == learner.nice
+    assert all(os.getpriority(os.PRIO_PROCESS, tid) >= learner.nice for tid in pool)
     learner.close()
     if os.geteuid() == 0:  # raising a priority again needs the privilege
         assert {tid: os.getpriority(os.PRIO_PROCESS, tid) for tid in pool} == before
@@ -843,7 +864,7 @@ learner.wait(60.0)
 after = cpu_by_nice()  # the learner thread is alive still, waiting on its queue
 learner.close()
 ticks = {n: after.get(n, 0) - before.get(n, 0) for n in after}
-print(jax.config.read("jax_cpu_enable_async_dispatch"), sum(v for n, v in ticks.items() if n >= 10) / max(1, sum(ticks.values())))
+print(jax.config.read("jax_cpu_enable_async_dispatch"), sum(v for n, v in ticks.items() if n >= learner.nice) / max(1, sum(ticks.values())))
 """
 
 

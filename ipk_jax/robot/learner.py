@@ -12,7 +12,7 @@ copies: publishing is one reference assignment to an immutable pytree (the swap 
 what a checkpoint saves is the learner's state itself. A process would copy the networks (and,
 for checkpoints, the replay buffers) across at every publication, compile every program twice and
 need its own handling of Ctrl-C and faults. The learner's work runs at a lower priority (nice
-+10) so that on a busy CPU the actor's steps come first; see "Priority" below.
++10 relative to the actor) so that on a busy CPU the actor's steps come first; see "Priority" below.
 
 Priority. XLA:CPU runs a program's large operations (the ensemble training's and the SAC
 updates' matrix products) on its intra-op thread pool, threads of its own (`tf_XLAEigen`, one per
@@ -41,7 +41,15 @@ import threading
 import time
 from typing import Any, Callable
 
-LEARNER_NICE = 10
+LEARNER_NICE_BELOW = 10  # how far below the thread that starts it the learner runs
+
+
+def learner_nice() -> int:
+    """The learner's nice: 10 above the calling thread's (the actor's), at most 19 (Linux gives
+    each thread its own nice), so that it is below the actor however the process was started."""
+    return min(19, os.getpriority(os.PRIO_PROCESS, 0) + LEARNER_NICE_BELOW)
+
+
 XLA_POOL_THREAD = "tf_XLAEigen"  # the name XLA:CPU gives the threads of its intra-op pool
 
 
@@ -113,7 +121,8 @@ class Learner:
         self.metrics: list[dict] = []  # of each `observe`, until `take_metrics`
         self.error: BaseException | None = None
         self.native_id: int | None = None  # the learner thread's, once it runs
-        self._pool_nice = lower_xla_pool(LEARNER_NICE) if self.lower_pool else {}
+        self.nice = learner_nice()
+        self._pool_nice = lower_xla_pool(self.nice) if self.lower_pool else {}
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -177,7 +186,7 @@ class Learner:
 
         self.native_id = threading.get_native_id()
         try:  # below the actor on a busy CPU (Linux sets a thread's own nice value)
-            os.setpriority(os.PRIO_PROCESS, self.native_id, LEARNER_NICE)
+            os.setpriority(os.PRIO_PROCESS, self.native_id, self.nice)
         except (OSError, AttributeError):
             pass
         agent = self._published[0]

@@ -34,8 +34,10 @@ Every episode ends with a return to zero and a checkpoint (networks and buffers 
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import functools
+import gc
 import pathlib
 import sys
 import time
@@ -134,6 +136,29 @@ class Pacer:
 
 def pacer_for(cmd: RealCommand) -> Pacer:
     return Pacer(0.0 if cmd.lock_step else cmd.control_period_s)
+
+
+@contextlib.contextmanager
+def collector_paused():
+    """Python's cyclic garbage collector off while an episode runs. A collection holds the GIL,
+    so it stops the actor whichever thread's allocation starts it, and a full one walks every
+    object of the process: about 0.1 s with JAX, flax and MuJoCo loaded, half a control period
+    (`benchmarks/realtime.py`'s `gc` figures). Reference counting still frees the rest; the
+    episode's cycles wait for `collect_garbage`."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
+def collect_garbage() -> float:
+    """One full collection, with the robot at rest; the seconds it took."""
+    t0 = time.perf_counter()
+    gc.collect()
+    return time.perf_counter() - t0
 
 
 def calibrate_prior(cmd: RealCommand, backends: Backends, detector: DetectorConfig | None = None):
@@ -441,10 +466,12 @@ class HostLoop:
             )
 
         while going_on(state):
-            state, row = self.episode(state)
+            with collector_paused():
+                state, row = self.episode(state)
             t0 = time.perf_counter()
             return_to_zero(backends.driver, cmd.safety)
             row["zero_seconds"] = time.perf_counter() - t0
+            row["gc_s"] = collect_garbage()
             self.state = state = self.learned_state(state, row)
             stats = backends.driver.stats
             row.update(serial_retries=stats.retries, corrupt_replies=stats.corrupt_replies)
