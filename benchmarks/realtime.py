@@ -357,7 +357,6 @@ def session(flags: list[str], run_dir: pathlib.Path) -> dict:
     """One `train real` session on the simulated robot; its rows, periods and learning figures."""
     import tyro
 
-    from ipk_jax.robot import learner as learner_mod
     from ipk_jax.robot import runner
     from ipk_jax.robot.backends import open_backends
     from ipk_jax.robot.command import RealCommand
@@ -405,7 +404,7 @@ def session(flags: list[str], run_dir: pathlib.Path) -> dict:
         "flags": flags,
         "async_dispatch": bool(jax.config.read("jax_cpu_enable_async_dispatch")),
         "xla_pool_lowered": Learner.lower_pool,
-        "learner_nice_below": learner_mod.LEARNER_NICE_BELOW,
+        "learner_nice": cmd.learner_nice,
         "collector_paused_in_episodes": runner.collector_paused is not contextlib.nullcontext,
         # CPU time of the threads still alive at the end (the learner's has ended), by name@nice at the
         # end (the learner has put XLA's pool back by then)
@@ -457,7 +456,8 @@ def compare(args) -> dict:
         for seed in args.seeds:
             if str(seed) in done:
                 continue
-            flags = ["--algo", "ipk", "--max-env-steps", str(args.steps), "--run.seed", str(seed), *ARMS[arm]]
+            seeded = ["--run.seed", str(seed), *ARMS[arm], *args.flags]
+            flags = ["--algo", "ipk", "--max-env-steps", str(args.steps), *seeded]
             result = session(flags, pathlib.Path(args.runs) / f"compare-{arm}-{seed}")
             # after each run (a stopped comparison goes on from there), merged with what other
             # processes running other seeds of the arm wrote meanwhile
@@ -492,6 +492,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=4000)
     p.add_argument("--arms", nargs="+", choices=list(ARMS), default=list(ARMS))
     p.add_argument("--tag", default="", help="added to the result file's name (processes that run seeds side by side)")
+    p.add_argument("flags", nargs="*", help="more of `train real`'s flags, after `--`")
     for p in sub.choices.values():
         p.add_argument("--runs", default="/tmp/ipk_realtime_runs", help="where the run directories go")
     for name in ("timing", "compare", "inversion"):
@@ -506,14 +507,7 @@ def main() -> None:
             action="store_true",
             help="Python's garbage collector left on during episodes (not as `train real` runs them)",
         )
-        sub.choices[name].add_argument(
-            "--learner-nice-below", type=int, help="nice levels the learner runs below the actor (default: 10)"
-        )
     args = parser.parse_args()
-    if getattr(args, "learner_nice_below", None) is not None:
-        from ipk_jax.robot import learner
-
-        learner.LEARNER_NICE_BELOW = args.learner_nice_below
     if getattr(args, "gc_default", False):
         from ipk_jax.robot import runner
 

@@ -609,6 +609,8 @@ def test_config_validation():
         DetectorConfig(hue_ranges=(0, 10, 170))
     with pytest.raises(ValueError, match="driver.timeout_s"):
         DriverConfig(timeout_s=0)
+    with pytest.raises(ValueError, match="--learner-nice 20: must be between 0 and 19"):
+        RealCommand(learner_nice=20)
 
 
 # ------------------------------------------------------------------ real time, actor/learner split
@@ -810,7 +812,7 @@ def test_the_learner_lowers_xlas_pool_to_its_own_nice_while_it_runs():
     pool = learner_mod.xla_pool_threads()
     assert pool, "XLA:CPU's intra-op pool threads not found by name"
     before = {tid: os.getpriority(os.PRIO_PROCESS, tid) for tid in pool}
-    learner = learner_mod.Learner(lambda agent, *_: (agent, {}), jax.numpy.zeros(1), 0)
+    learner = learner_mod.Learner(lambda agent, *_: (agent, {}), jax.numpy.zeros(1), 0, nice_below=10)
     learner.put(None, None, 1)
     learner.wait(10.0)
     # 10 below this (the actor's) thread, however niced the test run is
@@ -830,7 +832,7 @@ def test_robot_dispatch_is_set_only_before_jax_starts():
     assert jax.config.read("jax_cpu_enable_async_dispatch")
 
 
-# A learner thread runs large jitted programs; how the process's CPU time splits by nice value.
+# A learner thread 10 nice levels below its maker runs large jitted programs; how the process's CPU time splits by nice value.
 PRIORITY_SCRIPT = """
 import os, sys, threading
 from ipk_jax import compile_cache
@@ -856,7 +858,7 @@ def cpu_by_nice():
 
 w = jnp.full((384, 384), 1e-3)
 heavy(w, w).block_until_ready()
-learner = Learner(lambda x, t, k, s: (heavy(x, w), {}), w, 0)
+learner = Learner(lambda x, t, k, s: (heavy(x, w), {}), w, 0, nice_below=10)
 before = cpu_by_nice()
 for i in range(40):
     learner.put(None, None, i)
@@ -870,7 +872,7 @@ print(jax.config.read("jax_cpu_enable_async_dispatch"), sum(v for n, v in ticks.
 
 @pytest.mark.parametrize("setup", ["robot", "default"])
 def test_a_robot_process_runs_the_learners_programs_at_the_learners_priority(setup):
-    """`train real` turns asynchronous dispatch off and the learner lowers XLA's pool: the CPU time
+    """With `--learner-nice 10`: `train real` turns asynchronous dispatch off and the learner lowers XLA's pool: the CPU time
     of the learner's programs is then spent at its nice. With JAX as it comes, almost none is."""
     import subprocess
     import sys

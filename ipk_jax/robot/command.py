@@ -64,6 +64,11 @@ class RealCommand:
     SET, as in training on the simulator) or thread (a learner thread consumes the transitions
     from a queue while the control loop acts with its newest parameters: `ipk_jax.robot.learner`).
     auto: thread on a robot in real time (hardware, --realtime) for a learning algorithm, else inline."""
+    learner_nice: int = 0
+    """How many nice levels below the control loop the learner thread (and XLA's pool while it
+    runs) works, 0 to 19. 0 (the default): at the loop's own priority. A learner below the loop
+    is also below every other job on the host, and while they starve it, it holds up the loop
+    whenever it is stopped holding Python's GIL (docs/realtime.md, "Other jobs on the host")."""
     size_distance: float | None = None
     """Measure the detector's size calibration at the start, with the robot at zero and the
     target at this known distance (default: use --detector.calib-radius-px/calib-distance)."""
@@ -99,6 +104,7 @@ class RealCommand:
         "port",
         "realtime",
         "learner",
+        "learner_nice",
         "run.progress",
         "run.wandb",
     )
@@ -130,6 +136,8 @@ class RealCommand:
             raise ValueError("--realtime needs a control period: control_period_s must be > 0")
         if self.learner not in ("auto", "inline", "thread"):
             raise ValueError(f"--learner {self.learner!r}: choose auto, inline or thread")
+        if not 0 <= self.learner_nice <= 19:
+            raise ValueError(f"--learner-nice {self.learner_nice}: must be between 0 and 19")
 
     @property
     def simulated(self) -> bool:

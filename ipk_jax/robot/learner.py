@@ -11,18 +11,24 @@ calls kept its steps at p99 0.09 ms, max 12 ms (`benchmarks/realtime.py gil`). A
 copies: publishing is one reference assignment to an immutable pytree (the swap is atomic), and
 what a checkpoint saves is the learner's state itself. A process would copy the networks (and,
 for checkpoints, the replay buffers) across at every publication, compile every program twice and
-need its own handling of Ctrl-C and faults. The learner's work runs at a lower priority (nice
-+10 relative to the actor) so that on a busy CPU the actor's steps come first; see "Priority" below.
+need its own handling of Ctrl-C and faults.
 
-Priority. XLA:CPU runs a program's large operations (the ensemble training's and the SAC
-updates' matrix products) on its intra-op thread pool, threads of its own (`tf_XLAEigen`, one per
-core) that the learner thread's nice does not reach; with asynchronous dispatch (JAX's default on
-the CPU) even the rest of each program runs on a dispatch thread at normal priority, not on the
-thread that called it. So the learner lowers XLA's pool to its own nice while it runs
-(`lower_xla_pool`, undone by `close` where the OS allows), and a robot process turns asynchronous
-dispatch off before JAX starts (`compile_cache.configure_xla_flags(robot=True)`): each program
-then runs on the thread that calls it, the learner's at nice +10, the actor's small `act` on the
-control loop's thread at normal priority, with no parallel work of its own left on the pool.
+Priority. By default the learner runs at the actor's priority (`--learner-nice 0`). One below it
+is also below every other job on the host: when they take the cores, it is starved, and whenever
+it is stopped while holding the GIL (flattening the state for a call, publishing) the actor waits
+for it, a priority inversion. Beside two busy processes this cost the actor periods of up to
+0.6 s and the learner most of its updates, against 0.25 s and G kept with the learner at the
+actor's nice (docs/realtime.md, "Other jobs on the host"). The actor's own work is small, and the
+scheduler runs a thread that wakes from sleep ahead of busy ones.
+
+For `--learner-nice N > 0`, XLA's threads follow the learner's nice: XLA:CPU runs a program's large
+operations on its intra-op pool (`tf_XLAEigen`, one thread per core), which the learner thread's
+nice does not reach, and with asynchronous dispatch (JAX's default on the CPU) the rest of each
+program runs on a dispatch thread, not on the thread that called it. So the learner lowers XLA's
+pool to its own nice while it runs (`lower_xla_pool`, undone by `close` where the OS allows), and
+a robot process turns asynchronous dispatch off before JAX starts
+(`compile_cache.configure_xla_flags(robot=True)`): each program then runs on the thread that
+calls it, with no parallel work of its own left on the pool.
 
 Pacing: the learner takes the transitions one by one, so it is paced by env steps. Each `observe`
 runs the algorithm's G updates, so whenever the queue is empty the learner has done exactly G
@@ -41,13 +47,11 @@ import threading
 import time
 from typing import Any, Callable
 
-LEARNER_NICE_BELOW = 10  # how far below the thread that starts it the learner runs
 
-
-def learner_nice() -> int:
-    """The learner's nice: 10 above the calling thread's (the actor's), at most 19 (Linux gives
-    each thread its own nice), so that it is below the actor however the process was started."""
-    return min(19, os.getpriority(os.PRIO_PROCESS, 0) + LEARNER_NICE_BELOW)
+def nice_below_caller(levels: int) -> int:
+    """The nice `levels` above the calling thread's (the actor's), at most 19 (Linux gives each
+    thread its own nice), so that it is relative to however the process was started."""
+    return min(19, os.getpriority(os.PRIO_PROCESS, 0) + levels)
 
 
 XLA_POOL_THREAD = "tf_XLAEigen"  # the name XLA:CPU gives the threads of its intra-op pool
@@ -105,12 +109,13 @@ class LearnerStalled(RuntimeError):
 
 class Learner:
     """`observe(agent, transition, key, env_steps) -> (agent, metrics)` on every transition `put`,
-    in a daemon thread. `latest()` is the newest published (agent, transitions learned from).
-    While it runs, XLA's pool threads are at the learner's nice (`lower_pool=False`: left as they are)."""
+    in a daemon thread, `nice_below` nice levels below the thread that makes it. `latest()` is the
+    newest published (agent, transitions learned from). While it runs, XLA's pool threads are at
+    the learner's nice (`lower_pool=False`: left as they are)."""
 
     lower_pool = True
 
-    def __init__(self, observe: Callable, agent: Any, env_steps: int, name: str = "learner"):
+    def __init__(self, observe: Callable, agent: Any, env_steps: int, nice_below: int = 0, name: str = "learner"):
         self._observe = observe
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._changed = threading.Condition()
@@ -121,7 +126,7 @@ class Learner:
         self.metrics: list[dict] = []  # of each `observe`, until `take_metrics`
         self.error: BaseException | None = None
         self.native_id: int | None = None  # the learner thread's, once it runs
-        self.nice = learner_nice()
+        self.nice = nice_below_caller(nice_below)
         self._pool_nice = lower_xla_pool(self.nice) if self.lower_pool else {}
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()

@@ -428,7 +428,7 @@ class HostLoop:
 
     def start_learner(self, state) -> None:
         if self.cmd.learner_thread and self.learner is None:
-            self.learner = Learner(self.jitted.observe, state.agent, int(state.env_steps))
+            self.learner = Learner(self.jitted.observe, state.agent, int(state.env_steps), self.cmd.learner_nice)
 
     def close_learner(self) -> None:
         if self.learner is not None:
