@@ -1028,7 +1028,7 @@ def test_real_resume_keeps_the_saved_episode_count_and_refuses_other_flags(tmp_p
     code, _, err = main_exit(capsys, "real", "--resume", path, "--episodes", "4", "--driver.travel", "1.0")
     assert code == 2 and "--driver.travel 1.0 (the run has 1.5)" in err
     assert (
-        "only --episodes, --max-env-steps, --camera, --port, --realtime, --learner, --run.progress, --run.wandb may be given"
+        "only --episodes, --max-env-steps, --camera, --port, --realtime, --learner, --learner-nice, --run.progress, --run.wandb may be given"
         in err
     )
     argv = ["--resume", str(path), "--episodes", "3", "--camera", "0", "--port", "/dev/ttyUSB0"]
