@@ -730,13 +730,20 @@ def test_learner_thread_learns_every_transition_once_in_order_and_its_parameters
 
 
 class CollectorWatchingCamera:
-    """A camera that notes, at every frame read, whether Python's garbage collector is on."""
+    """A camera that notes, at every frame read, whether Python's garbage collector is on and the
+    nice of the learner thread."""
 
     def __init__(self, camera):
-        self.camera, self.collector_on = camera, []
+        self.camera, self.collector_on, self.learner_nice = camera, [], []
 
     def read(self, timeout_s):
+        import os
+        import threading
+
         self.collector_on.append(gc.isenabled())
+        for thread in threading.enumerate():
+            if thread.name == "learner" and thread.native_id is not None:
+                self.learner_nice.append(os.getpriority(os.PRIO_PROCESS, thread.native_id))
         return self.camera.read(timeout_s)
 
     def __getattr__(self, name):
@@ -744,12 +751,18 @@ class CollectorWatchingCamera:
 
 
 def test_sac_real_run_with_a_learner_thread_stores_every_step(tmp_path, env, table_file):
-    cmd = real_cmd(tmp_path, table_file, episodes=5, task_length=8, learner="thread", max_env_steps=9, **tiny_sac())
+    import os
+
+    cmd = real_cmd(
+        tmp_path, table_file, episodes=5, task_length=8, learner="thread", learner_nice=3, max_env_steps=9, **tiny_sac()
+    )
     with open_backends(cmd, sim_env=env) as b:
         b.camera = watched = CollectorWatchingCamera(b.camera)
         result = run_session(cmd, b)
     # no collection in an episode (it would stop the actor): each is collected after its return to zero
     assert len(watched.collector_on) >= 9 and not any(watched.collector_on) and gc.isenabled()
+    # --learner-nice reaches the learner thread, relative to the actor's (by the last read, once it has set its own)
+    assert watched.learner_nice and watched.learner_nice[-1] == min(19, os.getpriority(os.PRIO_PROCESS, 0) + 3)
     rows, state = read_csv_rows(result.run_dir / "episodes.csv"), result.state
     steps = sum(r["task_length"] for r in rows)
     assert rows[-1]["env_steps"] >= 9 > rows[-2]["env_steps"]  # the episode that reached max_env_steps was the last

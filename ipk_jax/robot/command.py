@@ -68,7 +68,7 @@ class RealCommand:
     """How many nice levels below the control loop the learner thread (and XLA's pool while it
     runs) works, 0 to 19. 0 (the default): at the loop's own priority. A learner below the loop
     is also below every other job on the host, and while they starve it, it holds up the loop
-    whenever it is stopped holding Python's GIL (docs/realtime.md, "Other jobs on the host")."""
+    whenever it is stopped holding Python's GIL (docs/realtime.md, "Python's garbage collector, and other jobs on the host")."""
     size_distance: float | None = None
     """Measure the detector's size calibration at the start, with the robot at zero and the
     target at this known distance (default: use --detector.calib-radius-px/calib-distance)."""

@@ -18,7 +18,7 @@ is also below every other job on the host: when they take the cores, it is starv
 it is stopped while holding the GIL (flattening the state for a call, publishing) the actor waits
 for it, a priority inversion. Beside two busy processes this cost the actor periods of up to
 0.6 s and the learner most of its updates, against 0.25 s and G kept with the learner at the
-actor's nice (docs/realtime.md, "Other jobs on the host"). The actor's own work is small, and the
+actor's nice (docs/realtime.md, "Python's garbage collector, and other jobs on the host"). The actor's own work is small, and the
 scheduler runs a thread that wakes from sleep ahead of busy ones.
 
 For `--learner-nice N > 0`, XLA's threads follow the learner's nice: XLA:CPU runs a program's large

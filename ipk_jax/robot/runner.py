@@ -142,8 +142,8 @@ def pacer_for(cmd: RealCommand) -> Pacer:
 def collector_paused():
     """Python's cyclic garbage collector off while an episode runs. A collection holds the GIL,
     so it stops the actor whichever thread's allocation starts it, and a full one walks every
-    object of the process: about 0.1 s with JAX, flax and MuJoCo loaded, half a control period
-    (`benchmarks/realtime.py`'s `gc` figures). Reference counting still frees the rest; the
+    object of the process: 0.27-0.78 s in the IPK runs of docs/realtime.md, more than a control
+    period (`benchmarks/realtime.py`'s step trace). Reference counting still frees the rest; the
     episode's cycles wait for `collect_garbage`."""
     enabled = gc.isenabled()
     gc.disable()
