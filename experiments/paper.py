@@ -1,10 +1,15 @@
 """The paper's whole simulation section in one run: every variant of the comparison, several
-seeds, both modes, each algorithm family one compiled program (`ipk_jax.family`).
+seeds, both modes, all in one compiled program (`ipk_jax.family`).
 
-  python experiments/paper.py [--epochs 30] [--steps 1000] [--seeds 5] [--modes tracking distance]
+  python experiments/paper.py [--epochs 30] [--steps 1000] [--seeds 0 1 2 3 4] [--modes tracking distance]
                               [--variants ...] [--state runs/paper_state] [--time-limit SECONDS]
                               [--out experiments/results/paper]
+  python experiments/paper.py --compile-only --out DIR     # start-up alone: DIR/startup.json
+  python experiments/paper.py --plan SECONDS               # the pieces that fit calls of SECONDS
   python experiments/paper.py --report-only --out experiments/results/paper
+
+Every run is a member of one compiled program (`ipk_jax.family`): the variants are settings of one
+learner, held as data, so the comparison traces and compiles once.
 
 Variants (VARIANTS below; H̄ is SAC's target entropy, −2 the paper's, "_te4" −dim(A) = −4):
 - basic: the paper's rule-based controller; prior: the prior as IPK-MBPO executes it at ζ_bas = 1,
@@ -25,9 +30,15 @@ routes, so differences pair by seed. Writes <out>/<mode>/<variant>/seed<k>.csv (
 it ran in, the commit), <out>/timing.json (wall time, device, commit, compile and epoch seconds),
 and the tables and figures of experiments/report.py.
 
-With --state DIR the programs' states are saved after every --state-every epochs (and when
+A comparison too long for one sitting splits into pieces that each finish whole runs: `--seeds 0 1`
+then `--seeds 2 3 4`, or one `--modes` at a time, into the same --out. Each piece writes its runs'
+final CSVs; the report reads every complete run, and timing.json keeps each piece (its seeds,
+modes, wall time, start-up, epoch seconds, device, commit and command). `--plan SECONDS` prints
+the piece commands that fit calls of that length, from the timing.json in --out.
+
+With --state DIR the program's state is saved after every --state-every epochs (and when
 --time-limit stops the run early); the same command with the same --state continues after the
-last saved epoch, so two shorter runs can finish the comparison.
+last saved epoch. The state is checked before anything compiles.
 """
 
 from __future__ import annotations
@@ -117,7 +128,9 @@ def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--epochs", type=int, default=30)
     p.add_argument("--steps", type=int, default=1000, help="env steps per epoch")
-    p.add_argument("--seeds", type=int, default=5)
+    p.add_argument(
+        "--seeds", type=int, nargs="+", default=list(range(5)), help="the seeds to run (a piece: some of them)"
+    )
     p.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
     p.add_argument("--variants", nargs="+", default=None, help="default: all (see --list)")
     p.add_argument("--eval-episodes", type=int, default=4, help="deterministic episodes per run and epoch")
@@ -144,12 +157,31 @@ def parse(argv=None):
         help="settings for every variant before its own (e.g. sac_algo.initial_exploration=100)",
     )
     p.add_argument("--report-only", action="store_true", help="redraw the tables and figures from the CSVs in --out")
+    p.add_argument(
+        "--compile-only",
+        action="store_true",
+        help="lower and compile everything a run would, train nothing; writes <out>/startup.json",
+    )
+    p.add_argument(
+        "--plan",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="print the piece commands that fit calls of SECONDS, from <out>/timing.json",
+    )
     p.add_argument("--list", action="store_true", help="print the variants and their settings")
     args = p.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
-    for name in ("epochs", "steps", "seeds", "state_every"):
+    for name in ("epochs", "steps", "state_every"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if min(args.seeds) < 0 or len(set(args.seeds)) != len(args.seeds):
+        p.error(f"--seeds: distinct seeds >= 0, got {args.seeds}")
+    args.seeds = sorted(args.seeds)
+    if args.plan is not None and not args.plan > 0:
+        p.error(f"--plan must be > 0 seconds, got {args.plan}")
+    if args.state is not None and args.state.exists() and not args.state.is_dir():
+        p.error(f"--state {args.state}: not a directory (the program's saved state is a directory)")
     if args.eval_episodes < 1:
         p.error(f"--eval-episodes must be >= 1 (the comparison is its evaluation), got {args.eval_episodes}")
     if args.time_limit is not None and not args.time_limit > 0:
@@ -172,7 +204,7 @@ def parse(argv=None):
             p.error(f"--set {item}: the value after '=' must be JSON (a number, true/false, a string in quotes)")
         if not eq or field.count(".") < 1:
             p.error(f"--set {item}: write SECTION.FIELD=VALUE, e.g. sac_algo.initial_exploration=100")
-    if not args.report_only and not args.prior.is_file():
+    if not (args.report_only or args.plan) and not args.prior.is_file():
         p.error(f"--prior {args.prior}: no such file")
     return args
 
@@ -205,7 +237,7 @@ def members_of(args, action_size: int):
                 resolve(cmd)  # the rules across configs
             except (AttributeError, TypeError, ValueError) as err:
                 raise SystemExit(f"error: variant {name} with --set {args.common}: {err}") from None
-            out += [Member(name, cmd, seed) for seed in range(args.seeds)]
+            out += [Member(name, cmd, seed) for seed in args.seeds]
     return out
 
 
@@ -216,7 +248,7 @@ def program_setup(program) -> list:
     return [[m.variant, m.mode, m.seed, to_jsonable(m.cmd)] for m in program.members]
 
 
-def setup_record(member, program, env, table, seeds: int, device: str, revision: str) -> dict:
+def setup_record(member, program, env, table, seeds: list[int], device: str, revision: str) -> dict:
     """Every resolved setting of a member's run, the program it ran in, device and commit."""
     from ipk_jax.agents.registry import resolve
     from ipk_jax.family import own_trainer
@@ -246,6 +278,7 @@ def setup_record(member, program, env, table, seeds: int, device: str, revision:
 
 
 def main(argv=None):
+    t_start = time.perf_counter()
     args = parse(argv)
     if args.list:
         for name, (algo, overrides) in variants(4).items():
@@ -255,12 +288,13 @@ def main(argv=None):
         return None
     if args.report_only:
         return report(args.out)
+    if args.plan is not None:
+        return print_plan(args)
     compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
     from ipk_jax.envs import ContinuumEnv, EnvConfig
     from ipk_jax.envs.continuum import ACTION_SIZE
     from ipk_jax.rundir import read_prior
 
-    t_start = time.perf_counter()
     table = read_prior(args.prior)
     members = members_of(args, ACTION_SIZE)  # bad settings stop here, before anything is built or written
     # both modes in one env: the reward's distance weight is each run's state
@@ -268,76 +302,171 @@ def main(argv=None):
         report(args.out)
 
 
+def built_programs(members, env, table) -> list:
+    """The members' programs (`ipk_jax.family.group`; the paper's comparison is one), named."""
+    from ipk_jax import family
+
+    groups = family.group(members)
+    names = ["comparison"] if len(groups) == 1 else [f"comparison{i}" for i in range(len(groups))]
+    return [family.build(g, table, env, name) for g, name in zip(groups, names)]
+
+
+def check_state(args, programs) -> bool:
+    """Whether --state holds the programs' saved states to continue from, each checked whole (its
+    arrays' checksums, its setup) before anything compiles; SystemExit names what is wrong."""
+    from ipk_jax import checkpoint
+
+    if args.state is None:
+        return False
+    epochs = {}
+    for p in programs:
+        saved = args.state / p.name
+        if checkpoint.latest_step(saved) is None:
+            continue
+        try:
+            meta = checkpoint.verify(saved)
+        except checkpoint.CheckpointCorruptError as err:
+            raise SystemExit(f"error: --state {args.state}: {err}; use a fresh --state") from None
+        if meta.get("setup") != json.loads(json.dumps(program_setup(p))):
+            raise SystemExit(
+                f"error: --state {args.state}: {p.name}'s saved state is of another setup; use a fresh --state"
+            )
+        epochs[p.name] = meta["epoch"]
+    if epochs and (len(set(epochs.values())) > 1 or len(epochs) < len(programs)):
+        raise SystemExit(
+            f"error: --state {args.state}: the programs stopped at different epochs ({epochs}); use a fresh --state"
+        )
+    return bool(epochs)
+
+
 def run(args, members, env, table, t_start: float) -> bool:
-    """Train and evaluate every member (grouped into family programs) on `env` through
-    `ipk_jax.experiment.run`, writing the CSVs, setups and timing.json into args.out
-    (`ComparisonSink`); True when every epoch is done."""
+    """Train and evaluate every member (in one program, or as few as static shapes force) on `env`
+    through `ipk_jax.experiment.run`, writing the CSVs, setups and timing.json into args.out
+    (`ComparisonSink`); True when every epoch is done. With --compile-only: build, lower and
+    compile, write <out>/startup.json, train nothing."""
     import jax
 
-    from ipk_jax import checkpoint, family
+    from ipk_jax import family
     from ipk_jax.experiment import Experiment
     from ipk_jax.experiment import run as run_experiment
     from ipk_jax.records import atomic_write_text
 
-    groups = family.group(members)
-    programs = [family.build(g, table, env, f"{g[0].cmd.algo}{i}") for i, g in enumerate(groups)]
+    programs = built_programs(members, env, table)
+    saved = check_state(args, programs)
     device, revision = jax.devices()[0].device_kind, commit()
-    print(f"{len(members)} runs in {len(programs)} programs on {device} (commit {revision}):", flush=True)
+    print(f"{len(members)} runs in {len(programs)} program(s) on {device} (commit {revision}):", flush=True)
     for p in programs:
         print(
             f"  {p.name}: {len(p.members)} runs of {sorted({m.variant for m in p.members})}"
             f"{' (masked G)' if p.masked_updates else ''}",
             flush=True,
         )
-    sink = ComparisonSink(args, programs, env, table, device, revision)
     t0 = time.perf_counter()
+    built_s = t0 - t_start
     compile_s = family.compile_all(programs)
+    startup = {
+        "wall_s": time.perf_counter() - t_start,
+        "build_s": built_s,
+        "programs": compile_s,
+        "device": device,
+        "commit": revision,
+        "cache": os.environ.get("IPK_JAX_CACHE") or str(compile_cache.DEFAULT_DIR),
+        "members": len(members),
+    }
     print(
-        "compiled in "
-        + ", ".join(f"{k} {v:.0f} s" for k, v in compile_s.items())
-        + f" ({time.perf_counter() - t0:.0f} s wall)",
+        "lowered and compiled in "
+        + ", ".join(f"{k}: lower {v['lower_s']:.0f} s, compile {v['compile_s']:.0f} s" for k, v in compile_s.items())
+        + f" ({startup['wall_s']:.0f} s from the start)",
         flush=True,
     )
-    saved = args.state is not None and any(checkpoint.latest_step(args.state / p.name) is not None for p in programs)
+    if args.compile_only:
+        args.out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(args.out / "startup.json", json.dumps(startup, indent=2) + "\n")
+        print(f"wrote {args.out / 'startup.json'}", flush=True)
+        return False
+    sink = ComparisonSink(args, programs, env, table, device, revision)
     deadline = None if args.time_limit is None else t_start + args.time_limit
     experiment = Experiment("paper", programs_runner(programs), args.epochs, 0, resume=saved, deadline=deadline)
     reached = programs_epoch(run_experiment(experiment, sink))
 
-    timing_path = args.out / "timing.json"
-    runs = json.loads(timing_path.read_text())["runs"] if sink.done and timing_path.is_file() else []
-    runs.append(
-        {
-            "epochs": [sink.done, reached],
-            "wall_s": time.perf_counter() - t_start,
-            "compile_s": compile_s,
-            "epoch_s_mean": float(np.mean(sink.epoch_s)) if sink.epoch_s else None,
-            "epoch_s_first": sink.epoch_s[0] if sink.epoch_s else None,
-            "state_save_s": float(np.sum(sink.state_s)) if sink.state_s else 0.0,
-            "device": device,
-            "commit": revision,
-        }
-    )
-    timing = {
-        "wall_s": sum(r["wall_s"] for r in runs),
+    piece = {
+        "seeds": args.seeds,
+        "modes": args.modes,
+        "variants": args.variants,
+        "epochs": [sink.done, reached],
+        "wall_s": time.perf_counter() - t_start,
+        "startup": startup,
+        "epoch_s": sink.epoch_s,
+        "epoch_s_mean": float(np.mean(sink.epoch_s)) if sink.epoch_s else None,
+        "state_save_s": float(np.sum(sink.state_s)) if sink.state_s else 0.0,
+        "members": len(members),
         "device": device,
         "commit": revision,
-        "complete": reached == args.epochs,
-        "epochs_done": reached,
-        "runs_in_one_call": len(runs) == 1,
-        "members": len(members),
-        "programs": {p.name: len(p.members) for p in programs},
         "command": " ".join(["python", "experiments/paper.py"] + args.argv),
-        "runs": runs,
     }
-    atomic_write_text(timing_path, json.dumps(timing, indent=2) + "\n")
+    timing = record_piece(args.out / "timing.json", piece, args.epochs)
+    atomic_write_text(args.out / "timing.json", json.dumps(timing, indent=2) + "\n")
     if reached < args.epochs:
         print(
             f"stopped before epoch {reached + 1}; the same command with --state {args.state} continues",
             flush=True,
         )
         return False
-    print(f"the comparison took {timing['wall_s']:.0f} s on {device}", flush=True)
+    print(f"this piece took {piece['wall_s']:.0f} s on {device}", flush=True)
     return True
+
+
+def record_piece(path: pathlib.Path, piece: dict, epochs: int) -> dict:
+    """timing.json with `piece` added: a piece of the same seeds, modes and variants continued
+    (its epochs went on from a saved state) adds to that piece's record, another replaces it."""
+    timing = json.loads(path.read_text()) if path.is_file() else {}
+    pieces = timing.get("pieces", [])
+    same = lambda q: (q["seeds"], q["modes"], q["variants"]) == (piece["seeds"], piece["modes"], piece["variants"])
+    earlier = [q for q in pieces if same(q)]
+    if earlier and piece["epochs"][0] > 0:  # continued from its own saved state: one piece in several calls
+        piece = dict(piece, calls=earlier[0].get("calls", [earlier[0]]) + [dict(piece)])
+        piece["wall_s"] = sum(c["wall_s"] for c in piece["calls"])
+        piece["epochs"] = [piece["calls"][0]["epochs"][0], piece["epochs"][1]]
+    pieces = [q for q in pieces if not same(q)] + [piece]
+    return {
+        "epochs": epochs,
+        "complete": all(q["epochs"][1] == epochs for q in pieces),
+        "wall_s": sum(q["wall_s"] for q in pieces),
+        "pieces": pieces,
+    }
+
+
+def print_plan(args) -> None:
+    """The piece commands that fit calls of args.plan seconds, estimated from the last timing.json
+    in args.out: a piece's time is the start-up measured plus epochs x the epoch seconds measured,
+    scaled by its share of the measured runs (width costs less than that on a GPU: an upper bound)."""
+    path = args.out / "timing.json"
+    if not path.is_file():
+        raise SystemExit(f"error: --plan needs a timing.json in --out {args.out} (run a piece first)")
+    last = json.loads(path.read_text())["pieces"][-1]
+    measured = [c for c in last.get("calls", [last]) if c.get("epoch_s_mean")]
+    if not measured:
+        raise SystemExit(f"error: {path}: its last piece finished no epoch, so nothing to plan from")
+    startup = max(c["startup"]["wall_s"] for c in measured)
+    epoch_s = max(c["epoch_s_mean"] for c in measured)
+    measured_runs = len(last["seeds"]) * len(last["modes"])
+    for seeds_per in range(len(args.seeds), 0, -1):
+        for modes in ([args.modes], [[m] for m in args.modes]):
+            estimate = startup + args.epochs * epoch_s * seeds_per * len(modes[0]) / measured_runs
+            if estimate <= args.plan:
+                chunks = [args.seeds[i : i + seeds_per] for i in range(0, len(args.seeds), seeds_per)]
+                print(
+                    f"# {len(chunks) * len(modes)} piece(s) of about {estimate:.0f} s each (start-up {startup:.0f} s, "
+                    f"{epoch_s:.1f} s an epoch for {last['members']} runs on {last['device']})"
+                )
+                for chunk in chunks:
+                    for mode in modes:
+                        print(
+                            f"python experiments/paper.py --epochs {args.epochs} --seeds {' '.join(map(str, chunk))} "
+                            f"--modes {' '.join(mode)} --out {args.out}"
+                        )
+                return
+    raise SystemExit(f"error: no piece of one seed and one mode fits {args.plan:.0f} s (startup {startup:.0f} s)")
 
 
 def programs_epoch(states) -> int:
@@ -398,8 +527,11 @@ class ComparisonSink:
             (args.out / mode).mkdir(parents=True, exist_ok=True)
         for p in self.programs:
             for m in {(m.variant, m.mode): m for m in p.members}.values():
+                path = args.out / m.mode / f"setup-{m.variant}.json"
                 record = setup_record(m, p, self.env, self.table, args.seeds, self.device, self.revision)
-                atomic_write_text(args.out / m.mode / f"setup-{m.variant}.json", json.dumps(record, indent=2) + "\n")
+                if path.is_file():  # another piece's seeds ran before: the record names them all
+                    record["seeds"] = sorted(set(record["seeds"]) | set(json.loads(path.read_text()).get("seeds", [])))
+                atomic_write_text(path, json.dumps(record, indent=2) + "\n")
         for name in args.variants:
             if name in DERIVED:
                 source, prefix = DERIVED[name]
@@ -407,26 +539,12 @@ class ComparisonSink:
                     src = json.loads((args.out / mode / f"setup-{source}.json").read_text())
                     src.update(variant=name, derived_from={"variant": source, "columns": prefix + "*"})
                     atomic_write_text(args.out / mode / f"setup-{name}.json", json.dumps(src, indent=2) + "\n")
-        if experiment.resume:
-            states = dict(states)
-            starts = set()
+        if experiment.resume:  # checked whole, setups included, by `check_state` before compiling
+            states, epochs = dict(states), set()
             for p in self.programs:
-                saved = args.state / p.name
-                if checkpoint.latest_step(saved) is None:
-                    starts.add(0)
-                    continue
-                states[p.name], meta = checkpoint.restore(saved, states[p.name])
-                if meta["setup"] != json.loads(json.dumps(program_setup(p))):
-                    raise SystemExit(
-                        f"--state {args.state}: {p.name}'s saved state is of another setup; use a fresh --state"
-                    )
-                starts.add(meta["epoch"])
-            if len(starts) > 1:
-                raise SystemExit(
-                    f"--state {args.state}: the programs stopped at different epochs ({sorted(starts)}); "
-                    f"use a fresh --state"
-                )
-            self.done = starts.pop()
+                states[p.name], meta = checkpoint.restore(args.state / p.name, states[p.name])
+                epochs.add(meta["epoch"])
+            self.done = epochs.pop()
             print(f"continuing after epoch {self.done} from {args.state}", flush=True)
 
         def logger(m, variant):

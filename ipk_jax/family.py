@@ -1,28 +1,33 @@
-"""One compiled program per algorithm family: many runs (variants x task modes x seeds) vmapped
-through one trainer, what differs between them held as state (`ipk_jax.agents.base.Knobs`).
+"""One compiled program for many runs (variants x task modes x seeds): every simulator algorithm
+is a variant of one learner (`ipk_jax.agents.ipk.agent.IPKAlgo`, docs/method.md §6.10), and what
+differs between the runs is held as state (`ipk_jax.agents.base.Knobs`), vmapped.
 
 What may differ inside one program, as traced data:
+- the algorithm: IPK-MBPO, MBPO (ζ_bas held at 0, no KL, uniform exploration), SAC (MBPO with no
+  model rows) and the basic controller (the prior acting alone, G = 0) (`VariantKnobs`);
+- MBPO's rollout length k (rollouts run the program's largest k and keep each run's first k
+  steps) and real ratio (each batch's rows picked by a mask), and the model buffer's size (a ring
+  of each run's own size inside the largest);
 - the seed (each member's key is `jax.random.key(seed)`, as `train sim --run.seed` draws it);
 - the task mode: the reward's distance weight (`EnvState.distance_weight`);
-- SAC's target entropy;
-- critic LayerNorm: the program's critics have LayerNorm layers if any member's has, switched off
-  (`jnp.where`) for the members whose config has none; their unused LayerNorm parameters get zero
-  gradients and never change;
-- G, SAC updates per env step: the program runs the largest G and masks the updates past each
-  member's own (`sac.update_many(masked=True)`; update i draws from `fold_in(key, i)`, so the first
-  g updates are a G = g run's);
+- SAC's target entropy; critic LayerNorm (the program's critics have LayerNorm layers if any
+  member's has, switched off by `jnp.where` for the others, whose unused LayerNorm parameters get
+  zero gradients); G (the program runs the largest G and masks the updates past each member's own;
+  update i draws from `fold_in(key, i)`, so the first g updates are a G = g run's);
 - IPK-MBPO's kl_mode, the fixed ζ rule beside the family's other rule, ζ_fixed, D0, ζ's step size
   and start (`ZetaParams`).
 
 Everything else stays static and splits the runs into programs (`group`), because it sets shapes or
-the structure of the computation: the algorithm (its state's pytree), network widths and batch size,
-buffer capacities, MBPO's rollout length k (the model buffer's size and the rollout scan's length)
-and real ratio (the split of every batch's rows), the dual and tanh ζ rules against each other, the
-epoch's and the evaluation's lengths, the env's physics.
+the structure of the computation: network widths and batch size, the replay buffer's capacity, the
+model's training schedule and rollout batch, the dual and tanh ζ rules against each other, the
+epoch's and the evaluation's lengths, the env's physics. The paper's comparison differs in none of
+these: it is one program.
 
-A member's results equal its own run's (`Trainer` of `make_algo(member.cmd)`, what
-`python -m ipk_jax.train sim` with the same flags trains) up to float reassociation in batched
-kernels: tests/test_family.py checks it configuration by configuration.
+A program holds a part (SAC updates, the model, the prior's evaluations; `Parts`) where any member
+uses it, and a member that does not use a part is unaffected by it. So a member's results equal
+its own run's (`Trainer` of `make_algo(member.cmd)`, what `python -m ipk_jax.train sim` with the
+same flags trains) up to float reassociation in batched kernels: tests/test_family.py checks it
+variant by variant.
 """
 
 from __future__ import annotations
@@ -41,6 +46,9 @@ from ipk_jax.loops.sim import Trainer
 
 # The dotted command fields a family program holds as state (see the module docstring).
 TRACED = (
+    "algo",
+    "mbpo.rollout_length",
+    "mbpo.real_ratio",
     "sac.target_entropy",
     "sac.critic_layer_norm",
     "sac_algo.updates_per_step",
@@ -78,7 +86,8 @@ def static_part(cmd: SimCommand) -> SimCommand:
     """`cmd` with the traced fields, the mode, the ζ rule and the run settings blanked: two runs
     whose static parts are equal can share a program (up to the ζ rule, see `group`)."""
     cmd = resolve(cmd)
-    blank = {field: None for field in TRACED if field.startswith(("sac", "ipk"))}
+    blank = {field: None for field in TRACED if field.startswith(("sac", "ipk", "mbpo"))}
+    blank["algo"] = "ipk"
     blank["ipk.kl_mode"] = "update"
     for field in ("ipk.zeta.d0", "ipk.zeta.zeta_lr", "ipk.zeta.zeta_init", "ipk.zeta.zeta_fixed"):
         blank[field] = getattr(SimCommand().ipk.zeta, field.rsplit(".", 1)[1])
@@ -88,18 +97,22 @@ def static_part(cmd: SimCommand) -> SimCommand:
     return with_overrides(cmd, blank)
 
 
+def zeta_rule(member: Member) -> str:
+    """The ζ rule a member's program must compile: IPK-MBPO's own; the others hold ζ_bas fixed."""
+    return member.cmd.ipk.zeta.zeta_rule if member.cmd.algo == "ipk" else "fixed"
+
+
 def group(members: list[Member]) -> list[list[Member]]:
     """The members split into programs: equal static parts and one ζ rule besides fixed (a fixed-ζ
     member joins the first program of its static part). Order of first appearance is kept."""
     groups: dict[tuple, list[Member]] = {}
     rules: dict[SimCommand, str] = {}
     for m in members:
-        rule = m.cmd.ipk.zeta.zeta_rule
-        if rule != "fixed":
-            rules.setdefault(static_part(m.cmd), rule)
+        if zeta_rule(m) != "fixed":
+            rules.setdefault(static_part(m.cmd), zeta_rule(m))
     for m in members:
         base = static_part(m.cmd)
-        rule = m.cmd.ipk.zeta.zeta_rule if m.cmd.ipk.zeta.zeta_rule != "fixed" else rules.get(base, "fixed")
+        rule = zeta_rule(m) if zeta_rule(m) != "fixed" else rules.get(base, "fixed")
         groups.setdefault((base, rule), []).append(m)
     return list(groups.values())
 
@@ -136,53 +149,72 @@ def build(members: list[Member], table, env, name: str) -> Program:
     """One program for `members` (one group of `group`) on `env` (whose reward's distance weight
     the members' knobs replace)."""
     first = members[0].cmd
-    owns = [make_algo(m.cmd, env.obs_size, env.action_size, table) for m in members]
-    knobs = [
-        own.knobs().replace(distance_weight=jnp.float32(m.cmd.env.distance_weight)) for own, m in zip(owns, members)
-    ]
-    template = first
-    masked = False
-    if knobs[0].sac is not None:  # the learners: the largest G, LayerNorm layers if any member has them
-        gs = [int(k.sac.updates_per_step) for k in knobs]
-        masked = len(set(gs)) > 1
-        template = with_overrides(
-            template,
-            {
-                "sac_algo.updates_per_step": max(gs),
-                "sac.critic_layer_norm": any(bool(k.sac.critic_layer_norm) for k in knobs),
-            },
-        )
-    if knobs[0].zeta is not None:
-        rules = {m.cmd.ipk.zeta.zeta_rule for m in members} - {"fixed"}
-        template = with_overrides(template, {"ipk.zeta.zeta_rule": rules.pop() if rules else "fixed"})
     for m in members[1:]:
         if static_part(m.cmd) != static_part(first):
             raise ValueError(
                 f"{m.variant} ({m.mode}) and {members[0].variant} differ in a static setting; "
                 f"group the members with ipk_jax.family.group first"
             )
-    trainer = Trainer(
-        env, make_algo(template, env.obs_size, env.action_size, table, masked_updates=masked), first.train
+    owns = [make_algo(m.cmd, env.obs_size, env.action_size, table) for m in members]
+    knobs = [
+        own.knobs().replace(distance_weight=jnp.float32(m.cmd.env.distance_weight)) for own, m in zip(owns, members)
+    ]
+    # the largest G and k, LayerNorm layers if any member has them, every part any member uses
+    gs = [int(k.sac.updates_per_step) for k in knobs]
+    model_ks = [own.mbpo.rollout_length for own in owns if own.parts.model] or [owns[0].mbpo.rollout_length]
+    rules = {m.cmd.ipk.zeta.zeta_rule for m in members if m.cmd.algo == "ipk"} - {"fixed"}
+    parts = owns[0].parts
+    for own in owns[1:]:
+        parts = parts.union(own.parts)
+    base = owns[0]
+    template = dataclasses.replace(
+        base,
+        sac_config=dataclasses.replace(
+            base.sac_config, critic_layer_norm=any(own.sac_config.critic_layer_norm for own in owns)
+        ),
+        sac_algo=dataclasses.replace(base.sac_algo, updates_per_step=max(1, *gs)),
+        mbpo=dataclasses.replace(base.mbpo, rollout_length=max(model_ks)),
+        config=dataclasses.replace(
+            base.config,
+            zeta=dataclasses.replace(base.config.zeta, zeta_rule=rules.pop() if rules else "fixed"),
+        ),
+        masked_updates=len(set(gs)) > 1,
+        parts=parts,
     )
+    trainer = Trainer(env, template, first.train)
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *knobs)
     keys = jnp.stack([jax.random.key(m.seed) for m in members])
-    return Program(name, members, trainer, keys, stacked, masked)
+    return Program(name, members, trainer, keys, stacked, template.masked_updates)
 
 
-def compile_all(programs: list[Program], threads: int | None = None) -> dict[str, float]:
-    """Compile every program's init, epoch and evaluate ahead of time, the programs side by side
-    in threads (XLA compiles outside the GIL); returns each program's compile seconds."""
+def compile_all(programs: list[Program]) -> dict[str, dict[str, float]]:
+    """Lower every program's init, epoch and evaluate (Python tracing, under the GIL: one after
+    another), then compile them side by side in threads (XLA compiles outside the GIL, and loads
+    from the persistent cache); returns per program its `lower_s` and `compile_s` (summed over its
+    functions) and each function's."""
     import time
 
-    def one(p: Program) -> float:
+    lowered, timing = [], {}
+    for p in programs:
         t0 = time.perf_counter()
-        init = jax.jit(jax.vmap(p.trainer.init)).lower(p.keys, p.knobs).compile()
         state = jax.eval_shape(jax.vmap(p.trainer.init), p.keys, p.knobs)
-        epoch = jax.jit(p.trainer.batched_epoch, donate_argnums=0).lower(state).compile()
-        p.init, p.epoch = init, epoch
+        funcs = {
+            "init": jax.jit(jax.vmap(p.trainer.init)).lower(p.keys, p.knobs),
+            "epoch": jax.jit(p.trainer.batched_epoch, donate_argnums=0).lower(state),
+        }
         if p.trainer.config.eval_episodes:
-            p.evaluate = jax.jit(jax.vmap(p.trainer.evaluate)).lower(state, p.eval_keys(0)).compile()
-        return time.perf_counter() - t0
+            funcs["evaluate"] = jax.jit(jax.vmap(p.trainer.evaluate)).lower(state, p.eval_keys(0))
+        timing[p.name] = {"lower_s": time.perf_counter() - t0}
+        lowered += [(p, name, low) for name, low in funcs.items()]
 
-    with ThreadPoolExecutor(threads or len(programs)) as pool:
-        return dict(zip((p.name for p in programs), pool.map(one, programs)))
+    def compile_one(item):
+        p, name, low = item
+        t0 = time.perf_counter()
+        return p, name, low.compile(), time.perf_counter() - t0
+
+    with ThreadPoolExecutor(len(lowered)) as pool:
+        for p, name, compiled, seconds in pool.map(compile_one, lowered):
+            setattr(p, name, compiled)
+            timing[p.name][f"{name}_compile_s"] = seconds
+            timing[p.name]["compile_s"] = timing[p.name].get("compile_s", 0.0) + seconds
+    return timing

@@ -96,21 +96,23 @@ def insert(buffer: ReplayBuffer, batch: PyTree) -> ReplayBuffer:
     )
 
 
-def insert_valid(buffer: ReplayBuffer, batch: PyTree, valid: jax.Array) -> ReplayBuffer:
+def insert_valid(buffer: ReplayBuffer, batch: PyTree, valid: jax.Array, capacity=None) -> ReplayBuffer:
     """Ring-buffer insert of only the rows where ``valid`` is True, written contiguously.
 
     ``batch`` must have the buffer's structure (for a rollout dict, pick the buffer's keys:
     ``{k: tr[k] for k in buffer.data}``); a Mapping with extra keys is trimmed to them.
     Invalid rows are scattered out of bounds and dropped; ``insert_pos`` and ``size``
     advance by the number of valid rows. The batch may not exceed the capacity.
+    ``capacity`` (may be traced, at most the static one): the ring's size, so that runs of
+    different buffer sizes share one compiled program; None: the static capacity.
     """
-    capacity = buffer.capacity
+    capacity = buffer.capacity if capacity is None else jnp.minimum(jnp.asarray(capacity, jnp.int32), buffer.capacity)
     if isinstance(batch, Mapping) and isinstance(buffer.data, Mapping):
         batch = {k: batch[k] for k in buffer.data}
     n = check_insert_batch(buffer, batch)
     valid = jnp.asarray(valid, bool).reshape((n,))
     offset = jnp.cumsum(valid.astype(jnp.int32)) - 1
-    slots = jnp.where(valid, (buffer.insert_pos + offset) % capacity, capacity)
+    slots = jnp.where(valid, (buffer.insert_pos + offset) % capacity, buffer.capacity)
     count = jnp.sum(valid.astype(jnp.int32))
     data = jax.tree_util.tree_map(
         lambda d, b: d.at[slots].set(jnp.asarray(b, d.dtype), mode="drop"), buffer.data, batch

@@ -1,5 +1,6 @@
-"""The family programs (`ipk_jax.family`): every configuration of a batched program gives the
-metrics of its own run, on the toy env (compiles in seconds)."""
+"""The family programs (`ipk_jax.family`): every variant of the comparison (IPK-MBPO, MBPO, SAC,
+the basic controller) and every setting held as data in one batched program gives the metrics of
+its own run, on the toy env (compiles in seconds)."""
 
 from __future__ import annotations
 
@@ -53,6 +54,7 @@ def assert_members_equal_own_runs(members, epochs=2):
 
 
 def test_sac_family_runs_g_layernorm_entropy_and_mode_as_data():
+    """SAC at two settings and the basic controller in one program (no model part: cheap)."""
     members = [
         member("sac", "sac", "tracking", 0, **{"sac_algo.updates_per_step": 1}),
         member(
@@ -62,18 +64,22 @@ def test_sac_family_runs_g_layernorm_entropy_and_mode_as_data():
             1,
             **{"sac_algo.updates_per_step": 3, "sac.critic_layer_norm": True, "sac.target_entropy": -2.0},
         ),
+        member("basic", "basic", "tracking", 2),
     ]
     program = family.build(family.group(members)[0], TABLE, ToyEnv(), "sac")
     assert program.masked_updates and program.trainer.algo.sac_config.critic_layer_norm
+    assert not program.trainer.algo.parts.model  # no member uses the model: none is compiled
     batched = assert_members_equal_own_runs(members)
-    assert int(batched["update_steps"][0]) == 60  # both learned in epoch 2, each at its own G
+    assert [int(n) for n in batched["update_steps"]] == [60, 60, 0]  # each at its own G; basic learns nothing
+    assert np.isnan(batched["eval_q0"][2]) and np.isfinite(batched["eval_q0"][:2]).all()
 
 
-@pytest.mark.slow  # the whole IPK epoch, vmapped (about 30 s on 2 cores); the SAC family test covers the mechanism
-def test_ipk_family_runs_kl_mode_and_the_fixed_rule_as_data():
-    """The paper's IPK-MBPO beside one member that differs in every IPK switch at once (the KL
-    stored at acting time, ζ_bas fixed, H̄ = −4, Mode II): each equals its own run, model
-    training and rollouts included."""
+@pytest.mark.slow  # every variant's whole epoch, vmapped, and five own runs (minutes on 2 cores); the SAC family test covers the mechanism
+def test_every_variant_of_the_comparison_is_one_program_equal_to_its_own_runs():
+    """IPK-MBPO, an IPK-MBPO that differs in every IPK switch at once (the KL stored at acting time,
+    ζ_bas fixed, H̄ = −4, Mode II), MBPO at another k and real ratio, SAC and the basic
+    controller: one program, each member equal to its own run, model training and rollouts
+    included."""
     members = [
         member("ipk", "ipk", "tracking", 0),
         member(
@@ -88,30 +94,37 @@ def test_ipk_family_runs_kl_mode_and_the_fixed_rule_as_data():
                 "ipk.zeta.zeta_fixed": 0.3,
             },
         ),
+        member("mbpo_k1", "mbpo", "distance", 1, **{"mbpo.rollout_length": 1, "mbpo.real_ratio": 0.25}),
+        member("sac", "sac", "tracking", 3),
+        member("basic", "basic", "distance", 4),
     ]
+    assert len(family.group(members)) == 1
     batched = assert_members_equal_own_runs(members)
-    # the fixed rule holds ζ_bas at its value; the dual rule starts from 1 and moves
+    # the fixed rule holds ζ_bas at its value; the dual rule starts from 1 and moves; MBPO and
+    # SAC have no ζ; the model is MBPO's and IPK-MBPO's alone, each rollout its own length
     np.testing.assert_allclose(batched["zeta_bas"][1], 0.3, rtol=1e-6)
     assert float(batched["zeta_bas"][0]) > 0.9 and int(batched["model_trainings"][0]) >= 2
+    assert np.isnan(batched["zeta_bas"][2:4]).all()
+    assert [int(k) for k in batched["rollout_length"]] == [2, 2, 1, 0, 0]
+    assert int(batched["model_buffer_size"][3]) == 0 and int(batched["model_buffer_size"][2]) > 0
 
 
-@pytest.mark.slow
-def test_mbpo_family_equals_own_runs():
-    members = [
-        member("mbpo", "mbpo", "tracking", 0),
-        member("mbpo_te4", "mbpo", "distance", 1, **{"sac.target_entropy": -4.0}),
-    ]
-    assert_members_equal_own_runs(members)
-
-
-def test_static_differences_split_the_programs():
+def test_only_shapes_and_structure_split_the_programs():
     members = [
         member("mbpo", "mbpo", "tracking", 0, **{"mbpo.rollout_length": 2}),
         member("mbpo_k1", "mbpo", "tracking", 0, **{"mbpo.rollout_length": 1}),
         member("mbpo_te4", "mbpo", "distance", 1, **{"mbpo.rollout_length": 2, "sac.target_entropy": -4.0}),
         member("sac", "sac", "tracking", 0),
+        member("basic", "basic", "tracking", 0),
+        member("ipk", "ipk", "tracking", 0),
+        member("ipk_tanh", "ipk", "tracking", 0, **{"ipk.zeta.zeta_rule": "tanh"}),
+        member("sac_wide", "sac", "tracking", 0, **{"sac.batch_size": 16}),
     ]
     groups = family.group(members)
-    assert [[m.variant for m in g] for g in groups] == [["mbpo", "mbpo_te4"], ["mbpo_k1"], ["sac"]]
+    assert [[m.variant for m in g] for g in groups] == [
+        ["mbpo", "mbpo_k1", "mbpo_te4", "sac", "basic", "ipk"],
+        ["ipk_tanh"],
+        ["sac_wide"],
+    ]
     with pytest.raises(ValueError, match="static setting"):
-        family.build(members[:2], TABLE, ToyEnv(), "mixed")
+        family.build([members[0], members[-1]], TABLE, ToyEnv(), "mixed")

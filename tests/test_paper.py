@@ -7,8 +7,8 @@ import importlib.util
 import pathlib
 
 import pytest
+from toy import ToyEnv
 
-from ipk_jax import family
 from ipk_jax.agents.registry import make_algo
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -23,41 +23,110 @@ def own(member):
 
 
 def test_the_matched_baselines_have_ipk_mbpos_learner_exactly():
-    members = {(m.variant, m.mode, m.seed): m for m in paper.members_of(paper.parse(["--seeds", "1"]), 4)}
+    members = {(m.variant, m.mode, m.seed): m for m in paper.members_of(paper.parse(["--seeds", "0"]), 4)}
     ipk = own(members["ipk", "tracking", 0])
     for name in ("sac_matched", "mbpo_matched"):
         algo = own(members[name, "tracking", 0])
-        sac_algo = algo.config if name == "sac_matched" else algo.sac_algo
         assert algo.sac_config == ipk.sac_config, name  # G, LayerNorm, H̄, network, batch
-        assert sac_algo.updates_per_step == ipk.sac_algo.updates_per_step
-    mbpo_matched = own(members["mbpo_matched", "tracking", 0])
-    assert (mbpo_matched.config.rollout_length, mbpo_matched.config.real_ratio) == (
+        assert algo.sac_algo.updates_per_step == ipk.sac_algo.updates_per_step
+    mbpo_matched = own(members["mbpo_matched", "tracking", 0]).knobs().variant
+    assert (int(mbpo_matched.rollout_length), float(mbpo_matched.real_ratio)) == (
         ipk.mbpo.rollout_length,
-        ipk.mbpo.real_ratio,
+        pytest.approx(ipk.mbpo.real_ratio),
     )
-    # each baseline at its own best: SAC G = 1 without LayerNorm, MBPO its shorter rollouts
+    # each baseline at its own best: SAC G = 1 without LayerNorm and no model rows, MBPO its shorter rollouts
     sac = own(members["sac", "tracking", 0])
-    assert sac.config.updates_per_step == 1 and not sac.sac_config.critic_layer_norm
-    assert own(members["mbpo", "tracking", 0]).config.rollout_length < ipk.mbpo.rollout_length
+    assert sac.sac_algo.updates_per_step == 1 and not sac.sac_config.critic_layer_norm
+    assert float(sac.knobs().variant.real_ratio) == 1.0 and not sac.parts.model
+    assert int(own(members["mbpo", "tracking", 0]).knobs().variant.rollout_length) < ipk.mbpo.rollout_length
     # both target entropies for every algorithm
     for name in ("sac", "sac_matched", "mbpo", "mbpo_matched", "ipk"):
         assert own(members[name, "distance", 0]).sac_config.target_entropy == -2.0
         assert own(members[name + "_te4", "distance", 0]).sac_config.target_entropy == -4.0
 
 
-def test_the_comparison_is_five_programs_with_every_mode_and_seed_inside():
+def test_the_comparison_is_one_program_with_every_variant_mode_and_seed_inside():
     members = paper.members_of(paper.parse([]), 4)
-    groups = family.group(members)
-    variants = [sorted({m.variant for m in g}) for g in groups]
-    assert variants == [
-        ["basic"],
-        ["sac", "sac_matched", "sac_matched_te4", "sac_te4"],
-        ["mbpo", "mbpo_te4"],
-        ["mbpo_matched", "mbpo_matched_te4"],
-        ["ipk", "ipk_stored", "ipk_te4", "ipk_zeta1"],
-    ]
-    for g in groups:  # both modes and all five seeds of each variant in its program
-        assert {(m.mode, m.seed) for m in g} == {(mode, s) for mode in ("tracking", "distance") for s in range(5)}
+    [program] = paper.built_programs(members, ToyEnv(), TABLE)
+    assert {(m.variant, m.mode, m.seed) for m in program.members} == {
+        (v, mode, s) for v in paper.variants(4) for mode in ("tracking", "distance") for s in range(5)
+    }
+    algo = program.trainer.algo  # compiled for the largest G and k, with every part
+    assert algo.parts.learner and algo.parts.model and algo.parts.prior and program.masked_updates
+    assert algo.mbpo.rollout_length == 20 and algo.sac_algo.updates_per_step == 5
+    # what differs is data: each member's own algorithm, G and rollouts
+    by_name = {m.variant: i for i, m in reversed(list(enumerate(program.members)))}
+    v, g = program.knobs.variant, program.knobs.sac.updates_per_step
+    assert bool(v.basic_only[by_name["basic"]]) and int(g[by_name["basic"]]) == 0
+    assert float(v.real_ratio[by_name["sac"]]) == 1.0 and int(g[by_name["sac"]]) == 1
+    assert int(v.rollout_length[by_name["mbpo"]]) == 5 and int(v.rollout_length[by_name["mbpo_matched"]]) == 20
+    assert bool(v.guided[by_name["ipk_zeta1"]]) and not bool(v.guided[by_name["mbpo"]])
+
+
+def test_pieces_merge_in_timing_json_and_plan_from_it(tmp_path, capsys):
+    """Two pieces (seeds 0 1, then 2 3 4) make one complete record; a piece continued from its
+    state adds a call; --plan prints pieces that fit from the last piece's figures."""
+    path = tmp_path / "timing.json"
+
+    def piece(seeds, epochs, wall=100.0):
+        return {
+            "seeds": seeds,
+            "modes": ["tracking", "distance"],
+            "variants": ["sac"],
+            "epochs": epochs,
+            "wall_s": wall,
+            "startup": {"wall_s": 40.0},
+            "epoch_s_mean": 4.0,
+            "members": 2 * len(seeds),
+            "device": "cpu",
+        }
+
+    import json
+
+    path.write_text(json.dumps(paper.record_piece(path, piece([0, 1], [0, 3]), 30)))
+    timing = paper.record_piece(path, piece([0, 1], [3, 30]), 30)  # the same piece, continued
+    assert [c["epochs"] for c in timing["pieces"][0]["calls"]] == [[0, 3], [3, 30]]
+    assert timing["pieces"][0]["epochs"] == [0, 30] and timing["complete"]
+    path.write_text(json.dumps(timing))
+    timing = paper.record_piece(path, piece([2, 3, 4], [0, 12]), 30)
+    assert len(timing["pieces"]) == 2 and not timing["complete"] and timing["wall_s"] == 300.0
+    path.write_text(json.dumps(timing))
+    # the last piece ran 3 seeds x 2 modes at 4 s an epoch after 40 s: 5 seeds take 40 + 30 x 4 x 10/6
+    paper.main(["--plan", "300", "--out", str(tmp_path)])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("# 1 piece(s) of about 240 s") and "--seeds 0 1 2 3 4" in lines[1]
+    paper.main(["--plan", "150", "--out", str(tmp_path)])  # one mode at a time: 40 + 30 x 4 x 5/6
+    lines = capsys.readouterr().out.splitlines()[1:]
+    assert len(lines) == 2 and "--seeds 0 1 2 3 4 --modes tracking " in lines[0]
+    paper.main(["--plan", "130", "--out", str(tmp_path)])  # 4 seeds a mode: 40 + 30 x 4 x 4/6
+    lines = capsys.readouterr().out.splitlines()[1:]
+    assert len(lines) == 4 and "--seeds 0 1 2 3 --modes tracking " in lines[0] and "--seeds 4 " in lines[2]
+    with pytest.raises(SystemExit, match="no piece"):
+        paper.main(["--plan", "41", "--out", str(tmp_path)])
+
+
+def test_a_damaged_or_foreign_state_is_refused_before_compiling(tmp_path):
+    import jax.numpy as jnp
+
+    from ipk_jax import checkpoint
+
+    args = paper.parse(["--variants", "sac", "--seeds", "0", "--state", str(tmp_path / "state")])
+    [program] = paper.built_programs(paper.members_of(args, 4), ToyEnv(), TABLE)
+    assert not paper.check_state(args, [program])  # nothing saved yet: a fresh start
+    saved = tmp_path / "state" / program.name
+    checkpoint.save(saved, 3, {"x": jnp.arange(4.0)}, {"epoch": 3, "setup": paper.program_setup(program)})
+    assert paper.check_state(args, [program])
+    checkpoint.save(saved, 4, {"x": jnp.arange(4.0)}, {"epoch": 4, "setup": [["other"]]})
+    with pytest.raises(SystemExit, match="another setup"):
+        paper.check_state(args, [program])
+    for f in (saved / "4").rglob("*"):
+        if f.is_file() and f.stat().st_size > 64:
+            f.write_bytes(b"x" * f.stat().st_size)
+    with pytest.raises(SystemExit, match="fresh --state"):
+        paper.check_state(args, [program])
+    (tmp_path / "file").write_text("")
+    with pytest.raises(SystemExit):
+        paper.parse(["--state", str(tmp_path / "file")])
 
 
 @pytest.mark.parametrize(
@@ -69,6 +138,9 @@ def test_the_comparison_is_five_programs_with_every_mode_and_seed_inside():
         (["--set", "sac.batch_size"], "SECTION.FIELD=VALUE"),
         (["--set", "sac.batch_size=abc"], "must be JSON"),
         (["--time-limit", "-1"], "--time-limit"),
+        (["--seeds", "0", "0"], "distinct seeds"),
+        (["--seeds", "-1"], "distinct seeds"),
+        (["--plan", "0"], "--plan"),
     ],
 )
 def test_bad_command_lines_stop_before_any_work(argv, message, capsys, tmp_path):
@@ -91,8 +163,6 @@ def test_the_comparison_stops_saves_and_continues_as_one_run(tmp_path):
     eval_prior_* columns; timing.json records both parts."""
     import time
 
-    from toy import ToyEnv
-
     from ipk_jax.records import read_csv_rows
 
     small = [
@@ -101,7 +171,8 @@ def test_the_comparison_stops_saves_and_continues_as_one_run(tmp_path):
         "--steps",
         "60",
         "--seeds",
-        "2",
+        "0",
+        "1",
         "--eval-episodes",
         "2",
         "--modes",
@@ -151,6 +222,6 @@ def test_the_comparison_stops_saves_and_continues_as_one_run(tmp_path):
     import json
 
     timing = json.loads((tmp_path / "parts" / "timing.json").read_text())
-    assert timing["complete"] and [r["epochs"] for r in timing["runs"]] == [[0, 1], [1, 2]]
+    assert timing["complete"] and [c["epochs"] for c in timing["pieces"][0]["calls"]] == [[0, 1], [1, 2]]
     setup = json.loads((tmp_path / "whole" / "distance" / "setup-ipk.json").read_text())
     assert setup["algorithm"]["sac_config"]["target_entropy"] == -2.0 and setup["commit"]

@@ -53,12 +53,14 @@ class Transition:
 class Knobs:
     """Settings a run holds as state rather than as static config, so that one compiled program
     runs configurations that differ in them (`ipk_jax.family`): the reward's distance weight (the
-    task mode), SAC's target entropy, critic LayerNorm and G (`SACKnobs`), and IPK-MBPO's ζ numbers
-    and switches (`ZetaParams`). None where a run has no such part (then its config's value)."""
+    task mode), SAC's target entropy, critic LayerNorm and G (`SACKnobs`), IPK-MBPO's ζ numbers
+    and switches (`ZetaParams`), and which algorithm of the comparison the one learner is with
+    its model settings (`VariantKnobs`). None where a run has no such part (then its config's value)."""
 
     distance_weight: Any = None
     sac: Any = None
     zeta: Any = None
+    variant: Any = None
 
 
 def learner_metrics(stacked: dict) -> dict:

@@ -227,15 +227,45 @@ def table_tuple(table) -> tuple:
     return tuple(tuple(float(x) for x in row) for row in table)
 
 
-def make_algo(cmd: Any, obs_size: int, action_size: int, table=None, masked_updates: bool = False):
+SIGN_TABLE_UNUSED = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))
+"""The prior's table for a simulator run of SAC or MBPO, which has no calibrated prior: the one
+learner computes its prior parts for every variant, but SAC's and MBPO's results never depend on
+them (ζ_bas ≡ 0: the actor's own action, no MBPO halves, a KL weighted 0)."""
+
+
+def make_algo(cmd: Any, obs_size: int, action_size: int, table=None, masked_updates: bool = False, parts=None):
     """The algorithm `cmd.algo` names, with the derived configs (`table`: the prior, for basic/ipk).
-    `masked_updates`: see `SACAlgo.masked_updates` (the family programs of `ipk_jax.family`)."""
+    `masked_updates`: see `SACAlgo.masked_updates`; `parts`: see `IPKAlgo.parts` (both for the
+    family programs of `ipk_jax.family`).
+
+    On the simulator every algorithm is a variant of the one learner (`IPKAlgo.variant`,
+    docs/method.md §6.10), so that one compiled program runs the whole comparison; gymnasium envs and
+    the robot run SAC and MBPO as their own classes, and the basic controller as its own."""
     from ipk_jax.agents.basic import BasicAlgo
     from ipk_jax.agents.ipk.agent import IPKAlgo
     from ipk_jax.agents.mbpo.agent import MBPOAlgo
     from ipk_jax.agents.sac.agent import SACAlgo
+    from ipk_jax.commands import SimCommand
 
     cmd = resolve(cmd, action_size)
+    if isinstance(cmd, SimCommand) and cmd.algo in ALGOS:
+        if table is None and cmd.algo in ("basic", "ipk"):
+            raise ValueError(f"{cmd.algo} acts on the calibrated prior: pass its table")
+        # the parts a variant does not use take IPK-MBPO's settings: they are never consulted
+        sections = with_algo_defaults("ipk", action_size, sac=cmd.sac, sac_algo=cmd.sac_algo, mbpo=cmd.mbpo)
+        return IPKAlgo(
+            sections["sac"],
+            sections["sac_algo"],
+            cmd.ensemble,
+            sections["mbpo"],
+            cmd.ipk,
+            table_tuple(SIGN_TABLE_UNUSED if table is None else table),
+            obs_size,
+            action_size,
+            masked_updates,
+            variant=cmd.algo,
+            parts=parts,
+        )
     if cmd.algo == "basic":
         return BasicAlgo(table_tuple(table), obs_size, action_size)
     if cmd.algo == "sac":

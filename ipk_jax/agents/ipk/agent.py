@@ -104,6 +104,7 @@ class IPKState:
     model_metrics: dict
     zeta: ipk_lib.ZetaState
     zeta_params: ipk_lib.ZetaParams  # traced, so sweeps vmap over D0 and ζ
+    variant: "VariantKnobs"  # traced: which algorithm of the comparison this run is
     table: jax.Array  # (4, 2) the prior: motor image directions
     mu_hat: jax.Array  # (4,) basic controller accuracy, set at the end of exploration
     sigma2_hat: jax.Array  # (4,)
@@ -131,21 +132,59 @@ def select_rows(mask, a: Transition, b: Transition) -> Transition:
 SOURCE_REAL, SOURCE_MBPO, SOURCE_MODEL = 0, 1, 2
 
 
-def compose_batch(
-    env_rows: dict, model_rows: Transition, real_ratio: float, mbpo_share
-) -> tuple[Transition, jax.Array]:
+def compose_batch(env_rows: dict, model_rows: Transition, real_ratio, mbpo_share) -> tuple[Transition, jax.Array]:
     """One SAC batch (docs/method.md §6.8): its leading round(real_ratio·B) rows are env rows, of which the
     leading round(mbpo_share·n_env) are MBPO halves (o, a_mbpo, r_mbpo, o'_mbpo) and the rest real
     halves (o, a_real, r_real, o'_real); the remaining rows are model rows. `env_rows` (7-tuples)
-    and `model_rows` are B rows each. Returns the batch and each row's source (SOURCE_*)."""
+    and `model_rows` are B rows each; both shares may be traced. Returns the batch and each row's
+    source (SOURCE_*)."""
     batch_size = model_rows.reward.shape[0]
     row = jnp.arange(batch_size)
-    n_env = int(round(real_ratio * batch_size))  # static: the ratio is a config value
+    n_env = jnp.round(jnp.clip(real_ratio, 0.0, 1.0) * batch_size).astype(jnp.int32)
     n_mbpo = jnp.round(jnp.clip(mbpo_share, 0.0, 1.0) * n_env).astype(jnp.int32)
     env_batch = select_rows(row < n_mbpo, mbpo_part(env_rows), real_part(env_rows))
     batch = select_rows(row < n_env, env_batch, model_rows)
     source = jnp.where(row < n_mbpo, SOURCE_MBPO, jnp.where(row < n_env, SOURCE_REAL, SOURCE_MODEL))
     return batch, source
+
+
+VARIANTS = ("ipk", "mbpo", "sac", "basic")
+
+
+@struct.dataclass
+class VariantKnobs:
+    """Which algorithm of the comparison a run of this one learner is, held as state so that one
+    compiled program runs them all (`ipk_jax.family`; docs/method.md §6.10):
+    - ipk (IPK-MBPO): `guided`; the basic controller explores, ζ_bas weighs the prior, the MBPO
+      halves join the batches and the KL the updates;
+    - mbpo: not guided (uniform exploration, ζ_bas ≡ 0 so the executed action is the actor's own
+      sample, no MBPO halves, no KL), model rows at its real ratio;
+    - sac: mbpo with real ratio 1 (no model rows);
+    - basic: the basic controller acts throughout and nothing learns (G = 0)."""
+
+    guided: jax.Array  # bool
+    basic_only: jax.Array  # bool
+    real_ratio: jax.Array  # float32: env rows' share of each SAC batch (1: no model rows)
+    rollout_length: jax.Array  # int32: k, model steps kept of each rollout (<= the program's)
+    model_capacity: jax.Array  # int32: rows the model buffer keeps (<= the program's)
+
+
+@dataclasses.dataclass(frozen=True)
+class Parts:
+    """The parts a compiled learner holds (static): a program holds a part if any member uses it,
+    and a member that does not use a part is unaffected by it, so its results equal those of its
+    own run, which holds only its own parts."""
+
+    learner: bool = True  # SAC updates (every variant but basic)
+    model: bool = True  # ensemble training and model rollouts (real ratio < 1: ipk, mbpo)
+    prior: bool = True  # the prior's own evaluations, the actor alone and the prior (ipk)
+
+    @classmethod
+    def of(cls, variant: str) -> "Parts":
+        return cls(learner=variant != "basic", model=variant in ("ipk", "mbpo"), prior=variant == "ipk")
+
+    def union(self, other: "Parts") -> "Parts":
+        return Parts(*(a or b for a, b in zip(dataclasses.astuple(self), dataclasses.astuple(other))))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,9 +198,17 @@ class IPKAlgo:
     obs_size: int
     action_size: int
     masked_updates: bool = False  # see SACAlgo.masked_updates
+    variant: str = "ipk"
+    """The algorithm this learner's own settings (`knobs`) make it: one of VARIANTS."""
+    parts: Parts | None = None
+    """The parts compiled in; None: the variant's own (`Parts.of`)."""
 
     def __post_init__(self):
         require_resolved(sac=self.sac_config, sac_algo=self.sac_algo, mbpo=self.mbpo, ipk=self.config)
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {list(VARIANTS)}, got {self.variant!r}")
+        if self.parts is None:
+            object.__setattr__(self, "parts", Parts.of(self.variant))
 
     @functools.cached_property  # built once: a frozen dataclass keeps it in its __dict__
     def base(self) -> SACAlgo:
@@ -177,23 +224,49 @@ class IPKAlgo:
         return self.sac_algo.initial_exploration
 
     def knobs(self) -> Knobs:
-        """This run's own settings held as state: SAC's (`SACAlgo.knobs`) and the ζ rule's."""
-        return self.base.knobs().replace(zeta=ipk_lib.ZetaParams.from_config(self.config.zeta, self.config.kl_mode))
+        """This run's own settings held as state: SAC's (`SACAlgo.knobs`; G = 0 for basic), the ζ
+        rule's (held at ζ_bas = 0 with no KL unless guided) and the variant's (`VariantKnobs`)."""
+        guided = self.variant == "ipk"
+        zeta = ipk_lib.ZetaParams.from_config(self.config.zeta, self.config.kl_mode)
+        if not guided:
+            zeta = zeta.replace(
+                fixed_rule=jnp.asarray(True), zeta_fixed=jnp.float32(0.0), kl_at_update=jnp.asarray(False)
+            )
+        knobs = self.base.knobs().replace(zeta=zeta)
+        if self.variant == "basic":
+            knobs = knobs.replace(sac=knobs.sac.replace(updates_per_step=jnp.int32(0)))
+        models = self.variant in ("ipk", "mbpo")
+        return knobs.replace(
+            variant=VariantKnobs(
+                guided=jnp.asarray(guided),
+                basic_only=jnp.asarray(self.variant == "basic"),
+                real_ratio=jnp.float32(self.mbpo.real_ratio if models else 1.0),
+                rollout_length=jnp.int32(self.mbpo.rollout_length if models else 0),
+                model_capacity=jnp.int32(self.mbpo.model_capacity if models else 1),
+            )
+        )
 
     def init(self, key: jax.Array, knobs: Knobs | None = None) -> IPKState:
         """A fresh state; `knobs` (a sweep's or a family's) replace this run's own settings where given."""
         sac_key, model_key = jax.random.split(key)
-        params = self.knobs().zeta if knobs is None or knobs.zeta is None else knobs.zeta
+        own = self.knobs()
+        params = own.zeta if knobs is None or knobs.zeta is None else knobs.zeta
+        variant = own.variant if knobs is None or knobs.variant is None else knobs.variant
+        if knobs is None or knobs.sac is None:
+            knobs = Knobs(sac=own.sac)
         return IPKState(
             sac=self.base.init_sac(sac_key, knobs),
             env_buffer=replay.init(
                 example_ipk_transition(self.obs_size, self.action_size), self.sac_algo.replay_capacity
             ),
-            model_buffer=replay.init(Transition.example(self.obs_size, self.action_size), self.mbpo.model_capacity),
+            model_buffer=replay.init(
+                Transition.example(self.obs_size, self.action_size), self.mbpo.model_capacity if self.parts.model else 1
+            ),
             model=ensemble.init(self.ens_config, model_key, self.obs_size, self.action_size),
             model_metrics=model_metrics_template(self.ens_config),
             zeta=ipk_lib.zeta_init(self.config.zeta, params),
             zeta_params=params,
+            variant=variant,
             table=jnp.asarray(np.asarray(self.table, np.float32)),
             mu_hat=jnp.zeros(self.action_size),
             sigma2_hat=jnp.zeros(self.action_size),
@@ -241,7 +314,10 @@ class IPKAlgo:
     def act(self, state: IPKState, obs, key, env_steps):
         a_bas, a_uni, a_fus, a_gau, kl = self._controllers(state, obs, key)
         exploring = env_steps < self.sac_algo.initial_exploration
-        action = jnp.where(exploring, a_bas, a_fus)
+        v = state.variant
+        # IPK-MBPO explores with the basic controller, MBPO and SAC with uniform actions
+        action = jnp.where(exploring, jnp.where(v.guided, a_bas, a_uni), a_fus)
+        action = jnp.where(v.basic_only, a_bas, action)
         extras = {"a_bas": a_bas, "a_mbpo": jnp.where(exploring, a_uni, a_gau), "kl": kl}
         return action, extras
 
@@ -252,7 +328,7 @@ class IPKAlgo:
         mu_gau, std_gau = sac_lib.actor_gaussian(self.base.sac, state.sac.actor_params, obs)
         mu_bas, var_bas = self._basic_gaussian(state, a_bas)
         mu_fus, _ = ipk_lib.weighted_kalman_fusion(mu_gau, std_gau**2, mu_bas, var_bas, state.zeta.zeta)
-        return jnp.tanh(mu_fus)
+        return jnp.where(state.variant.basic_only, a_bas, jnp.tanh(mu_fus))
 
     def eval_actor(self, state: IPKState, obs, key):
         """The learned actor alone, tanh(μ_gau): whether learning overtook the prior (docs/method.md §6.9)."""
@@ -267,11 +343,16 @@ class IPKAlgo:
 
     @property
     def eval_policies(self) -> dict:
-        """Deterministic policies the trainer evaluates each epoch, by metric prefix."""
+        """Deterministic policies the trainer evaluates each epoch, by metric prefix: the executed
+        one, and where the prior is a part, the actor alone and the prior."""
+        if not self.parts.prior:
+            return {"": self.eval_act}
         return {"": self.eval_act, "actor_": self.eval_actor, "prior_": self.eval_prior}
 
     def q_value(self, state: IPKState, obs, action):
-        return self.base.q_value(state, obs, action)
+        """min_i Q_i(s, a); NaN for a run that learns nothing (basic)."""
+        q = self.base.q_value(state, obs, action)
+        return jnp.where(state.sac.knobs.updates_per_step > 0, q, jnp.nan)
 
     # ------------------------------------------------------------------------------ learning
     def _tuples(self, state: IPKState, transition: Transition, key, exploring):
@@ -308,14 +389,15 @@ class IPKAlgo:
             "moved_on": jnp.zeros_like(r_real) if transition.moved_on is None else transition.moved_on,
         }
 
-    def sample_batch(self, env_buffer, model_buffer, key, mbpo_share):
-        """One SAC batch from D_env's 7-tuples and D_model (see `compose_batch`), with its rows' sources."""
+    def sample_batch(self, env_buffer, model_buffer, key, mbpo_share, real_ratio=None):
+        """One SAC batch from D_env's 7-tuples and D_model (see `compose_batch`), with its rows'
+        sources; `real_ratio`: the run's (`VariantKnobs`), None for the config's."""
         env_key, model_key = jax.random.split(key)
         batch = self.sac_config.batch_size
         return compose_batch(
             replay.sample(env_buffer, env_key, batch),
             replay.sample(model_buffer, model_key, batch),
-            self.mbpo.real_ratio,
+            self.mbpo.real_ratio if real_ratio is None else real_ratio,
             mbpo_share,
         )
 
@@ -359,6 +441,7 @@ class IPKAlgo:
         train_model = (env_steps >= explore_steps) & (
             crossed(env_steps, n, self.mbpo.model_train_freq) | ends_exploration
         )
+        v = state.variant
 
         def fit(args):
             model, model_buffer, metrics = args
@@ -377,11 +460,14 @@ class IPKAlgo:
                 model_key,
                 env_steps,
                 metrics,
+                rollout_length=v.rollout_length,
+                capacity=v.model_capacity,
             )
 
-        model, model_buffer, model_metrics = jax.lax.cond(
-            train_model, fit, lambda args: args, (state.model, state.model_buffer, state.model_metrics)
-        )
+        model_parts = (state.model, state.model_buffer, state.model_metrics)
+        if self.parts.model:
+            model_parts = jax.lax.cond(train_model, fit, lambda args: args, model_parts)
+        model, model_buffer, model_metrics = model_parts
 
         new = state.replace(
             env_buffer=env_buffer,
@@ -393,9 +479,17 @@ class IPKAlgo:
             sigma2_hat=sigma2_hat,
         )
         sample, penalty, share = self.sac_inputs(new)
-        ready = (model_buffer.size > 0) & (env_steps >= self.sac_algo.learning_starts)
-        sac_state, metrics = self.base.learn(state.sac, sample, learn_key, ready, penalty)
-        metrics = dict(metrics, kl=kl_mean, zeta_bas=zeta.zeta, mbpo_share=share)
+        has_rows = (model_buffer.size > 0) | (v.real_ratio >= 1.0)  # SAC's batches need no model rows
+        ready = (
+            has_rows
+            & (env_buffer.size >= self.sac_config.batch_size)
+            & (env_steps >= self.sac_algo.learning_starts)
+            & (state.sac.knobs.updates_per_step > 0)
+        )
+        sac_state, metrics = self.base.learn(state.sac, sample, learn_key, ready, penalty, self.parts.learner)
+        nan = jnp.float32(jnp.nan)
+        guided = lambda x: jnp.where(v.guided, x, nan)  # the prior's figures; none for MBPO, SAC, basic
+        metrics = dict(metrics, kl=guided(kl_mean), zeta_bas=guided(zeta.zeta), mbpo_share=guided(share))
         return new.replace(sac=sac_state), metrics
 
     def sac_inputs(self, state: IPKState):
@@ -405,7 +499,10 @@ class IPKAlgo:
         share = ipk_lib.mbpo_share(
             state.zeta.zeta, self.config.zeta.sampling_rule, self.config.zeta.share_min, self.config.zeta.share_max
         )
-        sample = lambda k: self.sample_batch(state.env_buffer, state.model_buffer, k, share)[0]
+        share = jnp.where(state.variant.guided, share, 0.0)  # MBPO and SAC learn from real halves only
+        sample = lambda k: self.sample_batch(state.env_buffer, state.model_buffer, k, share, state.variant.real_ratio)[
+            0
+        ]
 
         def kl_of(actor_params, obs):
             mu_gau, std_gau = sac_lib.actor_gaussian(self.base.sac, actor_params, obs)
@@ -415,10 +512,20 @@ class IPKAlgo:
         return sample, sac_lib.PolicyPenalty(kl_of, weight, state.zeta_params.d0), share
 
     def summary(self, state: IPKState) -> dict:
-        return dict(
+        """Per-epoch figures that are state; a run's figures of parts it does not use are those of
+        its own run, which lacks them (the model's for SAC and basic, the prior's unless guided)."""
+        v, nan = state.variant, jnp.float32(jnp.nan)
+        uses_model = v.real_ratio < 1.0
+        model = jax.tree.map(
+            lambda x, unused: jnp.where(uses_model, x, unused),
             state.model_metrics,
-            model_buffer_size=state.model_buffer.size,
-            zeta_bas_end=state.zeta.zeta,
-            mu_hat=state.mu_hat,
-            sigma2_hat=state.sigma2_hat,
+            model_metrics_template(self.ens_config),
+        )
+        guided = lambda x: jnp.where(v.guided, x, nan)
+        return dict(
+            model,
+            model_buffer_size=jnp.where(uses_model, state.model_buffer.size, 0),
+            zeta_bas_end=guided(state.zeta.zeta),
+            mu_hat=guided(state.mu_hat),
+            sigma2_hat=guided(state.sigma2_hat),
         )

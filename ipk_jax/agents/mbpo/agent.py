@@ -133,14 +133,29 @@ class ModelBranch:
         return model_rollout.rollout_length(self.config.rollout_schedule, env_steps // self.config.epoch_length)
 
     def train_and_rollout(
-        self, model, model_buffer, data, valid_count, start_obs_fn, policy_fn, key, env_steps, metrics
+        self,
+        model,
+        model_buffer,
+        data,
+        valid_count,
+        start_obs_fn,
+        policy_fn,
+        key,
+        env_steps,
+        metrics,
+        rollout_length=None,
+        capacity=None,
     ):
         """Fit the ensemble on `data` (a Transition-like pytree; rows < valid_count real),
-        then roll `rollout_batch` model trajectories of the policy into the model buffer."""
+        then roll `rollout_batch` model trajectories of the policy into the model buffer.
+        `rollout_length`, `capacity` (traced, at most the config's): a run's own k and model
+        buffer size inside a program compiled for the largest (`ipk_jax.family`)."""
         train_key, start_key, roll_key = jax.random.split(key, 3)
         inputs, targets = ensemble.make_inputs_targets(data.obs, data.action, data.reward, data.next_obs)
         model, fit = ensemble.train(self.ens_config, model, inputs, targets, valid_count, train_key)
         length = self.rollout_length(env_steps)
+        if rollout_length is not None:
+            length = jnp.minimum(length, rollout_length)
         rollout = model_rollout.rollout(
             self.ens_config,
             model,
@@ -152,7 +167,7 @@ class ModelBranch:
             valid_length=length,
         )
         rows = Transition(rollout["obs"], rollout["action"], rollout["reward"], rollout["next_obs"], rollout["done"])
-        model_buffer = replay.insert_valid(model_buffer, rows, rollout["valid"])
+        model_buffer = replay.insert_valid(model_buffer, rows, rollout["valid"], capacity)
         metrics = {
             "model_holdout_loss": fit["holdout_loss"],
             "model_train_loss": fit["train_loss"],

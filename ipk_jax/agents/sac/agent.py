@@ -122,8 +122,9 @@ class SACAlgo:
         """min_i Q_i(s, a) of the critics (for the evaluation's over-estimation check)."""
         return jnp.min(sac_lib.q_values(self.sac, state.sac.critic_params, state.sac.knobs, obs, action), axis=0)
 
-    def learn(self, sac_state, sample_fn, key, ready, penalty=None):
-        """G updates when `ready`, else nothing; returns the state and the mean metrics."""
+    def learn(self, sac_state, sample_fn, key, ready, penalty=None, compiled: bool = True):
+        """G updates when `ready`, else nothing; returns the state and the mean metrics. With
+        `compiled` False the updates are not part of the program at all (never ready)."""
 
         def run(s):
             s, metrics = sac_lib.update_many(
@@ -135,6 +136,8 @@ class SACAlgo:
             shapes = jax.eval_shape(run, s)[1]
             return s, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
+        if not compiled:
+            return skip(sac_state)[0], dict(skip(sac_state)[1], updated=jnp.float32(0.0))
         sac_state, metrics = jax.lax.cond(ready, run, skip, sac_state)
         return sac_state, dict(metrics, updated=ready.astype(jnp.float32))
 
