@@ -8,10 +8,14 @@
 #        loops and conditionals captured too (CUDA graphs for the whole scan); the faster flags
 #        (where the other did not fail and was >= 10% faster) are kept in runs/xla_flags for the
 #        parts after it.
-# paper: experiments/paper.py (the whole comparison) with its state in runs/paper_state, stopped
-#        before SECONDS (default 540) have passed; run again on the same machine, it continues.
+# paper: experiments/paper.py (the whole comparison, or the piece PAPER_PIECE names, e.g.
+#        PAPER_PIECE="--seeds 0 1") with its state in runs/paper_state, stopped before SECONDS
+#        (default 540) have passed; run again on the same machine, it continues.
 #        The CSVs, tables and figures are packed into $OUT/paper.tgz every 20 s and at the end.
 #        PAPER_ARGS replaces the state options (PAPER_ARGS= : no state saved).
+# startup: paper.py --compile-only twice (the cache as found, then warm): $OUT/startup_*/startup.json.
+# Both leave the persistent cache in $OUT/xla_cache.tgz (if under 16 MB): carried back as
+# .gpu/xla_cache.tgz, a later call starts warm.
 # bench: train_sps (one configuration, vmapped 16 and 64; profiled: kernels and busy fraction),
 #        one configuration at the base commit in .before/ (`git archive BASE ipk_jax benchmarks
 #        assets experiments/results/prior.json pyproject.toml | tar -x -C .before`), and with XLA
@@ -57,11 +61,28 @@ PY
 
 paper() {
   local budget=$(( limit - ($(date +%s) - started) - 30 ))
+  # a persistent cache brought back by an earlier call (.gpu/xla_cache.tgz, carried) starts warm
+  [ -f .gpu/xla_cache.tgz ] && [ ! -d runs/xla_cache ] && tar xzf .gpu/xla_cache.tgz -C runs
   (while sleep 20; do tar czf "$out/paper.tgz.part" experiments/results/paper 2>/dev/null && mv "$out/paper.tgz.part" "$out/paper.tgz"; done) &
   local packer=$!
-  python experiments/paper.py ${PAPER_ARGS---state runs/paper_state --state-every 5} --time-limit "$budget" 2>&1 | tee -a "$out/paper.log"
+  python experiments/paper.py ${PAPER_PIECE-} ${PAPER_ARGS---state runs/paper_state --state-every 1} \
+    --time-limit "$budget" 2>&1 | tee -a "$out/paper.log"
   kill $packer 2>/dev/null
   tar czf "$out/paper.tgz" experiments/results/paper
+  keep_cache
+}
+
+startup() {  # paper.py --compile-only with the cache as found (empty on a fresh machine), then warm
+  [ -f .gpu/xla_cache.tgz ] && [ ! -d runs/xla_cache ] && tar xzf .gpu/xla_cache.tgz -C runs
+  for which in first second; do
+    python experiments/paper.py ${PAPER_PIECE-} --compile-only --out "$out/startup_$which" 2>&1 | tee -a "$out/startup.log"
+  done
+  keep_cache
+}
+
+keep_cache() {  # the persistent cache back to this machine, if it fits what a call returns
+  tar czf runs/xla_cache.tgz -C runs xla_cache 2>/dev/null
+  [ "$(stat -c %s runs/xla_cache.tgz 2>/dev/null || echo 99999999)" -lt 16000000 ] && cp runs/xla_cache.tgz "$out/xla_cache.tgz"
 }
 
 bench() {
@@ -91,10 +112,12 @@ compile() {
 case $part in
   probe) probe ;;
   paper) paper ;;
+  startup) startup ;;
+  startup+paper) startup; paper ;;
   bench) bench ;;
   quick) quick ;;
   compile) compile ;;
   probe+paper) probe; [ -f runs/xla_flags ] && export XLA_FLAGS="$(cat runs/xla_flags)"; paper ;;
   all) probe; paper; bench; compile ;;
-  *) echo "usage: benchmarks/gpu_all.sh [probe|paper|probe+paper|bench|quick|compile|all] [SECONDS]" >&2; exit 2 ;;
+  *) echo "usage: benchmarks/gpu_all.sh [probe|paper|startup|startup+paper|probe+paper|bench|quick|compile|all] [SECONDS]" >&2; exit 2 ;;
 esac

@@ -196,6 +196,7 @@ def compile_all(programs: list[Program]) -> dict[str, dict[str, float]]:
 
     lowered, timing = [], {}
     for p in programs:
+        print(f"lowering {p.name} ({len(p.members)} runs)...", flush=True)
         t0 = time.perf_counter()
         state = jax.eval_shape(jax.vmap(p.trainer.init), p.keys, p.knobs)
         funcs = {
@@ -212,6 +213,7 @@ def compile_all(programs: list[Program]) -> dict[str, dict[str, float]]:
         t0 = time.perf_counter()
         return p, name, low.compile(), time.perf_counter() - t0
 
+    print(f"compiling {len(lowered)} functions (loaded from the persistent cache where it has them)...", flush=True)
     with ThreadPoolExecutor(len(lowered)) as pool:
         for p, name, compiled, seconds in pool.map(compile_one, lowered):
             setattr(p, name, compiled)

@@ -40,7 +40,7 @@ def test_derived_values_follow_their_source_for_every_algorithm():
     assert (algo.config.action_scale, algo.config.motor_travel) == (0.2, 1.2)
     mbpo = build("mbpo", train=TrainConfig(steps_per_epoch=500))
     # the model buffer holds one epoch of rollouts: trainings per epoch x batch x length
-    assert mbpo.config.model_capacity == (500 // 250) * 2000 * MBPO_ROLLOUTS["rollout_length"]
+    assert mbpo.mbpo.model_capacity == (500 // 250) * 2000 * MBPO_ROLLOUTS["rollout_length"]
     # an explicit value that disagrees is refused, naming both fields
     with pytest.raises(ValueError, match=r"mbpo\.epoch_length=1000 disagrees with train\.steps_per_epoch=500"):
         build("mbpo", mbpo=MBPOConfig(epoch_length=1000), train=TrainConfig(steps_per_epoch=500))
@@ -53,12 +53,17 @@ def test_derived_values_follow_their_source_for_every_algorithm():
 def test_rollout_length_and_real_ratio_default_per_algorithm_and_explicit_values_stay():
     # MBPO: short rollouts, half the batch real (measured best); IPK-MBPO: the paper's table
     mbpo, ipk = build("mbpo"), build("ipk")
-    assert (mbpo.config.rollout_length, mbpo.config.real_ratio) == (5, 0.5) == tuple(MBPO_ROLLOUTS.values())
+    assert (mbpo.mbpo.rollout_length, mbpo.mbpo.real_ratio) == (5, 0.5) == tuple(MBPO_ROLLOUTS.values())
     assert (ipk.mbpo.rollout_length, ipk.mbpo.real_ratio) == (20, 0.05) == tuple(IPK_ROLLOUTS.values())
-    # and they reach what uses them: the model buffer holds one epoch of rollouts of that length
-    assert mbpo.config.model_capacity == 4 * 2000 * 5 and ipk.mbpo.model_capacity == 4 * 2000 * 20
+    # and they reach what uses them: the model buffer holds one epoch of rollouts of that length,
+    # and the settings a program holds as data (`VariantKnobs`) are the run's own
+    assert mbpo.mbpo.model_capacity == 4 * 2000 * 5 and ipk.mbpo.model_capacity == 4 * 2000 * 20
+    for algo in (mbpo, ipk):
+        v = algo.knobs().variant
+        assert (int(v.rollout_length), int(v.model_capacity)) == (algo.mbpo.rollout_length, algo.mbpo.model_capacity)
+        assert float(v.real_ratio) == pytest.approx(algo.mbpo.real_ratio)
     given = build("mbpo", mbpo=MBPOConfig(rollout_length=3, real_ratio=0.25))
-    assert (given.config.rollout_length, given.config.real_ratio) == (3, 0.25)
+    assert (given.mbpo.rollout_length, given.mbpo.real_ratio) == (3, 0.25)
     given = build("ipk", mbpo=MBPOConfig(rollout_length=3, real_ratio=0.25))
     assert (given.mbpo.rollout_length, given.mbpo.real_ratio) == (3, 0.25)
 
@@ -74,12 +79,14 @@ def test_every_entry_point_builds_what_it_offers_through_the_one_factory():
     kinds = {"basic": BasicAlgo, "sac": SACAlgo, "mbpo": MBPOAlgo, "ipk": IPKAlgo}
     assert set(offered(SimAlgo)) == {*kinds, "pilco"} and set(offered(GymAlgo)) == {"sac", "mbpo", "pilco"}
     assert set(offered(RealAlgo)) == set(kinds)  # the robot runs every algorithm of the common interface
-    for cmd in (
-        [SimCommand(algo=a) for a in kinds]
-        + [GymCommand(algo=a) for a in ("sac", "mbpo")]
-        + [RealCommand(algo=a) for a in kinds]
-    ):
+    for cmd in [GymCommand(algo=a) for a in ("sac", "mbpo")] + [RealCommand(algo=a) for a in kinds]:
         assert isinstance(factory.make_algo(cmd, 7, 4, TABLE), kinds[cmd.algo]), cmd
+    # on the simulator every algorithm is a variant of the one learner (one program for the comparison)
+    for name in kinds:
+        algo = factory.make_algo(SimCommand(algo=name), 7, 4, TABLE)
+        assert isinstance(algo, IPKAlgo) and algo.variant == name
+    with pytest.raises(ValueError, match="calibrated prior"):
+        factory.make_algo(SimCommand(algo="basic"), 7, 4)
     # the robot's MBPO ends model rollouts where its task does, as the simulator's
     assert factory.make_algo(RealCommand(algo="mbpo"), 7, 4).config.view_limit == EnvConfig().reward.out_of_view
 
@@ -93,23 +100,23 @@ def test_the_cli_refuses_a_disagreeing_value_before_compiling(capsys):
 
 def test_algorithm_defaults_sac_is_standard_model_based_use_layer_norm():
     sac = build("sac")
-    assert sac.config.updates_per_step == 1 and sac.sac_config.critic_layer_norm is False
-    assert sac.sac_config.target_entropy == -4.0 and sac.sac.target_entropy == -4.0  # −dim(A), as SB3
+    assert sac.sac_algo.updates_per_step == 1 and sac.sac_config.critic_layer_norm is False
+    assert sac.sac_config.target_entropy == -4.0 and sac.base.sac.target_entropy == -4.0  # −dim(A), as SB3
     for name, entropy in (("mbpo", -4.0), ("ipk", -2.0)):  # IPK: the paper's table
         algo = build(name)
         assert algo.sac_algo.updates_per_step == MODEL_BASED_UPDATES and algo.sac_config.critic_layer_norm is True
         assert algo.base.sac.target_entropy == entropy
     g20 = build("sac", sac_algo=SACAlgoConfig(updates_per_step=20), sac=SACConfig(critic_layer_norm=True))
-    assert g20.config.updates_per_step == 20 and g20.sac_config.critic_layer_norm is True
-    params = sac_lib.init(g20.sac, jax.random.key(0)).critic_params["params"]["critics"]["mlp"]
+    assert g20.sac_algo.updates_per_step == 20 and g20.sac_config.critic_layer_norm is True
+    params = sac_lib.init(g20.base.sac, jax.random.key(0)).critic_params["params"]["critics"]["mlp"]
     assert (
         "norm_0" in params
-        and "norm_0" not in sac_lib.init(sac.sac, jax.random.key(0)).critic_params["params"]["critics"]["mlp"]
+        and "norm_0" not in sac_lib.init(sac.base.sac, jax.random.key(0)).critic_params["params"]["critics"]["mlp"]
     )
 
 
 def test_default_initialisation_is_pytorchs_and_keeps_the_fresh_actor_unsaturated():
-    sac = build("sac").sac
+    sac = build("sac").base.sac
     params = sac_lib.init(sac, jax.random.key(0)).actor_params["params"]["trunk"]
     for name, fan_in in (("hidden_0", 7), ("hidden_1", 256), ("out", 256)):
         bound = 1.0 / np.sqrt(fan_in)
@@ -177,7 +184,9 @@ def marked_buffer(reward: float, capacity: int = 64) -> replay.ReplayBuffer:
 
 @pytest.mark.parametrize("real_ratio", [0.05, 0.3, 0.5])
 def test_mbpo_batches_hold_the_intended_share_of_env_rows(real_ratio):
-    algo = build("mbpo", mbpo=MBPOConfig(real_ratio=real_ratio))
+    from ipk_jax.commands import GymCommand  # MBPO's own class (gymnasium envs, the robot)
+
+    algo = factory.make_algo(GymCommand(algo="mbpo", mbpo=MBPOConfig(real_ratio=real_ratio)), 7, 4)
     env_buf, model_buf = marked_buffer(1.0), marked_buffer(2.0)
     for seed in range(3):
         batch, from_env = algo.sample_batch(env_buf, model_buf, jax.random.key(seed))
