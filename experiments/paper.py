@@ -363,7 +363,10 @@ def run(args, members, env, table, t_start: float) -> bool:
         )
     t0 = time.perf_counter()
     built_s = t0 - t_start
-    compile_s = family.compile_all(programs)
+    # modules exported by an earlier process with the same setup and code skip tracing
+    compile_s = family.compile_all(
+        programs, exported=compile_cache.enable(os.environ.get("IPK_JAX_CACHE")) / "exported"
+    )
     startup = {
         "wall_s": time.perf_counter() - t_start,
         "build_s": built_s,

@@ -33,6 +33,7 @@ variant by variant.
 from __future__ import annotations
 
 import dataclasses
+import pathlib
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -187,12 +188,22 @@ def build(members: list[Member], table, env, name: str) -> Program:
     return Program(name, members, trainer, keys, stacked, template.masked_updates)
 
 
-def compile_all(programs: list[Program]) -> dict[str, dict[str, float]]:
+def setup_of(program: Program) -> str:
+    """What fixes a program's computation besides its arguments' shapes: its learner (every config
+    and the prior's table), its env's and its run's configs."""
+    return repr((program.trainer.algo, getattr(program.trainer.env, "config", None), program.trainer.config))
+
+
+def compile_all(programs: list[Program], exported: pathlib.Path | None = None) -> dict[str, dict[str, float]]:
     """Lower every program's init, epoch and evaluate (Python tracing, under the GIL: one after
     another), then compile them side by side in threads (XLA compiles outside the GIL, and loads
     from the persistent cache); returns per program its `lower_s` and `compile_s` (summed over its
-    functions) and each function's."""
+    functions), each function's, and whether its modules were read back. `exported`: a folder of
+    exported modules (`ipk_jax.exported`): a program traced before with the same setup and code
+    is read from there instead of traced."""
     import time
+
+    from ipk_jax import exported as exporting
 
     lowered, timing = [], {}
     for p in programs:
@@ -200,18 +211,32 @@ def compile_all(programs: list[Program]) -> dict[str, dict[str, float]]:
         t0 = time.perf_counter()
         state = jax.eval_shape(jax.vmap(p.trainer.init), p.keys, p.knobs)
         funcs = {
-            "init": jax.jit(jax.vmap(p.trainer.init)).lower(p.keys, p.knobs),
-            "epoch": jax.jit(p.trainer.batched_epoch, donate_argnums=0).lower(state),
+            "init": (jax.vmap(p.trainer.init), (p.keys, p.knobs), False),
+            "epoch": (p.trainer.batched_epoch, (state,), True),
         }
         if p.trainer.config.eval_episodes:
-            funcs["evaluate"] = jax.jit(jax.vmap(p.trainer.evaluate)).lower(state, p.eval_keys(0))
-        timing[p.name] = {"lower_s": time.perf_counter() - t0}
-        lowered += [(p, name, low) for name, low in funcs.items()]
+            funcs["evaluate"] = (jax.vmap(p.trainer.evaluate), (state, p.eval_keys(0)), False)
+        read = []
+        for name, (fn, args, donate) in funcs.items():
+            if exported is None:
+                low = jax.jit(fn, donate_argnums=(0,) if donate else ()).lower(*args)
+                lowered.append((p, name, low, None))
+            else:
+                low, out_tree, found = exporting.lowered(name, fn, args, setup_of(p), exported, donate)
+                lowered.append((p, name, low, out_tree))
+                read.append(found)
+        timing[p.name] = {"lower_s": time.perf_counter() - t0, "modules_read": bool(read) and all(read)}
 
     def compile_one(item):
-        p, name, low = item
+        p, name, low, out_tree = item
         t0 = time.perf_counter()
-        return p, name, low.compile(), time.perf_counter() - t0
+        compiled = low.compile()
+        return (
+            p,
+            name,
+            compiled if out_tree is None else exporting.Compiled(compiled, out_tree),
+            time.perf_counter() - t0,
+        )
 
     print(f"compiling {len(lowered)} functions (loaded from the persistent cache where it has them)...", flush=True)
     with ThreadPoolExecutor(len(lowered)) as pool:

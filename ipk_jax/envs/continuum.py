@@ -243,9 +243,11 @@ class ContinuumEnv:
         The returned obs is the first observation of the new episode; `info["final_obs"]` keeps the
         last observation of the old one, for the transition that ended it.
         """
-        state, obs, reward, terminated, truncated, info = self.step(state, action)
+        # the jitted step and reset: a program that also evaluates (`ipk_jax.loops.sim.Trainer`)
+        # traces the MJX step once, its second use served by JAX's trace cache
+        state, obs, reward, terminated, truncated, info = self.jit_step(state, action)
         done = terminated | truncated
-        fresh = self.reset(state.key).replace(distance_weight=state.distance_weight)
+        fresh = self.jit_reset(state.key).replace(distance_weight=state.distance_weight)
         state = jax.tree.map(lambda new, old: jnp.where(done, new, old), fresh, state)
         info = dict(info, final_obs=obs)
         return state, state.obs, reward, terminated, truncated, info

@@ -68,7 +68,7 @@ class Trainer:
         None, or a None part, takes the configs' values."""
         agent_key, env_key, key = jax.random.split(key, 3)
         n = self.config.num_envs
-        env_state = jax.vmap(self.env.reset)(jax.random.split(env_key, n))
+        env_state = jax.vmap(self._reset)(jax.random.split(env_key, n))
         if knobs is not None and knobs.distance_weight is not None:
             env_state = env_state.replace(distance_weight=jnp.broadcast_to(knobs.distance_weight, (n,)))
         return TrainState(
@@ -81,6 +81,16 @@ class Trainer:
             episode_length=jnp.zeros(n, jnp.int32),
             episode_start=jnp.zeros(n, jnp.int32),
         )
+
+    @property
+    def _step(self):
+        """The env's jitted step where it has one (the simulator's): the epoch's `step_autoreset` and
+        the evaluation then share one trace of it."""
+        return getattr(self.env, "jit_step", self.env.step)
+
+    @property
+    def _reset(self):
+        return getattr(self.env, "jit_reset", self.env.reset)
 
     def knobs(self) -> Knobs:
         """This run's own settings held as state (the algorithm's and the reward's distance weight)."""
@@ -189,7 +199,7 @@ class Trainer:
         """
         n = self.config.eval_episodes
         reset_key, policy_key = jax.random.split(key)
-        starts = jax.vmap(self.env.reset)(jax.random.split(reset_key, n))
+        starts = jax.vmap(self._reset)(jax.random.split(reset_key, n))
         # the run's reward (its mode), which a family program holds as state
         starts = starts.replace(distance_weight=jnp.broadcast_to(ts.env_state.distance_weight[0], (n,)))
         policies = getattr(self.algo, "eval_policies", {"": self.algo.eval_act})
@@ -240,7 +250,7 @@ class Trainer:
         def body(carry, t):
             states, alive, tally = carry
             action = act(states.obs, t)
-            states, _, reward, terminated, truncated, info = jax.vmap(self.env.step)(states, action)
+            states, _, reward, terminated, truncated, info = jax.vmap(self._step)(states, action)
             finished = alive & info["finished"]
             tally = {
                 "return": tally["return"] + jnp.where(alive, reward, 0.0),
