@@ -65,6 +65,47 @@ class CheckpointCorruptError(RuntimeError):
     or, from `restore` without a step, no step in the directory is intact."""
 
 
+# --------------------------------------------------------------------------------------------
+# orbax, quiet
+
+
+_library_logs = False  # `show_library_logs`: orbax's own logs and its threads' late errors reach stderr
+
+
+def show_library_logs(show: bool = True) -> None:
+    """Let orbax's (absl) logs and the errors its threads raise after a failed read or write reach
+    stderr (`python -m ipk_jax.train --verbose`); by default a failure is said once, in this
+    module's words (the damaged step named, or `DiskFull`)."""
+    global _library_logs
+    _library_logs = show
+
+
+def _late_loop_error(unraisable) -> bool:
+    """Whether an unraisable error is orbax's: TensorStore's callbacks reaching the asyncio loop
+    that orbax closed after a failed read or write ("Event loop is closed")."""
+    return isinstance(unraisable.exc_value, RuntimeError) and str(unraisable.exc_value) == "Event loop is closed"
+
+
+def _orbax():
+    """orbax.checkpoint (a slow import: only when a checkpoint is read or written), its absl logs
+    and its late asyncio errors kept off stderr unless `show_library_logs`."""
+    import logging
+
+    import orbax.checkpoint as ocp
+
+    logging.getLogger("absl").setLevel(logging.NOTSET if _library_logs else logging.CRITICAL + 1)  # orbax's logger
+    if not getattr(sys.unraisablehook, "drops_late_loop_errors", False):  # once (and again if replaced)
+        hook = sys.unraisablehook
+
+        def quiet(unraisable):
+            if _library_logs or not _late_loop_error(unraisable):
+                hook(unraisable)
+
+        quiet.drops_late_loop_errors = True
+        sys.unraisablehook = quiet
+    return ocp
+
+
 def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
@@ -263,7 +304,7 @@ def save(
     Saving an existing step replaces it. Afterwards only the `keep` highest steps remain
     (None keeps all), plus the one just written.
     """
-    import orbax.checkpoint as ocp  # slow import; only needed when a checkpoint is written
+    ocp = _orbax()
 
     if int(step) != step or step < 0:
         raise ValueError(f"step must be a non-negative integer, got {step!r}")
@@ -401,8 +442,7 @@ def _read_step_files(directory: pathlib.Path, step: int) -> tuple[dict, dict, bo
 def _load_arrays(directory: pathlib.Path, step: int, entries: list[dict], verified: bool) -> list[np.ndarray]:
     """The stored arrays of a step as numpy (zeros for zero-size leaves), each checked against its
     checksum when `verified`. Raises CheckpointCorruptError naming the leaf or the failure."""
-    import orbax.checkpoint as ocp
-
+    ocp = _orbax()
     folder = _step_dir(directory, step)
     try:
         abstract = {  # what orbax stored: numpy arrays, raw key data for keys

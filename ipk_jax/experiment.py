@@ -80,7 +80,9 @@ def run(experiment: Experiment, sink: Sink) -> Any:
     the sink saved last (every finished epoch that `sink.save` keeps; a resumed state is verified
     here), so nothing is saved then. On Ctrl-C, or before an epoch that would end past the
     deadline, returns the last finished epoch, saved through `sink.keep`; on SIGTERM or SIGHUP does
-    the same, then raises `Terminated` for the caller's exit status.
+    the same, then raises `Terminated` for the caller's exit status. A stop signal that arrives
+    while an epoch's records are written (its metrics row, checkpoint, figure) takes effect once
+    they are: the save in flight finishes, and the run stops as it would at the epoch's end.
     """
     runner = experiment.runner
     state = runner.init(jax.random.key(experiment.seed))
@@ -99,12 +101,13 @@ def run(experiment: Experiment, sink: Sink) -> Any:
     good, good_saved = state, experiment.resume
     finished = None  # an epoch logged whose save is not done yet
     last = None  # the last epoch's seconds
-    with stop_signals_interrupt():  # SIGTERM, SIGHUP: as Ctrl-C
+    with stop_signals_interrupt() as stops:  # Ctrl-C, SIGTERM, SIGHUP
         try:
             for epoch in range(runner.epoch_of(state), experiment.epochs):
                 if experiment.deadline is not None and last is not None:
                     if time.perf_counter() + last > experiment.deadline:
-                        sink.keep(good, good_saved, "stopped at the time limit")
+                        with stops.held():
+                            sink.keep(good, good_saved, "stopped at the time limit")
                         return good
                 t0 = time.perf_counter()
                 state, metrics = runner.epoch(state)
@@ -120,20 +123,25 @@ def run(experiment: Experiment, sink: Sink) -> Any:
                 if runner.evaluate is not None:
                     metrics.update(jax.device_get(runner.evaluate(state, eval_key(experiment.seed, epoch))))
                 last = time.perf_counter() - t0
-                sink.log(state, metrics, last)
-                finished = state  # logged: an interrupt from here on keeps this epoch (saving it again)
-                saved = sink.save(state)
-                good, good_saved, finished = state, saved, None
-                sink.show(state)
+                # A stop signal from here waits until the epoch's records are written: the run stops
+                # as at an epoch boundary, never in the middle of a save (orbax's threads included).
+                with stops.held():
+                    sink.log(state, metrics, last)
+                    finished = state  # logged: an interrupt raised in the save keeps this epoch (saved again)
+                    saved = sink.save(state)
+                    good, good_saved, finished = state, saved, None
+                    sink.show(state)
         except KeyboardInterrupt as err:
-            if finished is not None:  # Ctrl-C during its save: the half-written copy is gone, write it whole
+            if finished is not None:  # raised in its save: the half-written copy is gone, write it whole
                 good, good_saved = finished, False
-            sink.keep(good, good_saved, "interrupted")
+            with stops.held():
+                sink.keep(good, good_saved, "interrupted")
             if isinstance(err, Terminated):
                 raise
             return good
         finally:
-            sink.close()
+            with stops.held():
+                sink.close()
     return state
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import datetime as _dt
@@ -41,6 +42,14 @@ class RunDirNotEmpty(ValueError):
     """A fresh run was pointed at a directory that already holds files."""
 
 
+def _same_file(fd: int, path: pathlib.Path) -> bool:
+    """Whether the open file `fd` is still the one at `path` (not removed or replaced since)."""
+    try:
+        return os.path.samestat(os.fstat(fd), os.stat(path))
+    except FileNotFoundError:
+        return False
+
+
 def safe_name(name: str) -> str:
     """`name` as one path component: anything but letters, digits and ._+=- becomes '_', leading
     and trailing dots and underscores go (so '..' or 'a/../../b' cannot leave the root)."""
@@ -57,6 +66,7 @@ class RunDir:
 
     def __init__(self, path: str | os.PathLike):
         self.path = pathlib.Path(path)
+        self.made = not self.path.exists()  # by this object: `unlock` removes it again if it is left empty
         self.path.mkdir(parents=True, exist_ok=True)
         self._lock_fd: int | None = None
         self._finalizer = None
@@ -77,7 +87,9 @@ class RunDir:
             except FileExistsError:
                 suffix += 1
                 continue
-            return cls(path)
+            run = cls(path)
+            run.made = True
+            return run
 
     # ---------------------------------------------------------------------------- ownership
 
@@ -93,16 +105,21 @@ class RunDir:
         import socket
         import weakref
 
-        fd = os.open(self.path / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            holder = os.pread(fd, 4096, 0).decode("utf-8", errors="replace").strip() or "a process"
-            os.close(fd)
-            raise RunDirBusy(
-                f"run directory {self.path} is in use: {holder} holds {self.path / LOCK_FILE}; "
-                f"wait for it to finish (or stop it), or choose another --run.dir"
-            ) from None
+        lock_file = self.path / LOCK_FILE
+        while True:
+            fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                holder = os.pread(fd, 4096, 0).decode("utf-8", errors="replace").strip() or "a process"
+                os.close(fd)
+                raise RunDirBusy(
+                    f"run directory {self.path} is in use: {holder} holds {lock_file}; "
+                    f"wait for it to finish (or stop it), or choose another --run.dir"
+                ) from None
+            if _same_file(fd, lock_file):
+                break
+            os.close(fd)  # its holder removed that file as it unlocked (`_remove_if_unused`): lock the new one
         stamp = _dt.datetime.now().isoformat(timespec="seconds")
         holder = f"pid {os.getpid()} on {socket.gethostname()} since {stamp}\n".encode()
         try:
@@ -110,6 +127,7 @@ class RunDir:
             os.pwrite(fd, holder, 0)
             os.fsync(fd)
         except OSError as err:
+            self._remove_if_unused()  # no empty `.lock` (nor the directory made for it) left behind
             os.close(fd)
             if no_space(err):
                 raise disk_full(self.path, len(holder)) from None
@@ -142,8 +160,21 @@ class RunDir:
             )
         return gone
 
+    def _remove_if_unused(self) -> None:
+        """While the lock is held: where the directory holds nothing but its lock file (a run
+        stopped before it wrote anything), remove that file, and the directory if this object
+        made it."""
+        if self.contents():
+            return
+        (self.path / LOCK_FILE).unlink(missing_ok=True)
+        if self.made:
+            with contextlib.suppress(OSError):  # another file came meanwhile: kept
+                self.path.rmdir()
+
     def unlock(self) -> None:
+        """Release the lock; a directory left holding nothing else goes with it (`_remove_if_unused`)."""
         if self._finalizer is not None:
+            self._remove_if_unused()
             self._finalizer()  # closes the descriptor, which releases the lock
         self._lock_fd = self._finalizer = None
 

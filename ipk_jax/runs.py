@@ -113,16 +113,22 @@ def how_to_go_on(cmd, run_path: pathlib.Path) -> str:
 
     if checkpoint.all_steps(run_path / CHECKPOINTS):
         return f"continue with: python -m ipk_jax.train {COMMAND_NAMES[type(cmd)]} --resume {run_path}"
+    if not run_path.exists():  # stopped before it wrote anything: `RunDir.unlock` removed it
+        return f"nothing was written (the run directory {run_path} is removed), so there is nothing to resume"
     return (
         f"no checkpoint was saved in {run_path}, so there is nothing to resume: start a new run, "
         f"into it with --run.overwrite or into another --run.dir"
     )
 
 
+def stopped_by(err: BaseException | None) -> str:
+    """ "interrupted" after Ctrl-C, "terminated by SIGTERM" (SIGHUP) after a signal."""
+    return f"terminated by {err}" if interrupted_status(err) != INTERRUPTED else "interrupted"
+
+
 def stop_interrupted(cmd, run_path: pathlib.Path, err: BaseException | None = None) -> NoReturn:
     """After Ctrl-C (or SIGTERM, SIGHUP: `err`): say so and how to go on (`interrupted_status`)."""
-    what = f"terminated by {err}" if interrupted_status(err) != INTERRUPTED else "interrupted"
-    print(f"{what}; {how_to_go_on(cmd, run_path)}", file=sys.stderr, flush=True)
+    print(f"{stopped_by(err)}; {how_to_go_on(cmd, run_path)}", file=sys.stderr, flush=True)
     raise SystemExit(interrupted_status(err))
 
 
@@ -134,25 +140,31 @@ def run_training(cmd, env) -> pathlib.Path:
     """Train `cmd` on `env` (both `prepared`) as `ipk_jax.experiment` lays out, into its run
     directory (`ipk_jax.sink.RunSink`); returns that directory."""
     from ipk_jax.experiment import build, prior_of, run, run_name
+    from ipk_jax.loops.epochs import stop_signals_interrupt
     from ipk_jax.sink import RunSink
 
-    run_dir = opened_run_dir(cmd, run_name(cmd))
-    state = experiment = interrupt = full = None
-    try:
-        print(f"run directory: {run_dir.path}", flush=True)
-        experiment = build(cmd, env, prior_of(cmd, env))
-        if isinstance(cmd, SimCommand):
-            print("compiling the training epoch (cached after the first run)...", flush=True)
-        sink = RunSink(run_dir, keep=cmd.run.keep_checkpoints, wandb=cmd.run.wandb, progress=cmd.run.progress)
-        state = run(experiment, sink)
-    except KeyboardInterrupt as err:  # while building or compiling, or SIGTERM/SIGHUP in the epoch loop
-        interrupt = err
-    except Exception as err:  # a full disk, wherever it was met (orbax, TensorBoard, a CSV, a plot)
-        if not no_space(err):
-            raise
-        full = err if isinstance(err, DiskFull) else disk_full(run_dir.path)
-    finally:
-        run_dir.unlock()  # the run is over, whichever way: `--resume` may take it at once
+    state = experiment = interrupt = full = run_dir = None
+    with stop_signals_interrupt() as stops:  # a signal while the prior is measured or the epoch compiles as well
+        try:
+            with stops.held():  # made and locked whole, so that the `finally` below unlocks (or removes) it
+                run_dir = opened_run_dir(cmd, run_name(cmd))
+            print(f"run directory: {run_dir.path}", flush=True)
+            experiment = build(cmd, env, prior_of(cmd, env))
+            if isinstance(cmd, SimCommand):
+                print("compiling the training epoch (cached after the first run)...", flush=True)
+            sink = RunSink(run_dir, keep=cmd.run.keep_checkpoints, wandb=cmd.run.wandb, progress=cmd.run.progress)
+            state = run(experiment, sink)
+        except KeyboardInterrupt as err:  # while building or compiling, or a stop signal in the epoch loop
+            interrupt = err
+        except Exception as err:  # a full disk, wherever it was met (orbax, TensorBoard, a CSV, a plot)
+            if run_dir is None or not no_space(err):
+                raise
+            full = err if isinstance(err, DiskFull) else disk_full(run_dir.path)
+        finally:
+            if run_dir is not None:
+                run_dir.unlock()  # the run is over, whichever way: `--resume` may take it at once
+    if run_dir is None:  # stopped before the directory was made
+        raise interrupt
     if full is not None:  # the temporaries are gone, the last finished epoch's checkpoint is intact
         raise UserError(f"{full}, then {how_to_go_on(cmd, run_dir.path)}")
     if state is None or experiment.runner.epoch_of(state) < cmd.train.epochs:  # `run` returns early only after Ctrl-C

@@ -12,18 +12,20 @@ Every component has its own config dataclass; `--help` on a subcommand lists eve
 Errors in what was asked (a bad setting, an unknown env id, a run that cannot be resumed) stop
 with one line on stderr and exit status 2 before anything is written; a diverged run exits 3,
 Ctrl-C 130, SIGTERM 143 and SIGHUP 129 (each keeps the last finished epoch and prints the command
-that continues the run).
+that continues the run). `--verbose` also shows the checkpoint library's (orbax's) own logs.
 """
 
 from __future__ import annotations
 
+import contextlib
 import sys
 
 import tyro
 
-from ipk_jax import compile_cache
+from ipk_jax import checkpoint, compile_cache
 from ipk_jax.exits import DIVERGED, UserError, fail
-from ipk_jax.runs import COMMANDS, RECORD_ERRORS, execute, interrupted_status, prepared
+from ipk_jax.loops.epochs import TrainingDiverged, stop_signals_interrupt
+from ipk_jax.runs import COMMANDS, RECORD_ERRORS, execute, interrupted_status, prepared, stopped_by
 
 
 def read_config(path: str, cls: type):
@@ -45,9 +47,66 @@ def read_config(path: str, cls: type):
         raise ValueError(f"--config {path}: {err}") from None
 
 
+PROG = "python -m ipk_jax.train"
+
+
+def _setting(argument) -> str:
+    """The dotted setting a parser argument sets, as the other errors name it ("train.epochs")."""
+    return argument.lowered.name_or_flags[-1].lstrip("-").replace("-", "_")
+
+
+def _flag(argument) -> str:
+    return "/".join(argument.lowered.name_or_flags)
+
+
+def parse_error(event) -> str | None:
+    """One line for a parse failure of tyro's (an event of its `tyro._errors` hook), naming the
+    setting and what it takes, or None to leave the failure to tyro's own box."""
+    from tyro import _errors as events
+
+    if isinstance(event, events.InvalidChoice):
+        return f"{_setting(event.argument)}={event.value!r}: must be one of {list(event.choices)}"
+    if isinstance(event, events.InstantiationFailure):  # a value its type cannot read, or a config's own check
+        for words, wanted in (("invalid literal for int()", "an integer"), ("convert string to float", "a number")):
+            if event.argument is not None and words in event.message:
+                return f"{_setting(event.argument)}={event.message.rpartition(': ')[2]}: must be {wanted}"
+        where = "" if event.argument is None else f"{_setting(event.argument)}: "
+        return where + event.message
+    if isinstance(event, events.BadValue):
+        return f"{_flag(event.argument)} " + (
+            "needs a value" if event.offending_value is None else f"takes no value, got {event.offending_value!r}"
+        )
+    if isinstance(event, events.MissingArgs):
+        return "missing " + ", ".join(a.arg.display_name() for a in event.missing_arguments)
+    if isinstance(event, events.UnrecognizedArgs):
+        return f"unrecognized {' '.join(event.tokens)}; `{event.prog} --help` lists the options"
+    if isinstance(event, events.MissingSubcommand):
+        given = f"{event.found_token!r} is not a command" if event.found_token else "no command given"
+        return f"{given}: the commands are {', '.join(event.subcommand_spec.parser_from_name)} (see --help)"
+    return None
+
+
+@contextlib.contextmanager
+def one_line_parse_errors():
+    """Inside, tyro's parse failures raise ValueError with one line (`parse_error`) instead of
+    printing a box; where this tyro has no hook for them, its boxes stay."""
+    hook = getattr(getattr(tyro, "_errors", None), "on_parse_error", None)
+    if hook is None:
+        yield
+        return
+
+    def raise_one_line(event):
+        line = parse_error(event)
+        if line is not None:
+            raise ValueError(line.replace("__tyro-dummy-inner__.", "").replace("__tyro_dummy_inner__.", ""))
+
+    with hook(raise_one_line):
+        yield
+
+
 def parse_command(argv: list[str] | None = None):
     """The command the command line asks for; with `--config FILE` the file's settings are the
-    defaults that the other flags override."""
+    defaults that the other flags override. ValueError (one line) for what it cannot parse."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--config" in argv and argv and argv[0] in COMMANDS:
         i = argv.index("--config")
@@ -57,30 +116,45 @@ def parse_command(argv: list[str] | None = None):
         if "--resume" in rest:
             raise ValueError("--config and --resume: a resumed run keeps its own saved config; give one of them")
         cls = COMMANDS[argv[0]]
-        return tyro.cli(cls, args=rest, default=read_config(path, cls))
-    return tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv)
+        default = read_config(path, cls)
+        with one_line_parse_errors():
+            return tyro.cli(cls, args=rest, default=default, prog=f"{PROG} {argv[0]}")
+    with one_line_parse_errors():
+        return tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv, prog=PROG, description=DESCRIPTION)
+
+
+VERBOSE = "--verbose"
+DESCRIPTION = (
+    "Train on the simulator (sim), a gymnasium env (gym) or the robot (real). "
+    f"{VERBOSE}, anywhere on the line: also show the checkpoint library's (orbax's) own logs and errors."
+)
 
 
 def main(argv: list[str] | None = None) -> None:
     args = sys.argv[1:] if argv is None else list(argv)
+    if VERBOSE in args:  # how much is shown, not a setting of the run
+        args.remove(VERBOSE)
+        checkpoint.show_library_logs()
+    robot = args[:1] == ["real"]
     # before JAX starts its backend (validation reads the device's memory); a robot process dispatches synchronously
-    compile_cache.configure_xla_flags(robot=args[:1] == ["real"])
-    try:
-        cmd, env = prepared(parse_command(args), args)
-    except ValueError as err:  # config validation: say which field is wrong, before any compiling
-        fail(err)
-    compile_cache.enable()
-    from ipk_jax.loops.epochs import TrainingDiverged
-
-    try:
-        execute(cmd, env)
-    except TrainingDiverged as err:
-        fail(err, DIVERGED)
-    except (UserError, *RECORD_ERRORS) as err:  # a damaged prior.json or every checkpoint, met once the run reads them
-        fail(err)
-    except KeyboardInterrupt as err:  # before a run directory was made, or in a basic run (no checkpoints)
-        print("interrupted", file=sys.stderr, flush=True)
-        raise SystemExit(interrupted_status(err)) from None
+    compile_cache.configure_xla_flags(robot=robot)
+    # A stop signal before the epoch loop ends the process as Ctrl-C does (the robot's loop has its own)
+    with contextlib.nullcontext() if robot else stop_signals_interrupt():
+        try:
+            try:
+                cmd, env = prepared(parse_command(args), args)
+            except ValueError as err:  # config validation: say which field is wrong, before any compiling
+                fail(err)
+            compile_cache.enable()
+            try:
+                execute(cmd, env)
+            except TrainingDiverged as err:
+                fail(err, DIVERGED)
+            except (UserError, *RECORD_ERRORS) as err:  # a damaged prior.json or every checkpoint, met once read
+                fail(err)
+        except KeyboardInterrupt as err:  # before a run directory was made, or in a basic run (no checkpoints)
+            print(stopped_by(err), file=sys.stderr, flush=True)
+            raise SystemExit(interrupted_status(err)) from None
 
 
 class _CallableModule(type(sys)):

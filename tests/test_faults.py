@@ -127,6 +127,51 @@ def test_read_metadata_checks_its_checksum(tmp_path, capsys):
         ckpt.read_metadata(tmp_path, 2)
 
 
+def late_loop_error() -> None:
+    """What orbax's threads leave after a failed read or write: a TensorStore callback reaching the
+    asyncio loop orbax closed, an error Python can only report as unraisable."""
+    import asyncio
+
+    loop = asyncio.new_event_loop()
+    loop.close()
+
+    class Callback:
+        def __del__(self):
+            loop.call_soon_threadsafe(print)
+
+    Callback()
+
+
+@pytest.mark.parametrize("verbose", [False, True])
+def test_orbax_logs_and_late_errors_reach_stderr_only_with_verbose(tmp_path, capsys, caplog, monkeypatch, verbose):
+    import sys
+
+    from absl import logging as absl_logging
+
+    monkeypatch.setattr(ckpt, "_library_logs", verbose)
+    reported = []
+    monkeypatch.setattr(sys, "unraisablehook", reported.append)  # where Python prints them, on stderr
+    two_steps(tmp_path)
+    truncate(tmp_path / "2" / "state" / "manifest.ocdbt")
+    assert ckpt.restore(tmp_path, small_state(9))[1] == {"epoch": 1}
+    late_loop_error()  # as a damaged manifest.ocdbt leaves (30-80 of them, depending on the threads' timing)
+    absl_logging.error("[thread=np_type_handler] _SignalingThread.run() raised an exception")  # as orbax logs
+    err = capsys.readouterr().err.splitlines()
+    assert (
+        err[0].startswith(f"warning: checkpoint step 2 in {tmp_path} is damaged: state/ unreadable") and len(err) == 2
+    )
+    assert [str(u.exc_value) for u in reported] == (["Event loop is closed"] if verbose else [])
+    assert [r.getMessage() for r in caplog.records if r.name == "absl"] == (
+        ["[thread=np_type_handler] _SignalingThread.run() raised an exception"] if verbose else []
+    )
+
+
+def test_verbose_on_the_command_line_shows_orbax_logs(capsys, monkeypatch):
+    monkeypatch.setattr(ckpt, "_library_logs", False)
+    code, _, err = main_exit(capsys, "gym", "--verbose", "--train.epochs", "0")
+    assert code == 2 and err == "error: train.epochs must be >= 1, got 0\n" and ckpt._library_logs
+
+
 def test_template_mismatch_is_not_mistaken_for_damage(tmp_path):
     two_steps(tmp_path)
     with pytest.raises(ckpt.CheckpointMismatchError, match=r"\['w'\]"):
@@ -714,7 +759,8 @@ def test_ctrl_c_before_the_first_checkpoint_says_there_is_nothing_to_resume(tmp_
     monkeypatch.setattr(ipk_jax.experiment, "gym_epoch_runner", compiling)
     path = tmp_path / "run"
     code, out, err = main_exit(capsys, "gym", "--run.dir", path, "--run.no-progress")
-    assert code == 130 and "interrupted; no checkpoint was saved" in err and "wrote" not in out
+    assert code == 130 and "interrupted; nothing was written" in err and "nothing to resume" in err
+    assert "wrote" not in out and not path.exists()  # no directory holding only its `.lock`
 
 
 def test_gym_help_says_a_resume_starts_a_fresh_episode(capsys):
@@ -1089,6 +1135,114 @@ def test_sigterm_keeps_the_last_epoch_exits_143_with_the_resume_command(tmp_path
     assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2, 3, 4]
 
 
+GYM_4_EPOCHS = (
+    "--train.epochs",
+    "4",
+    "--train.steps-per-epoch",
+    "10",
+    "--run.no-progress",
+    "--sac-algo.initial-exploration",
+    "5",
+    "--sac-algo.learning-starts",
+    "5",
+)
+STOPS = {
+    "SIGTERM": (15, 143, "terminated by SIGTERM"),
+    "SIGHUP": (1, 129, "terminated by SIGHUP"),
+    "SIGINT": (2, 130, "interrupted"),
+}
+
+
+def signal_inside(monkeypatch, target, name: str, signum: int, after) -> list:
+    """Make `target.name` send `signum` to this process on its first call for which `after(*args)`
+    holds, then go on (a coroutine function stays one); returns the list that records the call."""
+    import asyncio
+    import inspect
+    import os
+
+    original, sent = getattr(target, name), []
+
+    def due(args):
+        if sent or not after(*args):
+            return False
+        sent.append(args)
+        os.kill(os.getpid(), signum)
+        return True
+
+    if inspect.iscoroutinefunction(original):
+
+        async def slowed(*args, **kwargs):
+            if due(args):
+                await asyncio.sleep(0.3)  # still writing when the main thread takes the signal
+            return await original(*args, **kwargs)
+
+    else:
+
+        def slowed(*args, **kwargs):
+            due(args)
+            return original(*args, **kwargs)
+
+    monkeypatch.setattr(target, name, slowed)
+    return sent
+
+
+@pytest.mark.parametrize(
+    "where,stop", [*(("orbax writing the arrays", stop) for stop in STOPS), ("writing the manifest", "SIGTERM")]
+)
+def test_a_signal_during_a_save_lets_it_finish_and_stops_as_at_an_epoch_boundary(
+    tmp_path, capsys, monkeypatch, where, stop
+):
+    """The signal comes while epoch 3's checkpoint is being written (`tmp-3-PID` exists): in orbax's
+    writer thread, the main thread waiting for it, or in this package's own files. The save
+    finishes, the run stops with epoch 3 kept, and nothing else is printed."""
+    from ipk_jax.records import read_csv_rows
+
+    signum, status, words = STOPS[stop]
+    in_the_third = lambda *args: any((tmp_path / "run" / CHECKPOINTS).glob("tmp-3-*"))  # noqa: E731
+    if where == "orbax writing the arrays":
+        from orbax.checkpoint._src.serialization import type_handlers
+
+        sent = signal_inside(monkeypatch, type_handlers.NumpyHandler, "_open_and_write", signum, in_the_third)
+    else:
+        is_manifest = lambda path, text: pathlib.Path(path).name == "manifest.json" and in_the_third()  # noqa: E731
+        sent = signal_inside(monkeypatch, ckpt, "atomic_write_text", signum, is_manifest)
+    fake_gym(monkeypatch)
+    path = tmp_path / "run"
+    code, out, err = main_exit(capsys, "gym", "--run.dir", path, *GYM_4_EPOCHS)
+    assert sent and code == status, err
+    assert err == f"{words}; continue with: python -m ipk_jax.train gym --resume {path}\n"  # and nothing else
+    assert f"interrupted: saved epoch 3 at {path / CHECKPOINTS / '3'}" in out
+    assert ckpt.intact_steps(path / CHECKPOINTS) == [1, 2, 3]
+    assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2, 3]
+    assert not [p for p in (path / CHECKPOINTS).iterdir() if p.name.startswith("tmp-")]
+
+
+@pytest.mark.parametrize("stop", ["SIGTERM", "SIGHUP"])
+def test_a_signal_before_the_epoch_loop_is_said_and_leaves_no_directory(tmp_path, capsys, monkeypatch, stop):
+    import os
+    import signal
+
+    import ipk_jax.experiment
+
+    signum, status, words = STOPS[stop]
+
+    def compiling(cmd, env):  # the signal comes while the epoch compiles
+        os.kill(os.getpid(), signum)
+        return fake_runner()
+
+    monkeypatch.setattr(ipk_jax.experiment, "gym_epoch_runner", compiling)
+    # Without a handler of the run's the signal would end pytest itself: this one stands in for that end.
+    monkeypatch.setattr(
+        signal, "default_handler", signal.signal(signum, lambda *a: pytest.fail("killed")), raising=False
+    )
+    try:
+        code, out, err = main_exit(capsys, "gym", "--run.dir", tmp_path / "run", *GYM_4_EPOCHS)
+    finally:
+        signal.signal(signum, signal.default_handler)
+    assert code == status and err.startswith(f"{words}; nothing was written") and err.count("\n") == 1, err
+    assert not (tmp_path / "run").exists()
+
+
 def test_a_step_missing_its_commit_marker_is_named_when_an_older_one_is_used(tmp_path, capsys):
     run = RunDir(tmp_path / "run")
     run_epochs(fake_runner(), run, epochs=2, seed=0, progress=False)
@@ -1113,11 +1267,21 @@ def test_a_step_missing_its_commit_marker_is_named_when_an_older_one_is_used(tmp
         (["sim", "--env.action-scale", "nan"], "env.action_scale=nan: must be a finite number"),
         (["sim", "--env.reward.final-bonus", "inf"], "env.reward.final_bonus=inf: must be a finite number"),
         (["gym", "--train.epochs", "100000000"], "train.epochs x train.steps_per_epoch = 100,000,000,000 env steps"),
+        # refused by the parser, in one line as well (not its box, nor its `__tyro-dummy-inner__` names)
+        (["gym", "--train.epochs", "1e30"], "error: train.epochs='1e30': must be an integer"),
+        (["gym", "--sac-algo.replay-capacity", "1e12"], "error: sac_algo.replay_capacity='1e12': must be an integer"),
+        (["gym", "--sac.gamma", "nan"], "error: SACConfig.gamma must be in (0, 1], got nan"),
+        (["gym", "--sac.actor-lr", "inf"], "error: SACConfig.actor_lr must be a finite number > 0, got inf"),
+        (["gym", "--train.epochs", "0"], "error: train.epochs must be >= 1, got 0"),
+        (["sim", "--env.mode", "nosuch"], "error: env.mode='nosuch': must be one of ['tracking', 'distance']"),
+        (["gym", "--nosuch", "3"], "error: unrecognized --nosuch 3; `python -m ipk_jax.train --help` lists"),
+        (["gym", "--train.epochs"], "error: --train.epochs needs a value"),
     ],
 )
 def test_input_that_would_fail_a_run_stops_before_the_run_directory_is_made(tmp_path, capsys, argv, words):
     code, _, err = main_exit(capsys, *argv, "--run.root", tmp_path / "runs")
     assert code == 2 and words in err and err.count("\n") == 1 and "Traceback" not in err, err
+    assert "tyro" not in err and "\u256d" not in err  # no box
     assert not (tmp_path / "runs").exists()
 
 

@@ -30,20 +30,59 @@ class Terminated(KeyboardInterrupt):
         self.signum = signum
 
 
+def stop_error(signum: int) -> KeyboardInterrupt:
+    """What a stop signal raises: KeyboardInterrupt for Ctrl-C's SIGINT, `Terminated` for the others."""
+    return KeyboardInterrupt() if signum == signal.SIGINT else Terminated(signum)
+
+
+class StopSignals:
+    """The handler of the stop signals: raises `stop_error` at once, or, inside `held()`, when
+    the block ends (so that what it does, such as a checkpoint save, is never cut in half)."""
+
+    def __init__(self):
+        self.holding = 0
+        self.pending: int | None = None
+
+    def __call__(self, signum, frame):
+        if not self.holding:
+            raise stop_error(signum)
+        self.pending = self.pending or signum  # the first one counts; the block is not cut short
+
+    @contextlib.contextmanager
+    def held(self):
+        """Inside, a stop signal waits for the block to end (a save in flight finishes), then is
+        raised as it would have been at the block's end. One that left by an error is dropped."""
+        self.holding += 1
+        try:
+            yield
+        finally:
+            self.holding -= 1
+            signum = None if self.holding else self.pending
+            if signum is not None:
+                self.pending = None
+        if signum is not None:
+            raise stop_error(signum)
+
+
 @contextlib.contextmanager
 def stop_signals_interrupt():
-    """Inside, SIGTERM and SIGHUP raise `Terminated` in the main thread (elsewhere, e.g. a
-    thread of the Python API, nothing changes); the handlers before are restored after."""
+    """Inside, SIGTERM and SIGHUP raise `Terminated` in the main thread, and Ctrl-C its
+    KeyboardInterrupt, through a `StopSignals` (yielded: its `held()` defers them); a signal that
+    is ignored (`nohup`, a background job's SIGINT) stays ignored. Elsewhere (a thread of the
+    Python API) nothing changes. The handlers before are restored after."""
+    stops = StopSignals()
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield stops
         return
-
-    def handler(signum, frame):
-        raise Terminated(signum)
-
-    before = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGHUP)}
+    before = {}
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        old = signal.getsignal(sig)
+        if old is not signal.SIG_IGN and (
+            sig != signal.SIGINT or old is signal.default_int_handler or isinstance(old, StopSignals)
+        ):
+            before[sig] = signal.signal(sig, stops)
     try:
-        yield
+        yield stops
     finally:
         for sig, old in before.items():
             signal.signal(sig, old)
