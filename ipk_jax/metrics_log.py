@@ -3,14 +3,20 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import pathlib
+import sys
 from typing import Any, Mapping
 
 import numpy as np
 
-from ipk_jax.records import atomic_write_text, read_csv_rows, rows_to_csv, scalar
+from ipk_jax.records import atomic_write_text, rows_to_csv, scalar, whole_rows
 from ipk_jax.rundir import RunDir
+
+
+def note(text: str) -> None:
+    print(f"note: {text}", file=sys.stderr, flush=True)
 
 
 def _dir_of(run_dir: "RunDir | str | os.PathLike") -> pathlib.Path:
@@ -80,9 +86,19 @@ class MetricsLogger:
         self.csv_path = self.dir / f"{name}.csv"
         self.rows: list[dict[str, Any]] = []
         if resume and self.csv_path.exists():
-            self.rows = read_csv_rows(self.csv_path)
+            self.rows, cut = whole_rows(self.csv_path)
+            if cut is not None:
+                note(f"{self.csv_path} row {cut} is cut off (the file ends inside it); dropped")
             if resume_step is not None:
-                self.rows = [r for r in self.rows if not (step_key in r and r[step_key] > resume_step)]
+                past = [n for n, r in enumerate(self.rows, 1) if r.get(step_key, -math.inf) > resume_step]
+                if past:  # an epoch logged whose checkpoint was not written (or was damaged): run again
+                    note(
+                        f"{self.csv_path} row{'s' if len(past) > 1 else ''} {past[0]}"
+                        f"{f'-{past[-1]}' if len(past) > 1 else ''} ({step_key} past the checkpoint's "
+                        f"{resume_step}) replaced by the resumed run's"
+                    )
+                self.rows = [r for n, r in enumerate(self.rows, 1) if n not in past]
+            if cut is not None or resume_step is not None:
                 atomic_write_text(self.csv_path, rows_to_csv(self.rows))
         self.tb_dir = self.dir / "tb" / name
         self._writer = None

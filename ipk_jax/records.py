@@ -147,13 +147,33 @@ def read_csv_rows(path: str | os.PathLike) -> list[dict[str, Any]]:
         return [{k: _parse_cell(v) for k, v in row.items() if v not in ("", None)} for row in csv.DictReader(f)]
 
 
-def read_history(path: str | os.PathLike, step_key: str = "env_steps") -> list[dict[str, Any]]:
-    """The rows of a run's history (metrics.csv: one per epoch; episodes.csv: one per episode),
+def whole_rows(path: str | os.PathLike) -> tuple[list[dict[str, Any]], int | None]:
+    """(rows, cut) of a metrics CSV (`read_csv_rows`) whose last row may be cut off: where the
+    file ends inside a row (no line end after it, or fewer cells than the header) that row is left
+    out and `cut` is its number (from 1, the header not counted), else None. A row before the last
+    with fewer cells than the header is DamagedRecord, naming it."""
+    rows = read_csv_rows(path)
+    if not rows:
+        return rows, None
+    with open(path, newline="", encoding="utf-8") as f:
+        text = f.read()
+    cells = [len(r) for r in csv.reader(io.StringIO(text)) if r]  # the header's, then each row's (as read_csv_rows)
+    short = [n for n, count in enumerate(cells[1:], 1) if count < cells[0]]
+    if short and short[0] < len(rows):
+        raise DamagedRecord(f"{path} row {short[0]}: {cells[short[0]]} of the header's {cells[0]} cells")
+    if short or not text.endswith("\n"):
+        return rows[:-1], len(rows)
+    return rows, None
+
+
+def read_history(path: str | os.PathLike, step_key: str = "env_steps") -> tuple[list[dict[str, Any]], int | None]:
+    """(rows, cut) of a run's history (metrics.csv: one per epoch; episodes.csv: one per episode),
     checked as a resume needs them: DamagedRecord naming the file and the rows where it cannot be
     read, where a row's epoch (episode) or `step_key` is not an integer, or where the count skips
-    or repeats (a row lost, or written twice). Rows are counted from 1, the header not counted."""
+    or repeats (a row lost, or written twice). A last row the file cuts off is left out, `cut`
+    being its number (`whole_rows`). Rows are counted from 1, the header not counted."""
     try:
-        rows = read_csv_rows(path)
+        rows, cut = whole_rows(path)
     except (OSError, UnicodeDecodeError, csv.Error) as err:
         raise DamagedRecord(f"{path} is unreadable ({type(err).__name__}: {err})") from None
     index = next((k for k in ("epoch", "episode") if rows and k in rows[0]), None)
@@ -170,4 +190,4 @@ def read_history(path: str | os.PathLike, step_key: str = "env_steps") -> list[d
                 else f"{index} {before[index]} is followed by {after[index]}"
             )
             raise DamagedRecord(f"{path} rows {n - 1}-{n}: {what}; the history must hold one row per {index}")
-    return rows
+    return rows, cut

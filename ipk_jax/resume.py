@@ -135,13 +135,18 @@ def resumed_command(cmd, argv: list[str] | None, commands: Mapping[str, type], s
     env_steps = int(meta.get("env_steps", 0))
     csv_path = path / history
     try:
-        logged = [r.get("env_steps", 0) for r in read_history(csv_path)] if csv_path.is_file() else []
+        rows, cut = read_history(csv_path) if csv_path.is_file() else ([], None)
         if (path / PRIOR).exists():  # damaged: refused here (a missing one where the run reads it)
             read_prior(path / PRIOR)
     except DamagedRecord as err:
         raise ValueError(f"--resume {path}: {err}; put the file back, or start a new run") from None
+    logged = [r.get("env_steps", 0) for r in rows]
     if env_steps > 0 and max(logged, default=0) < env_steps:
-        what = f"ends at env step {max(logged)}" if logged else ("is empty" if csv_path.is_file() else "is missing")
+        what = (
+            f"ends at env step {int(max(logged))}" if logged else ("is empty" if csv_path.is_file() else "is missing")
+        )
+        if cut is not None:  # a cut-off row counts for nothing: its values are not all there
+            what += f" (row {cut}, after it, is cut off: the file ends inside it)"
         raise ValueError(
             f"--resume {path}: {history} {what}, but the checkpoint is at env step {env_steps} "
             f"(after {done} {unit}); resuming would lose that history. Put the file back, or start a new run"

@@ -1445,6 +1445,7 @@ def rewrite_rows(csv: pathlib.Path, edit) -> None:
         ("a lost row", "metrics.csv rows 1-2: epoch 1.0 is followed by 3.0; the history must hold one row per epoch"),
         ("a row twice", "metrics.csv rows 2-3: epoch 2.0 twice"),
         ("garbled bytes", "metrics.csv is unreadable (UnicodeDecodeError"),
+        ("a short row", "metrics.csv row 1: 3 of the header's 6 cells"),
     ],
 )
 def test_a_damaged_history_is_refused_on_resume_naming_the_rows(tmp_path, capsys, damage, words):
@@ -1456,12 +1457,46 @@ def test_a_damaged_history_is_refused_on_resume_naming_the_rows(tmp_path, capsys
         rewrite_rows(csv, lambda rows: [rows[0], *rows[2:]])
     elif damage == "a row twice":
         rewrite_rows(csv, lambda rows: [*rows[:2], rows[1], *rows[2:]])
+    elif damage == "a short row":
+        rewrite_rows(csv, lambda rows: [",".join(rows[0].split(",")[:3]) + "\r\n", *rows[1:]])
     else:
         csv.write_bytes(csv.read_bytes()[:40] + b"\xff\xfe" + csv.read_bytes()[42:])
     before = digest(path)
     code, _, err = main_exit(capsys, "gym", "--resume", path)
     assert code == 2 and words in err and err.count("\n") == 1, err
     assert digest(path) == before
+
+
+def test_a_cut_off_last_row_is_named_on_resume(tmp_path, capsys):
+    path = gym_run(tmp_path / "run", epochs_done=3)
+    csv = path / "metrics.csv"
+    csv.write_bytes(csv.read_bytes()[:-12])  # the file ends inside epoch 3's row, the checkpoint's
+    before = digest(path)
+    code, _, err = main_exit(capsys, "gym", "--resume", path)
+    assert code == 2 and err.count("\n") == 1, err
+    assert "metrics.csv ends at env step 20 (row 3, after it, is cut off: the file ends inside it)" in err
+    assert "but the checkpoint is at env step 30 (after 3 epochs)" in err and digest(path) == before
+
+
+@pytest.mark.parametrize("row", ["cut off", "whole"])
+def test_a_row_past_the_checkpoint_is_replaced_with_a_note(tmp_path, capsys, monkeypatch, row):
+    """Epoch 3's row is there but its checkpoint is not (a kill before the save was committed)."""
+    from ipk_jax.records import read_csv_rows
+
+    path = gym_run(tmp_path / "run", epochs_done=3)
+    shutil.rmtree(path / CHECKPOINTS / "3")
+    csv = path / "metrics.csv"
+    if row == "cut off":
+        csv.write_bytes(csv.read_bytes()[:-12])
+    fake_gym(monkeypatch)
+    from ipk_jax.train import main
+
+    main(["gym", "--resume", str(path)])
+    err = capsys.readouterr().err
+    words = "row 3 is cut off (the file ends inside it); dropped" if row == "cut off" else "row 3 (env_steps past"
+    assert f"note: {csv} {words}" in err, err
+    rows = read_csv_rows(csv)
+    assert [r["epoch"] for r in rows] == [1, 2, 3, 4, 5] and len(set(map(len, rows))) == 1
 
 
 # ------------------------------------------------------------------ a full disk
