@@ -106,7 +106,7 @@ class Policy:
         import jax
 
         fn = self.algo.eval_actor if self.kind == "actor" else self.algo.eval_act
-        self._act = jax.jit(fn)
+        self._act = jax.jit(nan_where_not_finite(fn))
 
     @property
     def label(self) -> str:
@@ -122,7 +122,10 @@ class Policy:
 
     def act_jax(self, obs, key):
         """The algorithm's deterministic actions in [-1, 1] for a batch `(n, obs_size)` of JAX
-        observations (jitted, for loops that stay in JAX)."""
+        observations (jitted, for loops that stay in JAX, inside a caller's jit too). It cannot
+        refuse what it cannot act on as `policy(obs)` does: a row of `obs` holding a NaN or an
+        infinity gets NaN for every action value (`nan_where_not_finite`), never a plausible
+        action; test `jnp.isnan(action).any(-1)` before sending one to an env or a robot."""
         return self._act(self.agent, obs, key)
 
     def __call__(self, obs, key=None) -> np.ndarray:
@@ -151,6 +154,19 @@ class Policy:
         action = np.asarray(self.act_jax(jnp.asarray(x.reshape(-1, self.obs_size)), key))
         action = to_env_action(action, self.action_low, self.action_high)
         return action[0] if x.ndim == 1 else action
+
+
+def nan_where_not_finite(act):
+    """`act(agent, obs, key)` with every action value NaN in the rows of `obs` that hold a NaN or
+    an infinity: a network turns them into NaN on its own, a rule (the basic controller's sign
+    tests) into a plausible action on some motors, which this never lets out."""
+    import jax.numpy as jnp
+
+    def safe(agent, obs, key):
+        action = act(agent, obs, key)
+        return jnp.where(jnp.all(jnp.isfinite(obs), axis=-1, keepdims=True), action, jnp.nan)
+
+    return safe
 
 
 def _prior_table(path: pathlib.Path) -> np.ndarray:

@@ -66,6 +66,29 @@ def test_load_restores_the_checkpointed_policy_single_and_batched(tmp_path):
     np.testing.assert_allclose(policy(np.array([1, 0, 2])), policy(np.array([1.0, 0.0, 2.0])))  # integers are numbers
 
 
+def test_act_jax_gives_nan_actions_for_rows_it_cannot_act_on(tmp_path):
+    """The jitted path cannot refuse (it may run inside the caller's jit): a row holding a NaN or an
+    infinity gets NaN for every action value, never a plausible action (the basic controller's
+    rules gave 0 on some motors), the other rows unchanged; the SAC network's as well."""
+    import jax.numpy as jnp
+
+    from ipk_jax.commands import SimCommand
+    from ipk_jax.rundir import RunDir
+
+    basic = RunDir(tmp_path / "basic")  # a basic run's record: its config and prior, no checkpoint
+    basic.write_json("config.json", SimCommand(algo="basic"))
+    basic.write_json("prior.json", {"table": [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]})
+    key = jax.random.key(0)
+    for policy in (ipk_jax.load(basic.path), ipk_jax.load(gym_run(tmp_path)[0])):
+        good = np.linspace(-1.0, 1.0, policy.obs_size)
+        rows = [np.full(policy.obs_size, np.nan), np.r_[np.inf, good[1:]], np.r_[good[:-1], -np.inf], good]
+        obs = jnp.asarray(np.array(rows), jnp.float32)
+        for act in (policy.act_jax, jax.jit(policy.act_jax)):  # alone, and inside a caller's jit
+            action = np.asarray(act(obs, key))
+            assert np.isnan(action[:3]).all() and np.isfinite(action[3]).all(), action
+            np.testing.assert_allclose(action[3], np.asarray(act(obs.at[:3].set(0.5), key))[3], rtol=1e-6)
+
+
 def test_load_and_train_refuse_bad_input_naming_it(tmp_path):
     path, _ = gym_run(tmp_path)
     with pytest.raises(ValueError, match="policy must be one of.*fused.*actor"):
