@@ -285,6 +285,15 @@ def remove_leftovers(directory: str | os.PathLike) -> list[str]:
     return [child.name for child in gone]
 
 
+def _bytes_needed(directory: pathlib.Path, arrays: dict[str, np.ndarray], metadata_text: str) -> int:
+    """About what a step takes on disk: the newest committed step's size (orbax compresses the
+    arrays), or without one the arrays' bytes and the metadata's."""
+    newest = latest_step(directory)
+    if newest is None:
+        return sum(a.nbytes for a in arrays.values()) + len(metadata_text)
+    return sum(p.stat().st_size for p in _step_dir(directory, newest).rglob("*") if p.is_file())
+
+
 # --------------------------------------------------------------------------------------------
 # public API
 
@@ -365,8 +374,7 @@ def save(
     except BaseException as err:
         shutil.rmtree(tmp, ignore_errors=True)
         if no_space(err):  # the previous steps are untouched: nothing is renamed or pruned before this
-            needed = sum(a.nbytes for a in arrays.values()) + len(metadata_text) + len(json.dumps(manifest, indent=1))
-            raise disk_full(directory, needed) from None
+            raise disk_full(directory, _bytes_needed(directory, arrays, metadata_text)) from None
         raise
 
     final = _step_dir(directory, step)
@@ -507,20 +515,23 @@ def intact_steps(directory: str | os.PathLike) -> list[int]:
     return out
 
 
-def _newest_first(directory: pathlib.Path, step: int | None, attempt):
+def _newest_first(directory: pathlib.Path, step: int | None, attempt, warn: bool = True):
     """`attempt(step)` for `step`, or (step None) for each committed step from the newest down
-    until one is not damaged; damaged steps are reported on stderr. Raises CheckpointNotFoundError
-    when there is no committed step, CheckpointCorruptError when every one is damaged."""
+    until one is not damaged; damaged steps are reported on stderr (unless not `warn`). Raises
+    CheckpointNotFoundError when there is no committed step, CheckpointCorruptError when every one
+    is damaged."""
     if step is not None:
         return attempt(_resolve_step(directory, step))
+
+    def warning(text: str) -> None:
+        if warn:
+            print(f"warning: {text}", file=sys.stderr, flush=True)
+
     steps = all_steps(directory)
     for newer in uncommitted_steps(directory):  # named, never passed over in silence
         if not steps or newer > steps[-1]:
-            print(
-                f"warning: checkpoint step {newer} in {directory} has no {_COMMITTED} marker (its save did "
-                f"not finish); skipped",
-                file=sys.stderr,
-                flush=True,
+            warning(
+                f"checkpoint step {newer} in {directory} has no {_COMMITTED} marker (its save did not finish); skipped"
             )
     if not steps:
         raise CheckpointNotFoundError(f"no complete checkpoint in {directory}")
@@ -530,23 +541,20 @@ def _newest_first(directory: pathlib.Path, step: int | None, attempt):
             result = attempt(candidate)
         except CheckpointCorruptError as err:
             damaged.append(f"step {candidate}, {str(err).partition(' is damaged: ')[2]}")  # one line for all
-            print(f"warning: {err}; skipped", file=sys.stderr, flush=True)
+            warning(f"{err}; skipped")
             continue
         if damaged:
-            print(
-                f"warning: using checkpoint step {candidate}, the newest intact one in {directory}",
-                file=sys.stderr,
-                flush=True,
-            )
+            warning(f"using checkpoint step {candidate}, the newest intact one in {directory}")
         return result
     raise CheckpointCorruptError(f"no intact checkpoint in {directory}; every step is damaged: {'; '.join(damaged)}")
 
 
-def read_metadata(directory: str | os.PathLike, step: int | None = None) -> dict:
+def read_metadata(directory: str | os.PathLike, step: int | None = None, warn: bool = True) -> dict:
     """The metadata saved with `step` (default: the latest whose files are intact), its checksum
-    checked, without reading any arrays."""
+    checked, without reading any arrays. `warn=False` leaves the steps it skips unnamed (for a
+    look ahead of the `restore` that names them)."""
     directory = pathlib.Path(directory).absolute()
-    return _newest_first(directory, step, lambda s: _read_step_files(directory, s)[1])
+    return _newest_first(directory, step, lambda s: _read_step_files(directory, s)[1], warn)
 
 
 def restore(directory: str | os.PathLike, template: PyTree, step: int | None = None) -> tuple[PyTree, dict]:

@@ -121,7 +121,7 @@ def resumed_command(cmd, argv: list[str] | None, commands: Mapping[str, type], s
     if not checkpoint.all_steps(ckpt_dir):
         raise ValueError(f"--resume {path}: {NO_CHECKPOINT}")
     try:
-        meta = checkpoint.read_metadata(ckpt_dir)
+        meta = checkpoint.read_metadata(ckpt_dir, warn=False)  # the run's restore names what it skips
     except checkpoint.CheckpointCorruptError as err:
         raise ValueError(f"--resume {path}: {err}") from None
     length, counter, history = type(cmd).run_length

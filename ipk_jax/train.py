@@ -150,7 +150,9 @@ def main(argv: list[str] | None = None) -> None:
                 execute(cmd, env)
             except TrainingDiverged as err:
                 fail(err, DIVERGED)
-            except (UserError, *RECORD_ERRORS) as err:  # a damaged prior.json or every checkpoint, met once read
+            except RECORD_ERRORS as err:  # a damaged prior.json or every checkpoint, met once the run reads them
+                fail(f"--resume {cmd.resume}: {err}" if cmd.resume is not None else err)  # as the resume's checks
+            except UserError as err:
                 fail(err)
         except KeyboardInterrupt as err:  # before a run directory was made, or in a basic run (no checkpoints)
             print(stopped_by(err), file=sys.stderr, flush=True)

@@ -1254,6 +1254,17 @@ def test_a_step_missing_its_commit_marker_is_named_when_an_older_one_is_used(tmp
     assert int(state["epoch"]) == 3
 
 
+def test_a_step_missing_its_commit_marker_is_named_once_on_resume(tmp_path, capsys, monkeypatch):
+    path = gym_run(tmp_path / "run", epochs_done=3)
+    (path / CHECKPOINTS / "3" / "COMMITTED").unlink()
+    fake_gym(monkeypatch)
+    from ipk_jax.train import main
+
+    main(["gym", "--resume", str(path)])  # the resume's checks look at the steps, then the run restores one
+    err = capsys.readouterr().err
+    assert err.count("checkpoint step 3") == 1 and "no COMMITTED marker" in err, err
+
+
 # ------------------------------------------------------------------ input checked before a run directory exists
 
 
@@ -1414,7 +1425,7 @@ def test_a_deleted_prior_stops_a_resumed_run_instead_of_calibrating_another(tmp_
     code, _, err = main_exit(capsys, "sim", "--resume", path)
     assert (
         code == 2
-        and f"error: {path / 'prior.json'} is missing; a resumed run acts on the prior it learned "
+        and f"error: --resume {path}: {path / 'prior.json'} is missing; a resumed run acts on the prior it learned "
         f"with, so it is not calibrated again"
         in err
     ), err
@@ -1429,7 +1440,7 @@ def test_every_checkpoint_damaged_is_one_error_line_with_status_2(tmp_path, caps
     code, _, err = main_exit(capsys, "gym", "--resume", path)
     errors = [line for line in err.splitlines() if line.startswith("error:")]
     assert code == 2 and "Traceback" not in err and len(errors) == 1, err
-    assert f"no intact checkpoint in {path / CHECKPOINTS}; every step is damaged: step 2, " in errors[0]
+    assert errors[0].startswith(f"error: --resume {path}: no intact checkpoint in {path / CHECKPOINTS}; every step")
     assert "; step 1, state/ unreadable" in errors[0]
 
 
@@ -1537,7 +1548,7 @@ def test_a_full_disk_during_a_save_is_one_line_and_leaves_the_last_step_intact(t
     assert f"no space left on the device of {tmp_path}: what it writes needs about " in message
     assert " bytes, " in message and "bytes are free" in message and "\n" not in message
     needed = int(message.split("needs about ")[1].split(" bytes")[0].replace(",", ""))
-    assert needed > 32 * 32 * 4  # the arrays' bytes at least
+    assert needed == sum(p.stat().st_size for p in (tmp_path / "2").rglob("*") if p.is_file())  # a step on disk
     assert digest(tmp_path) == before and ckpt.intact_steps(tmp_path) == [1, 2]  # no tmp-3-*, step 2 as it was
 
 
@@ -1597,6 +1608,10 @@ def test_a_full_disk_when_a_file_or_the_lock_is_written_is_one_line(tmp_path, ca
     assert code == 2 and f"error: no space left on the device of {tmp_path / 'run'}" in err and err.count("\n") == 1, (
         err
     )
+    assert not (tmp_path / "run").exists()  # no directory holding a 0-byte `.lock`
+    (tmp_path / "mine").mkdir()  # one the user made: kept, empty
+    code, _, err = main_exit(capsys, "gym", "--run.dir", tmp_path / "mine")
+    assert code == 2 and list((tmp_path / "mine").iterdir()) == []
 
 
 # ------------------------------------------------------------------ interrupted saves and leftovers
