@@ -160,7 +160,8 @@ def test_orbax_logs_and_late_errors_reach_stderr_only_with_verbose(tmp_path, cap
     assert (
         err[0].startswith(f"warning: checkpoint step 2 in {tmp_path} is damaged: state/ unreadable") and len(err) == 2
     )
-    assert [str(u.exc_value) for u in reported] == (["Event loop is closed"] if verbose else [])
+    # with verbose the one above at least (orbax's own come with its threads' timing), else none
+    assert {str(u.exc_value) for u in reported} == ({"Event loop is closed"} if verbose else set())
     assert [r.getMessage() for r in caplog.records if r.name == "absl"] == (
         ["[thread=np_type_handler] _SignalingThread.run() raised an exception"] if verbose else []
     )
