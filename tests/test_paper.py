@@ -207,13 +207,14 @@ def test_the_comparison_stops_saves_and_continues_as_one_run(tmp_path):
         for seed in (0, 1):
             whole = (tmp_path / "whole" / "distance" / variant / f"seed{seed}.csv").read_text()
             drop = ("steps_per_s", "epoch_seconds")
-            assert [
-                {k: v for k, v in r.items() if k not in drop}
-                for r in read_csv_rows(tmp_path / "whole" / "distance" / variant / f"seed{seed}.csv")
-            ] == [
-                {k: v for k, v in r.items() if k not in drop}
-                for r in read_csv_rows(tmp_path / "parts" / "distance" / variant / f"seed{seed}.csv")
-            ], (variant, seed)
+
+            def rows(run):  # NaN (SAC's ζ and model figures) as text, so that equal rows compare equal
+                return [
+                    {k: "nan" if v != v else v for k, v in r.items() if k not in drop}
+                    for r in read_csv_rows(tmp_path / run / "distance" / variant / f"seed{seed}.csv")
+                ]
+
+            assert rows("whole") == rows("parts"), (variant, seed)
             assert whole.count("\n") == 3  # header and two epochs
     ipk = read_csv_rows(tmp_path / "whole" / "distance" / "ipk" / "seed0.csv")
     prior = read_csv_rows(tmp_path / "whole" / "distance" / "prior" / "seed0.csv")
