@@ -69,7 +69,11 @@ def lowered(
     the first and wrap it with the second in `Compiled`. `donate`: every argument's buffers."""
     leaves, in_tree = jax.tree.flatten(args)
     avals = [_abstract(x) for x in leaves]
-    key = hashlib.sha256("\n".join([name, setup, repr(in_tree), repr(avals), code_digest()]).encode()).hexdigest()
+    # the arguments' leaves by path, shape and dtype: a treedef's repr is not stable from one
+    # process to the next (MJX's data carries static fields that print differently)
+    paths = [jax.tree_util.keystr(path) for path, _ in jax.tree_util.tree_flatten_with_path(args)[0]]
+    signature = repr([(path, a.shape, str(a.dtype)) for path, a in zip(paths, avals)])
+    key = hashlib.sha256("\n".join([name, setup, signature, code_digest()]).encode()).hexdigest()
     path = directory / f"{name}-{key[:32]}.jaxexport"
     found = path.is_file()
     exp = out_tree = None
