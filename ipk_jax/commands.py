@@ -109,6 +109,8 @@ class SimCommand:
     resume_safe: ClassVar[tuple[str, ...]] = ("train.epochs", "run.progress", "run.wandb")
     # the setting that counts the run's length, its name in the checkpoints' metadata, its history
     run_length: ClassVar[tuple[str, str, str]] = ("train.epochs", "epoch", "metrics.csv")
+    # the algorithms whose runs act on a prior.json of their own: `--resume` refuses a run without it
+    prior_algos: ClassVar[tuple[str, ...]] = ("ipk",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,6 +138,7 @@ class GymCommand:
 
     resume_safe: ClassVar[tuple[str, ...]] = SimCommand.resume_safe
     run_length: ClassVar[tuple[str, str, str]] = SimCommand.run_length
+    prior_algos: ClassVar[tuple[str, ...]] = ()
 
     def __post_init__(self):
         if self.train.num_envs != 1:

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 import jax
 
 from ipk_jax.commands import SimCommand
 from ipk_jax.loops.epochs import (
+    EpochCut,
     EpochRunner,
     Terminated,
     TrainingDiverged,
@@ -24,6 +25,7 @@ from ipk_jax.loops.epochs import (
     first_nonfinite,
     stop_signals_interrupt,
 )
+from ipk_jax.robot.command import RealCommand
 
 
 @dataclasses.dataclass
@@ -38,6 +40,11 @@ class Experiment:
     cmd: Any = None  # the resolved command, as the sink records it
     prior: Any = None  # the `ipk_jax.rundir.Prior` it acts on, recorded by the sink
     deadline: float | None = None  # time.perf_counter() by which the last epoch begun must end
+    until: Callable[[Any], bool] | None = None  # also stop before an epoch once this holds of the state
+
+    def done(self, state) -> bool:
+        """Whether `state` ends the run: its epochs done, or `until` holds of it."""
+        return self.runner.epoch_of(state) >= self.epochs or (self.until is not None and self.until(state))
 
 
 class Sink(Protocol):
@@ -80,7 +87,9 @@ def run(experiment: Experiment, sink: Sink) -> Any:
     the sink saved last (every finished epoch that `sink.save` keeps; a resumed state is verified
     here), so nothing is saved then. On Ctrl-C, or before an epoch that would end past the
     deadline, returns the last finished epoch, saved through `sink.keep`; on SIGTERM or SIGHUP does
-    the same, then raises `Terminated` for the caller's exit status.
+    the same, then raises `Terminated` for the caller's exit status. An epoch cut short but kept
+    (`EpochCut`: a robot's episode) is logged and saved as a finished one first; a fault that cut
+    it is raised then.
     """
     runner = experiment.runner
     state = runner.init(jax.random.key(experiment.seed))
@@ -102,12 +111,17 @@ def run(experiment: Experiment, sink: Sink) -> Any:
     with stop_signals_interrupt():  # SIGTERM, SIGHUP: as Ctrl-C
         try:
             for epoch in range(runner.epoch_of(state), experiment.epochs):
+                if experiment.until is not None and experiment.until(state):
+                    break
                 if experiment.deadline is not None and last is not None:
                     if time.perf_counter() + last > experiment.deadline:
                         sink.keep(good, good_saved, "stopped at the time limit")
                         return good
                 t0 = time.perf_counter()
-                state, metrics = runner.epoch(state)
+                try:
+                    (state, metrics), cause = runner.epoch(state), None
+                except EpochCut as cut:
+                    state, metrics, cause = cut.state, cut.metrics, cut.cause
                 metrics = jax.device_get(metrics)
                 problem = bad_metric(metrics, runner.loss_names) or first_nonfinite(runner.params_of(state), "params")
                 if problem:
@@ -125,6 +139,8 @@ def run(experiment: Experiment, sink: Sink) -> Any:
                 saved = sink.save(state)
                 good, good_saved, finished = state, saved, None
                 sink.show(state)
+                if cause is not None:  # the cut epoch is kept: now stop as its cause asks
+                    raise cause
         except KeyboardInterrupt as err:
             if finished is not None:  # Ctrl-C during its save: the half-written copy is gone, write it whole
                 good, good_saved = finished, False
@@ -141,7 +157,9 @@ def run(experiment: Experiment, sink: Sink) -> Any:
 
 
 def run_name(cmd) -> str:
-    """The name of a `sim` or `gym` command's run (its directory's stem)."""
+    """The name of a command's run (its directory's stem)."""
+    if isinstance(cmd, RealCommand):
+        return f"real-{cmd.algo}-{cmd.env.mode}"
     return f"{cmd.algo}-sim-{cmd.env.mode}" if isinstance(cmd, SimCommand) else f"{cmd.algo}-{cmd.env}"
 
 
@@ -174,7 +192,7 @@ def prior_of(cmd, env):
     """The prior a run of `cmd` acts on (`ipk_jax.rundir.Prior`): an IPK simulator run's,
     calibrated on `env` (or read from --prior.table, or back on resume); None for the other
     algorithms and for gym runs, which use none."""
-    if not isinstance(cmd, SimCommand) or cmd.algo != "ipk":
+    if cmd.algo not in type(cmd).prior_algos:
         return None
     from ipk_jax.loops.host import simulator_prior
 

@@ -93,8 +93,8 @@ def resumed_command(cmd, argv: list[str] | None, commands: Mapping[str, type], s
     caller states, taken from `cmd` whatever their value); `commands` (name -> class) are the
     commands a run may have been made by, `cmd`'s among them. Without `cmd.resume`,
     `cmd`. Raises ValueError, before anything is written, for a run of another command, a flag that
-    would change another saved setting, a run with no checkpoint, nothing left to run, or a
-    missing history. Applied to its own result it returns the same command."""
+    would change another saved setting, a run with no checkpoint, a prior.json missing (where the
+    command's `prior_algos` act on one) or damaged, nothing left to run, or a missing history. Applied to its own result it returns the same command."""
     if cmd.resume is None:
         return cmd
     path = pathlib.Path(cmd.resume)
@@ -120,6 +120,14 @@ def resumed_command(cmd, argv: list[str] | None, commands: Mapping[str, type], s
     ckpt_dir = path / CHECKPOINTS
     if not checkpoint.all_steps(ckpt_dir):
         raise ValueError(f"--resume {path}: {NO_CHECKPOINT}")
+    if merged.algo in type(merged).prior_algos or (path / PRIOR).exists():  # read here, before anything compiles
+        try:
+            read_prior(path / PRIOR)
+        except DamagedRecord as err:
+            raise ValueError(
+                f"--resume {path}: {err}; a resumed run acts on the prior it learned with, so it is "
+                f"not calibrated again: put the file back, or start a new run"
+            ) from None
     try:
         meta = checkpoint.read_metadata(ckpt_dir)
     except checkpoint.CheckpointCorruptError as err:
@@ -136,8 +144,6 @@ def resumed_command(cmd, argv: list[str] | None, commands: Mapping[str, type], s
     csv_path = path / history
     try:
         logged = [r.get("env_steps", 0) for r in read_history(csv_path)] if csv_path.is_file() else []
-        if (path / PRIOR).exists():  # damaged: refused here (a missing one where the run reads it)
-            read_prior(path / PRIOR)
     except DamagedRecord as err:
         raise ValueError(f"--resume {path}: {err}; put the file back, or start a new run") from None
     if env_steps > 0 and max(logged, default=0) < env_steps:

@@ -9,15 +9,16 @@ from __future__ import annotations
 import dataclasses
 import pathlib
 import sys
-from typing import NoReturn
+from typing import Callable, NoReturn
 
 from ipk_jax import resume
 from ipk_jax.checkpoint import CheckpointCorruptError
 from ipk_jax.commands import GymCommand, SimCommand
-from ipk_jax.exits import INTERRUPTED, UserError
+from ipk_jax.exits import INTERRUPTED, ROBOT_FAULT, UserError, fail
 from ipk_jax.records import DamagedRecord, DiskFull, disk_full, no_space
 from ipk_jax.robot.command import RealCommand
-from ipk_jax.rundir import CHECKPOINTS, opened_run_dir
+from ipk_jax.robot.errors import RobotFault
+from ipk_jax.rundir import CHECKPOINTS, RunDir, opened_run_dir
 
 COMMANDS = {"sim": SimCommand, "gym": GymCommand, "real": RealCommand}
 COMMAND_NAMES = {cls: name for name, cls in COMMANDS.items()}
@@ -53,8 +54,6 @@ def execute(cmd, env=None) -> pathlib.Path:
     """Run a `prepared` command on its env: the robot loop, the basic controller's episodes or a
     training run; returns its run directory."""
     if isinstance(cmd, RealCommand):
-        from ipk_jax.robot.runner import run_real
-
         return run_real(cmd)
     if isinstance(cmd, SimCommand) and cmd.algo == "basic":
         return run_basic(cmd, env)
@@ -130,32 +129,65 @@ def stop_interrupted(cmd, run_path: pathlib.Path, err: BaseException | None = No
 RECORD_ERRORS = (DamagedRecord, CheckpointCorruptError)
 
 
+def in_run_dir(cmd, train: Callable[[RunDir], bool]) -> pathlib.Path:
+    """Run `train(run_dir)` (whether the run reached its end) in `cmd`'s run directory, locked
+    meanwhile, and end the way every run ends: after Ctrl-C, SIGTERM or SIGHUP (from here on taken
+    as Ctrl-C) with `stop_interrupted`; on a full disk with UserError; after a robot's fault with
+    its message and exit status 4; each saying how to go on. Returns the run directory."""
+    from ipk_jax.experiment import run_name
+    from ipk_jax.loops.epochs import stop_signals_interrupt
+
+    run_dir = opened_run_dir(cmd, run_name(cmd))
+    finished, stop = False, None
+    try:
+        with stop_signals_interrupt():
+            print(f"run directory: {run_dir.path}", flush=True)
+            finished = train(run_dir)
+    except KeyboardInterrupt as err:  # while building or compiling, or SIGTERM/SIGHUP in the epoch loop
+        stop = err
+    except Exception as err:  # a full disk, wherever it was met (orbax, TensorBoard, a CSV, a plot); a robot's fault
+        if not (no_space(err) or isinstance(err, RobotFault)):
+            raise
+        stop = err
+    finally:
+        run_dir.unlock()  # the run is over, whichever way: `--resume` may take it at once
+    if no_space(stop):  # the temporaries are gone, the last finished epoch's checkpoint is intact
+        full = stop if isinstance(stop, DiskFull) else disk_full(run_dir.path)
+        raise UserError(f"{full}, then {how_to_go_on(cmd, run_dir.path)}")
+    if isinstance(stop, RobotFault):  # the motors are stopped, the episode under way saved
+        fail(f"{stop}; {how_to_go_on(cmd, run_dir.path)}", ROBOT_FAULT)
+    if not finished:  # `train` returns early only after Ctrl-C
+        stop_interrupted(cmd, run_dir.path, stop)
+    return run_dir.path
+
+
 def run_training(cmd, env) -> pathlib.Path:
     """Train `cmd` on `env` (both `prepared`) as `ipk_jax.experiment` lays out, into its run
     directory (`ipk_jax.sink.RunSink`); returns that directory."""
-    from ipk_jax.experiment import build, prior_of, run, run_name
+    from ipk_jax.experiment import build, prior_of, run
     from ipk_jax.sink import RunSink
 
-    run_dir = opened_run_dir(cmd, run_name(cmd))
-    state = experiment = interrupt = full = None
-    try:
-        print(f"run directory: {run_dir.path}", flush=True)
+    def train(run_dir: RunDir) -> bool:
         experiment = build(cmd, env, prior_of(cmd, env))
         if isinstance(cmd, SimCommand):
             print("compiling the training epoch (cached after the first run)...", flush=True)
         sink = RunSink(run_dir, keep=cmd.run.keep_checkpoints, wandb=cmd.run.wandb, progress=cmd.run.progress)
-        state = run(experiment, sink)
-    except KeyboardInterrupt as err:  # while building or compiling, or SIGTERM/SIGHUP in the epoch loop
-        interrupt = err
-    except Exception as err:  # a full disk, wherever it was met (orbax, TensorBoard, a CSV, a plot)
-        if not no_space(err):
-            raise
-        full = err if isinstance(err, DiskFull) else disk_full(run_dir.path)
-    finally:
-        run_dir.unlock()  # the run is over, whichever way: `--resume` may take it at once
-    if full is not None:  # the temporaries are gone, the last finished epoch's checkpoint is intact
-        raise UserError(f"{full}, then {how_to_go_on(cmd, run_dir.path)}")
-    if state is None or experiment.runner.epoch_of(state) < cmd.train.epochs:  # `run` returns early only after Ctrl-C
-        stop_interrupted(cmd, run_dir.path, interrupt)
-    print(f"wrote {run_dir.path / 'metrics.csv'} and {run_dir.path / 'returns.png'}")
-    return run_dir.path
+        return experiment.done(run(experiment, sink))
+
+    path = in_run_dir(cmd, train)
+    print(f"wrote {path / 'metrics.csv'} and {path / 'returns.png'}")
+    return path
+
+
+def run_real(cmd: RealCommand, sim_env=None, setup=None) -> pathlib.Path:
+    """A `real` command's run on the robot (`ipk_jax.robot.session`), ended as every run is
+    (`in_run_dir`); a bad command stops with one line and status 2 before the hardware is touched.
+    `sim_env` (a ContinuumEnv) is the simulated robot of 'sim', to reuse its compiled step;
+    `setup(backends)` runs once they are open (fault injection in tests)."""
+    from ipk_jax.robot.session import checked, on_robot
+
+    try:
+        cmd = checked(cmd)
+    except ValueError as err:
+        fail(err)
+    return in_run_dir(cmd, lambda run_dir: on_robot(cmd, run_dir, sim_env, setup))

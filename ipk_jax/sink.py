@@ -14,8 +14,9 @@ from ipk_jax.rundir import CHECKPOINTS, RunDir
 
 class RunSink:
     """A run's records in its locked `RunDir`: config.json (the resolved command) and prior.json
-    when it starts, then after each epoch its metrics row (metrics.csv, TensorBoard, W&B), its
-    checkpoint (the newest `keep` kept) and the returns figure."""
+    when it starts, then after each epoch its metrics row (`<name>.csv`, TensorBoard, W&B), its
+    checkpoint (the newest `keep` kept) and the returns figure. `unit`: what an epoch is called in
+    the messages (a robot's are episodes)."""
 
     def __init__(
         self,
@@ -24,30 +25,39 @@ class RunSink:
         wandb: bool = False,
         progress: bool = True,
         plot_ys: tuple[str, ...] = ("train_return", "eval_return"),
+        name: str = "metrics",
+        unit: str = "epoch",
     ):
         self.run, self.keep_last, self.wandb, self.progress, self.plot_ys = run, keep, wandb, progress, plot_ys
+        self.name, self.unit = name, unit
         self.checkpoints = run.path / CHECKPOINTS
         self.logger = self.bar = self.runner = None
         self.row: dict = {}
 
+    def record(self, cmd, prior) -> None:
+        """config.json of the command `cmd` as it runs, and prior.json of its `prior` (where given)."""
+        if cmd is not None:
+            self.run.write_json("config.json", cmd)
+        if prior is not None:
+            self.run.record_prior(prior)
+
     def start(self, experiment, state) -> Any:
         from tqdm import tqdm
 
-        if experiment.cmd is not None:
-            self.run.write_json("config.json", experiment.cmd)
-        if experiment.prior is not None:
-            self.run.record_prior(experiment.prior)
+        self.record(experiment.cmd, experiment.prior)
         if experiment.resume:
             state, _ = checkpoint.restore(self.checkpoints, state)
         runner = self.runner = experiment.runner
         # On resume, rows logged after the checkpoint (an epoch cut short by a crash) are dropped.
         self.logger = MetricsLogger(
             self.run.path,
+            name=self.name,
             resume=experiment.resume,
             resume_step=runner.env_steps_of(state) if experiment.resume else None,
             wandb=self.wandb,
         )
         self.title = experiment.name
+        self.env_steps = runner.env_steps_of(state)
         self.bar = tqdm(
             total=experiment.epochs * runner.steps_per_epoch,
             initial=runner.epoch_of(state) * runner.steps_per_epoch,
@@ -60,14 +70,21 @@ class RunSink:
 
     def log(self, state, metrics: dict, seconds: float) -> None:
         row = host_scalars(metrics)
-        row["steps_per_s"] = self.runner.steps_per_epoch / seconds
+        # the env steps it took (an episode's may be fewer than `steps_per_epoch`)
+        env_steps, self.env_steps = self.env_steps, self.runner.env_steps_of(state)
+        row["steps_per_s"] = (self.env_steps - env_steps) / seconds
         row["epoch_seconds"] = seconds
         self.logger.log(row)
         self.row = row
 
+    def meta(self, state) -> dict:
+        """The metadata saved with the checkpoint of `state`."""
+        return {"epoch": self.runner.epoch_of(state), "env_steps": self.runner.env_steps_of(state)}
+
     def _save(self, state):
-        meta = {"epoch": self.runner.epoch_of(state), "env_steps": self.runner.env_steps_of(state)}
-        return checkpoint.save(self.checkpoints, self.runner.epoch_of(state), state, meta, keep=self.keep_last)
+        return checkpoint.save(
+            self.checkpoints, self.runner.epoch_of(state), state, self.meta(state), keep=self.keep_last
+        )
 
     def save(self, state) -> bool:
         self._save(state)
@@ -90,7 +107,9 @@ class RunSink:
 
     def keep(self, state, saved: bool, why: str) -> None:
         path = self.checkpoints / str(self.runner.epoch_of(state)) if saved else self._save(state)
-        print(f"\n{why}: saved epoch {self.runner.epoch_of(state)} at {path}; continue with --resume {self.run.path}")
+        print(
+            f"\n{why}: saved {self.unit} {self.runner.epoch_of(state)} at {path}; continue with --resume {self.run.path}"
+        )
 
     def close(self) -> None:
         if self.logger is not None:

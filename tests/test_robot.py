@@ -43,7 +43,11 @@ from ipk_jax.robot.errors import (
     SerialTimeout,
 )
 from ipk_jax.robot.firmware_sim import FirmwareFaults, SimFirmware, corrupt_byte
-from ipk_jax.robot.runner import EXIT_FAULT, EXIT_INTERRUPTED, RealRunAborted, run_real, run_session
+from ipk_jax.exits import INTERRUPTED as EXIT_INTERRUPTED
+from ipk_jax.exits import ROBOT_FAULT as EXIT_FAULT
+from ipk_jax.robot.errors import RobotStopped
+from ipk_jax.robot.session import run_session
+from ipk_jax.runs import run_real
 from ipk_jax.robot.sim_world import SimWorld
 from ipk_jax.rundir import CHECKPOINTS
 
@@ -432,7 +436,7 @@ def test_init_from_counts_the_source_runs_env_steps_towards_learning_starts(tmp_
     from ipk_jax.agents.registry import SettingsWarning, resolve
     from ipk_jax.agents.sac.agent import SACAlgoConfig
     from ipk_jax.loops.sim import TrainConfig
-    from ipk_jax.robot.runner import init_source
+    from ipk_jax.robot.session import init_source
 
     late = SACAlgoConfig(learning_starts=2000)  # past this run's 1 x 10 steps, not past 10,000 + 10
     sim = sim_run_config(tmp_path / "sim", algo="sac", sac_algo=late)
@@ -549,15 +553,38 @@ def test_persistent_over_range_is_fatal(tmp_path, env, table_file):
     with open_backends(cmd, sim_env=env) as b:
         b.firmware.faults.overrange_after_sets = 2
         b.firmware.faults.overrange_replies = 10**6
-        with pytest.raises(RealRunAborted) as err:
+        with pytest.raises(RobotStopped) as err:
             run_session(cmd, b)
-    assert "EncoderOverRange" in str(err.value) and err.value.checkpoint is not None
+    assert "EncoderOverRange" in str(err.value) and checkpoint.latest_step(cmd.run.dir / CHECKPOINTS) == 1
     rows = read_csv_rows(cmd.run.dir / "episodes.csv")
     assert rows[-1]["outcome"] == "overrange"  # the episode ended; its return to zero failed
 
 
-@pytest.mark.parametrize("fault", ["dropped_frame", "corrupt_serial", "serial_timeout", "ctrl_c"])
+class SignallingCamera:
+    """A camera that sends this process `signum` at its read number `at` (0-based)."""
+
+    def __init__(self, camera, signum, at):
+        self.camera, self.signum, self.at, self.reads = camera, signum, at, 0
+
+    def read(self, timeout_s):
+        import os
+
+        self.reads += 1
+        if self.reads - 1 == self.at:
+            os.kill(os.getpid(), self.signum)
+        return self.camera.read(timeout_s)
+
+    def __getattr__(self, name):
+        return getattr(self.camera, name)
+
+
+STOPS = ("ctrl_c", "sigterm")  # stops asked for: the motors also return to zero, exit 130 / 143
+
+
+@pytest.mark.parametrize("fault", ["dropped_frame", "corrupt_serial", "serial_timeout", *STOPS])
 def test_fatal_faults_stop_the_motors_save_and_exit(tmp_path, env, table_file, fault, capsys):
+    import signal
+
     cmd = real_cmd(tmp_path, table_file, episodes=3, task_length=6)
 
     def setup(b):
@@ -565,6 +592,8 @@ def test_fatal_faults_stop_the_motors_save_and_exit(tmp_path, env, table_file, f
             b.camera = FaultInjectingCamera(b.camera, drop={9})  # in episode 1 (frames 0-6 are episode 0)
         elif fault == "ctrl_c":
             b.camera = FaultInjectingCamera(b.camera, interrupt={9})
+        elif fault == "sigterm":
+            b.camera = SignallingCamera(b.camera, signal.SIGTERM, at=9)
         elif fault == "corrupt_serial":
             b.firmware.faults.corrupt_after_sets = 8
         else:
@@ -574,17 +603,24 @@ def test_fatal_faults_stop_the_motors_save_and_exit(tmp_path, env, table_file, f
     seen = {}
     with pytest.raises(SystemExit) as exit_:
         run_real(cmd, sim_env=env, setup=setup)
-    assert exit_.value.code == (EXIT_INTERRUPTED if fault == "ctrl_c" else EXIT_FAULT)
+    codes = {"ctrl_c": EXIT_INTERRUPTED, "sigterm": 128 + signal.SIGTERM}
+    assert exit_.value.code == codes.get(fault, EXIT_FAULT)
     message = capsys.readouterr().err
     expected = {
         "dropped_frame": "FrameTimeout",
         "corrupt_serial": "CorruptReply",
         "serial_timeout": "SerialTimeout",
-        "ctrl_c": "interrupted (Ctrl-C)",
+        "ctrl_c": "interrupted (Ctrl-C): motors stopped (STOP acknowledged), returned to zero",
+        "sigterm": "terminated by SIGTERM: motors stopped (STOP acknowledged), returned to zero",
     }[fault]
-    assert expected in message and "--resume" in message, message
+    resume = f"continue with: python -m ipk_jax.train real --resume {cmd.run.dir}"
+    assert expected in message and resume in message, message
     fw = seen["b"].firmware
-    assert fw.log[-1] in ("STOP", "resend") and fw.stopped  # the STOP reached the firmware
+    if fault in STOPS:  # the STOP, then a return to zero
+        assert "STOP" in fw.log and "ZERO" in fw.log[fw.log.index("STOP") :] and not fw.stopped
+        assert np.max(np.abs(seen["b"].world.setpoint)) < 1e-6
+    else:
+        assert fw.log[-1] in ("STOP", "resend") and fw.stopped  # the STOP reached the firmware
     if fault in ("corrupt_serial", "serial_timeout"):
         assert "STOP not acknowledged" in message
     else:

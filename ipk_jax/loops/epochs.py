@@ -1,7 +1,7 @@
 """What the epoch loop (`ipk_jax.experiment.run`) runs and checks: a trainer's epoch functions
-(`EpochRunner`), the divergence checks, SIGTERM/SIGHUP taken as Ctrl-C, and a metrics row's host
-values. Shared by the simulator trainer, the gymnasium host loop, PILCO, the sweep and the
-comparison."""
+(`EpochRunner`), the divergence checks, SIGTERM/SIGHUP taken as Ctrl-C, an epoch cut short but
+kept (`EpochCut`), and a metrics row's host values. Shared by the simulator trainer, the gymnasium
+host loop, PILCO, the robot, the sweep and the comparison."""
 
 from __future__ import annotations
 
@@ -18,6 +18,16 @@ import numpy as np
 
 class TrainingDiverged(RuntimeError):
     """A loss or a parameter became NaN/Inf; the last good checkpoint is the newest one on disk."""
+
+
+class EpochCut(Exception):
+    """An epoch stopped part way by `cause` (a fault, Ctrl-C, a signal) whose part is kept: a robot's
+    episode, whose moves happened and whose transitions were learned from. The loop logs and saves
+    `state` and `metrics` as a finished epoch, then stops for `cause` as it would have anyway."""
+
+    def __init__(self, state: Any, metrics: dict, cause: BaseException):
+        super().__init__(str(cause))
+        self.state, self.metrics, self.cause = state, metrics, cause
 
 
 class Terminated(KeyboardInterrupt):

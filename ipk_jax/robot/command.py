@@ -109,6 +109,7 @@ class RealCommand:
         "run.wandb",
     )
     run_length: ClassVar[tuple[str, str, str]] = ("episodes", "episodes", "episodes.csv")
+    prior_algos: ClassVar[tuple[str, ...]] = offered(RealAlgo)  # every robot run calibrates (or reads) one
 
     def __post_init__(self):
         if (self.camera == SIM) != (self.port == SIM):

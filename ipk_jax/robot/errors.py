@@ -1,6 +1,6 @@
 """Faults of the real-robot path. The host loop maps each class to one documented behaviour
-(see `ipk_jax.robot.runner`): recoverable ones end the episode, the others stop the motors, save
-the run's state and exit."""
+(`ipk_jax.robot.safety`): recoverable ones end the episode, the others stop the motors, save
+the run's state and exit (`RobotStopped`)."""
 
 from __future__ import annotations
 
@@ -47,3 +47,8 @@ class EncoderOverRange(RobotFault):
 
 class TargetNotFound(RobotFault):
     """The target could not be found where it must be (start of an episode, calibration)."""
+
+
+class RobotStopped(RobotFault):
+    """A robot run stopped by a fault or any other error, the motors stopped and the episode under
+    way saved: the message says why and what the motors did (`ipk_jax.runs` adds how to go on)."""

@@ -1,16 +1,9 @@
 """The real robot's host loop (docs/method.md §7): camera frame -> target detection -> observation
 `[w, l, h, acc_1..4]` -> an algorithm's jitted `act` -> motor set-points over the serial link ->
-the algorithm's jitted `observe` (store, learn), episode after episode, with the safety rules of
-`ipk_jax.robot.safety`.
-
-    python -m ipk_jax.train real --camera 0 --port /dev/ttyUSB0 --algo sac --episodes 50
-    python -m ipk_jax.train real --camera sim --port sim         # the whole path on the simulator
-    python -m ipk_jax.train real --resume runs/real-sac-tracking-...   # go on after a stop
-    python -m ipk_jax.train real --env.mode distance --init-from RUN   # Mode II from a Mode I run
-
-(`python -m ipk_jax.robot.runner ...` takes the same arguments.) `--camera sim --port sim` renders
-the simulator's tip camera as the camera and runs the simulated firmware on a pseudo-terminal as
-the motor controller, so the same driver, detector and loop code run as on hardware.
+the algorithm's jitted `observe` (store, learn), one episode per epoch of the one epoch loop
+(`ipk_jax.experiment.run`, through `ipk_jax.robot.session`), with the safety rules of
+`ipk_jax.robot.safety`. This module holds what is the robot's own: pacing, detection, the
+episode and its safety, the actor/learner split; the run's records are the session's sink's.
 
 Any algorithm with the interface of `ipk_jax.agents.base` (init / act / observe / eval_act) runs here
 unchanged, built by `ipk_jax.agents.registry.make_algo` with the calibrated 4x2 prior.
@@ -25,41 +18,30 @@ period from SET to SET (`Pacer`) and, for a learning algorithm, learns in a lear
 (`ipk_jax.robot.learner`): an episode never waits on an update, an ensemble training or a
 rollout. Every episode's row records its periods (`period_p50_s`, `period_p99_s`,
 `period_max_s`) and the updates per env step the learner achieved while it ran.
-
-Every episode ends with a return to zero and a checkpoint (networks and buffers included); each run directory holds
-`config.json`, `prior.json` (the calibrated table), `episodes.csv` (+ TensorBoard) and
-`checkpoints/`.
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
-import dataclasses
 import functools
 import gc
-import pathlib
-import sys
 import time
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from flax import struct
 
 from ipk_jax.agents.base import learner_metrics, stack
 from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE, EnvConfig
-from ipk_jax.exits import INTERRUPTED as EXIT_INTERRUPTED
-from ipk_jax.exits import ROBOT_FAULT as EXIT_FAULT
-from ipk_jax.exits import fail
+from ipk_jax.loops.epochs import EpochCut
 from ipk_jax.loops.host import JittedAlgo
-from ipk_jax.resume import resumed_command
-from ipk_jax.robot.backends import Backends, open_backends
+from ipk_jax.robot.backends import Backends
 from ipk_jax.robot.command import RealCommand
 from ipk_jax.robot.detection import DetectorConfig
-from ipk_jax.robot.errors import EncoderOverRange, RobotFault, TargetNotFound
+from ipk_jax.robot.errors import EncoderOverRange, TargetNotFound
 from ipk_jax.robot.learner import Learner, LearnerFailed, LearnerStalled
-from ipk_jax.robot.safety import SafetyConfig, clear_watchdog, describe, emergency_stop, return_to_zero
-from ipk_jax.rundir import CHECKPOINTS, command_run_dir
+from ipk_jax.robot.safety import Halt, SafetyConfig, clear_watchdog, describe, emergency_stop, return_to_zero
 
 
 @struct.dataclass
@@ -230,25 +212,6 @@ def route_length(env: EnvConfig) -> int:
 
 
 # -------------------------------------------------------------------------------------- loop
-class RealRunAborted(RuntimeError):
-    """A fatal fault (or Ctrl-C): the motors were stopped and the state saved."""
-
-    def __init__(self, message: str, checkpoint: pathlib.Path | None, interrupted: bool, cause: BaseException):
-        super().__init__(message)
-        self.checkpoint = checkpoint
-        self.interrupted = interrupted
-        self.cause = cause
-
-
-@dataclasses.dataclass
-class SessionResult:
-    run_dir: pathlib.Path
-    state: Any
-    rows: list[dict]  # the episodes of this session
-    calibration: Any = None
-    periods: list[float] = dataclasses.field(default_factory=list)  # every SET-to-SET interval of its episodes
-
-
 def gradient_updates(agent) -> int:
     """SAC gradient updates an algorithm's state has run (0 for one that does not learn)."""
     sac = getattr(agent, "sac", None)
@@ -268,35 +231,34 @@ def period_columns(intervals: list[float]) -> dict:
 
 
 class HostLoop:
-    """Episodes on the robot with the algorithm's jitted act/observe; `self.state` is always
-    the latest state (what a fault saves, through `learned_state` when a learner thread learns).
+    """Episodes on the robot with the algorithm's jitted act/observe, one per `epoch`; `self.state` is
+    always the latest state (what an episode cut short keeps, through `learned_state` when a
+    learner thread learns).
 
     With `cmd.learner_thread` the loop only acts: each step's transition goes to a `Learner`,
     whose newest published state the next step acts with; between episodes (during the return to
     zero, then waiting, for `learner_wait_s` at most) it learns from the rest before the checkpoint."""
 
-    def __init__(self, cmd: RealCommand, backends: Backends, algo, detector: DetectorConfig, run_dir, logger):
+    def __init__(self, cmd: RealCommand, backends: Backends, algo, detector: DetectorConfig, halt: Halt):
         import jax
 
-        self.cmd, self.backends, self.algo, self.detector = cmd, backends, algo, detector
-        self.run_dir = pathlib.Path(run_dir)
-        self.logger = logger
+        self.cmd, self.backends, self.algo, self.detector, self.halt = cmd, backends, algo, detector, halt
         self.jitted = JittedAlgo(algo)
         self._events = jax.jit(functools.partial(_events_fn, cmd.env, route_length(cmd.env)))
         self.state = None
-        self.pending: dict | None = None  # the row of an episode not yet logged
-        self.rows: list[dict] = []
+        self.pending: dict | None = None  # the row of the episode under way
+        self.episodes_run = 0  # by this loop
         self.pacer = pacer_for(cmd)
-        self.periods: list[float] = []  # every SET-to-SET interval of this session's episodes
+        self.periods: list[float] = []  # every SET-to-SET interval of this loop's episodes
         self.learner: Learner | None = None
 
-    def init_state(self, seed: int):
+    def init_state(self, key):
+        """A fresh state from `key` (the run's seed's)."""
         import jax
         import jax.numpy as jnp
 
-        agent_key, key = jax.random.split(jax.random.key(seed))
-        state = RealState(agent=self.algo.init(agent_key), key=key, env_steps=jnp.int32(0), episodes=jnp.int32(0))
-        return jax.device_put(state, jax.devices()[0])
+        agent_key, key = jax.random.split(key)
+        return RealState(agent=self.algo.init(agent_key), key=key, env_steps=jnp.int32(0), episodes=jnp.int32(0))
 
     def warm_up(self, state) -> None:
         """Compile act/observe/events before the motors move (no compile pause mid-episode)."""
@@ -454,18 +416,21 @@ class HostLoop:
         agent, env_steps = self.learner.snapshot()
         return state.replace(agent=agent, env_steps=jnp.int32(env_steps))
 
-    def run(self, state, episodes: int):
-        """Episodes until `episodes` are done; each ends with a return to zero, a checkpoint and
-        a row of episodes.csv. The robot must be at zero with the target in place."""
+    def epoch(self, state) -> tuple[Any, dict]:
+        """One episode, its return to zero and the learner's catching up: (state, row). The robot
+        must be at zero with the target in place. An error or an interrupt in it stops the motors
+        (`halt`) and cuts the episode short: `EpochCut` carries what it did, to be kept."""
         cmd, backends = self.cmd, self.backends
+        if self.episodes_run == 0:  # before the first episode's motors move: no compile pause mid-episode
+            if cmd.run.progress:
+                print(f"compiling {cmd.algo}'s act/observe...", flush=True)
+            self.warm_up(state)
+            self.start_learner(state)
+        else:
+            backends.rig.start_episode()
+        self.episodes_run += 1
         self.state = state
-
-        def going_on(state) -> bool:
-            return int(state.episodes) < episodes and (
-                cmd.max_env_steps is None or int(state.env_steps) < cmd.max_env_steps
-            )
-
-        while going_on(state):
+        try:
             with collector_paused():
                 state, row = self.episode(state)
             t0 = time.perf_counter()
@@ -475,256 +440,27 @@ class HostLoop:
             self.state = state = self.learned_state(state, row)
             stats = backends.driver.stats
             row.update(serial_retries=stats.retries, corrupt_replies=stats.corrupt_replies)
-            # Logged before it is saved (as the trainer does): the history always reaches the
-            # checkpoint, and a row past it (a crash in between) is dropped on resume.
-            self.log(row)
-            self.save(state, row["outcome"])
-            if going_on(state):
-                backends.rig.start_episode()
-        return state
-
-    def save(self, state, outcome: str) -> pathlib.Path:
-        from ipk_jax import checkpoint
-
-        meta = {"episodes": int(state.episodes), "env_steps": int(state.env_steps), "outcome": outcome}
-        return checkpoint.save(
-            self.run_dir / CHECKPOINTS, int(state.episodes), state, meta, keep=self.cmd.run.keep_checkpoints
-        )
-
-    def log(self, row: dict) -> None:
+        except BaseException as err:  # noqa: BLE001  any failure: stop, keep the episode so far
+            if self.pending is None:  # no episode begun: nothing to keep
+                raise
+            raise EpochCut(*self.cut(err), err) from err
         self.pending = None
-        self.rows.append(row)
-        self.logger.log(row)
-        if self.cmd.run.progress:
-            print(
-                f"episode {row['episode']}: return {row['episode_return']:8.2f}  task length "
-                f"{row['task_length']:3d}  waypoints {row['waypoints']:2d}  ({row['outcome']})",
-                flush=True,
-            )
+        return state, row
 
+    def cut(self, err: BaseException) -> tuple[Any, dict]:
+        """The state and row of the episode under way, stopped by `err`: the motors stopped, what
+        the learner was handed learned (or what a failed learner has), the episode counted."""
+        import jax.numpy as jnp
 
-# ---------------------------------------------------------------------------------- session
-def run_session(cmd: RealCommand, backends: Backends, run=None) -> SessionResult:
-    """Calibrate (or load) the prior, then run the episodes of `cmd` on `backends`, in `run` (a
-    locked RunDir; default: the command's, opened and locked here).
-
-    Raises RealRunAborted after a fatal fault, Ctrl-C or any other error, with the motors
-    stopped and the state saved (if any was learned yet)."""
-    import jax
-
-    from ipk_jax import checkpoint
-    from ipk_jax.agents.registry import make_algo
-    from ipk_jax.metrics_log import MetricsLogger
-    from ipk_jax.robot.detection import calibrate_size
-    from ipk_jax.rundir import find_prior
-
-    run = run if run is not None else command_run_dir(cmd, f"real-{cmd.algo}-{cmd.env.mode}")
-    run.write_json("config.json", cmd)
-    driver = backends.driver
-    loop: HostLoop | None = None
-    logger = None
-    calibration = None
-    try:
-        info = driver.hello()
-        if cmd.run.progress:
-            print(
-                f"run directory: {run.path}\nmotor controller on {driver.port}: firmware {info.version}, "
-                f"travel ±{info.travel:g}",
-                flush=True,
-            )
-        return_to_zero(driver, cmd.safety)
-        backends.rig.start_episode()
-
-        detector = cmd.detector
-        if cmd.size_distance is not None:
-            frame = backends.camera.read(cmd.safety.frame_timeout_s)
-            try:
-                detector = calibrate_size(frame, cmd.size_distance, detector)
-            except ValueError as err:
-                raise TargetNotFound(f"size calibration: {err}") from None
-            run.write_json("detector.json", detector)
-
-        prior = find_prior(
-            cmd.prior,
-            lambda: calibrate_prior(cmd, backends, detector),
-            resume=cmd.resume,
-            init_from=cmd.init_from,
-            progress=cmd.run.progress,
-            source=f"camera {cmd.camera}, port {cmd.port}",
-        )
-        run.record_prior(prior)
-        table, calibration = prior.table, prior.calibration
-        if calibration is not None:
-            backends.rig.start_episode()
-        if cmd.calibrate_only:
-            return SessionResult(run.path, None, [], calibration)
-
-        algo = make_algo(cmd, OBS_SIZE, ACTION_SIZE, table)
-        loop = HostLoop(cmd, backends, algo, detector, run.path, None)
-        state = loop.init_state(cmd.run.seed)
-        if cmd.resume is not None:
-            state, _ = checkpoint.restore(run.path / CHECKPOINTS, state)
-        elif cmd.init_from is not None:
-            other, _ = checkpoint.restore(pathlib.Path(cmd.init_from) / CHECKPOINTS, init_template(cmd, state, table))
-            state = state.replace(agent=other.agent, env_steps=other.env_steps)
-        loop.state = state
-        logger = MetricsLogger(
-            run.path,
-            name="episodes",
-            resume=cmd.resume is not None,
-            wandb=cmd.run.wandb,
-            resume_step=int(state.env_steps) if cmd.resume is not None else None,
-        )
-        loop.logger = logger
-        if cmd.run.progress:
-            print(f"compiling {cmd.algo}'s act/observe...", flush=True)
-        loop.warm_up(state)
-        loop.start_learner(state)
-        state = loop.run(state, cmd.episodes)
-        if cmd.run.progress:
-            returns = [r["episode_return"] for r in loop.rows]
-            if returns:
-                print(f"mean return {np.mean(returns):.2f} over {len(returns)} episodes; wrote {logger.csv_path}")
-        return SessionResult(run.path, state, loop.rows, calibration, loop.periods)
-    except (Exception, KeyboardInterrupt) as err:  # noqa: BLE001  any failure: stop, save, say why
-        note = emergency_stop(driver)
-        saved = None
-        if loop is not None and loop.state is not None:
-            try:
-                try:  # the motors are stopped: the learner may finish what it was handed
-                    state = loop.learned_state(loop.state)
-                except (LearnerFailed, LearnerStalled) as learn_err:
-                    state = loop.learned_so_far(loop.state)
-                    note += f"; {learn_err}: saving what it learned up to env step {int(state.env_steps)}"
-                if loop.pending is not None:
-                    row = loop.pending
-                    row["env_steps"] = int(state.env_steps)
-                    if row["outcome"] == "aborted":  # cut short: it counts as an episode
-                        state = state.replace(episodes=jax.numpy.int32(row["episode"] + 1))
-                    row["note"] = describe(err)
-                    if loop.logger is not None:
-                        loop.log(row)
-                saved = loop.save(state, "aborted")
-            except BaseException as save_err:  # noqa: BLE001
-                note += f"; saving the state FAILED: {save_err}"
-        where = f"state saved at {saved}" if saved else "nothing learned yet, nothing saved"
-        hint = f"; continue with --resume {run.path}" if saved else ""
-        message = f"stopped: {describe(err)}. {note}; {where}{hint}"
-        raise RealRunAborted(message, saved, isinstance(err, KeyboardInterrupt), err) from err
-    finally:
-        if loop is not None:
-            loop.close_learner()
-        if logger is not None:
-            logger.close()
-
-
-# the configs that shape each algorithm's learned state
-LEARNER_SECTIONS = {
-    "basic": (),
-    "sac": ("sac", "sac_algo"),
-    "mbpo": ("sac", "sac_algo", "ensemble", "mbpo"),
-    "ipk": ("sac", "sac_algo", "ensemble", "mbpo", "ipk"),
-}
-
-
-def init_source(cmd: RealCommand):
-    """The command of `cmd.init_from`'s run (a real or a simulator run), or None without it.
-    ValueError where that run cannot seed this one: another algorithm, or learner settings whose
-    state would not fit (each differing setting named)."""
-    if cmd.init_from is None:
-        return None
-    import warnings
-
-    from ipk_jax.agents.registry import LEARNED, SettingsWarning, resolve, total_env_steps, warn_if_never_learning
-    from ipk_jax.commands import SimCommand
-    from ipk_jax.metrics_log import flat_settings
-    from ipk_jax.records import to_jsonable
-    from ipk_jax.resume import saved_command
-
-    path = pathlib.Path(cmd.init_from)
-    _, source = saved_command(path, {"real": RealCommand, "sim": SimCommand})
-    if source.algo != cmd.algo:
-        raise ValueError(f"--init-from {path}: a run of --algo {source.algo}, this one is --algo {cmd.algo}")
-    with warnings.catch_warnings():  # resolve's settings warnings were given when the command was made
-        warnings.simplefilter("ignore", SettingsWarning)
-        mine, theirs = resolve(cmd), resolve(source)
-    differ = []
-    for section in LEARNER_SECTIONS[cmd.algo]:
-        here, there = (flat_settings(to_jsonable(getattr(c, section))) for c in (mine, theirs))
-        differ += [
-            f"{section}.{name} ({value} there, {here.get(name)} here)"
-            for name, value in there.items()
-            if here.get(name) != value
-        ]
-    if differ:
-        raise ValueError(
-            f"--init-from {path}: its learned state does not fit these settings; give the same "
-            f"values as that run: " + "; ".join(differ)
-        )
-    if cmd.algo in LEARNED:  # this run goes on from the source's env steps (all of them, for a finished run)
-        warn_if_never_learning(cmd, total_env_steps(source) + total_env_steps(cmd), stacklevel=3)
-    return source
-
-
-def init_template(cmd: RealCommand, state, table):
-    """The structure `cmd.init_from`'s checkpoints restore into: this run's state for a real run; a
-    simulator run's trainer state (its agent is what this run takes) for a simulator run."""
-    source = init_source(cmd)
-    if isinstance(source, RealCommand):
-        return state
-    import jax
-
-    from ipk_jax.agents.registry import make_algo
-    from ipk_jax.envs import ContinuumEnv
-    from ipk_jax.loops.sim import Trainer
-
-    env = ContinuumEnv(source.env)
-    trainer = Trainer(env, make_algo(source, env.obs_size, env.action_size, table), source.train)
-    return jax.eval_shape(trainer.init, jax.random.key(0))
-
-
-def run_real(cmd: RealCommand, sim_env=None, setup: Callable[[Backends], None] | None = None) -> pathlib.Path:
-    """`python -m ipk_jax.train real`: open the camera and the motor controller (or the
-    simulated ones), run the session, and exit with a clear message on a fault (exit code 4,
-    130 after Ctrl-C). Returns the run directory.
-
-    `sim_env` (a ContinuumEnv) is the simulated robot of 'sim', to reuse its compiled step;
-    `setup(backends)` runs once they are open (fault injection in tests)."""
-    try:
-        # a command built in code states its camera, port and episode count (the total to reach)
-        cmd = resumed_command(cmd, None, {"real": RealCommand}, stated=("camera", "port", "episodes"))
-        init_source(cmd)  # a bad --init-from stops here, before the run directory is made
-        run_dir = command_run_dir(cmd, f"real-{cmd.algo}-{cmd.env.mode}")  # before the hardware is touched
-    except ValueError as err:
-        fail(err)
-    try:
-        with open_backends(cmd, sim_env) as backends:
-            if setup is not None:
-                setup(backends)
-            result = run_session(cmd, backends, run_dir)
-    except RealRunAborted as err:
-        fail(err, EXIT_INTERRUPTED if err.interrupted else EXIT_FAULT)
-    except RobotFault as err:  # opening the camera or the port
-        fail(describe(err), EXIT_FAULT)
-    finally:
-        run_dir.unlock()  # the session is over, whichever way: `--resume` may take the run at once
-    return result.run_dir
-
-
-def main(argv: list[str] | None = None) -> None:
-    import tyro
-
-    from ipk_jax import compile_cache
-
-    try:
-        cmd = tyro.cli(RealCommand, args=argv)
-        cmd = resumed_command(cmd, sys.argv[1:] if argv is None else argv, {"real": RealCommand})
-    except ValueError as err:
-        fail(err)
-    compile_cache.configure_xla_flags(robot=True)  # synchronous dispatch for the learner (learner.py)
-    compile_cache.enable()
-    run_real(cmd)
-
-
-if __name__ == "__main__":
-    main()
+        self.halt(err)
+        row, state, self.pending = self.pending, self.state, None
+        try:  # the motors are stopped: the learner may finish what it was handed
+            state = self.learned_state(state)
+        except (LearnerFailed, LearnerStalled) as learn_err:
+            state = self.learned_so_far(state)
+            self.halt.note += f"; {learn_err}: saving what it learned up to env step {int(state.env_steps)}"
+        row["env_steps"] = int(state.env_steps)
+        if row["outcome"] == "aborted":  # cut short: it counts as an episode
+            state = state.replace(episodes=jnp.int32(row["episode"] + 1))
+        row["note"] = describe(err)
+        return state, row

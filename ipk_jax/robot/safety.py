@@ -11,17 +11,18 @@
 | controller refuses a command (ERR)      | fatal                                                  |
 | return to zero does not complete        | fatal                                                  |
 | target not found at an episode's start  | fatal                                                  |
-| Ctrl-C                                  | fatal (exit code 130 instead of 4)                     |
+| Ctrl-C, SIGTERM, SIGHUP                 | STOP, return to zero, save state, exit 130 / 143 / 129 |
 | any other error (a bug, a bad checkpoint)| fatal                                                  |
 
-"Save state" is a checkpoint of everything learned (networks, optimiser, replay buffers, keys,
-counters) through `ipk_jax.checkpoint`, the same as at every episode end, so `--resume` goes on
-from the aborted episode's end.
+Fatal: STOP (`Halt`), save state, exit 4 with a message. "Save state" is a checkpoint of
+everything learned (networks, optimiser, replay buffers, keys, counters), the same as at every
+episode end (the episode cut short counts as one), so `--resume` goes on from its end.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 
 from ipk_jax.robot.errors import EncoderOverRange, RobotFault
@@ -84,13 +85,34 @@ def emergency_stop(driver) -> str:
         return f"STOP not acknowledged ({err}); the controller's watchdog must stop the motors"
 
 
+class Halt:
+    """The motors' stop when a run ends early, carried out once whichever handler meets the error
+    first (the episode's, then the run's): STOP; after an interrupt (Ctrl-C, SIGTERM, SIGHUP: a stop
+    asked for, the link still up) also a return to zero, said on stderr. `note` says what was done."""
+
+    def __init__(self, driver, config: SafetyConfig):
+        self.driver, self.config, self.note = driver, config, None
+
+    def __call__(self, err: BaseException) -> str:
+        if self.note is None:
+            self.note = emergency_stop(self.driver)
+            if isinstance(err, KeyboardInterrupt) and self.driver is not None:
+                try:
+                    return_to_zero(self.driver, self.config)
+                    self.note += ", returned to zero"
+                except Exception as zero_err:  # noqa: BLE001  said, not raised: the run is stopping anyway
+                    self.note += f"; the return to zero failed ({describe(zero_err)})"
+                print(f"{describe(err)}: {self.note}", file=sys.stderr, flush=True)
+        return self.note
+
+
 def recoverable(err: BaseException) -> bool:
     """Faults that end the episode (after a stop and a return to zero) instead of the run."""
     return isinstance(err, EncoderOverRange)
 
 
 def describe(err: BaseException) -> str:
-    if isinstance(err, KeyboardInterrupt):
-        return "interrupted (Ctrl-C)"
+    if isinstance(err, KeyboardInterrupt):  # SIGTERM, SIGHUP: `ipk_jax.loops.epochs.Terminated`, named by its signal
+        return f"terminated by {err}" if hasattr(err, "signum") else "interrupted (Ctrl-C)"
     kind = type(err).__name__
     return f"{kind}: {err}" if isinstance(err, RobotFault) else f"unexpected {kind}: {err}"
