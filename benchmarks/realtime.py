@@ -13,7 +13,7 @@ lock-step loop.
     nice -n 19 python benchmarks/realtime.py compare --arms lockstep --seeds 0 1 2 --steps 4000
 
 The flags after `--` are `train real`'s (`--camera sim --port sim`, the prior table and a large
-episode count are added). Each run goes in-process through `open_backends` + `run_session`, so
+episode count are added). Each run goes in-process through `open_backends` + `ipk_jax.robot.session.run_session`, so
 the SET-to-SET periods of every step are at hand, not only each episode's percentiles. Results
 (with the machine's load average before and after) go to benchmarks/results/realtime_*.json; a
 `compare` run already there is not run again.
@@ -361,7 +361,7 @@ def session(flags: list[str], run_dir: pathlib.Path) -> dict:
     from ipk_jax.robot.backends import open_backends
     from ipk_jax.robot.command import RealCommand
     from ipk_jax.robot.learner import Learner
-    from ipk_jax.robot.runner import run_session
+    from ipk_jax.robot.session import run_session
 
     if run_dir.exists():
         shutil.rmtree(run_dir)

@@ -793,8 +793,9 @@ def stub_session(tmp_path, firmware_kwargs=None, episodes=2, task_length=5, setu
     from ipk_jax.robot.backends import Backends, StaticRig
     from ipk_jax.robot.command import RealCommand
     from ipk_jax.robot.driver import DriverConfig, MotorDriver
+    from ipk_jax.robot.errors import RobotStopped
     from ipk_jax.robot.firmware_sim import SimFirmware
-    from ipk_jax.robot.runner import RealRunAborted, run_session
+    from ipk_jax.robot.session import run_session
 
     table = tmp_path / "prior.json"
     table.write_text(json.dumps({"table": [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]}))
@@ -814,7 +815,7 @@ def stub_session(tmp_path, firmware_kwargs=None, episodes=2, task_length=5, setu
     with backends:
         try:
             return run_session(cmd, backends), firmware
-        except RealRunAborted as err:
+        except RobotStopped as err:
             return err, firmware
 
 
@@ -840,15 +841,15 @@ def test_a_slow_save_between_episodes_does_not_stop_the_run_through_the_watchdog
     """The line is idle from the return to zero until the next episode's first SET (the checkpoint
     is saved, the target found); the firmware's watchdog stops the motors meanwhile, and a ZERO
     right before that SET clears it."""
-    from ipk_jax.robot.runner import HostLoop
+    from ipk_jax.robot.session import RealSink
 
-    save = HostLoop.save
+    save = RealSink.save
 
-    def slow_save(self, state, outcome):
+    def slow_save(self, state):
         time.sleep(0.6)  # twice the watchdog period
-        return save(self, state, outcome)
+        return save(self, state)
 
-    monkeypatch.setattr(HostLoop, "save", slow_save)
+    monkeypatch.setattr(RealSink, "save", slow_save)
     result, firmware = stub_session(tmp_path, {"watchdog_s": 0.3}, episodes=3, task_length=3)
     assert not isinstance(result, Exception), result
     assert [r["episode"] for r in result.rows] == [0, 1, 2]
@@ -1008,11 +1009,12 @@ def test_ctrl_c_in_the_first_epoch_resumes_from_the_fresh_state(tmp_path, capsys
 
 
 def real_run(path: pathlib.Path, episodes_done: int = 2, episodes: int = 2) -> pathlib.Path:
-    """A real-robot run directory as the loop leaves it (config, checkpoint, episodes.csv)."""
+    """A real-robot run directory as the loop leaves it (config, prior, checkpoint, episodes.csv)."""
     from ipk_jax.robot.command import RealCommand
 
     run = RunDir(path)
     run.write_json("config.json", RealCommand(episodes=episodes))
+    run.write_json("prior.json", {"table": [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]})
     ckpt.save(path / CHECKPOINTS, episodes_done, small_state(), {"episodes": episodes_done, "env_steps": 30})
     run.write_csv("episodes.csv", [{"episode": i, "env_steps": 15 * (i + 1)} for i in range(episodes_done)])
     return path
@@ -1250,8 +1252,8 @@ def test_a_deleted_prior_stops_a_resumed_run_instead_of_calibrating_another(tmp_
     code, _, err = main_exit(capsys, "sim", "--resume", path)
     assert (
         code == 2
-        and f"error: {path / 'prior.json'} is missing; a resumed run acts on the prior it learned "
-        f"with, so it is not calibrated again"
+        and f"error: --resume {path}: {path / 'prior.json'} is missing; a resumed run acts on the prior it "
+        f"learned with, so it is not calibrated again"
         in err
     ), err
     assert "Traceback" not in err and not (path / "prior.json").exists()

@@ -64,7 +64,8 @@ def cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_the_import_graph_has_no_cycle():
     graph = import_graph()
-    assert "ipk_jax.runs" in graph and "ipk_jax.robot.runner" in graph["ipk_jax.runs"]  # imports inside functions count
+    # imports inside functions count
+    assert "ipk_jax.runs" in graph and "ipk_jax.robot.session" in graph["ipk_jax.runs"]
     assert cycle(graph) is None, " -> ".join(cycle(graph))
 
 

@@ -26,6 +26,8 @@ import pytest
 from ipk_jax import checkpoint
 from ipk_jax.commands import PriorConfig, RunConfig
 from ipk_jax.envs import EnvConfig
+from ipk_jax.exits import INTERRUPTED as EXIT_INTERRUPTED
+from ipk_jax.exits import ROBOT_FAULT as EXIT_FAULT
 from ipk_jax.loops.host import calibration_fns
 from ipk_jax.priors import calibrate
 from ipk_jax.records import read_csv_rows
@@ -40,16 +42,14 @@ from ipk_jax.robot.errors import (
     EncoderOverRange,
     FirmwareError,
     FrameTimeout,
+    RobotStopped,
     SerialTimeout,
 )
 from ipk_jax.robot.firmware_sim import FirmwareFaults, SimFirmware, corrupt_byte
-from ipk_jax.exits import INTERRUPTED as EXIT_INTERRUPTED
-from ipk_jax.exits import ROBOT_FAULT as EXIT_FAULT
-from ipk_jax.robot.errors import RobotStopped
 from ipk_jax.robot.session import run_session
-from ipk_jax.runs import run_real
 from ipk_jax.robot.sim_world import SimWorld
 from ipk_jax.rundir import CHECKPOINTS
+from ipk_jax.runs import run_real
 
 TABLE = [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]  # the simulator's calibrated prior
 FAST_DRIVER = DriverConfig(timeout_s=0.3, min_interval_s=0.0)
@@ -933,3 +933,34 @@ def test_a_robot_process_runs_the_learners_programs_at_the_learners_priority(set
         assert async_dispatch == "False" and float(share) >= 0.9
     else:
         assert async_dispatch == "True" and float(share) <= 0.2
+
+
+# ------------------------------------------------------------------ a resumed run's prior, every command
+def run_with_a_checkpoint(path, cmd):
+    """A run directory of `cmd` with a (committed, empty) checkpoint and no prior.json."""
+    from ipk_jax.records import to_jsonable
+
+    (path / CHECKPOINTS / "1").mkdir(parents=True)
+    (path / CHECKPOINTS / "1" / "COMMITTED").touch()
+    (path / "config.json").write_text(json.dumps(to_jsonable(cmd)))
+    return path
+
+
+@pytest.mark.parametrize(
+    "name,prior",  # a gym run acts on no prior: only a damaged one is refused
+    [("sim", "missing"), ("sim", "damaged"), ("gym", "damaged"), ("real", "missing"), ("real", "damaged")],
+)
+def test_resume_refuses_a_missing_or_damaged_prior_before_anything_runs(tmp_path, capsys, monkeypatch, name, prior):
+    from ipk_jax import train
+    from ipk_jax.runs import COMMANDS
+
+    monkeypatch.setattr(train, "execute", lambda *a: pytest.fail("the run went on to be built"))
+    path = run_with_a_checkpoint(tmp_path / "run", COMMANDS[name](**({"env": "Pendulum-v1"} if name == "gym" else {})))
+    if prior == "damaged":
+        (path / "prior.json").write_text('{"table": [[0, 1]]}')
+    with pytest.raises(SystemExit) as exit_:
+        train.main([name, "--resume", str(path)])
+    err = capsys.readouterr().err
+    words = "is missing" if prior == "missing" else "the prior table must be 4x2 finite numbers"
+    assert exit_.value.code == 2 and f"error: --resume {path}: {path / 'prior.json'}" in err and words in err, err
+    assert err.count("\n") == 1, err

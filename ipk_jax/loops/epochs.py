@@ -82,12 +82,13 @@ FIRST_COLUMNS = ("epoch", "env_steps", "episodes", "train_return", "train_task_l
 
 
 def host_scalars(metrics: dict) -> dict:
-    """Scalars as floats; small arrays (e.g. the elite indices) as space-separated text. The
-    columns a reader looks for first come first (pytrees come back with sorted keys)."""
+    """Scalars as floats (Python ints, e.g. a robot episode's counts, and strings as they are);
+    small arrays (e.g. the elite indices) as space-separated text. The columns a reader looks for
+    first come first (pytrees come back with sorted keys)."""
     order = [k for k in FIRST_COLUMNS if k in metrics] + [k for k in metrics if k not in FIRST_COLUMNS]
 
     def cell(v):
-        if isinstance(v, str):
+        if isinstance(v, (str, int)):
             return v
         return float(v) if np.ndim(v) == 0 else " ".join(str(x) for x in np.asarray(v).ravel().tolist())
 
