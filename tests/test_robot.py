@@ -26,6 +26,8 @@ import pytest
 from ipk_jax import checkpoint
 from ipk_jax.commands import PriorConfig, RunConfig
 from ipk_jax.envs import EnvConfig
+from ipk_jax.exits import INTERRUPTED as EXIT_INTERRUPTED
+from ipk_jax.exits import ROBOT_FAULT as EXIT_FAULT
 from ipk_jax.loops.host import calibration_fns
 from ipk_jax.priors import calibrate
 from ipk_jax.records import read_csv_rows
@@ -40,12 +42,14 @@ from ipk_jax.robot.errors import (
     EncoderOverRange,
     FirmwareError,
     FrameTimeout,
+    RobotStopped,
     SerialTimeout,
 )
 from ipk_jax.robot.firmware_sim import FirmwareFaults, SimFirmware, corrupt_byte
-from ipk_jax.robot.runner import EXIT_FAULT, EXIT_INTERRUPTED, RealRunAborted, run_real, run_session
+from ipk_jax.robot.session import run_session
 from ipk_jax.robot.sim_world import SimWorld
 from ipk_jax.rundir import CHECKPOINTS
+from ipk_jax.runs import run_real
 
 TABLE = [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]  # the simulator's calibrated prior
 FAST_DRIVER = DriverConfig(timeout_s=0.3, min_interval_s=0.0)
@@ -432,7 +436,7 @@ def test_init_from_counts_the_source_runs_env_steps_towards_learning_starts(tmp_
     from ipk_jax.agents.registry import SettingsWarning, resolve
     from ipk_jax.agents.sac.agent import SACAlgoConfig
     from ipk_jax.loops.sim import TrainConfig
-    from ipk_jax.robot.runner import init_source
+    from ipk_jax.robot.session import init_source
 
     late = SACAlgoConfig(learning_starts=2000)  # past this run's 1 x 10 steps, not past 10,000 + 10
     sim = sim_run_config(tmp_path / "sim", algo="sac", sac_algo=late)
@@ -549,15 +553,38 @@ def test_persistent_over_range_is_fatal(tmp_path, env, table_file):
     with open_backends(cmd, sim_env=env) as b:
         b.firmware.faults.overrange_after_sets = 2
         b.firmware.faults.overrange_replies = 10**6
-        with pytest.raises(RealRunAborted) as err:
+        with pytest.raises(RobotStopped) as err:
             run_session(cmd, b)
-    assert "EncoderOverRange" in str(err.value) and err.value.checkpoint is not None
+    assert "EncoderOverRange" in str(err.value) and checkpoint.latest_step(cmd.run.dir / CHECKPOINTS) == 1
     rows = read_csv_rows(cmd.run.dir / "episodes.csv")
     assert rows[-1]["outcome"] == "overrange"  # the episode ended; its return to zero failed
 
 
-@pytest.mark.parametrize("fault", ["dropped_frame", "corrupt_serial", "serial_timeout", "ctrl_c"])
+class SignallingCamera:
+    """A camera that sends this process `signum` at its read number `at` (0-based)."""
+
+    def __init__(self, camera, signum, at):
+        self.camera, self.signum, self.at, self.reads = camera, signum, at, 0
+
+    def read(self, timeout_s):
+        import os
+
+        self.reads += 1
+        if self.reads - 1 == self.at:
+            os.kill(os.getpid(), self.signum)
+        return self.camera.read(timeout_s)
+
+    def __getattr__(self, name):
+        return getattr(self.camera, name)
+
+
+STOPS = ("ctrl_c", "sigterm")  # stops asked for: the motors also return to zero, exit 130 / 143
+
+
+@pytest.mark.parametrize("fault", ["dropped_frame", "corrupt_serial", "serial_timeout", *STOPS])
 def test_fatal_faults_stop_the_motors_save_and_exit(tmp_path, env, table_file, fault, capsys):
+    import signal
+
     cmd = real_cmd(tmp_path, table_file, episodes=3, task_length=6)
 
     def setup(b):
@@ -565,6 +592,8 @@ def test_fatal_faults_stop_the_motors_save_and_exit(tmp_path, env, table_file, f
             b.camera = FaultInjectingCamera(b.camera, drop={9})  # in episode 1 (frames 0-6 are episode 0)
         elif fault == "ctrl_c":
             b.camera = FaultInjectingCamera(b.camera, interrupt={9})
+        elif fault == "sigterm":
+            b.camera = SignallingCamera(b.camera, signal.SIGTERM, at=9)
         elif fault == "corrupt_serial":
             b.firmware.faults.corrupt_after_sets = 8
         else:
@@ -574,17 +603,24 @@ def test_fatal_faults_stop_the_motors_save_and_exit(tmp_path, env, table_file, f
     seen = {}
     with pytest.raises(SystemExit) as exit_:
         run_real(cmd, sim_env=env, setup=setup)
-    assert exit_.value.code == (EXIT_INTERRUPTED if fault == "ctrl_c" else EXIT_FAULT)
+    codes = {"ctrl_c": EXIT_INTERRUPTED, "sigterm": 128 + signal.SIGTERM}
+    assert exit_.value.code == codes.get(fault, EXIT_FAULT)
     message = capsys.readouterr().err
     expected = {
         "dropped_frame": "FrameTimeout",
         "corrupt_serial": "CorruptReply",
         "serial_timeout": "SerialTimeout",
-        "ctrl_c": "interrupted (Ctrl-C)",
+        "ctrl_c": "interrupted (Ctrl-C): motors stopped (STOP acknowledged), returned to zero",
+        "sigterm": "terminated by SIGTERM: motors stopped (STOP acknowledged), returned to zero",
     }[fault]
-    assert expected in message and "--resume" in message, message
+    resume = f"continue with: python -m ipk_jax.train real --resume {cmd.run.dir}"
+    assert expected in message and resume in message, message
     fw = seen["b"].firmware
-    assert fw.log[-1] in ("STOP", "resend") and fw.stopped  # the STOP reached the firmware
+    if fault in STOPS:  # the STOP, then a return to zero
+        assert "STOP" in fw.log and "ZERO" in fw.log[fw.log.index("STOP") :] and not fw.stopped
+        assert np.max(np.abs(seen["b"].world.setpoint)) < 1e-6
+    else:
+        assert fw.log[-1] in ("STOP", "resend") and fw.stopped  # the STOP reached the firmware
     if fault in ("corrupt_serial", "serial_timeout"):
         assert "STOP not acknowledged" in message
     else:
@@ -897,3 +933,34 @@ def test_a_robot_process_runs_the_learners_programs_at_the_learners_priority(set
         assert async_dispatch == "False" and float(share) >= 0.9
     else:
         assert async_dispatch == "True" and float(share) <= 0.2
+
+
+# ------------------------------------------------------------------ a resumed run's prior, every command
+def run_with_a_checkpoint(path, cmd):
+    """A run directory of `cmd` with a (committed, empty) checkpoint and no prior.json."""
+    from ipk_jax.records import to_jsonable
+
+    (path / CHECKPOINTS / "1").mkdir(parents=True)
+    (path / CHECKPOINTS / "1" / "COMMITTED").touch()
+    (path / "config.json").write_text(json.dumps(to_jsonable(cmd)))
+    return path
+
+
+@pytest.mark.parametrize(
+    "name,prior",  # a gym run acts on no prior: only a damaged one is refused
+    [("sim", "missing"), ("sim", "damaged"), ("gym", "damaged"), ("real", "missing"), ("real", "damaged")],
+)
+def test_resume_refuses_a_missing_or_damaged_prior_before_anything_runs(tmp_path, capsys, monkeypatch, name, prior):
+    from ipk_jax import train
+    from ipk_jax.runs import COMMANDS
+
+    monkeypatch.setattr(train, "execute", lambda *a: pytest.fail("the run went on to be built"))
+    path = run_with_a_checkpoint(tmp_path / "run", COMMANDS[name](**({"env": "Pendulum-v1"} if name == "gym" else {})))
+    if prior == "damaged":
+        (path / "prior.json").write_text('{"table": [[0, 1]]}')
+    with pytest.raises(SystemExit) as exit_:
+        train.main([name, "--resume", str(path)])
+    err = capsys.readouterr().err
+    words = "is missing" if prior == "missing" else "the prior table must be 4x2 finite numbers"
+    assert exit_.value.code == 2 and f"error: --resume {path}: {path / 'prior.json'}" in err and words in err, err
+    assert err.count("\n") == 1, err
