@@ -106,6 +106,9 @@ class SimCommand:
     only --train.epochs (default: the saved count), --run.progress and --run.wandb may be given; a flag that
     would change any other saved setting is refused."""
 
+    # every algorithm but PILCO a variant of one learner, so one program runs the whole
+    # comparison (`ipk_jax.agents.registry.make_algo`, `ipk_jax.family`)
+    one_learner: ClassVar[bool] = True
     resume_safe: ClassVar[tuple[str, ...]] = ("train.epochs", "run.progress", "run.wandb")
     # the setting that counts the run's length, its name in the checkpoints' metadata, its history
     run_length: ClassVar[tuple[str, str, str]] = ("train.epochs", "epoch", "metrics.csv")

@@ -13,6 +13,7 @@ import dataclasses
 import hashlib
 import json
 import pathlib
+import re
 import shutil
 import time
 
@@ -1456,8 +1457,8 @@ def rewrite_rows(csv: pathlib.Path, edit) -> None:
     "damage,words",
     [
         ("a word for a number", "metrics.csv row 2: env_steps='twenty' is not a whole number"),
-        ("a lost row", "metrics.csv rows 1-2: epoch 1.0 is followed by 3.0; the history must hold one row per epoch"),
-        ("a row twice", "metrics.csv rows 2-3: epoch 2.0 twice"),
+        ("a lost row", "metrics.csv rows 1-2: epoch 1 is followed by 3; the history must hold one row per epoch"),
+        ("a row twice", "metrics.csv rows 2-3: epoch 2 twice"),
         ("garbled bytes", "metrics.csv is unreadable (UnicodeDecodeError"),
         ("a short row", "metrics.csv row 1: 3 of the header's 6 cells"),
     ],
@@ -1466,7 +1467,9 @@ def test_a_damaged_history_is_refused_on_resume_naming_the_rows(tmp_path, capsys
     path = gym_run(tmp_path / "run", epochs_done=3)
     csv = path / "metrics.csv"
     if damage == "a word for a number":
-        rewrite_rows(csv, lambda rows: [rows[0], rows[1].replace("20.0", "twenty", 1), *rows[2:]])
+        rewrite_rows(
+            csv, lambda rows: [rows[0], re.sub(r"(^|,)20(\.0)?(,|\r?$)", r"\1twenty\3", rows[1], count=1), *rows[2:]]
+        )
     elif damage == "a lost row":
         rewrite_rows(csv, lambda rows: [rows[0], *rows[2:]])
     elif damage == "a row twice":

@@ -245,10 +245,9 @@ def make_algo(cmd: Any, obs_size: int, action_size: int, table=None, masked_upda
     from ipk_jax.agents.ipk.agent import IPKAlgo
     from ipk_jax.agents.mbpo.agent import MBPOAlgo
     from ipk_jax.agents.sac.agent import SACAlgo
-    from ipk_jax.commands import SimCommand
 
     cmd = resolve(cmd, action_size)
-    if isinstance(cmd, SimCommand) and cmd.algo in ALGOS:
+    if getattr(type(cmd), "one_learner", False) and cmd.algo in ALGOS:
         if table is None and cmd.algo in ("basic", "ipk"):
             raise ValueError(f"{cmd.algo} acts on the calibrated prior: pass its table")
         # the parts a variant does not use take IPK-MBPO's settings: they are never consulted
