@@ -4,6 +4,7 @@ computed at update time that shapes the critic's reward and regularises the acto
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import distrax
 import jax
@@ -27,6 +28,13 @@ TABLE = ((0.0, 1.0), (-1.0, 0.0), (0.0, 1.0), (-1.0, 0.0))
 
 def ipk_algo(**changes):
     return factory.make_algo(dataclasses.replace(SimCommand(algo="ipk"), **changes), 7, 4, TABLE)
+
+
+@functools.cache
+def fresh_state():
+    """The default IPK-MBPO algorithm's fresh state, initialised by one compiled program for the tests
+    here that share it (ipk.var_floor, which one of them changes, is not part of the state)."""
+    return jax.jit(ipk_algo().init)(jax.random.key(0))
 
 
 def tuple_buffer(capacity=64):
@@ -61,12 +69,12 @@ def test_batch_rows_split_real_mbpo_and_model_as_intended(real_ratio, share):
 
 def test_update_time_kl_is_the_expectation_of_the_closed_form_over_motor_choices():
     algo = ipk_algo()
-    state = algo.init(jax.random.key(0)).replace(
+    state = fresh_state().replace(
         mu_hat=jnp.array([0.1, -0.2, 0.05, 0.3]), sigma2_hat=jnp.array([0.2, 0.4, 0.1, 0.3])
     )
     obs = jnp.array([[10.0, -4.0, 0, 0, 0, 0, 0], [-3.0, 20.0, 1, 0.2, 0, 0, 0], [0.5, 0.5, 0, 0, 0, 0, 0]])
     mu_gau, std_gau = sac_lib.actor_gaussian(algo.base.sac, state.sac.actor_params, obs)
-    kl = np.asarray(algo.prior_kl(state, obs, mu_gau, std_gau**2))
+    kl = np.asarray(jax.jit(algo.prior_kl)(state, obs, mu_gau, std_gau**2))
     choices, probability = motor_choices(TABLE)
     assert len(choices) == 4 and np.isclose(sum(probability), 1.0)
     expected = np.zeros(3)
@@ -81,7 +89,7 @@ def test_update_time_kl_is_the_expectation_of_the_closed_form_over_motor_choices
         expected += p * np.asarray(d)
     np.testing.assert_allclose(kl, expected, rtol=1e-4)
     # and it is the KL the acting step reports for the ζ rule
-    _, extras = algo.act(state, obs, jax.random.key(1), 10_000)
+    _, extras = jax.jit(algo.act)(state, obs, jax.random.key(1), 10_000)
     np.testing.assert_allclose(np.asarray(extras["kl"]), kl, rtol=1e-5)
 
 
@@ -93,6 +101,22 @@ def kl_to_fixed(actor_params, obs):
     """KL(N(MU_BAS, 0.1²) ‖ G_gau(s)) per row: a stand-in for G_bas."""
     mu, std = sac_lib.actor_gaussian(SAC, actor_params, obs)
     return ipk_lib.kl_diag_gaussians(MU_BAS, jnp.full(4, 0.01), mu, std**2)
+
+
+def penalty(weight, offset):
+    return sac_lib.PolicyPenalty(kl_to_fixed, weight, offset)
+
+
+# Each compiled once and shared by the tests below (called eagerly, every small op compiles apart);
+# the penalty's weight and offset are arguments, so ζ = 0 is a value the program computes with.
+plain_critic_loss = jax.jit(lambda *args: sac_lib.critic_loss(SAC, *args)[0])
+penalised_critic_loss = jax.jit(lambda *args, weight, offset: sac_lib.critic_loss(SAC, *args, penalty(weight, offset))[0])
+plain_actor_loss = jax.jit(lambda *args: sac_lib.actor_loss(SAC, *args)[0])
+penalised_actor_loss = jax.jit(lambda *args, weight, offset: sac_lib.actor_loss(SAC, *args, penalty(weight, offset))[0])
+plain_update = jax.jit(lambda state, batch, key: sac_lib.update(SAC, state, batch, key))
+penalised_update = jax.jit(
+    lambda state, batch, key, weight, offset: sac_lib.update(SAC, state, batch, key, penalty(weight, offset))
+)
 
 
 def toy_batch(key):
@@ -108,13 +132,14 @@ def toy_batch(key):
 
 def test_zero_zeta_gives_plain_sac_losses():
     state, batch, key = sac_lib.init(SAC, jax.random.key(0)), toy_batch(jax.random.key(1)), jax.random.key(2)
-    penalty = sac_lib.PolicyPenalty(kl_to_fixed, jnp.float32(0.0), jnp.float32(-1.5))
-    args = (SAC, state.critic_params, state.target_critic_params, state.actor_params, state.log_alpha, batch, key)
-    assert float(sac_lib.critic_loss(*args)[0]) == float(sac_lib.critic_loss(*args, penalty)[0])
-    a_args = (SAC, state.actor_params, state.critic_params, state.log_alpha, batch.obs, key)
-    assert float(sac_lib.actor_loss(*a_args)[0]) == float(sac_lib.actor_loss(*a_args, penalty)[0])
+    zero = dict(weight=jnp.float32(0.0), offset=jnp.float32(-1.5))
+    args = (state.critic_params, state.target_critic_params, state.actor_params, state.log_alpha, batch, key)
+    assert float(plain_critic_loss(*args)) == float(penalised_critic_loss(*args, **zero))
+    a_args = (state.actor_params, state.critic_params, state.log_alpha, batch.obs, key)
+    assert float(plain_actor_loss(*a_args)) == float(penalised_actor_loss(*a_args, **zero))
+    # eager: two compiled update programs may round differently, and this equality is exact
     plain, _ = sac_lib.update(SAC, state, batch, key)
-    shaped, _ = sac_lib.update(SAC, state, batch, key, penalty)
+    shaped, _ = sac_lib.update(SAC, state, batch, key, penalty(**zero))
     for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(shaped)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -122,11 +147,11 @@ def test_zero_zeta_gives_plain_sac_losses():
 def test_the_critic_learns_the_shaped_reward_on_every_row():
     state, batch, key = sac_lib.init(SAC, jax.random.key(0)), toy_batch(jax.random.key(1)), jax.random.key(2)
     zeta, d0 = jnp.float32(0.7), jnp.float32(-1.5)
-    args = (SAC, state.critic_params, state.target_critic_params, state.actor_params, state.log_alpha)
+    args = (state.critic_params, state.target_critic_params, state.actor_params, state.log_alpha)
     shaped_batch = batch.replace(reward=batch.reward - zeta * (kl_to_fixed(state.actor_params, batch.obs) + d0))
     np.testing.assert_allclose(
-        float(sac_lib.critic_loss(*args, batch, key, sac_lib.PolicyPenalty(kl_to_fixed, zeta, d0))[0]),
-        float(sac_lib.critic_loss(*args, shaped_batch, key)[0]),
+        float(penalised_critic_loss(*args, batch, key, weight=zeta, offset=d0)),
+        float(plain_critic_loss(*args, shaped_batch, key)),
         rtol=1e-6,
     )
 
@@ -137,16 +162,16 @@ def test_with_a_flat_critic_the_actor_moves_towards_g_bas():
     flat = jax.tree.map(jnp.zeros_like, state.critic_params)
     state = state.replace(critic_params=flat, target_critic_params=flat, log_alpha=jnp.log(jnp.float32(1e-4)))
     batch = toy_batch(jax.random.key(1))
-    penalty = sac_lib.PolicyPenalty(kl_to_fixed, jnp.float32(1.0), jnp.float32(-1.5))
+    one = dict(weight=jnp.float32(1.0), offset=jnp.float32(-1.5))
     distance = lambda s: float(jnp.mean(jnp.abs(sac_lib.actor_gaussian(SAC, s.actor_params, batch.obs)[0] - MU_BAS)))
     start, moved = distance(state), state
     for i in range(20):
-        moved, metrics = sac_lib.update(SAC, moved, batch, jax.random.key(10 + i), penalty)
+        moved, metrics = penalised_update(moved, batch, jax.random.key(10 + i), **one)
     # without the penalty the same steps only follow α log π (Adam scales even its tiny gradient
     # up), which pulls the pre-tanh mean towards 0, not towards G_bas
     plain = state
     for i in range(20):
-        plain, _ = sac_lib.update(SAC, plain, batch, jax.random.key(10 + i))
+        plain, _ = plain_update(plain, batch, jax.random.key(10 + i))
     assert distance(moved) < 0.5 * start and distance(moved) < 0.5 * distance(plain)
 
 
@@ -154,7 +179,7 @@ def test_rollouts_follow_the_fused_controller():
     """IPK's model rollouts act with the controller the robot executes (docs/method.md §6.3): at ζ_bas = 0 it
     is the actor's own sample, at ζ_bas = 1 a draw from G_bas."""
     algo = ipk_algo(ipk=dataclasses.replace(SimCommand().ipk, var_floor=1e-8))
-    state = algo.init(jax.random.key(0)).replace(mu_hat=jnp.array([0.1, -0.2, 0.05, 0.3]))
+    state = fresh_state().replace(mu_hat=jnp.array([0.1, -0.2, 0.05, 0.3]))
     obs = jnp.array([[10.0, -4.0, 0, 0, 0, 0, 0], [-3.0, 20.0, 1, 0.2, 0, 0, 0]])
     key = jax.random.key(5)
     actor_only = state.replace(zeta=state.zeta.replace(zeta=jnp.float32(0.0)))
@@ -186,7 +211,7 @@ def test_stored_kl_is_an_ablation_and_update_mode_stores_the_real_reward():
     )
     for mode in ("update", "stored"):
         algo = ipk_algo(ipk=dataclasses.replace(SimCommand().ipk, kl_mode=mode))
-        state = algo.init(jax.random.key(0))
+        state = jax.jit(algo.init)(jax.random.key(0))  # kl_mode is held in the state
         rows = algo._tuples(state, transition, jax.random.key(1), jnp.bool_(False))  # after exploration
         expected = (
             transition.reward
