@@ -32,7 +32,7 @@ TINY_SAC = [
     "2",
     "--train.eval-episodes",
     "0",
-]  # the configuration of tests/test_trainer.py, so the epoch program is already cached
+]  # the configuration of tests/test_trainer.py's simulator runs (-m slow), so the epoch program is cached once
 
 
 def train(*args, timeout=900):

@@ -221,7 +221,7 @@ def run_single(reset, step, key, actions):
     return out
 
 
-@pytest.mark.slow  # compiles the batched MJX step; the default run's batched envs are the trainer's (test_trainer.py)
+@pytest.mark.slow  # compiles the batched MJX step; by default tests/test_trainer.py builds the trainer's batched step (test_the_simulators_epoch_builds_with_the_toys_metrics_and_an_inline_cholesky) and the env tests here step it one by one
 def test_batch_of_envs_equals_single_envs(reset, step, batch_reset, batch_step):
     keys = jax.random.split(jax.random.key(5), BATCH)
     actions = jax.random.uniform(jax.random.key(6), (10, BATCH, 4), minval=-1, maxval=1)

@@ -69,9 +69,7 @@ def test_batch_rows_split_real_mbpo_and_model_as_intended(real_ratio, share):
 
 def test_update_time_kl_is_the_expectation_of_the_closed_form_over_motor_choices():
     algo = ipk_algo()
-    state = fresh_state().replace(
-        mu_hat=jnp.array([0.1, -0.2, 0.05, 0.3]), sigma2_hat=jnp.array([0.2, 0.4, 0.1, 0.3])
-    )
+    state = fresh_state().replace(mu_hat=jnp.array([0.1, -0.2, 0.05, 0.3]), sigma2_hat=jnp.array([0.2, 0.4, 0.1, 0.3]))
     obs = jnp.array([[10.0, -4.0, 0, 0, 0, 0, 0], [-3.0, 20.0, 1, 0.2, 0, 0, 0], [0.5, 0.5, 0, 0, 0, 0, 0]])
     mu_gau, std_gau = sac_lib.actor_gaussian(algo.base.sac, state.sac.actor_params, obs)
     kl = np.asarray(jax.jit(algo.prior_kl)(state, obs, mu_gau, std_gau**2))
@@ -110,7 +108,9 @@ def penalty(weight, offset):
 # Each compiled once and shared by the tests below (called eagerly, every small op compiles apart);
 # the penalty's weight and offset are arguments, so ζ = 0 is a value the program computes with.
 plain_critic_loss = jax.jit(lambda *args: sac_lib.critic_loss(SAC, *args)[0])
-penalised_critic_loss = jax.jit(lambda *args, weight, offset: sac_lib.critic_loss(SAC, *args, penalty(weight, offset))[0])
+penalised_critic_loss = jax.jit(
+    lambda *args, weight, offset: sac_lib.critic_loss(SAC, *args, penalty(weight, offset))[0]
+)
 plain_actor_loss = jax.jit(lambda *args: sac_lib.actor_loss(SAC, *args)[0])
 penalised_actor_loss = jax.jit(lambda *args, weight, offset: sac_lib.actor_loss(SAC, *args, penalty(weight, offset))[0])
 plain_update = jax.jit(lambda state, batch, key: sac_lib.update(SAC, state, batch, key))

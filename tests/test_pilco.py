@@ -319,9 +319,9 @@ def test_policy_gradient_matches_finite_differences(models, policy):
         starts_s = jnp.asarray([[[0.1]], [[0.05]]], F64)
         target, weights = jnp.asarray([2.0], F64), jnp.asarray([0.5], F64)
         loss = jax.jit(lambda p: pilco_lib.expected_cost(one, p, starts_m, starts_s, cfg.horizon, target, weights))
-        grad = jax.grad(lambda p: pilco_lib.expected_cost(one, p, starts_m, starts_s, cfg.horizon, target, weights))(
-            params
-        )
+        grad = jax.jit(
+            jax.grad(lambda p: pilco_lib.expected_cost(one, p, starts_m, starts_s, cfg.horizon, target, weights))
+        )(params)
         flat, unravel = jax.flatten_util.ravel_pytree(params)
         g = jax.flatten_util.ravel_pytree(grad)[0]
         # The GP's variance term sf2 - tr(iK Q) cancels (|iK| ~ 500 here), which leaves the objective

@@ -1,4 +1,9 @@
-"""The jitted trainer on the simulator: vmap over seeds, exact resume, NaN stop, Ctrl-C, CLI."""
+"""The jitted trainer: an epoch, vmap over seeds, exact resume, NaN stop, Ctrl-C.
+
+Each test runs on the toy env (tests/toy.py: the simulator's interface, compiled in seconds) and,
+under `-m slow`, on the simulator (its epoch compiles for about 2 minutes on 2 cores). The default
+run builds the simulator's epoch program without compiling it
+(test_the_simulators_epoch_builds_with_the_toys_metrics_and_an_inline_cholesky)."""
 
 from __future__ import annotations
 
@@ -8,7 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from toy import assert_batched_epochs_equal_separate_runs, run_epochs
+from test_sweep import NV, cholesky_batches
+from toy import ToyEnv, assert_batched_epochs_equal_separate_runs, run_epochs
 
 from ipk_jax import checkpoint
 from ipk_jax.agents.registry import with_algo_defaults
@@ -17,18 +23,26 @@ from ipk_jax.agents.sac.equations import SACConfig
 from ipk_jax.loops.epochs import EpochRunner, TrainingDiverged
 from ipk_jax.loops.sim import TrainConfig, Trainer
 from ipk_jax.rundir import CHECKPOINTS, RunDir
+from ipk_jax.sweep import lapack_inline_batch
 
-# One small configuration for every test here, so the epoch compiles once (single) and once (vmapped).
+# One small configuration for every test here, so the epoch compiles once (single) and once (vmapped)
+# on each env.
 SAC = SACConfig(hidden=(32, 32), batch_size=16)
 ALGO = SACAlgoConfig(replay_capacity=256, initial_exploration=8, learning_starts=8, updates_per_step=2)
 TRAIN = TrainConfig(epochs=3, steps_per_epoch=16, num_envs=2, eval_episodes=0)
 TIMING = {"steps_per_s", "epoch_seconds"}
 
 
-@pytest.fixture(scope="module")
-def trainer(env):
+def make_trainer(env):
     c = with_algo_defaults("sac", env.action_size, sac=SAC, sac_algo=ALGO)
     return Trainer(env, SACAlgo(c["sac"], c["sac_algo"], env.obs_size, env.action_size), TRAIN)
+
+
+# the simulator's epoch compiles for about 2 minutes on 2 cores; by default the toy's runs each test and
+# test_the_simulators_epoch_builds_with_the_toys_metrics_and_an_inline_cholesky builds the simulator's
+@pytest.fixture(scope="module", params=["toy", pytest.param("simulator", marks=pytest.mark.slow)])
+def trainer(request):
+    return make_trainer(ToyEnv() if request.param == "toy" else request.getfixturevalue("env"))
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +79,6 @@ def test_an_epoch_acts_stores_and_learns(jitted):
     assert np.isfinite(float(m2["critic_loss"])) and np.isfinite(float(m2["mean_reward"]))
 
 
-@pytest.mark.slow  # covered in the default run on the toy env (test_evaluation.py)
 def test_batched_epoch_over_seeds_equals_separate_runs(jitted, trainer):
     init, epoch = jitted
     keys = jnp.stack([jax.random.key(1), jax.random.key(2)])
@@ -73,6 +86,20 @@ def test_batched_epoch_over_seeds_equals_separate_runs(jitted, trainer):
     batched, _ = assert_batched_epochs_equal_separate_runs(vinit(keys), vepoch, [init(k) for k in keys], epoch)
     # the two seeds really differ
     assert not np.allclose(np.asarray(batched.env_state.obs[0]), np.asarray(batched.env_state.obs[1]))
+
+
+def test_the_simulators_epoch_builds_with_the_toys_metrics_and_an_inline_cholesky(env):
+    """The trainer on the simulator, lowered (the tests above run it compiled under -m slow): its
+    epoch gives the toy's metrics, and the batched MJX step factors num_envs matrices a call, inside
+    the inline path of jaxlib's CPU Cholesky (a larger batch may deadlock: ipk_jax/sweep.py)."""
+    shapes = {}
+    for name, on in (("toy", ToyEnv()), ("simulator", env)):
+        state = jax.eval_shape(make_trainer(on).init, jax.random.key(0))
+        lowered = jax.jit(make_trainer(on).epoch).lower(state)
+        _, metrics = lowered.out_info
+        shapes[name] = {k: (v.shape, v.dtype) for k, v in metrics.items()}
+    assert shapes["simulator"] == shapes["toy"] and "critic_loss" in shapes["toy"]
+    assert cholesky_batches(lowered) == [TRAIN.num_envs] and TRAIN.num_envs <= lapack_inline_batch(NV)
 
 
 def read_rows(path):
