@@ -3,28 +3,46 @@
   python experiments/report.py --out experiments/results/paper [--n-boot 10000] [--seed 0] [--no-figures]
 
 Reads <out>/<mode>/<variant>/seed<k>.csv (mode: tracking = Mode I, distance = Mode II; one row per
-epoch) and writes into <out>:
+epoch; PILCO's from experiments/pilco_runs.py as the variant `pilco`) and writes into <out>:
 
-  paper_tables.md     per mode: the headline table, paired differences "IPK-MBPO minus X", the
-                      learned actor alone against the prior and SAC by epoch, mean return per epoch
+  headline.md         per mode: IPK-MBPO minus each baseline (H̄=−2 and H̄=−4 side by side), each
+                      variant's return, IQM, completion rate and sample efficiency, and the sentence
+                      that answers "does IPK-MBPO learn faster than the alternatives, and for how long?"
+  paper_tables.md     per mode: what the record holds and lacks, the headline tables, paired
+                      differences with when each lead ends, the ablations, the prior's part (ζ_bas
+                      and KL by epoch, the actor alone against the prior and SAC matched by epoch),
+                      mean return per epoch
   paper_summary.json  the same numbers, machine-readable: mode -> table -> rows
   figures.md          a caption per figure (what the band is, n)
-  <mode>_<question>.png (200 dpi) and .pdf: return_vs_baselines, return_te4, completion_rate,
-                      waypoints, actor_alone, ablations, q_vs_mc, paired_diff
+  <mode>_<question>.png (200 dpi) and .pdf: return_vs_baselines, return_te4, lead, completion_rate,
+                      waypoints, actor_alone, ablations, zeta_bas, kl, q_vs_mc, paired_diff
 
 Statistics (pure numpy; every random draw from an explicit np.random.default_rng):
 
 * Only the epochs that every seed of every variant of a mode logged (the common epoch range) enter
-  any statistic of that mode; the "last window" is its last 10 epochs, or its last third (rounded
-  up) when it has fewer than 30.
+  any statistic of that mode; the "last window" is its last 5 epochs (all of them when fewer).
 * Seeds are paired across variants (seed k of every variant saw the same evaluation routes at every
   epoch), so a difference between two variants is taken per seed: d_s = mean over the window's
   epochs of a minus that of b; reported are mean_s d_s, its percentile bootstrap 95% CI (seeds
-  resampled with replacement) and how many seeds have d_s > 0.
+  resampled with replacement) and how many seeds have d_s > 0. Over all common epochs this is the
+  paired difference of the areas under the curves: a seed's AUC is taken as its mean evaluation
+  return over the common epochs (the area under its per-epoch curve, one unit per epoch, divided by
+  the number of epochs), so "AUC" and "mean over all epochs" are one number.
+* IPK-MBPO is *ahead* of X at an epoch when that epoch's paired 95% CI lies above 0; its lead
+  *ends* at the first epoch from which it is ahead at no later epoch (none when it is ahead at the
+  last epoch; "never ahead" when it is ahead at none); X is ahead *from* epoch F when the CI lies
+  below 0 at F and every later epoch.
+* Sample efficiency: a level L is the basic controller's (or the executed prior's) mean evaluation
+  return over all common epochs (mean over seeds of each seed's mean); a variant *reaches* L at the
+  first epoch from which its mean over seeds is >= L at every later epoch ("never" when below L at
+  the last epoch); per seed likewise on the seed's own curve.
 * IQM (interquartile mean, as in rliable) of the pooled evaluation episodes of all seeds over the
   window, with fractional weighting (see `iqm`), and a bootstrap 95% CI over seeds (a resample of
   seeds pools its seeds' episodes).
 * Curves: the mean over seeds per epoch with a percentile bootstrap 95% band (seeds resampled).
+
+An incomplete record (seeds, epochs or variants missing, a CSV that cannot be read) is reported as
+far as it goes; what is missing is listed at the top of each mode's tables and in headline.md.
 
 The script does not import jax or ipk_jax: numpy and matplotlib only.
 """
@@ -64,6 +82,7 @@ ORDER = (
     "mbpo_te4",
     "mbpo_matched",
     "mbpo_matched_te4",
+    "pilco",
     "ipk",
     "ipk.actor",
     "ipk.prior",
@@ -86,6 +105,7 @@ LABELS = {
     "mbpo_te4": "MBPO (H̄=−4)",
     "mbpo_matched": "MBPO matched (H̄=−2)",
     "mbpo_matched_te4": "MBPO matched (H̄=−4)",
+    "pilco": "PILCO",
     "ipk": "IPK-MBPO",
     "ipk.actor": "IPK-MBPO actor alone",
     "ipk.prior": "prior inside the IPK-MBPO run",
@@ -107,14 +127,24 @@ COLOURS = {
     "mbpo_matched": "#7cc46a",
     "basic": "#555555",
     "prior": "#8c564b",
+    "pilco": "#9467bd",
 }
-SPARE = ("#9467bd", "#17becf", "#bcbd22", "#7f7f7f")
-MAIN = ("ipk", "sac", "sac_matched", "mbpo", "mbpo_matched", "basic", "prior")
-TE4 = ("ipk_te4", "sac_te4", "sac_matched_te4", "mbpo_te4", "mbpo_matched_te4", "basic", "prior")
-BASELINES = ("sac_matched", "sac", "mbpo", "mbpo_matched", "prior", "basic")
+SPARE = ("#17becf", "#bcbd22", "#7f7f7f")
+MAIN = ("ipk", "sac", "sac_matched", "mbpo", "mbpo_matched", "pilco", "basic", "prior")
+TE4 = ("ipk_te4", "sac_te4", "sac_matched_te4", "mbpo_te4", "mbpo_matched_te4", "pilco", "basic", "prior")
+BASELINES = ("basic", "prior", "sac", "sac_matched", "mbpo", "mbpo_matched", "pilco")
+LEARNERS = ("sac", "sac_matched", "mbpo", "mbpo_matched", "pilco")  # the alternatives that learn
 NON_LEARNERS = ("basic", "prior")
+NO_TE4 = ("basic", "prior", "pilco")  # no target entropy: compared with IPK-MBPO at both
+ABLATIONS = ("ipk_zeta1", "ipk_stored")
+IPK = (("ipk", ""), ("ipk_te4", "_te4"))  # IPK-MBPO at H̄=−2 and −4, the suffix of its baselines
+# What experiments/paper.py runs (its VARIANTS and the derived prior); pilco comes from
+# experiments/pilco_runs.py and is missing only where its setup-pilco.json says it ran.
+EXPECTED = tuple(k for k in ORDER if "." not in k and k != "pilco")
+LAST = 5  # the last window: the last 5 common epochs
 PREFIX = {"": "eval_", "actor": "eval_actor_", "prior": "eval_prior_"}
 RETURN_AXIS = "evaluation return (higher is better)"
+TRAINING = ("kl", "zeta_bas", "mbpo_share")  # training-time columns, logged as they are named
 
 
 class NoRuns(FileNotFoundError):
@@ -295,8 +325,13 @@ class Seed:
 
 
 def read_seed(path: pathlib.Path) -> Seed:
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
+    """One seed's CSV; a file that cannot be read or parsed is a seed with no epochs (reported
+    missing by `record`), never an error."""
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, UnicodeDecodeError, csv.Error):
+        return Seed([], {})
     columns: dict[str, dict[int, Any]] = {}
     epochs: list[int] = []
     for row in rows:
@@ -354,9 +389,8 @@ class ModeData:
 
     @property
     def window(self) -> list[int]:
-        """The last 10 common epochs, or the last third of them (rounded up) when fewer than 30."""
-        n = len(self.epochs)
-        return self.epochs[-(10 if n >= 30 else max(1, math.ceil(n / 3))) :] if n else []
+        """The last LAST common epochs (all of them when fewer)."""
+        return self.epochs[-LAST:]
 
 
 def _seed_id(path: pathlib.Path) -> int | None:
@@ -387,6 +421,101 @@ def load(out: pathlib.Path) -> dict[str, ModeData]:
     if not data:
         raise NoRuns(f"no <mode>/<variant>/seed<k>.csv under {out} (modes: {', '.join(MODES)})")
     return data
+
+
+def _json(path: pathlib.Path) -> dict:
+    """A JSON object from `path`; {} when it is missing or unreadable."""
+    try:
+        got = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return got if isinstance(got, dict) else {}
+
+
+def record(out: pathlib.Path, data: Mapping[str, ModeData]) -> dict[str, Any]:
+    """What the record in `out` holds and lacks, per mode: the variants experiments/paper.py runs
+    (and any other with a folder or a setup-<variant>.json) without a readable seed, the seeds a
+    variant lacks (those its setup-<variant>.json names, else those any variant of the mode logged),
+    the seeds short of the run's epochs (timing.json's "epochs", else the most any seed logged) and
+    the seed<k>.csv that hold no readable epoch."""
+    out = pathlib.Path(out)
+    target = _json(out / "timing.json").get("epochs")
+    modes: dict[str, Any] = {}
+    for mode in MODES:
+        folder = out / mode
+        md = data.get(mode)
+        present = md.variants if md else {}
+        setups = {
+            p.name[len("setup-") : -len(".json")]: _json(p).get("seeds") for p in sorted(folder.glob("setup-*.json"))
+        }
+        folders = [p.name for p in sorted(folder.glob("*")) if p.is_dir() and any(p.glob("seed*.csv"))]
+        names = list(dict.fromkeys([*EXPECTED, *setups, *folders, *present]))
+        logged = sorted({e for v in present.values() for s in v.seeds.values() for e in s.epochs})
+        last = target if isinstance(target, int) and target > 0 else (logged[-1] if logged else 0)
+        all_seeds = sorted({k for v in present.values() for k in v.seeds})
+        gaps: dict[str, Any] = {"missing_variants": [], "missing_seeds": {}, "short": {}, "unreadable": []}
+        for name in names:
+            v = present.get(name)
+            have = set(v.seeds) if v else set()
+            files = {k for p in (folder / name).glob("seed*.csv") if (k := _seed_id(p)) is not None}
+            gaps["unreadable"] += [f"{mode}/{name}/seed{k}.csv" for k in sorted(files - have)]
+            if not have:
+                gaps["missing_variants"].append(name)
+                continue
+            want = setups.get(name) if isinstance(setups.get(name), list) else all_seeds
+            if lacking := sorted(set(want) - have):
+                gaps["missing_seeds"][name] = lacking
+            short = {
+                str(k): {"last": s.epochs[-1], "missing": len(set(range(1, last + 1)) - set(s.epochs))}
+                for k, s in v.seeds.items()
+                if set(range(1, last + 1)) - set(s.epochs)
+            }
+            if short:
+                gaps["short"][name] = short
+        modes[mode] = {
+            **gaps,
+            "epochs": last,
+            "seeds": all_seeds,
+            "present": list(present),
+            "complete": not any(gaps.values()),
+        }
+    return modes
+
+
+def record_lines(r: Mapping[str, Any]) -> list[str]:
+    """Markdown bullets: what one mode's record holds and lacks (`record`)."""
+    if r["complete"]:
+        return [
+            f"- Record complete: {len(r['present'])} variants, seeds {', '.join(map(str, r['seeds']))}, "
+            f"epochs 1–{r['epochs']}."
+        ]
+    lines = [
+        f"- **Record incomplete**; the statistics use what is there. Present: {len(r['present'])} variants, "
+        f"seeds {', '.join(map(str, r['seeds'])) or 'none'}; the run's epochs: 1–{r['epochs']}."
+    ]
+    if r["missing_variants"]:
+        lines.append(
+            "- Missing variants (no readable seed): " + ", ".join(f"`{v}`" for v in r["missing_variants"]) + "."
+        )
+    if r["missing_seeds"]:
+        lines.append(
+            "- Missing seeds: "
+            + "; ".join(f"`{v}` {', '.join(map(str, ks))}" for v, ks in r["missing_seeds"].items())
+            + "."
+        )
+    if r["short"]:
+        lines.append(
+            f"- Seeds short of epoch {r['epochs']}: "
+            + "; ".join(
+                f"`{v}` "
+                + ", ".join(f"seed {k} (to epoch {x['last']}, {x['missing']} missing)" for k, x in seeds.items())
+                for v, seeds in r["short"].items()
+            )
+            + "."
+        )
+    if r["unreadable"]:
+        lines.append("- No readable epoch in: " + ", ".join(r["unreadable"]) + ".")
+    return lines
 
 
 def _order(key: str) -> tuple[int, str]:
@@ -455,7 +584,7 @@ def values(
     variant, prefix = split(key)
     if variant not in md.variants:
         return None
-    column = stat if stat.startswith("eval_") else prefix + stat
+    column = stat if stat.startswith("eval_") or stat in TRAINING else prefix + stat
     return md.variants[variant].matrix(column, md.epochs if epochs is None else epochs, seeds)
 
 
@@ -476,6 +605,82 @@ def paired(md: ModeData, a: str, b: str, epochs: Sequence[int], n_boot: int, see
     got = paired_difference(va, vb, _rng(seed, md.mode, "paired", a, b, *map(str, epochs)), n_boot)
     got["seeds"] = seeds
     return got
+
+
+def settles(epochs: Sequence[int], flags: Iterable[bool]) -> int | None:
+    """The first of `epochs` from which `flags` holds there and at every later epoch; None when it
+    fails at the last one (or there is none)."""
+    start = None
+    for e, flag in zip(epochs, flags):
+        start = (e if start is None else start) if flag else None
+    return start
+
+
+def lead(md: ModeData, by_epoch: Mapping[str, Any]) -> dict[str, Any]:
+    """When a is ahead of b, from their paired difference at each common epoch alone: ahead where
+    the epoch's 95% CI lies above 0, behind where below. "ends": the first epoch from which a is
+    ahead at no later epoch (None: ahead at the last epoch, or never ahead); "ahead_from" and
+    "behind_from": the first epoch from which a stays ahead (behind) to the last."""
+    rows = [by_epoch.get(str(e)) or {"n": 0} for e in md.epochs]
+    ahead = [bool(d["n"]) and d["low"] > 0 for d in rows]
+    behind = [bool(d["n"]) and d["high"] < 0 for d in rows]
+    ahead_at = [e for e, f in zip(md.epochs, ahead) if f]
+    return {
+        "ahead_epochs": ahead_at,
+        "behind_epochs": [e for e, f in zip(md.epochs, behind) if f],
+        "never_ahead": not ahead_at,
+        "ends": None if not ahead_at or ahead[-1] else settles(md.epochs, [not f for f in ahead]),
+        "ahead_from": settles(md.epochs, ahead),
+        "behind_from": settles(md.epochs, behind),
+        "n_epochs": len(md.epochs),
+        "n_seeds": max((d["n"] for d in rows), default=0),
+    }
+
+
+def comparison(md: ModeData, a: str, b: str, n_boot: int, seed: int) -> dict[str, Any]:
+    """Series a minus b: over the last window, over all common epochs (the AUC difference), at
+    every epoch alone, and when a's lead ends."""
+    by_epoch = {str(e): paired(md, a, b, [e], n_boot, seed) for e in md.epochs}
+    return {
+        "a": a,
+        "b": b,
+        "label": f"{label(a)} − {label(b)}",
+        "window": paired(md, a, b, md.window, n_boot, seed),
+        "all_epochs": paired(md, a, b, md.epochs, n_boot, seed),
+        "by_epoch": by_epoch,
+        "lead": lead(md, by_epoch),
+    }
+
+
+def prior_key(md: ModeData) -> str | None:
+    """The executed prior's series: the `prior` variant, else the ipk runs' eval_prior_ columns."""
+    if "prior" in md.variants:
+        return "prior"
+    return "ipk.prior" if "ipk" in md.variants and md.variants["ipk"].has("eval_prior_return") else None
+
+
+def reach(md: ModeData, key: str, level: float) -> dict[str, Any] | None:
+    """When series `key` reaches `level` and stays there: the first epoch from which its mean over
+    seeds is >= level at every later common epoch (None: below it at the last), and per seed the
+    same on the seed's own curve."""
+    vals = values(md, key, "return")
+    if vals is None or not math.isfinite(level):
+        return None
+    seeds = sorted(md.variants[split(key)[0]].seeds)
+    kept = np.isfinite(vals).any(axis=1)
+    vals, seeds = vals[kept], [k for k, keep in zip(seeds, kept) if keep]
+    if not len(seeds):
+        return None
+    with np.errstate(all="ignore"), _quiet():
+        mean = np.nanmean(vals, axis=0)
+    per_seed = {str(k): settles(md.epochs, row >= level) for k, row in zip(seeds, vals)}
+    return {
+        "level": level,
+        "epoch": settles(md.epochs, mean >= level),
+        "per_seed": per_seed,
+        "reached": sum(e is not None for e in per_seed.values()),
+        "n": len(seeds),
+    }
 
 
 # --------------------------------------------------------------------------------- tables
@@ -538,9 +743,21 @@ def _nanmean(x: np.ndarray | None) -> float:
     return float(per_seed.mean()) if len(per_seed) else math.nan
 
 
+def _level_key(md: ModeData, name: str) -> str | None:
+    return prior_key(md) if name == "prior" else name if name in md.variants else None
+
+
+def levels(md: ModeData) -> dict[str, float]:
+    """The sample-efficiency levels: the basic controller's and the executed prior's mean
+    evaluation return over the common epochs (mean over seeds of each seed's mean)."""
+    keys = {name: _level_key(md, name) for name in ("basic", "prior")}
+    return {name: _nanmean(values(md, key, "return")) for name, key in keys.items() if key is not None}
+
+
 def headline(md: ModeData, n_boot: int, seed: int) -> dict[str, Any]:
     rows = {}
     win = md.window
+    targets = levels(md)
     for key in series_keys(md):
         variant, prefix = split(key)
         v = md.variants[variant]
@@ -556,29 +773,33 @@ def headline(md: ModeData, n_boot: int, seed: int) -> dict[str, Any]:
             if ret_win is None
             else seed_mean_ci(ret_win, _rng(seed, md.mode, "win", key), n_boot),
             "iqm_window": None if pooled is None else iqm_ci(pooled, _rng(seed, md.mode, "iqm", key), n_boot),
+            "completion_rate_all": _nanmean(values(md, key, "completion_rate")),
             "completion_rate_window": _nanmean(values(md, key, "completion_rate", win)),
             "waypoints_window": _nanmean(values(md, key, "waypoints", win)),
+            # a level's own series is not measured against it
+            "reach": {name: reach(md, key, level) for name, level in targets.items() if key != _level_key(md, name)},
         }
     return rows
 
 
-def comparisons(md: ModeData) -> list[tuple[str, str]]:
-    """(a, b) pairs for "a minus b": IPK-MBPO against each baseline, the −4 variants likewise."""
+def comparisons(md: ModeData) -> list[tuple[str, str, str]]:
+    """(a, b, baseline) for "a minus b": IPK-MBPO against each baseline at H̄=−2, and the −4
+    variant against the −4 baselines (and the ones without a target entropy)."""
     out = []
-    for ipk, suffix in (("ipk", ""), ("ipk_te4", "_te4")):
+    for ipk, suffix in IPK:
         if ipk not in md.variants:
             continue
         for base in BASELINES:
-            other = base if base in NON_LEARNERS else base + suffix
-            if other in md.variants:
-                out.append((ipk, other))
+            other = prior_key(md) if base == "prior" else base if base in NO_TE4 else base + suffix
+            if other is not None and split(other)[0] in md.variants:
+                out.append((ipk, other, base))
     return out
 
 
 def actor_comparisons(md: ModeData) -> list[tuple[str, str]]:
     if "ipk" not in md.variants or not md.variants["ipk"].has("eval_actor_return"):
         return []
-    return [("ipk.actor", b) for b in ("prior", "sac", "sac_matched") if b in md.variants]
+    return [("ipk.actor", b) for b in (prior_key(md), "sac_matched", "sac") if b and split(b)[0] in md.variants]
 
 
 def _every(epochs: Sequence[int]) -> list[int]:
@@ -586,6 +807,23 @@ def _every(epochs: Sequence[int]) -> list[int]:
     if len(epochs) <= 30:
         return list(epochs)
     return [e for i, e in enumerate(epochs) if i == 0 or e % 5 == 0 or i == len(epochs) - 1]
+
+
+def per_epoch_means(md: ModeData, keys: Iterable[str], stat: str) -> dict[str, Any]:
+    """Per series the mean over seeds of `stat` at each common epoch, and over all of them."""
+    got = {}
+    for key in keys:
+        vals = values(md, key, stat)
+        if vals is None or not np.isfinite(vals).any():
+            continue
+        with np.errstate(all="ignore"), _quiet():
+            col = np.nanmean(vals, axis=0)
+        got[key] = {
+            "label": label(key),
+            "by_epoch": {str(e): float(m) for e, m in zip(md.epochs, col)},
+            "mean": _nanmean(vals),
+        }
+    return got
 
 
 def mode_summary(md: ModeData, n_boot: int, seed: int) -> dict[str, Any]:
@@ -600,64 +838,124 @@ def mode_summary(md: ModeData, n_boot: int, seed: int) -> dict[str, Any]:
     }
     if not md.epochs:
         return summary
+    summary["levels"] = levels(md)
     summary["headline"] = headline(md, n_boot, seed)
     summary["paired"] = {
-        f"{a} - {b}": {
-            "a": a,
-            "b": b,
-            "label": f"{label(a)} − {label(b)}",
-            "window": paired(md, a, b, win, n_boot, seed),
-            "all_epochs": paired(md, a, b, md.epochs, n_boot, seed),
-        }
-        for a, b in comparisons(md)
+        f"{a} - {b}": {**comparison(md, a, b, n_boot, seed), "baseline": base} for a, b, base in comparisons(md)
     }
-    actor = {}
-    for a, b in actor_comparisons(md):
-        actor[f"{a} - {b}"] = {
-            "a": a,
-            "b": b,
-            "label": f"{label(a)} − {label(b)}",
-            "window": paired(md, a, b, win, n_boot, seed),
-            "by_epoch": {str(e): paired(md, a, b, [e], n_boot, seed) for e in _every(md.epochs)},
-        }
-    summary["actor_alone"] = actor
-    per_epoch = {}
-    for key in series_keys(md):
-        vals = values(md, key, "return")
-        if vals is None:
-            continue
-        with np.errstate(all="ignore"), _quiet():
-            col = np.nanmean(vals, axis=0)
-        per_epoch[key] = {
-            "label": label(key),
-            "by_epoch": {str(e): float(m) for e, m in zip(md.epochs, col)},
-            "mean": _nanmean(vals),
-        }
-    summary["per_epoch"] = per_epoch
+    summary["ablations"] = {
+        f"ipk - {b}": comparison(md, "ipk", b, n_boot, seed)
+        for b in ABLATIONS
+        if "ipk" in md.variants and b in md.variants
+    }
+    summary["actor_alone"] = {f"{a} - {b}": comparison(md, a, b, n_boot, seed) for a, b in actor_comparisons(md)}
+    ipks = [k for k in series_keys(md) if k.partition(".")[0].startswith("ipk") and "." not in k]
+    summary["prior_part"] = {stat: per_epoch_means(md, ipks, stat) for stat in ("zeta_bas", "kl")}
+    summary["per_epoch"] = per_epoch_means(md, series_keys(md), "return")
+    summary["answer"] = {ipk: answer(md, summary, ipk) for ipk, _ in IPK if ipk in md.variants}
     return summary
 
 
-def render_mode(md: ModeData, s: Mapping[str, Any]) -> list[str]:
-    lines = [f"## {md.label} ({md.mode})", ""]
-    if not md.epochs:
-        return lines + ["No epoch is logged by every variant: no statistics.", ""]
-    win = md.window
-    wtext = f"epochs {_range(win)}"
-    lines += [
-        f"Deterministic evaluation after every epoch; {_epoch_note(md)}; last window: {wtext} "
-        f"(the last 10 common epochs, or the last third when fewer than 30). Seeds are paired "
-        f"across variants (seed k saw the same evaluation routes). [brackets]: percentile "
-        f"bootstrap 95% CI over seeds.",
+# ------------------------------------------------------------------------------- rendering
+def _cell(d: Mapping[str, Any] | None) -> str:
+    """A paired difference: mean [95% CI] (seeds ahead)."""
+    return "–" if not d or not d["n"] else f"{_ci(d, signed=True)} ({_ahead(d)})"
+
+
+def _lead_text(lead_: Mapping[str, Any], other: str = "X") -> str:
+    """When IPK-MBPO's lead ends, in words (see `lead`)."""
+    behind = f"; {other} ahead from epoch {lead_['behind_from']}" if lead_["behind_from"] is not None else ""
+    if lead_["never_ahead"]:
+        return "never ahead" + behind
+    ahead = f"ahead at {len(lead_['ahead_epochs'])} of {lead_['n_epochs']} epochs"
+    if lead_["ends"] is None:
+        return f"ahead at the last epoch ({ahead})"
+    return f"ends at epoch {lead_['ends']} ({ahead}, the last {lead_['ahead_epochs'][-1]}){behind}"
+
+
+def _reach_text(r: Mapping[str, Any] | None) -> str:
+    if not r:
+        return "–"
+    return f"{'never' if r['epoch'] is None else r['epoch']} ({r['reached']} of {r['n']} seeds)"
+
+
+def _the(key: str) -> str:
+    return ("the " if key in NON_LEARNERS or key.endswith(".prior") else "") + label(key)
+
+
+def answer(md: ModeData, s: Mapping[str, Any], ipk: str) -> str:
+    """The one sentence: against which learning baselines IPK-MBPO (`ipk`) is ahead at some epoch,
+    when that lead ends, and against which it never is, with the all-epoch (AUC) differences."""
+    comps = [c for c in s["paired"].values() if c["a"] == ipk and c["baseline"] in LEARNERS and c["all_epochs"]]
+    name = label(ipk)
+    head = f"{md.label} ({md.mode}), {name}, epochs {_range(md.epochs)}"
+    if not comps:
+        return f"{head}: no learning baseline to compare with."
+
+    def auc(c):
+        d = c["all_epochs"]
+        return f"{_num(d['mean'], signed=True)} over all epochs, {d['ahead']} of {d['n']} seeds ahead"
+
+    faster = [c for c in comps if not c["lead"]["never_ahead"]]
+    slower = [c for c in comps if c["lead"]["never_ahead"]]
+    parts = []
+    for c in faster:
+        ld = c["lead"]
+        when = "ahead to the last epoch" if ld["ends"] is None else f"its lead ends at epoch {ld['ends']}"
+        first = ld["ahead_epochs"][0]
+        parts.append(f"{label(c['b'])} (first ahead at epoch {first}; {when}; {auc(c)})")
+    text = f"{head}: {name} learns faster than " + ("; ".join(parts) if parts else "none of the learning baselines")
+    if slower:
+        text += (
+            (" but" if parts else ": it is")
+            + " never ahead of "
+            + "; ".join(
+                f"{label(c['b'])} ({auc(c)}"
+                + (f"; {label(c['b'])} ahead from epoch {c['lead']['behind_from']}" if c["lead"]["behind_from"] else "")
+                + ")"
+                for c in slower
+            )
+        )
+    return text + "."
+
+
+def side_by_side(md: ModeData, s: Mapping[str, Any]) -> list[str]:
+    """IPK-MBPO minus each baseline, H̄=−2 and H̄=−4 side by side."""
+    by = {(c["a"], c["baseline"]): c for c in s["paired"].values()}
+    ipks = [ipk for ipk, _ in IPK if ipk in md.variants]
+    if not by or not ipks:
+        return []
+    win, all_ = _range(md.window), _range(md.epochs)
+    header = ["X"]
+    for ipk in ipks:
+        te = label(ipk).partition("(")[2].rstrip(")") or "H̄=−2"
+        header += [f"all epochs {all_} (AUC), {te}", f"last {len(md.window)} ({win}), {te}", f"lead ends, {te}"]
+    rows = []
+    for base in BASELINES:
+        if not any((ipk, base) in by for ipk in ipks):
+            continue
+        row = [" / ".join(dict.fromkeys(label(by[(ipk, base)]["b"]) for ipk in ipks if (ipk, base) in by))]
+        for ipk in ipks:
+            c = by.get((ipk, base))
+            row += ["–"] * 3 if c is None else [_cell(c["all_epochs"]), _cell(c["window"]), _lead_text(c["lead"])]
+        rows.append(row)
+    return [
+        f"### IPK-MBPO minus X ({md.label}): deterministic evaluation return, mean over seeds of the per-seed "
+        f"difference [95% CI] (seeds ahead); positive = IPK-MBPO better",
+        "",
+        *_table(header, rows),
         "",
     ]
 
-    lines += [
-        f"### Headline ({md.label}): better = higher return / higher completion rate / more waypoints; "
-        f"epochs {_range(md.epochs)}, window {wtext}",
-        "",
-    ]
+
+def variant_table(md: ModeData, s: Mapping[str, Any], keys: Sequence[str]) -> list[str]:
+    """Each series' return (all epochs = its AUC per epoch, and the last window), IQM, completion
+    rate, waypoints and when it reaches the basic controller's and the prior's level."""
+    win = f"epochs {_range(md.window)}"
+    lv = s.get("levels", {})
     rows = []
-    for key, r in s["headline"].items():
+    for key in keys:
+        r = s["headline"][key]
         iq = r["iqm_window"]
         iq_text = "–" if not iq or not iq["n"] else f"{_ci({'mean': iq['iqm'], **iq})} ({iq['episodes']} ep.)"
         rows.append(
@@ -667,91 +965,195 @@ def render_mode(md: ModeData, s: Mapping[str, Any]) -> list[str]:
                 _ci(r["return_all"]),
                 _ci(r["return_window"]),
                 iq_text,
+                _num(r["completion_rate_all"], 2),
                 _num(r["completion_rate_window"], 2),
                 _num(r["waypoints_window"], 1),
+                _reach_text(r["reach"].get("basic")),
+                _reach_text(r["reach"].get("prior")),
                 str(r["n_seeds"]),
-                _range(md.epochs),
             ]
         )
-    lines += _table(
+    return _table(
         [
             "variant",
             "name",
-            f"mean return, epochs {_range(md.epochs)}",
-            f"mean return, {wtext}",
-            f"IQM return, {wtext}",
-            f"completion rate, {wtext}",
-            f"waypoints, {wtext}",
+            f"mean return (AUC per epoch), epochs {_range(md.epochs)}",
+            f"mean return, {win}",
+            f"IQM return, {win}",
+            f"completion rate, epochs {_range(md.epochs)}",
+            f"completion rate, {win}",
+            f"waypoints, {win}",
+            f"reaches basic's level ({_num(lv.get('basic'))}) at epoch",
+            f"reaches the prior's level ({_num(lv.get('prior'))}) at epoch",
             "n seeds",
-            "epochs",
         ],
         rows,
     ) + [""]
 
+
+def paired_table(md: ModeData, comps: Iterable[Mapping[str, Any]]) -> list[str]:
+    rows = [
+        [c["label"], _cell(c["window"]), _cell(c["all_epochs"]), _lead_text(c["lead"], label(c["b"]))] for c in comps
+    ]
+    header = [
+        "comparison",
+        f"difference, epochs {_range(md.window)} [95% CI] (seeds ahead)",
+        f"difference, epochs {_range(md.epochs)} (AUC) [95% CI] (seeds ahead)",
+        "lead ends",
+    ]
+    return _table(header, rows) + [""] if rows else []
+
+
+def by_epoch_table(md: ModeData, comps: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The paired differences at each epoch alone (the rows `lead` reads)."""
+    rows = [[str(e)] + [_cell(c["by_epoch"].get(str(e))) for c in comps] for e in _every(md.epochs)]
+    return _table(["epoch"] + [c["label"] for c in comps], rows) + [""] if comps else []
+
+
+def means_table(md: ModeData, means: Mapping[str, Any], digits: int = 1) -> list[str]:
+    keys = list(means)
+    if not keys:
+        return []
+    rows = [[str(e)] + [_num(means[k]["by_epoch"][str(e)], digits) for k in keys] for e in md.epochs]
+    rows.append(["**mean**"] + [f"**{_num(means[k]['mean'], digits)}**" for k in keys])
+    return _table(["epoch"] + [label(k) for k in keys], rows) + [""]
+
+
+def headline_keys(md: ModeData) -> list[str]:
+    """The headline's series: IPK-MBPO, the baselines and PILCO at both target entropies."""
+    wanted = {*(ipk for ipk, _ in IPK), *(b + sfx for b in BASELINES for _, sfx in IPK), prior_key(md)}
+    return [k for k in series_keys(md) if k in wanted]
+
+
+def definitions(md: ModeData) -> str:
+    return (
+        f"Deterministic evaluation after every epoch; {_epoch_note(md)}. Seeds are paired across variants "
+        f"(seed k saw the same evaluation routes); [brackets]: percentile bootstrap 95% CI over seeds; "
+        f"(k of n): seeds whose own difference is > 0. AUC: a seed's mean evaluation return over the common "
+        f"epochs (its area under the curve per epoch). Last window: the last {LAST} common epochs. "
+        f"Lead ends: the first epoch from which IPK-MBPO is ahead at no later epoch, where ahead at an epoch "
+        f"means that epoch's paired 95% CI lies above 0. Reaches a level: the first epoch from which the "
+        f"mean over seeds is at or above it at every later epoch; the basic controller's (the executed "
+        f"prior's) level is its mean evaluation return over the common epochs; (k of n seeds): seeds whose "
+        f"own curve does so."
+    )
+
+
+def render_mode(md: ModeData, s: Mapping[str, Any], rec: Mapping[str, Any]) -> list[str]:
+    lines = [f"## {md.label} ({md.mode})", "", *record_lines(rec), ""]
+    if not md.epochs:
+        return lines + ["No epoch is logged by every variant: no statistics.", ""]
+    wtext = f"epochs {_range(md.window)}"
+    lines += [definitions(md), ""]
+    lines += [
+        f"**Does IPK-MBPO learn faster than the alternatives, and for how long?** {t}" for t in s["answer"].values()
+    ]
+    lines += [""] + side_by_side(md, s)
+    lines += [
+        f"### Headline ({md.label}): better = higher return / higher completion rate / more waypoints / an "
+        f"earlier epoch; epochs {_range(md.epochs)}, window {wtext}",
+        "",
+        *variant_table(md, s, list(s["headline"])),
+    ]
     if s["paired"]:
         lines += [
-            f"### Paired differences ({md.label}): IPK-MBPO minus X, evaluation return over {wtext} "
-            f"(positive = IPK-MBPO better); mean over seeds of the per-seed difference",
+            f"### Paired differences ({md.label}): IPK-MBPO minus X, evaluation return (positive = IPK-MBPO "
+            f"better); mean over seeds of the per-seed difference",
             "",
+            *paired_table(md, s["paired"].values()),
         ]
-        rows = []
-        for r in s["paired"].values():
-            w, a = r["window"], r["all_epochs"]
-            rows.append([r["label"], _ci(w, signed=True), _ahead(w), _ci(a, signed=True), _ahead(a)])
-        lines += _table(
-            [
-                "comparison",
-                f"difference, {wtext} [95% CI]",
-                "seeds ahead",
-                f"difference, epochs {_range(md.epochs)} [95% CI]",
-                "seeds ahead",
-            ],
-            rows,
-        ) + [""]
-
+        for ipk, _ in IPK:
+            comps = [c for c in s["paired"].values() if c["a"] == ipk]
+            if comps:
+                lines += [
+                    f"### {label(ipk)} minus X at each epoch alone ({md.label}): the rows that say when a lead ends",
+                    "",
+                    *by_epoch_table(md, comps),
+                ]
+    if s["ablations"]:
+        lines += [
+            f"### The prior's part: IPK-MBPO against its ablations ({md.label}), evaluation return "
+            f"(positive = IPK-MBPO better)",
+            "",
+            *paired_table(md, s["ablations"].values()),
+            *by_epoch_table(md, list(s["ablations"].values())),
+        ]
+    for stat, text in (
+        ("zeta_bas", "ζ_bas, the prior's weight in the fusion (1 = the prior alone, 0 = the actor alone)"),
+        ("kl", "KL(G_bas ‖ G_gau), the prior's Gaussian against the actor's (lower = the actor nearer the prior)"),
+    ):
+        if s["prior_part"].get(stat):
+            lines += [
+                f"### The prior's part: {text}, mean over seeds per epoch ({md.label})",
+                "",
+                *means_table(md, s["prior_part"][stat], 3),
+            ]
     if s["actor_alone"]:
         comps = list(s["actor_alone"].values())
         lines += [
             f"### The actor alone ({md.label}): IPK-MBPO's learned actor without the prior, minus X, "
             f"evaluation return by epoch (positive = actor alone better)",
             "",
+            *by_epoch_table(md, comps),
+            *paired_table(md, comps),
         ]
-        rows = []
-        for e in _every(md.epochs):
-            rows.append(
-                [str(e)]
-                + [f"{_ci(c['by_epoch'][str(e)], signed=True)} ({_ahead(c['by_epoch'][str(e)])})" for c in comps]
-            )
-        rows.append([f"**{wtext}**"] + [f"**{_ci(c['window'], signed=True)} ({_ahead(c['window'])})**" for c in comps])
-        lines += _table(["epoch"] + [f"actor alone − {label(c['b'])}" for c in comps], rows) + [""]
         for c in comps:
-            w = c["window"]
+            w, ld = c["window"], c["lead"]
             if not w or not w["n"]:
                 continue
-            other = ("the " if c["b"] in NON_LEARNERS else "") + label(c["b"])
             size = _num(abs(w["mean"]))
             average = (
                 "level with it on average"
                 if size == _num(0.0)
                 else f"on average {'ahead of' if w['mean'] > 0 else 'behind'} it by {size}"
             )
+            stays = (
+                f"it is ahead from epoch {ld['ahead_from']} to the last"
+                if ld["ahead_from"] is not None
+                else "it is not ahead (95% CI above 0) at every epoch to the last from any epoch on"
+            )
             lines.append(
-                f"- Over {wtext}, the actor alone is ahead of {other} in {w['ahead']} of {w['n']} "
-                f"seeds; {average} (95% CI of the difference {_ci(w, signed=True).split(' ', 1)[1]})."
+                f"- Over {wtext}, the actor alone is ahead of {_the(c['b'])} in {w['ahead']} of {w['n']} "
+                f"seeds; {average} (95% CI of the difference {_ci(w, signed=True).split(' ', 1)[1]}); {stays}."
             )
         lines.append("")
-
-    keys = list(s["per_epoch"])
-    if keys:
+    if s["per_epoch"]:
         lines += [
             f"### Mean evaluation return per epoch ({md.label}), mean over seeds; better = higher; "
             f"epochs {_range(md.epochs)} only",
             "",
+            *means_table(md, s["per_epoch"]),
         ]
-        rows = [[str(e)] + [_num(s["per_epoch"][k]["by_epoch"][str(e)]) for k in keys] for e in md.epochs]
-        rows.append(["**mean**"] + [f"**{_num(s['per_epoch'][k]['mean'])}**" for k in keys])
-        lines += _table(["epoch"] + [label(k) for k in keys], rows) + [""]
     return lines
+
+
+def render_headline(data: Mapping[str, ModeData], summary: Mapping[str, Any], rec: Mapping[str, Any]) -> str:
+    """headline.md: per mode the answer, IPK-MBPO minus each baseline (both target entropies side
+    by side) and each headline variant's numbers."""
+    lines = [
+        "# IPK-MBPO against the alternatives: the headline",
+        "",
+        "Generated by experiments/report.py from the per-seed logs (<mode>/<variant>/seed<k>.csv); the full "
+        "set is in paper_tables.md.",
+        "",
+    ]
+    for mode, md in data.items():
+        s = summary[mode]
+        lines += [f"## {md.label} ({mode})", "", *record_lines(rec[mode]), ""]
+        if not md.epochs:
+            lines += ["No epoch is logged by every variant: no statistics.", ""]
+            continue
+        lines += [
+            f"**Does IPK-MBPO learn faster than the alternatives, and for how long?** {t}" for t in s["answer"].values()
+        ]
+        lines += ["", *side_by_side(md, s)]
+        lines += [f"### Each variant ({md.label}): higher is better, an earlier epoch is better", ""]
+        lines += variant_table(md, s, headline_keys(md))
+        lines += [definitions(md), ""]
+    missing = [MODES[m] for m in MODES if m not in data]
+    if missing:
+        lines += [f"No runs for {', '.join(missing)}.", ""]
+    return "\n".join(lines)
 
 
 # -------------------------------------------------------------------------------- figures
@@ -974,6 +1376,41 @@ class Figures:
             ns,
         )
 
+    def lead_figure(self, md: ModeData, ipk: str, suffix: str) -> None:
+        """IPK-MBPO minus each baseline at each epoch alone, with its paired 95% CI: for how long is
+        it ahead?"""
+        comps = [c for c in self.summary.get(md.mode, {}).get("paired", {}).values() if c["a"] == ipk]
+        comps = [c for c in comps if any(d and d["n"] for d in c["by_epoch"].values())]
+        if not comps:
+            return
+        fig, ax = _figure()
+        x = np.asarray(md.epochs, float)
+        ns = {}
+        for c in comps:
+            rows = [c["by_epoch"].get(str(e)) or {"n": 0} for e in md.epochs]
+            mean, low, high = (np.array([d[k] if d["n"] else math.nan for d in rows]) for k in ("mean", "low", "high"))
+            ns[c["b"]] = max(d["n"] for d in rows)
+            ax.plot(
+                x, mean, linestyle(c["b"]), color=colour(c["b"]), lw=1.7, label=f"− {label(c['b'])} (n = {ns[c['b']]})"
+            )
+            ax.fill_between(x, low, high, color=colour(c["b"]), alpha=0.15, lw=0)
+        ax.axhline(0.0, color="k", lw=0.8, ls=":")
+        _style(ax, f"{label(ipk)} minus X, evaluation return\n(positive = {label(ipk)} better)", "epoch")
+        ax.set_title(f"{md.label}: for how long is {label(ipk)} ahead?", fontsize="medium", pad=10)
+        _legend_below(ax, len(comps))
+        stem = f"{md.mode}_lead{suffix}"
+        self.written += _save(fig, self.out / stem)
+        ends = "; ".join(f"{label(c['b'])}: {_lead_text(c['lead'], label(c['b']))}" for c in comps)
+        self._caption(
+            stem,
+            md,
+            f"At each epoch, the mean over seeds of {label(ipk)}'s evaluation return minus X's on the same "
+            f"routes (seed k of both), shaded: the percentile bootstrap 95% CI of that paired difference "
+            f"(seeds resampled, {self.n_boot} resamples). Ahead at an epoch: the band lies above 0; the lead "
+            f"ends at the first epoch from which it never does again. Lead ends: {ends}.",
+            ns,
+        )
+
     def forest(self, md: ModeData) -> None:
         s = self.summary.get(md.mode, {})
         rows = [(r["label"], r["b"], r["window"]) for r in s.get("paired", {}).values()]
@@ -1057,26 +1494,48 @@ class Figures:
                 "waypoints centred (more is better)",
                 "Mean waypoints centred per evaluation episode.",
             )
+            for ipk, suffix in IPK:
+                self.lead_figure(md, ipk, suffix)
             self.line_figure(
                 md,
                 "actor_alone",
-                ("ipk", "ipk.actor", "basic", "prior", "sac", "sac_matched"),
+                ("ipk", "ipk.actor", prior_key(md) or "prior", "sac_matched"),
                 "return",
-                "the learned actor without the prior",
+                "does the learned actor alone beat the prior and SAC matched?",
                 RETURN_AXIS,
                 "IPK-MBPO's fused controller and its learned actor alone (dotted), against the "
-                "basic controller, the prior as executed and SAC.",
+                "prior as executed and SAC with IPK-MBPO's learner (SAC matched).",
                 needs=("ipk.actor",),
             )
             self.line_figure(
                 md,
                 "ablations",
-                ("ipk", "ipk_stored", "ipk_zeta1", "ipk_te4"),
+                ("ipk", *ABLATIONS),
                 "return",
-                "IPK-MBPO ablations",
+                "what do the update-time KL and the learned ζ_bas add?",
                 RETURN_AXIS,
-                "IPK-MBPO against its ablations (stored KL, ζ_bas = 1, H̄=−4).",
-                needs=("ipk_stored", "ipk_zeta1", "ipk_te4"),
+                "IPK-MBPO against its ablations: the KL frozen into the stored reward (stored KL) and "
+                "ζ_bas fixed at 1.",
+                needs=ABLATIONS,
+            )
+            ipks = [k for k in ("ipk", "ipk_te4", *ABLATIONS) if k in md.variants]
+            self.line_figure(
+                md,
+                "zeta_bas",
+                ipks,
+                "zeta_bas",
+                "how much does IPK-MBPO lean on the prior?",
+                "ζ_bas, the prior's weight (1 = prior alone, 0 = actor alone)",
+                "ζ_bas, the prior's weight in the fused controller, at the end of each epoch's training.",
+            )
+            self.line_figure(
+                md,
+                "kl",
+                ipks,
+                "kl",
+                "how far is the actor from the prior?",
+                "KL(G_bas ‖ G_gau) (lower = actor nearer the prior)",
+                "The KL divergence of the actor's Gaussian from the prior's, mean over each epoch's steps.",
             )
             self.q_vs_mc(md)
             self.forest(md)
@@ -1104,11 +1563,13 @@ def _write(path: pathlib.Path, text: str) -> None:
 
 
 def write_report(out: pathlib.Path, n_boot: int = N_BOOT, seed: int = 0, figures: bool = True) -> None:
-    """Read <out>/<mode>/<variant>/seed<k>.csv and write paper_tables.md, paper_summary.json and (with
-    `figures`) the figures and figures.md into `out`. Raises NoRuns when there is no such CSV."""
+    """Read <out>/<mode>/<variant>/seed<k>.csv and write headline.md, paper_tables.md,
+    paper_summary.json and (with `figures`) the figures and figures.md into `out`. Raises NoRuns
+    when there is no such CSV."""
     out = pathlib.Path(out)
     data = load(out)
-    summary = {mode: mode_summary(md, n_boot, seed) for mode, md in data.items()}
+    rec = record(out, data)
+    summary = {mode: {**mode_summary(md, n_boot, seed), "record": rec[mode]} for mode, md in data.items()}
     lines = [
         "# The paper's comparison: tables",
         "",
@@ -1119,8 +1580,9 @@ def write_report(out: pathlib.Path, n_boot: int = N_BOOT, seed: int = 0, figures
         "",
     ]
     for mode, md in data.items():
-        lines += render_mode(md, summary[mode])
+        lines += render_mode(md, summary[mode], rec[mode])
     _write(out / "paper_tables.md", "\n".join(lines))
+    _write(out / "headline.md", render_headline(data, summary, rec))
     _write(out / "paper_summary.json", json.dumps(_jsonable(summary), indent=1, ensure_ascii=False) + "\n")
     if figures:
         figs = Figures(data, summary, out, n_boot, seed)
@@ -1149,7 +1611,7 @@ def main(argv: list[str] | None = None) -> None:
     except NoRuns as e:
         print(f"report.py: error: {e}", file=sys.stderr)
         raise SystemExit(2)
-    print(f"wrote {args.out / 'paper_tables.md'}, paper_summary.json, figures.md and figures")
+    print(f"wrote {args.out / 'headline.md'}, paper_tables.md, paper_summary.json, figures.md and figures")
 
 
 if __name__ == "__main__":
