@@ -870,7 +870,7 @@ def _lead_text(lead_: Mapping[str, Any], other: str = "X") -> str:
     ahead = f"ahead at {len(lead_['ahead_epochs'])} of {lead_['n_epochs']} epochs"
     if lead_["ends"] is None:
         return f"ahead at the last epoch ({ahead})"
-    return f"ends at epoch {lead_['ends']} ({ahead}, the last {lead_['ahead_epochs'][-1]}){behind}"
+    return f"ends at epoch {lead_['ends']} ({ahead}, last at epoch {lead_['ahead_epochs'][-1]}){behind}"
 
 
 def _reach_text(r: Mapping[str, Any] | None) -> str:
@@ -937,7 +937,11 @@ def side_by_side(md: ModeData, s: Mapping[str, Any]) -> list[str]:
         row = [" / ".join(dict.fromkeys(label(by[(ipk, base)]["b"]) for ipk in ipks if (ipk, base) in by))]
         for ipk in ipks:
             c = by.get((ipk, base))
-            row += ["–"] * 3 if c is None else [_cell(c["all_epochs"]), _cell(c["window"]), _lead_text(c["lead"])]
+            row += (
+                ["–"] * 3
+                if c is None
+                else [_cell(c["all_epochs"]), _cell(c["window"]), _lead_text(c["lead"], label(c["b"]))]
+            )
         rows.append(row)
     return [
         f"### IPK-MBPO minus X ({md.label}): deterministic evaluation return, mean over seeds of the per-seed "

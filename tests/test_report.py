@@ -20,12 +20,28 @@ _spec.loader.exec_module(report)
 
 SEEDS, EPOCHS, EPISODES = 5, 6, 4
 N_BOOT = 2000
-FIGURES = ("return_vs_baselines", "completion_rate", "waypoints", "actor_alone", "q_vs_mc", "paired_diff")
+FIGURES = (
+    "return_vs_baselines",
+    "lead",
+    "completion_rate",
+    "waypoints",
+    "actor_alone",
+    "zeta_bas",
+    "kl",
+    "q_vs_mc",
+    "paired_diff",
+)
+BASE = ("basic", "prior", "sac", "sac_matched", "ipk")
+# every variant of experiments/paper.py, PILCO (3 seeds) and the ablations: `episodes_of` below
+FULL = BASE + ("sac_te4", "mbpo", "mbpo_matched", "pilco", "ipk_te4", "ipk_zeta1", "ipk_stored")
+PILCO_SEEDS = 3
 
 
 def episodes_of(variant: str, seed: int, epoch: int, mode: str) -> np.ndarray:
     """Known structure: ipk's episodes = sac's + 10 exactly, sac_matched's = sac's − 3; the ipk actor
-    alone = prior + 5 exactly. Every other value is seeded noise, different per seed and epoch."""
+    alone = prior + 5 exactly; mbpo = ipk + 5 (IPK-MBPO never ahead); mbpo_matched = ipk − 10 up to
+    epoch 3 and = ipk after (IPK-MBPO's lead ends at epoch 4); the H̄=−4 pair: ipk_te4 = sac_te4 +
+    20; PILCO far below. Every other value is seeded noise, different per seed and epoch."""
     base = 100 if mode == "tracking" else 300
     rng = np.random.default_rng([seed, epoch, base])
     sac = base + 7.0 * epoch + rng.normal(0, 20, EPISODES)
@@ -38,18 +54,31 @@ def episodes_of(variant: str, seed: int, epoch: int, mode: str) -> np.ndarray:
         "prior": prior,
         "basic": basic,
         "ipk.actor": prior + 5.0,
+        "mbpo": sac + 15.0,
+        "mbpo_matched": sac + (0.0 if epoch <= 3 else 10.0),
+        "sac_te4": sac + 1.0,
+        "ipk_te4": sac + 21.0,
+        "pilco": basic - 50.0,
+        "ipk_zeta1": sac + 2.0,
+        "ipk_stored": sac + 8.0,
     }[variant]
 
 
-def write_dataset(root: pathlib.Path, modes=("tracking", "distance"), epochs=None, drop=()) -> pathlib.Path:
+def write_dataset(
+    root: pathlib.Path, modes=("tracking", "distance"), epochs=None, drop=(), variants=BASE
+) -> pathlib.Path:
     """<root>/<mode>/<variant>/seed<k>.csv; `epochs`: {(mode, variant): last epoch} to cut runs short,
-    `drop`: {(variant, column)} left out of the header."""
+    `drop`: {(variant, column)} left out of the header. PILCO runs PILCO_SEEDS seeds, which its
+    setup-pilco.json names."""
     epochs = epochs or {}
     for mode in modes:
-        for variant in ("basic", "prior", "sac", "sac_matched", "ipk"):
+        for variant in variants:
             folder = root / mode / variant
             folder.mkdir(parents=True)
-            for seed in range(SEEDS):
+            seeds = PILCO_SEEDS if variant == "pilco" else SEEDS
+            if variant == "pilco":
+                (root / mode / "setup-pilco.json").write_text(json.dumps({"seeds": list(range(seeds))}))
+            for seed in range(seeds):
                 rows = []
                 for epoch in range(1, epochs.get((mode, variant), EPOCHS) + 1):
                     ep = episodes_of(variant, seed, epoch, mode)
@@ -67,7 +96,7 @@ def write_dataset(root: pathlib.Path, modes=("tracking", "distance"), epochs=Non
                     if variant not in ("basic", "prior"):
                         row["eval_q0"] = 10.0 ** (epoch if variant == "sac" else 1)
                         row["eval_mc_return0"] = 40.0 + seed
-                    if variant == "ipk":
+                    if variant.startswith("ipk"):
                         actor = episodes_of("ipk.actor", seed, epoch, mode)
                         prior = episodes_of("prior", seed, epoch, mode)
                         row.update(
@@ -78,8 +107,8 @@ def write_dataset(root: pathlib.Path, modes=("tracking", "distance"), epochs=Non
                                 "eval_actor_episode_returns": " ".join(f"{v:.17g}" for v in actor),
                                 "eval_prior_return": prior.mean(),
                                 "eval_prior_episode_returns": " ".join(f"{v:.17g}" for v in prior),
-                                "kl": 1.0,
-                                "zeta_bas": 0.5,
+                                "kl": 1.0 + epoch,
+                                "zeta_bas": 1.0 / epoch,
                             }
                         )
                     rows.append({k: v for k, v in row.items() if (variant, k) not in drop})
@@ -134,11 +163,96 @@ def test_mean_band_is_seeded_and_brackets_the_mean():
     )
 
 
+def test_settles_by_hand():
+    assert report.settles([1, 2, 3, 4], [True, False, True, True]) == 3
+    assert report.settles([1, 2, 3], [True, True, False]) is None
+    assert report.settles([4, 7], [True, True]) == 4 and report.settles([], []) is None
+
+
+@pytest.fixture(scope="module")
+def everything(tmp_path_factory):
+    out = write_dataset(tmp_path_factory.mktemp("every"), modes=("tracking",), variants=FULL)
+    report.write_report(out, n_boot=N_BOOT, figures=False)
+    return out, json.loads((out / "paper_summary.json").read_text())["tracking"]
+
+
+def test_leads_sample_efficiency_and_the_answer(everything):
+    out, s = everything
+    lead = s["paired"]["ipk - mbpo_matched"]["lead"]
+    assert lead["ahead_epochs"] == [1, 2, 3] and lead["ends"] == 4 and not lead["never_ahead"]
+    mbpo = s["paired"]["ipk - mbpo"]["lead"]
+    assert mbpo["never_ahead"] and mbpo["ends"] is None and mbpo["behind_from"] == 1
+    assert s["paired"]["ipk - sac"]["lead"]["ends"] is None and s["paired"]["ipk - sac"]["lead"]["ahead_from"] == 1
+    # AUC (the mean over all epochs) and the last 5: ipk − mbpo_matched is 10 up to epoch 3, 0 after
+    assert s["paired"]["ipk - mbpo_matched"]["all_epochs"]["mean"] == pytest.approx(5.0)
+    assert s["paired"]["ipk - mbpo_matched"]["window"]["mean"] == pytest.approx(4.0)  # epochs 2–6
+    # the −4 side: ipk_te4 against sac_te4, and against the variants without a target entropy
+    assert s["paired"]["ipk_te4 - sac_te4"]["all_epochs"]["mean"] == pytest.approx(20.0)
+    assert {"ipk_te4 - basic", "ipk_te4 - prior", "ipk_te4 - pilco"} <= set(s["paired"])
+    assert s["paired"]["ipk - pilco"]["all_epochs"]["n"] == PILCO_SEEDS  # paired on PILCO's seeds
+    # sample efficiency: PILCO (basic − 50) never reaches basic's level, IPK-MBPO does at once
+    basic = [[episodes_of("basic", k, e, "tracking").mean() for e in range(1, EPOCHS + 1)] for k in range(SEEDS)]
+    assert s["levels"]["basic"] == pytest.approx(np.mean(basic))
+    pilco = s["headline"]["pilco"]["reach"]["basic"]
+    assert pilco["epoch"] is None and pilco["reached"] == 0 and pilco["n"] == PILCO_SEEDS
+    assert (
+        s["headline"]["ipk"]["reach"]["basic"]["epoch"] == 1 and s["headline"]["ipk"]["reach"]["basic"]["reached"] == 5
+    )
+    assert "basic" not in s["headline"]["basic"]["reach"] and "prior" not in s["headline"]["prior"]["reach"]
+    # the prior's part
+    assert s["prior_part"]["zeta_bas"]["ipk"]["by_epoch"]["2"] == pytest.approx(0.5)
+    assert s["prior_part"]["kl"]["ipk_stored"]["by_epoch"]["3"] == pytest.approx(4.0)
+    assert s["ablations"]["ipk - ipk_zeta1"]["all_epochs"]["mean"] == pytest.approx(8.0)
+    assert s["ablations"]["ipk - ipk_stored"]["window"]["mean"] == pytest.approx(2.0)
+    assert s["actor_alone"]["ipk.actor - prior"]["lead"]["ahead_from"] == 1
+    assert "ipk.actor - sac_matched" in s["actor_alone"]
+    # the answer, and the record's gaps (PILCO's 3 seeds are all it ran)
+    answer = s["answer"]["ipk"]
+    assert "IPK-MBPO learns faster than SAC (H̄=−2)" in answer and "its lead ends at epoch 4" in answer
+    assert "never ahead of MBPO (H̄=−2)" in answer and "MBPO (H̄=−2) ahead from epoch 1" in answer
+    assert s["record"]["missing_variants"] == ["sac_matched_te4", "mbpo_te4", "mbpo_matched_te4"]
+    assert s["record"]["missing_seeds"] == {} and s["record"]["short"] == {}
+    headline = (out / "headline.md").read_text()
+    assert answer in headline and "lead ends, H̄=−4" in headline and "| PILCO |" in headline
+    assert "ends at epoch 4 (ahead at 3 of 6 epochs, last at epoch 3)" in headline
+    tables = (out / "paper_tables.md").read_text()
+    assert answer in tables and "IPK-MBPO − IPK-MBPO (ζ_bas = 1)" in tables and "ζ_bas, the prior's weight" in tables
+
+
+def test_an_incomplete_record_is_reported_not_fatal(tmp_path):
+    out = write_dataset(tmp_path, modes=("tracking",))
+    folder = out / "tracking"
+    (folder / "sac" / "seed4.csv").unlink()
+    cut = folder / "ipk" / "seed2.csv"
+    cut.write_text("\n".join(cut.read_text().splitlines()[:4]) + "\n")  # epochs 1–3
+    (folder / "sac_matched" / "seed7.csv").write_bytes(b"\xff\xfe\x00 not a csv")
+    (folder / "basic" / "seed9.csv").write_text("")
+    (out / "timing.json").write_text(json.dumps({"epochs": 30}))
+    # Mode II: two variants with no epoch in common
+    for variant, epoch in (("sac", 5), ("ipk", 1)):
+        (out / "distance" / variant).mkdir(parents=True)
+        (out / "distance" / variant / "seed0.csv").write_text(f"epoch,eval_return\n{epoch},1.0\n")
+    report.main(["--out", str(out), "--n-boot", "200"])  # the figures too
+    summary = json.loads((out / "paper_summary.json").read_text())
+    s, rec = summary["tracking"], summary["tracking"]["record"]
+    assert s["common_epochs"] == [1, 3] and s["paired"]["ipk - sac"]["all_epochs"]["n"] == 4
+    assert not rec["complete"] and rec["epochs"] == 30 and rec["missing_seeds"] == {"sac": [4]}
+    assert rec["short"]["ipk"]["2"] == {"last": 3, "missing": 27}
+    assert rec["unreadable"] == ["tracking/basic/seed9.csv", "tracking/sac_matched/seed7.csv"]
+    assert "distance" in summary and "headline" not in summary["distance"]
+    tables, headline = (out / "paper_tables.md").read_text(), (out / "headline.md").read_text()
+    for text in (tables, headline):
+        assert "**Record incomplete**" in text and "Missing seeds: `sac` 4." in text
+        assert "seed 2 (to epoch 3, 27 missing)" in text and "No readable epoch in: tracking/basic/seed9.csv" in text
+        assert "No epoch is logged by every variant: no statistics." in text
+    assert (out / "tracking_lead.png").exists()
+
+
 def test_report_numbers(full):
     out, summary = full
     assert set(summary) == {"tracking", "distance"}
     for mode, s in summary.items():
-        assert s["common_epochs"] == [1, EPOCHS] and s["window"] == [EPOCHS - 1, EPOCHS]  # last third of 6
+        assert s["common_epochs"] == [1, EPOCHS] and s["window"] == [EPOCHS - 4, EPOCHS]  # the last 5
         d = s["paired"]["ipk - sac"]["window"]
         assert d["mean"] == pytest.approx(10.0) and d["low"] <= 10.0 + 1e-9 and d["high"] >= 10.0 - 1e-9
         assert d["high"] - d["low"] < 1e-6 and d["ahead"] == 5 and d["n"] == 5
@@ -148,14 +262,14 @@ def test_report_numbers(full):
         actor = s["actor_alone"]["ipk.actor - prior"]
         assert set(actor["by_epoch"]) == {str(e) for e in range(1, EPOCHS + 1)}
         assert all(r["mean"] == pytest.approx(5.0) and r["ahead"] == 5 for r in actor["by_epoch"].values())
-        # IQM of the pooled 5 seeds × 2 epochs × 4 episodes (40 values: the middle 20 exactly)
+        # IQM of the pooled 5 seeds × 5 epochs × 4 episodes (100 values: the middle 50 exactly)
         pooled = np.sort(
-            np.concatenate([episodes_of("sac", k, e, mode) for k in range(SEEDS) for e in (EPOCHS - 1, EPOCHS)])
+            np.concatenate([episodes_of("sac", k, e, mode) for k in range(SEEDS) for e in range(2, EPOCHS + 1)])
         )
         iq = s["headline"]["sac"]["iqm_window"]
-        assert iq["iqm"] == pytest.approx(pooled[10:30].mean()) and iq["low"] <= iq["iqm"] <= iq["high"]
-        assert iq["episodes"] == 40
-        assert s["headline"]["ipk"]["iqm_window"]["iqm"] == pytest.approx(pooled[10:30].mean() + 10.0)
+        assert iq["iqm"] == pytest.approx(pooled[25:75].mean()) and iq["low"] <= iq["iqm"] <= iq["high"]
+        assert iq["episodes"] == 100
+        assert s["headline"]["ipk"]["iqm_window"]["iqm"] == pytest.approx(pooled[25:75].mean() + 10.0)
         assert s["headline"]["sac"]["completion_rate_window"] == pytest.approx(0.5)  # mean of 0, .25, ..., 1
         assert s["per_epoch"]["ipk"]["mean"] == pytest.approx(s["per_epoch"]["sac"]["mean"] + 10.0)
 
@@ -197,7 +311,7 @@ def test_only_the_common_epochs_count(tmp_path):
         path.write_text("\n".join(lines) + "\n")
     report.write_report(out, n_boot=500, figures=False)
     s = json.loads((out / "paper_summary.json").read_text())["tracking"]
-    assert s["common_epochs"] == [1, 4] and s["window"] == [3, 4] and s["beyond_common_range"]["ipk"] == EPOCHS
+    assert s["common_epochs"] == [1, 4] and s["window"] == [1, 4] and s["beyond_common_range"]["ipk"] == EPOCHS
     assert s["paired"]["ipk - sac"]["window"]["mean"] == pytest.approx(10.0)
     assert s["paired"]["ipk - sac"]["all_epochs"]["mean"] == pytest.approx(10.0)
     expect = np.mean([episodes_of("ipk", k, e, "tracking").mean() for k in range(SEEDS) for e in range(1, 5)])
