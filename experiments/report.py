@@ -482,6 +482,17 @@ def record(out: pathlib.Path, data: Mapping[str, ModeData]) -> dict[str, Any]:
     return modes
 
 
+def _short_text(seeds: Mapping[str, Mapping[str, int]]) -> str:
+    """Seeds short of the run's epochs, those cut alike named together."""
+    alike: dict[tuple[int, int], list[str]] = {}
+    for k, x in seeds.items():
+        alike.setdefault((x["last"], x["missing"]), []).append(k)
+    return ", ".join(
+        f"seed{'s' * (len(ks) > 1)} {', '.join(ks)} (to epoch {last}, {missing} missing)"
+        for (last, missing), ks in alike.items()
+    )
+
+
 def record_lines(r: Mapping[str, Any]) -> list[str]:
     """Markdown bullets: what one mode's record holds and lacks (`record`)."""
     if r["complete"]:
@@ -506,11 +517,7 @@ def record_lines(r: Mapping[str, Any]) -> list[str]:
     if r["short"]:
         lines.append(
             f"- Seeds short of epoch {r['epochs']}: "
-            + "; ".join(
-                f"`{v}` "
-                + ", ".join(f"seed {k} (to epoch {x['last']}, {x['missing']} missing)" for k, x in seeds.items())
-                for v, seeds in r["short"].items()
-            )
+            + "; ".join(f"`{v}` {_short_text(seeds)}" for v, seeds in r["short"].items())
             + "."
         )
     if r["unreadable"]:
