@@ -448,3 +448,42 @@ def test_sim_pilco_iterations(env):
     assert runner.env_steps_of(state) == steps and runner.epoch_of(state) == 3
     assert np.isfinite(m["expected_cost_after"]) and m["expected_cost_after"] <= m["expected_cost_before"]
     assert np.isfinite(runner.evaluate(state, jax.random.key(1))["eval_return"])
+
+
+class _RouteEnv:
+    """A stand-in for the simulator: records the keys it is reset with; route i (in reset order)
+    completes at step 3 (i = 0), loses the target at step 2 (i = 1) or times out (i = 2), its
+    target centred once at step 1; reward 1 a step."""
+
+    def __init__(self):
+        from types import SimpleNamespace
+
+        self.config, self.action_size, self.keys = SimpleNamespace(mode="tracking", task_length=5), 4, []
+        self.state = SimpleNamespace
+
+    def jit_reset(self, key):
+        self.keys.append(np.asarray(jax.random.key_data(key)))
+        return self.state(obs=np.zeros(7, np.float32), route=len(self.keys) - 1, t=0)
+
+    def jit_step(self, s, u):
+        t = s.t + 1
+        finished, lost = s.route == 0 and t == 3, s.route == 1 and t == 2
+        info = {"centred": t == 1, "finished": finished, "lost": lost, "nonfinite": False}
+        return self.state(obs=s.obs, route=s.route, t=t), s.obs, 1.0, finished or lost, t >= 5, info
+
+
+def test_sim_pilco_evaluates_on_the_trainers_routes():
+    """SimPilco.evaluate starts episode i from the i-th key of split(split(key)[0], n), as the jitted
+    trainers' evaluation does, and tallies their columns."""
+    env = _RouteEnv()
+    driver = SimPilco(env, PilcoConfig(num_basis=4), PilcoAlgoConfig())
+    driver.eval_episodes = 3
+    key = jax.random.key(7)
+    got = driver.evaluate(driver.init(jax.random.key(0)), key)
+    expect = jax.random.key_data(jax.random.split(jax.random.split(key)[0], 3))
+    np.testing.assert_array_equal(np.stack(env.keys[-3:]), np.asarray(expect))
+    np.testing.assert_array_equal(got["eval_episode_returns"], [3.0, 2.0, 5.0])
+    assert got["eval_completion_rate"] == pytest.approx(1 / 3) and got["eval_lost_rate"] == pytest.approx(1 / 3)
+    assert got["eval_timeout_rate"] == pytest.approx(1 / 3)
+    assert got["eval_waypoints"] == pytest.approx((2 + 1 + 1) / 3)  # centred once each, +1 for the finish
+    assert got["eval_task_length"] == pytest.approx((3 + 2 + 5) / 3)

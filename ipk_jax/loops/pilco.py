@@ -67,7 +67,10 @@ class _PilcoDriver:
         `action_repeat` env steps; a last action cut short by the episode's end (not a termination)
         gives no model row."""
         reset_key, act_key = jax.random.split(key)
-        rng = np.random.default_rng(seed_of(act_key))
+        return self.episode(policy, reset_key, count, np.random.default_rng(seed_of(act_key)))
+
+    def episode(self, policy, reset_key: jax.Array, count: bool, rng: np.random.Generator, on_info=None) -> Episode:
+        """`run_episode` from `self.reset(reset_key, count)`; `on_info(info)` sees every env step's info."""
         xs, us, xns = [], [], []
         x = u = ends_hold = None  # the PILCO step's state and action; whether the next env step is its last
 
@@ -81,6 +84,8 @@ class _PilcoDriver:
 
         def step(action):
             obs, reward, terminated, truncated, info = self.step(action)
+            if on_info is not None:
+                on_info(info)
             if ends_hold or terminated:  # a fully held action, or one the env ended: a model row
                 xs.append(x)
                 us.append(u)
@@ -207,6 +212,36 @@ class SimPilco(_PilcoDriver):
 
     def state_of(self, obs: np.ndarray) -> np.ndarray:
         return np.asarray(obs, np.float64)[self.dims]
+
+    def evaluate(self, state: PilcoState, key: jax.Array) -> dict:
+        """The jitted trainers' deterministic evaluation (`ipk_jax.loops.sim.Trainer.evaluate`):
+        episode i starts from `jit_reset` of the i-th of `split(split(key)[0], eval_episodes)`, so
+        the routes after an epoch are the other variants' of the same seed, and the same columns
+        (completion, lost and time-out rates, waypoints centred, every episode's return)."""
+        starts = jax.random.split(jax.random.split(key)[0], self.eval_episodes)
+        rows = []
+        for reset_key in starts:
+            tally = {"waypoints": 0, "finished": False, "lost": False}
+
+            def on_info(info, tally=tally):
+                finished = bool(info["finished"])
+                tally["waypoints"] += int(bool(info["centred"])) + finished
+                tally["finished"] |= finished
+                tally["lost"] |= (bool(info["lost"]) or bool(info["nonfinite"])) and not finished
+
+            ep = self.episode(state.policy, reset_key, False, np.random.default_rng(0), on_info)
+            rows.append((ep.episode_return, ep.env_steps, tally["waypoints"], tally["finished"], tally["lost"]))
+        ret, length, waypoints, completed, lost = (np.asarray(c, np.float64) for c in zip(*rows))
+        return {
+            "eval_return": float(ret.mean()),
+            "eval_return_std": float(ret.std()),
+            "eval_task_length": float(length.mean()),
+            "eval_waypoints": float(waypoints.mean()),
+            "eval_completion_rate": float(completed.mean()),
+            "eval_lost_rate": float(lost.mean()),
+            "eval_timeout_rate": float(1.0 - completed.mean() - lost.mean()),
+            "eval_episode_returns": ret,
+        }
 
 
 # ------------------------------------------------------------------------------------ gymnasium
