@@ -19,6 +19,12 @@ Writes <out>/<mode>/pilco/seed<k>.csv (epoch, env_steps, eval_return, eval_compl
 eval_episode_returns, ... and PILCO's own diagnostics, iteration_s and eval_s: the seconds of the
 iteration and of its evaluation), <out>/<mode>/setup-pilco.json (the resolved command, seeds,
 device, commit) and <out>/pilco_timing.json (per run: seconds per iteration, where they went).
+
+Measured on the 2-core development CPU (shared), `--seeds 1 --modes distance --epochs 6`: 54 s for
+iteration 0 (one random episode; the env's and the evaluation's compiles), 84 s for iterations 1
+and 2 (the exact GP's, then FITC's, fit and policy optimisation compiled), then 35–47 s (fit
+19–31 s: 300 Adam steps of FITC on the growing data; optimisation 7–11 s; evaluation, 4 episodes
+of 300 host-stepped env steps, 4–7 s). The GP fit dominates once compiled, and grows with the rows.
 """
 
 from __future__ import annotations
