@@ -11,7 +11,8 @@
 # paper: experiments/paper.py (the whole comparison, or the piece PAPER_PIECE names, e.g.
 #        PAPER_PIECE="--seeds 0 1") with its state in runs/paper_state, stopped before SECONDS
 #        (default 540) have passed; run again on the same machine, it continues.
-#        The CSVs, tables and figures are packed into $OUT/paper.tgz every 20 s and at the end.
+#        The CSVs, tables and figures (runs/paper_out) are packed into $OUT/paper.tgz every 20 s
+#        and at the end.
 #        PAPER_ARGS replaces the state options (PAPER_ARGS= : no state saved).
 # startup: paper.py --compile-only twice (the cache as found, then warm): $OUT/startup_*/startup.json.
 # Both leave the persistent cache in $OUT/xla_cache.tgz (if under 16 MB): carried back as
@@ -36,6 +37,9 @@ if [ -d .whl ] && ! python3 -c "import mujoco, mujoco.mjx, distrax, tyro" 2>/dev
     --target $site .whl/*.whl || exit 1
 fi
 export PYTHONPATH=$PWD:$site
+# the commit that runs: the device's copy of the checkout may carry older git metadata, so the
+# caller writes it first (git rev-parse HEAD > .gpu/commit) and carries .gpu
+[ -f .gpu/commit ] && export IPK_JAX_COMMIT="$(cat .gpu/commit)"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$out/gpu.txt" 2>&1
 started=$(date +%s)
 CB_WHILE="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
@@ -63,12 +67,13 @@ paper() {
   local budget=$(( limit - ($(date +%s) - started) - 30 ))
   # a persistent cache brought back by an earlier call (.gpu/xla_cache.tgz, carried) starts warm
   [ -f .gpu/xla_cache.tgz ] && [ ! -d runs/xla_cache ] && tar xzf .gpu/xla_cache.tgz -C runs
-  (while sleep 20; do tar czf "$out/paper.tgz.part" experiments/results/paper 2>/dev/null && mv "$out/paper.tgz.part" "$out/paper.tgz"; done) &
+  # the results under runs/ (ignored): a later call on the same machine keeps them beside the state
+  (while sleep 20; do tar czf "$out/paper.tgz.part" -C runs paper_out 2>/dev/null && mv "$out/paper.tgz.part" "$out/paper.tgz"; done) &
   local packer=$!
   python experiments/paper.py ${PAPER_PIECE-} ${PAPER_ARGS---state runs/paper_state --state-every 1} \
-    --time-limit "$budget" 2>&1 | tee -a "$out/paper.log"
+    --out runs/paper_out --time-limit "$budget" 2>&1 | tee -a "$out/paper.log"
   kill $packer 2>/dev/null
-  tar czf "$out/paper.tgz" experiments/results/paper
+  tar czf "$out/paper.tgz" -C runs paper_out
   keep_cache
 }
 
