@@ -20,8 +20,9 @@ Variants (VARIANTS below; H̄ is SAC's target entropy, −2 the paper's, "_te4" 
 - sac_matched, mbpo_matched: the baseline with IPK-MBPO's learner exactly (its G, LayerNorm,
   network, batch, H̄; mbpo_matched also its model rollouts), read from IPK-MBPO's resolved
   settings, never copied;
-- ipk (IPK-MBPO), ipk_te4, and the ablations ipk_stored (the KL frozen into the stored reward) and
-  ipk_zeta1 (ζ_bas fixed at 1).
+- ipk (IPK-MBPO), ipk_te4, and the ablations ipk_stored (the KL frozen into the stored reward),
+  ipk_zeta1 (ζ_bas fixed at 1) and ipk_mbpo_rollouts (IPK-MBPO at MBPO's rollout length and real
+  ratio: are IPK-MBPO's rollout settings good only with the prior?).
 
 After every epoch each run's deterministic policies are evaluated on `--eval-episodes` routes drawn
 from its seed and the epoch (as `train sim` draws them): seed k of every variant sees the same
@@ -75,7 +76,10 @@ def variants(action_size: int) -> dict[str, tuple[str, dict]]:
     take IPK-MBPO's resolved learner (and rollouts) from `ipk_settings`."""
     te4 = {"sac.target_entropy": -float(action_size)}
     paper = {"sac.target_entropy": -2.0}
+    from ipk_jax.agents.registry import MBPO_ROLLOUTS
+
     learner, rollouts = ipk_settings(MATCHED_LEARNER), ipk_settings(MATCHED_ROLLOUTS)
+    mbpo_rollouts = {f"mbpo.{k}": v for k, v in MBPO_ROLLOUTS.items()}  # IPK-MBPO at MBPO's k and real ratio
     matched_te4 = {**learner, **te4}
     return {
         "basic": ("basic", {}),
@@ -91,6 +95,7 @@ def variants(action_size: int) -> dict[str, tuple[str, dict]]:
         "ipk_te4": ("ipk", te4),
         "ipk_stored": ("ipk", {**paper, "ipk.kl_mode": "stored"}),
         "ipk_zeta1": ("ipk", {**paper, "ipk.zeta.zeta_rule": "fixed", "ipk.zeta.zeta_fixed": 1.0}),
+        "ipk_mbpo_rollouts": ("ipk", {**paper, **mbpo_rollouts}),
     }
 
 
