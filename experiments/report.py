@@ -93,6 +93,8 @@ ORDER = (
     "ipk_stored.actor",
     "ipk_zeta1",
     "ipk_zeta1.actor",
+    "ipk_mbpo_rollouts",
+    "ipk_mbpo_rollouts.actor",
 )
 LABELS = {
     "basic": "basic controller",
@@ -113,6 +115,8 @@ LABELS = {
     "ipk_te4.actor": "IPK-MBPO (H̄=−4) actor alone",
     "ipk_stored": "IPK-MBPO (stored KL)",
     "ipk_zeta1": "IPK-MBPO (ζ_bas = 1)",
+    "ipk_mbpo_rollouts": "IPK-MBPO (MBPO's rollouts)",
+    "ipk_mbpo_rollouts.actor": "IPK-MBPO (MBPO's rollouts) actor alone",
 }
 # Colours by algorithm family (IPK-MBPO red, SAC blue, MBPO green, basic grey, prior brown); a
 # "matched" baseline is a lighter shade of its family, a _te4 variant the same colour dashed, the
@@ -121,6 +125,7 @@ COLOURS = {
     "ipk": "#d62728",
     "ipk_stored": "#ff7f0e",
     "ipk_zeta1": "#e377c2",
+    "ipk_mbpo_rollouts": "#8c564b",
     "sac": "#1f4e99",
     "sac_matched": "#5aa5e0",
     "mbpo": "#1b7a1b",
@@ -136,7 +141,9 @@ BASELINES = ("basic", "prior", "sac", "sac_matched", "mbpo", "mbpo_matched", "pi
 LEARNERS = ("sac", "sac_matched", "mbpo", "mbpo_matched", "pilco")  # the alternatives that learn
 NON_LEARNERS = ("basic", "prior")
 NO_TE4 = ("basic", "prior", "pilco")  # no target entropy: compared with IPK-MBPO at both
-ABLATIONS = ("ipk_zeta1", "ipk_stored")
+ABLATIONS = ("ipk_zeta1", "ipk_stored", "ipk_mbpo_rollouts")
+# (a, b) pairs beside "ipk - ablation": the prior's part at MBPO's rollout settings
+PRIOR_AT_MBPO_SETTINGS = (("ipk_mbpo_rollouts", "mbpo"),)
 IPK = (("ipk", ""), ("ipk_te4", "_te4"))  # IPK-MBPO at H̄=−2 and −4, the suffix of its baselines
 # What experiments/paper.py runs (its VARIANTS and the derived prior); pilco comes from
 # experiments/pilco_runs.py and is missing only where its setup-pilco.json says it ran.
@@ -578,7 +585,9 @@ def series_keys(md: ModeData) -> list[str]:
         for part in ("actor", "prior"):
             if part == "prior" and "prior" in md.variants:
                 continue
-            if v.has(f"{PREFIX[part]}return"):
+            # IPK-MBPO's own: the one program evaluates them for every variant, but SAC's and MBPO's
+            # actor alone is the policy they execute, and the basic controller's an untrained network
+            if name.startswith("ipk") and v.has(f"{PREFIX[part]}return"):
                 keys.append(f"{name}.{part}")
     return sorted(keys, key=_order)
 
@@ -850,10 +859,9 @@ def mode_summary(md: ModeData, n_boot: int, seed: int) -> dict[str, Any]:
     summary["paired"] = {
         f"{a} - {b}": {**comparison(md, a, b, n_boot, seed), "baseline": base} for a, b, base in comparisons(md)
     }
+    pairs = [("ipk", b) for b in ABLATIONS] + list(PRIOR_AT_MBPO_SETTINGS)
     summary["ablations"] = {
-        f"ipk - {b}": comparison(md, "ipk", b, n_boot, seed)
-        for b in ABLATIONS
-        if "ipk" in md.variants and b in md.variants
+        f"{a} - {b}": comparison(md, a, b, n_boot, seed) for a, b in pairs if a in md.variants and b in md.variants
     }
     summary["actor_alone"] = {f"{a} - {b}": comparison(md, a, b, n_boot, seed) for a, b in actor_comparisons(md)}
     ipks = [k for k in series_keys(md) if k.partition(".")[0].startswith("ipk") and "." not in k]
@@ -1525,8 +1533,8 @@ class Figures:
                 "return",
                 "what do the update-time KL and the learned ζ_bas add?",
                 RETURN_AXIS,
-                "IPK-MBPO against its ablations: the KL frozen into the stored reward (stored KL) and "
-                "ζ_bas fixed at 1.",
+                "IPK-MBPO against its ablations: the KL frozen into the stored reward (stored KL), "
+                "ζ_bas fixed at 1, and MBPO's rollout length and real ratio.",
                 needs=ABLATIONS,
             )
             ipks = [k for k in ("ipk", "ipk_te4", *ABLATIONS) if k in md.variants]
