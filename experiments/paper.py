@@ -56,6 +56,7 @@ import time
 import numpy as np
 
 from ipk_jax import compile_cache
+from ipk_jax.exits import fail
 
 EXPERIMENTS = pathlib.Path(__file__).resolve().parent
 MODES = ("tracking", "distance")
@@ -129,8 +130,16 @@ def commit() -> str:
         return "unknown"
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with the one-line errors of every ipk-jax command (`error: ...`, status 2), not
+    its usage block."""
+
+    def error(self, message):
+        fail(message)
+
+
 def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--epochs", type=int, default=30)
     p.add_argument("--steps", type=int, default=1000, help="env steps per epoch")
     p.add_argument(
@@ -241,7 +250,7 @@ def members_of(args, action_size: int):
                 )
                 resolve(cmd)  # the rules across configs
             except (AttributeError, TypeError, ValueError) as err:
-                raise SystemExit(f"error: variant {name} with --set {args.common}: {err}") from None
+                fail(f"variant {name} with --set {args.common}: {err}")
             out += [Member(name, cmd, seed) for seed in args.seeds]
     return out
 
@@ -331,16 +340,12 @@ def check_state(args, programs) -> bool:
         try:
             meta = checkpoint.verify(saved)
         except checkpoint.CheckpointCorruptError as err:
-            raise SystemExit(f"error: --state {args.state}: {err}; use a fresh --state") from None
+            fail(f"--state {args.state}: {err}; use a fresh --state")
         if meta.get("setup") != json.loads(json.dumps(program_setup(p))):
-            raise SystemExit(
-                f"error: --state {args.state}: {p.name}'s saved state is of another setup; use a fresh --state"
-            )
+            fail(f"--state {args.state}: {p.name}'s saved state is of another setup; use a fresh --state")
         epochs[p.name] = meta["epoch"]
     if epochs and (len(set(epochs.values())) > 1 or len(epochs) < len(programs)):
-        raise SystemExit(
-            f"error: --state {args.state}: the programs stopped at different epochs ({epochs}); use a fresh --state"
-        )
+        fail(f"--state {args.state}: the programs stopped at different epochs ({epochs}); use a fresh --state")
     return bool(epochs)
 
 
@@ -450,11 +455,11 @@ def print_plan(args) -> None:
     scaled by its share of the measured runs (width costs less than that on a GPU: an upper bound)."""
     path = args.out / "timing.json"
     if not path.is_file():
-        raise SystemExit(f"error: --plan needs a timing.json in --out {args.out} (run a piece first)")
+        fail(f"--plan needs a timing.json in --out {args.out} (run a piece first)")
     last = json.loads(path.read_text())["pieces"][-1]
     measured = [c for c in last.get("calls", [last]) if c.get("epoch_s_mean")]
     if not measured:
-        raise SystemExit(f"error: {path}: its last piece finished no epoch, so nothing to plan from")
+        fail(f"{path}: its last piece finished no epoch, so nothing to plan from")
     startup = max(c["startup"]["wall_s"] for c in measured)
     epoch_s = max(c["epoch_s_mean"] for c in measured)
     measured_runs = len(last["seeds"]) * len(last["modes"])
@@ -474,7 +479,7 @@ def print_plan(args) -> None:
                             f"--modes {' '.join(mode)} --out {args.out}"
                         )
                 return
-    raise SystemExit(f"error: no piece of one seed and one mode fits {args.plan:.0f} s (startup {startup:.0f} s)")
+    fail(f"no piece of one seed and one mode fits {args.plan:.0f} s (startup {startup:.0f} s)")
 
 
 def programs_epoch(states) -> int:

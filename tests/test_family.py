@@ -54,7 +54,8 @@ def assert_members_equal_own_runs(members, epochs=2):
 
 
 def test_sac_family_runs_g_layernorm_entropy_and_mode_as_data():
-    """SAC at two settings and the basic controller in one program (no model part: cheap)."""
+    """SAC at two settings in one program (no model part: cheap; the basic controller joins them in
+    the slow test of every variant)."""
     members = [
         member("sac", "sac", "tracking", 0, **{"sac_algo.updates_per_step": 1}),
         member(
@@ -64,14 +65,12 @@ def test_sac_family_runs_g_layernorm_entropy_and_mode_as_data():
             1,
             **{"sac_algo.updates_per_step": 3, "sac.critic_layer_norm": True, "sac.target_entropy": -2.0},
         ),
-        member("basic", "basic", "tracking", 2),
     ]
     program = family.build(family.group(members)[0], TABLE, ToyEnv(), "sac")
     assert program.masked_updates and program.trainer.algo.sac_config.critic_layer_norm
     assert not program.trainer.algo.parts.model  # no member uses the model: none is compiled
     batched = assert_members_equal_own_runs(members)
-    assert [int(n) for n in batched["update_steps"]] == [60, 60, 0]  # each at its own G; basic learns nothing
-    assert np.isnan(batched["eval_q0"][2]) and np.isfinite(batched["eval_q0"][:2]).all()
+    assert [int(n) for n in batched["update_steps"]] == [60, 60]  # both learned in epoch 2, each at its own G
 
 
 @pytest.mark.slow  # every variant's whole epoch, vmapped, and five own runs (minutes on 2 cores); the SAC family test covers the mechanism
@@ -107,6 +106,7 @@ def test_every_variant_of_the_comparison_is_one_program_equal_to_its_own_runs():
     assert np.isnan(batched["zeta_bas"][2:4]).all()
     assert [int(k) for k in batched["rollout_length"]] == [2, 2, 1, 0, 0]
     assert int(batched["model_buffer_size"][3]) == 0 and int(batched["model_buffer_size"][2]) > 0
+    assert int(batched["update_steps"][4]) == 0 and np.isnan(batched["eval_q0"][4])  # basic learns nothing
 
 
 def test_only_shapes_and_structure_split_the_programs():

@@ -101,11 +101,10 @@ def test_pieces_merge_in_timing_json_and_plan_from_it(tmp_path, capsys):
     paper.main(["--plan", "130", "--out", str(tmp_path)])  # 4 seeds a mode: 40 + 30 x 4 x 4/6
     lines = capsys.readouterr().out.splitlines()[1:]
     assert len(lines) == 4 and "--seeds 0 1 2 3 --modes tracking " in lines[0] and "--seeds 4 " in lines[2]
-    with pytest.raises(SystemExit, match="no piece"):
-        paper.main(["--plan", "41", "--out", str(tmp_path)])
+    assert "no piece" in one_error_line(capsys, lambda: paper.main(["--plan", "41", "--out", str(tmp_path)]))
 
 
-def test_a_damaged_or_foreign_state_is_refused_before_compiling(tmp_path):
+def test_a_damaged_or_foreign_state_is_refused_before_compiling(tmp_path, capsys):
     import jax.numpy as jnp
 
     from ipk_jax import checkpoint
@@ -117,16 +116,13 @@ def test_a_damaged_or_foreign_state_is_refused_before_compiling(tmp_path):
     checkpoint.save(saved, 3, {"x": jnp.arange(4.0)}, {"epoch": 3, "setup": paper.program_setup(program)})
     assert paper.check_state(args, [program])
     checkpoint.save(saved, 4, {"x": jnp.arange(4.0)}, {"epoch": 4, "setup": [["other"]]})
-    with pytest.raises(SystemExit, match="another setup"):
-        paper.check_state(args, [program])
+    assert "another setup" in one_error_line(capsys, lambda: paper.check_state(args, [program]))
     for f in (saved / "4").rglob("*"):
         if f.is_file() and f.stat().st_size > 64:
             f.write_bytes(b"x" * f.stat().st_size)
-    with pytest.raises(SystemExit, match="fresh --state"):
-        paper.check_state(args, [program])
+    assert "fresh --state" in one_error_line(capsys, lambda: paper.check_state(args, [program]))
     (tmp_path / "file").write_text("")
-    with pytest.raises(SystemExit):
-        paper.parse(["--state", str(tmp_path / "file")])
+    assert "not a directory" in one_error_line(capsys, lambda: paper.parse(["--state", str(tmp_path / "file")]))
 
 
 @pytest.mark.parametrize(
@@ -146,14 +142,24 @@ def test_a_damaged_or_foreign_state_is_refused_before_compiling(tmp_path):
 def test_bad_command_lines_stop_before_any_work(argv, message, capsys, tmp_path):
     with pytest.raises(SystemExit) as exc:
         paper.parse(argv + ["--out", str(tmp_path / "out")])
-    assert exc.value.code == 2 and message in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and message in err and err.count("\n") == 1 and err.startswith("error: "), err
     assert not (tmp_path / "out").exists()
 
 
-def test_a_bad_setting_names_the_variant_and_the_field():
-    args = paper.parse(["--set", "sac.batch_size=100000"])
-    with pytest.raises(SystemExit, match="replay_capacity"):
-        paper.members_of(args, 4)
+def one_error_line(capsys, call) -> str:
+    """The one `error:` line (status 2) a call stops with."""
+    with pytest.raises(SystemExit) as exc:
+        call()
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and err.count("\n") == 1 and err.startswith("error: "), err
+    return err
+
+
+@pytest.mark.parametrize("setting, field", [("sac.batch_size=100000", "replay_capacity"), ("sac.gamma=2.0", "gamma")])
+def test_a_bad_setting_names_the_variant_and_the_field(setting, field, capsys):
+    args = paper.parse(["--set", setting])
+    assert field in one_error_line(capsys, lambda: paper.members_of(args, 4))
 
 
 @pytest.mark.slow
