@@ -5,7 +5,7 @@ JAX device. Prints each sweep's cost over one run; the ratios are measured in th
   python benchmarks/train_sps.py [--sweep 16 64] [--steps 500] [--updates 20] [--chunk 0] [--out train_sps.json]
                                  [--profile DIR]
 
-The sweeps are built as `python -m ipk_jax.sweep` builds them (`ipk_jax.sweep.sweep_programs`):
+The sweeps are laid out as `python -m ipk_jax.sweep` lays them out (`ipk_jax.family.laid_out`):
 on the CPU a `lax.map` over vmapped chunks (see that module), elsewhere one vmap. Every row is
 written to --out as soon as it is measured. The timed epoch is the second one: the first includes
 the basic controller's exploration (--explore steps, no updates) and is excluded with the compile.
@@ -42,9 +42,9 @@ from ipk_jax.agents.registry import make_algo  # noqa: E402
 from ipk_jax.agents.sac.agent import SACAlgoConfig  # noqa: E402
 from ipk_jax.commands import SimCommand  # noqa: E402
 from ipk_jax.envs import ContinuumEnv  # noqa: E402
+from ipk_jax.family import laid_out, layout_for  # noqa: E402
 from ipk_jax.loops.sim import TrainConfig, Trainer  # noqa: E402
 from ipk_jax.rundir import read_prior  # noqa: E402
-from ipk_jax.sweep import layout_for, sweep_programs  # noqa: E402
 
 # the simulator's calibrated prior, as the comparisons use it
 TABLE = read_prior(pathlib.Path(__file__).parents[1] / "experiments" / "results" / "prior.json")
@@ -195,7 +195,7 @@ def main():
     nv, num_envs = trainer.env.mjx_model.nv, trainer.config.num_envs
     for n in args.sweep:
         layout = layout_for(n, devices, args.chunk, nv, num_envs)
-        init, epoch, sharding = sweep_programs(trainer, layout, devices)
+        init, epoch, _, sharding = laid_out(trainer, layout, devices)
         keys = jax.random.split(jax.random.key(1), layout.rows)
         params = Knobs(
             zeta=jax.tree.map(lambda x: jnp.full((layout.rows,), x), base).replace(

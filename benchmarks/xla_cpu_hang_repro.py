@@ -18,8 +18,9 @@ factor independently, so two factorisations can run at once. gdb on the hung swe
 jax::CholeskyFactorization <- lapack_spotrf_ffi <- CustomCallThunk::Execute`, entered as the
 continuation of a parallel kernel (`xla::cpu::Worker::Parallelize`), and the main thread in
 `BlockUntilReady`. A sweep of 4 configurations (batch 4, run inline) never hung;
-`ipk_jax.sweep` therefore runs a CPU sweep as a `lax.map` over vmapped chunks whose batch stays
-on the inline path (`sweep.lapack_inline_batch(nv)`: 10 runs of one env each here).
+`ipk_jax.family` (the engine of the sweep and the comparisons) therefore runs many runs on the CPU
+as a `lax.map` over vmapped chunks whose batch stays on the inline path
+(`family.lapack_inline_batch(nv)`: 10 runs of one env each here).
 
 Issue text for jax-ml/jax (not filed from here):
 

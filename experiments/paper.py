@@ -308,12 +308,10 @@ def main(argv=None):
 
 
 def built_programs(members, env, table) -> list:
-    """The members' programs (`ipk_jax.family.group`; the paper's comparison is one), named."""
+    """The members' programs (`ipk_jax.family.programs`; the paper's comparison is one)."""
     from ipk_jax import family
 
-    groups = family.group(members)
-    names = ["comparison"] if len(groups) == 1 else [f"comparison{i}" for i in range(len(groups))]
-    return [family.build(g, table, env, name) for g, name in zip(groups, names)]
+    return family.programs(members, table, env, "comparison")
 
 
 def check_state(args, programs) -> bool:
@@ -394,8 +392,8 @@ def run(args, members, env, table, t_start: float) -> bool:
         return False
     sink = ComparisonSink(args, programs, env, table, device, revision)
     deadline = None if args.time_limit is None else t_start + args.time_limit
-    experiment = Experiment("paper", programs_runner(programs), args.epochs, 0, resume=saved, deadline=deadline)
-    reached = programs_epoch(run_experiment(experiment, sink))
+    experiment = Experiment("paper", family.runner(programs), args.epochs, 0, resume=saved, deadline=deadline)
+    reached = family.epoch_of(run_experiment(experiment, sink))
 
     piece = {
         "seeds": args.seeds,
@@ -475,39 +473,6 @@ def print_plan(args) -> None:
                         )
                 return
     raise SystemExit(f"error: no piece of one seed and one mode fits {args.plan:.0f} s (startup {startup:.0f} s)")
-
-
-def programs_epoch(states) -> int:
-    """Epochs done in the programs' states (they move together)."""
-    return int(np.asarray(next(iter(states.values())).epoch).ravel()[0])
-
-
-def programs_runner(programs):
-    """Every program as one `EpochRunner` over the dict of their states: an epoch runs each
-    program's epoch and then its evaluation, dispatched one after another so the device runs them
-    back to back. The evaluation routes of epoch e are each member's `eval_key(seed, e)`, as
-    `train sim` draws them."""
-    from ipk_jax.loops.epochs import EpochRunner
-
-    def epoch(states):
-        e = programs_epoch(states)
-        new, metrics = {}, {}
-        for p in programs:
-            new[p.name], trained = p.epoch(states[p.name])
-            metrics[p.name] = {**trained, **p.evaluate(new[p.name], p.eval_keys(e))}
-        return new, metrics
-
-    return EpochRunner(
-        init=lambda key: {p.name: p.init(p.keys, p.knobs) for p in programs},  # each member's own key
-        epoch=epoch,
-        evaluate=None,  # in `epoch`, with each member's keys
-        epoch_of=programs_epoch,
-        steps_per_epoch=1,
-        loss_names=(),  # one member's NaN does not stop the comparison
-        params_of=lambda states: None,
-        env_steps_of=lambda states: 0,
-        commit=False,
-    )
 
 
 class ComparisonSink:
@@ -600,7 +565,9 @@ class ComparisonSink:
                 )
 
     def save(self, states) -> bool:
-        e, args = programs_epoch(states), self.args
+        from ipk_jax import family
+
+        e, args = family.epoch_of(states), self.args
         if args.state is None or (e % args.state_every and e != args.epochs):
             return False
         self.state_s.append(save_states(self.programs, states, args.state, e))
@@ -614,18 +581,22 @@ class ComparisonSink:
         )
 
     def where(self, states) -> str:
-        return f"{self.args.state}/<program>/{programs_epoch(states)}"
+        from ipk_jax import family
+
+        return f"{self.args.state}/<program>/{family.epoch_of(states)}"
 
     def keep(self, states, saved: bool, why: str) -> None:
         import jax
 
+        from ipk_jax import family
+
         # An epoch cut short may have taken (donated) the buffers of the states before it.
         intact = not any(x.is_deleted() for x in jax.tree.leaves(states))
         if not saved and self.args.state is not None and intact:
-            self.state_s.append(save_states(self.programs, states, self.args.state, programs_epoch(states)))
+            self.state_s.append(save_states(self.programs, states, self.args.state, family.epoch_of(states)))
             saved = True
         if saved:
-            print(f"\n{why}: the states after epoch {programs_epoch(states)} are in {self.args.state}", flush=True)
+            print(f"\n{why}: the states after epoch {family.epoch_of(states)} are in {self.args.state}", flush=True)
         else:
             print(f"\n{why}: nothing newer than the states already in --state {self.args.state} is saved", flush=True)
 

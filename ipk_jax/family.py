@@ -28,6 +28,18 @@ uses it, and a member that does not use a part is unaffected by it. So a member'
 its own run's (`Trainer` of `make_algo(member.cmd)`, what `python -m ipk_jax.train sim` with the
 same flags trains) up to float reassociation in batched kernels: tests/test_family.py checks it
 variant by variant.
+
+This is the one engine for many runs: the sweep (`ipk_jax.sweep`), the comparison
+(`experiments/paper.py`) and `experiments/compare.py` build member lists, `programs` groups and
+builds them, `compile_all` lowers and compiles them once, and `runner` is the `EpochRunner` over
+them whose metrics come back per member (padding dropped). A program's members are laid out as a
+(chunks, width) grid (`Layout`): a `lax.map` over chunks, each a vmap of `width` members sharded
+over the local devices. On a GPU or TPU that is one chunk. On the CPU the chunks keep the MJX
+batch on the inline path of jaxlib 0.10's batched Cholesky, which every MJX step calls: past it
+the Cholesky splits the batch over XLA:CPU's thread pool and waits on it, which deadlocks
+(benchmarks/xla_cpu_hang_repro.py); a compute-bound CPU loses no throughput by running the chunks
+one after another. With `jax.distributed` each process builds the members of its share
+(`process_share`) on its local devices (`local_env`).
 """
 
 from __future__ import annotations
@@ -43,6 +55,7 @@ import jax.numpy as jnp
 from ipk_jax.agents.base import Knobs
 from ipk_jax.agents.registry import make_algo, resolve
 from ipk_jax.commands import RunConfig, SimCommand
+from ipk_jax.loops.epochs import EpochRunner
 from ipk_jax.loops.sim import Trainer
 
 # The dotted command fields a family program holds as state (see the module docstring).
@@ -118,10 +131,153 @@ def group(members: list[Member]) -> list[list[Member]]:
     return list(groups.values())
 
 
+class LayoutError(ValueError):
+    """Members that cannot be laid out (the message names the field and the bound)."""
+
+
+# jaxlib 0.10's batched CPU LAPACK kernels split a batch over the intra-op pool, and wait on it,
+# from this cost (batch x floor(n^3 / 3)) on; see benchmarks/xla_cpu_hang_repro.py.
+LAPACK_SPLIT_COST = 200_000
+
+
+def lapack_inline_batch(n: int) -> int:
+    """The most n x n matrices one batched CPU Cholesky runs inline: its chunks are
+    max(ceil(batch / threads), ceil(LAPACK_SPLIT_COST / floor(n^3 / 3))), never fewer than the batch."""
+    return max(1, -(-LAPACK_SPLIT_COST // max(1, n**3 // 3)))
+
+
+def chunk_size(chunk: int, platform: str, nv: int, num_envs: int, per_device: int) -> int:
+    """Members per vmapped chunk. `chunk` 0: all of them on a GPU/TPU, and on the CPU the most
+    whose MJX batch (chunk x num_envs) stays on the Cholesky's inline path; a CPU batch past that
+    path (which deadlocks) is refused."""
+    if platform != "cpu":
+        return chunk or per_device
+    limit = lapack_inline_batch(nv)
+    runs = min(chunk, per_device) if chunk else 1  # members in the largest chunk
+    if runs * num_envs > limit:
+        field = f"chunk={chunk}" if chunk else f"sim.train.num_envs={num_envs}"
+        raise LayoutError(
+            f"{field}: on the CPU a chunk's MJX batch of {runs} x {num_envs} {nv}x{nv} Cholesky "
+            f"factorisations would leave jaxlib's inline path (at most {limit} matrices), which deadlocks "
+            f"(benchmarks/xla_cpu_hang_repro.py); chunk x sim.train.num_envs must be <= {limit}"
+        )
+    return chunk or min(per_device, limit // num_envs)
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Runs as a (chunks, width) grid: `lax.map` over the chunks, each a vmap of `width` runs
+    sharded over the local devices. Rows past the real runs repeat the last one and are dropped."""
+
+    chunks: int
+    width: int
+
+    @classmethod
+    def of(cls, runs: int, devices: int, chunk: int) -> "Layout":
+        per_device = -(-runs // devices)
+        chunks = -(-per_device // max(1, min(chunk, per_device)))
+        return cls(chunks, devices * -(-per_device // chunks))  # equal chunks: the least padding
+
+    @property
+    def rows(self) -> int:
+        return self.chunks * self.width
+
+    def pad(self, runs: list) -> list:
+        return runs + runs[-1:] * (self.rows - len(runs))
+
+    def grid(self, tree):
+        """Leading axis of `rows` -> (chunks, width)."""
+        return jax.tree.map(lambda x: x.reshape((self.chunks, self.width) + x.shape[1:]), tree)
+
+    @staticmethod
+    def flat(tree):
+        return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tree)
+
+    def place(self, tree, runs: int):
+        """(runs, ...) -> padded (chunks, width, ...)."""
+        index = jnp.asarray(self.pad(list(range(runs))))
+        return self.grid(jax.tree.map(lambda x: x[index], tree))
+
+    def runs(self, tree, runs: int):
+        """(chunks, width, ...) -> (runs, ...): the padding dropped."""
+        return jax.tree.map(lambda x: x[:runs], self.flat(tree))
+
+
+def layout_for(runs: int, devices, chunk: int, nv: int, num_envs: int) -> Layout:
+    """The layout of `runs` members on `devices` (see `chunk_size`; `nv`: the MJX model's)."""
+    per_device = -(-runs // len(devices))
+    return Layout.of(runs, len(devices), chunk_size(chunk, devices[0].platform, nv, num_envs, per_device))
+
+
+def env_layout(runs: int, env, num_envs: int, chunk: int = 0, devices=None) -> Layout:
+    """`layout_for` on `env` (an env without an MJX model factors nothing) and the local devices."""
+    nv = env.mjx_model.nv if hasattr(env, "mjx_model") else 0
+    return layout_for(runs, devices or jax.local_devices(), chunk, nv, num_envs)
+
+
+def grid_functions(trainer: Trainer) -> dict:
+    """init(keys, knobs), epoch(state) and evaluate(state, keys) over (chunks, width) trees: the
+    epoch and the evaluation a `lax.map` over the chunks."""
+    return {
+        "init": jax.vmap(jax.vmap(trainer.init)),
+        "epoch": lambda ts: jax.lax.map(trainer.batched_epoch, ts),
+        "evaluate": lambda ts, keys: jax.lax.map(lambda a: jax.vmap(trainer.evaluate)(*a), (ts, keys)),
+    }
+
+
+def run_sharding(layout: Layout, devices):
+    """The sharding of (chunks, width, ...) trees: the width over `devices`."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    if layout.width % len(devices):
+        raise ValueError(f"layout width {layout.width} is not a multiple of the {len(devices)} devices")
+    return NamedSharding(Mesh(devices, ("runs",)), PartitionSpec(None, "runs"))
+
+
+def laid_out(trainer: Trainer, layout: Layout, devices):
+    """(init, epoch, evaluate, sharding) of `trainer` laid out as `layout` over `devices`, jitted:
+    they take and give (chunks, width, ...) trees sharded along width; epoch donates its state."""
+    sharding = run_sharding(layout, devices)
+    fns = grid_functions(trainer)
+    return (
+        jax.jit(fns["init"], out_shardings=sharding),
+        jax.jit(fns["epoch"], out_shardings=sharding, donate_argnums=(0,)),
+        jax.jit(fns["evaluate"], out_shardings=sharding),
+        sharding,
+    )
+
+
+def process_share(items: list, index: int, count: int) -> list:
+    """Process `index`'s contiguous share of `items` (sizes differ by at most one)."""
+    if len(items) < count:
+        raise LayoutError(f"{len(items)} configurations for {count} processes: use at most {len(items)} processes")
+    size, extra = divmod(len(items), count)
+    start = index * size + min(index, extra)
+    return items[start : start + size + (index < extra)]
+
+
+def local_env(config):
+    """The simulator with its MJX model and rest state on this process's first device: mjx.put_model
+    and put_data pick jax.devices()[0], which under jax.distributed is process 0's device."""
+    import mujoco
+    from mujoco import mjx
+
+    from ipk_jax.envs import ContinuumEnv
+
+    env = ContinuumEnv(config)
+    if jax.process_count() > 1:
+        m, device = env.robot.mj_model, jax.local_devices()[0]
+        rest = mujoco.MjData(m)
+        mujoco.mj_forward(m, rest)
+        env.mjx_model, env._rest_data = mjx.put_model(m, device=device), mjx.put_data(m, rest, device=device)
+    return env
+
+
 @dataclasses.dataclass
 class Program:
-    """A family program: its members, the trainer they share, their stacked keys and knobs, and
-    the jitted (or, after `compile_all`, compiled) init / epoch / evaluate."""
+    """A family program: its members, the trainer they share, their stacked keys and knobs, their
+    layout on the local devices, and the jitted (or, after `compile_all`, compiled) init / epoch /
+    evaluate over the layout's (chunks, width) grid."""
 
     name: str
     members: list[Member]
@@ -129,9 +285,29 @@ class Program:
     keys: jax.Array  # (members,) PRNG keys
     knobs: Knobs  # stacked along (members,)
     masked_updates: bool
+    layout: Layout
+    devices: list
     init: Any = None  # (keys, knobs) -> state
     epoch: Any = None  # state -> (state, metrics); donates its argument
-    evaluate: Any = None  # (state, keys) -> metrics
+    evaluate: Any = None  # (state, keys) -> metrics; None without evaluation episodes
+
+    def __post_init__(self):
+        init, epoch, evaluate, self.sharding = laid_out(self.trainer, self.layout, self.devices)
+        self.init, self.epoch = self.init or init, self.epoch or epoch
+        if self.trainer.config.eval_episodes:
+            self.evaluate = self.evaluate or evaluate
+
+    def placed(self, tree):
+        """A (members, ...) tree on the layout's grid, padded, sharded."""
+        return jax.device_put(self.layout.place(tree, len(self.members)), self.sharding)
+
+    def start(self):
+        """The initial state: each member's own key and knobs."""
+        return self.init(*self.placed((self.keys, self.knobs)))
+
+    def per_member(self, metrics):
+        """Metrics over the grid -> (members, ...), the padding dropped."""
+        return self.layout.runs(metrics, len(self.members))
 
     def eval_keys(self, epoch_index: int) -> jax.Array:
         """Each member's evaluation key after epoch `epoch_index` (0-based), as `train sim` draws
@@ -146,9 +322,10 @@ def own_trainer(member: Member, env, table) -> Trainer:
     return Trainer(env, make_algo(member.cmd, env.obs_size, env.action_size, table), member.cmd.train)
 
 
-def build(members: list[Member], table, env, name: str) -> Program:
+def build(members: list[Member], table, env, name: str, chunk: int = 0) -> Program:
     """One program for `members` (one group of `group`) on `env` (whose reward's distance weight
-    the members' knobs replace)."""
+    the members' knobs replace), laid out on the local devices (`env_layout`; `chunk`: members per
+    vmapped chunk, 0 automatic)."""
     first = members[0].cmd
     for m in members[1:]:
         if static_part(m.cmd) != static_part(first):
@@ -185,7 +362,15 @@ def build(members: list[Member], table, env, name: str) -> Program:
     trainer = Trainer(env, template, first.train)
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *knobs)
     keys = jnp.stack([jax.random.key(m.seed) for m in members])
-    return Program(name, members, trainer, keys, stacked, template.masked_updates)
+    layout = env_layout(len(members), env, first.train.num_envs, chunk)
+    return Program(name, members, trainer, keys, stacked, template.masked_updates, layout, jax.local_devices())
+
+
+def programs(members: list[Member], table, env, stem: str, chunk: int = 0) -> list[Program]:
+    """The members' programs (`group`, then `build`): one is named `stem`, several stem0, stem1, ..."""
+    groups = group(members)
+    names = [stem] if len(groups) == 1 else [f"{stem}{i}" for i in range(len(groups))]
+    return [build(g, table, env, name, chunk) for g, name in zip(groups, names)]
 
 
 def setup_of(program: Program) -> str:
@@ -209,20 +394,21 @@ def compile_all(programs: list[Program], exported: pathlib.Path | None = None) -
     for p in programs:
         print(f"lowering {p.name} ({len(p.members)} runs)...", flush=True)
         t0 = time.perf_counter()
-        state = jax.eval_shape(jax.vmap(p.trainer.init), p.keys, p.knobs)
-        funcs = {
-            "init": (jax.vmap(p.trainer.init), (p.keys, p.knobs), False),
-            "epoch": (p.trainer.batched_epoch, (state,), True),
-        }
-        if p.trainer.config.eval_episodes:
-            funcs["evaluate"] = (jax.vmap(p.trainer.evaluate), (state, p.eval_keys(0)), False)
+        fns = grid_functions(p.trainer)
+        start = p.placed((p.keys, p.knobs))
+        state = jax.tree.map(
+            lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=p.sharding), jax.eval_shape(fns["init"], *start)
+        )
+        funcs = {"init": (start, False), "epoch": ((state,), True)}
+        if p.evaluate is not None:
+            funcs["evaluate"] = ((state, p.placed(p.eval_keys(0))), False)
         read = []
-        for name, (fn, args, donate) in funcs.items():
-            if exported is None:
-                low = jax.jit(fn, donate_argnums=(0,) if donate else ()).lower(*args)
-                lowered.append((p, name, low, None))
+        for name, (args, donate) in funcs.items():
+            # exported modules hold one device's program; a sharded one is traced
+            if exported is None or len(p.devices) > 1:
+                lowered.append((p, name, getattr(p, name).lower(*args), None))
             else:
-                low, out_tree, found = exporting.lowered(name, fn, args, setup_of(p), exported, donate)
+                low, out_tree, found = exporting.lowered(name, fns[name], args, setup_of(p), exported, donate)
                 lowered.append((p, name, low, out_tree))
                 read.append(found)
         timing[p.name] = {"lower_s": time.perf_counter() - t0, "modules_read": bool(read) and all(read)}
@@ -245,3 +431,45 @@ def compile_all(programs: list[Program], exported: pathlib.Path | None = None) -
             timing[p.name][f"{name}_compile_s"] = seconds
             timing[p.name]["compile_s"] = timing[p.name].get("compile_s", 0.0) + seconds
     return timing
+
+
+def _counter(states, field: str) -> int:
+    """A step counter of the programs' states (they move together)."""
+    import numpy as np
+
+    return int(np.asarray(getattr(next(iter(states.values())), field)).ravel()[0])
+
+
+def epoch_of(states) -> int:
+    """Epochs done in the programs' states."""
+    return _counter(states, "epoch")
+
+
+def runner(programs: list[Program]) -> EpochRunner:
+    """Every program as one `EpochRunner` over the dict of their states (program name -> state); an
+    epoch's metrics are program name -> (members, ...) arrays. An epoch runs each program's epoch
+    and then its evaluation, dispatched one after another so the device runs them back to back.
+    The evaluation routes of epoch e are each member's `eval_key(seed, e)`, as `train sim` draws
+    them."""
+
+    def epoch(states):
+        e = epoch_of(states)
+        new, metrics = {}, {}
+        for p in programs:
+            new[p.name], out = p.epoch(states[p.name])
+            if p.evaluate is not None:
+                out = {**out, **p.evaluate(new[p.name], p.placed(p.eval_keys(e)))}
+            metrics[p.name] = p.per_member(out)
+        return new, metrics
+
+    return EpochRunner(
+        init=lambda key: {p.name: p.start() for p in programs},  # each member's own key
+        epoch=epoch,
+        evaluate=None,  # in `epoch`, with each member's keys
+        epoch_of=epoch_of,
+        steps_per_epoch=programs[0].trainer.config.steps_per_epoch,
+        loss_names=(),  # one member's NaN does not stop the others
+        params_of=lambda states: None,
+        env_steps_of=lambda states: _counter(states, "env_steps"),
+        commit=False,  # the states are laid out on the local devices
+    )

@@ -1,5 +1,6 @@
-"""The sweep: one vmapped, sharded program equals the separate runs; on the CPU a lax.map over
-chunks that keeps jaxlib's batched Cholesky inline (the MJX tests are slow: they compile MJX)."""
+"""The sweep on the engine (`ipk_jax.family`): one vmapped, sharded program equals the separate
+runs; on the CPU a lax.map over chunks that keeps jaxlib's batched Cholesky inline (the MJX tests
+are slow: they compile MJX)."""
 
 from __future__ import annotations
 
@@ -19,20 +20,11 @@ from test_cli import TINY_IPK
 from test_evaluation import SMALL, trainer_for
 from toy import ToyEnv
 
+from ipk_jax import family
 from ipk_jax.commands import SimCommand
+from ipk_jax.family import Layout, chunk_size, laid_out, lapack_inline_batch, process_share
 from ipk_jax.loops.sim import TrainConfig
-from ipk_jax.sweep import (
-    Layout,
-    SweepCommand,
-    chunk_size,
-    config_name,
-    lapack_inline_batch,
-    make_sweep,
-    process_share,
-    run_sweep,
-    stack_params,
-    sweep_programs,
-)
+from ipk_jax.sweep import SweepCommand, config_name, members_of, run_sweep
 
 NV = 40  # the robot's MJX nv: every env step factors NV x NV matrices
 
@@ -49,16 +41,12 @@ def test_two_by_two_sweep_in_two_chunks_equals_four_separate_runs(tmp_path):
     cmd = tiny_sweep(tmp_path, chunk=2)  # a lax.map over 2 vmapped chunks of 2
     run_sweep(cmd)
     table = np.asarray(__import__("json").loads((tmp_path / "prior.json").read_text())["table"])
-    trainer = make_sweep(cmd, table, Layout.of(4, 1, 2))[0]
-    single_epoch = jax.jit(trainer.epoch)
+    env = family.local_env(cmd.sim.env)
     points = cmd.grid()
     assert len(points) == 4
-    params = stack_params(trainer.algo, points)
-    for i, p in enumerate(points):
-        state = jax.jit(trainer.init)(
-            jax.random.key(cmd.sim.run.seed + p["seed"]), jax.tree.map(lambda x: x[i], params)
-        )
-        _, metrics = single_epoch(state)
+    for p, m in zip(points, members_of(cmd, points)):  # each configuration's own `train sim` run
+        own = family.own_trainer(m, env, table)
+        _, metrics = jax.jit(own.epoch)(jax.jit(own.init)(jax.random.key(cmd.sim.run.seed + p["seed"])))
         row = next(csv.DictReader(open(tmp_path / config_name(p) / f"seed{p['seed']}" / "metrics.csv")))
         for name in ("train_return", "zeta_bas", "kl", "critic_loss", "mean_reward"):
             assert float(row[name]) == pytest.approx(float(metrics[name]), rel=2e-3, abs=2e-3, nan_ok=True), (p, name)
@@ -174,13 +162,13 @@ def test_cpu_sweep_runs_in_chunks_that_keep_the_cholesky_inline_and_equals_separ
     runs, devices = 11, jax.local_devices()[:1]
     layout = Layout.of(runs, 1, chunk_size(0, "cpu", NV, 2, runs))
     assert layout == Layout(3, 4)
-    init, epoch, sharding = sweep_programs(trainer, layout, devices)
+    init, epoch, _, sharding = laid_out(trainer, layout, devices)
     keys = jnp.stack([jax.random.key(i) for i in layout.pad(list(range(runs)))])
     state = init(jax.device_put(layout.grid(keys), sharding))
     batches = cholesky_batches(epoch.lower(state))
     assert batches and max(batches) == 4 * 2 <= lapack_inline_batch(NV)
     whole = Layout.of(runs, 1, runs)  # the GPU layout, only lowered here
-    whole_init, whole_epoch, _ = sweep_programs(trainer, whole, devices)
+    whole_init, whole_epoch, _, _ = laid_out(trainer, whole, devices)
     whole_state = jax.eval_shape(whole_init, whole.grid(jnp.stack([jax.random.key(i) for i in range(runs)])))
     assert max(cholesky_batches(whole_epoch.lower(whole_state))) == runs * 2
 

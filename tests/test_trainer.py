@@ -20,10 +20,10 @@ from ipk_jax import checkpoint
 from ipk_jax.agents.registry import with_algo_defaults
 from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig
 from ipk_jax.agents.sac.equations import SACConfig
+from ipk_jax.family import lapack_inline_batch
 from ipk_jax.loops.epochs import EpochRunner, TrainingDiverged
 from ipk_jax.loops.sim import TrainConfig, Trainer
 from ipk_jax.rundir import CHECKPOINTS, RunDir
-from ipk_jax.sweep import lapack_inline_batch
 
 # One small configuration for every test here, so the epoch compiles once (single) and once (vmapped)
 # on each env.
@@ -91,7 +91,7 @@ def test_batched_epoch_over_seeds_equals_separate_runs(jitted, trainer):
 def test_the_simulators_epoch_builds_with_the_toys_metrics_and_an_inline_cholesky(env):
     """The trainer on the simulator, lowered (the tests above run it compiled under -m slow): its
     epoch gives the toy's metrics, and the batched MJX step factors num_envs matrices a call, inside
-    the inline path of jaxlib's CPU Cholesky (a larger batch may deadlock: ipk_jax/sweep.py)."""
+    the inline path of jaxlib's CPU Cholesky (a larger batch may deadlock: ipk_jax/family.py)."""
     shapes = {}
     for name, on in (("toy", ToyEnv()), ("simulator", env)):
         state = jax.eval_shape(make_trainer(on).init, jax.random.key(0))
