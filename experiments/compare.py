@@ -6,17 +6,19 @@ ablations) with the same env-step budget, several seeds each, figures drawn from
                                 [--out experiments/results/DIR]
   python experiments/compare.py --plot-only --out experiments/results/DIR
 
-With --state DIR every variant's vmapped trainer state is checkpointed after each epoch, and a
-rerun with the same --state and --out continues each variant after its last saved epoch (so a run
-cut off by a time limit loses at most one epoch).
+With --state DIR the programs' states are checkpointed after each epoch (<state>/<program>), and
+a rerun with the same --state and --out continues after the last saved epoch (so a run cut off by
+a time limit loses at most one epoch).
 
 Every variant is built by the one factory (`ipk_jax.agents.registry.make_algo`; PILCO from its own
 configs, as `train sim --algo pilco` does) from a `sim` command with the variant's overrides
-(VARIANTS below), so it is what `python -m ipk_jax.train sim` with the same flags trains. The
-jitted trainers run their seeds vmapped in one program; after every epoch each seed's policies are
-evaluated deterministically (4 episodes; IPK: the fused controller and the actor alone). Training
-returns leave out the episodes begun during the initial exploration. PILCO runs host-side
-iterations one seed after another; its log is binned into the same epochs.
+(VARIANTS below), so it is what `python -m ipk_jax.train sim` with the same flags trains. Every
+run but PILCO's (variant x seed; seed k is `train sim --run.seed k`) is a member of the engine
+(`ipk_jax.family`): the runs train in as few compiled programs as static shapes allow, and after
+every epoch each run's policies are evaluated deterministically (4 episodes, routes drawn from its
+seed and the epoch as `train sim` draws them; IPK: the fused controller and the actor alone).
+Training returns leave out the episodes begun during the initial exploration. PILCO runs
+host-side iterations one seed after another; its log is binned into the same epochs.
 
 Writes <out>/<variant>/seed<k>.csv per run and, from all CSVs in <out>, PDF and 200-dpi PNG figures
 (ipk_jax.plot: mean over seeds against env steps, bootstrap 95% band): eval_return (deterministic
@@ -39,14 +41,15 @@ compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ipk_jax.agents.registry import make_algo  # noqa: E402
+from ipk_jax import family  # noqa: E402
 from ipk_jax.commands import SimCommand  # noqa: E402
 from ipk_jax.envs import ContinuumEnv, EnvConfig  # noqa: E402
-from ipk_jax.family import with_overrides  # noqa: E402
+from ipk_jax.experiment import Experiment, run  # noqa: E402
+from ipk_jax.family import Member, with_overrides  # noqa: E402
 from ipk_jax.loops.epochs import host_scalars  # noqa: E402
 from ipk_jax.loops.host import calibration_fns  # noqa: E402
 from ipk_jax.loops.pilco import SimPilco, per_epoch  # noqa: E402
-from ipk_jax.loops.sim import TrainConfig, Trainer  # noqa: E402
+from ipk_jax.loops.sim import TrainConfig  # noqa: E402
 from ipk_jax.metrics_log import MetricsLogger  # noqa: E402
 from ipk_jax.plot import mean_spread  # noqa: E402
 from ipk_jax.priors import calibrate  # noqa: E402
@@ -149,8 +152,8 @@ def main():
         "--state",
         type=pathlib.Path,
         default=None,
-        help="checkpoint each variant's trainer state here after every epoch (<state>/<variant>); "
-        "a later run with the same --state continues each variant from its last epoch",
+        help="checkpoint the programs' states here after every epoch (<state>/<program>); "
+        "a later run with the same --state continues from the last epoch",
     )
     p.add_argument(
         "--only-seed",
@@ -177,59 +180,115 @@ def main():
         "device": jax.devices()[0].device_kind,
     }
     atomic_write_text(args.out / f"setup-{'-'.join(args.variants)}.json", json.dumps(setup, indent=2))
-    for name, cmd in commands.items():
+    members = [Member(name, cmd, s) for name, cmd in commands.items() if cmd.algo != "pilco" for s in range(args.seeds)]
+    if members:
+        run_members(members, env, table, args)
+    for cmd in commands.values():
         if cmd.algo == "pilco":
             run_pilco(cmd, env, args)
-        else:
-            run_variant(name, cmd, env, table, args)
     plot(args.out, args.mode)
 
 
-def run_variant(name: str, cmd: SimCommand, env, table, args) -> None:
-    """All seeds of one variant, vmapped in one program; each epoch logged and evaluated per seed."""
-    trainer = Trainer(env, make_algo(cmd, env.obs_size, env.action_size, table), cmd.train)
-    init, epoch = jax.jit(jax.vmap(trainer.init)), jax.jit(trainer.batched_epoch)
-    evaluate = jax.jit(jax.vmap(trainer.evaluate))
-    state = init(jax.random.split(jax.random.key(2026), args.seeds))
-    saved = args.state / name if args.state is not None else None
-    done = 0
-    if saved is not None and checkpoint.latest_step(saved) is not None:
-        state, meta = checkpoint.restore(saved, state)
-        done = meta["epoch"]
-        if meta["setup"] != json.loads(json.dumps(to_jsonable(cmd))):
-            raise SystemExit(f"--state {args.state}: {name}'s saved state is of another setup; use a fresh --state")
-        print(f"{name:10s} continues after epoch {done} from {saved}", flush=True)
-    eval_root = jax.random.key(5005)
-    loggers = [
-        MetricsLogger(
-            args.out / name, name=f"seed{s}", step_key="epoch", resume=done > 0, resume_step=done, tensorboard=False
-        )
-        for s in range(args.seeds)
-    ]
-    t0 = time.perf_counter()
-    for e in range(done, args.epochs):
-        state, metrics = epoch(state)
-        if args.eval_episodes:
-            keys = jax.random.split(jax.random.fold_in(eval_root, e), args.seeds)
-            metrics = {**metrics, **evaluate(state, keys)}
-        metrics = jax.device_get(metrics)
-        for s, logger in enumerate(loggers):
-            logger.log(host_scalars(jax.tree.map(lambda x: x[s], metrics)))
-        shown = {
-            k: np.nanmean(np.asarray(metrics[k]))
-            for k in ("train_return", "eval_return", "eval_actor_return", "q_mean", "zeta_bas")
-            if k in metrics
+def run_members(members: list, env, table, args) -> None:
+    """Every variant's seeds on the engine (`ipk_jax.family`), each run's epochs logged to
+    <out>/<variant>/seed<k>.csv (`CompareSink`)."""
+    programs = family.programs(members, table, env, "compare")
+    for p in programs:
+        print(f"{p.name}: {len(p.members)} runs of {sorted({m.variant for m in p.members})}", flush=True)
+    saved = args.state is not None and any(checkpoint.latest_step(args.state / p.name) is not None for p in programs)
+    family.compile_all(programs)
+    experiment = Experiment("compare", family.runner(programs), args.epochs, 0, resume=saved)
+    run(experiment, CompareSink(args, programs))
+
+
+def setup_of(program) -> list:
+    """What a saved program state was made for: each member's variant, seed and command."""
+    return json.loads(json.dumps([[m.variant, m.seed, to_jsonable(m.cmd)] for m in program.members]))
+
+
+class CompareSink:
+    """The comparison's records (the sink of `ipk_jax.experiment.run`): per epoch each run's row in
+    <out>/<variant>/seed<k>.csv and a line per variant; with --state every program's state after
+    every epoch, restored when the same command runs again."""
+
+    def __init__(self, args, programs):
+        self.args, self.programs, self.loggers, self.t0 = args, programs, {}, time.perf_counter()
+
+    def start(self, experiment, states):
+        done = 0
+        if experiment.resume:
+            states, epochs = dict(states), set()
+            for p in self.programs:
+                states[p.name], meta = checkpoint.restore(self.args.state / p.name, states[p.name])
+                if meta["setup"] != setup_of(p):
+                    raise SystemExit(
+                        f"--state {self.args.state}: {p.name}'s saved state is of another setup; use a fresh --state"
+                    )
+                epochs.add(meta["epoch"])
+            if len(epochs) > 1:
+                raise SystemExit(
+                    f"--state {self.args.state}: the programs stopped at different epochs; use a fresh --state"
+                )
+            done = epochs.pop()
+            print(f"continuing after epoch {done} from {self.args.state}", flush=True)
+        self.loggers = {
+            p.name: [
+                MetricsLogger(
+                    self.args.out / m.variant,
+                    name=f"seed{m.seed}",
+                    step_key="epoch",
+                    resume=done > 0,
+                    resume_step=done,
+                    tensorboard=False,
+                )
+                for m in p.members
+            ]
+            for p in self.programs
         }
-        print(
-            f"{name:10s} epoch {e + 1:2d}  "
-            + "  ".join(f"{k} {v:8.2f}" for k, v in shown.items())
-            + f"  {time.perf_counter() - t0:6.0f} s",
-            flush=True,
-        )
-        if saved is not None:
-            checkpoint.save(saved, e + 1, state, {"epoch": e + 1, "setup": to_jsonable(cmd)}, keep=1)
-    for logger in loggers:
-        logger.close()
+        return states
+
+    def log(self, states, metrics: dict, seconds: float) -> None:
+        rows = {}  # variant -> its runs' rows
+        for p in self.programs:
+            for i, (m, logger) in enumerate(zip(p.members, self.loggers[p.name])):
+                row = host_scalars(jax.tree.map(lambda x: x[i], metrics[p.name]))
+                logger.log(row)
+                rows.setdefault(m.variant, []).append(row)
+        for name, runs in rows.items():
+            # the figures this variant has (a program holds every member's: SAC's ζ_bas is NaN)
+            shown = {
+                k: np.nanmean(values)
+                for k in ("train_return", "eval_return", "eval_actor_return", "q_mean", "zeta_bas")
+                if k in runs[0] and not np.isnan(values := np.asarray([r[k] for r in runs], float)).all()
+            }
+            print(
+                f"{name:10s} epoch {int(runs[0]['epoch']):2d}  "
+                + "  ".join(f"{k} {v:8.2f}" for k, v in shown.items())
+                + f"  {time.perf_counter() - self.t0:6.0f} s",
+                flush=True,
+            )
+
+    def save(self, states) -> bool:
+        if self.args.state is None:
+            return False
+        e = family.epoch_of(states)
+        for p in self.programs:
+            checkpoint.save(self.args.state / p.name, e, states[p.name], {"epoch": e, "setup": setup_of(p)}, keep=1)
+        return True
+
+    def show(self, states) -> None:
+        pass
+
+    def where(self, states) -> str:
+        return f"{self.args.state}/<program>"
+
+    def keep(self, states, saved: bool, why: str) -> None:
+        print(f"\n{why}: {'the states are in ' + str(self.args.state) if saved else 'no state saved'}", flush=True)
+
+    def close(self) -> None:
+        for loggers in self.loggers.values():
+            for logger in loggers:
+                logger.close()
 
 
 def run_pilco(cmd: SimCommand, env, args) -> None:
