@@ -157,8 +157,6 @@ def inversion(args) -> dict:
     products (the GIL released) with calls of a jitted function of 400 small arrays (the GIL held
     while they are flattened and dispatched), with that thread at nice +0 and at +10, alone and
     beside `hogs` busy processes at normal priority (other jobs on the host)."""
-    import subprocess
-    import sys
     import threading
 
     import jax
@@ -216,14 +214,24 @@ def inversion(args) -> dict:
     out = {"load_before": load()}
     for nice in (0, 10):  # +0 first: XLA's pool, lowered with the learner, may not be raised again
         for hogs in sorted({0, args.hogs}):
-            procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(hogs)]
-            try:
+            with busy_processes(hogs):
                 out[f"hogs{hogs}_learner_nice+{nice}"] = measured(nice)
-            finally:
-                for p in procs:
-                    p.kill()
     out["load_after"] = load()
     return out
+
+
+@contextlib.contextmanager
+def busy_processes(n: int):
+    """`n` busy Python processes at normal priority meanwhile: the other jobs a robot's host has."""
+    import subprocess
+    import sys
+
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        yield
+    finally:
+        for proc in procs:
+            proc.kill()
 
 
 # ------------------------------------------------------------------------------------- runs
@@ -438,7 +446,8 @@ def session(flags: list[str], run_dir: pathlib.Path) -> dict:
 
 
 def timing(args) -> dict:
-    return session(args.flags, pathlib.Path(args.runs) / f"timing-{args.name}")
+    with busy_processes(args.hogs):
+        return dict(session(args.flags, pathlib.Path(args.runs) / f"timing-{args.name}"), hogs=args.hogs)
 
 
 def window_mean(result: dict, start: int, end: int) -> float:
@@ -486,6 +495,7 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=3.0)
     p = sub.add_parser("timing")
     p.add_argument("--name", required=True)
+    p.add_argument("--hogs", type=int, default=0, help="busy processes beside the run (a loaded host)")
     p.add_argument("flags", nargs="*")
     p = sub.add_parser("compare")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
