@@ -1193,11 +1193,12 @@ def _save(fig, stem: pathlib.Path) -> list[pathlib.Path]:
     included); the crop is measured once for both (bbox_inches="tight" would draw each twice)."""
     box = fig.get_tightbbox(fig.canvas.get_renderer()).padded(0.08)
     paths = []
-    for suffix, dpi in ((".png", 200), (".pdf", None)):
+    # no creation date in the PDF: the same record redraws the same bytes
+    for suffix, dpi, metadata in ((".png", 200, None), (".pdf", None, {"CreationDate": None})):
         path = stem.with_suffix(suffix)
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
         try:
-            fig.savefig(tmp, format=suffix[1:], dpi=dpi or "figure", bbox_inches=box)
+            fig.savefig(tmp, format=suffix[1:], dpi=dpi or "figure", bbox_inches=box, metadata=metadata)
             os.replace(tmp, path)
         finally:
             if tmp.exists():
