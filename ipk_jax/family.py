@@ -215,13 +215,20 @@ def env_layout(runs: int, env, num_envs: int, chunk: int = 0, devices=None) -> L
     return layout_for(runs, devices or jax.local_devices(), chunk, nv, num_envs)
 
 
-def grid_functions(trainer: Trainer) -> dict:
+def grid_functions(trainer: Trainer, chunks: int) -> dict:
     """init(keys, knobs), epoch(state) and evaluate(state, keys) over (chunks, width) trees: the
-    epoch and the evaluation a `lax.map` over the chunks."""
+    epoch and the evaluation a `lax.map` over the chunks, or with one chunk (a GPU's) called on it
+    directly, so that the state is not copied into a map's stacked output every epoch."""
+
+    def over_chunks(fn):
+        if chunks == 1:
+            return lambda *args: jax.tree.map(lambda x: x[None], fn(*jax.tree.map(lambda x: x[0], args)))
+        return lambda *args: jax.lax.map(lambda a: fn(*a), args)
+
     return {
         "init": jax.vmap(jax.vmap(trainer.init)),
-        "epoch": lambda ts: jax.lax.map(trainer.batched_epoch, ts),
-        "evaluate": lambda ts, keys: jax.lax.map(lambda a: jax.vmap(trainer.evaluate)(*a), (ts, keys)),
+        "epoch": over_chunks(trainer.batched_epoch),
+        "evaluate": over_chunks(jax.vmap(trainer.evaluate)),
     }
 
 
@@ -238,7 +245,7 @@ def laid_out(trainer: Trainer, layout: Layout, devices):
     """(init, epoch, evaluate, sharding) of `trainer` laid out as `layout` over `devices`, jitted:
     they take and give (chunks, width, ...) trees sharded along width; epoch donates its state."""
     sharding = run_sharding(layout, devices)
-    fns = grid_functions(trainer)
+    fns = grid_functions(trainer, layout.chunks)
     return (
         jax.jit(fns["init"], out_shardings=sharding),
         jax.jit(fns["epoch"], out_shardings=sharding, donate_argnums=(0,)),
@@ -394,7 +401,7 @@ def compile_all(programs: list[Program], exported: pathlib.Path | None = None) -
     for p in programs:
         print(f"lowering {p.name} ({len(p.members)} runs)...", flush=True)
         t0 = time.perf_counter()
-        fns = grid_functions(p.trainer)
+        fns = grid_functions(p.trainer, p.layout.chunks)
         start = p.placed((p.keys, p.knobs))
         state = jax.tree.map(
             lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=p.sharding), jax.eval_shape(fns["init"], *start)
