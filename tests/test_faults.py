@@ -724,21 +724,7 @@ def test_ctrl_c_exits_130_with_the_resume_command_and_the_run_resumes(tmp_path, 
 
     path = tmp_path / "run"
     fake_gym(monkeypatch, interrupt_at=3)
-    code, out, err = main_exit(
-        capsys,
-        "gym",
-        "--run.dir",
-        path,
-        "--train.epochs",
-        "4",
-        "--train.steps-per-epoch",
-        "10",
-        "--run.no-progress",
-        "--sac-algo.initial-exploration",
-        "5",
-        "--sac-algo.learning-starts",
-        "5",
-    )
+    code, out, err = main_exit(capsys, "gym", "--run.dir", path, *GYM_4_EPOCHS)
     assert code == 130
     assert f"interrupted; continue with: python -m ipk_jax.train gym --resume {path}" in err
     assert "wrote" not in out and "interrupted: saved epoch 2" in out

@@ -226,16 +226,16 @@ class IPKAlgo:
     def knobs(self) -> Knobs:
         """This run's own settings held as state: SAC's (`SACAlgo.knobs`; G = 0 for basic), the ζ
         rule's (held at ζ_bas = 0 with no KL unless guided) and the variant's (`VariantKnobs`)."""
-        guided = self.variant == "ipk"
+        own = Parts.of(self.variant)  # which parts the variant uses, in one place
+        guided, models = own.prior, own.model
         zeta = ipk_lib.ZetaParams.from_config(self.config.zeta, self.config.kl_mode)
         if not guided:
             zeta = zeta.replace(
                 fixed_rule=jnp.asarray(True), zeta_fixed=jnp.float32(0.0), kl_at_update=jnp.asarray(False)
             )
         knobs = self.base.knobs().replace(zeta=zeta)
-        if self.variant == "basic":
+        if not own.learner:
             knobs = knobs.replace(sac=knobs.sac.replace(updates_per_step=jnp.int32(0)))
-        models = self.variant in ("ipk", "mbpo")
         return knobs.replace(
             variant=VariantKnobs(
                 guided=jnp.asarray(guided),

@@ -137,7 +137,8 @@ class SACAlgo:
             return s, jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
         if not compiled:
-            return skip(sac_state)[0], dict(skip(sac_state)[1], updated=jnp.float32(0.0))
+            sac_state, metrics = skip(sac_state)
+            return sac_state, dict(metrics, updated=jnp.float32(0.0))
         sac_state, metrics = jax.lax.cond(ready, run, skip, sac_state)
         return sac_state, dict(metrics, updated=ready.astype(jnp.float32))
 
