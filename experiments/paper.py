@@ -264,6 +264,8 @@ def program_setup(program) -> list:
 
 def setup_record(member, program, env, table, seeds: list[int], device: str, revision: str) -> dict:
     """Every resolved setting of a member's run, the program it ran in, device and commit."""
+    import jax
+
     from ipk_jax.agents.registry import resolve
     from ipk_jax.family import own_trainer
     from ipk_jax.records import to_jsonable
@@ -280,6 +282,9 @@ def setup_record(member, program, env, table, seeds: list[int], device: str, rev
         "seeds": seeds,
         "command": to_jsonable(resolve(member.cmd)),
         "algorithm": {"name": member.cmd.algo, **resolved},
+        # what the program held as this run's data: its variant (real ratio, k, model buffer), G,
+        # H̄, LayerNorm, ζ; the static settings above that its variant does not use are unused
+        "held_as_data": to_jsonable(jax.tree.map(lambda x: x[program.members.index(member)], program.knobs)),
         "program": {
             "name": program.name,
             "members": len(program.members),

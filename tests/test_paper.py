@@ -61,6 +61,10 @@ def test_the_comparison_is_one_program_with_every_variant_mode_and_seed_inside()
     assert float(v.real_ratio[by_name["sac"]]) == 1.0 and int(g[by_name["sac"]]) == 1
     assert int(v.rollout_length[by_name["mbpo"]]) == 5 and int(v.rollout_length[by_name["mbpo_matched"]]) == 20
     assert bool(v.guided[by_name["ipk_zeta1"]]) and not bool(v.guided[by_name["mbpo"]])
+    # and the setup records them as the run held them
+    sac = paper.setup_record(program.members[by_name["sac"]], program, ToyEnv(), TABLE, [0], "cpu", "x")
+    assert sac["held_as_data"]["variant"]["real_ratio"] == 1.0 and sac["held_as_data"]["sac"]["updates_per_step"] == 1
+    assert sac["held_as_data"]["zeta"]["zeta_fixed"] == 0.0 and sac["held_as_data"]["zeta"]["fixed_rule"]
 
 
 def test_pieces_merge_in_timing_json_and_plan_from_it(tmp_path, capsys):
