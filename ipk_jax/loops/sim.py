@@ -99,8 +99,11 @@ class Trainer:
     def _env_step(self, ts: TrainState, _):
         key, act_key, learn_key = jax.random.split(ts.key, 3)
         obs = ts.env_state.obs
-        action, extras = self.algo.act(ts.agent, obs, act_key, ts.env_steps)
-        env_state, _, reward, terminated, truncated, info = jax.vmap(self.env.step_autoreset)(ts.env_state, action)
+        # named scopes label the profile's kernels by part (benchmarks/paper_profile.py)
+        with jax.named_scope("act"):
+            action, extras = self.algo.act(ts.agent, obs, act_key, ts.env_steps)
+        with jax.named_scope("env"):
+            env_state, _, reward, terminated, truncated, info = jax.vmap(self.env.step_autoreset)(ts.env_state, action)
         transition = Transition(
             obs=obs,
             action=action,
@@ -111,7 +114,8 @@ class Trainer:
             moved_on=info["centred"].astype(jnp.float32),
         )
         env_steps = ts.env_steps + self.config.num_envs
-        agent, metrics = self.algo.observe(ts.agent, transition, learn_key, env_steps)
+        with jax.named_scope("observe"):
+            agent, metrics = self.algo.observe(ts.agent, transition, learn_key, env_steps)
         done = terminated | truncated
         episode_return = ts.episode_return + reward
         episode_length = ts.episode_length + 1
@@ -205,7 +209,8 @@ class Trainer:
         policies = getattr(self.algo, "eval_policies", {"": self.algo.eval_act})
         gamma = self.algo.sac_config.gamma if hasattr(self.algo, "q_value") else 1.0
         keys = [jax.random.fold_in(policy_key, index) for index in range(len(policies))]
-        out = self._eval_episodes(ts, starts, list(policies.values()), keys, gamma)
+        with jax.named_scope("evaluate"):
+            out = self._eval_episodes(ts, starts, list(policies.values()), keys, gamma)
         metrics = {}
         for index, prefix in enumerate(policies):
             ret = out["return"][index]

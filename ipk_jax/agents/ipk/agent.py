@@ -285,10 +285,11 @@ class IPKAlgo:
         motor choice: Σ_c p_c KL(G_bas^c ‖ G_gau) over every choice c of one motor per image axis."""
         choices, probability = motor_choices(self.table)
         kl = jnp.zeros(obs.shape[:-1])
-        for motors, p in zip(choices, probability):
-            a_bas = jax.vmap(lambda o: basic_action_with(state.table, o, motors))(obs)
-            mu_bas, var_bas = self._basic_gaussian(state, a_bas)
-            kl = kl + p * ipk_lib.prior_kl(mu_bas, var_bas, mu_gau, var_gau, state.table)
+        with jax.named_scope("prior_kl"):
+            for motors, p in zip(choices, probability):
+                a_bas = jax.vmap(lambda o: basic_action_with(state.table, o, motors))(obs)
+                mu_bas, var_bas = self._basic_gaussian(state, a_bas)
+                kl = kl + p * ipk_lib.prior_kl(mu_bas, var_bas, mu_gau, var_gau, state.table)
         return kl
 
     def fused_policy(self, state: IPKState, obs, key):
@@ -422,7 +423,8 @@ class IPKAlgo:
         n = transition.reward.shape[0]
         explore_steps = self.sac_algo.initial_exploration
         exploring = (env_steps - n) < explore_steps  # these steps were taken by the basic controller
-        env_buffer = replay.insert(state.env_buffer, self._tuples(state, transition, tuple_key, exploring))
+        with jax.named_scope("tuples"):
+            env_buffer = replay.insert(state.env_buffer, self._tuples(state, transition, tuple_key, exploring))
 
         # End of exploration: estimate the basic controller's accuracy, once.
         ends_exploration = reached(env_steps, n, explore_steps)
@@ -466,7 +468,8 @@ class IPKAlgo:
 
         model_parts = (state.model, state.model_buffer, state.model_metrics)
         if self.parts.model:
-            model_parts = jax.lax.cond(train_model, fit, lambda args: args, model_parts)
+            with jax.named_scope("model"):
+                model_parts = jax.lax.cond(train_model, fit, lambda args: args, model_parts)
         model, model_buffer, model_metrics = model_parts
 
         new = state.replace(
@@ -486,7 +489,8 @@ class IPKAlgo:
             & (env_steps >= self.sac_algo.learning_starts)
             & (state.sac.knobs.updates_per_step > 0)
         )
-        sac_state, metrics = self.base.learn(state.sac, sample, learn_key, ready, penalty, self.parts.learner)
+        with jax.named_scope("sac"):
+            sac_state, metrics = self.base.learn(state.sac, sample, learn_key, ready, penalty, self.parts.learner)
         nan = jnp.float32(jnp.nan)
         guided = lambda x: jnp.where(v.guided, x, nan)  # the prior's figures; none for MBPO, SAC, basic
         metrics = dict(metrics, kl=guided(kl_mean), zeta_bas=guided(zeta.zeta), mbpo_share=guided(share))

@@ -152,22 +152,26 @@ class ModelBranch:
         buffer size inside a program compiled for the largest (`ipk_jax.family`)."""
         train_key, start_key, roll_key = jax.random.split(key, 3)
         inputs, targets = ensemble.make_inputs_targets(data.obs, data.action, data.reward, data.next_obs)
-        model, fit = ensemble.train(self.ens_config, model, inputs, targets, valid_count, train_key)
+        with jax.named_scope("model_train"):
+            model, fit = ensemble.train(self.ens_config, model, inputs, targets, valid_count, train_key)
         length = self.rollout_length(env_steps)
         if rollout_length is not None:
             length = jnp.minimum(length, rollout_length)
-        rollout = model_rollout.rollout(
-            self.ens_config,
-            model,
-            policy_fn,
-            start_obs_fn(start_key, self.config.rollout_batch),
-            roll_key,
-            length=self.config.rollout_length,
-            termination_fn=self.termination(),
-            valid_length=length,
-        )
-        rows = Transition(rollout["obs"], rollout["action"], rollout["reward"], rollout["next_obs"], rollout["done"])
-        model_buffer = replay.insert_valid(model_buffer, rows, rollout["valid"], capacity)
+        with jax.named_scope("model_rollout"):
+            rollout = model_rollout.rollout(
+                self.ens_config,
+                model,
+                policy_fn,
+                start_obs_fn(start_key, self.config.rollout_batch),
+                roll_key,
+                length=self.config.rollout_length,
+                termination_fn=self.termination(),
+                valid_length=length,
+            )
+            rows = Transition(
+                rollout["obs"], rollout["action"], rollout["reward"], rollout["next_obs"], rollout["done"]
+            )
+            model_buffer = replay.insert_valid(model_buffer, rows, rollout["valid"], capacity)
         metrics = {
             "model_holdout_loss": fit["holdout_loss"],
             "model_train_loss": fit["train_loss"],

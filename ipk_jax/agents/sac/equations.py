@@ -417,28 +417,30 @@ def update(
     """
     critic_key, actor_key = jax.random.split(key)
 
-    (c_loss, c_aux), critic_params, critic_opt_state = optimiser_step(
-        sac.critic_optimizer,
-        lambda p: critic_loss(
-            sac,
-            p,
-            state.target_critic_params,
+    with jax.named_scope("critic"):
+        (c_loss, c_aux), critic_params, critic_opt_state = optimiser_step(
+            sac.critic_optimizer,
+            lambda p: critic_loss(
+                sac,
+                p,
+                state.target_critic_params,
+                state.actor_params,
+                state.log_alpha,
+                batch,
+                critic_key,
+                penalty,
+                state.knobs,
+            ),
+            state.critic_params,
+            state.critic_opt_state,
+        )
+    with jax.named_scope("actor"):
+        (a_loss, a_aux), actor_params, actor_opt_state = optimiser_step(
+            sac.actor_optimizer,
+            lambda p: actor_loss(sac, p, critic_params, state.log_alpha, batch.obs, actor_key, penalty, state.knobs),
             state.actor_params,
-            state.log_alpha,
-            batch,
-            critic_key,
-            penalty,
-            state.knobs,
-        ),
-        state.critic_params,
-        state.critic_opt_state,
-    )
-    (a_loss, a_aux), actor_params, actor_opt_state = optimiser_step(
-        sac.actor_optimizer,
-        lambda p: actor_loss(sac, p, critic_params, state.log_alpha, batch.obs, actor_key, penalty, state.knobs),
-        state.actor_params,
-        state.actor_opt_state,
-    )
+            state.actor_opt_state,
+        )
     al_loss, log_alpha, alpha_opt_state = optimiser_step(
         sac.alpha_optimizer,
         lambda p: alpha_loss(p, a_aux["log_prob"], state.knobs.target_entropy),
@@ -493,7 +495,9 @@ def update_many(
 
     def body(carry: SACState, i: jax.Array):
         sample_key, update_key = jax.random.split(jax.random.fold_in(key, i))
-        new, metrics = update(sac, carry, sample_fn(sample_key), update_key, penalty)
+        with jax.named_scope("sample"):
+            batch = sample_fn(sample_key)
+        new, metrics = update(sac, carry, batch, update_key, penalty)
         if masked:
             active = i < carry.knobs.updates_per_step
             new = jax.tree.map(lambda n, o: jnp.where(active, n, o), new, carry)
