@@ -2,7 +2,7 @@
 # Every GPU measurement of the comparison and its speed, in one script, each result written to
 # $OUT (or ./gpu_out) as soon as it is measured, so a run cut short keeps what it finished.
 #
-#   benchmarks/gpu_all.sh [probe|paper|bench|quick|compile|all] [SECONDS]
+#   benchmarks/gpu_all.sh [probe|paper|profile|bench|quick|compile|all] [SECONDS]
 #
 # probe: one configuration's train_sps epoch with XLA's default command buffers and with while
 #        loops and conditionals captured too (CUDA graphs for the whole scan); the faster flags
@@ -14,6 +14,10 @@
 #        The CSVs, tables and figures (runs/paper_out) are packed into $OUT/paper.tgz every 20 s
 #        and at the end.
 #        PAPER_ARGS replaces the state options (PAPER_ARGS= : no state saved).
+# profile: benchmarks/paper_profile.py on the comparison's program (or PAPER_PIECE's): two epochs
+#        timed, a third traced and its kernel time summed by part ($OUT/paper_profile.json), then
+#        the same program's epochs with XLA's command buffers off (paper_profile_no_command_buffer.json),
+#        stopped before SECONDS.
 # startup: paper.py --compile-only twice (the cache as found, then warm): $OUT/startup_*/startup.json.
 # Both leave the persistent cache in $OUT/xla_cache.tgz (if under 16 MB): carried back as
 # .gpu/xla_cache.tgz, a later call starts warm.
@@ -85,6 +89,15 @@ startup() {  # paper.py --compile-only with the cache as found (empty on a fresh
   keep_cache
 }
 
+profile() {
+  [ -f .gpu/xla_cache.tgz ] && [ ! -d runs/xla_cache ] && tar xzf .gpu/xla_cache.tgz -C runs
+  python benchmarks/paper_profile.py ${PAPER_PIECE-} --out "$out/paper_profile.json" 2>&1 | tee -a "$out/profile.log"
+  keep_cache
+  local left=$(( limit - ($(date +%s) - started) - 15 ))
+  [ $left -gt 60 ] && XLA_FLAGS="--xla_gpu_enable_command_buffer=" timeout $left python benchmarks/paper_profile.py \
+    ${PAPER_PIECE-} --no-trace --out "$out/paper_profile_no_command_buffer.json" 2>&1 | tee -a "$out/profile.log"
+}
+
 keep_cache() {  # the persistent cache back to this machine, if it fits what a call returns
   tar czf runs/xla_cache.tgz -C runs xla_cache 2>/dev/null
   [ "$(stat -c %s runs/xla_cache.tgz 2>/dev/null || echo 99999999)" -lt 16000000 ] && cp runs/xla_cache.tgz "$out/xla_cache.tgz"
@@ -118,11 +131,12 @@ case $part in
   probe) probe ;;
   paper) paper ;;
   startup) startup ;;
+  profile) profile ;;
   startup+paper) startup; paper ;;
   bench) bench ;;
   quick) quick ;;
   compile) compile ;;
   probe+paper) probe; [ -f runs/xla_flags ] && export XLA_FLAGS="$(cat runs/xla_flags)"; paper ;;
   all) probe; paper; bench; compile ;;
-  *) echo "usage: benchmarks/gpu_all.sh [probe|paper|startup|startup+paper|probe+paper|bench|quick|compile|all] [SECONDS]" >&2; exit 2 ;;
+  *) echo "usage: benchmarks/gpu_all.sh [probe|paper|profile|startup|startup+paper|probe+paper|bench|quick|compile|all] [SECONDS]" >&2; exit 2 ;;
 esac

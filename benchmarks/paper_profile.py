@@ -171,21 +171,22 @@ def main(argv=None):
     states = {q.name: q.start() for q in programs}
     record["epochs"] = []
 
-    def one_epoch(index: int) -> dict:
-        row = {"epoch": index + 1, "epoch_s": 0.0, "evaluate_s": 0.0}
+    def train(index: int) -> float:
+        t0 = time.perf_counter()
         for q in programs:
-            t0 = time.perf_counter()
             states[q.name], metrics = q.epoch(states[q.name])
             jax.block_until_ready(metrics)
-            t1 = time.perf_counter()
+        return time.perf_counter() - t0
+
+    def evaluate(index: int) -> float:
+        t0 = time.perf_counter()
+        for q in programs:
             if q.evaluate is not None:
                 jax.block_until_ready(q.evaluate(states[q.name], q.placed(q.eval_keys(index))))
-            row["epoch_s"] += t1 - t0
-            row["evaluate_s"] += time.perf_counter() - t1
-        return row
+        return time.perf_counter() - t0
 
     for e in range(args.timed_epochs):
-        record["epochs"].append(one_epoch(e))
+        record["epochs"].append({"epoch": e + 1, "epoch_s": train(e), "evaluate_s": evaluate(e)})
         print(record["epochs"][-1], flush=True)
         write()
     stats = jax.devices()[0].memory_stats() or {}
@@ -194,20 +195,16 @@ def main(argv=None):
     if args.no_trace:
         return record
     trace = args.trace or pathlib.Path(tempfile.mkdtemp(prefix="paper_profile_"))
-    jax.profiler.start_trace(str(trace))
-    row = one_epoch(args.timed_epochs)
-    jax.profiler.stop_trace()
-    t0 = time.perf_counter()
-    events = list(kernel_events(trace))
-    split = {"epoch": [e for e in events if "epoch" in e[2]], "evaluate": [e for e in events if "evaluate" in e[2]]}
-    record["traced"] = {
-        "epoch": summary(split["epoch"], parts, row["epoch_s"], piece.steps),
-        "evaluate": summary(split["evaluate"], parts, row["evaluate_s"], piece.steps),
-        "other_modules": sorted({e[2] for e in events} - {e[2] for v in split.values() for e in v}),
-        "parse_s": time.perf_counter() - t0,
-    }
-    write()
-    print(json.dumps(record["traced"]["epoch"]["by_part"], indent=1), flush=True)
+    record["traced"] = {}
+    for name, fn in (("epoch", train), ("evaluate", evaluate)):  # one trace each: their modules share a name
+        jax.profiler.start_trace(str(trace / name))
+        wall = fn(args.timed_epochs)
+        jax.profiler.stop_trace()
+        t0 = time.perf_counter()
+        record["traced"][name] = summary(kernel_events(trace / name), parts, wall, piece.steps)
+        record["traced"][name]["parse_s"] = time.perf_counter() - t0
+        write()
+        print(name, json.dumps(record["traced"][name]["by_part"], indent=1), flush=True)
     return record
 
 
