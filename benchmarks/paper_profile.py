@@ -38,6 +38,7 @@ SCOPES = (
     "model",
     "model_train",
     "model_rollout",
+    "model_error",
     "sac",
     "sample",
     "critic",

@@ -16,7 +16,7 @@ from ipk_jax.agents import registry as factory
 from ipk_jax.agents.base import Transition
 from ipk_jax.agents.ensemble import EnsembleConfig
 from ipk_jax.agents.mbpo import model_rollout
-from ipk_jax.agents.mbpo.agent import MBPOAlgo, MBPOConfig, ModelBranch
+from ipk_jax.agents.mbpo.agent import MBPOAlgo, MBPOConfig, ModelBranch, open_loop_error, rollout_metrics
 from ipk_jax.agents.registry import IPK_ROLLOUTS, MBPO_ROLLOUTS, MODEL_BASED_UPDATES
 from ipk_jax.agents.sac import equations as sac_lib
 from ipk_jax.agents.sac.agent import SACAlgoConfig
@@ -174,6 +174,37 @@ def test_a_rollout_crossing_the_view_limit_is_done_and_not_extended():
     assert int(buf.size) == 3 + 6
     # without a view limit (gymnasium envs) nothing ends early
     assert ModelBranch(config, MBPOConfig(epoch_length=1000)).termination() is None
+
+
+def test_rollout_metrics_count_the_terminated_branches_and_the_elites_spread_within_k():
+    config, model = drifting_model(4.0)
+    branch = ModelBranch(config, MBPOConfig(rollout_length=6, epoch_length=1000, view_limit=30.0))
+    start = jnp.array([[20.0, 0, 0, 0, 0, 0, 0], [-10.0, 0, 0, 0, 0, 0, 0]])
+    policy = lambda o, k: jnp.zeros((o.shape[0], 4))  # noqa: E731
+    out = model_rollout.rollout(config, model, policy, start, jax.random.key(1), 6, branch.termination())
+    m = {k: float(v) for k, v in rollout_metrics(out, 6).items()}
+    assert m["rollout_terminated"] == 0.5  # the branch from w = 20 left the view, the other did not
+    assert 0.0 <= m["rollout_spread_h5"] < 1e-3  # the members agree (all predict Δw = 4)
+    assert np.isnan(m["rollout_spread_h10"]) and np.isnan(m["rollout_spread_h20"])  # past k = 6
+
+
+def test_open_loop_error_grows_along_episodes_and_stops_at_their_ends():
+    """A model predicting Δw = 1 against a robot whose w moves 1.5 a step: 0.5 h apart after h
+    steps, measured only over h consecutive steps of one episode (episodes of 8 rows here) and
+    only on rows that hold data (40 of 64)."""
+    config, model = drifting_model(1.0)
+    capacity, valid, episode = 64, 40, 8
+    t = np.arange(capacity) % episode
+    obs = np.zeros((capacity, 7), np.float32)
+    obs[:, 0] = 1.5 * t + 100.0 * (np.arange(capacity) // episode)  # each episode starts elsewhere
+    next_obs = obs.copy()
+    next_obs[:, 0] += 1.5
+    data = Transition(jnp.asarray(obs), jnp.zeros((capacity, 4)), jnp.zeros(capacity), jnp.asarray(next_obs), None)
+    m = {
+        k: float(v) for k, v in open_loop_error(config, model, data, jnp.int32(valid), valid, jax.random.key(0)).items()
+    }
+    np.testing.assert_allclose([m["model_error_h1"], m["model_error_h5"]], [0.5, 2.5], atol=1e-3)
+    assert np.isnan(m["model_error_h10"]) and np.isnan(m["model_error_h20"])  # no episode is that long
 
 
 def marked_buffer(reward: float, capacity: int = 64) -> replay.ReplayBuffer:

@@ -587,7 +587,8 @@ def predict(
     drawn uniformly among the elites per row. The row's ``[r, Δo]`` is drawn from that member's
     Gaussian (its mean if ``deterministic``, a static flag), de-normalised, and
     ``next_obs = obs + Δo``. ``info``: ``member`` (batch), ``mean`` and ``var`` (batch, 1+obs)
-    of the chosen member.
+    of the chosen member, ``elite_spread`` (batch): the std across the elites' means of the image
+    motion Δo[:2], RMS over its two axes.
     """
     obs = jnp.asarray(obs, jnp.float32)
     batch_shape = obs.shape[:-1]
@@ -607,4 +608,6 @@ def predict(
     else:
         sample = mean + jnp.sqrt(var) * jax.random.normal(noise_key, mean.shape)
     reward, delta = sample[..., 0], sample[..., 1:]
-    return obs + delta, reward, {"member": member, "mean": mean, "var": var}
+    # the elites' disagreement on the step's image motion (Δo[:2]): large off the data they share
+    spread = jnp.sqrt(jnp.mean(jnp.var(means[state.elite_indices][..., 1:3], axis=0), axis=-1))
+    return obs + delta, reward, {"member": member, "mean": mean, "var": var, "elite_spread": spread}

@@ -98,15 +98,70 @@ def reached(env_steps, batch: int, threshold: int):
     return (env_steps >= threshold) & (env_steps - batch < threshold)
 
 
+ERROR_HORIZONS = (1, 5, 10, 20)
+"""Steps ahead at which the model's error and its rollouts' disagreement are logged."""
+
+
 def model_metrics_template(ens_config: ensemble.EnsembleConfig) -> dict:
+    nan = jnp.float32(jnp.nan)
     return {
-        "model_holdout_loss": jnp.float32(jnp.nan),
-        "model_train_loss": jnp.float32(jnp.nan),
+        "model_holdout_loss": nan,
+        "model_train_loss": nan,
         "model_epochs": jnp.int32(0),
         "model_trainings": jnp.int32(0),
         "elites": jnp.zeros(ens_config.elites, jnp.int32),
         "rollout_length": jnp.int32(0),
+        "rollout_terminated": nan,
+        **{f"model_error_h{h}": nan for h in ERROR_HORIZONS},
+        **{f"rollout_spread_h{h}": nan for h in ERROR_HORIZONS},
     }
+
+
+def masked_mean(x, mask):
+    """Mean of `x` where `mask`; NaN where nothing is."""
+    return jnp.where(mask.any(), jnp.sum(jnp.where(mask, x, 0.0)) / jnp.maximum(mask.sum(), 1), jnp.nan)
+
+
+def open_loop_error(ens_config, model, data, valid_count, newest: int, key, batch: int = 256) -> dict:
+    """The model's error h steps ahead (`ERROR_HORIZONS`; docs/method.md §6.3): from `batch` real
+    states among the newest `newest` rows (those it has not been trained on yet), the model is
+    stepped through the real actions that followed, and its image position (obs[:2]) compared with
+    the real one (Euclidean, the observation's units). A segment counts for h only where its h rows
+    are consecutive steps of one episode (each row's next state is the next row's state)."""
+    h_max = max(ERROR_HORIZONS)
+    start_key, roll_key = jax.random.split(key)
+    lo = jnp.maximum(valid_count - newest, 0)
+    starts = lo + jax.random.randint(start_key, (batch,), 0, jnp.maximum(valid_count - lo, 1))
+    rows = starts[:, None] + jnp.arange(h_max)[None]  # (batch, h_max)
+    idx = jnp.minimum(rows, data.obs.shape[0] - 1)
+    obs, action, next_obs = data.obs[idx], data.action[idx], data.next_obs[idx]
+    follows = jnp.all(jnp.isclose(next_obs[:, :-1], obs[:, 1:], atol=1e-6), axis=-1)
+    inside = rows < valid_count
+    links = jnp.concatenate([inside[:, :1], inside[:, 1:] & follows], axis=1)
+    whole = jnp.cumprod(links.astype(jnp.int32), axis=1).astype(bool)  # [:, h-1]: rows t..t+h-1 one episode
+
+    def step(o, xs):
+        a, k = xs
+        o, _, _ = ensemble.predict(ens_config, model, o, a, k)
+        return o, o
+
+    keys = jax.random.split(roll_key, h_max)
+    _, predicted = jax.lax.scan(step, obs[:, 0], (jnp.swapaxes(action, 0, 1), keys))  # (h_max, batch, obs)
+    error = jnp.linalg.norm(predicted[..., :2] - jnp.swapaxes(next_obs, 0, 1)[..., :2], axis=-1)
+    return {f"model_error_h{h}": masked_mean(error[h - 1], whole[:, h - 1]) for h in ERROR_HORIZONS}
+
+
+def rollout_metrics(rollout: dict, length: int) -> dict:
+    """The share of model branches a predicted termination ended (the view lost) within their
+    kept length, and the elites' disagreement at each of `ERROR_HORIZONS`' steps of the branches
+    still running (NaN past the rollout's length)."""
+    valid = rollout["valid"].reshape(length, -1)
+    done = rollout["done"].reshape(length, -1) > 0.5
+    spread = rollout["elite_spread"].reshape(length, -1)
+    out = {"rollout_terminated": jnp.mean(jnp.any(valid & done, axis=0))}
+    for h in ERROR_HORIZONS:
+        out[f"rollout_spread_h{h}"] = masked_mean(spread[h - 1], valid[h - 1]) if h <= length else jnp.float32(jnp.nan)
+    return out
 
 
 def view_lost(obs, limit):
@@ -151,6 +206,9 @@ class ModelBranch:
         `rollout_length`, `capacity` (traced, at most the config's): a run's own k and model
         buffer size inside a program compiled for the largest (`ipk_jax.family`)."""
         train_key, start_key, roll_key = jax.random.split(key, 3)
+        error_key = jax.random.fold_in(key, 1)  # a draw of its own: the others stay as they were
+        with jax.named_scope("model_error"):  # before training: on the rows it has not seen
+            errors = open_loop_error(self.ens_config, model, data, valid_count, self.config.model_train_freq, error_key)
         inputs, targets = ensemble.make_inputs_targets(data.obs, data.action, data.reward, data.next_obs)
         with jax.named_scope("model_train"):
             model, fit = ensemble.train(self.ens_config, model, inputs, targets, valid_count, train_key)
@@ -179,6 +237,8 @@ class ModelBranch:
             "model_trainings": metrics["model_trainings"] + 1,
             "elites": fit["elite_indices"].astype(jnp.int32),
             "rollout_length": length,
+            **errors,
+            **rollout_metrics(rollout, self.config.rollout_length),
         }
         return model, model_buffer, metrics
 

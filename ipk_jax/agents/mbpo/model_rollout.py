@@ -57,7 +57,8 @@ def rollout(
     ``obs``, ``action``, ``reward`` (L*B,), ``next_obs``, ``done`` (float32; 0 unless
     ``termination_fn(obs, action, next_obs)`` says so), ``valid`` (bool: step < ``valid_length``
     (default ``length``, may be traced) and the branch not terminated at an earlier step),
-    ``member`` (int32, the ensemble member used).
+    ``member`` (int32, the ensemble member used), ``elite_spread`` (the elites' disagreement,
+    `ensemble.predict`).
     """
     if not isinstance(length, int) or isinstance(length, bool) or length <= 0:
         raise ValueError(f"rollout length must be a static int > 0, got {length!r}")
@@ -83,6 +84,7 @@ def rollout(
             "done": done.astype(jnp.float32),
             "valid": valid,
             "member": info["member"],
+            "elite_spread": info["elite_spread"],
         }
         return (next_obs, alive & ~done, key), out
 
