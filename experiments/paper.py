@@ -21,8 +21,10 @@ Variants (VARIANTS below; H̄ is SAC's target entropy, −2 the paper's, "_te4" 
   network, batch, H̄; mbpo_matched also its model rollouts), read from IPK-MBPO's resolved
   settings, never copied;
 - ipk (IPK-MBPO), ipk_te4, and the ablations ipk_stored (the KL frozen into the stored reward),
-  ipk_zeta1 (ζ_bas fixed at 1) and ipk_mbpo_rollouts (IPK-MBPO at MBPO's rollout length and real
-  ratio: are IPK-MBPO's rollout settings good only with the prior?).
+  ipk_zeta1 (ζ_bas fixed at 1), ipk_mbpo_rollouts (IPK-MBPO at MBPO's rollout length and real
+  ratio: are IPK-MBPO's rollout settings good only with the prior?) and ipk_actor_rollouts (its
+  model rollouts follow the actor alone, not the fused controller: does the actor alone stay below
+  the prior because it learns only on the fused controller's states?).
 
 After every epoch each run's deterministic policies are evaluated on `--eval-episodes` routes drawn
 from its seed and the epoch (as `train sim` draws them): seed k of every variant sees the same
@@ -97,6 +99,7 @@ def variants(action_size: int) -> dict[str, tuple[str, dict]]:
         "ipk_stored": ("ipk", {**paper, "ipk.kl_mode": "stored"}),
         "ipk_zeta1": ("ipk", {**paper, "ipk.zeta.zeta_rule": "fixed", "ipk.zeta.zeta_fixed": 1.0}),
         "ipk_mbpo_rollouts": ("ipk", {**paper, **mbpo_rollouts}),
+        "ipk_actor_rollouts": ("ipk", {**paper, "ipk.rollout_policy": "actor"}),
     }
 
 

@@ -95,6 +95,8 @@ ORDER = (
     "ipk_zeta1.actor",
     "ipk_mbpo_rollouts",
     "ipk_mbpo_rollouts.actor",
+    "ipk_actor_rollouts",
+    "ipk_actor_rollouts.actor",
 )
 LABELS = {
     "basic": "basic controller",
@@ -117,6 +119,8 @@ LABELS = {
     "ipk_zeta1": "IPK-MBPO (ζ_bas = 1)",
     "ipk_mbpo_rollouts": "IPK-MBPO (MBPO's rollouts)",
     "ipk_mbpo_rollouts.actor": "IPK-MBPO (MBPO's rollouts) actor alone",
+    "ipk_actor_rollouts": "IPK-MBPO (the actor's rollouts)",
+    "ipk_actor_rollouts.actor": "IPK-MBPO (the actor's rollouts) actor alone",
 }
 # Colours by algorithm family (IPK-MBPO red, SAC blue, MBPO green, basic grey, prior brown); a
 # "matched" baseline is a lighter shade of its family, a _te4 variant the same colour dashed, the
@@ -126,6 +130,7 @@ COLOURS = {
     "ipk_stored": "#ff7f0e",
     "ipk_zeta1": "#e377c2",
     "ipk_mbpo_rollouts": "#8c564b",
+    "ipk_actor_rollouts": "#bcbd22",
     "sac": "#1f4e99",
     "sac_matched": "#5aa5e0",
     "mbpo": "#1b7a1b",
@@ -134,14 +139,14 @@ COLOURS = {
     "prior": "#8c564b",
     "pilco": "#9467bd",
 }
-SPARE = ("#17becf", "#bcbd22", "#7f7f7f")
+SPARE = ("#17becf", "#7f7f7f", "#aec7e8")
 MAIN = ("ipk", "sac", "sac_matched", "mbpo", "mbpo_matched", "pilco", "basic", "prior")
 TE4 = ("ipk_te4", "sac_te4", "sac_matched_te4", "mbpo_te4", "mbpo_matched_te4", "pilco", "basic", "prior")
 BASELINES = ("basic", "prior", "sac", "sac_matched", "mbpo", "mbpo_matched", "pilco")
 LEARNERS = ("sac", "sac_matched", "mbpo", "mbpo_matched", "pilco")  # the alternatives that learn
 NON_LEARNERS = ("basic", "prior")
 NO_TE4 = ("basic", "prior", "pilco")  # no target entropy: compared with IPK-MBPO at both
-ABLATIONS = ("ipk_zeta1", "ipk_stored", "ipk_mbpo_rollouts")
+ABLATIONS = ("ipk_zeta1", "ipk_stored", "ipk_mbpo_rollouts", "ipk_actor_rollouts")
 # (a, b) pairs beside "ipk - ablation": the prior's part at MBPO's rollout settings
 PRIOR_AT_MBPO_SETTINGS = (("ipk_mbpo_rollouts", "mbpo"),)
 IPK = (("ipk", ""), ("ipk_te4", "_te4"))  # IPK-MBPO at H̄=−2 and −4, the suffix of its baselines
@@ -815,7 +820,10 @@ def comparisons(md: ModeData) -> list[tuple[str, str, str]]:
 def actor_comparisons(md: ModeData) -> list[tuple[str, str]]:
     if "ipk" not in md.variants or not md.variants["ipk"].has("eval_actor_return"):
         return []
-    return [("ipk.actor", b) for b in (prior_key(md), "sac_matched", "sac") if b and split(b)[0] in md.variants]
+    out = [("ipk.actor", b) for b in (prior_key(md), "sac_matched", "sac") if b and split(b)[0] in md.variants]
+    if "ipk_actor_rollouts" in md.variants:  # the actor trained on its own rollouts (issue: why it stays below)
+        out += [("ipk_actor_rollouts.actor", b) for b in ("ipk.actor", prior_key(md)) if b]
+    return out
 
 
 def _every(epochs: Sequence[int]) -> list[int]:

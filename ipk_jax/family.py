@@ -67,6 +67,7 @@ TRACED = (
     "sac.critic_layer_norm",
     "sac_algo.updates_per_step",
     "ipk.kl_mode",
+    "ipk.rollout_policy",
     "ipk.zeta.d0",
     "ipk.zeta.zeta_lr",
     "ipk.zeta.zeta_init",
@@ -103,6 +104,7 @@ def static_part(cmd: SimCommand) -> SimCommand:
     blank = {field: None for field in TRACED if field.startswith(("sac", "ipk", "mbpo"))}
     blank["algo"] = "ipk"
     blank["ipk.kl_mode"] = "update"
+    blank["ipk.rollout_policy"] = "fused"
     for field in ("ipk.zeta.d0", "ipk.zeta.zeta_lr", "ipk.zeta.zeta_init", "ipk.zeta.zeta_fixed"):
         blank[field] = getattr(SimCommand().ipk.zeta, field.rsplit(".", 1)[1])
     blank.update(

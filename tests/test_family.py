@@ -76,7 +76,7 @@ def test_sac_family_runs_g_layernorm_entropy_and_mode_as_data():
 @pytest.mark.slow  # every variant's whole epoch, vmapped, and five own runs (minutes on 2 cores); the SAC family test covers the mechanism
 def test_every_variant_of_the_comparison_is_one_program_equal_to_its_own_runs():
     """IPK-MBPO, an IPK-MBPO that differs in every IPK switch at once (the KL stored at acting time,
-    ζ_bas fixed, H̄ = −4, Mode II), MBPO at another k and real ratio, SAC and the basic
+    rollouts of the actor alone, ζ_bas fixed, H̄ = −4, Mode II), MBPO at another k and real ratio, SAC and the basic
     controller: one program, each member equal to its own run, model training and rollouts
     included."""
     members = [
@@ -88,6 +88,7 @@ def test_every_variant_of_the_comparison_is_one_program_equal_to_its_own_runs():
             2,
             **{
                 "ipk.kl_mode": "stored",
+                "ipk.rollout_policy": "actor",
                 "sac.target_entropy": -4.0,
                 "ipk.zeta.zeta_rule": "fixed",
                 "ipk.zeta.zeta_fixed": 0.3,
@@ -107,6 +108,7 @@ def test_every_variant_of_the_comparison_is_one_program_equal_to_its_own_runs():
     assert [int(k) for k in batched["rollout_length"]] == [2, 2, 1, 0, 0]
     assert int(batched["model_buffer_size"][3]) == 0 and int(batched["model_buffer_size"][2]) > 0
     assert int(batched["update_steps"][4]) == 0 and np.isnan(batched["eval_q0"][4])  # basic learns nothing
+    assert np.isfinite(batched["model_error_h1"][:3]).all() and np.isnan(batched["model_error_h1"][3:]).all()
 
 
 def test_only_shapes_and_structure_split_the_programs():
@@ -117,12 +119,13 @@ def test_only_shapes_and_structure_split_the_programs():
         member("sac", "sac", "tracking", 0),
         member("basic", "basic", "tracking", 0),
         member("ipk", "ipk", "tracking", 0),
+        member("ipk_actor", "ipk", "tracking", 0, **{"ipk.rollout_policy": "actor"}),
         member("ipk_tanh", "ipk", "tracking", 0, **{"ipk.zeta.zeta_rule": "tanh"}),
         member("sac_wide", "sac", "tracking", 0, **{"sac.batch_size": 16}),
     ]
     groups = family.group(members)
     assert [[m.variant for m in g] for g in groups] == [
-        ["mbpo", "mbpo_k1", "mbpo_te4", "sac", "basic", "ipk"],
+        ["mbpo", "mbpo_k1", "mbpo_te4", "sac", "basic", "ipk", "ipk_actor"],
         ["ipk_tanh"],
         ["sac_wide"],
     ]

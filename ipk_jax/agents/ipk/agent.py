@@ -167,6 +167,7 @@ class VariantKnobs:
     real_ratio: jax.Array  # float32: env rows' share of each SAC batch (1: no model rows)
     rollout_length: jax.Array  # int32: k, model steps kept of each rollout (<= the program's)
     model_capacity: jax.Array  # int32: rows the model buffer keeps (<= the program's)
+    rollout_actor: jax.Array  # bool: the model rollouts follow the actor alone (ipk.rollout_policy actor)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -243,6 +244,7 @@ class IPKAlgo:
                 real_ratio=jnp.float32(self.mbpo.real_ratio if models else 1.0),
                 rollout_length=jnp.int32(self.mbpo.rollout_length if models else 0),
                 model_capacity=jnp.int32(self.mbpo.model_capacity if models else 1),
+                rollout_actor=jnp.asarray(self.config.rollout_policy == "actor"),
             )
         )
 
@@ -447,11 +449,13 @@ class IPKAlgo:
 
         def fit(args):
             model, model_buffer, metrics = args
-            if self.config.rollout_policy == "fused":
-                rollout_state = state.replace(zeta=zeta, mu_hat=mu_hat, sigma2_hat=sigma2_hat)
-                policy = lambda obs, k: self.fused_policy(rollout_state, obs, k)
-            else:
-                policy = lambda obs, k: sac_lib.sample_action(self.base.sac, state.sac.actor_params, obs, k)[0]
+            rollout_state = state.replace(zeta=zeta, mu_hat=mu_hat, sigma2_hat=sigma2_hat)
+
+            def policy(obs, k):  # the run's choice is data (`VariantKnobs.rollout_actor`), so both are computed
+                fused = self.fused_policy(rollout_state, obs, k)
+                actor = sac_lib.sample_action(self.base.sac, state.sac.actor_params, obs, k)[0]
+                return jnp.where(v.rollout_actor, actor, fused)
+
             return self.branch.train_and_rollout(
                 model,
                 model_buffer,
