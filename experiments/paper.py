@@ -186,6 +186,13 @@ def parse(argv=None):
         metavar="SECONDS",
         help="print the piece commands that fit calls of SECONDS, from <out>/timing.json",
     )
+    p.add_argument(
+        "--profile-epoch",
+        type=int,
+        default=None,
+        metavar="N",
+        help="trace epoch N (1-based) and its evaluation: the device time by part of the learner into timing.json",
+    )
     p.add_argument("--list", action="store_true", help="print the variants and their settings")
     args = p.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
@@ -199,6 +206,8 @@ def parse(argv=None):
         p.error(f"--plan must be > 0 seconds, got {args.plan}")
     if args.state is not None and args.state.exists() and not args.state.is_dir():
         p.error(f"--state {args.state}: not a directory (the program's saved state is a directory)")
+    if args.profile_epoch is not None and not 1 <= args.profile_epoch <= args.epochs:
+        p.error(f"--profile-epoch must be an epoch from 1 to --epochs {args.epochs}, got {args.profile_epoch}")
     if args.eval_episodes < 1:
         p.error(f"--eval-episodes must be >= 1 (the comparison is its evaluation), got {args.eval_episodes}")
     if args.time_limit is not None and not args.time_limit > 0:
@@ -405,7 +414,10 @@ def run(args, members, env, table, t_start: float) -> bool:
         return False
     sink = ComparisonSink(args, programs, env, table, device, revision)
     deadline = None if args.time_limit is None else t_start + args.time_limit
-    experiment = Experiment("paper", family.runner(programs), args.epochs, 0, resume=saved, deadline=deadline)
+    runner = family.runner(programs)
+    if args.profile_epoch is not None:
+        runner = dataclasses.replace(runner, epoch=profiled(runner.epoch, args.profile_epoch, programs, sink))
+    experiment = Experiment("paper", runner, args.epochs, 0, resume=saved, deadline=deadline)
     reached = family.epoch_of(run_experiment(experiment, sink))
 
     piece = {
@@ -423,6 +435,8 @@ def run(args, members, env, table, t_start: float) -> bool:
         "commit": revision,
         "command": " ".join(["python", "experiments/paper.py"] + args.argv),
     }
+    if sink.profile is not None:
+        piece["profile"] = sink.profile
     timing = record_piece(args.out / "timing.json", piece, args.epochs)
     atomic_write_text(args.out / "timing.json", json.dumps(timing, indent=2) + "\n")
     if reached < args.epochs:
@@ -433,6 +447,35 @@ def run(args, members, env, table, t_start: float) -> bool:
         return False
     print(f"this piece took {piece['wall_s']:.0f} s on {device}", flush=True)
     return True
+
+
+def profiled(epoch, which: int, programs, sink):
+    """The runner's `epoch` with epoch `which` (1-based) traced: its device time by part of the
+    learner (`ipk_jax.profiling`), the training and the evaluation programs together, kept in
+    `sink.profile` (timing.json's piece)."""
+    import tempfile
+
+    from ipk_jax import family, profiling
+
+    def run(states):
+        if family.epoch_of(states) + 1 != which:
+            return epoch(states)
+        parts = {}
+        try:
+            for p in programs:
+                for fn in (p.epoch, p.evaluate):
+                    if fn is not None:
+                        parts.update(profiling.parts_by_op(profiling.program_text(fn)))
+        except Exception as err:  # noqa: BLE001  (the kernels are then "unmapped"; the run goes on)
+            print(f"the programs' text could not be read ({err!r}); kernels stay unmapped", flush=True)
+        trace = pathlib.Path(tempfile.mkdtemp(prefix="paper_trace_"))
+        out, summary = profiling.traced(lambda: epoch(states), trace, parts, programs[0].trainer.config.steps_per_epoch)
+        sink.profile = {"epoch": which, **summary}
+        parts_s = ", ".join(f"{k} {v['seconds']:.1f} s" for k, v in list(summary.get("by_part", {}).items())[:8])
+        print(f"epoch {which} traced: {parts_s or summary}", flush=True)
+        return out
+
+    return run
 
 
 def record_piece(path: pathlib.Path, piece: dict, epochs: int) -> dict:
@@ -499,6 +542,7 @@ class ComparisonSink:
         self.env, self.table, self.device, self.revision = env, table, device, revision
         self.done = 0  # the epochs done when this run started
         self.epoch_s, self.state_s, self.last = [], [], {}
+        self.profile = None  # the traced epoch's summary (--profile-epoch)
         self.loggers, self.derived, self.bar = {}, {}, None
 
     def start(self, experiment, states):
