@@ -157,6 +157,16 @@ LAST = 5  # the last window: the last 5 common epochs
 PREFIX = {"": "eval_", "actor": "eval_actor_", "prior": "eval_prior_"}
 RETURN_AXIS = "evaluation return (higher is better)"
 TRAINING = ("kl", "zeta_bas", "mbpo_share")  # training-time columns, logged as they are named
+# the model's diagnostics (docs/method.md §6.3), logged at each epoch's last model training
+MODEL_COLUMNS = (
+    "model_error_h1",
+    "model_error_h5",
+    "model_error_h20",
+    "rollout_spread_h1",
+    "rollout_spread_h5",
+    "rollout_spread_h20",
+    "rollout_terminated",
+)
 
 
 class NoRuns(FileNotFoundError):
@@ -605,7 +615,7 @@ def values(
     variant, prefix = split(key)
     if variant not in md.variants:
         return None
-    column = stat if stat.startswith("eval_") or stat in TRAINING else prefix + stat
+    column = stat if stat.startswith("eval_") or stat in TRAINING + MODEL_COLUMNS else prefix + stat
     return md.variants[variant].matrix(column, md.epochs if epochs is None else epochs, seeds)
 
 
@@ -850,6 +860,43 @@ def per_epoch_means(md: ModeData, keys: Iterable[str], stat: str) -> dict[str, A
     return got
 
 
+def thirds(epochs: Sequence[int]) -> tuple[list[int], list[int]]:
+    """The first and the last third of the common epochs (early and late)."""
+    n = max(1, len(epochs) // 3)
+    return list(epochs[:n]), list(epochs[-n:])
+
+
+def diagnostics(md: ModeData) -> dict[str, Any]:
+    """Early and late means over seeds and epochs (`thirds`): of the model's diagnostics
+    (`MODEL_COLUMNS`) for the variants that log them, and of the critic's bias at each evaluation
+    episode's first state, Q − the discounted return that followed (eval_q0 − eval_mc_return0),
+    for every series with a critic (the actor alone too)."""
+    early, late = thirds(md.epochs)
+
+    def means(matrix_of) -> dict[str, float] | None:
+        got = {}
+        for name, epochs in (("early", early), ("late", late)):
+            m = matrix_of(epochs)
+            got[name] = _nanmean(m)
+        return got if any(np.isfinite(v) for v in got.values()) else None
+
+    model = {}
+    for name, v in md.variants.items():
+        row = {c: means(lambda es, c=c: v.matrix(c, es)) for c in MODEL_COLUMNS if v.has(c)}
+        if any(row.values()):
+            model[name] = row
+    bias = {}
+    for key in series_keys(md):
+        variant, prefix = split(key)
+        v = md.variants[variant]
+        if not (v.has(prefix + "q0") and v.has(prefix + "mc_return0")):
+            continue
+        got = means(lambda es: v.matrix(prefix + "q0", es) - v.matrix(prefix + "mc_return0", es))
+        if got is not None:
+            bias[key] = got
+    return {"early": [early[0], early[-1]], "late": [late[0], late[-1]], "model": model, "q_bias": bias}
+
+
 def mode_summary(md: ModeData, n_boot: int, seed: int) -> dict[str, Any]:
     win = md.window
     summary: dict[str, Any] = {
@@ -875,6 +922,7 @@ def mode_summary(md: ModeData, n_boot: int, seed: int) -> dict[str, Any]:
     ipks = [k for k in series_keys(md) if k.partition(".")[0].startswith("ipk") and "." not in k]
     summary["prior_part"] = {stat: per_epoch_means(md, ipks, stat) for stat in ("zeta_bas", "kl")}
     summary["per_epoch"] = per_epoch_means(md, series_keys(md), "return")
+    summary["diagnostics"] = diagnostics(md)
     summary["answer"] = {ipk: answer(md, summary, ipk) for ipk, _ in IPK if ipk in md.variants}
     return summary
 
@@ -1144,12 +1192,48 @@ def render_mode(md: ModeData, s: Mapping[str, Any], rec: Mapping[str, Any]) -> l
                 f"seeds; {average} (95% CI of the difference {_ci(w, signed=True).split(' ', 1)[1]}); {stays}."
             )
         lines.append("")
+    lines += diagnostics_lines(md, s.get("diagnostics"))
     if s["per_epoch"]:
         lines += [
             f"### Mean evaluation return per epoch ({md.label}), mean over seeds; better = higher; "
             f"epochs {_range(md.epochs)} only",
             "",
             *means_table(md, s["per_epoch"]),
+        ]
+    return lines
+
+
+def diagnostics_lines(md: ModeData, d: Mapping[str, Any] | None) -> list[str]:
+    """The model's diagnostics and the critic's bias, early → late (`diagnostics`)."""
+    if not d or not (d["model"] or d["q_bias"]):
+        return []
+    span = f"epochs {_range(range(d['early'][0], d['early'][1] + 1))} → {_range(range(d['late'][0], d['late'][1] + 1))}"
+    arrow = lambda m: f"{_num(m['early'], 2)} → {_num(m['late'], 2)}" if m else "—"  # noqa: E731
+    lines = []
+    if d["model"]:
+        lines += [
+            f"### The model along the rollouts ({md.label}): mean over seeds, {span}. Error: the model's "
+            "open-loop image-position error h steps ahead on real steps it has not trained on (lower = a "
+            "better model); spread: the elites' disagreement at step h of the run's own rollouts (lower = "
+            "the rollouts nearer the model's data); terminated: the share of branches a predicted "
+            "out-of-view ended",
+            "",
+            *_table(
+                ["variant"] + [c.replace("model_", "").replace("rollout_", "") for c in MODEL_COLUMNS],
+                [
+                    [label(k)] + [arrow(row.get(c)) for c in MODEL_COLUMNS]
+                    for k, row in sorted(d["model"].items(), key=lambda kv: _order(kv[0]))
+                ],
+            ),
+            "",
+        ]
+    if d["q_bias"]:
+        lines += [
+            f"### The critic at the evaluation's first states ({md.label}): Q − the discounted return that "
+            f"followed, mean over seeds and episodes, {span} (0 = unbiased; > 0 = it over-estimates the policy)",
+            "",
+            *_table(["series", "Q − return"], [[label(k), arrow(m)] for k, m in d["q_bias"].items()]),
+            "",
         ]
     return lines
 
