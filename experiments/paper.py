@@ -24,7 +24,8 @@ Variants (VARIANTS below; H̄ is SAC's target entropy, −2 the paper's, "_te4" 
   ipk_zeta1 (ζ_bas fixed at 1), ipk_mbpo_rollouts (IPK-MBPO at MBPO's rollout length and real
   ratio: are IPK-MBPO's rollout settings good only with the prior?) and ipk_actor_rollouts (its
   model rollouts follow the actor alone, not the fused controller: does the actor alone stay below
-  the prior because it learns only on the fused controller's states?).
+  the prior because it learns only on the fused controller's states?). ipk_actor_rollouts is an
+  experiment beside the comparison (report.BESIDE): it runs only when --variants names it.
 
 After every epoch each run's deterministic policies are evaluated on `--eval-episodes` routes drawn
 from its seed and the epoch (as `train sim` draws them): seed k of every variant sees the same
@@ -213,7 +214,7 @@ def parse(argv=None):
     if args.time_limit is not None and not args.time_limit > 0:
         p.error(f"--time-limit must be > 0 seconds, got {args.time_limit}")
     known = variants(4)
-    chosen = args.variants or list(known) + list(DERIVED)
+    chosen = args.variants or [v for v in known if v not in beside()] + list(DERIVED)
     bad = [v for v in chosen if v not in known and v not in DERIVED]
     if bad:
         p.error(f"--variants: unknown {bad}; choose from {list(known) + list(DERIVED)}")
@@ -675,12 +676,22 @@ def save_states(programs, states, root: pathlib.Path, epoch: int) -> float:
     return time.perf_counter() - t0
 
 
-def report(out: pathlib.Path) -> None:
-    """The tables and figures (experiments/report.py) from the CSVs in `out`."""
+def report_module():
+    """experiments/report.py, imported from beside this file."""
     sys.path.insert(0, str(EXPERIMENTS))
     import report as paper_report
 
-    paper_report.write_report(out)
+    return paper_report
+
+
+def beside() -> tuple[str, ...]:
+    """The variants run only when --variants names them: experiments beside the comparison."""
+    return report_module().BESIDE
+
+
+def report(out: pathlib.Path) -> None:
+    """The tables and figures (experiments/report.py) from the CSVs in `out`."""
+    report_module().write_report(out)
 
 
 if __name__ == "__main__":

@@ -152,7 +152,10 @@ PRIOR_AT_MBPO_SETTINGS = (("ipk_mbpo_rollouts", "mbpo"),)
 IPK = (("ipk", ""), ("ipk_te4", "_te4"))  # IPK-MBPO at H̄=−2 and −4, the suffix of its baselines
 # What experiments/paper.py runs (its VARIANTS and the derived prior); pilco comes from
 # experiments/pilco_runs.py and is missing only where its setup-pilco.json says it ran.
-EXPECTED = tuple(k for k in ORDER if "." not in k and k != "pilco")
+# Variants beside the comparison: experiments/paper.py runs them only when --variants names them,
+# so a record without them is complete.
+BESIDE = ("ipk_actor_rollouts",)
+EXPECTED = tuple(k for k in ORDER if "." not in k and k != "pilco" and k not in BESIDE)
 LAST = 5  # the last window: the last 5 common epochs
 PREFIX = {"": "eval_", "actor": "eval_actor_", "prior": "eval_prior_"}
 RETURN_AXIS = "evaluation return (higher is better)"

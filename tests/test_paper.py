@@ -49,7 +49,11 @@ def test_the_comparison_is_one_program_with_every_variant_mode_and_seed_inside()
     members = paper.members_of(paper.parse([]), 4)
     [program] = paper.built_programs(members, ToyEnv(), TABLE)
     assert {(m.variant, m.mode, m.seed) for m in program.members} == {
-        (v, mode, s) for v in paper.variants(4) for mode in ("tracking", "distance") for s in range(5)
+        (v, mode, s)
+        for v in paper.variants(4)
+        if v not in paper.beside()  # run only when named
+        for mode in ("tracking", "distance")
+        for s in range(5)
     }
     algo = program.trainer.algo  # compiled for the largest G and k, with every part
     assert algo.parts.learner and algo.parts.model and algo.parts.prior and program.masked_updates

@@ -210,7 +210,7 @@ def test_leads_sample_efficiency_and_the_answer(everything):
     answer = s["answer"]["ipk"]
     assert "IPK-MBPO learns faster than SAC (H̄=−2)" in answer and "its lead ends at epoch 4" in answer
     assert "never ahead of MBPO (H̄=−2)" in answer and "MBPO (H̄=−2) ahead from epoch 1" in answer
-    missing = ["sac_matched_te4", "mbpo_te4", "mbpo_matched_te4", "ipk_mbpo_rollouts", "ipk_actor_rollouts"]
+    missing = ["sac_matched_te4", "mbpo_te4", "mbpo_matched_te4", "ipk_mbpo_rollouts"]
     assert s["record"]["missing_variants"] == missing
     assert s["record"]["missing_seeds"] == {} and s["record"]["short"] == {}
     headline = (out / "headline.md").read_text()
