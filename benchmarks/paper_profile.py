@@ -45,7 +45,7 @@ def main(argv=None):
     from ipk_jax import compile_cache, family
     from ipk_jax.envs import ContinuumEnv, EnvConfig
     from ipk_jax.envs.continuum import ACTION_SIZE
-    from ipk_jax.profiling import kernel_events, parts_by_op, summary
+    from ipk_jax.profiling import program_parts, traced
     from ipk_jax.records import atomic_write_text
     from ipk_jax.rundir import read_prior
 
@@ -72,11 +72,7 @@ def main(argv=None):
     record["startup_s"] = time.perf_counter() - t_start
     write()
     print(f"compiled in {record['startup_s']:.0f} s", flush=True)
-    parts = {}
-    for q in programs:
-        for fn in (q.epoch, q.evaluate):
-            if fn is not None:
-                parts.update(parts_by_op(fn.as_text()))
+    parts = program_parts(programs)
 
     states = {q.name: q.start() for q in programs}
     record["epochs"] = []
@@ -107,12 +103,9 @@ def main(argv=None):
     trace = args.trace or pathlib.Path(tempfile.mkdtemp(prefix="paper_profile_"))
     record["traced"] = {}
     for name, fn in (("epoch", train), ("evaluate", evaluate)):  # one trace each: their modules share a name
-        jax.profiler.start_trace(str(trace / name))
-        wall = fn(args.timed_epochs)
-        jax.profiler.stop_trace()
         t0 = time.perf_counter()
-        record["traced"][name] = summary(kernel_events(trace / name), parts, wall, piece.steps)
-        record["traced"][name]["parse_s"] = time.perf_counter() - t0
+        _, record["traced"][name] = traced(lambda: fn(args.timed_epochs), trace / name, parts, piece.steps)
+        record["traced"][name]["parse_s"] = time.perf_counter() - t0 - record["traced"][name]["wall_s"]
         write()
         print(name, json.dumps(record["traced"][name]["by_part"], indent=1), flush=True)
     return record

@@ -463,10 +463,7 @@ def profiled(epoch, which: int, programs, sink):
             return epoch(states)
         parts = {}
         try:
-            for p in programs:
-                for fn in (p.epoch, p.evaluate):
-                    if fn is not None:
-                        parts.update(profiling.parts_by_op(profiling.program_text(fn)))
+            parts = profiling.program_parts(programs)
         except Exception as err:  # noqa: BLE001  (the kernels are then "unmapped"; the run goes on)
             print(f"the programs' text could not be read ({err!r}); kernels stay unmapped", flush=True)
         trace = pathlib.Path(tempfile.mkdtemp(prefix="paper_trace_"))

@@ -107,6 +107,16 @@ def program_text(fn) -> str:
     return getattr(fn, "compiled", fn).as_text()
 
 
+def program_parts(programs) -> dict[str, str]:
+    """`parts_by_op` of every compiled epoch and evaluation of `ipk_jax.family` programs."""
+    parts = {}
+    for p in programs:
+        for fn in (p.epoch, p.evaluate):
+            if fn is not None:
+                parts.update(parts_by_op(program_text(fn)))
+    return parts
+
+
 def traced(fn, trace_dir: pathlib.Path, parts: dict[str, str], steps: int):
     """`fn()` run under the profiler, its result ready; returns (result, `summary` of its kernels).
     A trace that cannot be read gives {"error": ...}, not an exception: `fn`'s result (which may

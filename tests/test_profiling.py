@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import jax
 import jax.numpy as jnp
 
@@ -20,6 +22,7 @@ def test_a_traced_call_sums_its_kernels_under_the_named_scopes_they_ran_in(tmp_p
     compiled = jax.jit(fn).lower(x).compile()
     parts = profiling.parts_by_op(profiling.program_text(compiled))
     assert {"critic", "model_train"} <= set(parts.values())
+    assert profiling.program_parts([SimpleNamespace(epoch=compiled, evaluate=None)]) == parts
     out, summary = profiling.traced(lambda: compiled(x), tmp_path, parts, steps=1)
     assert float(out) == float(fn(x))
     assert {"critic", "model_train"} <= set(summary["by_part"])
