@@ -186,6 +186,9 @@ def test_rollout_metrics_count_the_terminated_branches_and_the_elites_spread_wit
     assert m["rollout_terminated"] == 0.5  # the branch from w = 20 left the view, the other did not
     assert 0.0 <= m["rollout_spread_h5"] < 1e-3  # the members agree (all predict Δw = 4)
     assert np.isnan(m["rollout_spread_h10"]) and np.isnan(m["rollout_spread_h20"])  # past k = 6
+    # a run keeping k = 2 steps of the same rollouts: the view is lost at step 3, past what it keeps
+    kept = model_rollout.rollout(config, model, policy, start, jax.random.key(1), 6, branch.termination(), jnp.int32(2))
+    assert float(rollout_metrics(kept, 6)["rollout_terminated"]) == 0.0
 
 
 def test_open_loop_error_grows_along_episodes_and_stops_at_their_ends():
