@@ -1,22 +1,24 @@
-"""experiments/report.py: paired differences, IQM, the common-epoch rule, the files it writes. Synthetic
-logs only (numpy + matplotlib; no jax, no env)."""
+"""experiments/report.py and its parts (experiments/paper_report/): paired differences, IQM, the
+common-epoch rule, the files it writes, on synthetic logs (numpy + matplotlib; no jax, no env); and
+the record's own report redrawn from its CSVs, byte for byte."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import pathlib
+import shutil
 import sys
 
 import numpy as np
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("paper_report", ROOT / "experiments" / "report.py")
-report = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = report  # dataclasses look their module up
-_spec.loader.exec_module(report)
+RECORD = ROOT / "experiments" / "results" / "paper"
+sys.path.insert(0, str(ROOT / "experiments"))  # as experiments/paper.py imports it
+
+import report  # noqa: E402
+from paper_report import statistics  # noqa: E402
 
 SEEDS, EPOCHS, EPISODES = 5, 6, 4
 N_BOOT = 2000
@@ -129,44 +131,44 @@ def test_paired_difference_and_its_bootstrap():
     rng = np.random.default_rng(0)
     b = rng.normal(0, 30, size=(5, 8))
     shift = np.array([9.0, 10.5, 10.0, 11.0, 9.5])[:, None]
-    got = report.paired_difference(b + shift, b, np.random.default_rng(1), n_boot=5000)
+    got = statistics.paired_difference(b + shift, b, np.random.default_rng(1), n_boot=5000)
     assert got["mean"] == pytest.approx(10.0) and got["ahead"] == 5 and got["n"] == 5
     assert 9.0 <= got["low"] < 10.0 < got["high"] <= 11.0
-    again = report.paired_difference(b + shift, b, np.random.default_rng(1), n_boot=5000)
+    again = statistics.paired_difference(b + shift, b, np.random.default_rng(1), n_boot=5000)
     assert again == got  # every draw from the generator passed in
     # a window of epochs, and a difference that splits the seeds
     mixed = b + np.array([5.0, -1.0, 2.0, -3.0, 4.0])[:, None]
-    got = report.paired_difference(mixed, b, np.random.default_rng(2), epochs=slice(-2, None))
+    got = statistics.paired_difference(mixed, b, np.random.default_rng(2), epochs=slice(-2, None))
     assert got["ahead"] == 3 and got["mean"] == pytest.approx(1.4) and got["low"] < 0 < got["high"]
     with pytest.raises(ValueError, match="seeds, epochs"):
-        report.paired_difference(b, b[:, :3], np.random.default_rng(0))
+        statistics.paired_difference(b, b[:, :3], np.random.default_rng(0))
 
 
 def test_iqm_by_hand():
-    assert report.iqm([3.0, 1.0, 2.0, 4.0]) == pytest.approx(2.5)  # the middle two of four
-    assert report.iqm(np.arange(1, 9)) == pytest.approx(4.5)  # mean of 3, 4, 5, 6
+    assert statistics.iqm([3.0, 1.0, 2.0, 4.0]) == pytest.approx(2.5)  # the middle two of four
+    assert statistics.iqm(np.arange(1, 9)) == pytest.approx(4.5)  # mean of 3, 4, 5, 6
     # five values: 1.25 dropped at either end, the boundary values weighted 0.75
-    assert report.iqm([100.0, 0.0, 10.0, 2.0, 1.0]) == pytest.approx((0.75 * 1 + 2 + 0.75 * 10) / 2.5)
-    assert report.iqm([7.0, math.nan]) == 7.0
-    got = report.iqm_ci([np.array([1.0, 2, 3, 4])] * 3, np.random.default_rng(0), n_boot=200)
+    assert statistics.iqm([100.0, 0.0, 10.0, 2.0, 1.0]) == pytest.approx((0.75 * 1 + 2 + 0.75 * 10) / 2.5)
+    assert statistics.iqm([7.0, math.nan]) == 7.0
+    got = statistics.iqm_ci([np.array([1.0, 2, 3, 4])] * 3, np.random.default_rng(0), n_boot=200)
     assert got["iqm"] == pytest.approx(2.5) and got["low"] == got["high"] == pytest.approx(2.5)
 
 
 def test_mean_band_is_seeded_and_brackets_the_mean():
     vals = np.random.default_rng(3).normal(size=(6, 4)) + np.arange(4)
-    mean, low, high = report.mean_band(vals, np.random.default_rng(0), n_boot=2000)
+    mean, low, high = statistics.mean_band(vals, np.random.default_rng(0), n_boot=2000)
     np.testing.assert_allclose(mean, vals.mean(0))
     assert np.all(low < mean) and np.all(mean < high)
     assert all(
         np.array_equal(x, y)
-        for x, y in zip((mean, low, high), report.mean_band(vals, np.random.default_rng(0), n_boot=2000))
+        for x, y in zip((mean, low, high), statistics.mean_band(vals, np.random.default_rng(0), n_boot=2000))
     )
 
 
 def test_settles_by_hand():
-    assert report.settles([1, 2, 3, 4], [True, False, True, True]) == 3
-    assert report.settles([1, 2, 3], [True, True, False]) is None
-    assert report.settles([4, 7], [True, True]) == 4 and report.settles([], []) is None
+    assert statistics.settles([1, 2, 3, 4], [True, False, True, True]) == 3
+    assert statistics.settles([1, 2, 3], [True, True, False]) is None
+    assert statistics.settles([4, 7], [True, True]) == 4 and statistics.settles([], []) is None
 
 
 @pytest.fixture(scope="module")
@@ -347,3 +349,31 @@ def test_cli_without_logs_fails_in_one_line(tmp_path, capsys):
         report.main(["--out", str(tmp_path)])
     err = capsys.readouterr().err
     assert stop.value.code == 2 and err.count("\n") == 1 and "seed<k>.csv" in err and str(tmp_path) in err
+
+
+def record_inputs(tmp_path: pathlib.Path) -> pathlib.Path:
+    """The record's CSVs and the files the report reads beside them, without anything it writes."""
+    out = tmp_path / "paper"
+    for mode in ("tracking", "distance"):
+        shutil.copytree(RECORD / mode, out / mode)
+    shutil.copy(RECORD / "timing.json", out)
+    return out
+
+
+def test_the_records_tables_are_what_the_report_draws(tmp_path):
+    out = record_inputs(tmp_path)
+    report.write_report(out, figures=False)
+    for name in ("headline.md", "paper_tables.md", "paper_summary.json"):
+        assert (out / name).read_bytes() == (RECORD / name).read_bytes(), name
+
+
+@pytest.mark.slow
+def test_the_records_figures_are_what_the_report_draws(tmp_path):
+    out = record_inputs(tmp_path)
+    report.main(["--out", str(out)])
+    drawn = sorted(p.name for p in out.glob("*") if p.suffix in (".png", ".pdf", ".md"))
+    assert drawn == sorted(
+        p.name for p in RECORD.glob("*") if p.suffix in (".png", ".pdf", ".md") and p.name != "README.md"
+    )
+    for name in drawn:
+        assert (out / name).read_bytes() == (RECORD / name).read_bytes(), name
