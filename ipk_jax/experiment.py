@@ -9,6 +9,7 @@ its own sink (`ipk_jax.sink.RunSink` for one run directory).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 from typing import Any, Callable, Protocol
@@ -16,16 +17,9 @@ from typing import Any, Callable, Protocol
 import jax
 
 from ipk_jax.commands import SimCommand
-from ipk_jax.loops.epochs import (
-    EpochCut,
-    EpochRunner,
-    Terminated,
-    TrainingDiverged,
-    bad_metric,
-    first_nonfinite,
-    stop_signals_interrupt,
-)
+from ipk_jax.loops.epochs import EpochCut, EpochRunner, TrainingDiverged, bad_metric, first_nonfinite
 from ipk_jax.robot.command import RealCommand
+from ipk_jax.stops import Terminated, seconds_left, stop_point, stop_signals
 
 
 @dataclasses.dataclass
@@ -87,16 +81,20 @@ def run(experiment: Experiment, sink: Sink) -> Any:
     the sink saved last (every finished epoch that `sink.save` keeps; a resumed state is verified
     here), so nothing is saved then. On Ctrl-C, or before an epoch that would end past the
     deadline, returns the last finished epoch, saved through `sink.keep`; on SIGTERM or SIGHUP does
-    the same, then raises `Terminated` for the caller's exit status. A stop signal that arrives
-    while an epoch's records are written (its metrics row, checkpoint, figure) takes effect once
-    they are: the save in flight finishes, and the run stops as it would at the epoch's end. An
-    epoch cut short but kept (`EpochCut`: a robot's episode) is logged and saved as a finished one
-    first; a fault that cut it is raised then.
+    the same, then raises `Terminated` for the caller's exit status. A stop signal is acted on at
+    the loop's stop points (`ipk_jax.stops`): before an epoch, after it (the epoch is dropped), between
+    the parts of an epoch dispatched in parts (`ipk_jax.loops.sim.PartedEpoch`), and once an
+    epoch's records are written (its metrics row, checkpoint, figure: the save in flight finishes,
+    and the run stops as at the epoch's end); a runner that may be cut anywhere
+    (`EpochRunner.cut_anywhere`: a robot's) is cut at once. An epoch cut short but kept
+    (`EpochCut`: a robot's episode) is logged and saved as a finished one first; a fault that cut
+    it is raised then.
     """
     runner = experiment.runner
     state = runner.init(jax.random.key(experiment.seed))
     if runner.commit:
         state = jax.device_put(state, jax.devices()[0])
+    stop_point()  # a stop signal that came while the run was built: nothing recorded yet
     state = sink.start(experiment, state)
     if experiment.resume:
         problem = first_nonfinite(runner.params_of(state), "params")
@@ -110,9 +108,10 @@ def run(experiment: Experiment, sink: Sink) -> Any:
     good, good_saved = state, experiment.resume
     finished = None  # an epoch logged whose save is not done yet
     last = None  # the last epoch's seconds
-    with stop_signals_interrupt() as stops:  # Ctrl-C, SIGTERM, SIGHUP
+    with stop_signals() as stops:  # Ctrl-C, SIGTERM, SIGHUP
         try:
             for epoch in range(runner.epoch_of(state), experiment.epochs):
+                stops.check()
                 if experiment.until is not None and experiment.until(state):
                     break
                 if experiment.deadline is not None and last is not None:
@@ -121,10 +120,16 @@ def run(experiment: Experiment, sink: Sink) -> Any:
                             sink.keep(good, good_saved, "stopped at the time limit")
                         return good
                 t0 = time.perf_counter()
+                expect_epoch(stops, None if last is None else t0 + last)
                 try:
-                    (state, metrics), cause = runner.epoch(state), None
+                    with stops.cuttable() if runner.cut_anywhere else contextlib.nullcontext():
+                        (state, metrics), cause = runner.epoch(state), None
                 except EpochCut as cut:
                     state, metrics, cause = cut.state, cut.metrics, cut.cause
+                    if isinstance(cause, KeyboardInterrupt):  # taken: the cut epoch is kept, then the run stops
+                        stops.take()
+                if cause is None:
+                    stops.check()  # a stop signal during the epoch drops it
                 metrics = jax.device_get(metrics)
                 problem = bad_metric(metrics, runner.loss_names) or first_nonfinite(runner.params_of(state), "params")
                 if problem:
@@ -135,10 +140,14 @@ def run(experiment: Experiment, sink: Sink) -> Any:
                     )
                     raise TrainingDiverged(f"{problem} became NaN/Inf in epoch {epoch + 1}; stopped, {where}")
                 if runner.evaluate is not None:
+                    stops.expect(lambda: "the epoch's evaluation under way ends, then the epoch is dropped")
                     metrics.update(jax.device_get(runner.evaluate(state, eval_key(experiment.seed, epoch))))
+                    if cause is None:
+                        stops.check()
                 last = time.perf_counter() - t0
                 # A stop signal from here waits until the epoch's records are written: the run stops
                 # as at an epoch boundary, never in the middle of a save (orbax's threads included).
+                stops.expect(lambda: "the epoch just finished is being saved, then the run stops")
                 with stops.held():
                     sink.log(state, metrics, last)
                     finished = state  # logged: an interrupt raised in the save keeps this epoch (saved again)
@@ -148,6 +157,7 @@ def run(experiment: Experiment, sink: Sink) -> Any:
                 if cause is not None:  # the cut epoch is kept: now stop as its cause asks
                     raise cause
         except KeyboardInterrupt as err:
+            stops.take()
             if finished is not None:  # raised in its save: the half-written copy is gone, write it whole
                 good, good_saved = finished, False
             with stops.held():
@@ -159,6 +169,15 @@ def run(experiment: Experiment, sink: Sink) -> Any:
             with stops.held():
                 sink.close()
     return state
+
+
+def expect_epoch(stops, ends: float | None) -> None:
+    """What a stop signal's line says while an epoch runs that is expected to end at `ends`
+    (`time.perf_counter()`; None: not known, the first). A runner dispatched in parts says its own."""
+    if ends is None:
+        stops.expect(lambda: "the epoch under way (the first: compiled first) is dropped once it ends")
+    else:
+        stops.expect(lambda: f"the epoch under way ends in {seconds_left(ends)} and is dropped")
 
 
 # ------------------------------------------------------------------- a `sim` or `gym` command
@@ -222,7 +241,7 @@ def sim_epoch_runner(cmd: SimCommand, env, table=None) -> EpochRunner:
     """The jitted trainer for `sim --algo ipk|sac|mbpo|pilco` on `env` (`table`: IPK's prior), wrapped
     for the epoch loop."""
     from ipk_jax.agents.registry import make_algo
-    from ipk_jax.loops.sim import Trainer
+    from ipk_jax.loops.sim import PartedEpoch, Trainer
 
     if cmd.algo == "pilco":  # host-side iterations (fit, optimise, one episode), not a jitted epoch
         from ipk_jax.loops.pilco import sim_runner
@@ -231,7 +250,8 @@ def sim_epoch_runner(cmd: SimCommand, env, table=None) -> EpochRunner:
     trainer = Trainer(env, make_algo(cmd, env.obs_size, env.action_size, table), cmd.train)
     return EpochRunner(
         init=jax.jit(trainer.init),
-        epoch=jax.jit(trainer.epoch),
+        epoch=PartedEpoch(trainer),  # stop points between its parts
+        cut_anywhere=False,
         evaluate=jax.jit(trainer.evaluate) if cmd.train.eval_episodes else None,
         epoch_of=lambda s: int(s.epoch),
         steps_per_epoch=cmd.train.steps_per_epoch,
@@ -253,7 +273,8 @@ def gym_epoch_runner(cmd, env) -> EpochRunner:
     trainer = HostTrainer(env, algo, cmd.train.steps_per_epoch, cmd.train.eval_episodes, cmd.run.seed)
     return EpochRunner(
         init=trainer.init,
-        epoch=trainer.epoch,
+        epoch=trainer.epoch,  # a stop point at every env step
+        cut_anywhere=False,
         evaluate=trainer.evaluate if cmd.train.eval_episodes else None,
         epoch_of=lambda s: int(s.epoch),
         steps_per_epoch=cmd.train.steps_per_epoch,

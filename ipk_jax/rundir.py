@@ -62,7 +62,9 @@ class RunDir:
 
     `lock()` makes this process its one writer: an exclusive `flock` on `<dir>/.lock` (which
     names the holder), held until `unlock()`, until this object is garbage-collected, or until
-    the process ends (the kernel drops it then, so a crashed run leaves no stale lock)."""
+    the process ends (the kernel drops it then, so a killed run leaves no lock held). The first
+    two, and an exit of the interpreter, remove the file as well: only a killed run leaves it,
+    naming a process that is gone, and the next run takes it over."""
 
     def __init__(self, path: str | os.PathLike):
         self.path = pathlib.Path(path)
@@ -133,7 +135,7 @@ class RunDir:
                 raise disk_full(self.path, len(holder)) from None
             raise
         self._lock_fd = fd
-        self._finalizer = weakref.finalize(self, os.close, fd)
+        self._finalizer = weakref.finalize(self, _release, lock_file, fd)
         self.remove_leftovers()
         return self
 
@@ -172,10 +174,11 @@ class RunDir:
                 self.path.rmdir()
 
     def unlock(self) -> None:
-        """Release the lock; a directory left holding nothing else goes with it (`_remove_if_unused`)."""
+        """Release the lock and remove its file (`_release`); a directory left holding nothing
+        else goes with it (`_remove_if_unused`)."""
         if self._finalizer is not None:
             self._remove_if_unused()
-            self._finalizer()  # closes the descriptor, which releases the lock
+            self._finalizer()
         self._lock_fd = self._finalizer = None
 
     def __enter__(self) -> "RunDir":
@@ -292,6 +295,15 @@ def find_prior(
             flush=True,
         )
     return Prior(np.asarray(calibration.table, np.float32), calibration, source=source)
+
+
+def _release(lock_file: pathlib.Path, fd: int) -> None:
+    """Remove the lock file held through `fd`, then close `fd` (which releases the lock). A process
+    waiting on the removed file finds it gone once it has the lock, and locks a new one (`RunDir.lock`)."""
+    with contextlib.suppress(OSError):
+        if _same_file(fd, lock_file):
+            lock_file.unlink()
+    os.close(fd)
 
 
 def open_run_dir(

@@ -6,6 +6,7 @@ resume, a bad gym id or Ctrl-C end one. `ipk_jax.train` (the command line) and `
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import pathlib
 import sys
@@ -14,7 +15,7 @@ from typing import Callable, NoReturn
 from ipk_jax import resume
 from ipk_jax.checkpoint import CheckpointCorruptError
 from ipk_jax.commands import GymCommand, SimCommand
-from ipk_jax.exits import INTERRUPTED, ROBOT_FAULT, UserError, fail
+from ipk_jax.exits import ROBOT_FAULT, UserError, fail
 from ipk_jax.records import DamagedRecord, DiskFull, disk_full, no_space
 from ipk_jax.robot.command import RealCommand
 from ipk_jax.robot.errors import RobotFault
@@ -101,9 +102,9 @@ def run_basic(cmd: SimCommand, env) -> pathlib.Path:
 def interrupted_status(err: BaseException | None) -> int:
     """The exit status after an interrupt: 130 after Ctrl-C, 128 + the signal's number after
     SIGTERM (143) or SIGHUP (129)."""
-    from ipk_jax.loops.epochs import Terminated
+    from ipk_jax.stops import exit_status, signum_of
 
-    return 128 + err.signum if isinstance(err, Terminated) else INTERRUPTED
+    return exit_status(signum_of(err))
 
 
 def how_to_go_on(cmd, run_path: pathlib.Path) -> str:
@@ -122,7 +123,9 @@ def how_to_go_on(cmd, run_path: pathlib.Path) -> str:
 
 def stopped_by(err: BaseException | None) -> str:
     """ "interrupted" after Ctrl-C, "terminated by SIGTERM" (SIGHUP) after a signal."""
-    return f"terminated by {err}" if interrupted_status(err) != INTERRUPTED else "interrupted"
+    from ipk_jax import stops
+
+    return stops.stopped_by(stops.signum_of(err))
 
 
 def stop_interrupted(cmd, run_path: pathlib.Path, err: BaseException | None = None) -> NoReturn:
@@ -135,22 +138,33 @@ def stop_interrupted(cmd, run_path: pathlib.Path, err: BaseException | None = No
 RECORD_ERRORS = (DamagedRecord, CheckpointCorruptError)
 
 
-def in_run_dir(cmd, train: Callable[[RunDir], bool]) -> pathlib.Path:
+def in_run_dir(cmd, train: Callable[[RunDir], bool], cut_anywhere: bool = False) -> pathlib.Path:
     """Run `train(run_dir)` (whether the run reached its end) in `cmd`'s run directory, locked
     meanwhile, and end the way every run ends: after Ctrl-C, SIGTERM or SIGHUP (from here on taken
     as Ctrl-C) with `stop_interrupted`; on a full disk with UserError; after a robot's fault with
-    its message and exit status 4; each saying how to go on. Returns the run directory."""
+    its message and exit status 4; each saying how to go on. A second stop signal ends the process
+    at once (after a save in flight), the lock gone and how to go on said. `cut_anywhere`: a stop
+    signal raises at once anywhere in `train` (a robot's, which stops the motors); else it is
+    acted on at the run's stop points (`ipk_jax.stops`). Returns the run directory."""
     from ipk_jax.experiment import run_name
-    from ipk_jax.loops.epochs import stop_signals_interrupt
+    from ipk_jax.stops import stop_error, stop_signals
 
     finished, stop, run_dir = False, None, None
-    with stop_signals_interrupt() as stops:  # a signal while the prior is measured or the epoch compiles as well
+
+    def last_words(signum: int) -> str:  # a second stop signal's: the lock gone, how to go on
+        run_dir.unlock()
+        return f"{stopped_by(stop_error(signum))}; {how_to_go_on(cmd, run_dir.path)}"
+
+    with stop_signals() as stops:  # a signal while the prior is measured or the epoch compiles as well
         try:
             with stops.held():  # made and locked whole, so that the `finally` below unlocks (or removes) it
                 run_dir = opened_run_dir(cmd, run_name(cmd))
             print(f"run directory: {run_dir.path}", flush=True)
-            finished = train(run_dir)
+            stops.expect(lambda: "the run stops before its first epoch, once the step under way ends")
+            with stops.exiting(last_words), stops.cuttable() if cut_anywhere else contextlib.nullcontext():
+                finished = train(run_dir)
         except KeyboardInterrupt as err:  # while building or compiling, or a stop signal in the epoch loop
+            stops.take()
             stop = err
         except Exception as err:  # a full disk (orbax, TensorBoard, a CSV, a plot) or a robot's fault
             if run_dir is None or not (no_space(err) or isinstance(err, RobotFault)):
@@ -200,4 +214,5 @@ def run_real(cmd: RealCommand, sim_env=None, setup=None) -> pathlib.Path:
         cmd = checked(cmd)
     except ValueError as err:
         fail(err)
-    return in_run_dir(cmd, lambda run_dir: on_robot(cmd, run_dir, sim_env, setup))
+    # the robot's loop is written to be cut anywhere (it stops the motors): a stop signal raises at once
+    return in_run_dir(cmd, lambda run_dir: on_robot(cmd, run_dir, sim_env, setup), cut_anywhere=True)

@@ -20,12 +20,11 @@ from __future__ import annotations
 import contextlib
 import sys
 
-import tyro
-
-from ipk_jax import checkpoint, compile_cache
 from ipk_jax.exits import DIVERGED, UserError, fail
-from ipk_jax.loops.epochs import TrainingDiverged, stop_signals_interrupt
-from ipk_jax.runs import COMMANDS, RECORD_ERRORS, execute, interrupted_status, prepared, stopped_by
+from ipk_jax.stops import exit_status, signum_of, stop_signals, stopped_by
+
+# The rest is imported by `main` once the stop signals are taken (importing JAX and the trainers
+# takes seconds; a signal meanwhile is answered with one line), and by the functions that use it.
 
 
 def read_config(path: str, cls: type):
@@ -90,6 +89,8 @@ def parse_error(event) -> str | None:
 def one_line_parse_errors():
     """Inside, tyro's parse failures raise ValueError with one line (`parse_error`) instead of
     printing a box; where this tyro has no hook for them, its boxes stay."""
+    import tyro
+
     hook = getattr(getattr(tyro, "_errors", None), "on_parse_error", None)
     if hook is None:
         yield
@@ -107,6 +108,10 @@ def one_line_parse_errors():
 def parse_command(argv: list[str] | None = None):
     """The command the command line asks for; with `--config FILE` the file's settings are the
     defaults that the other flags override. ValueError (one line) for what it cannot parse."""
+    import tyro
+
+    from ipk_jax.runs import COMMANDS
+
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--config" in argv and argv and argv[0] in COMMANDS:
         i = argv.index("--config")
@@ -132,31 +137,64 @@ DESCRIPTION = (
 
 def main(argv: list[str] | None = None) -> None:
     args = sys.argv[1:] if argv is None else list(argv)
+    # From the start: a stop signal while the modules load or the command is read and checked
+    # ends the command with one line (nothing is written by then).
+    with stop_signals() as stops:
+        try:
+            with stops.exiting(lambda signum: f"{stopped_by(signum)}; nothing was written"):
+                cmd, env = _checked_command(args)
+            _run(cmd, env, stops)
+        except KeyboardInterrupt as err:  # before a run directory was made, or in a basic run (no checkpoints)
+            stops.take()
+            print(stopped_by(signum_of(err)), file=sys.stderr, flush=True)
+            raise SystemExit(exit_status(signum_of(err))) from None
+
+
+def _checked_command(args: list[str]):
+    """(command, env) of the command line `args`, checked before anything is written (`prepared`);
+    a bad one ends with one line and status 2."""
+    from ipk_jax import checkpoint, compile_cache
+
     if VERBOSE in args:  # how much is shown, not a setting of the run
         args.remove(VERBOSE)
         checkpoint.show_library_logs()
-    robot = args[:1] == ["real"]
     # before JAX starts its backend (validation reads the device's memory); a robot process dispatches synchronously
-    compile_cache.configure_xla_flags(robot=robot)
-    # A stop signal before the epoch loop ends the process as Ctrl-C does (the robot's loop has its own)
-    with contextlib.nullcontext() if robot else stop_signals_interrupt():
-        try:
-            try:
-                cmd, env = prepared(parse_command(args), args)
-            except ValueError as err:  # config validation: say which field is wrong, before any compiling
-                fail(err)
-            compile_cache.enable()
-            try:
-                execute(cmd, env)
-            except TrainingDiverged as err:
-                fail(err, DIVERGED)
-            except RECORD_ERRORS as err:  # a damaged prior.json or every checkpoint, met once the run reads them
-                fail(f"--resume {cmd.resume}: {err}" if cmd.resume is not None else err)  # as the resume's checks
-            except UserError as err:
-                fail(err)
-        except KeyboardInterrupt as err:  # before a run directory was made, or in a basic run (no checkpoints)
-            print(stopped_by(err), file=sys.stderr, flush=True)
-            raise SystemExit(interrupted_status(err)) from None
+    compile_cache.configure_xla_flags(robot=args[:1] == ["real"])
+    from ipk_jax.runs import prepared
+
+    try:
+        return prepared(parse_command(args), args)
+    except ValueError as err:  # config validation: say which field is wrong, before any compiling
+        fail(err)
+
+
+def _run(cmd, env, stops) -> None:
+    """Run a checked command; a diverged run, a damaged record or what cannot be done ends with one line."""
+    from ipk_jax import compile_cache
+    from ipk_jax.commands import SimCommand
+    from ipk_jax.loops.epochs import TrainingDiverged
+    from ipk_jax.runs import RECORD_ERRORS, execute
+
+    stops.check()  # one that came while the command was checked
+    compile_cache.enable()
+    basic = isinstance(cmd, SimCommand) and cmd.algo == "basic"  # episodes without checkpoints: cut anywhere
+    try:
+        with stops.cuttable() if basic else contextlib.nullcontext():
+            execute(cmd, env)
+    except TrainingDiverged as err:
+        fail(err, DIVERGED)
+    except RECORD_ERRORS as err:  # a damaged prior.json or every checkpoint, met once the run reads them
+        fail(f"--resume {cmd.resume}: {err}" if cmd.resume is not None else err)  # as the resume's checks
+    except UserError as err:
+        fail(err)
+
+
+def __getattr__(name: str):
+    if name == "COMMANDS":  # the commands of the command line, loaded on first use
+        from ipk_jax.runs import COMMANDS
+
+        return COMMANDS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class _CallableModule(type(sys)):

@@ -1143,6 +1143,15 @@ STOPS = {
 }
 
 
+def answered(err: str, stop: str) -> str:
+    """stderr after its first line, which must answer the stop signal `stop` at once (what will
+    happen, and that a second one stops now)."""
+    first, _, rest = err.partition("\n")
+    again = "Ctrl-C" if stop == "SIGINT" else stop
+    assert first.startswith("stopping: ") and first.endswith(f"; {again} again to stop now"), err
+    return rest
+
+
 def signal_inside(monkeypatch, target, name: str, signum: int, after) -> list:
     """Make `target.name` send `signum` to this process on its first call for which `after(*args)`
     holds, then go on (a coroutine function stays one); returns the list that records the call."""
@@ -1200,7 +1209,11 @@ def test_a_signal_during_a_save_lets_it_finish_and_stops_as_at_an_epoch_boundary
     path = tmp_path / "run"
     code, out, err = main_exit(capsys, "gym", "--run.dir", path, *GYM_4_EPOCHS)
     assert sent and code == status, err
-    assert err == f"{words}; continue with: python -m ipk_jax.train gym --resume {path}\n"  # and nothing else
+    again = "Ctrl-C" if stop == "SIGINT" else stop
+    assert err == (  # the signal answered at once, then how the run ended, and nothing else
+        f"stopping: the epoch just finished is being saved, then the run stops; {again} again to stop now\n"
+        f"{words}; continue with: python -m ipk_jax.train gym --resume {path}\n"
+    )
     assert f"interrupted: saved epoch 3 at {path / CHECKPOINTS / '3'}" in out
     assert ckpt.intact_steps(path / CHECKPOINTS) == [1, 2, 3]
     assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2, 3]
@@ -1229,7 +1242,8 @@ def test_a_signal_before_the_epoch_loop_is_said_and_leaves_no_directory(tmp_path
         code, out, err = main_exit(capsys, "gym", "--run.dir", tmp_path / "run", *GYM_4_EPOCHS)
     finally:
         signal.signal(signum, signal.default_handler)
-    assert code == status and err.startswith(f"{words}; nothing was written") and err.count("\n") == 1, err
+    rest = answered(err, stop)
+    assert code == status and rest.startswith(f"{words}; nothing was written") and rest.count("\n") == 1, err
     assert not (tmp_path / "run").exists()
 
 

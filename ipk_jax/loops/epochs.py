@@ -1,19 +1,18 @@
 """What the epoch loop (`ipk_jax.experiment.run`) runs and checks: a trainer's epoch functions
-(`EpochRunner`), the divergence checks, SIGTERM/SIGHUP taken as Ctrl-C, an epoch cut short but
-kept (`EpochCut`), and a metrics row's host values. Shared by the simulator trainer, the gymnasium
-host loop, PILCO, the robot, the sweep and the comparison."""
+(`EpochRunner`), the divergence checks, an epoch cut short but kept (`EpochCut`), and a metrics
+row's host values. Shared by the simulator trainer, the gymnasium host loop, PILCO, the robot, the
+sweep and the comparison. The stop signals (Ctrl-C, SIGTERM, SIGHUP) are `ipk_jax.stops`'."""
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
-import signal
-import threading
 from typing import Any, Callable
 
 import jax
 import numpy as np
+
+from ipk_jax.stops import StopSignals, Terminated, stop_error, stop_point, stop_signals  # noqa: F401  (re-exported)
 
 
 class TrainingDiverged(RuntimeError):
@@ -28,74 +27,6 @@ class EpochCut(Exception):
     def __init__(self, state: Any, metrics: dict, cause: BaseException):
         super().__init__(str(cause))
         self.state, self.metrics, self.cause = state, metrics, cause
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM or SIGHUP (what SLURM and other schedulers send before a kill or at preemption, a
-    closed terminal), taken as Ctrl-C is: the epoch under way is abandoned, the last finished one
-    kept. The process then exits with status 128 + the signal's number (143, 129)."""
-
-    def __init__(self, signum: int):
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-
-
-def stop_error(signum: int) -> KeyboardInterrupt:
-    """What a stop signal raises: KeyboardInterrupt for Ctrl-C's SIGINT, `Terminated` for the others."""
-    return KeyboardInterrupt() if signum == signal.SIGINT else Terminated(signum)
-
-
-class StopSignals:
-    """The handler of the stop signals: raises `stop_error` at once, or, inside `held()`, when
-    the block ends (so that what it does, such as a checkpoint save, is never cut in half)."""
-
-    def __init__(self):
-        self.holding = 0
-        self.pending: int | None = None
-
-    def __call__(self, signum, frame):
-        if not self.holding:
-            raise stop_error(signum)
-        self.pending = self.pending or signum  # the first one counts; the block is not cut short
-
-    @contextlib.contextmanager
-    def held(self):
-        """Inside, a stop signal waits for the block to end (a save in flight finishes), then is
-        raised as it would have been at the block's end. One that left by an error is dropped."""
-        self.holding += 1
-        try:
-            yield
-        finally:
-            self.holding -= 1
-            signum = None if self.holding else self.pending
-            if signum is not None:
-                self.pending = None
-        if signum is not None:
-            raise stop_error(signum)
-
-
-@contextlib.contextmanager
-def stop_signals_interrupt():
-    """Inside, SIGTERM and SIGHUP raise `Terminated` in the main thread, and Ctrl-C its
-    KeyboardInterrupt, through a `StopSignals` (yielded: its `held()` defers them); a signal that
-    is ignored (`nohup`, a background job's SIGINT) stays ignored. Elsewhere (a thread of the
-    Python API) nothing changes. The handlers before are restored after."""
-    stops = StopSignals()
-    if threading.current_thread() is not threading.main_thread():
-        yield stops
-        return
-    before = {}
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        old = signal.getsignal(sig)
-        if old is not signal.SIG_IGN and (
-            sig != signal.SIGINT or old is signal.default_int_handler or isinstance(old, StopSignals)
-        ):
-            before[sig] = signal.signal(sig, stops)
-    try:
-        yield stops
-    finally:
-        for sig, old in before.items():
-            signal.signal(sig, old)
 
 
 def first_nonfinite(tree: Any, prefix: str = "") -> str | None:
@@ -149,3 +80,7 @@ class EpochRunner:
     # Put the initial state on the first device, as a restored one is (else a resumed run's first
     # epoch compiles again for differently placed arguments); False where `init` places it itself.
     commit: bool = True
+    # Whether a stop signal may raise anywhere in `epoch` (`ipk_jax.stops.StopSignals.cuttable`):
+    # a robot's episode, which stops the motors and keeps its part (`EpochCut`). False: `epoch`
+    # calls `ipk_jax.stops.stop_point()` where it may stop (between the chunks of a sim epoch).
+    cut_anywhere: bool = True

@@ -16,6 +16,7 @@ from flax import struct
 
 from ipk_jax.agents.base import Transition, learner_metrics, stack
 from ipk_jax.envs import ContinuumEnv, EnvState
+from ipk_jax.stops import stop_point
 
 
 @struct.dataclass
@@ -149,6 +150,7 @@ class HostTrainer:
         agent, key, env_steps = state.agent, state.key, int(state.env_steps)
         returns, lengths, updates = [], [], []
         for _ in range(self.steps_per_epoch):
+            stop_point()  # a stop signal ends the epoch under way here (it is dropped)
             if self._obs is None:  # an episode's first step (of a fresh or resumed run, or after one ended)
                 key = self._new_episode(key)
             agent, key, env_steps, metrics, next_obs, reward, terminated = self.jitted.step(

@@ -3,12 +3,15 @@
 One epoch is a `lax.scan` over env steps: act in a batch of MJX envs, store the transitions and
 learn (the algorithm's `observe`, e.g. G SAC updates). `init(key)` and `epoch(state)` are pure, so
 `jax.vmap` runs several seeds or hyperparameters at once; the host loops over epochs for logging,
-evaluation and checkpoints.
+evaluation and checkpoints. A run's epoch is dispatched in parts (`PartedEpoch`), so that a stop
+signal is acted on between two, and gives what one call gives, bit for bit.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import time
 from typing import Any
 
 import jax
@@ -17,6 +20,7 @@ from flax import struct
 
 from ipk_jax.agents.base import Knobs, Transition, learner_metrics
 from ipk_jax.envs import ContinuumEnv, EnvState
+from ipk_jax.stops import current, seconds_left, stop_point
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,10 +148,22 @@ class Trainer:
         )
         return ts, out
 
+    @property
+    def epoch_length(self) -> int:
+        """Scan steps (of all envs at once) in an epoch."""
+        return self.config.steps_per_epoch // self.config.num_envs
+
     def epoch(self, ts: TrainState) -> tuple[TrainState, dict]:
         """One epoch of `steps_per_epoch` env steps; returns the new state and epoch metrics."""
-        length = self.config.steps_per_epoch // self.config.num_envs
-        ts, out = jax.lax.scan(self._env_step, ts, None, length=length)
+        return self.epoch_end(*self.epoch_part(ts, self.epoch_length))
+
+    def epoch_part(self, ts: TrainState, length: int) -> tuple[TrainState, dict]:
+        """`length` steps of an epoch: the state after them and each step's record, which
+        `epoch_end` (given every step's, in order) turns into the epoch's metrics."""
+        return jax.lax.scan(self._env_step, ts, None, length=length)
+
+    def epoch_end(self, ts: TrainState, out: dict) -> tuple[TrainState, dict]:
+        """The epoch's metrics from its steps' records `out`; the epoch counted."""
         episodes = jnp.sum(out["done"])
         counted = jnp.sum(out["counted"])
         nan = jnp.float32(jnp.nan)
@@ -282,3 +298,56 @@ class Trainer:
         if hasattr(self.algo, "q_value"):
             out["q0"] = self.algo.q_value(ts.agent, states.obs, first_action).reshape(p, n)
         return out
+
+
+STOP_EVERY = 25  # scan steps (~3 s of the default IPK run on a small CPU) between an epoch's stop points
+
+
+def part_length(length: int, most: int = STOP_EVERY) -> int:
+    """The largest divisor of `length` from 2 to `most` (the parts are equal: one program), else
+    `length` (XLA compiles a loop of one step away, and its results with it differently)."""
+    return max((d for d in range(2, min(length, most) + 1) if length % d == 0), default=length)
+
+
+class PartedEpoch:
+    """A run's epoch (`trainer.epoch`), dispatched in equal parts of `part_length` scan steps with a
+    stop point between two (`ipk_jax.stops.stop_point`): a stop signal ends the epoch under way
+    within a part's time, not an epoch's (the epoch is then dropped). The state and metrics are
+    those of one call of the same program over the whole epoch, bit for bit, however many parts
+    (`jax.jit(trainer.epoch)`, which XLA compiles as one program with its metrics, differs from
+    both in the last bits). Each part's state is donated (the replay buffer is updated in place);
+    the epoch's first state is copied once, as one call copies it."""
+
+    def __init__(self, trainer: Trainer, most: int = STOP_EVERY):
+        length = trainer.epoch_length
+        self.part = part_length(length, most)
+        self.parts = length // self.part
+        self._copy = jax.jit(lambda ts: jax.tree.map(jnp.copy, ts))
+        self._part = jax.jit(functools.partial(trainer.epoch_part, length=self.part), donate_argnums=0)
+        self._end = jax.jit(trainer.epoch_end, donate_argnums=0)
+        self.part_seconds: float | None = None  # the last part's, for what a stop signal's line says
+
+    def _expect(self, stops, started: float) -> None:
+        if stops is None:
+            return
+        if self.part_seconds is None:
+            stops.expect(lambda: "the epoch under way is dropped once its first part (compiling) ends")
+        else:
+            at = started + self.part_seconds
+            stops.expect(lambda: f"the epoch under way ends in {seconds_left(at)} and is dropped")
+
+    def __call__(self, ts: TrainState) -> tuple[TrainState, dict]:
+        stops = current()
+        ts, outs = self._copy(ts), []
+        for index in range(self.parts):
+            if index:
+                stop_point()
+            started = time.perf_counter()
+            self._expect(stops, started)
+            ts, out = self._part(ts)
+            jax.block_until_ready(ts.env_steps)  # the part has run: the next stop point comes after it
+            self.part_seconds = time.perf_counter() - started
+            outs.append(out)
+        # the steps' records joined outside the end's program, which so sees one part's shapes
+        out = outs[0] if len(outs) == 1 else jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs)
+        return self._end(ts, out)
