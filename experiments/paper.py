@@ -75,14 +75,15 @@ MATCHED_LEARNER = (
 MATCHED_ROLLOUTS = ("mbpo.rollout_length", "mbpo.real_ratio")
 
 
-def variants(action_size: int) -> dict[str, tuple[str, dict]]:
-    """name -> (algo, {"section.field": value}) on top of the `sim` defaults; the matched variants
-    take IPK-MBPO's resolved learner (and rollouts) from `ipk_settings`."""
+def variants(action_size: int, common: dict | None = None) -> dict[str, tuple[str, dict]]:
+    """name -> (algo, {"section.field": value}) on top of the `sim` defaults and `common` (--set);
+    the matched variants take IPK-MBPO's resolved learner (and rollouts) under `common` from
+    `ipk_settings`."""
     te4 = {"sac.target_entropy": -float(action_size)}
     paper = {"sac.target_entropy": -2.0}
     from ipk_jax.agents.registry import MBPO_ROLLOUTS
 
-    learner, rollouts = ipk_settings(MATCHED_LEARNER), ipk_settings(MATCHED_ROLLOUTS)
+    learner, rollouts = ipk_settings(MATCHED_LEARNER, common), ipk_settings(MATCHED_ROLLOUTS, common)
     mbpo_rollouts = {f"mbpo.{k}": v for k, v in MBPO_ROLLOUTS.items()}  # IPK-MBPO at MBPO's k and real ratio
     matched_te4 = {**learner, **te4}
     return {
@@ -107,13 +108,16 @@ def variants(action_size: int) -> dict[str, tuple[str, dict]]:
 DERIVED = {"prior": ("ipk", "eval_prior_")}  # variant -> (the run it is read from, its columns' prefix)
 
 
-def ipk_settings(fields: tuple[str, ...]) -> dict:
-    """IPK-MBPO's resolved values of `fields` (its algorithm's defaults filled in)."""
+def ipk_settings(fields: tuple[str, ...], common: dict | None = None) -> dict:
+    """IPK-MBPO's resolved values of `fields` (its algorithm's defaults filled in) under the settings
+    `common` (--set) that every variant takes."""
     from ipk_jax.agents.registry import make_algo
     from ipk_jax.commands import SimCommand
     from ipk_jax.envs.continuum import ACTION_SIZE, OBS_SIZE
+    from ipk_jax.family import with_overrides
 
-    algo = make_algo(SimCommand(algo="ipk"), OBS_SIZE, ACTION_SIZE, ((0.0, 1.0),) * 4)
+    cmd = with_overrides(SimCommand(algo="ipk"), common or {})
+    algo = make_algo(cmd, OBS_SIZE, ACTION_SIZE, ((0.0, 1.0),) * 4)
     sections = {"sac": algo.sac_config, "sac_algo": algo.sac_algo, "mbpo": algo.mbpo}
     return {f: getattr(sections[f.split(".")[0]], f.split(".")[1]) for f in fields}
 
@@ -226,7 +230,8 @@ def parse(argv=None):
     for item in args.set:
         field, eq, value = item.partition("=")
         try:
-            args.common[field] = json.loads(value) if eq else None
+            value = json.loads(value) if eq else None
+            args.common[field] = tuple(value) if isinstance(value, list) else value  # a list is a tuple field
         except json.JSONDecodeError:
             p.error(f"--set {item}: the value after '=' must be JSON (a number, true/false, a string in quotes)")
         if not eq or field.count(".") < 1:
@@ -244,7 +249,10 @@ def members_of(args, action_size: int):
     from ipk_jax.family import Member, with_overrides
     from ipk_jax.loops.sim import TrainConfig
 
-    table = variants(action_size)
+    try:
+        table = variants(action_size, args.common)
+    except (AttributeError, TypeError, ValueError) as err:
+        fail(f"--set {args.common}: {err}")
     out = []
     for mode in args.modes:
         for name in args.variants:

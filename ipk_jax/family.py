@@ -54,6 +54,7 @@ import jax.numpy as jnp
 
 from ipk_jax.agents.base import Knobs
 from ipk_jax.agents.registry import make_algo, resolve
+from ipk_jax.agents.slices import AXIS, Slices
 from ipk_jax.commands import RunConfig, SimCommand
 from ipk_jax.loops.epochs import EpochRunner
 from ipk_jax.loops.sim import Trainer
@@ -169,10 +170,12 @@ def chunk_size(chunk: int, platform: str, nv: int, num_envs: int, per_device: in
 @dataclasses.dataclass(frozen=True)
 class Layout:
     """Runs as a (chunks, width) grid: `lax.map` over the chunks, each a vmap of `width` runs
-    sharded over the local devices. Rows past the real runs repeat the last one and are dropped."""
+    sharded over the local devices. `index` (None: the runs in order, the last repeated past them)
+    is the run at each row, chunk by chunk; rows past the real runs repeat one and are dropped."""
 
     chunks: int
     width: int
+    index: tuple[int, ...] | None = None
 
     @classmethod
     def of(cls, runs: int, devices: int, chunk: int) -> "Layout":
@@ -185,6 +188,8 @@ class Layout:
         return self.chunks * self.width
 
     def pad(self, runs: list) -> list:
+        if self.index is not None:
+            return [runs[i] for i in self.index]
         return runs + runs[-1:] * (self.rows - len(runs))
 
     def grid(self, tree):
@@ -202,7 +207,90 @@ class Layout:
 
     def runs(self, tree, runs: int):
         """(chunks, width, ...) -> (runs, ...): the padding dropped."""
-        return jax.tree.map(lambda x: x[:runs], self.flat(tree))
+        if self.index is None:
+            return jax.tree.map(lambda x: x[:runs], self.flat(tree))
+        rows = jnp.asarray([self.index.index(i) for i in range(runs)])
+        return jax.tree.map(lambda x: x[rows], self.flat(tree))
+
+
+@dataclasses.dataclass(frozen=True)
+class Use:
+    """What a member computes (static): a family program orders its members by it so that the members
+    of each part sit together (`ipk_jax.agents.slices`)."""
+
+    prior: bool  # evaluates the actor alone and the prior
+    model: bool  # trains a model and rolls it out
+    updates: int  # G (0: learns nothing)
+    rollout: int  # k of its model rollouts (0 without a model)
+
+    @property
+    def order(self) -> tuple:
+        return (not self.prior, not self.model, -self.updates, -self.rollout)
+
+
+def use_of(algo) -> Use:
+    """A member's `Use`, read from its own algorithm (`make_algo` of its command)."""
+    parts = algo.parts
+    return Use(
+        prior=parts.prior,
+        model=parts.model,
+        updates=algo.sac_algo.updates_per_step if parts.learner else 0,
+        rollout=algo.mbpo.rollout_length if parts.model else 0,
+    )
+
+
+def span(block: list[Use], used) -> tuple[int, int]:
+    """[lo, hi) of the rows of `block` (a chunk's members in order) that `used` selects, as one range
+    (the members between that do not use it run it too, and are unaffected by it)."""
+    rows = [r for r, u in enumerate(block) if used(u)]
+    return (rows[0], rows[-1] + 1) if rows else (0, 0)
+
+
+def slices_of(block: list[Use]) -> Slices:
+    """The static ranges of every part over a chunk's members (`block`, in the program's order)."""
+    model = span(block, lambda u: u.model)
+    rollouts: list[list[int]] = []  # runs of one k inside the model's range
+    for r in range(*model):
+        k = block[r].rollout
+        if rollouts and (k == 0 or k == rollouts[-1][2]):
+            rollouts[-1][1] = r + 1
+        else:
+            rollouts.append([r, r + 1, k])
+    for run in rollouts:  # a range's steps cover its longest k
+        run[2] = max(block[r].rollout for r in range(run[0], run[1]))
+    g_max = max(u.updates for u in block)
+    return Slices(
+        width=len(block),
+        model=model,
+        rollouts=tuple(tuple(run) for run in rollouts),
+        rounds=tuple(span(block, lambda u, g=g: u.updates > g) for g in range(g_max)),
+        prior=span(block, lambda u: u.prior),
+    )
+
+
+def sliced_layout(uses: list[Use], devices: int, limit: int) -> tuple[Layout, list[Use]] | None:
+    """Members of several `Use`s laid out so that every block (a chunk's share of a device) holds the
+    same members' uses in the same order: each use gets ceil(its members / blocks) rows of every block
+    (the last of its members repeated where they run out). The fewest chunks whose block width is at
+    most `limit`; None where even one row a use is wider than that. Returns the layout and a block's
+    uses."""
+    kinds: dict[Use, list[int]] = {}
+    for i in sorted(range(len(uses)), key=lambda i: uses[i].order):
+        kinds.setdefault(uses[i], []).append(i)
+    for chunks in range(1, len(uses) + 1):
+        blocks = chunks * devices
+        rows = {u: -(-len(ms) // blocks) for u, ms in kinds.items()}
+        if sum(rows.values()) <= limit:
+            break
+    else:
+        return None
+    index = []
+    for b in range(blocks):
+        for u, ms in kinds.items():
+            part = ms[b * rows[u] : (b + 1) * rows[u]]
+            index += part + [part[-1] if part else ms[-1]] * (rows[u] - len(part))
+    block = [u for u in kinds for _ in range(rows[u])]
+    return Layout(chunks, devices * len(block), tuple(index)), block
 
 
 def layout_for(runs: int, devices, chunk: int, nv: int, num_envs: int) -> Layout:
@@ -211,27 +299,78 @@ def layout_for(runs: int, devices, chunk: int, nv: int, num_envs: int) -> Layout
     return Layout.of(runs, len(devices), chunk_size(chunk, devices[0].platform, nv, num_envs, per_device))
 
 
+def block_limit(env, num_envs: int, chunk: int, devices) -> int:
+    """The most runs of one device's share of a chunk: `chunk` where given, else on the CPU the most
+    whose MJX batch stays on the Cholesky's inline path (`chunk_size`), elsewhere any number."""
+    nv = env.mjx_model.nv if hasattr(env, "mjx_model") else 0
+    return chunk_size(chunk, devices[0].platform, nv, num_envs, 1 << 30)
+
+
 def env_layout(runs: int, env, num_envs: int, chunk: int = 0, devices=None) -> Layout:
     """`layout_for` on `env` (an env without an MJX model factors nothing) and the local devices."""
     nv = env.mjx_model.nv if hasattr(env, "mjx_model") else 0
     return layout_for(runs, devices or jax.local_devices(), chunk, nv, num_envs)
 
 
-def grid_functions(trainer: Trainer, chunks: int) -> dict:
+def named_epoch(trainer: Trainer):
+    """`Trainer.batched_epoch` with the runs' vmap named `slices.AXIS`, for the parts that run on
+    their members' range alone (`ipk_jax.agents.slices`)."""
+
+    def one(run, env_steps, epoch):
+        return trainer.epoch(run.replace(env_steps=env_steps, epoch=epoch))
+
+    return lambda ts: jax.vmap(one, in_axes=(0, None, None), axis_name=AXIS)(ts, ts.env_steps[0], ts.epoch[0])
+
+
+def sliced_evaluate(trainer: Trainer):
+    """The evaluation of a block of runs ordered by `Use`: the members in `slices.prior` evaluate the
+    actor alone and the prior besides the executed policy, the others the executed policy alone (their
+    actor_ and prior_ figures NaN: their own runs have none)."""
+    algo = trainer.algo
+    lo, hi = algo.slices.prior
+    plain = Trainer(
+        trainer.env, dataclasses.replace(algo, parts=dataclasses.replace(algo.parts, prior=False)), trainer.config
+    )
+
+    def evaluate(ts, keys):
+        pieces = [(a, b, t) for a, b, t in ((0, lo, plain), (lo, hi, trainer), (hi, algo.slices.width, plain)) if b > a]
+        outs = [jax.vmap(t.evaluate)(*jax.tree.map(lambda x: x[a:b], (ts, keys))) for a, b, t in pieces]
+        names = max(outs, key=len)
+        return {
+            name: jnp.concatenate(
+                [
+                    out[name] if name in out else jnp.full((b - a,) + names[name].shape[1:], jnp.nan, names[name].dtype)
+                    for out, (a, b, _) in zip(outs, pieces)
+                ]
+            )
+            for name in names
+        }
+
+    return evaluate
+
+
+def grid_functions(trainer: Trainer, chunks: int, devices: int = 1) -> dict:
     """init(keys, knobs), epoch(state) and evaluate(state, keys) over (chunks, width) trees: the
     epoch and the evaluation a `lax.map` over the chunks, or with one chunk (a GPU's) called on it
-    directly, so that the state is not copied into a map's stacked output every epoch."""
+    directly, so that the state is not copied into a map's stacked output every epoch. A learner
+    with `slices` runs each chunk as `devices` blocks, its parts on their ranges of each block."""
 
     def over_chunks(fn):
         if chunks == 1:
             return lambda *args: jax.tree.map(lambda x: x[None], fn(*jax.tree.map(lambda x: x[0], args)))
         return lambda *args: jax.lax.map(lambda a: fn(*a), args)
 
-    return {
-        "init": jax.vmap(jax.vmap(trainer.init)),
-        "epoch": over_chunks(trainer.batched_epoch),
-        "evaluate": over_chunks(jax.vmap(trainer.evaluate)),
-    }
+    def over_blocks(fn):  # a chunk's width -> (devices, block): the ranges are a block's
+        if devices == 1:
+            return fn
+        split = lambda tree: jax.tree.map(lambda x: x.reshape((devices, -1) + x.shape[1:]), tree)
+        return lambda *args: jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), jax.vmap(fn)(*split(args)))
+
+    if getattr(trainer.algo, "slices", None) is None:
+        epoch, evaluate = trainer.batched_epoch, jax.vmap(trainer.evaluate)
+    else:
+        epoch, evaluate = over_blocks(named_epoch(trainer)), over_blocks(sliced_evaluate(trainer))
+    return {"init": jax.vmap(jax.vmap(trainer.init)), "epoch": over_chunks(epoch), "evaluate": over_chunks(evaluate)}
 
 
 def run_sharding(layout: Layout, devices):
@@ -247,7 +386,7 @@ def laid_out(trainer: Trainer, layout: Layout, devices):
     """(init, epoch, evaluate, sharding) of `trainer` laid out as `layout` over `devices`, jitted:
     they take and give (chunks, width, ...) trees sharded along width; epoch donates its state."""
     sharding = run_sharding(layout, devices)
-    fns = grid_functions(trainer, layout.chunks)
+    fns = grid_functions(trainer, layout.chunks, len(devices))
     return (
         jax.jit(fns["init"], out_shardings=sharding),
         jax.jit(fns["epoch"], out_shardings=sharding, donate_argnums=(0,)),
@@ -296,6 +435,7 @@ class Program:
     masked_updates: bool
     layout: Layout
     devices: list
+    uses: list[Use]  # each member's (`use_of` its own algorithm)
     init: Any = None  # (keys, knobs) -> state
     epoch: Any = None  # state -> (state, metrics); donates its argument
     evaluate: Any = None  # (state, keys) -> metrics; None without evaluation episodes
@@ -317,6 +457,14 @@ class Program:
     def per_member(self, metrics):
         """Metrics over the grid -> (members, ...), the padding dropped."""
         return self.layout.runs(metrics, len(self.members))
+
+    def reported(self, index: int, metrics: dict) -> dict:
+        """Member `index`'s figures among `metrics` (one member's, or per member): those its own run
+        reports, without the evaluations of the actor alone and the prior where it has none."""
+        if self.uses[index].prior:
+            return metrics
+        extra = tuple(f"eval_{prefix}" for prefix in getattr(self.trainer.algo, "eval_policies", {}) if prefix)
+        return {k: v for k, v in metrics.items() if not (extra and k.startswith(extra))}
 
     def eval_keys(self, epoch_index: int) -> jax.Array:
         """Each member's evaluation key after epoch `epoch_index` (0-based), as `train sim` draws
@@ -368,11 +516,17 @@ def build(members: list[Member], table, env, name: str, chunk: int = 0) -> Progr
         masked_updates=len(set(gs)) > 1,
         parts=parts,
     )
+    devices = jax.local_devices()
+    layout = env_layout(len(members), env, first.train.num_envs, chunk, devices)
+    uses = [use_of(own) for own in owns]
+    sliced = sliced_layout(uses, len(devices), block_limit(env, first.train.num_envs, chunk, devices))
+    if len(set(uses)) > 1 and sliced is not None:  # each part on the members that use it
+        layout, block = sliced
+        template = dataclasses.replace(template, slices=slices_of(block))
     trainer = Trainer(env, template, first.train)
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *knobs)
     keys = jnp.stack([jax.random.key(m.seed) for m in members])
-    layout = env_layout(len(members), env, first.train.num_envs, chunk)
-    return Program(name, members, trainer, keys, stacked, template.masked_updates, layout, jax.local_devices())
+    return Program(name, members, trainer, keys, stacked, template.masked_updates, layout, devices, uses)
 
 
 def programs(members: list[Member], table, env, stem: str, chunk: int = 0) -> list[Program]:
@@ -403,7 +557,7 @@ def compile_all(programs: list[Program], exported: pathlib.Path | None = None) -
     for p in programs:
         print(f"lowering {p.name} ({len(p.members)} runs)...", flush=True)
         t0 = time.perf_counter()
-        fns = grid_functions(p.trainer, p.layout.chunks)
+        fns = grid_functions(p.trainer, p.layout.chunks, len(p.devices))
         start = p.placed((p.keys, p.knobs))
         state = jax.tree.map(
             lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=p.sharding), jax.eval_shape(fns["init"], *start)

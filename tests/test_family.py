@@ -28,20 +28,21 @@ def toy_env(mode):
 
 
 def assert_members_equal_own_runs(members, epochs=2):
-    """One program over `members` gives each member's own-run metrics, epoch by epoch."""
+    """One program over `members` (laid out as it runs: each part on its members' range) gives each
+    member's own-run metrics, epoch by epoch; returns the last epoch's, per member."""
     [members_] = family.group(members)
     program = family.build(members_, TABLE, ToyEnv(), "test")
-    state = jax.jit(jax.vmap(program.trainer.init))(program.keys, program.knobs)
-    epoch, evaluate = jax.jit(program.trainer.batched_epoch), jax.jit(jax.vmap(program.trainer.evaluate))
+    state = program.start()
     owns = [family.own_trainer(m, toy_env(m.mode), TABLE) for m in members]
     singles = [jax.jit(own.init)(jax.random.key(m.seed)) for own, m in zip(owns, members)]
     for e in range(epochs):
-        state, batched = epoch(state)
-        batched = {**batched, **evaluate(state, program.eval_keys(e))}
+        state, out = program.epoch(state)
+        batched = program.per_member({**out, **program.evaluate(state, program.placed(program.eval_keys(e)))})
         for i, (own, m) in enumerate(zip(owns, members)):
             singles[i], metrics = jax.jit(own.epoch)(singles[i])
             key = jax.random.fold_in(jax.random.fold_in(jax.random.key(m.seed), 0x5EED), e)
             metrics = {**metrics, **jax.jit(own.evaluate)(singles[i], key)}
+            assert set(program.reported(i, batched)) == set(metrics), f"{m.variant}: the figures its own run has"
             for name, value in metrics.items():
                 np.testing.assert_allclose(
                     np.asarray(batched[name])[i],
@@ -50,7 +51,7 @@ def assert_members_equal_own_runs(members, epochs=2):
                     atol=2e-3,
                     err_msg=f"{m.variant} {m.mode} seed {m.seed}: {name}",
                 )
-    return batched
+    return program, batched
 
 
 def test_sac_family_runs_g_layernorm_entropy_and_mode_as_data():
@@ -69,7 +70,10 @@ def test_sac_family_runs_g_layernorm_entropy_and_mode_as_data():
     program = family.build(family.group(members)[0], TABLE, ToyEnv(), "sac")
     assert program.masked_updates and program.trainer.algo.sac_config.critic_layer_norm
     assert not program.trainer.algo.parts.model  # no member uses the model: none is compiled
-    batched = assert_members_equal_own_runs(members)
+    # G = 3 first: its rounds 1 and 2 run on it alone
+    assert [m.variant for m in program.members] == ["sac", "sac_matched"] and program.layout.index == (1, 0)
+    assert program.trainer.algo.slices.rounds == ((0, 2), (0, 1), (0, 1))
+    _, batched = assert_members_equal_own_runs(members)
     assert [int(n) for n in batched["update_steps"]] == [60, 60]  # both learned in epoch 2, each at its own G
 
 
@@ -99,7 +103,7 @@ def test_every_variant_of_the_comparison_is_one_program_equal_to_its_own_runs():
         member("basic", "basic", "distance", 4),
     ]
     assert len(family.group(members)) == 1
-    batched = assert_members_equal_own_runs(members)
+    program, batched = assert_members_equal_own_runs(members)
     # the fixed rule holds ζ_bas at its value; the dual rule starts from 1 and moves; MBPO and
     # SAC have no ζ; the model is MBPO's and IPK-MBPO's alone, each rollout its own length
     np.testing.assert_allclose(batched["zeta_bas"][1], 0.3, rtol=1e-6)

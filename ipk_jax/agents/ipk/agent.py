@@ -29,6 +29,7 @@ from ipk_jax.agents.ipk import equations as ipk_lib
 from ipk_jax.agents.mbpo.agent import MBPOConfig, ModelBranch, crossed, model_metrics_template, reached
 from ipk_jax.agents.sac import equations as sac_lib
 from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig, require_resolved
+from ipk_jax.agents.slices import Slices, mask_like, on_slice
 from ipk_jax.priors import accuracy
 from ipk_jax.priors.basic import basic_action, basic_action_with, motor_choices
 
@@ -203,6 +204,9 @@ class IPKAlgo:
     """The algorithm this learner's own settings (`knobs`) make it: one of VARIANTS."""
     parts: Parts | None = None
     """The parts compiled in; None: the variant's own (`Parts.of`)."""
+    slices: Slices | None = None
+    """In a family program, which members run each part (`ipk_jax.agents.slices`); None: every
+    member of a vmap runs every part compiled in (a run of its own, a sweep of one kind)."""
 
     def __post_init__(self):
         require_resolved(sac=self.sac_config, sac_algo=self.sac_algo, mbpo=self.mbpo, ipk=self.config)
@@ -447,22 +451,17 @@ class IPKAlgo:
         )
         v = state.variant
 
+        rollout_state = state.replace(zeta=zeta, mu_hat=mu_hat, sigma2_hat=sigma2_hat)
+
         def fit(args):
             model, model_buffer, metrics = args
-            rollout_state = state.replace(zeta=zeta, mu_hat=mu_hat, sigma2_hat=sigma2_hat)
-
-            def policy(obs, k):  # the run's choice is data (`VariantKnobs.rollout_actor`), so both are computed
-                fused = self.fused_policy(rollout_state, obs, k)
-                actor = sac_lib.sample_action(self.base.sac, state.sac.actor_params, obs, k)[0]
-                return jnp.where(v.rollout_actor, actor, fused)
-
             return self.branch.train_and_rollout(
                 model,
                 model_buffer,
                 real_part(env_buffer.data),
                 env_buffer.size,
                 lambda k, b: replay.sample(env_buffer, k, b)["obs"],
-                policy,
+                self.rollout_policy(rollout_state),
                 model_key,
                 env_steps,
                 metrics,
@@ -470,10 +469,42 @@ class IPKAlgo:
                 capacity=v.model_capacity,
             )
 
+        def fit_slices(args):  # the same, run only by the members of the model's slices
+            model, model_buffer, metrics = args
+            branch, s = self.branch, self.slices
+            (trained, fit, errors), inside = on_slice(
+                s.model, jax.vmap(branch.fit), model, real_part(env_buffer.data), env_buffer.size, model_key
+            )
+            model = mask_like(inside, trained, model)
+            start_obs = replay.sample(env_buffer, branch.keys(model_key)["start"], self.mbpo.rollout_batch)["obs"]
+            policy_state = rollout_state.replace(env_buffer=None, model_buffer=None, model=None, model_metrics=None)
+            buffer, rolled = model_buffer, None
+            for lo, hi, k in s.rollouts:
+
+                def roll(model, buffer, obs, policy_state, key, length, capacity, k=k):
+                    policy = self.rollout_policy(policy_state)
+                    return branch.roll(model, buffer, obs, policy, key, env_steps, length, capacity, steps=k)
+
+                (new_buffer, new_rolled), here = on_slice(
+                    (lo, hi),
+                    jax.vmap(roll),
+                    model,
+                    model_buffer,
+                    start_obs,
+                    policy_state,
+                    model_key,
+                    v.rollout_length,
+                    v.model_capacity,
+                )
+                buffer = mask_like(here, new_buffer, buffer)
+                rolled = new_rolled if rolled is None else mask_like(here, new_rolled, rolled)
+            return model, buffer, mask_like(inside, branch.figures(fit, errors, rolled, metrics), metrics)
+
         model_parts = (state.model, state.model_buffer, state.model_metrics)
         if self.parts.model:
             with jax.named_scope("model"):
-                model_parts = jax.lax.cond(train_model, fit, lambda args: args, model_parts)
+                fit_fn = fit if self.slices is None else fit_slices
+                model_parts = jax.lax.cond(train_model, fit_fn, lambda args: args, model_parts)
         model, model_buffer, model_metrics = model_parts
 
         new = state.replace(
@@ -494,7 +525,12 @@ class IPKAlgo:
             & (state.sac.knobs.updates_per_step > 0)
         )
         with jax.named_scope("sac"):
-            sac_state, metrics = self.base.learn(state.sac, sample, learn_key, ready, penalty, self.parts.learner)
+            if self.slices is None or not self.parts.learner:
+                sac_state, metrics = self.base.learn(state.sac, sample, learn_key, ready, penalty, self.parts.learner)
+            else:
+                sac_state, metrics = self.base.learn_in_rounds(
+                    state.sac, sample, learn_key, ready, self.policy_penalty, self.penalty_data(new), self.slices.rounds
+                )
         nan = jnp.float32(jnp.nan)
         guided = lambda x: jnp.where(v.guided, x, nan)  # the prior's figures; none for MBPO, SAC, basic
         metrics = dict(metrics, kl=guided(kl_mean), zeta_bas=guided(zeta.zeta), mbpo_share=guided(share))
@@ -511,13 +547,47 @@ class IPKAlgo:
         sample = lambda k: self.sample_batch(state.env_buffer, state.model_buffer, k, share, state.variant.real_ratio)[
             0
         ]
+        return sample, self.policy_penalty(self.penalty_data(state)), share
+
+    def penalty_data(self, state: IPKState):
+        """What the update-time KL penalty of `state` reads: the prior (its table, μ̂, Σ̂), the
+        penalty's weight and D0."""
+        prior = IPKState(
+            sac=None,
+            env_buffer=None,
+            model_buffer=None,
+            model=None,
+            model_metrics=None,
+            zeta=None,
+            zeta_params=None,
+            variant=None,
+            table=state.table,
+            mu_hat=state.mu_hat,
+            sigma2_hat=state.sigma2_hat,
+        )
+        weight = jnp.where(state.zeta_params.kl_at_update, state.zeta.zeta, 0.0)
+        return prior, weight, state.zeta_params.d0
+
+    def policy_penalty(self, data) -> sac_lib.PolicyPenalty:
+        """The KL penalty of `penalty_data`."""
+        prior, weight, d0 = data
 
         def kl_of(actor_params, obs):
             mu_gau, std_gau = sac_lib.actor_gaussian(self.base.sac, actor_params, obs)
-            return self.prior_kl(state, obs, mu_gau, std_gau**2)
+            return self.prior_kl(prior, obs, mu_gau, std_gau**2)
 
-        weight = jnp.where(state.zeta_params.kl_at_update, state.zeta.zeta, 0.0)
-        return sample, sac_lib.PolicyPenalty(kl_of, weight, state.zeta_params.d0), share
+        return sac_lib.PolicyPenalty(kl_of, weight, d0)
+
+    def rollout_policy(self, state: IPKState):
+        """The model rollouts' controller at `state`: the fused one, or the actor alone where the run's
+        `VariantKnobs.rollout_actor` says (data, so both are computed)."""
+
+        def policy(obs, k):
+            fused = self.fused_policy(state, obs, k)
+            actor = sac_lib.sample_action(self.base.sac, state.sac.actor_params, obs, k)[0]
+            return jnp.where(state.variant.rollout_actor, actor, fused)
+
+        return policy
 
     def summary(self, state: IPKState) -> dict:
         """Per-epoch figures that are state; a run's figures of parts it does not use are those of

@@ -187,6 +187,68 @@ class ModelBranch:
             return jnp.int32(self.config.rollout_length)
         return model_rollout.rollout_length(self.config.rollout_schedule, env_steps // self.config.epoch_length)
 
+    @staticmethod
+    def keys(key) -> dict:
+        """The draws of one model training and its rollouts from the step's `key`."""
+        train_key, start_key, roll_key = jax.random.split(key, 3)
+        # the error's draw is a fold of its own: the others stay as they were before it was logged
+        return {"train": train_key, "start": start_key, "roll": roll_key, "error": jax.random.fold_in(key, 1)}
+
+    def fit(self, model, data, valid_count, key):
+        """The model's error on the rows it has not seen yet, then its training on `data` (a
+        Transition-like pytree; rows < valid_count real). Returns (model, fit figures, errors)."""
+        keys = self.keys(key)
+        with jax.named_scope("model_error"):  # before training: on the rows it has not seen
+            errors = open_loop_error(
+                self.ens_config, model, data, valid_count, self.config.model_train_freq, keys["error"]
+            )
+        inputs, targets = ensemble.make_inputs_targets(data.obs, data.action, data.reward, data.next_obs)
+        with jax.named_scope("model_train"):
+            model, fit = ensemble.train(self.ens_config, model, inputs, targets, valid_count, keys["train"])
+        return model, fit, errors
+
+    def roll(
+        self, model, model_buffer, start_obs, policy_fn, key, env_steps, rollout_length=None, capacity=None, steps=None
+    ):
+        """Rollouts of the policy from `start_obs` into the model buffer; `key` is the training's
+        (`keys`). `rollout_length`, `capacity` (traced, at most the config's): a run's own k and
+        model buffer size inside a program compiled for the largest (`ipk_jax.family`); `steps`
+        (static, at least every run's k): the model steps computed, None the config's k. Returns
+        (model buffer, the rollouts' figures)."""
+        steps = steps or self.config.rollout_length
+        length = self.rollout_length(env_steps)
+        if rollout_length is not None:
+            length = jnp.minimum(length, rollout_length)
+        with jax.named_scope("model_rollout"):
+            rollout = model_rollout.rollout(
+                self.ens_config,
+                model,
+                policy_fn,
+                start_obs,
+                self.keys(key)["roll"],
+                length=steps,
+                termination_fn=self.termination(),
+                valid_length=length,
+            )
+            rows = Transition(
+                rollout["obs"], rollout["action"], rollout["reward"], rollout["next_obs"], rollout["done"]
+            )
+            model_buffer = replay.insert_valid(model_buffer, rows, rollout["valid"], capacity)
+        return model_buffer, {"rollout_length": length, **rollout_metrics(rollout, steps)}
+
+    @staticmethod
+    def figures(fit, errors, rolled, metrics) -> dict:
+        """The model's metrics after a training (`fit`) and its rollouts (`roll`)."""
+        return {
+            "model_holdout_loss": fit["holdout_loss"],
+            "model_train_loss": fit["train_loss"],
+            "model_epochs": fit["epochs_trained"].astype(jnp.int32),
+            "model_trainings": metrics["model_trainings"] + 1,
+            "elites": fit["elite_indices"].astype(jnp.int32),
+            **errors,
+            **rolled,
+        }
+
     def train_and_rollout(
         self,
         model,
@@ -202,45 +264,14 @@ class ModelBranch:
         capacity=None,
     ):
         """Fit the ensemble on `data` (a Transition-like pytree; rows < valid_count real),
-        then roll `rollout_batch` model trajectories of the policy into the model buffer.
-        `rollout_length`, `capacity` (traced, at most the config's): a run's own k and model
-        buffer size inside a program compiled for the largest (`ipk_jax.family`)."""
-        train_key, start_key, roll_key = jax.random.split(key, 3)
-        error_key = jax.random.fold_in(key, 1)  # a draw of its own: the others stay as they were
-        with jax.named_scope("model_error"):  # before training: on the rows it has not seen
-            errors = open_loop_error(self.ens_config, model, data, valid_count, self.config.model_train_freq, error_key)
-        inputs, targets = ensemble.make_inputs_targets(data.obs, data.action, data.reward, data.next_obs)
-        with jax.named_scope("model_train"):
-            model, fit = ensemble.train(self.ens_config, model, inputs, targets, valid_count, train_key)
-        length = self.rollout_length(env_steps)
-        if rollout_length is not None:
-            length = jnp.minimum(length, rollout_length)
-        with jax.named_scope("model_rollout"):
-            rollout = model_rollout.rollout(
-                self.ens_config,
-                model,
-                policy_fn,
-                start_obs_fn(start_key, self.config.rollout_batch),
-                roll_key,
-                length=self.config.rollout_length,
-                termination_fn=self.termination(),
-                valid_length=length,
-            )
-            rows = Transition(
-                rollout["obs"], rollout["action"], rollout["reward"], rollout["next_obs"], rollout["done"]
-            )
-            model_buffer = replay.insert_valid(model_buffer, rows, rollout["valid"], capacity)
-        metrics = {
-            "model_holdout_loss": fit["holdout_loss"],
-            "model_train_loss": fit["train_loss"],
-            "model_epochs": fit["epochs_trained"].astype(jnp.int32),
-            "model_trainings": metrics["model_trainings"] + 1,
-            "elites": fit["elite_indices"].astype(jnp.int32),
-            "rollout_length": length,
-            **errors,
-            **rollout_metrics(rollout, self.config.rollout_length),
-        }
-        return model, model_buffer, metrics
+        then roll `rollout_batch` model trajectories of the policy into the model buffer
+        (`fit`, then `roll`)."""
+        model, fit, errors = self.fit(model, data, valid_count, key)
+        start_obs = start_obs_fn(self.keys(key)["start"], self.config.rollout_batch)
+        model_buffer, rolled = self.roll(
+            model, model_buffer, start_obs, policy_fn, key, env_steps, rollout_length, capacity
+        )
+        return model, model_buffer, self.figures(fit, errors, rolled, metrics)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -12,6 +12,7 @@ from flax import struct
 from ipk_jax import replay
 from ipk_jax.agents.base import Knobs, Transition
 from ipk_jax.agents.sac import equations as sac_lib
+from ipk_jax.agents.slices import mask_like, on_slice
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,6 +142,49 @@ class SACAlgo:
             return sac_state, dict(metrics, updated=jnp.float32(0.0))
         sac_state, metrics = jax.lax.cond(ready, run, skip, sac_state)
         return sac_state, dict(metrics, updated=ready.astype(jnp.float32))
+
+    def learn_in_rounds(self, sac_state, sample_fn, key, ready, penalty_of, penalty_data, rounds):
+        """`learn` in a family program (`ipk_jax.agents.slices`): update g of the step runs only for
+        the members in rounds[g] (those with G > g), each where it is `ready` and g < its own G, so
+        that a member's updates are those of its own run (update i draws from `fold_in(key, i)`, as
+        `update_many` draws it). Consecutive rounds of one range run in one gather. `penalty_of`
+        builds the member's `PolicyPenalty` from its `penalty_data`."""
+        keys = [jax.random.split(jax.random.fold_in(key, g)) for g in range(len(rounds))]
+        with jax.named_scope("sample"):  # every round's batch, per member: sampling is cheap beside an update
+            batches = [sample_fn(k[0]) for k in keys]
+        nan = jnp.float32(jnp.nan)
+
+        def updates(first: int, count: int):  # one member's rounds first .. first + count - 1, as a scan
+            def run(s, batches, update_keys, data, ready):
+                def body(s, xs):
+                    g, batch, k = xs
+                    new, m = sac_lib.update(self.sac, s, batch, k, penalty_of(data))
+                    active = ready & (g < s.knobs.updates_per_step)
+                    return mask_like(active, new, s), jax.tree.map(lambda x: jnp.where(active, x, nan), m)
+
+                stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *batches)
+                return jax.lax.scan(body, s, (first + jnp.arange(count), stacked, jnp.stack(update_keys)))
+
+            return jax.vmap(run)
+
+        metrics, g = [], 0
+        while g < len(rounds):  # runs of rounds over one range
+            count = next((n for n in range(1, len(rounds) - g) if rounds[g + n] != rounds[g]), len(rounds) - g)
+            (new, out), inside = on_slice(
+                rounds[g],
+                updates(g, count),
+                sac_state,
+                batches[g : g + count],
+                [k[1] for k in keys[g : g + count]],
+                penalty_data,
+                ready,
+            )
+            sac_state = mask_like(inside, new, sac_state)
+            metrics.append(jax.tree.map(lambda x: jnp.where(inside, x, nan), out))  # (count,) each
+            g += count
+        mean = mean_metrics(jax.tree.map(lambda *xs: jnp.concatenate(xs), *metrics), masked=True)
+        mean = jax.tree.map(lambda x: jnp.where(ready, x, jnp.zeros_like(x)), mean)  # `learn`'s idle zeros
+        return sac_state, dict(mean, updated=ready.astype(jnp.float32))
 
     def observe(self, state: SACAlgoState, transition: Transition, key: jax.Array, env_steps):
         buffer = replay.insert(state.buffer, transition.row())
