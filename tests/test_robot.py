@@ -475,7 +475,8 @@ def test_a_real_run_starts_from_a_simulator_runs_learned_state(tmp_path, env, ta
     cmd = real_cmd(
         tmp_path,
         table_file,
-        episodes=1,
+        episodes=2,
+        max_env_steps=1,  # this run's own steps: the simulator's are not counted (it stops after one episode)
         task_length=8,
         algo="sac",
         init_from=tmp_path / "sim",
@@ -484,6 +485,7 @@ def test_a_real_run_starts_from_a_simulator_runs_learned_state(tmp_path, env, ta
     )
     run = run_real(cmd, sim_env=env)
     rows = read_csv_rows(run / "episodes.csv")
+    assert len(rows) == 1 and sim_steps > 1
     assert rows[0]["env_steps"] == sim_steps + rows[0]["task_length"]  # the simulator's steps carried on
     assert rows[0]["update_steps"] > 0  # past learning_starts from the first step: the buffer came too
 
@@ -521,10 +523,38 @@ def test_calibration_through_the_loop_writes_the_simulators_table(tmp_path, env)
     assert not (result.run_dir / CHECKPOINTS).exists()
 
 
+class FaultAtSet:
+    """A camera whose first read once the firmware has served `at` SETs (a step's frame: a step
+    may read two, its own and, after a centring, the next waypoint's) fails by `fault`: 'drop'
+    (a lost frame), 'hide' (the target painted out), 'interrupt' (Ctrl-C there) or a signal
+    number sent to this process."""
+
+    def __init__(self, camera, firmware, at, fault):
+        self.camera, self.firmware, self.at, self.fault, self.fired = camera, firmware, at, fault, False
+
+    def read(self, timeout_s):
+        import os
+
+        if self.fired or self.firmware.sets < self.at:
+            return self.camera.read(timeout_s)
+        self.fired = True
+        if self.fault == "drop":
+            raise FrameTimeout("injected: frame lost")
+        if self.fault == "interrupt":
+            raise KeyboardInterrupt
+        if self.fault == "hide":
+            return FaultInjectingCamera(self.camera, hide={0}).read(timeout_s)
+        os.kill(os.getpid(), self.fault)
+        return self.camera.read(timeout_s)
+
+    def __getattr__(self, name):
+        return getattr(self.camera, name)
+
+
 def test_target_lost_ends_the_episode_and_returns_to_zero(tmp_path, env, table_file):
     cmd = real_cmd(tmp_path, table_file, episodes=2, task_length=10)
     with open_backends(cmd, sim_env=env) as b:
-        b.camera = FaultInjectingCamera(b.camera, hide={3})  # frame 0: episode start; 3: the 3rd step
+        b.camera = FaultAtSet(b.camera, b.firmware, 3, "hide")  # the 3rd step's frame
         result = run_session(cmd, b)
         log = b.firmware.log
     first, second = result.rows
@@ -560,24 +590,6 @@ def test_persistent_over_range_is_fatal(tmp_path, env, table_file):
     assert rows[-1]["outcome"] == "overrange"  # the episode ended; its return to zero failed
 
 
-class SignallingCamera:
-    """A camera that sends this process `signum` at its read number `at` (0-based)."""
-
-    def __init__(self, camera, signum, at):
-        self.camera, self.signum, self.at, self.reads = camera, signum, at, 0
-
-    def read(self, timeout_s):
-        import os
-
-        self.reads += 1
-        if self.reads - 1 == self.at:
-            os.kill(os.getpid(), self.signum)
-        return self.camera.read(timeout_s)
-
-    def __getattr__(self, name):
-        return getattr(self.camera, name)
-
-
 STOPS = ("ctrl_c", "sigterm")  # stops asked for: the motors also return to zero, exit 130 / 143
 
 
@@ -588,12 +600,12 @@ def test_fatal_faults_stop_the_motors_save_and_exit(tmp_path, env, table_file, f
     cmd = real_cmd(tmp_path, table_file, episodes=3, task_length=6)
 
     def setup(b):
-        if fault == "dropped_frame":
-            b.camera = FaultInjectingCamera(b.camera, drop={9})  # in episode 1 (frames 0-6 are episode 0)
+        if fault == "dropped_frame":  # episode 1's 2nd step (SETs 1-6 are episode 0's)
+            b.camera = FaultAtSet(b.camera, b.firmware, 8, "drop")
         elif fault == "ctrl_c":
-            b.camera = FaultInjectingCamera(b.camera, interrupt={9})
+            b.camera = FaultAtSet(b.camera, b.firmware, 8, "interrupt")
         elif fault == "sigterm":
-            b.camera = SignallingCamera(b.camera, signal.SIGTERM, at=9)
+            b.camera = FaultAtSet(b.camera, b.firmware, 8, signal.SIGTERM)
         elif fault == "corrupt_serial":
             b.firmware.faults.corrupt_after_sets = 8
         else:
@@ -647,6 +659,9 @@ def test_config_validation():
         DriverConfig(timeout_s=0)
     with pytest.raises(ValueError, match="--learner-nice 20: must be between 0 and 19"):
         RealCommand(learner_nice=20)
+    # a hardware target moves on its own clock: the host cannot move it on
+    with pytest.raises(ValueError, match="--env.target-motion advance: a hardware target"):
+        RealCommand(camera="0", port="/dev/ttyUSB0")
 
 
 # ------------------------------------------------------------------ real time, actor/learner split
@@ -667,10 +682,11 @@ def test_lock_step_stays_the_default_and_real_time_learns_in_a_thread():
     assert RealCommand().lock_step and not RealCommand(algo="sac").learner_thread
     assert not RealCommand(realtime=True).learner_thread  # the basic controller learns nothing
     assert RealCommand(algo="ipk", realtime=True).learner_thread
-    assert RealCommand(algo="ipk", camera="0", port="/dev/ttyUSB0").learner_thread  # hardware is real time
+    hardware = {"camera": "0", "port": "/dev/ttyUSB0", "env": EnvConfig(target_motion="clock")}
+    assert RealCommand(algo="ipk", **hardware).learner_thread  # hardware is real time
     assert not RealCommand(algo="ipk", realtime=True, learner="inline").learner_thread
     with pytest.raises(ValueError, match="simulated robot"):
-        RealCommand(camera="0", port="/dev/ttyUSB0", realtime=True)
+        RealCommand(realtime=True, **hardware)
 
 
 def test_pacer_keeps_the_period_from_set_to_set():
@@ -841,7 +857,9 @@ def test_short_realtime_run_keeps_the_period_while_a_learner_thread_learns(tmp_p
 def test_ctrl_c_with_a_learner_thread_saves_every_step_learned_and_resumes(tmp_path, env, table_file, capsys):
     cmd = real_cmd(tmp_path, table_file, episodes=3, task_length=6, learner="thread", **tiny_sac())
     with pytest.raises(SystemExit) as exit_:
-        run_real(cmd, sim_env=env, setup=lambda b: setattr(b, "camera", FaultInjectingCamera(b.camera, interrupt={9})))
+        run_real(
+            cmd, sim_env=env, setup=lambda b: setattr(b, "camera", FaultAtSet(b.camera, b.firmware, 8, "interrupt"))
+        )
     assert exit_.value.code == EXIT_INTERRUPTED and "--resume" in capsys.readouterr().err
     # the motors stopped, the learner finished what it was handed, and the checkpoint holds all of it
     meta = checkpoint.read_metadata(cmd.run.dir / CHECKPOINTS)

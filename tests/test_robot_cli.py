@@ -73,7 +73,10 @@ def test_help_lists_every_component():
 def test_bad_input_fails_fast_with_a_clear_message(tmp_path):
     out = real("--camera", "0", "--port", "sim", timeout=120)
     assert out.returncode == 2 and "go together" in out.stderr
-    out = real("--camera", str(tmp_path / "none.avi"), "--port", "/dev/null", "--run.root", str(tmp_path), timeout=120)
+    out = real(
+        "--camera", str(tmp_path / "none.avi"), "--port", "/dev/null", "--env.target-motion", "clock",
+        "--run.root", str(tmp_path), timeout=120,
+    )  # fmt: skip
     assert out.returncode == 4 and "cannot open camera" in out.stderr
     out = real("--resume", str(tmp_path), timeout=120)
     assert out.returncode == 2 and "not a run directory" in out.stderr
@@ -90,8 +93,9 @@ def test_bad_input_fails_fast_with_a_clear_message_in_process(tmp_path, capsys):
     code, err = code_and_stderr("--camera", "0", "--port", "sim")
     assert code == 2 and "go together" in err
     code, err = code_and_stderr(
-        "--camera", str(tmp_path / "none.avi"), "--port", "/dev/null", "--run.root", str(tmp_path / "runs")
-    )
+        "--camera", str(tmp_path / "none.avi"), "--port", "/dev/null", "--env.target-motion", "clock",
+        "--run.root", str(tmp_path / "runs"),
+    )  # fmt: skip
     assert code == 4 and "cannot open camera" in err
     code, err = code_and_stderr("--resume", str(tmp_path))
     assert code == 2 and "not a run directory" in err

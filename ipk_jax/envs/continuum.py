@@ -23,6 +23,7 @@ from ipk_jax.envs.camera import CameraConfig, project
 from ipk_jax.envs.routes import RouteConfig, sample_route
 
 MODES = ("tracking", "distance")
+TARGET_MOTIONS = ("advance", "clock")
 OBS_SIZE = 7  # [w, l, h, acc_1..acc_4]
 ACTION_SIZE = robot_model.NUM_MOTORS
 # Coarser physics steps were measured to leave the tip more than 2% off a fine-timestep reference.
@@ -74,6 +75,15 @@ class EnvConfig:
     """Motor set-points are clipped to [-motor_travel, motor_travel]."""
     action_scale: float = 0.1
     """Each step adds action_scale x action to the motor set-points."""
+    target_motion: Literal["advance", "clock"] = "advance"
+    """How the target moves along its route (docs/method.md §3): 'advance' (the paper's
+    simulator) jumps it to its next waypoint when the robot centres it; 'clock' (the paper's robot,
+    a looping video on a screen) plays the route at `target_rate` whatever the robot does, each
+    waypoint counted (+10) the first step it is centred while the target is on it."""
+    target_rate: float = 1.0 / 3.0
+    """'clock': waypoints the target moves on per control step. The default plays the 92-waypoint
+    route in 273 steps, inside the 300-step episode, at about the pace IPK-MBPO keeps in 'advance'
+    (it finishes the route); the choice is measured in docs/robot.md, "How the target moves"."""
     reward: RewardConfig = RewardConfig()
     camera: CameraConfig = CameraConfig()
     route: RouteConfig = RouteConfig()
@@ -92,6 +102,10 @@ class EnvConfig:
                 f"env.substeps={self.substeps} gives a physics timestep of {self.control_dt / self.substeps:g} s; "
                 f"use at most {MAX_TIMESTEP} s (substeps >= {self.control_dt / MAX_TIMESTEP:g})"
             )
+        if self.target_motion not in TARGET_MOTIONS:
+            raise ValueError(f"env.target_motion must be one of {TARGET_MOTIONS}, got {self.target_motion!r}")
+        if not self.target_rate > 0:
+            raise ValueError(f"env.target_rate must be > 0 (waypoints per control step), got {self.target_rate}")
         for name in ("motor_gain", "motor_travel", "action_scale"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"env.{name} must be > 0, got {getattr(self, name)}")
@@ -114,7 +128,8 @@ class EnvState:
     data: mjx.Data
     setpoint: jax.Array  # (4,) motor set-points = accumulated 0.1*a (clipped to the travel)
     route: jax.Array  # (N, 3) waypoints in world coordinates
-    waypoint: jax.Array  # int32, index of the current target waypoint
+    waypoint: jax.Array  # int32: 'advance', the target's waypoint; 'clock', the first waypoint not yet counted
+    reached: jax.Array  # int32, waypoints counted (centred) this episode, the route's last not included
     obs: jax.Array  # (7,) the last observation
     ref_distance: jax.Array  # camera-target distance at reset
     t: jax.Array  # int32, control steps taken this episode
@@ -173,6 +188,7 @@ class ContinuumEnv:
             setpoint=setpoint,
             route=route,
             waypoint=jnp.int32(0),
+            reached=jnp.int32(0),
             obs=obs,
             ref_distance=ref,
             t=jnp.int32(0),
@@ -182,7 +198,48 @@ class ContinuumEnv:
 
     # ------------------------------------------------------------------------------------ step
     def step(self, state: EnvState, action: jax.Array):
-        """One control step. Returns `(state, obs, reward, terminated, truncated, info)`."""
+        """One control step. Returns `(state, obs, reward, terminated, truncated, info)`.
+
+        The one definition of a step (docs/method.md §3), which the robot's loop follows too: the
+        robot moves (and, with 'clock', the target with it, on its clock); the reward and events
+        are computed on the observation of that state; then, with 'advance', a centred target
+        moves on to its next waypoint before the next observation."""
+        cfg = self.config
+        num_waypoints = state.route.shape[0]
+        moved, finite = self.move_robot(state, action)
+        seen = self._observe(moved.data, self.target_position(moved), state.ref_distance)
+        outcome, waypoint = score_step(
+            cfg, state.obs[0], state.obs[1], seen, state.waypoint, moved.t, num_waypoints, state.distance_weight
+        )
+        moved = moved.replace(waypoint=waypoint, reached=state.reached + outcome.advance)
+        if cfg.target_motion == "advance":
+            moved = moved.replace(data=self._place_target(moved.data, self.target_position(moved)))
+        new_target = self.target_position(moved)
+        after = self._observe(moved.data, new_target, state.ref_distance)
+        obs = self._obs_vector(after.w, after.l, after.h, moved.setpoint)
+
+        reward = jnp.where(finite, outcome.reward, -cfg.reward.failure_penalty)
+        terminated = outcome.terminated | ~finite
+        obs = jnp.where(finite, obs, self._obs_vector(0.0, 0.0, 0.0, jnp.zeros(ACTION_SIZE)))
+        truncated = (moved.t >= cfg.task_length) & ~terminated
+        new_state = self.finite_or_rest(moved, finite).replace(obs=obs)
+        data = new_state.data
+        info = {
+            "centred": outcome.advance,
+            "moved_on": outcome.advance & (cfg.target_motion == "advance"),
+            "waypoint": new_state.reached,
+            "lost": outcome.lost,
+            "finished": outcome.finished,
+            "nonfinite": ~finite,
+            "tip_pos": self.tip_position(data),
+        }
+        return new_state, obs, reward.astype(jnp.float32), terminated, truncated, info
+
+    def move_robot(self, state: EnvState, action: jax.Array) -> tuple[EnvState, jax.Array]:
+        """The physics of one control step: the motors' set-points moved by `action`, the MJX
+        substeps, `t` counted; with 'clock' the target goes on along its route meanwhile. No reward,
+        no waypoint logic (the robot's simulated world steps this, and its loop the rest).
+        Returns (state, whether the physics stayed finite)."""
         cfg = self.config
         setpoint, ctrl = self.control(state.setpoint, action)
         data = state.data.replace(ctrl=ctrl.astype(state.data.ctrl.dtype))
@@ -191,43 +248,36 @@ class ContinuumEnv:
             return mjx.step(self.mjx_model, d), None
 
         data, _ = jax.lax.scan(substep, data, None, length=cfg.substeps)
-
         finite = jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
-        target = state.route[state.waypoint]
-        seen = self._observe(data, target, state.ref_distance)
-        outcome = reward_and_events(
-            cfg, state.obs[0], state.obs[1], seen, state.waypoint, state.route.shape[0], state.distance_weight
+        moved = state.replace(data=data, setpoint=setpoint, t=state.t + 1)
+        if cfg.target_motion == "clock":
+            moved = moved.replace(data=self._place_target(data, self.target_position(moved)))
+        return moved, finite
+
+    def finite_or_rest(self, state: EnvState, finite) -> EnvState:
+        """`state`, or where its physics went non-finite the robot at rest (the target where it
+        is), so a bad step cannot poison a batch; the episode ends there (`step`)."""
+        rest = self._place_target(self._rest_data, self.target_position(state))
+        data = jax.tree.map(lambda bad, good: jnp.where(finite, bad, good), state.data, rest)
+        return state.replace(data=data, setpoint=jnp.where(finite, state.setpoint, 0.0))
+
+    def target_index(self, state: EnvState) -> jax.Array:
+        """The waypoint the target is on."""
+        return target_waypoint(self.config, state.waypoint, state.t, state.route.shape[0])
+
+    def target_position(self, state: EnvState) -> jax.Array:
+        """Where the target is: 'advance', its waypoint; 'clock', between the two waypoints its
+        clock is between (the route played as a continuous path)."""
+        if self.config.target_motion == "advance":
+            return state.route[state.waypoint]
+        return clock_position(self.config.target_rate, state.t, state.route)
+
+    def advance_target(self, state: EnvState) -> EnvState:
+        """'advance': the target moved on to its next waypoint (what `step` does on a centring; the
+        robot's host loop asks its simulated world for it)."""
+        return self.set_waypoint(state, jnp.minimum(state.waypoint + 1, state.route.shape[0] - 1)).replace(
+            reached=state.reached + 1
         )
-
-        # A centred target moves on to the next waypoint before the next observation.
-        waypoint = jnp.where(outcome.advance, jnp.minimum(state.waypoint + 1, state.route.shape[0] - 1), state.waypoint)
-        new_target = state.route[waypoint]
-        data = self._place_target(data, new_target)
-        moved = self._observe(data, new_target, state.ref_distance)
-        obs = self._obs_vector(moved.w, moved.l, moved.h, setpoint)
-
-        # A state that went non-finite ends its episode and is replaced by the rest state, so it
-        # cannot poison a batch.
-        reward = jnp.where(finite, outcome.reward, -cfg.reward.failure_penalty)
-        terminated = outcome.terminated | ~finite
-        data = jax.tree.map(
-            lambda bad, good: jnp.where(finite, bad, good), data, self._place_target(self._rest_data, new_target)
-        )
-        obs = jnp.where(finite, obs, self._obs_vector(0.0, 0.0, 0.0, jnp.zeros(ACTION_SIZE)))
-        setpoint = jnp.where(finite, setpoint, 0.0)
-
-        t = state.t + 1
-        truncated = (t >= cfg.task_length) & ~terminated
-        new_state = state.replace(data=data, setpoint=setpoint, waypoint=waypoint, obs=obs, t=t)
-        info = {
-            "centred": outcome.advance,
-            "waypoint": waypoint,
-            "lost": outcome.lost,
-            "finished": outcome.finished,
-            "nonfinite": ~finite,
-            "tip_pos": self.tip_position(data),
-        }
-        return new_state, obs, reward.astype(jnp.float32), terminated, truncated, info
 
     def control(self, setpoint, action):
         """(next set-point, tendon servo targets) of an action in [-1, 1] (clipped) from
@@ -309,16 +359,51 @@ class ContinuumEnv:
 class StepOutcome:
     reward: jax.Array
     terminated: jax.Array
-    advance: jax.Array  # target centred: move on to the next waypoint
+    advance: jax.Array  # a waypoint not yet counted centred: counted ('advance': the target moves on)
     lost: jax.Array  # target behind the camera or out of view
     finished: jax.Array  # last waypoint centred
 
 
+def clock_index(rate, t, num_waypoints):
+    """'clock': the waypoint the target is on after `t` control steps of its route."""
+    return jnp.minimum(jnp.floor(t * rate), num_waypoints - 1).astype(jnp.int32)
+
+
+def clock_position(rate, t, route):
+    """'clock': the target's position after `t` control steps, along the straight segments between
+    its route's waypoints (held at the last)."""
+    s = jnp.clip(t * rate, 0.0, route.shape[0] - 1.0)
+    i = jnp.minimum(jnp.floor(s).astype(jnp.int32), route.shape[0] - 2)
+    frac = s - i
+    return route[i] * (1.0 - frac) + route[i + 1] * frac
+
+
+def target_waypoint(cfg: EnvConfig, waypoint, t, num_waypoints):
+    """The waypoint the target is on after `t` control steps of its route: 'advance', the state's
+    `waypoint`; 'clock', where its clock is."""
+    if cfg.target_motion == "advance":
+        return waypoint
+    return clock_index(cfg.target_rate, t, num_waypoints)
+
+
+def score_step(cfg: EnvConfig, w_prev, l_prev, seen: CameraReading, waypoint, t, num_waypoints, distance_weight=None):
+    """A step's reward and events on `seen` (the observation of the state it produced, at control
+    step `t` of the episode), and the state's `waypoint` after it: the one scoring of both the
+    simulator (`ContinuumEnv.step`) and the robot's loop. Returns (StepOutcome, waypoint)."""
+    index = target_waypoint(cfg, waypoint, t, num_waypoints)
+    outcome = reward_and_events(
+        cfg, w_prev, l_prev, seen, index, num_waypoints, distance_weight, countable=index >= waypoint
+    )
+    return outcome, jnp.where(outcome.advance, jnp.minimum(index + 1, num_waypoints - 1), waypoint)
+
+
 def reward_and_events(
-    cfg: EnvConfig, w_prev, l_prev, seen: CameraReading, waypoint, num_waypoints, distance_weight=None
+    cfg: EnvConfig, w_prev, l_prev, seen: CameraReading, waypoint, num_waypoints, distance_weight=None, countable=True
 ) -> StepOutcome:
     """Raw reward and the special cases of the paper's reward table (docs/method.md §3); `distance_weight`
-    (c_h, possibly traced) defaults to the config's."""
+    (c_h, possibly traced) defaults to the config's. `waypoint` is the one the target is on;
+    `countable`: it has not been counted yet (always, with 'advance'; with 'clock' a waypoint
+    counts once), so centring it earns the bonus and moves the count on."""
     rc = cfg.reward
     distance_weight = cfg.distance_weight if distance_weight is None else distance_weight
     not_visible = ~seen.visible
@@ -327,7 +412,7 @@ def reward_and_events(
     reward = (jnp.abs(w_prev) - jnp.abs(w)) + (jnp.abs(l_prev) - jnp.abs(l)) - distance_weight * jnp.abs(seen.h)
     out_of_view = ~not_visible & ((jnp.abs(w) >= rc.out_of_view) | (jnp.abs(l) >= rc.out_of_view))
     lost = not_visible | out_of_view
-    centred = ~lost & (jnp.abs(w) <= rc.centred) & (jnp.abs(l) <= rc.centred)
+    centred = ~lost & (jnp.abs(w) <= rc.centred) & (jnp.abs(l) <= rc.centred) & countable
     finished = centred & (waypoint >= num_waypoints - 1)
     reward = reward - rc.failure_penalty * lost + rc.centred_bonus * centred + rc.final_bonus * finished
     return StepOutcome(

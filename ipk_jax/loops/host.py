@@ -80,7 +80,8 @@ class JittedAlgo:
 
     def act_step(self, agent, key: jax.Array, env_steps: int, obs: np.ndarray, env_step):
         """Acting without learning: act on `obs` and apply the action (in [-1, 1]) with
-        `env_step(action) -> (next_obs, reward, terminated)`. An exception in `env_step` leaves
+        `env_step(action) -> (next_obs, reward, terminated[, moved_on])` (`moved_on`: the target
+        jumped to its next waypoint after the step's reward). An exception in `env_step` leaves
         the caller's state as it was. Returns (key, env_steps, transition, learn_key, next_obs,
         reward, terminated): `observe(agent, transition, learn_key, env_steps)` is what learns
         from the step (`step` at once; the robot's learner thread later)."""
@@ -88,7 +89,7 @@ class JittedAlgo:
         obs = jnp.asarray(obs, jnp.float32)[None]
         action, extras = self.act(agent, obs, act_key, env_steps)
         action = np.clip(np.asarray(action)[0], -1.0, 1.0)
-        next_obs, reward, terminated = env_step(action)
+        next_obs, reward, terminated, *moved_on = env_step(action)
         transition = Transition(
             obs=obs,
             action=jnp.asarray(action, jnp.float32)[None],
@@ -96,6 +97,7 @@ class JittedAlgo:
             next_obs=jnp.asarray(next_obs, jnp.float32)[None],
             done=jnp.asarray([float(terminated)], jnp.float32),
             extras=extras,
+            moved_on=jnp.asarray([float(moved_on[0])], jnp.float32) if moved_on else None,
         )
         return key, env_steps + 1, transition, learn_key, next_obs, reward, terminated
 
@@ -297,7 +299,7 @@ class EnvRunner:
         total, steps, outcome, info = run_episode(reset, step, act, max_steps, seen)
         if outcome != "stopped":
             outcome = next((name for name in ("nonfinite", "finished", "lost") if bool(info[name])), "truncated")
-        return EpisodeStats(index, total, steps, int(state.waypoint), outcome)
+        return EpisodeStats(index, total, steps, int(state.reached), outcome)
 
 
 def calibration_fns(env: ContinuumEnv, key: jax.Array):

@@ -115,7 +115,7 @@ class Trainer:
             next_obs=info["final_obs"],
             done=terminated.astype(jnp.float32),
             extras=extras,
-            moved_on=info["centred"].astype(jnp.float32),
+            moved_on=info["moved_on"].astype(jnp.float32),
         )
         env_steps = ts.env_steps + self.config.num_envs
         with jax.named_scope("observe"):

@@ -13,7 +13,8 @@ from ipk_jax.robot.command import RealCommand
 
 class StaticRig:
     """Hardware: the target is placed (or moved along its route) by the operator or its own
-    mover; the loop waits up to --safety.start-timeout-s for it at each episode's start."""
+    mover, on its own clock (`--env.target-motion clock`: the paper's looping video); the loop
+    waits up to --safety.start-timeout-s for it at each episode's start."""
 
     def start_episode(self) -> None:
         pass
@@ -21,9 +22,13 @@ class StaticRig:
     def hold_target(self, hold: bool) -> None:
         pass
 
+    def advance_target(self) -> None:
+        raise RuntimeError("a hardware rig moves its target on its own clock: use --env.target-motion clock")
+
 
 class SimRig:
-    """The simulator's target: a new route per episode; pinned during calibration."""
+    """The simulator's target: a new route per episode; pinned during calibration; with
+    'advance', moved on to its next waypoint when the host has scored its centring."""
 
     def __init__(self, world):
         self.world = world
@@ -33,6 +38,9 @@ class SimRig:
 
     def hold_target(self, hold: bool) -> None:
         self.world.hold_target(hold)
+
+    def advance_target(self) -> None:
+        self.world.advance_target()
 
 
 @dataclasses.dataclass

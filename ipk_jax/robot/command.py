@@ -49,7 +49,8 @@ class RealCommand:
     episodes: int = 3
     """Episodes to run (in total, counting those of a resumed run)."""
     max_env_steps: int | None = None
-    """Also stop after the episode that brings the env steps (in total) to this many."""
+    """Also stop after the episode that brings this run's env steps (over its resumes; an
+    --init-from run's source's not counted) to this many."""
     control_period_s: float = 0.2
     """Hardware and --realtime: wall-clock time from one SET to the next (the paper's 0.2 s step);
     each step's frame is read just before its SET, as late as the recent steps' work allows (at
@@ -131,6 +132,8 @@ class RealCommand:
             raise ValueError(f"size_distance must be > 0, got {self.size_distance}")
         if self.resume is not None and self.init_from is not None:
             raise ValueError("--resume and --init-from exclude each other")
+        if self.resume is None:  # a resumed run's task is its saved one: checked once merged (`session.checked`)
+            self.check_target_motion()
         if self.realtime and not self.simulated:
             raise ValueError("--realtime is for the simulated robot (--camera sim --port sim); hardware always is")
         if self.realtime and self.control_period_s <= 0:
@@ -139,6 +142,16 @@ class RealCommand:
             raise ValueError(f"--learner {self.learner!r}: choose auto, inline or thread")
         if not 0 <= self.learner_nice <= 19:
             raise ValueError(f"--learner-nice {self.learner_nice}: must be between 0 and 19")
+
+    def check_target_motion(self) -> None:
+        """ValueError where the rig cannot move the target as the task says: a hardware target
+        (the paper's looping video) moves on its own clock, not on the host's command."""
+        if not self.simulated and self.env.target_motion != "clock":
+            raise ValueError(
+                f"--env.target-motion {self.env.target_motion}: a hardware target (the paper's looping "
+                "video) moves on its own clock, not on the host's command; use --env.target-motion clock "
+                "(advance is the simulated rig's, --camera sim --port sim)"
+            )
 
     @property
     def simulated(self) -> bool:

@@ -53,6 +53,7 @@ class RealState:
     key: Any
     env_steps: Any  # int32
     episodes: Any  # int32, episodes completed (aborted ones included)
+    start_env_steps: Any = 0  # int32, the env steps it began with (--init-from's run's): not this run's own
 
 
 # ------------------------------------------------------------------------------ observation
@@ -195,11 +196,12 @@ def calibrate_prior(cmd: RealCommand, backends: Backends, detector: DetectorConf
         rig.hold_target(False)
 
 
-def _events_fn(cfg: EnvConfig, num_waypoints: int, w_prev, l_prev, w, l, h, visible, waypoint):
-    from ipk_jax.envs.continuum import CameraReading, reward_and_events
+def _events_fn(cfg: EnvConfig, num_waypoints: int, w_prev, l_prev, w, l, h, visible, waypoint, t):
+    from ipk_jax.envs.continuum import CameraReading, score_step
 
-    out = reward_and_events(cfg, w_prev, l_prev, CameraReading(w=w, l=l, h=h, visible=visible), waypoint, num_waypoints)
-    return out.reward, out.terminated, out.advance, out.finished
+    seen = CameraReading(w=w, l=l, h=h, visible=visible)
+    out, waypoint = score_step(cfg, w_prev, l_prev, seen, waypoint, t, num_waypoints)
+    return out.reward, out.terminated, out.advance, out.finished, waypoint
 
 
 def route_length(env: EnvConfig) -> int:
@@ -258,7 +260,13 @@ class HostLoop:
         import jax.numpy as jnp
 
         agent_key, key = jax.random.split(key)
-        return RealState(agent=self.algo.init(agent_key), key=key, env_steps=jnp.int32(0), episodes=jnp.int32(0))
+        return RealState(
+            agent=self.algo.init(agent_key),
+            key=key,
+            env_steps=jnp.int32(0),
+            episodes=jnp.int32(0),
+            start_env_steps=jnp.int32(0),
+        )
 
     def warm_up(self, state) -> None:
         """Compile act/observe/events before the motors move (no compile pause mid-episode)."""
@@ -266,11 +274,11 @@ class HostLoop:
 
         zeros = np.zeros(OBS_SIZE, np.float32)
         jax.block_until_ready(
-            self.jitted.step(state.agent, state.key, int(state.env_steps), zeros, lambda action: (zeros, 0.0, False))[
-                :4
-            ]
+            self.jitted.step(
+                state.agent, state.key, int(state.env_steps), zeros, lambda action: (zeros, 0.0, False, False)
+            )[:4]
         )
-        jax.block_until_ready(self._events(0.0, 0.0, 0.0, 0.0, 0.0, True, 0))
+        jax.block_until_ready(self._events(0.0, 0.0, 0.0, 0.0, 0.0, True, 0, 1))
 
     # ------------------------------------------------------------------------------ episodes
     def episode(self, state) -> tuple[Any, dict]:
@@ -298,14 +306,17 @@ class HostLoop:
         agent, key, env_steps = state.agent, state.key, int(state.env_steps)
         learner = self.learner
         updates_before = gradient_updates(agent if learner is None else learner.agent)
-        waypoint, errors, updates, backlog = 0, [], [], 0
+        waypoint, reached, errors, updates, backlog = 0, 0, [], [], 0
+        advance_mode = cmd.env.target_motion == "advance"
         outcome = "truncated"
         self.pacer.start()
         for step in range(cmd.env.task_length):
             seen = {}
 
             def env_step(a):
-                """Move the motors by `a`, read the camera; the task's reward and events."""
+                """Move the motors by `a`, read the camera: the task's reward and events on that frame
+                (`ContinuumEnv.step`'s one definition); a centred target then moved on ('advance') and
+                its new place read, for the next observation."""
                 target = driver.clip(
                     np.clip(
                         setpoint + cmd.env.action_scale * np.asarray(a, np.float64),
@@ -322,11 +333,17 @@ class HostLoop:
                 found = detect(camera.read(cmd.safety.frame_timeout_s), self.detector, reference)
                 visible = found is not None
                 w, l, h = (found.w, found.l, found.h) if visible else (float(obs[0]), float(obs[1]), float(obs[2]))
-                reward, terminated, advance, finished = jax.device_get(
-                    self._events(float(obs[0]), float(obs[1]), w, l, h, visible, waypoint)
+                reward, terminated, advance, finished, next_waypoint = jax.device_get(
+                    self._events(float(obs[0]), float(obs[1]), w, l, h, visible, waypoint, step + 1)
                 )
-                seen.update(w=w, l=l, h=h, advance=advance, finished=finished)
-                return np.array([w, l, h, *target], np.float32), reward, terminated
+                seen.update(w=w, l=l, h=h, advance=advance, finished=finished, waypoint=int(next_waypoint))
+                moved_on = bool(advance) and advance_mode
+                if moved_on:  # the next observation is of the target's next waypoint
+                    self.backends.rig.advance_target()
+                    after = detect(camera.read(cmd.safety.frame_timeout_s), self.detector, reference)
+                    if after is not None:
+                        w, l, h = after.w, after.l, after.h
+                return np.array([w, l, h, *target], np.float32), reward, terminated, moved_on
 
             try:
                 if learner is None:
@@ -354,13 +371,13 @@ class HostLoop:
             row["task_length"] += 1
             row["env_steps"] = env_steps
             errors.append((abs(w), abs(l), abs(h)))
-            if seen["advance"]:
-                waypoint += 1
+            waypoint = seen["waypoint"]
+            reached += int(seen["advance"])
             obs = next_obs
             if terminated:
                 outcome = "finished" if seen["finished"] else "lost"
                 break
-        row.update(outcome=outcome, waypoints=waypoint)
+        row.update(outcome=outcome, waypoints=reached)
         if errors:
             e = np.asarray(errors)
             row.update(

@@ -96,6 +96,7 @@ def checked(cmd: RealCommand) -> RealCommand:
     from ipk_jax.resume import resumed_command
 
     cmd = resumed_command(cmd, None, {"real": RealCommand}, stated=("camera", "port", "episodes"))
+    cmd.check_target_motion()
     init_source(cmd)
     return cmd
 
@@ -173,7 +174,8 @@ def prior_of(cmd: RealCommand, backends: Backends, detector):
 
 def build(cmd: RealCommand, loop: HostLoop, prior) -> Experiment:
     """The experiment of a robot run: `loop`'s episodes (one an epoch) until `cmd.episodes` are
-    done, or the episode that brings the env steps to `cmd.max_env_steps`."""
+    done, or the episode that brings this run's env steps to `cmd.max_env_steps` (counted from its
+    start: an --init-from run's source's steps are not among them)."""
 
     def init(key):
         state = loop.init_state(key)
@@ -183,7 +185,7 @@ def build(cmd: RealCommand, loop: HostLoop, prior) -> Experiment:
 
         template = init_template(cmd, state, prior.table)
         other, _ = checkpoint.restore(pathlib.Path(cmd.init_from) / CHECKPOINTS, template)
-        return state.replace(agent=other.agent, env_steps=other.env_steps)
+        return state.replace(agent=other.agent, env_steps=other.env_steps, start_env_steps=other.env_steps)
 
     runner = EpochRunner(
         init=init,
@@ -193,7 +195,12 @@ def build(cmd: RealCommand, loop: HostLoop, prior) -> Experiment:
         steps_per_epoch=cmd.env.task_length,
         params_of=lambda s: getattr(s.agent, "sac", None),  # the basic controller has none
     )
-    until = None if cmd.max_env_steps is None else (lambda s: int(s.env_steps) >= cmd.max_env_steps)
+    # this run's own env steps: an --init-from run's are its source's beside them
+    until = (
+        None
+        if cmd.max_env_steps is None
+        else (lambda s: int(s.env_steps) - int(s.start_env_steps) >= cmd.max_env_steps)
+    )
     resume = cmd.resume is not None
     return Experiment(
         run_name(cmd), runner, cmd.episodes, cmd.run.seed, resume=resume, cmd=cmd, prior=prior, until=until

@@ -27,7 +27,10 @@ def _programs(env: ContinuumEnv):
         data = state.data
         return state.replace(data=data.replace(mocap_pos=data.mocap_pos.at[env.robot.target_mocap].set(position)))
 
-    return jax.jit(env.set_waypoint), jax.jit(truth), jax.jit(place)
+    def drive(state, action):
+        return env.finite_or_rest(*env.move_robot(state, action))
+
+    return jax.jit(env.set_waypoint), jax.jit(truth), jax.jit(place), jax.jit(drive), jax.jit(env.advance_target)
 
 
 class SimWorld:
@@ -35,23 +38,29 @@ class SimWorld:
 
     Motor set-points reach their commanded value at the env's speed: at most `action_scale`
     per control step, the action limit of the simulator (so one host step is always reached).
-    The target behaves as in the simulator: when the robot centres it, it moves on to its next
-    waypoint; `hold_target(True)` pins it where it is (calibration).
+    A control step is the env's physics alone (`ContinuumEnv.move_robot`): the reward and the
+    waypoints are the host loop's, as the camera shows them. The target moves as the env's
+    `target_motion` says: 'clock', along its route on the world's own clock (its control steps
+    since the route began, held steps included); 'advance', only when the host says so
+    (`advance_target`, after it has scored the frame that centred it), as a rig that shows the next
+    waypoint on command. `hold_target(True)` pins it where it is (calibration).
     """
 
     def __init__(self, env: ContinuumEnv, seed: int = 0):
         self.env = env
         self.lock = threading.RLock()
         self._key = jax.random.key(seed)
-        self._pin, self._truth, self._place = _programs(env)
+        self._pin, self._truth, self._place, self._drive, self._advance = _programs(env)
         self._held: int | None = None
         self.physics_steps = 0
         self.routes = 0
         self.version = 0  # counts every change of the state (what a streaming camera renders anew)
         self.state = env.jit_reset(self._next_key())
         # Compile (or load) the programs here, not in the firmware thread on its first command.
-        jax.block_until_ready(env.jit_step(self.state, jnp.zeros(4, jnp.float32)))
+        jax.block_until_ready(self._drive(self.state, jnp.zeros(4, jnp.float32)))
         jax.block_until_ready(self._pin(self.state, 0))
+        if env.config.target_motion == "advance":
+            jax.block_until_ready(self._advance(self.state))
 
     def _next_key(self) -> jax.Array:
         self._key, key = jax.random.split(self._key)
@@ -69,7 +78,7 @@ class SimWorld:
         with self.lock:
             current = np.asarray(self.state.setpoint, dtype=np.float64)
             action = np.clip((np.asarray(targets, np.float64) - current) / cfg.action_scale, -1.0, 1.0)
-            state, *_ = self.env.jit_step(self.state, jnp.asarray(action, jnp.float32))
+            state = self._drive(self.state, jnp.asarray(action, jnp.float32))
             if self._held is not None:
                 state = self._pin(state, self._held)
             self.state = state
@@ -112,6 +121,19 @@ class SimWorld:
     def hold_target(self, hold: bool) -> None:
         with self.lock:
             self._held = int(self.state.waypoint) if hold else None
+
+    def advance_target(self) -> None:
+        """'advance': the target on to its next waypoint (the host centred it)."""
+        with self.lock:
+            if self._held is None:
+                self.state = self._advance(self.state)
+                self.version += 1
+
+    @property
+    def waypoint(self) -> int:
+        """The route's waypoint the target is on."""
+        with self.lock:
+            return int(jax.device_get(self.env.target_index(self.state)))
 
     def move_target(self, waypoint: int) -> None:
         """Put the target at waypoint `waypoint` of its route."""
