@@ -140,13 +140,17 @@ def main(argv: list[str] | None = None) -> None:
     # From the start: a stop signal while the modules load or the command is read and checked
     # ends the command with one line (nothing is written by then).
     with stop_signals() as stops:
+        checked = False
         try:
             with stops.exiting(lambda signum: f"{stopped_by(signum)}; nothing was written"):
                 cmd, env = _checked_command(args)
+                stops.check()  # one that came while the command was read and checked
+            checked = True
             _run(cmd, env, stops)
         except KeyboardInterrupt as err:  # before a run directory was made, or in a basic run (no checkpoints)
             stops.take()
-            print(stopped_by(signum_of(err)), file=sys.stderr, flush=True)
+            said = stopped_by(signum_of(err)) + ("" if checked else "; nothing was written")
+            print(said, file=sys.stderr, flush=True)
             raise SystemExit(exit_status(signum_of(err))) from None
 
 
@@ -175,7 +179,6 @@ def _run(cmd, env, stops) -> None:
     from ipk_jax.loops.epochs import TrainingDiverged
     from ipk_jax.runs import RECORD_ERRORS, execute
 
-    stops.check()  # one that came while the command was checked
     compile_cache.enable()
     basic = isinstance(cmd, SimCommand) and cmd.algo == "basic"  # episodes without checkpoints: cut anywhere
     try:

@@ -729,6 +729,7 @@ def test_ctrl_c_exits_130_with_the_resume_command_and_the_run_resumes(tmp_path, 
     assert f"interrupted; continue with: python -m ipk_jax.train gym --resume {path}" in err
     assert "wrote" not in out and "interrupted: saved epoch 2" in out
     assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2]
+    assert not (path / ".lock").exists()  # the lock released and its file removed
     fake_gym(monkeypatch)
     from ipk_jax.train import main
 
@@ -1117,6 +1118,7 @@ def test_sigterm_keeps_the_last_epoch_exits_143_with_the_resume_command(tmp_path
     assert f"terminated by SIGTERM; continue with: python -m ipk_jax.train gym --resume {path}" in err
     assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2]
     assert ckpt.intact_steps(path / CHECKPOINTS) == [1, 2]
+    assert not (path / ".lock").exists()
     assert signal.getsignal(signal.SIGTERM) is handler  # the handler before is back
     fake_gym(monkeypatch)
     from ipk_jax.train import main
@@ -1245,6 +1247,160 @@ def test_a_signal_before_the_epoch_loop_is_said_and_leaves_no_directory(tmp_path
     rest = answered(err, stop)
     assert code == status and rest.startswith(f"{words}; nothing was written") and rest.count("\n") == 1, err
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(
+    "stop,cut_anywhere",
+    [
+        ("SIGINT", False),
+        # the handler raises inside the callback, and Python reports the raise it swallows
+        pytest.param(
+            "SIGINT", True, marks=pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+        ),
+        ("SIGTERM", False),
+        ("SIGHUP", False),
+    ],
+)
+def test_a_signal_inside_a_gc_callback_is_not_lost(tmp_path, capsys, monkeypatch, stop, cut_anywhere):
+    """The signal comes while a garbage-collector callback runs (as JAX's own does), where Python
+    swallows any exception: it is recorded, not raised there, and the run stops at its next stop
+    point with the last finished epoch kept, the resume line, its status and no lock left. Also
+    where the runner may be cut anywhere (the handler raises there, and the raise is lost)."""
+    import gc
+    import os
+
+    from ipk_jax.records import read_csv_rows
+
+    signum, status, words = STOPS[stop]
+    inside = []
+
+    def send(phase, info):
+        if phase == "start" and not inside:
+            inside.append(phase)
+            os.kill(os.getpid(), signum)
+            sum(range(1000))  # bytecode to run: the handler runs here, inside the callback
+
+    runner = fake_runner()
+    epoch = runner.epoch
+
+    def collecting_at_3(state):
+        if int(state["epoch"]) + 1 == 3:
+            gc.callbacks.append(send)
+            try:
+                gc.collect()
+            finally:
+                gc.callbacks.remove(send)
+        return epoch(state)
+
+    import ipk_jax.experiment
+
+    changed = dataclasses.replace(runner, epoch=collecting_at_3, cut_anywhere=cut_anywhere)
+    monkeypatch.setattr(ipk_jax.experiment, "gym_epoch_runner", lambda cmd, env: changed)
+    path = tmp_path / "run"
+    code, out, err = main_exit(capsys, "gym", "--run.dir", path, *GYM_4_EPOCHS)
+    assert inside and code == status, err
+    assert answered(err, stop) == f"{words}; continue with: python -m ipk_jax.train gym --resume {path}\n"
+    assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2]
+    assert ckpt.intact_steps(path / CHECKPOINTS) == [1, 2]
+    assert not (path / ".lock").exists()
+
+
+SECOND_SIGNAL = """
+import dataclasses, os, signal, sys, time
+sys.path.insert(0, {tests!r})
+import ipk_jax.experiment
+from test_faults import fake_runner
+
+runner = fake_runner()
+
+def stuck_at_3(state):  # a long compiled call: the main thread waits outside Python's reach
+    if int(state["epoch"]) + 1 == 3:
+        os.kill(os.getpid(), signal.{stop})
+        os.kill(os.getpid(), signal.{stop})
+        time.sleep(120)
+    return runner.epoch(state)
+
+ipk_jax.experiment.gym_epoch_runner = lambda cmd, env: dataclasses.replace(runner, epoch=stuck_at_3, cut_anywhere=False)
+from ipk_jax.train import main
+main(sys.argv[1:])
+"""
+
+
+@pytest.mark.parametrize("stop", ["SIGINT", pytest.param("SIGTERM", marks=pytest.mark.slow)])  # a process each
+def test_a_second_signal_stops_at_once_keeping_the_finished_epochs(tmp_path, stop):
+    """Two stop signals while the main thread waits in a call that does not return for minutes: the
+    first is answered, the second ends the process at once with the resume line and its status;
+    the finished epochs are kept and the lock is gone."""
+    import os
+    import subprocess
+    import sys
+
+    from ipk_jax.records import read_csv_rows
+
+    signum, status, words = STOPS[stop]
+    path = tmp_path / "run"
+    script = SECOND_SIGNAL.format(tests=str(pathlib.Path(__file__).parent), stop=stop)
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-c", script, "gym", "--run.dir", str(path), *GYM_4_EPOCHS],
+        capture_output=True,
+        text=True,
+        timeout=100,  # the call it stops in lasts 120 s
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+    )
+    assert proc.returncode == status, proc.stderr[-3000:]
+    assert answered(proc.stderr, stop) == f"{words}; continue with: python -m ipk_jax.train gym --resume {path}\n"
+    assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2]
+    assert ckpt.intact_steps(path / CHECKPOINTS) == [1, 2]
+    assert not (path / ".lock").exists()
+    assert time.perf_counter() - t0 < 100
+
+
+IMPORT_SIGNAL = """
+import importlib.abc, os, runpy, signal, sys
+
+class SignalOnImport(importlib.abc.MetaPathFinder):  # the signal comes as {module} is first imported
+    def find_spec(self, name, path, target=None):
+        if name == {module!r}:
+            sys.meta_path.remove(self)
+            os.kill(os.getpid(), signal.{stop})
+        return None
+
+sys.meta_path.insert(0, SignalOnImport())
+sys.argv = ["ipk_jax.train", *sys.argv[1:]]
+runpy.run_module("ipk_jax.train", run_name="__main__", alter_sys=True)
+"""
+
+
+@pytest.mark.parametrize(  # a process each: one by default
+    "stop,module",
+    [
+        ("SIGTERM", "ipk_jax.runs"),
+        pytest.param("SIGHUP", "tyro", marks=pytest.mark.slow),
+        pytest.param("SIGINT", "ipk_jax.validate", marks=pytest.mark.slow),
+    ],
+    ids=["importing", "parsing", "checking"],
+)
+def test_a_signal_while_the_command_loads_or_is_read_is_one_line(tmp_path, stop, module):
+    """`python -m ipk_jax.train` takes the stop signals before its imports: one that comes while
+    the trainers are imported, the command line parsed or the command checked ends the command
+    with its answer and one line, its status, nothing written."""
+    import os
+    import subprocess
+    import sys
+
+    signum, status, words = STOPS[stop]
+    script = IMPORT_SIGNAL.format(module=module, stop=stop)
+    proc = subprocess.run(
+        [sys.executable, "-c", script, "gym", "--run.root", str(tmp_path / "runs"), *GYM_4_EPOCHS],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+    )
+    assert proc.returncode == status, proc.stderr[-3000:]
+    assert answered(proc.stderr, stop) == f"{words}; nothing was written\n"
+    assert not (tmp_path / "runs").exists()
 
 
 def test_a_step_missing_its_commit_marker_is_named_when_an_older_one_is_used(tmp_path, capsys):
@@ -1584,6 +1740,7 @@ def test_a_full_disk_stops_a_run_with_one_line_and_the_run_resumes(tmp_path, cap
     assert f"continue with: python -m ipk_jax.train gym --resume {path}" in err
     assert ckpt.intact_steps(path / CHECKPOINTS) == [1, 2]
     assert not [p for p in (path / CHECKPOINTS).iterdir() if p.name.startswith("tmp-")]
+    assert not (path / ".lock").exists()  # the lock released and its file removed
     monkeypatch.undo()  # space freed
     fake_gym(monkeypatch)
     from ipk_jax.train import main
