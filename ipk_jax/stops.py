@@ -239,7 +239,7 @@ def stop_signals():
             signal.set_wakeup_fd(old_fd)
         os.close(write)  # the watcher reads the end and returns
         if watcher is not None:
-            watcher.join(timeout=1.0)
+            watcher.join(timeout=5.0)  # it says what it read before the pipe closed
         os.close(read)
 
 

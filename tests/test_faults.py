@@ -225,6 +225,61 @@ def fake_runner(nan_at: int | None = None, interrupt_at: int | None = None) -> E
     )
 
 
+def test_an_epoch_in_parts_is_one_calls_bit_for_bit_and_stops_between_parts(capsys):
+    """A sim run's epoch is dispatched in parts (`PartedEpoch`, here on the toy env): the state and
+    metrics are one call's bit for bit (exploration, then learning), and a stop signal that comes
+    in a part is acted on as it ends, before the next one starts."""
+    import os
+    import signal
+
+    from toy import ToyEnv
+
+    from ipk_jax.agents.registry import with_algo_defaults
+    from ipk_jax.agents.sac.agent import SACAlgo, SACAlgoConfig
+    from ipk_jax.agents.sac.equations import SACConfig
+    from ipk_jax.loops.sim import PartedEpoch, TrainConfig, Trainer
+    from ipk_jax.stops import stop_signals
+
+    env = ToyEnv()
+    c = with_algo_defaults(
+        "sac",
+        env.action_size,
+        sac=SACConfig(hidden=(16,), batch_size=8),
+        sac_algo=SACAlgoConfig(replay_capacity=64, initial_exploration=8, learning_starts=8),
+    )
+    trainer = Trainer(
+        env,
+        SACAlgo(c["sac"], c["sac_algo"], env.obs_size, env.action_size),
+        TrainConfig(steps_per_epoch=8, eval_episodes=0),
+    )
+    whole, parted = PartedEpoch(trainer, most=8), PartedEpoch(trainer, most=2)
+    assert (whole.parts, parted.parts) == (1, 4)
+
+    def bits(tree):
+        keys = lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x  # noqa: E731
+        return [np.asarray(keys(leaf)) for leaf in jax.tree.leaves(tree)]
+
+    a = b = jax.device_put(jax.jit(trainer.init)(jax.random.key(0)), jax.devices()[0])
+    for _ in range(2):
+        a, b = whole(a), parted(b)
+        assert all(np.array_equal(x, y, equal_nan=True) and x.dtype == y.dtype for x, y in zip(bits(a), bits(b)))
+        a, b = a[0], b[0]
+    assert int(b.agent.sac.step) > 0  # the second epoch learned
+    run_part, parts = parted._part, []
+
+    def signalled_in_the_second(ts):
+        parts.append(ts)
+        if len(parts) == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+        return run_part(ts)
+
+    parted._part = signalled_in_the_second
+    with stop_signals(), pytest.raises(KeyboardInterrupt):
+        parted(b)
+    assert len(parts) == 2
+    assert capsys.readouterr().err.startswith("stopping: the epoch under way ends in about ")
+
+
 def digest(folder: pathlib.Path) -> dict[str, str]:
     return {
         str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
