@@ -58,9 +58,45 @@ def _flag(argument) -> str:
     return "/".join(argument.lowered.name_or_flags)
 
 
-def parse_error(event) -> str | None:
-    """One line for a parse failure of tyro's (an event of its `tyro._errors` hook), naming the
-    setting and what it takes, or None to leave the failure to tyro's own box."""
+def command_flags(cls) -> list[str]:
+    """Every option of the command `cls` as its command line spells it (`--train.epochs`,
+    `--run.no-progress`, `--config`)."""
+    from ipk_jax import validate
+
+    flags = ["--help", "--config", VERBOSE]
+    for name, value, hint in validate.leaves(cls()):
+        flags.append("--" + name.replace("_", "-"))
+        if hint is bool:
+            group, _, last = name.rpartition(".")
+            flags.append("--" + (group + "." if group else "") + "no-" + last.replace("_", "-"))
+    return flags
+
+
+def did_you_mean(token: str, names) -> str:
+    """ " (did you mean X?)" for the name of `names` closest to `token` (difflib), or ""."""
+    import difflib
+
+    close = difflib.get_close_matches(token, list(names), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]}?)" if close else ""
+
+
+def unrecognized(tokens: list[str], argv: list[str]) -> str:
+    """The line for command-line tokens no parser took: the closest command or option, and the
+    `--help` that lists the command's options."""
+    from ipk_jax.runs import COMMANDS
+
+    given = " ".join(tokens)
+    name = argv[0] if argv else None
+    if name not in COMMANDS:  # a misspelt command
+        return f"unrecognized {given}{did_you_mean(tokens[0], COMMANDS)}; the commands are {', '.join(COMMANDS)} (see `{PROG} --help`)"
+    flag = next((t.partition("=")[0] for t in tokens if t.startswith("--")), None)
+    hint = did_you_mean(flag, command_flags(COMMANDS[name])) if flag else ""
+    return f"unrecognized {given}{hint}; `{PROG} {name} --help` lists its options"
+
+
+def parse_error(event, argv: list[str] = ()) -> str | None:
+    """One line for a parse failure of tyro's (an event of its `tyro._errors` hook) on the command
+    line `argv`, naming the setting and what it takes, or None to leave the failure to tyro's own box."""
     from tyro import _errors as events
 
     if isinstance(event, events.InvalidChoice):
@@ -78,17 +114,19 @@ def parse_error(event) -> str | None:
     if isinstance(event, events.MissingArgs):
         return "missing " + ", ".join(a.arg.display_name() for a in event.missing_arguments)
     if isinstance(event, events.UnrecognizedArgs):
-        return f"unrecognized {' '.join(event.tokens)}; `{event.prog} --help` lists the options"
+        return unrecognized(event.tokens, list(argv))
     if isinstance(event, events.MissingSubcommand):
+        names = event.subcommand_spec.parser_from_name
         given = f"{event.found_token!r} is not a command" if event.found_token else "no command given"
-        return f"{given}: the commands are {', '.join(event.subcommand_spec.parser_from_name)} (see --help)"
+        close = did_you_mean(event.found_token, names) if event.found_token else ""
+        return f"{given}{close}; the commands are {', '.join(names)} (see `{PROG} --help`)"
     return None
 
 
 @contextlib.contextmanager
-def one_line_parse_errors():
-    """Inside, tyro's parse failures raise ValueError with one line (`parse_error`) instead of
-    printing a box; where this tyro has no hook for them, its boxes stay."""
+def one_line_parse_errors(argv: list[str] = ()):
+    """Inside, tyro's parse failures of the command line `argv` raise ValueError with one line
+    (`parse_error`) instead of printing a box; where this tyro has no hook for them, its boxes stay."""
     import tyro
 
     hook = getattr(getattr(tyro, "_errors", None), "on_parse_error", None)
@@ -97,7 +135,7 @@ def one_line_parse_errors():
         return
 
     def raise_one_line(event):
-        line = parse_error(event)
+        line = parse_error(event, argv)
         if line is not None:
             raise ValueError(line.replace("__tyro-dummy-inner__.", "").replace("__tyro_dummy_inner__.", ""))
 
@@ -122,9 +160,9 @@ def parse_command(argv: list[str] | None = None):
             raise ValueError("--config and --resume: a resumed run keeps its own saved config; give one of them")
         cls = COMMANDS[argv[0]]
         default = read_config(path, cls)
-        with one_line_parse_errors():
+        with one_line_parse_errors(argv):
             return tyro.cli(cls, args=rest, default=default, prog=f"{PROG} {argv[0]}")
-    with one_line_parse_errors():
+    with one_line_parse_errors(argv):
         return tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv, prog=PROG, description=DESCRIPTION)
 
 

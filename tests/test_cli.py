@@ -96,6 +96,30 @@ def test_bad_input_fails_fast_naming_the_field_in_process(args, field, tmp_path,
     assert "compiling" not in out.out
 
 
+@pytest.mark.parametrize(
+    "args,line",
+    [
+        (["simm"], "unrecognized simm (did you mean sim?); the commands are sim, gym, real"),
+        (["sim", "--train.epoch", "2"], "unrecognized --train.epoch 2 (did you mean --train.epochs?); "),
+        (["gym", "--sac-algo.update-per-step=1"], "(did you mean --sac-algo.updates-per-step?); "),
+        (["sim", "--run.no-progres"], "unrecognized --run.no-progres (did you mean --run.no-progress?); "),
+        (["real", "--camra", "0"], "unrecognized --camra 0 (did you mean --camera?); "),
+        (["sim", "--nothing-like-it"], "unrecognized --nothing-like-it; "),
+    ],
+)
+def test_a_misspelt_command_or_option_is_answered_with_the_closest_one(args, line, capsys):
+    """One line naming the closest command or option (difflib), and for an option the `--help`
+    of its command (which lists it; the top-level one lists none)."""
+    from ipk_jax.train import main
+
+    with pytest.raises(SystemExit) as failure:
+        main(args)
+    err = capsys.readouterr().err
+    assert failure.value.code == 2 and err.count("\n") == 1 and line in err, err
+    helps = "`python -m ipk_jax.train --help`" if args[0] == "simm" else f"`python -m ipk_jax.train {args[0]} --help`"
+    assert helps in err, err
+
+
 def check_basic_run(run, stdout, episodes: int = 2):
     rows_ = rows(run / "episodes.csv")
     assert len(rows_) == episodes and all(1 <= int(r["task_length"]) <= 300 for r in rows_)

@@ -1500,7 +1500,7 @@ def test_a_step_missing_its_commit_marker_is_named_once_on_resume(tmp_path, caps
         (["gym", "--sac.actor-lr", "inf"], "error: SACConfig.actor_lr must be a finite number > 0, got inf"),
         (["gym", "--train.epochs", "0"], "error: train.epochs must be >= 1, got 0"),
         (["sim", "--env.mode", "nosuch"], "error: env.mode='nosuch': must be one of ['tracking', 'distance']"),
-        (["gym", "--nosuch", "3"], "error: unrecognized --nosuch 3; `python -m ipk_jax.train --help` lists"),
+        (["gym", "--nosuch", "3"], "error: unrecognized --nosuch 3; `python -m ipk_jax.train gym --help` lists"),
         (["gym", "--train.epochs"], "error: --train.epochs needs a value"),
     ],
 )
