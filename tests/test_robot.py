@@ -7,7 +7,8 @@ through the persistent cache) plus small helpers; SAC's act/observe in a tiny co
 
 Detection tolerance (stated, checked below): over random robot poses with the target in view
 (|w|, |l| < 30), every detection agrees with the JAX projection within |Δw|, |Δl| ≤ 0.1 (1 px)
-and |Δh| ≤ 3.0 (0.03 model units of distance, 1.2% at the reference distance 2.6), mean |Δh| ≤ 1.5.
+and |Δh| ≤ 1.5 (0.015 model units of distance, 0.6% at the reference distance 2.6), mean |Δh| ≤ 0.5
+(the soft area of `detection.soft_area`; a thresholded mask's was biased by the background).
 """
 
 from __future__ import annotations
@@ -113,7 +114,7 @@ def test_detection_agrees_with_the_projection_over_random_poses(world, camera):
         f"mean |dl| {e[:, 1].mean():.3f} max {e[:, 1].max():.3f}; mean |dh| {e[:, 2].mean():.2f} max {e[:, 2].max():.2f}"
     )
     assert e[:, 0].max() <= 0.1 and e[:, 1].max() <= 0.1
-    assert e[:, 2].max() <= 3.0 and e[:, 2].mean() <= 1.5
+    assert e[:, 2].max() <= 1.5 and e[:, 2].mean() <= 0.5
 
 
 def test_size_calibration_and_h_at_rest(world, camera):

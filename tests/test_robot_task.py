@@ -141,3 +141,42 @@ def test_the_basic_controller_on_the_loop_scores_as_on_the_simulator(env, tmp_pa
         loop.append(out["row"]["episode_return"])
     print(f"\nbasic controller: simulator {np.round(sim, 1)}, loop {np.round(loop, 1)}")
     assert abs(np.mean(loop) - np.mean(sim)) <= 0.15 * np.mean(sim)
+
+
+@pytest.mark.parametrize("fast", [False, True], ids=["full_render", "fast_render"])
+def test_detected_h_follows_the_exact_one_along_a_route(env, fast):
+    """h as the loop reads it (relative to the distance detected at the episode's start) against
+    the simulator's exact h, along the basic controller's episodes on two routes (Mode II's reward
+    weighs |h| by 0.5)."""
+    from ipk_jax.priors.basic import basic_action
+    from ipk_jax.robot.camera import SimCamera
+    from ipk_jax.robot.detection import detect
+    from ipk_jax.robot.sim_world import SimWorld
+
+    world = SimWorld(env, seed=11)
+    camera = SimCamera(world, fast=fast)
+    act = jax.jit(basic_action)
+    table = jnp.asarray(TABLE, jnp.float32)
+    key, errors = jax.random.key(1), []
+    try:
+        for _ in range(2):
+            world.to_rest()
+            world.new_route()
+            state, start = world.state, world.truth()
+            reference = detect(camera.read(1.0)).distance
+            for _ in range(30):
+                key, k = jax.random.split(key)
+                state, *_ = env.jit_step(state, act(table, state.obs, k))
+                with world.lock:
+                    world.state, world.version = state, world.version + 1
+                truth, found = world.truth(), detect(camera.read(1.0), reference_distance=reference)
+                if truth["visible"] and found is not None:
+                    errors.append(found.h - 100 * (truth["distance"] - start["distance"]))
+    finally:
+        camera.close()
+    e = np.asarray(errors)
+    print(
+        f"\nh error over {len(e)} frames: mean {e.mean():+.3f}, mean |.| {np.abs(e).mean():.3f}, max |.| {np.abs(e).max():.3f}"
+    )
+    assert len(e) >= 40
+    assert abs(e.mean()) <= 0.3 and np.abs(e).mean() <= 0.3 and np.abs(e).max() <= 1.0

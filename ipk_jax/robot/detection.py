@@ -50,7 +50,14 @@ class DetectorConfig:
     """Smallest 4πA/P² of a valid blob (1 for a disc; a 2:1 rectangle has 0.70)."""
     fill: float = 0.7
     """Smallest ratio of blob area to its minimum enclosing circle's area (a disc ~1, a square 0.64)."""
-    calib_radius_px: float = 20.06
+    edge_level: float = 80.0
+    """The target's apparent size is its soft area: each pixel within 2 px of the blob counts by how
+    much its strongest colour channel (the target's) exceeds the other two, as a share of this
+    (0..255), at most 1. An edge pixel that blends target and background then counts by its share
+    of target whatever the background, where a thresholded mask keeps or drops it by the
+    background's colour: h was biased by +1.0 along the simulator's routes that way, and is within
+    0.2 on average this way (docs/robot.md, "The detected height")."""
+    calib_radius_px: float = 19.97
     """Apparent (area-equivalent) radius in px of the target straight ahead at `calib_distance`
     (default: measured on the simulator's rendered frames; `calibrate_size` measures it)."""
     calib_distance: float = 2.6
@@ -73,6 +80,8 @@ class DetectorConfig:
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi <= 255:
                 raise ValueError(f"detector.{name} must be 0 <= low <= high <= 255, got {(lo, hi)}")
+        if not 0 < self.edge_level <= 255:
+            raise ValueError(f"detector.edge_level must be in (0, 255], got {self.edge_level}")
         if self.min_area <= 0:
             raise ValueError(f"detector.min_area must be > 0, got {self.min_area}")
         for name in ("circularity", "fill"):
@@ -96,7 +105,7 @@ class Detection:
     h: float
     distance: float
     radius_px: float
-    """Area-equivalent radius of the blob."""
+    """Radius of a disc of the blob's soft area (`soft_area`)."""
     centroid: tuple[float, float]
     """(x, y) in px, OpenCV pixel coordinates."""
     area: float
@@ -139,6 +148,10 @@ class Blob:
     circularity: float
     fill: float
     touches_border: bool
+    box: tuple[int, int, int, int] = (0, 0, 0, 0)
+    """(x, y, width, height) of its bounding rectangle in the frame."""
+    region: np.ndarray | None = dataclasses.field(default=None, compare=False, repr=False)
+    """Its filled contour within `box` (uint8, 255 inside)."""
 
     def valid(self, config: DetectorConfig) -> bool:
         return self.area >= config.min_area and self.circularity >= config.circularity and self.fill >= config.fill
@@ -167,9 +180,26 @@ def blobs(frame_bgr: np.ndarray, config: DetectorConfig) -> list[Blob]:
         _, enclosing = cv2.minEnclosingCircle(contour)
         fill = area / (math.pi * (enclosing + 0.5) ** 2)
         touches = x <= 0 or y <= 0 or x + bw >= width or y + bh >= height
-        out.append(Blob(area, centroid, min(circularity, 1.0), min(fill, 1.0), touches))
+        out.append(Blob(area, centroid, min(circularity, 1.0), min(fill, 1.0), touches, (x, y, bw, bh), region))
     out.sort(key=lambda b: b.area, reverse=True)
     return out
+
+
+def soft_area(frame_bgr: np.ndarray, blob: Blob, config: DetectorConfig, grow: int = 2) -> float:
+    """The blob's soft area in px² (`DetectorConfig.edge_level`): over the pixels within `grow` px of
+    its filled contour, the excess of its dominant channel over the other two / edge_level, in [0, 1]."""
+    x, y, bw, bh = blob.box
+    height, width = frame_bgr.shape[:2]
+    x0, y0, x1, y1 = max(0, x - grow), max(0, y - grow), min(width, x + bw + grow), min(height, y + bh + grow)
+    inside = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    inside[y - y0 : y - y0 + bh, x - x0 : x - x0 + bw] = blob.region
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
+    near = cv2.dilate(inside, k) > 0
+    pixels = frame_bgr[y0:y1, x0:x1].astype(np.float32)
+    dominant = int(np.argmax(pixels[inside > 0].mean(axis=0)))
+    others = np.delete(pixels, dominant, axis=-1).max(axis=-1)
+    share = np.clip((pixels[..., dominant] - others) / config.edge_level, 0.0, 1.0)
+    return float(share[near].sum())
 
 
 def off_axis_cos(dx_px: float, dy_px: float, focal_px: float) -> float:
@@ -191,7 +221,7 @@ def detect(
         if not blob.valid(config):
             continue
         px, py = blob.centroid
-        radius = math.sqrt(blob.area / math.pi)
+        radius = math.sqrt(soft_area(frame_bgr, blob, config) / math.pi)
         cos_theta = off_axis_cos(px - cx, py - cy, config.focal_px)
         distance = config.calib_radius_px * config.calib_distance / (radius * cos_theta**1.5)
         ref = config.reference if reference_distance is None else reference_distance
