@@ -65,16 +65,66 @@ def configure_robot_dispatch() -> None:
         jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 
+def named(path: pathlib.Path) -> str:
+    """How the messages name the cache directory `path`: by the variable where it set it."""
+    given = os.environ.get("IPK_JAX_CACHE")
+    return f"IPK_JAX_CACHE={path}" if given and pathlib.Path(given) == path else f"the compile cache {path}"
+
+
+def others_can_write(path: pathlib.Path) -> str | None:
+    """Why users other than this one could write the directory `path` (then whatever they put in
+    it would run in every process that reads it: XLA's compiled programs are machine code), or
+    None. A group that is the user's own (a user private group) counts as the user's."""
+    import grp
+    import pwd
+    import stat
+
+    st = path.stat()
+    if st.st_uid != os.getuid():
+        return f"it belongs to another user (uid {st.st_uid})"
+    if st.st_mode & stat.S_IWOTH:
+        return f"every user may write it (mode {stat.S_IMODE(st.st_mode):o})"
+    if st.st_mode & stat.S_IWGRP:
+        user = pwd.getpwuid(os.getuid()).pw_name
+        try:
+            group = grp.getgrgid(st.st_gid)
+        except KeyError:
+            return f"its group (gid {st.st_gid}) may write it"
+        if group.gr_name != user or set(group.gr_mem) - {user}:
+            return f"group {group.gr_name} may write it (mode {stat.S_IMODE(st.st_mode):o})"
+    return None
+
+
+def checked_dir(path: pathlib.Path) -> pathlib.Path:
+    """`path` made (only this user may write a folder made here) and checked: `UserError` naming
+    it (`named`) where it is not a directory or others could write it."""
+    from ipk_jax.exits import UserError
+
+    try:
+        path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    except FileExistsError:
+        raise UserError(f"{named(path)}: not a directory; point IPK_JAX_CACHE at a directory (or unset it)") from None
+    except OSError as err:
+        raise UserError(f"{named(path)}: cannot be made ({err.strerror}); point IPK_JAX_CACHE elsewhere") from None
+    problem = others_can_write(path)
+    if problem:
+        raise UserError(
+            f"{named(path)}: {problem}, and the compiled programs read from it run in this process; "
+            f"use a directory only you can write (chmod go-w {path}, or another IPK_JAX_CACHE)"
+        )
+    return path
+
+
 def enable(cache_dir: str | os.PathLike | None = None, fast_compile: bool | None = None) -> pathlib.Path:
-    """Turn on the persistent compilation cache (idempotent) and return its directory.
+    """Turn on the persistent compilation cache (idempotent) and return its directory, refused
+    (`checked_dir`: `ipk_jax.exits.UserError`) where it is not a directory only this user can write.
 
     `fast_compile=None` reads the environment variable IPK_JAX_FAST_COMPILE (1 to turn it on).
     """
+    path = checked_dir(pathlib.Path(cache_dir or DEFAULT_DIR))
     configure_xla_flags(fast_compile)
     import jax
 
-    path = pathlib.Path(cache_dir or DEFAULT_DIR)
-    path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

@@ -217,9 +217,9 @@ def _run(cmd, env, stops) -> None:
     from ipk_jax.loops.epochs import TrainingDiverged
     from ipk_jax.runs import RECORD_ERRORS, execute
 
-    compile_cache.enable()
     basic = isinstance(cmd, SimCommand) and cmd.algo == "basic"  # episodes without checkpoints: cut anywhere
     try:
+        compile_cache.enable()  # a cache that is not a directory only this user can write: one line
         with stops.cuttable() if basic else contextlib.nullcontext():
             execute(cmd, env)
     except TrainingDiverged as err:

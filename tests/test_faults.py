@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import struct
 from toy import run_epochs
 
 from ipk_jax import checkpoint as ckpt
@@ -1725,6 +1726,87 @@ def test_a_row_past_the_checkpoint_is_replaced_with_a_note(tmp_path, capsys, mon
     assert f"note: {csv} {words}" in err, err
     rows = read_csv_rows(csv)
     assert [r["epoch"] for r in rows] == [1, 2, 3, 4, 5] and len(set(map(len, rows))) == 1
+
+
+# ------------------------------------------------------------------ the compile cache
+
+
+@struct.dataclass
+class Outputs:  # a custom pytree node among an exported program's outputs, as a trainer's state is
+    w: jax.Array
+    parts: tuple
+    size: int = struct.field(pytree_node=False, default=3)
+
+
+def exported_program(directory: pathlib.Path):
+    """(lowered, output treedef, whether it was read) of a small program with a struct, a dict,
+    a tuple and None among its outputs, exported into `directory`."""
+    from ipk_jax import exported
+
+    def fn(x, y):
+        return Outputs(w=x * 2.0, parts=(y + 1, None)), {"sum": jnp.sum(x), "y": [y]}
+
+    args = (jax.ShapeDtypeStruct((4,), jnp.float32), jax.ShapeDtypeStruct((), jnp.int32))
+    return exported.lowered("test", fn, args, "setup", directory)
+
+
+def test_an_exported_module_holds_no_pickle_and_a_damaged_one_is_traced_again(tmp_path, monkeypatch):
+    """What `ipk_jax.exported` keeps in the cache is data (a JSON header and `jax.export`'s bytes),
+    read back without pickle; a flipped byte or a cut-off file is traced again and rewritten (it
+    never reaches the compiler), and nothing is read from a directory other users can write."""
+    import os
+    import pickle
+
+    from ipk_jax import exported
+
+    directory = tmp_path / "exported"
+    directory.mkdir(mode=0o700)
+    low, tree, read = exported_program(directory)
+    (file,) = directory.iterdir()
+    assert not read and file.read_bytes().startswith(exported.FORMAT)
+    expected = exported.Compiled(low.compile(), tree)(jnp.arange(4.0), jnp.int32(5))
+
+    def refused(*args, **kwargs):
+        raise AssertionError("unpickled")
+
+    monkeypatch.setattr(pickle, "loads", refused)
+    monkeypatch.setattr(pickle, "load", refused)
+    low, tree, read = exported_program(directory)
+    assert read and tree == jax.tree.structure(expected)
+    got = exported.Compiled(low.compile(), tree)(jnp.arange(4.0), jnp.int32(5))
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a == b)), got, expected))
+    for damage in (flip_bit, truncate):
+        damage(file)
+        low, tree, read = exported_program(directory)
+        assert not read and exported.Compiled(low.compile(), tree)(jnp.arange(4.0), jnp.int32(5))[1]["sum"] == 6.0
+        assert exported_program(directory)[2]  # traced, and written whole again
+    os.chmod(directory, 0o777)
+    assert not exported_program(directory)[2]  # a valid file, but anyone could have written it
+
+
+def test_a_compile_cache_that_is_a_file_or_others_can_write_is_one_line(tmp_path, capsys, monkeypatch):
+    import os
+
+    from ipk_jax import compile_cache
+
+    file = tmp_path / "cache"
+    file.write_text("")
+    monkeypatch.setenv("IPK_JAX_CACHE", str(file))
+    monkeypatch.setattr(compile_cache, "DEFAULT_DIR", file)
+    code, out, err = main_exit(capsys, "gym", "--run.dir", tmp_path / "run", *GYM_4_EPOCHS)
+    assert code == 2 and err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith(f"error: IPK_JAX_CACHE={file}: not a directory"), err
+    assert not (tmp_path / "run").exists()
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    os.chmod(shared, 0o777)
+    monkeypatch.setenv("IPK_JAX_CACHE", str(shared))
+    with pytest.raises(ValueError, match=r"IPK_JAX_CACHE=.*shared: every user may write it \(mode 777\)"):
+        compile_cache.checked_dir(shared)
+    os.chmod(shared, 0o755)
+    assert compile_cache.checked_dir(shared) == shared
+    made = compile_cache.checked_dir(tmp_path / "new" / "xla")
+    assert os.stat(made).st_mode & 0o077 == 0  # a folder it makes: only this user may write it
 
 
 # ------------------------------------------------------------------ a full disk
