@@ -5,9 +5,12 @@ JAX device. Prints each sweep's cost over one run; the ratios are measured in th
   python benchmarks/train_sps.py [--sweep 16 64] [--steps 500] [--updates 20] [--chunk 0] [--out train_sps.json]
                                  [--profile DIR]
 
-The sweeps are laid out as `python -m ipk_jax.sweep` lays them out (`ipk_jax.family.laid_out`):
-on the CPU a `lax.map` over vmapped chunks (see that module), elsewhere one vmap. Every row is
-written to --out as soon as it is measured. The timed epoch is the second one: the first includes
+The sweeps are laid out as `python -m ipk_jax.sweep` lays them out (`ipk_jax.family.build`): one
+vmap of every configuration, whose training step runs in equal chunks where the CPU's MJX batch
+would leave jaxlib's inline Cholesky (`family.ChunkedSteps`). `--layouts steps chunks` measures
+each sweep that way and also as the engine laid it out before (`--layouts chunks`: a `lax.map` of
+whole epochs over vmapped chunks of at most that many configurations, `family.Layout.of`), in the
+same run. Every row is written to --out as soon as it is measured. The timed epoch is the second one: the first includes
 the basic controller's exploration (--explore steps, no updates) and is excluded with the compile.
 
 With --profile DIR each row runs one more epoch, traced (`jax.profiler`, a trace per row under
@@ -42,7 +45,7 @@ from ipk_jax.agents.registry import make_algo  # noqa: E402
 from ipk_jax.agents.sac.agent import SACAlgoConfig  # noqa: E402
 from ipk_jax.commands import SimCommand  # noqa: E402
 from ipk_jax.envs import ContinuumEnv  # noqa: E402
-from ipk_jax.family import laid_out, layout_for  # noqa: E402
+from ipk_jax.family import ChunkedSteps, Layout, block_limit, laid_out  # noqa: E402
 from ipk_jax.loops.sim import TrainConfig, Trainer  # noqa: E402
 from ipk_jax.rundir import read_prior  # noqa: E402
 
@@ -141,6 +144,13 @@ def main():
         default=0,
         help="configurations per vmapped chunk (0: all on a GPU, the inline-Cholesky limit on the CPU)",
     )
+    p.add_argument(
+        "--layouts",
+        nargs="+",
+        default=["steps"],
+        choices=["steps", "chunks"],
+        help="steps: the engine's (one vmap, the training step chunked on the CPU); chunks: whole epochs over chunks",
+    )
     p.add_argument("--out", default="train_sps.json")
     p.add_argument(
         "--profile",
@@ -192,26 +202,39 @@ def main():
             configs=1,
         )
     )
-    nv, num_envs = trainer.env.mjx_model.nv, trainer.config.num_envs
+    limit = block_limit(trainer.env, trainer.config.num_envs, args.chunk, devices)
     for n in args.sweep:
-        layout = layout_for(n, devices, args.chunk, nv, num_envs)
-        init, epoch, _, sharding = laid_out(trainer, layout, devices)
-        keys = jax.random.split(jax.random.key(1), layout.rows)
-        params = Knobs(
-            zeta=jax.tree.map(lambda x: jnp.full((layout.rows,), x), base).replace(
-                d0=jnp.linspace(-3.0, -1.0, layout.rows)
+        for how in args.layouts:
+            swept = trainer
+            if how == "chunks":  # whole epochs as a lax.map over vmapped chunks
+                layout = Layout.of(n, len(devices), limit)
+            else:  # one vmap; the CPU's training step in chunks where its MJX batch needs them
+                layout = Layout.of(n, len(devices), n)
+                if -(-n // len(devices)) > limit:
+                    swept = Trainer(ChunkedSteps(trainer.env, limit), trainer.algo, trainer.config)
+            init, epoch, _, sharding = laid_out(swept, layout, devices)
+            keys = jax.random.split(jax.random.key(1), layout.rows)
+            params = Knobs(
+                zeta=jax.tree.map(lambda x: jnp.full((layout.rows,), x), base).replace(
+                    d0=jnp.linspace(-3.0, -1.0, layout.rows)
+                )
             )
-        )
-        print(f"sweep of {n}: {layout.chunks} chunk(s) of {layout.width} ({layout.rows - n} padding)", flush=True)
-        args_init = jax.device_put(layout.grid((keys, params)), sharding)
-        record(
-            dict(
-                time_epochs(init, epoch, args_init, trace(f"x{n}"), args.updates),
-                configs=n,
-                chunks=layout.chunks,
-                width=layout.width,
+            steps = f", its training step in chunks of {swept.env.chunk}" if swept is not trainer else ""
+            print(
+                f"sweep of {n}: {layout.chunks} chunk(s) of {layout.width} ({layout.rows - n} padding){steps}",
+                flush=True,
             )
-        )
+            args_init = jax.device_put(layout.grid((keys, params)), sharding)
+            record(
+                dict(
+                    time_epochs(init, epoch, args_init, trace(f"x{n}{how}"), args.updates),
+                    configs=n,
+                    layout=how,
+                    chunks=layout.chunks,
+                    width=layout.width,
+                    step_chunk=getattr(swept.env, "chunk", None),
+                )
+            )
 
     print(
         f"\ndevice: {device} x{len(devices)}   epoch: {args.steps} env steps, G={args.updates}, "

@@ -7,6 +7,7 @@ seeds, both modes, all in one compiled program (`ipk_jax.family`).
   python experiments/paper.py --compile-only --out DIR     # start-up alone: DIR/startup.json
   python experiments/paper.py --plan SECONDS               # the pieces that fit calls of SECONDS
   python experiments/paper.py --report-only --out experiments/results/paper
+  srun python experiments/paper.py --distributed ...       # over the processes of a SLURM allocation
 
 Every run is a member of one compiled program (`ipk_jax.family`): the variants are settings of one
 learner, held as data, so the comparison traces and compiles once.
@@ -39,6 +40,12 @@ then `--seeds 2 3 4`, or one `--modes` at a time, into the same --out. Each piec
 final CSVs; the report reads every complete run, and timing.json keeps each piece (its seeds,
 modes, wall time, start-up, epoch seconds, device, commit and command). `--plan SECONDS` prints
 the piece commands that fit calls of that length, from the timing.json in --out.
+
+With --distributed the comparison runs over several processes (`jax.distributed`: SLURM and the other
+launchers it detects, or --coordinator/--num-processes/--process-id), each on its own devices with
+its share of the runs (`ipk_jax.family.process_share` of the runs ordered by seed), as
+`python -m ipk_jax.sweep --distributed` does; every process writes its runs' CSVs into the same --out
+(a shared file system), process 0 the timing and, when every process has finished, the report.
 
 With --state DIR the program's state is saved after every --state-every epochs (and when
 --time-limit stops the run early); the same command with the same --state continues after the
@@ -199,6 +206,15 @@ def parse(argv=None):
         help="trace epoch N (1-based) and its evaluation: the device time by part of the learner into timing.json",
     )
     p.add_argument("--list", action="store_true", help="print the variants and their settings")
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="run over several processes (jax.distributed), each its share of the runs; the coordinator is "
+        "detected (SLURM, Open MPI, ...) unless --coordinator is given",
+    )
+    p.add_argument("--coordinator", default=None, help="host:port of process 0 (with --distributed and the two below)")
+    p.add_argument("--num-processes", type=int, default=None, help="processes in the run (with --coordinator)")
+    p.add_argument("--process-id", type=int, default=None, help="this process, 0 .. --num-processes - 1")
     args = p.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     for name in ("epochs", "steps", "state_every"):
@@ -215,6 +231,11 @@ def parse(argv=None):
         p.error(f"--profile-epoch must be an epoch from 1 to --epochs {args.epochs}, got {args.profile_epoch}")
     if args.eval_episodes < 1:
         p.error(f"--eval-episodes must be >= 1 (the comparison is its evaluation), got {args.eval_episodes}")
+    manual = (args.coordinator, args.num_processes, args.process_id)
+    if any(v is not None for v in manual) and (not args.distributed or None in manual):
+        p.error("--coordinator, --num-processes and --process-id go together, with --distributed")
+    if args.num_processes is not None and not 0 <= args.process_id < args.num_processes:
+        p.error(f"--process-id must be in 0 .. {args.num_processes - 1}, got {args.process_id}")
     if args.time_limit is not None and not args.time_limit > 0:
         p.error(f"--time-limit must be > 0 seconds, got {args.time_limit}")
     known = variants(4)
@@ -230,8 +251,7 @@ def parse(argv=None):
     for item in args.set:
         field, eq, value = item.partition("=")
         try:
-            value = json.loads(value) if eq else None
-            args.common[field] = tuple(value) if isinstance(value, list) else value  # a list is a tuple field
+            args.common[field] = json.loads(value) if eq else None
         except json.JSONDecodeError:
             p.error(f"--set {item}: the value after '=' must be JSON (a number, true/false, a string in quotes)")
         if not eq or field.count(".") < 1:
@@ -331,22 +351,53 @@ def main(argv=None):
     if args.plan is not None:
         return print_plan(args)
     compile_cache.enable(os.environ.get("IPK_JAX_CACHE"))
-    from ipk_jax.envs import ContinuumEnv, EnvConfig
+    import jax
+
     from ipk_jax.envs.continuum import ACTION_SIZE
     from ipk_jax.rundir import read_prior
 
+    if args.distributed:  # before JAX starts its backends
+        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     table = read_prior(args.prior)
     members = members_of(args, ACTION_SIZE)  # bad settings stop here, before anything is built or written
-    # both modes in one env: the reward's distance weight is each run's state
-    if run(args, members, ContinuumEnv(EnvConfig()), table, t_start):
+    done = run(args, share(members), env_of(members), table, t_start)
+    if jax.process_count() > 1:  # the report reads every process's runs
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices("experiments/paper.py: every run written")
+    if done and jax.process_index() == 0:
         report(args.out)
 
 
+def share(members: list) -> list:
+    """This process's runs (all of them without jax.distributed): a contiguous share of the runs
+    ordered by seed, so that every process holds whole seeds of every variant where the counts allow."""
+    import jax
+
+    from ipk_jax.family import process_share
+
+    ordered = sorted(members, key=lambda m: m.seed)  # stable: modes and variants in order within a seed
+    return process_share(ordered, jax.process_index(), jax.process_count())
+
+
+def env_of(members: list):
+    """The simulator every run shares, on this process's devices (`ipk_jax.family.local_env`): the
+    runs' env settings, both modes in one env (the reward's distance weight is each run's state)."""
+    from ipk_jax.envs import EnvConfig
+    from ipk_jax.family import local_env
+
+    return local_env(dataclasses.replace(members[0].cmd.env, mode=EnvConfig().mode))
+
+
 def built_programs(members, env, table) -> list:
-    """The members' programs (`ipk_jax.family.programs`; the paper's comparison is one)."""
+    """The members' programs (`ipk_jax.family.programs`; the paper's comparison is one), named after
+    the process that runs them under jax.distributed."""
+    import jax
+
     from ipk_jax import family
 
-    return family.programs(members, table, env, "comparison")
+    stem = "comparison" if jax.process_count() == 1 else f"comparison_p{jax.process_index()}"
+    return family.programs(members, table, env, stem)
 
 
 def check_state(args, programs) -> bool:
@@ -416,10 +467,12 @@ def run(args, members, env, table, t_start: float) -> bool:
         + f" ({startup['wall_s']:.0f} s from the start)",
         flush=True,
     )
+    first = jax.process_index() == 0  # under jax.distributed, process 0 writes what all share
     if args.compile_only:
-        args.out.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(args.out / "startup.json", json.dumps(startup, indent=2) + "\n")
-        print(f"wrote {args.out / 'startup.json'}", flush=True)
+        if first:
+            args.out.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(args.out / "startup.json", json.dumps(startup, indent=2) + "\n")
+            print(f"wrote {args.out / 'startup.json'}", flush=True)
         return False
     sink = ComparisonSink(args, programs, env, table, device, revision)
     deadline = None if args.time_limit is None else t_start + args.time_limit
@@ -440,14 +493,16 @@ def run(args, members, env, table, t_start: float) -> bool:
         "epoch_s_mean": float(np.mean(sink.epoch_s)) if sink.epoch_s else None,
         "state_save_s": float(np.sum(sink.state_s)) if sink.state_s else 0.0,
         "members": len(members),
+        "processes": jax.process_count(),  # the figures above are process 0's, of its share of the runs
         "device": device,
         "commit": revision,
         "command": " ".join(["python", "experiments/paper.py"] + args.argv),
     }
     if sink.profile is not None:
         piece["profile"] = sink.profile
-    timing = record_piece(args.out / "timing.json", piece, args.epochs)
-    atomic_write_text(args.out / "timing.json", json.dumps(timing, indent=2) + "\n")
+    if first:
+        timing = record_piece(args.out / "timing.json", piece, args.epochs)
+        atomic_write_text(args.out / "timing.json", json.dumps(timing, indent=2) + "\n")
     if reached < args.epochs:
         print(
             f"stopped before epoch {reached + 1}; the same command with --state {args.state} continues",
@@ -562,16 +617,18 @@ class ComparisonSink:
         for mode in args.modes:
             (args.out / mode).mkdir(parents=True, exist_ok=True)
         for p in self.programs:
-            for m in {(m.variant, m.mode): m for m in p.members}.values():
+            # a setup per variant and mode, by the process that runs its first seed
+            for m in {(m.variant, m.mode): m for m in p.members if m.seed == args.seeds[0]}.values():
                 path = args.out / m.mode / f"setup-{m.variant}.json"
                 record = setup_record(m, p, self.env, self.table, args.seeds, self.device, self.revision)
                 if path.is_file():  # another piece's seeds ran before: the record names them all
                     record["seeds"] = sorted(set(record["seeds"]) | set(json.loads(path.read_text()).get("seeds", [])))
                 atomic_write_text(path, json.dumps(record, indent=2) + "\n")
+        written = {(m.variant, m.mode) for p in self.programs for m in p.members if m.seed == args.seeds[0]}
         for name in args.variants:
             if name in DERIVED:
                 source, prefix = DERIVED[name]
-                for mode in args.modes:
+                for mode in [mode for mode in args.modes if (source, mode) in written]:
                     src = json.loads((args.out / mode / f"setup-{source}.json").read_text())
                     src.update(variant=name, derived_from={"variant": source, "columns": prefix + "*"})
                     atomic_write_text(args.out / mode / f"setup-{name}.json", json.dumps(src, indent=2) + "\n")

@@ -5,15 +5,15 @@ differs between the runs is held as state (`ipk_jax.agents.base.Knobs`), vmapped
 What may differ inside one program, as traced data:
 - the algorithm: IPK-MBPO, MBPO (ζ_bas held at 0, no KL, uniform exploration), SAC (MBPO with no
   model rows) and the basic controller (the prior acting alone, G = 0) (`VariantKnobs`);
-- MBPO's rollout length k (rollouts run the program's largest k and keep each run's first k
-  steps) and real ratio (each batch's rows picked by a mask), and the model buffer's size (a ring
+- MBPO's rollout length k (each range of the members' order rolls out its largest k, and each run
+  keeps its first k steps) and real ratio (each batch's rows picked by a mask), and the model buffer's size (a ring
   of each run's own size inside the largest);
 - the seed (each member's key is `jax.random.key(seed)`, as `train sim --run.seed` draws it);
 - the task mode: the reward's distance weight (`EnvState.distance_weight`);
 - SAC's target entropy; critic LayerNorm (the program's critics have LayerNorm layers if any
   member's has, switched off by `jnp.where` for the others, whose unused LayerNorm parameters get
-  zero gradients); G (the program runs the largest G and masks the updates past each member's own;
-  update i draws from `fold_in(key, i)`, so the first g updates are a G = g run's);
+  zero gradients); G (update i draws from `fold_in(key, i)`, so the first g updates are a G = g
+  run's: round g runs the members with G > g);
 - IPK-MBPO's kl_mode, the fixed ζ rule beside the family's other rule, ζ_fixed, D0, ζ's step size
   and start (`ZetaParams`).
 
@@ -24,22 +24,30 @@ epoch's and the evaluation's lengths, the env's physics. The paper's comparison 
 these: it is one program.
 
 A program holds a part (SAC updates, the model, the prior's evaluations; `Parts`) where any member
-uses it, and a member that does not use a part is unaffected by it. So a member's results equal
-its own run's (`Trainer` of `make_algo(member.cmd)`, what `python -m ipk_jax.train sim` with the
-same flags trains) up to float reassociation in batched kernels: tests/test_family.py checks it
-variant by variant.
+uses it, and computes it only for the members that use it: which members use what (`Use`: the prior's
+evaluations, the model and its rollout length, G) is known when the program is built, so the
+members are ordered by it (`ordered_layout`) and each part runs on its static range of the
+members' vmap (`ipk_jax.agents.slices`, gathered and scattered inside the one jit): the model's
+training on the members that use a model, its rollouts on each range of one rollout length, round g
+of a step's SAC updates on the members with G > g, the evaluation of the actor alone and the prior
+on IPK-MBPO's members. A member inside a range that does not use its part (where the uses cannot all
+be ranges at once) is unaffected by it. So a member's results equal its own run's (`Trainer` of
+`make_algo(member.cmd)`, what `python -m ipk_jax.train sim` with the same flags trains) up to float
+reassociation in batched kernels of other widths: tests/test_family.py checks it variant by variant.
 
 This is the one engine for many runs: the sweep (`ipk_jax.sweep`), the comparison
 (`experiments/paper.py`) and `experiments/compare.py` build member lists, `programs` groups and
 builds them, `compile_all` lowers and compiles them once, and `runner` is the `EpochRunner` over
-them whose metrics come back per member (padding dropped). A program's members are laid out as a
-(chunks, width) grid (`Layout`): a `lax.map` over chunks, each a vmap of `width` members sharded
-over the local devices. On a GPU or TPU that is one chunk. On the CPU the chunks keep the MJX
-batch on the inline path of jaxlib 0.10's batched Cholesky, which every MJX step calls: past it
-the Cholesky splits the batch over XLA:CPU's thread pool and waits on it, which deadlocks
-(benchmarks/xla_cpu_hang_repro.py); a compute-bound CPU loses no throughput by running the chunks
-one after another. With `jax.distributed` each process builds the members of its share
-(`process_share`) on its local devices (`local_env`).
+them whose metrics come back per member (padding dropped). A program's members are one vmap,
+sharded over the local devices, each device's share (block) holding the same uses in the same
+order (`Layout` with its `index`). On the CPU the training step runs over the members in equal
+chunks (`ChunkedSteps`, a `lax.map` inside the step) that keep the MJX batch on the inline path of
+jaxlib 0.10's batched Cholesky, which every MJX step calls: past it the Cholesky splits the batch
+over XLA:CPU's thread pool and waits on it, which deadlocks where two run at once, as a step and a
+reset do (benchmarks/xla_cpu_hang_repro.py); everything else runs over every member at once.
+`Layout.of` and `laid_out` keep the former layout, whole epochs as a `lax.map` over vmapped chunks
+(benchmarks/train_sps.py --layouts chunks). With `jax.distributed` each process builds the members
+of its share (`process_share`) on its local devices (`local_env`).
 """
 
 from __future__ import annotations
@@ -246,8 +254,10 @@ def span(block: list[Use], used) -> tuple[int, int]:
     return (rows[0], rows[-1] + 1) if rows else (0, 0)
 
 
-def slices_of(block: list[Use]) -> Slices:
-    """The static ranges of every part over a chunk's members (`block`, in the program's order)."""
+def slices_of(block: list[Use], platform: str) -> Slices:
+    """The static ranges of every part over a block's members (in the program's order). The model's
+    epochs run batched until one member trains on where width is cheap (a GPU's), on the CPU one
+    member after another from the start (`Slices.together`)."""
     model = span(block, lambda u: u.model)
     rollouts: list[list[int]] = []  # runs of one k inside the model's range
     for r in range(*model):
@@ -265,32 +275,52 @@ def slices_of(block: list[Use]) -> Slices:
         rollouts=tuple(tuple(run) for run in rollouts),
         rounds=tuple(span(block, lambda u, g=g: u.updates > g) for g in range(g_max)),
         prior=span(block, lambda u: u.prior),
+        together=0 if platform == "cpu" else 1,
     )
 
 
-def sliced_layout(uses: list[Use], devices: int, limit: int) -> tuple[Layout, list[Use]] | None:
-    """Members of several `Use`s laid out so that every block (a chunk's share of a device) holds the
-    same members' uses in the same order: each use gets ceil(its members / blocks) rows of every block
-    (the last of its members repeated where they run out). The fewest chunks whose block width is at
-    most `limit`; None where even one row a use is wider than that. Returns the layout and a block's
-    uses."""
+def ordered_layout(uses: list[Use], devices: int) -> tuple[Layout, list[Use]]:
+    """Members laid out in one chunk of `devices` blocks (a device's share each), ordered by `Use`
+    so that every block holds the same uses in the same order: each use gets ceil(its members /
+    devices) rows of every block (the last of its members repeated where they run out). Returns
+    the layout and a block's uses."""
     kinds: dict[Use, list[int]] = {}
     for i in sorted(range(len(uses)), key=lambda i: uses[i].order):
         kinds.setdefault(uses[i], []).append(i)
-    for chunks in range(1, len(uses) + 1):
-        blocks = chunks * devices
-        rows = {u: -(-len(ms) // blocks) for u, ms in kinds.items()}
-        if sum(rows.values()) <= limit:
-            break
-    else:
-        return None
+    rows = {u: -(-len(ms) // devices) for u, ms in kinds.items()}
     index = []
-    for b in range(blocks):
+    for b in range(devices):
         for u, ms in kinds.items():
             part = ms[b * rows[u] : (b + 1) * rows[u]]
             index += part + [part[-1] if part else ms[-1]] * (rows[u] - len(part))
     block = [u for u in kinds for _ in range(rows[u])]
-    return Layout(chunks, devices * len(block), tuple(index)), block
+    return Layout(1, devices * len(block), tuple(index)), block
+
+
+class ChunkedSteps:
+    """A family program's simulator where its members' MJX batch would leave the inline path of
+    jaxlib's batched CPU Cholesky (`chunk_size`): its training step (`step_autoreset`, whose step and
+    reset factor two batches at once, the case that deadlocks) runs over the program's members in
+    equal chunks of at most `chunk` (a `lax.map` inside the step), while the rest of the program runs
+    over every member at once; everything else is the simulator's own (the evaluation's `jit_step`
+    factors one batch at a time, which finishes at any size)."""
+
+    def __init__(self, env, chunk: int):
+        self.env, self.chunk = env, chunk
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def step_autoreset(self, state, action):
+        full = jax.lax.all_gather((state, action), AXIS)  # every member's, under the runs' vmap
+        width = jax.tree.leaves(full)[0].shape[0]
+        chunks = -(-width // self.chunk)
+        size = -(-width // chunks)  # equal chunks: the least padding
+        rows = jnp.minimum(jnp.arange(chunks * size), width - 1)
+        grid = jax.tree.map(lambda x: x[rows].reshape((chunks, size) + x.shape[1:]), full)
+        out = jax.lax.map(lambda a: jax.vmap(self.env.step_autoreset)(*a), grid)
+        i = jax.lax.axis_index(AXIS)
+        return jax.tree.map(lambda x: x.reshape((chunks * size,) + x.shape[2:])[i], out)
 
 
 def layout_for(runs: int, devices, chunk: int, nv: int, num_envs: int) -> Layout:
@@ -334,7 +364,12 @@ def sliced_evaluate(trainer: Trainer):
 
     def evaluate(ts, keys):
         pieces = [(a, b, t) for a, b, t in ((0, lo, plain), (lo, hi, trainer), (hi, algo.slices.width, plain)) if b > a]
-        outs = [jax.vmap(t.evaluate)(*jax.tree.map(lambda x: x[a:b], (ts, keys))) for a, b, t in pieces]
+        outs = []
+        for a, b, t in pieces:
+            args = jax.tree.map(lambda x: x[a:b], (ts, keys))
+            if outs:  # one piece after the other: the CPU's batched Cholesky must not run two at once
+                args, _ = jax.lax.optimization_barrier((args, outs[-1]))
+            outs.append(jax.vmap(t.evaluate)(*args))
         names = max(outs, key=len)
         return {
             name: jnp.concatenate(
@@ -366,10 +401,12 @@ def grid_functions(trainer: Trainer, chunks: int, devices: int = 1) -> dict:
         split = lambda tree: jax.tree.map(lambda x: x.reshape((devices, -1) + x.shape[1:]), tree)
         return lambda *args: jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), jax.vmap(fn)(*split(args)))
 
-    if getattr(trainer.algo, "slices", None) is None:
-        epoch, evaluate = trainer.batched_epoch, jax.vmap(trainer.evaluate)
+    sliced = getattr(trainer.algo, "slices", None) is not None
+    if sliced or isinstance(trainer.env, ChunkedSteps):  # parts that gather their members
+        epoch = over_blocks(named_epoch(trainer))
     else:
-        epoch, evaluate = over_blocks(named_epoch(trainer)), over_blocks(sliced_evaluate(trainer))
+        epoch = trainer.batched_epoch
+    evaluate = over_blocks(sliced_evaluate(trainer)) if sliced else jax.vmap(trainer.evaluate)
     return {"init": jax.vmap(jax.vmap(trainer.init)), "epoch": over_chunks(epoch), "evaluate": over_chunks(evaluate)}
 
 
@@ -481,8 +518,9 @@ def own_trainer(member: Member, env, table) -> Trainer:
 
 def build(members: list[Member], table, env, name: str, chunk: int = 0) -> Program:
     """One program for `members` (one group of `group`) on `env` (whose reward's distance weight
-    the members' knobs replace), laid out on the local devices (`env_layout`; `chunk`: members per
-    vmapped chunk, 0 automatic)."""
+    the members' knobs replace), laid out on the local devices ordered by their `Use`
+    (`ordered_layout`; `chunk`: the most members of one chunk of the training step, 0 automatic:
+    `block_limit`)."""
     first = members[0].cmd
     for m in members[1:]:
         if static_part(m.cmd) != static_part(first):
@@ -517,12 +555,12 @@ def build(members: list[Member], table, env, name: str, chunk: int = 0) -> Progr
         parts=parts,
     )
     devices = jax.local_devices()
-    layout = env_layout(len(members), env, first.train.num_envs, chunk, devices)
     uses = [use_of(own) for own in owns]
-    sliced = sliced_layout(uses, len(devices), block_limit(env, first.train.num_envs, chunk, devices))
-    if len(set(uses)) > 1 and sliced is not None:  # each part on the members that use it
-        layout, block = sliced
-        template = dataclasses.replace(template, slices=slices_of(block))
+    layout, block = ordered_layout(uses, len(devices))
+    if len(block) > block_limit(env, first.train.num_envs, chunk, devices):  # the CPU's MJX batch
+        env = ChunkedSteps(env, block_limit(env, first.train.num_envs, chunk, devices))
+    if len(set(uses)) > 1:  # each part on the members that use it
+        template = dataclasses.replace(template, slices=slices_of(block, devices[0].platform))
     trainer = Trainer(env, template, first.train)
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *knobs)
     keys = jnp.stack([jax.random.key(m.seed) for m in members])

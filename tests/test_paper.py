@@ -240,3 +240,48 @@ def test_the_comparison_stops_saves_and_continues_as_one_run(tmp_path):
     assert timing["complete"] and [c["epochs"] for c in timing["pieces"][0]["calls"]] == [[0, 1], [1, 2]]
     setup = json.loads((tmp_path / "whole" / "distance" / "setup-ipk.json").read_text())
     assert setup["algorithm"]["sac_config"]["target_entropy"] == -2.0 and setup["commit"]
+
+
+@pytest.mark.slow  # two processes compile the simulator's comparison program (minutes on 2 cores)
+def test_two_processes_each_run_their_share_and_process_zero_writes_the_record(tmp_path):
+    """paper.py --distributed over two CPU processes (as ipk_jax.sweep's two-process test runs): each
+    runs its share of the runs (whole seeds), every run's CSV is written, process 0 alone writes
+    timing.json and the report once both have finished."""
+    import json
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    from ipk_jax.records import read_csv_rows
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "out"
+    args = [sys.executable, str(ROOT / "experiments" / "paper.py"), "--out", str(out), "--epochs", "1"]
+    args += ["--steps", "16", "--seeds", "0", "1", "--modes", "tracking", "--eval-episodes", "1"]
+    args += ["--variants", "basic", "sac", "ipk", "prior", "--distributed", "--coordinator", f"localhost:{port}"]
+    args += ["--num-processes", "2", "--set", "sac_algo.initial_exploration=8", "sac_algo.learning_starts=8"]
+    args += ["sac.batch_size=8", "sac.hidden=[16,16]", "ensemble.hidden=[8]", "ensemble.batch_size=8"]
+    args += ["ensemble.max_epochs=2", "mbpo.model_train_freq=8", "mbpo.rollout_batch=8", "env.task_length=20"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    procs = [
+        subprocess.Popen(
+            args + ["--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+        )
+        for i in range(2)
+    ]
+    outs = [p.communicate(timeout=1800) for p in procs]
+    for p, (stdout, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-3000:]
+    # 6 runs ordered by seed: seed 0's three in process 0, seed 1's in process 1
+    assert "3 runs in 1 program(s)" in outs[0][0] and "comparison_p0: 3 runs" in outs[0][0]
+    assert "comparison_p1: 3 runs" in outs[1][0]
+    for variant in ("basic", "sac", "ipk", "prior"):
+        for seed in (0, 1):
+            assert len(read_csv_rows(out / "tracking" / variant / f"seed{seed}.csv")) == 1, (variant, seed)
+    timing = json.loads((out / "timing.json").read_text())
+    assert timing["complete"] and timing["pieces"][0]["processes"] == 2
+    assert (out / "headline.md").is_file()
+    assert json.loads((out / "tracking" / "setup-ipk.json").read_text())["seeds"] == [0, 1]

@@ -422,24 +422,9 @@ def _select_members(take: jax.Array, new: PyTree, old: PyTree) -> PyTree:
     return jax.tree_util.tree_map(pick, new, old)
 
 
-def train(
-    config: EnsembleConfig,
-    state: EnsembleState,
-    inputs: jax.Array,
-    targets: jax.Array,
-    valid_count: jax.Array,
-    key: jax.Array,
-) -> tuple[EnsembleState, Metrics]:
-    """One model-training call on rows ``[0, valid_count)`` of fixed-capacity data.
-
-    ``inputs`` (N, obs+act) are ``[o, a]`` and ``targets`` (N, 1+obs) are ``[r, Δo]``
-    (:func:`make_inputs_targets`); rows from ``valid_count`` on are padding and never
-    influence the result (they are zeroed first). ``valid_count`` may be traced. Jit with
-    ``static_argnums=0``. Returns the new state and metrics: ``holdout_loss`` (mean hold-out
-    MSE of the elites), ``train_loss`` (mean member NLL over the last epoch), ``holdout_losses``
-    (M,), ``elite_indices``, ``epochs_trained``, ``steps``, ``best_epoch`` (M,, 0 = never
-    improved), ``n_train``, ``n_holdout``.
-    """
+def _prepare(config: EnsembleConfig, state: EnsembleState, inputs, targets, valid_count, key) -> dict:
+    """What every epoch of one training call reads: the normalised rows, the split, the hold-out, the
+    steps an epoch and the loop's key (`train`)."""
     capacity, in_size = inputs.shape
     target_size = targets.shape[-1]
     if in_size != state.input_size or target_size != state.obs_size + 1:
@@ -467,48 +452,29 @@ def train(
 
     h = holdout_rows(config, capacity)
     hold_idx = perm[:h]
-    hold_mask = jnp.arange(h) < n_hold
-    x_hold, y_hold = xn[hold_idx], yn[hold_idx]
-
     steps_per_epoch = (n_train + config.batch_size - 1) // config.batch_size
     if config.max_steps_per_epoch is not None:
         steps_per_epoch = jnp.minimum(steps_per_epoch, config.max_steps_per_epoch)
-    optimizer = _optimizer(config)
+    return {
+        "xn": xn,
+        "yn": yn,
+        "perm": perm,
+        "n_hold": n_hold,
+        "n_train": n_train,
+        "x_hold": xn[hold_idx],
+        "y_hold": yn[hold_idx],
+        "hold_mask": jnp.arange(h) < n_hold,
+        "steps_per_epoch": steps_per_epoch,
+        "normaliser": Normaliser(in_mean, in_std, tg_mean, tg_std),
+        "loop_key": loop_key,
+    }
+
+
+def _start(config: EnsembleConfig, state: EnsembleState, prep: dict) -> tuple:
+    """The epoch loop's carry before its first epoch: (epoch, epochs without improvement, params, Adam
+    state, best params, best loss, best epoch, key, last epoch's NLL)."""
     m = config.members
-    grad_fn = jax.value_and_grad(lambda p, x, y: loss_fn(config, p, x, y), has_aux=True)
-
-    def grad_step(_, carry):
-        params, opt_state, key, nll_sum = carry
-        key, sub = jax.random.split(key)
-        pos = n_hold + jax.random.randint(sub, (m, config.batch_size), 0, jnp.maximum(n_train, 1))
-        idx = perm[pos]
-        (_, nll), grads = grad_fn(params, xn[idx], yn[idx])
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, key, nll_sum + nll
-
-    def epoch_cond(carry):
-        epoch, since = carry[0], carry[1]
-        return (epoch < config.max_epochs) & (since < config.patience)
-
-    def epoch_body(carry):
-        epoch, since, params, opt_state, best_params, best_loss, best_epoch, key, _ = carry
-        params, opt_state, key, nll_sum = jax.lax.fori_loop(
-            0,
-            steps_per_epoch,
-            grad_step,
-            (params, opt_state, key, jnp.zeros((m,), jnp.float32)),
-        )
-        loss = holdout_mse(config, params, x_hold, y_hold, hold_mask)
-        improved = loss < best_loss * (1.0 - config.improvement)
-        epoch = epoch + 1
-        best_params = _select_members(improved, params, best_params)
-        best_loss = jnp.where(improved, loss, best_loss)
-        best_epoch = jnp.where(improved, epoch, best_epoch)
-        since = jnp.where(jnp.any(improved), 0, since + 1)
-        train_nll = nll_sum / jnp.maximum(steps_per_epoch, 1).astype(jnp.float32)
-        return epoch, since, params, opt_state, best_params, best_loss, best_epoch, key, train_nll
-
-    carry = (
+    return (
         jnp.zeros((), jnp.int32),
         jnp.zeros((), jnp.int32),
         state.params,
@@ -516,18 +482,58 @@ def train(
         state.params,
         jnp.full((m,), jnp.inf, jnp.float32),
         jnp.zeros((m,), jnp.int32),
-        loop_key,
+        prep["loop_key"],
         jnp.zeros((m,), jnp.float32),
     )
-    epochs, _, _, opt_state, params, best_loss, best_epoch, _, train_nll = jax.lax.while_loop(
-        epoch_cond, epoch_body, carry
+
+
+def _training(config: EnsembleConfig, carry) -> jax.Array:
+    """Whether a call goes on to another epoch: below max_epochs and within its patience."""
+    epoch, since = carry[0], carry[1]
+    return (epoch < config.max_epochs) & (since < config.patience)
+
+
+def _epoch(config: EnsembleConfig, prep: dict, carry) -> tuple:
+    """One epoch: `steps_per_epoch` gradient steps, then the hold-out loss and the early-stop count."""
+    m = config.members
+    optimizer = _optimizer(config)
+    grad_fn = jax.value_and_grad(lambda p, x, y: loss_fn(config, p, x, y), has_aux=True)
+    n_hold, n_train, perm = prep["n_hold"], prep["n_train"], prep["perm"]
+
+    def grad_step(_, inner):
+        params, opt_state, key, nll_sum = inner
+        key, sub = jax.random.split(key)
+        pos = n_hold + jax.random.randint(sub, (m, config.batch_size), 0, jnp.maximum(n_train, 1))
+        idx = perm[pos]
+        (_, nll), grads = grad_fn(params, prep["xn"][idx], prep["yn"][idx])
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, key, nll_sum + nll
+
+    epoch, since, params, opt_state, best_params, best_loss, best_epoch, key, _ = carry
+    steps = prep["steps_per_epoch"]
+    params, opt_state, key, nll_sum = jax.lax.fori_loop(
+        0, steps, grad_step, (params, opt_state, key, jnp.zeros((m,), jnp.float32))
     )
+    loss = holdout_mse(config, params, prep["x_hold"], prep["y_hold"], prep["hold_mask"])
+    improved = loss < best_loss * (1.0 - config.improvement)
+    epoch = epoch + 1
+    best_params = _select_members(improved, params, best_params)
+    best_loss = jnp.where(improved, loss, best_loss)
+    best_epoch = jnp.where(improved, epoch, best_epoch)
+    since = jnp.where(jnp.any(improved), 0, since + 1)
+    train_nll = nll_sum / jnp.maximum(steps, 1).astype(jnp.float32)
+    return epoch, since, params, opt_state, best_params, best_loss, best_epoch, key, train_nll
+
+
+def _finish(config: EnsembleConfig, state: EnsembleState, prep: dict, carry) -> tuple[EnsembleState, Metrics]:
+    """Each member restored to its best epoch, the elites chosen, the call's metrics."""
+    epochs, _, _, opt_state, params, best_loss, best_epoch, _, train_nll = carry
     elites = jnp.argsort(best_loss)[: config.elites].astype(jnp.int32)
-    n_steps = epochs * steps_per_epoch
+    n_steps = epochs * prep["steps_per_epoch"]
     new_state = EnsembleState(
         params=params,
         opt_state=opt_state,
-        normaliser=Normaliser(in_mean, in_std, tg_mean, tg_std),
+        normaliser=prep["normaliser"],
         elite_indices=elites,
         holdout_losses=best_loss,
         steps=state.steps + n_steps.astype(jnp.int32),
@@ -542,10 +548,63 @@ def train(
         "epochs_trained": epochs,
         "steps": n_steps.astype(jnp.int32),
         "best_epoch": best_epoch,
-        "n_train": n_train,
-        "n_holdout": n_hold,
+        "n_train": prep["n_train"],
+        "n_holdout": prep["n_hold"],
     }
     return new_state, metrics
+
+
+def train(
+    config: EnsembleConfig,
+    state: EnsembleState,
+    inputs: jax.Array,
+    targets: jax.Array,
+    valid_count: jax.Array,
+    key: jax.Array,
+) -> tuple[EnsembleState, Metrics]:
+    """One model-training call on rows ``[0, valid_count)`` of fixed-capacity data.
+
+    ``inputs`` (N, obs+act) are ``[o, a]`` and ``targets`` (N, 1+obs) are ``[r, Δo]``
+    (:func:`make_inputs_targets`); rows from ``valid_count`` on are padding and never
+    influence the result (they are zeroed first). ``valid_count`` may be traced. Jit with
+    ``static_argnums=0``. Returns the new state and metrics: ``holdout_loss`` (mean hold-out
+    MSE of the elites), ``train_loss`` (mean member NLL over the last epoch), ``holdout_losses``
+    (M,), ``elite_indices``, ``epochs_trained``, ``steps``, ``best_epoch`` (M,, 0 = never
+    improved), ``n_train``, ``n_holdout``.
+    """
+    prep = _prepare(config, state, inputs, targets, valid_count, key)
+    carry = jax.lax.while_loop(
+        lambda c: _training(config, c), lambda c: _epoch(config, prep, c), _start(config, state, prep)
+    )
+    return _finish(config, state, prep, carry)
+
+
+def train_many(
+    config: EnsembleConfig, states, inputs, targets, valid_counts, keys, together: int = 0
+) -> tuple[EnsembleState, Metrics]:
+    """`train` of each of a batch of models (every argument with a leading axis of models), each with
+    its own early stopping, without the batch's slowest call setting every call's length: the epochs
+    run batched only while more than `together` calls train on (a batched loop runs its body for
+    every member until the last stops), then each call still training finishes its own epochs one
+    model after another, and a call that has stopped does no more epochs. `together` 0: one after
+    another from the start (no call computes an epoch it does not keep; what a compute-bound CPU
+    wants), larger: fewer, wider steps (what a GPU, whose width is cheap, wants)."""
+    prep = jax.vmap(_prepare, in_axes=(None, 0, 0, 0, 0, 0))(config, states, inputs, targets, valid_counts, keys)
+    carry = jax.vmap(_start, in_axes=(None, 0, 0))(config, states, prep)
+    training = jax.vmap(lambda c: _training(config, c))
+    if together > 0:
+
+        def epoch_together(c):
+            new = jax.vmap(lambda p, c: _epoch(config, p, c))(prep, c)
+            going = training(c)
+            return jax.tree.map(lambda n, o: jnp.where(going.reshape((-1,) + (1,) * (n.ndim - 1)), n, o), new, c)
+
+        carry = jax.lax.while_loop(lambda c: jnp.sum(training(c)) > together, epoch_together, carry)
+    carry = jax.lax.map(
+        lambda a: jax.lax.while_loop(lambda c: _training(config, c), lambda c: _epoch(config, a[0], c), a[1]),
+        (prep, carry),
+    )
+    return jax.vmap(_finish, in_axes=(None, 0, 0, 0))(config, states, prep, carry)
 
 
 # --------------------------------------------------------------------------- predict

@@ -31,6 +31,9 @@ class Slices:
     """Round g of a step's SAC updates runs for the members of rounds[g] (those with G > g)."""
     prior: tuple[int, int]
     """The members that evaluate the actor alone and the prior besides the executed policy."""
+    together: int = 0
+    """The model's training runs its epochs batched over its members while more than this many
+    still train, then one member after another (`ipk_jax.agents.ensemble.train_many`)."""
 
 
 def mask_like(inside, new, old):

@@ -473,7 +473,12 @@ class IPKAlgo:
             model, model_buffer, metrics = args
             branch, s = self.branch, self.slices
             (trained, fit, errors), inside = on_slice(
-                s.model, jax.vmap(branch.fit), model, real_part(env_buffer.data), env_buffer.size, model_key
+                s.model,
+                lambda *a: branch.fit_many(*a, s.together),
+                model,
+                real_part(env_buffer.data),
+                env_buffer.size,
+                model_key,
             )
             model = mask_like(inside, trained, model)
             start_obs = replay.sample(env_buffer, branch.keys(model_key)["start"], self.mbpo.rollout_batch)["obs"]

@@ -197,15 +197,30 @@ class ModelBranch:
     def fit(self, model, data, valid_count, key):
         """The model's error on the rows it has not seen yet, then its training on `data` (a
         Transition-like pytree; rows < valid_count real). Returns (model, fit figures, errors)."""
-        keys = self.keys(key)
+        errors, inputs, targets = self._before_training(model, data, valid_count, key)
+        with jax.named_scope("model_train"):
+            model, fit = ensemble.train(self.ens_config, model, inputs, targets, valid_count, self.keys(key)["train"])
+        return model, fit, errors
+
+    def fit_many(self, models, data, valid_counts, keys, together: int):
+        """`fit` of a batch of models (every argument with a leading axis of models), each with its
+        own early stopping: `ensemble.train_many` (`together`: see there)."""
+        errors, inputs, targets = jax.vmap(self._before_training)(models, data, valid_counts, keys)
+        train_keys = jax.vmap(lambda k: self.keys(k)["train"])(keys)
+        with jax.named_scope("model_train"):
+            models, fit = ensemble.train_many(
+                self.ens_config, models, inputs, targets, valid_counts, train_keys, together
+            )
+        return models, fit, errors
+
+    def _before_training(self, model, data, valid_count, key):
+        """The error on the rows not yet trained on, and the training's inputs and targets."""
         with jax.named_scope("model_error"):  # before training: on the rows it has not seen
             errors = open_loop_error(
-                self.ens_config, model, data, valid_count, self.config.model_train_freq, keys["error"]
+                self.ens_config, model, data, valid_count, self.config.model_train_freq, self.keys(key)["error"]
             )
         inputs, targets = ensemble.make_inputs_targets(data.obs, data.action, data.reward, data.next_obs)
-        with jax.named_scope("model_train"):
-            model, fit = ensemble.train(self.ens_config, model, inputs, targets, valid_count, keys["train"])
-        return model, fit, errors
+        return errors, inputs, targets
 
     def roll(
         self, model, model_buffer, start_obs, policy_fn, key, env_steps, rollout_length=None, capacity=None, steps=None
