@@ -2,7 +2,7 @@
 # Every GPU measurement of the comparison and its speed, in one script, each result written to
 # $OUT (or ./gpu_out) as soon as it is measured, so a run cut short keeps what it finished.
 #
-#   benchmarks/gpu_all.sh [probe|paper|profile|bench|quick|compile|all] [SECONDS]
+#   benchmarks/gpu_all.sh [probe|paper|profile|sweep|startup|bench|quick|compile|all] [SECONDS]
 #
 # probe: one configuration's train_sps epoch with XLA's default command buffers and with while
 #        loops and conditionals captured too (CUDA graphs for the whole scan); the faster flags
@@ -18,6 +18,11 @@
 #        timed, a third traced and its kernel time summed by part ($OUT/paper_profile.json), then
 #        the same program's epochs with XLA's command buffers off (paper_profile_no_command_buffer.json),
 #        stopped before SECONDS.
+# sweep: python -m ipk_jax.sweep, IPK-MBPO over D0 (dual ζ rule) and fixed ζ_bas in one program
+#        (SWEEP_ARGS replaces the grid; default D0 -3 -2 -1.5 -1 -0.5 and fixed ζ 0.2 0.5 0.8 at
+#        D0 -1.5, 5 seeds, Mode II, 30 epochs, the prior, buffer and evaluation as the comparison's), run
+#        under `timeout` before SECONDS; its run directory (every configuration's CSV, a row an
+#        epoch, then summary.csv and figures) packed into $OUT/sweep.tgz every 20 s and at the end.
 # startup: paper.py --compile-only twice (the cache as found, then warm): $OUT/startup_*/startup.json.
 # Both leave the persistent cache in $OUT/xla_cache.tgz (if under 16 MB): carried back as
 # .gpu/xla_cache.tgz, a later call starts warm.
@@ -81,6 +86,21 @@ paper() {
   keep_cache
 }
 
+SWEEP_GRID="--d0 -3 -2 -1.5 -1 -0.5 --fixed-zeta 0.2 0.5 0.8 --seeds 5 --sim.env.mode distance"
+SWEEP_RUN="--sim.train.epochs 30 --sim.train.eval-episodes 4 --sim.sac-algo.replay-capacity 30000 --sim.prior.table experiments/results/prior.json"
+
+sweep() {
+  local budget=$(( limit - ($(date +%s) - started) - 20 ))
+  rm -rf runs/sweep_out
+  echo "commit ${IPK_JAX_COMMIT:-unknown}" | tee "$out/sweep.log"
+  (while sleep 20; do tar czf "$out/sweep.tgz.part" -C runs sweep_out 2>/dev/null && mv "$out/sweep.tgz.part" "$out/sweep.tgz"; done) &
+  local packer=$!
+  timeout "$budget" python -m ipk_jax.sweep ${SWEEP_ARGS-$SWEEP_GRID $SWEEP_RUN} --sim.run.dir runs/sweep_out \
+    --sim.run.no-progress 2>&1 | tee -a "$out/sweep.log"
+  kill $packer 2>/dev/null
+  tar czf "$out/sweep.tgz" -C runs sweep_out
+}
+
 startup() {  # paper.py --compile-only with the cache as found (empty on a fresh machine), then warm
   [ -f .gpu/xla_cache.tgz ] && [ ! -d runs/xla_cache ] && tar xzf .gpu/xla_cache.tgz -C runs
   for which in first second; do
@@ -131,6 +151,7 @@ case $part in
   probe) probe ;;
   paper) paper ;;
   startup) startup ;;
+  sweep) sweep ;;
   profile) profile ;;
   startup+paper) startup; paper ;;
   bench) bench ;;
@@ -138,5 +159,5 @@ case $part in
   compile) compile ;;
   probe+paper) probe; [ -f runs/xla_flags ] && export XLA_FLAGS="$(cat runs/xla_flags)"; paper ;;
   all) probe; paper; bench; compile ;;
-  *) echo "usage: benchmarks/gpu_all.sh [probe|paper|profile|startup|startup+paper|probe+paper|bench|quick|compile|all] [SECONDS]" >&2; exit 2 ;;
+  *) echo "usage: benchmarks/gpu_all.sh [probe|paper|profile|sweep|startup|startup+paper|probe+paper|bench|quick|compile|all] [SECONDS]" >&2; exit 2 ;;
 esac

@@ -1,13 +1,17 @@
 """Batched sweeps of IPK-MBPO over D0, ζ and seeds, as one compiled program (docs/method.md §8).
 
   python -m ipk_jax.sweep --d0 -3 -2 -1.5 -1 --zeta-rule fixed --zeta 0.2 0.5 0.8 --seeds 3
+  python -m ipk_jax.sweep --d0 -3 -2 -1.5 -1 -0.5 --fixed-zeta 0.2 0.5 0.8 --seeds 5   # both, one program
 
 A front end of the engine for many runs (`ipk_jax.family`): every configuration (D0, ζ, seed) is
 a member, IPK-MBPO's command with `ipk.zeta.d0` and `ipk.zeta.zeta_fixed` replaced, and the
 members run as one program laid out over the local devices (on the CPU a `lax.map` over vmapped
 chunks, `--chunk`, that keeps jaxlib's batched Cholesky on its inline path: see
-`ipk_jax.family`). Writes one metrics CSV per configuration, a summary CSV and plots of mean ±
-spread over seeds.
+`ipk_jax.family`). After every epoch each run's deterministic policies (the fused controller, the
+actor alone, the prior) are evaluated on `sim.train.eval_episodes` routes drawn from its seed and
+the epoch, as `train sim` and experiments/paper.py draw them, so seed k pairs with the comparison's
+seed k. Writes one metrics CSV per configuration, a summary CSV and plots of mean ± spread over
+seeds.
 
 With `--distributed` each of several processes (`jax.distributed`; SLURM and the other launchers
 it detects, or --coordinator/--num-processes/--process-id) runs the members of its share of the
@@ -37,6 +41,9 @@ class SweepCommand:
     """Fixed ζ_bas values to sweep (used when --zeta-rule fixed)."""
     zeta_rule: str = "dual"
     """ζ rule for every configuration: dual, tanh or fixed."""
+    fixed_zeta: tuple[float, ...] = ()
+    """Fixed ζ_bas values run beside the rule's configurations, in the same program, at the D0 of
+    --sim.ipk.zeta.d0 (which enters the reward, r − ζ_bas (KL + D0)); not with --zeta-rule fixed."""
     seeds: int = 2
     """Seeds per configuration."""
     chunk: int = 0
@@ -66,6 +73,8 @@ class SweepCommand:
             raise ValueError(f"process_id must be in 0 .. {self.num_processes - 1}, got {self.process_id}")
         if not self.d0 or not self.zeta:
             raise ValueError("d0 and zeta need at least one value each")
+        if self.fixed_zeta and self.zeta_rule == "fixed":
+            raise ValueError("fixed_zeta goes beside the dual or tanh rule; with zeta_rule fixed, sweep --zeta")
         # settings of `sim` a sweep would ignore are refused, not dropped
         if self.sim.algo != "ipk":
             raise ValueError(
@@ -84,8 +93,11 @@ class SweepCommand:
         return dataclasses.replace(self.sim, algo="ipk", ipk=dataclasses.replace(self.sim.ipk, zeta=zeta))
 
     def grid(self) -> list[dict]:
+        """Every configuration and seed: {"d0", "zeta" (None: the rule's own ζ_bas), "seed"}."""
         zetas = self.zeta if self.zeta_rule == "fixed" else (None,)
-        return [{"d0": d0, "zeta": z, "seed": s} for d0, z, s in itertools.product(self.d0, zetas, range(self.seeds))]
+        points = itertools.product(self.d0, zetas, range(self.seeds))
+        beside = itertools.product((self.sim.ipk.zeta.d0,), self.fixed_zeta, range(self.seeds))
+        return [{"d0": d0, "zeta": z, "seed": s} for d0, z, s in [*points, *beside]]
 
 
 def config_name(point: dict) -> str:
@@ -95,13 +107,13 @@ def config_name(point: dict) -> str:
 
 def members_of(cmd: SweepCommand, points: list[dict]) -> list:
     """The configurations as `ipk_jax.family.Member`s: IPK-MBPO with the point's D0 (and fixed ζ),
-    seeded `sim.run.seed + seed`; a sweep does not evaluate."""
+    seeded `sim.run.seed + seed`, evaluated as `sim.train.eval_episodes` says."""
     from ipk_jax.family import Member, with_overrides
 
-    sim = with_overrides(cmd.effective_sim(), {"train.eval_episodes": 0})
+    sim = cmd.effective_sim()
     members = []
     for p in points:
-        zeta = {} if p["zeta"] is None else {"ipk.zeta.zeta_fixed": p["zeta"]}
+        zeta = {} if p["zeta"] is None else {"ipk.zeta.zeta_rule": "fixed", "ipk.zeta.zeta_fixed": p["zeta"]}
         cmd_p = with_overrides(sim, {"ipk.zeta.d0": p["d0"], **zeta})
         members.append(Member(config_name(p), cmd_p, sim.run.seed + p["seed"]))
     return members
@@ -238,13 +250,20 @@ def run_sweep(cmd: SweepCommand) -> pathlib.Path:
     if jax.process_count() > 1:
         multihost_utils.sync_global_devices("ipk_jax.sweep: every configuration written")
     if first:
-        write_summary(run_dir, points)
+        write_summary(run_dir, points, cmd.zeta_rule)
     return run_dir.path
 
 
-def write_summary(run, points: list[dict]) -> None:
-    """summary.csv and the sweep_<y> figures (the mean over seeds with its bootstrap 95% band), from
-    every configuration's metrics CSV."""
+EVALUATIONS = ("eval_return", "eval_actor_return", "eval_prior_return")  # fused, actor alone, prior
+
+
+def write_summary(run, points: list[dict], rule: str) -> None:
+    """summary.csv (a row per configuration and seed: its D0, ζ rule, the last epoch's figures, and
+    per evaluation the final return and the area under the curve, the mean over epochs) and the
+    sweep_<y> figures (the mean over seeds with its bootstrap 95% band), from every configuration's
+    metrics CSV."""
+    import numpy as np
+
     from ipk_jax.plot import LABELS, aligned, figure
     from ipk_jax.records import read_csv_rows
 
@@ -253,19 +272,32 @@ def write_summary(run, points: list[dict]) -> None:
     for p in points:
         csv_path = run.path / config_name(p) / f"seed{p['seed']}" / "metrics.csv"
         groups.setdefault(config_name(p), []).append(csv_path)
-        last = read_csv_rows(csv_path)[-1]
+        rows = read_csv_rows(csv_path)
+        last = rows[-1]
+        evaluated = {}
+        for y in EVALUATIONS:
+            values = [float(r[y]) for r in rows if r.get(y) not in (None, "")]
+            evaluated[f"final_{y}"] = values[-1] if values else None
+            evaluated[f"auc_{y}"] = float(np.mean(values)) if values else None
+        zetas = [float(r["zeta_bas"]) for r in rows if r.get("zeta_bas") not in (None, "")]
         summary.append(
             {
                 "config": config_name(p),
-                **{k: v for k, v in p.items() if v is not None},
+                "d0": p["d0"],
+                "zeta_rule": rule if p["zeta"] is None else "fixed",
+                "zeta": p["zeta"],  # empty: the rule's own ζ_bas
+                "seed": p["seed"],
+                "epochs": len(rows),
+                **evaluated,
                 "final_train_return": last.get("train_return"),
                 "final_kl": last.get("kl"),
                 "final_zeta_bas": last.get("zeta_bas"),
+                "mean_zeta_bas": float(np.mean(zetas)) if zetas else None,
                 "final_task_length": last.get("train_task_length"),
             }
         )
     run.write_csv("summary.csv", summary)
-    for y in ("train_return", "kl", "zeta_bas", "train_task_length"):
+    for y in (*EVALUATIONS, "train_return", "kl", "zeta_bas", "train_task_length"):
         if all(aligned(paths, y) is None for paths in groups.values()):  # e.g. no episode ended yet
             print(f"note: no configuration logged a {y}, so there is no sweep_{y} figure")
             continue

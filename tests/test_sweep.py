@@ -55,6 +55,31 @@ def test_two_by_two_sweep_in_two_chunks_equals_four_separate_runs(tmp_path):
     assert not (tmp_path / "sweep_train_return.png").exists()  # no episode ends in one 16-step epoch
 
 
+@pytest.mark.slow  # compiles the MJX epoch and its evaluation
+def test_fixed_zeta_beside_the_dual_rule_runs_in_one_program_and_is_evaluated(tmp_path):
+    import tyro
+
+    args = TINY_IPK + ["--train.epochs", "1", "--train.eval-episodes", "1", "--run.dir", str(tmp_path)]
+    sim = tyro.cli(SimCommand, args=args + ["--run.no-progress"])
+    cmd = SweepCommand(d0=(-3.0,), fixed_zeta=(0.2,), seeds=1, sim=sim)
+    points = cmd.grid()
+    assert points == [{"d0": -3.0, "zeta": None, "seed": 0}, {"d0": -1.5, "zeta": 0.2, "seed": 0}]
+    assert len(family.group(members_of(cmd, points))) == 1  # a fixed ζ joins the dual rule's program
+    run_sweep(cmd)
+    summary = list(csv.DictReader(open(tmp_path / "summary.csv")))
+    assert [(r["config"], r["d0"], r["zeta_rule"]) for r in summary] == [
+        ("d0-3", "-3.0", "dual"),
+        ("d0-1.5_zeta0.2", "-1.5", "fixed"),
+    ]
+    for r in summary:  # the comparison's three evaluations, after every epoch
+        for y in ("eval_return", "eval_actor_return", "eval_prior_return"):
+            assert np.isfinite(float(r[f"final_{y}"])) and float(r[f"auc_{y}"]) == float(r[f"final_{y}"]), (r, y)
+    assert float(summary[1]["final_zeta_bas"]) == pytest.approx(0.2)
+    assert float(summary[0]["final_zeta_bas"]) != pytest.approx(0.2)
+    with pytest.raises(ValueError, match="fixed_zeta goes beside the dual or tanh rule"):
+        SweepCommand(zeta_rule="fixed", fixed_zeta=(0.2,))
+
+
 @pytest.mark.slow
 def test_sweep_shards_across_two_host_devices(tmp_path):
     env = dict(os.environ, XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
