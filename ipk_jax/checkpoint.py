@@ -285,6 +285,18 @@ def remove_leftovers(directory: str | os.PathLike) -> list[str]:
     return [child.name for child in gone]
 
 
+def _remove_tree(folder: pathlib.Path, tries: int = 8) -> None:
+    """Remove `folder`, again while writes still in flight bring files back (TensorStore's after
+    a failed save: a full disk), waiting a little longer each time (about 2.5 s in all)."""
+    import time
+
+    for attempt in range(tries):
+        shutil.rmtree(folder, ignore_errors=True)
+        if not folder.exists():
+            return
+        time.sleep(0.01 * 2**attempt)
+
+
 def _bytes_needed(directory: pathlib.Path, arrays: dict[str, np.ndarray], metadata_text: str) -> int:
     """About what a step takes on disk: the newest committed step's size (orbax compresses the
     arrays), or without one the arrays' bytes and the metadata's."""
@@ -372,7 +384,7 @@ def save(
         atomic_write_text(tmp / _COMMITTED, json.dumps(committed) + "\n")
         _fsync_tree(tmp)
     except BaseException as err:
-        shutil.rmtree(tmp, ignore_errors=True)
+        _remove_tree(tmp)
         if no_space(err):  # the previous steps are untouched: nothing is renamed or pruned before this
             raise disk_full(directory, _bytes_needed(directory, arrays, metadata_text)) from None
         raise

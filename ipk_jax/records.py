@@ -29,13 +29,22 @@ def no_space(err: BaseException | None) -> bool:
 
 
 def disk_full(directory: str | os.PathLike, needed: int | None = None) -> DiskFull:
-    """The one-line DiskFull for writing `needed` bytes (None: not known) into `directory`."""
+    """The one-line DiskFull for writing `needed` bytes (None: not known) into `directory`, with the
+    space free on its device (measured at the nearest folder that exists)."""
+    where = pathlib.Path(directory).absolute()
+    while not where.exists() and where != where.parent:
+        where = where.parent
     try:
-        free = f"{shutil.disk_usage(directory).free:,} bytes are free"
+        free = shutil.disk_usage(where).free
     except OSError:
-        free = "the free space is unknown"
-    need = f"needs about {needed:,} bytes" if needed is not None else "could not be written"
-    err = DiskFull(f"no space left on the device of {directory}: what it writes {need}, {free}; free some space there")
+        free = None
+    if needed is None:
+        need = "could not be written" + ("" if free is None else f", {free:,} bytes are free")
+    elif free is not None and free >= needed:  # what failed had taken space that is free again now
+        need = f"needs about {needed:,} bytes, more with the writes under way then; {free:,} bytes are free now"
+    else:
+        need = f"needs about {needed:,} bytes" + ("" if free is None else f", {free:,} bytes are free")
+    err = DiskFull(f"no space left on the device of {directory}: what it writes {need}; free some space there")
     err.errno = errno.ENOSPC
     return err
 

@@ -177,7 +177,8 @@ def in_run_dir(cmd, train: Callable[[RunDir], bool], cut_anywhere: bool = False)
         raise stop
     if no_space(stop):  # the temporaries are gone, the last finished epoch's checkpoint is intact
         full = stop if isinstance(stop, DiskFull) else disk_full(run_dir.path)
-        raise UserError(f"{full}, then {how_to_go_on(cmd, run_dir.path)}")
+        go_on = how_to_go_on(cmd, run_dir.path)
+        raise UserError(f"{full}, then {go_on}" if go_on.startswith("continue") else f"{full}; {go_on}")
     if isinstance(stop, RobotFault):  # the motors are stopped, the episode under way saved
         fail(f"{stop}; {how_to_go_on(cmd, run_dir.path)}", ROBOT_FAULT)
     if not finished:  # `train` returns early only after Ctrl-C

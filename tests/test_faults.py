@@ -1851,6 +1851,36 @@ def test_a_full_disk_during_a_save_is_one_line_and_leaves_the_last_step_intact(t
     assert digest(tmp_path) == before and ckpt.intact_steps(tmp_path) == [1, 2]  # no tmp-3-*, step 2 as it was
 
 
+def test_writes_still_in_flight_after_a_full_disk_leave_no_temporary_folder(tmp_path, monkeypatch):
+    """TensorStore's writes still under way when a save fails bring files back into `tmp-<step>-<pid>`
+    after it was removed: it is removed again once they are done."""
+    from ipk_jax.records import DiskFull
+
+    remove, late = shutil.rmtree, []
+
+    def a_write_lands_after(path, *args, **kwargs):
+        remove(path, *args, **kwargs)
+        if not late and pathlib.Path(path).name.startswith("tmp-"):
+            late.append(path)
+            (pathlib.Path(path) / "state" / "d").mkdir(parents=True)
+            (pathlib.Path(path) / "state" / "d" / "chunk").write_bytes(b"late")
+
+    monkeypatch.setattr(ckpt.shutil, "rmtree", a_write_lands_after)
+    monkeypatch.setattr(ckpt, "atomic_write_text", no_space_on(lambda p: p.name == "manifest.json"))
+    with pytest.raises(DiskFull):
+        ckpt.save(tmp_path, 3, small_state(3), {"epoch": 3})
+    assert late and sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_the_free_space_is_said_where_the_folder_is_not_made_yet(tmp_path):
+    from ipk_jax.records import disk_full
+
+    message = str(disk_full(tmp_path / "run" / "checkpoints", 10**30))
+    assert "needs about" in message and "bytes are free" in message and "unknown" not in message
+    message = str(disk_full(tmp_path, 10))  # less than is free: more was being written when it failed
+    assert "needs about 10 bytes, more with the writes under way then; " in message, message
+
+
 def test_a_full_disk_stops_a_run_with_one_line_and_the_run_resumes(tmp_path, capsys, monkeypatch):
     from ipk_jax.records import read_csv_rows
 
