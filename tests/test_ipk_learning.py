@@ -137,6 +137,12 @@ def test_zero_zeta_gives_plain_sac_losses():
     assert float(plain_critic_loss(*args)) == float(penalised_critic_loss(*args, **zero))
     a_args = (state.actor_params, state.critic_params, state.log_alpha, batch.obs, key)
     assert float(plain_actor_loss(*a_args)) == float(penalised_actor_loss(*a_args, **zero))
+
+
+@pytest.mark.slow  # op by op: about 5 s of CPU, where the losses above are compiled programs
+def test_zero_zeta_gives_the_plain_sac_update_bit_for_bit():
+    state, batch, key = sac_lib.init(SAC, jax.random.key(0)), toy_batch(jax.random.key(1)), jax.random.key(2)
+    zero = dict(weight=jnp.float32(0.0), offset=jnp.float32(-1.5))
     # eager: two compiled update programs may round differently, and this equality is exact
     plain, _ = sac_lib.update(SAC, state, batch, key)
     shaped, _ = sac_lib.update(SAC, state, batch, key, penalty(**zero))
