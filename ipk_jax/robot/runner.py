@@ -297,6 +297,10 @@ class HostLoop:
             "waypoints": 0,
             "outcome": "aborted",
         }
+        if (
+            self.backends.world is not None
+        ):  # the simulated rig: which of its routes (`SimWorld.routes`) the target follows
+            row["route"] = self.backends.world.routes
         self.pending = row
         t_start = time.perf_counter()
         found = find_target(camera, self.detector, cmd.safety)
