@@ -8,6 +8,8 @@ seeds, both modes, all in one compiled program (`ipk_jax.family`).
   python experiments/paper.py --plan SECONDS               # the pieces that fit calls of SECONDS
   python experiments/paper.py --report-only --out experiments/results/paper
   srun python experiments/paper.py --distributed ...       # over the processes of a SLURM allocation
+  python experiments/paper.py --toy --epochs 2 --steps 60 --seeds 0 --variants sac ipk prior --out DIR
+                                                           # the machinery on a small CPU (no results)
 
 Every run is a member of one compiled program (`ipk_jax.family`): the variants are settings of one
 learner, held as data, so the comparison traces and compiles once.
@@ -153,8 +155,43 @@ class Parser(argparse.ArgumentParser):
         fail(message)
 
 
+# --toy: networks, batches and model training small enough that the program compiles in seconds
+TOY_SETTINGS = {
+    "sac_algo.initial_exploration": 30,
+    "sac_algo.learning_starts": 30,
+    "sac.batch_size": 16,
+    "sac.hidden": [16, 16],
+    "mbpo.rollout_batch": 8,
+    "mbpo.model_train_freq": 30,
+    "ensemble.max_epochs": 1,
+    "ensemble.hidden": [8],
+    "ensemble.batch_size": 8,
+}
+
+
+def toy_env():
+    """The tests' linear stand-in for the simulator (tests/toy.py: its interface, compiled in seconds)."""
+    import importlib.util
+
+    path = EXPERIMENTS.parent / "tests" / "toy.py"
+    if not path.is_file():
+        fail(f"--toy: {path} is missing (the toy env comes with the repository's tests)")
+    toy = sys.modules.get("toy")  # the tests' own import of it, where they run this
+    if toy is None or pathlib.Path(toy.__file__).resolve() != path.resolve():
+        spec = importlib.util.spec_from_file_location("toy", path)
+        toy = sys.modules["toy"] = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(toy)
+    return toy.ToyEnv()
+
+
 def parse(argv=None):
     p = Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument(
+        "--toy",
+        action="store_true",
+        help="run the machinery cheaply on a CPU: the tests' toy env (tests/toy.py) and tiny networks "
+        "(TOY_SETTINGS, before --set's); its numbers mean nothing",
+    )
     p.add_argument("--epochs", type=int, default=30)
     p.add_argument("--steps", type=int, default=1000, help="env steps per epoch")
     p.add_argument(
@@ -247,7 +284,7 @@ def parse(argv=None):
         if v in DERIVED and DERIVED[v][0] not in chosen:
             p.error(f"--variants: {v} is read from the {DERIVED[v][0]} runs; add {DERIVED[v][0]}")
     args.variants = chosen
-    args.common = {}
+    args.common = dict(TOY_SETTINGS) if args.toy else {}
     for item in args.set:
         field, eq, value = item.partition("=")
         try:
@@ -360,7 +397,7 @@ def main(argv=None):
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     table = read_prior(args.prior)
     members = members_of(args, ACTION_SIZE)  # bad settings stop here, before anything is built or written
-    done = run(args, share(members), env_of(members), table, t_start)
+    done = run(args, share(members), toy_env() if args.toy else env_of(members), table, t_start)
     if jax.process_count() > 1:  # the report reads every process's runs
         from jax.experimental import multihost_utils
 
