@@ -180,3 +180,14 @@ def test_detected_h_follows_the_exact_one_along_a_route(env, fast):
     )
     assert len(e) >= 40
     assert abs(e.mean()) <= 0.3 and np.abs(e).mean() <= 0.3 and np.abs(e).max() <= 1.0
+
+
+def test_route_key_gives_the_simulated_rigs_routes(env):
+    """`experiments/robot_loop.py` runs the simulator on a loop run's routes from `route_key`."""
+    from ipk_jax.robot.sim_world import SimWorld, route_key
+
+    world = SimWorld(env, seed=7)
+    for _ in range(3):
+        world.new_route()
+    np.testing.assert_array_equal(world.state.route, env.jit_reset(route_key(7, world.routes)).route)
+    assert not np.array_equal(world.state.route, env.jit_reset(route_key(7, world.routes - 1)).route)

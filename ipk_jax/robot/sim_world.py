@@ -33,6 +33,15 @@ def _programs(env: ContinuumEnv):
     return jax.jit(env.set_waypoint), jax.jit(truth), jax.jit(place), jax.jit(drive), jax.jit(env.advance_target)
 
 
+def route_key(seed: int, route: int) -> jax.Array:
+    """The key `SimWorld(env, seed)` draws its `route`-th route from (0: its first state's; r: the
+    one `new_route` draws when `routes` becomes r), so the simulator can run on a run's routes."""
+    key = jax.random.key(seed)
+    for _ in range(route + 1):
+        key, sub = jax.random.split(key)
+    return sub
+
+
 class SimWorld:
     """The robot (MJX physics through the env's jitted step) and the target on its route.
 
@@ -49,7 +58,7 @@ class SimWorld:
     def __init__(self, env: ContinuumEnv, seed: int = 0):
         self.env = env
         self.lock = threading.RLock()
-        self._key = jax.random.key(seed)
+        self._seed, self._draws = seed, 0
         self._pin, self._truth, self._place, self._drive, self._advance = _programs(env)
         self._held: int | None = None
         self.physics_steps = 0
@@ -63,8 +72,8 @@ class SimWorld:
             jax.block_until_ready(self._advance(self.state))
 
     def _next_key(self) -> jax.Array:
-        self._key, key = jax.random.split(self._key)
-        return key
+        self._draws += 1
+        return route_key(self._seed, self._draws - 1)
 
     @property
     def setpoint(self) -> np.ndarray:
@@ -101,7 +110,7 @@ class SimWorld:
     def to_rest(self) -> None:
         """Put the robot at rest (straight, still, motors at 0); the target stays where it is."""
         with self.lock:
-            rest = self.env.jit_reset(self._key).data
+            rest = self.env.jit_reset(route_key(self._seed, 0)).data  # the robot at rest: any route's
             data = rest.replace(mocap_pos=self.state.data.mocap_pos, mocap_quat=self.state.data.mocap_quat)
             self.state = self.state.replace(data=data, setpoint=jnp.zeros_like(self.state.setpoint))
             self.version += 1
