@@ -61,7 +61,9 @@ class ToyEnv:
         terminated = lost | finished
         t = state.t + 1
         truncated = (t >= self.config.task_length) & ~terminated
-        info = {"centred": jnp.zeros((), bool), "waypoint": jnp.int32(0), "finished": finished, "lost": lost}
+        # the toy's target never moves: nothing is centred, nothing moves on (the simulator's info keys)
+        no = jnp.zeros((), bool)
+        info = {"centred": no, "moved_on": no, "waypoint": jnp.int32(0), "finished": finished, "lost": lost}
         return state.replace(obs=obs, t=t), obs, reward, terminated, truncated, info
 
     def step_autoreset(self, state, action):
