@@ -2,6 +2,7 @@
 
   python experiments/robot_loop.py --runs runs/robot_loop [--out experiments/results/robot_loop]
       [--sim-keys 8] [--record experiments/results/paper]
+  python experiments/robot_loop.py --rates 0.25 0.3333333 0.5 [--mode tracking] [--routes 16]
 
 For every run directory under --runs (each a `train real --camera sim --port sim` run): its
 `episodes.csv` and `config.json` are copied to <out>/<name>/. Then:
@@ -55,6 +56,12 @@ def _number(value: str):
 
 def simulator_basic(env_config: dict, seed: int, routes: list[int], keys: int, task_length: int) -> np.ndarray:
     """(routes, keys) returns of the simulator's basic controller from the run's routes."""
+    return simulator_basic_episodes(env_config, seed, routes, keys, task_length)["return"]
+
+
+def simulator_basic_episodes(env_config: dict, seed: int, routes: list[int], keys: int, task_length: int) -> dict:
+    """The simulator's basic controller from routes `routes` of a rig of seed `seed`, `keys` episodes
+    a route: {"return", "waypoints", "finished", "lost"}, each (routes, keys)."""
     import dataclasses
 
     import jax
@@ -75,17 +82,42 @@ def simulator_basic(env_config: dict, seed: int, routes: list[int], keys: int, t
         state = env.reset(start_key)
 
         def body(carry, k):
-            s, alive, ret = carry
-            s, _, reward, terminated, truncated, _ = env.step(s, basic_action(table, s.obs, k))
-            return (s, alive & ~terminated & ~truncated, ret + jnp.where(alive, reward, 0.0)), None
+            s, alive, out = carry
+            s, _, reward, terminated, truncated, info = env.step(s, basic_action(table, s.obs, k))
+            out = {
+                "return": out["return"] + jnp.where(alive, reward, 0.0),
+                "waypoints": jnp.where(alive, info["waypoint"] + info["finished"], out["waypoints"]),
+                "finished": out["finished"] | (alive & info["finished"]),
+                "lost": out["lost"] | (alive & info["lost"]),
+            }
+            return (s, alive & ~terminated & ~truncated, out), None
 
-        (_, _, ret), _ = jax.lax.scan(body, (state, jnp.bool_(True), 0.0), jax.random.split(key, task_length))
-        return ret
+        zero = {"return": 0.0, "waypoints": jnp.int32(0), "finished": jnp.bool_(False), "lost": jnp.bool_(False)}
+        (_, _, out), _ = jax.lax.scan(body, (state, jnp.bool_(True), zero), jax.random.split(key, task_length))
+        return out
 
     starts = jnp.stack([route_key(seed, r) for r in routes])
     draws = jax.random.split(jax.random.key(seed + 1000), (len(routes), keys))
     run = jax.jit(jax.vmap(jax.vmap(episode, in_axes=(None, 0)), in_axes=(0, 0)))
-    return np.asarray(run(starts, draws))
+    return {k: np.asarray(v) for k, v in run(starts, draws).items()}
+
+
+def rates_table(mode: str, rates: list[float], routes: int) -> str:
+    """The basic controller on the simulator under `advance` and `clock` at each rate, on routes
+    0..routes-1 of seed 0, one episode a route: the table of docs/robot.md, "How the target moves"."""
+    lines = [
+        "| motion | basic controller's return | waypoints counted | route finished | lost |",
+        "|---|---|---|---|---|",
+    ]
+    for rate in [None, *rates]:
+        env = {"mode": mode} if rate is None else {"mode": mode, "target_motion": "clock", "target_rate": rate}
+        out = simulator_basic_episodes(env, 0, list(range(routes)), 1, 300)
+        ret = out["return"].ravel()
+        lines.append(
+            f"| {'advance' if rate is None else f'clock, {rate:.3g} a step'} | {ret.mean():.0f} ({ret.min():.0f}-{ret.max():.0f}) | "
+            f"{out['waypoints'].mean():.1f} | {int(out['finished'].sum())} of {routes} | {int(out['lost'].sum())} |"
+        )
+    return "\n".join(lines)
 
 
 def record_train_return(record: pathlib.Path, mode: str, algo: str) -> np.ndarray | None:
@@ -265,13 +297,23 @@ def figure(learning: dict, record: pathlib.Path, path: pathlib.Path) -> None:
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--runs", type=pathlib.Path, required=True)
+    parser.add_argument("--runs", type=pathlib.Path)
+    parser.add_argument(
+        "--rates", type=float, nargs="+", help="instead: the basic controller on the simulator at these clock rates"
+    )
+    parser.add_argument("--mode", default="tracking", choices=("tracking", "distance"), help="with --rates")
+    parser.add_argument("--routes", type=int, default=16, help="with --rates")
     parser.add_argument("--out", type=pathlib.Path, default=EXPERIMENTS / "results" / "robot_loop")
     parser.add_argument("--sim-keys", type=int, default=8)
     parser.add_argument("--record", type=pathlib.Path, default=EXPERIMENTS / "results" / "paper")
     args = parser.parse_args(argv)
-    if not args.runs.is_dir():
-        parser.error(f"--runs {args.runs}: not a directory")
+    if args.rates:
+        if min(args.rates) <= 0 or args.routes < 1:
+            parser.error("--rates must be > 0 and --routes >= 1")
+        print(rates_table(args.mode, args.rates, args.routes))
+        return
+    if args.runs is None or not args.runs.is_dir():
+        parser.error(f"--runs: a directory of train real runs is needed (or --rates), got {args.runs}")
     if args.sim_keys < 1:
         parser.error(f"--sim-keys must be >= 1, got {args.sim_keys}")
     summary = summarise(args.runs, args.out, args.sim_keys, args.record)
