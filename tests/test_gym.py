@@ -113,7 +113,7 @@ def test_steps_seeding_reward_and_truncation():
         for _ in range(steps):
             obs, reward, terminated, truncated, info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
             assert isinstance(reward, float) and isinstance(terminated, bool) and isinstance(truncated, bool)
-            assert set(info) == {"centred", "waypoint", "lost", "finished", "nonfinite", "tip_pos"}
+            assert set(info) == {"centred", "moved_on", "waypoint", "lost", "finished", "nonfinite", "tip_pos"}
             assert isinstance(info["waypoint"], int) and info["tip_pos"].shape == (3,)
             out.append((obs, reward, terminated, truncated, info))
             if terminated or truncated:

@@ -184,8 +184,9 @@ class ContinuumGymEnv(gymnasium.Env):
         render_camera: "tip" (the robot's tip camera, what the controller sees) or "side" (an
             outside view of the whole robot).
 
-    Info of `step`: `centred`, `lost`, `finished`, `nonfinite` (bools), `waypoint` (int) and
-    `tip_pos` (3 float32). `reset` info is empty.
+    Info of `step`: `centred` (a waypoint counted), `moved_on` (the target then jumped to its next
+    waypoint: `advance` only), `lost`, `finished`, `nonfinite` (bools), `waypoint` (int, waypoints
+    counted this episode) and `tip_pos` (3 float32). `reset` info is empty.
     """
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 5}
