@@ -13,8 +13,8 @@ percentile-bootstrap CIs over seeds (experiments/paper_report/statistics.py) and
 3. D0 and ζ (--sweep: `python -m ipk_jax.sweep`'s run directory, Mode II): per configuration the
    final return (the last 5 epochs), the area under the curve (the mean over epochs), ζ_bas and the
    actor alone, each minus the default's (D0 = −1.5, the dual rule) on the same seeds; the lead
-   over the record's MBPO (its own settings, Mode II, same seeds and so the same routes) at epochs
-   26–30; the actor alone minus its run's prior; figure <sweep>/question_d0_zeta.
+   over the record's MBPO (its own settings, Mode II, same seeds and so the same routes) over the
+   last 5 epochs; the actor alone minus its run's prior; figure <sweep>/question_d0_zeta.
 
 Writes the numbers to <folder>/questions.json and questions.md beside each figure. Imports no jax.
 """
@@ -226,18 +226,18 @@ def d0_zeta(sweep: pathlib.Path, record: pathlib.Path, n_boot: int) -> tuple[dic
     mbpo = load(record)["distance"].variants.get("mbpo")
     x = np.asarray(md.epochs)
     last = slice(len(x) - LAST, None)
-    late = np.flatnonzero(x > 25)
+    late = np.arange(len(x))[last]  # MBPO caught up by epoch 25 in the record: the lead late in the run
     res = {"default": default, "epochs": [md.epochs[0], md.epochs[-1]], "configs": {}}
     lines = [
         "## 3. D0 and ζ (Mode II): each configuration minus the default (D0 = −1.5, dual rule)",
         "",
         f"Paired by seed; [95% CI] (seeds where the configuration is higher, of n); last = epochs "
         f"{x[last][0]}–{x[-1]}. Lead over MBPO: the configuration minus the record's MBPO (its own "
-        "settings, Mode II, the same seeds and so the same routes; commit eb9ab00) at epochs 26–30, and "
-        "the epochs among them whose paired CI lies above 0. Actor alone − prior: its run's own prior.",
+        "settings, Mode II, the same seeds and so the same routes; commit eb9ab00) over the last 5 epochs, "
+        "and the epochs among them whose paired CI lies above 0. Actor alone − prior: its run's own prior.",
         "",
         "| config | return, last 5 | Δ return, last 5 | Δ AUC | mean ζ_bas | Δ actor alone, last 5 | "
-        "actor alone − prior, last 5 | − MBPO, epochs 26–30 (epochs ahead) |",
+        "actor alone − prior, last 5 | − MBPO, last 5 (epochs ahead) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for c in configs:
@@ -322,7 +322,7 @@ def draw_sweep(md: ModeData, configs: list[dict], res: dict, mbpo, n_boot: int, 
     n = min(len(v.seeds) for v in md.variants.values())
     fig.suptitle(
         "IPK-MBPO over D0 (dual ζ rule, blue) and fixed ζ_bas (orange), Mode II: the mean over seeds with its "
-        f"percentile bootstrap 95% CI (seeds resampled); n = {n} seeds",
+        f"percentile bootstrap 95% CI (seeds resampled); n = {n} seeds, epochs {md.epochs[0]}–{md.epochs[-1]}",
         fontsize="small",
     )
     fig.tight_layout()
