@@ -175,6 +175,15 @@ def whole_rows(path: str | os.PathLike) -> tuple[list[dict[str, Any]], int | Non
     return rows, None
 
 
+def missing_only_a_line_end(path: str | os.PathLike) -> bool:
+    """Whether a CSV's last row has every cell of the header but no line end after it: whole, or
+    cut inside its last cell (which cannot be told apart)."""
+    with open(path, newline="", encoding="utf-8") as f:
+        text = f.read()
+    cells = [len(r) for r in csv.reader(io.StringIO(text)) if r]
+    return len(cells) > 1 and not text.endswith("\n") and cells[-1] == cells[0] and not text.endswith(",")
+
+
 def read_history(path: str | os.PathLike, step_key: str = "env_steps") -> tuple[list[dict[str, Any]], int | None]:
     """(rows, cut) of a run's history (metrics.csv: one per epoch; episodes.csv: one per episode),
     checked as a resume needs them: DamagedRecord naming the file and the rows where it cannot be

@@ -9,7 +9,7 @@ import pathlib
 from typing import Any, Mapping
 
 from ipk_jax import checkpoint
-from ipk_jax.records import DamagedRecord, from_jsonable, read_history
+from ipk_jax.records import DamagedRecord, from_jsonable, missing_only_a_line_end, read_history
 from ipk_jax.rundir import CHECKPOINTS, NO_CHECKPOINT, PRIOR, read_prior
 
 
@@ -151,10 +151,14 @@ def resumed_command(cmd, argv: list[str] | None, commands: Mapping[str, type], s
         what = (
             f"ends at env step {int(max(logged))}" if logged else ("is empty" if csv_path.is_file() else "is missing")
         )
-        if cut is not None:  # a cut-off row counts for nothing: its values are not all there
+        advice = "Put the file back, or start a new run"
+        if cut is not None and missing_only_a_line_end(csv_path):  # whole, or cut inside its last cell
+            what += f" (row {cut}, after it, has no line end: it may be cut off)"
+            advice = f"If row {cut} is whole, end the file with a line end (echo >> {csv_path}) and resume; else start a new run"
+        elif cut is not None:  # a cut-off row counts for nothing: its values are not all there
             what += f" (row {cut}, after it, is cut off: the file ends inside it)"
         raise ValueError(
             f"--resume {path}: {history} {what}, but the checkpoint is at env step {env_steps} "
-            f"(after {done} {unit}); resuming would lose that history. Put the file back, or start a new run"
+            f"(after {done} {unit}); resuming would lose that history. {advice}"
         )
     return merged

@@ -1699,12 +1699,35 @@ def test_a_damaged_history_is_refused_on_resume_naming_the_rows(tmp_path, capsys
 def test_a_cut_off_last_row_is_named_on_resume(tmp_path, capsys):
     path = gym_run(tmp_path / "run", epochs_done=3)
     csv = path / "metrics.csv"
-    csv.write_bytes(csv.read_bytes()[:-12])  # the file ends inside epoch 3's row, the checkpoint's
+    data = csv.read_bytes()
+    csv.write_bytes(
+        data[: data.rindex(b",") - 1]
+    )  # the file ends inside epoch 3's row (the checkpoint's), a cell short
     before = digest(path)
     code, _, err = main_exit(capsys, "gym", "--resume", path)
     assert code == 2 and err.count("\n") == 1, err
     assert "metrics.csv ends at env step 20 (row 3, after it, is cut off: the file ends inside it)" in err
     assert "but the checkpoint is at env step 30 (after 3 epochs)" in err and digest(path) == before
+
+
+def test_a_last_row_without_its_line_end_gets_advice_that_can_be_followed(tmp_path, capsys, monkeypatch):
+    """Every cell there but no line end: whole, or cut inside its last cell, which cannot be told
+    apart; the advice says how to go on if it is whole, and doing so resumes the run."""
+    path = gym_run(tmp_path / "run", epochs_done=3)
+    csv = path / "metrics.csv"
+    csv.write_bytes(csv.read_bytes()[:-1])  # only the last newline gone
+    code, _, err = main_exit(capsys, "gym", "--resume", path)
+    assert code == 2 and err.count("\n") == 1, err
+    assert "(row 3, after it, has no line end: it may be cut off)" in err
+    assert f"If row 3 is whole, end the file with a line end (echo >> {csv}) and resume; else start a new run" in err
+    with open(csv, "a") as f:  # the advice followed
+        f.write("\n")
+    fake_gym(monkeypatch)
+    from ipk_jax.records import read_csv_rows
+    from ipk_jax.train import main
+
+    main(["gym", "--resume", str(path), "--train.epochs", "4"])
+    assert [r["epoch"] for r in read_csv_rows(csv)] == [1, 2, 3, 4]
 
 
 @pytest.mark.parametrize("row", ["cut off", "whole"])
