@@ -21,7 +21,8 @@
 # sweep: python -m ipk_jax.sweep, IPK-MBPO over D0 (dual ζ rule) and fixed ζ_bas in one program
 #        (SWEEP_ARGS replaces the grid; default D0 -3 -2 -1.5 -1 -0.5 and fixed ζ 0.2 0.5 0.8 at
 #        D0 -1.5, 5 seeds, Mode II, 30 epochs, the prior, buffer and evaluation as the
-#        comparison's; 40 runs, about 8 minutes on an H200), run under `timeout` before SECONDS; its run directory (every configuration's CSV, a row an
+#        comparison's: 40 runs; 20 took 8.1 s an epoch on an H200, experiments/results/sweep_d0_zeta),
+#        run under `timeout` before SECONDS; its run directory (every configuration's CSV, a row an
 #        epoch, then summary.csv and figures) packed into $OUT/sweep.tgz every 20 s and at the end.
 # startup: paper.py --compile-only twice (the cache as found, then warm): $OUT/startup_*/startup.json.
 # Both leave the persistent cache in $OUT/xla_cache.tgz (if under 16 MB): carried back as
