@@ -27,10 +27,15 @@ def _programs(env: ContinuumEnv):
         data = state.data
         return state.replace(data=data.replace(mocap_pos=data.mocap_pos.at[env.robot.target_mocap].set(position)))
 
-    def drive(state, action):
-        return env.finite_or_rest(*env.move_robot(state, action))
+    def keep_target(before, after):
+        """`after`, the env's step from `before`, with the target where the world keeps it: with
+        'advance' on its waypoint until the host moves it on (the env's step moved it on when
+        its exact projection was centred); with 'clock' where the step's clock put it."""
+        if env.config.target_motion == "clock":
+            return after
+        return place(after, env.target_position(before)).replace(waypoint=before.waypoint, reached=before.reached)
 
-    return jax.jit(env.set_waypoint), jax.jit(truth), jax.jit(place), jax.jit(drive), jax.jit(env.advance_target)
+    return jax.jit(env.set_waypoint), jax.jit(truth), jax.jit(place), jax.jit(keep_target), jax.jit(env.advance_target)
 
 
 def route_key(seed: int, route: int) -> jax.Array:
@@ -47,8 +52,9 @@ class SimWorld:
 
     Motor set-points reach their commanded value at the env's speed: at most `action_scale`
     per control step, the action limit of the simulator (so one host step is always reached).
-    A control step is the env's physics alone (`ContinuumEnv.move_robot`): the reward and the
-    waypoints are the host loop's, as the camera shows them. The target moves as the env's
+    A control step is the env's physics (its own compiled step, whose reward and waypoint logic
+    the world leaves out): the reward and the waypoints are the host loop's, as the camera shows
+    them. The target moves as the env's
     `target_motion` says: 'clock', along its route on the world's own clock (its control steps
     since the route began, held steps included); 'advance', only when the host says so
     (`advance_target`, after it has scored the frame that centred it), as a rig that shows the next
@@ -59,17 +65,22 @@ class SimWorld:
         self.env = env
         self.lock = threading.RLock()
         self._seed, self._draws = seed, 0
-        self._pin, self._truth, self._place, self._drive, self._advance = _programs(env)
+        self._pin, self._truth, self._place, self._keep_target, self._advance = _programs(env)
         self._held: int | None = None
         self.physics_steps = 0
         self.routes = 0
         self.version = 0  # counts every change of the state (what a streaming camera renders anew)
         self.state = env.jit_reset(self._next_key())
         # Compile (or load) the programs here, not in the firmware thread on its first command.
-        jax.block_until_ready(self._drive(self.state, jnp.zeros(4, jnp.float32)))
+        jax.block_until_ready(self._step(self.state, jnp.zeros(4, jnp.float32)))
         jax.block_until_ready(self._pin(self.state, 0))
         if env.config.target_motion == "advance":
             jax.block_until_ready(self._advance(self.state))
+
+    def _step(self, state, action):
+        """One control step of the physics: the env's own (compiled) step, its reward and waypoint
+        logic left to the host (`keep_target`)."""
+        return self._keep_target(state, self.env.jit_step(state, action)[0])
 
     def _next_key(self) -> jax.Array:
         self._draws += 1
@@ -87,7 +98,7 @@ class SimWorld:
         with self.lock:
             current = np.asarray(self.state.setpoint, dtype=np.float64)
             action = np.clip((np.asarray(targets, np.float64) - current) / cfg.action_scale, -1.0, 1.0)
-            state = self._drive(self.state, jnp.asarray(action, jnp.float32))
+            state = self._step(self.state, jnp.asarray(action, jnp.float32))
             if self._held is not None:
                 state = self._pin(state, self._held)
             self.state = state
