@@ -192,8 +192,11 @@ def run_training(cmd, env) -> pathlib.Path:
     from ipk_jax.experiment import build, prior_of, run
     from ipk_jax.sink import RunSink
 
+    built = []  # held here, so that a stopped command line exits without tearing it down (`ipk_jax.train`)
+
     def train(run_dir: RunDir) -> bool:
         experiment = build(cmd, env, prior_of(cmd, env))
+        built.append(experiment)
         if isinstance(cmd, SimCommand):
             print("compiling the training epoch (cached after the first run)...", flush=True)
         sink = RunSink(run_dir, keep=cmd.run.keep_checkpoints, wandb=cmd.run.wandb, progress=cmd.run.progress)

@@ -18,10 +18,14 @@ that continues the run). `--verbose` also shows the checkpoint library's (orbax'
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
+from typing import NoReturn
 
 from ipk_jax.exits import DIVERGED, UserError, fail
-from ipk_jax.stops import exit_status, signum_of, stop_signals, stopped_by
+from ipk_jax.stops import STOP_SIGNALS, exit_status, signum_of, stop_signals, stopped_by
+
+STOP_STATUSES = tuple(exit_status(signum) for signum in STOP_SIGNALS)  # 130, 143, 129
 
 # The rest is imported by `main` once the stop signals are taken (importing JAX and the trainers
 # takes seconds; a signal meanwhile is answered with one line), and by the functions that use it.
@@ -251,5 +255,20 @@ class _CallableModule(type(sys)):
 sys.modules[__name__].__class__ = _CallableModule
 
 
+def exit_at_once(code: int) -> NoReturn:
+    """End the process with status `code` now, its output flushed, without tearing down what the
+    run built: its compiled programs, its state's buffers and a garbage collection of every object
+    (5-10 s after a stop of the default `train sim` on 2 cores, more than the stop itself took).
+    Only after a stop, whose records are all written and closed by then."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except SystemExit as stop:  # its traceback keeps the run's objects alive until the exit
+        if stop.code in STOP_STATUSES:
+            exit_at_once(stop.code)
+        raise

@@ -1363,6 +1363,7 @@ def test_a_signal_inside_a_gc_callback_is_not_lost(tmp_path, capsys, monkeypatch
 
 SECOND_SIGNAL = """
 import dataclasses, os, signal, sys, time
+signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal: a background job's SIGINT is ignored
 sys.path.insert(0, {tests!r})
 import ipk_jax.experiment
 from test_faults import fake_runner
@@ -1414,6 +1415,7 @@ def test_a_second_signal_stops_at_once_keeping_the_finished_epochs(tmp_path, sto
 
 IMPORT_SIGNAL = """
 import importlib.abc, os, runpy, signal, sys
+signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal: a background job's SIGINT is ignored
 
 class SignalOnImport(importlib.abc.MetaPathFinder):  # the signal comes as {module} is first imported
     def find_spec(self, name, path, target=None):
