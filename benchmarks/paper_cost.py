@@ -54,6 +54,7 @@ REDUCED = [
     "sac_algo.learning_starts=50",
     "mbpo.model_train_freq=50",
     "mbpo.rollout_batch=400",
+    "sac_algo.replay_capacity=1000",
 ]
 SIZES = {"sac.batch_size": 64}
 """Set on every run of the reduced comparison after its variant's settings (the matched variants
@@ -260,6 +261,9 @@ def tail_worker() -> dict:
             n_train = t - min(max(math.floor(config.holdout_ratio * t), 1), config.max_holdout)
             work += -(-n_train // batch) * step_flops + hold_flops  # one model epoch of one run
         extra = float(np.sum(es.max() - es)) * work
+        # this change's batched-until-one-trains-on (a GPU's): the stopped runs compute until the second slowest stops
+        second = np.sort(es)[-2] if len(es) > 1 else es.max()
+        extra_together = float(np.sum(np.clip(second - es, 0, None))) * work
         per_epoch.append(
             {
                 "epoch": e,
@@ -268,6 +272,7 @@ def tail_worker() -> dict:
                 "mean": float(es.mean()),
                 "trainings": len(trainings),
                 "extra_flops": extra,
+                "extra_flops_together_1": extra_together,
                 "batched_flops": float(len(es) * es.max()) * work,
                 "own_flops": float(es.sum()) * work,
             }
@@ -322,6 +327,7 @@ def main(argv=None):
         platform=platform.platform(),
         cpus=os.cpu_count(),
         before_code=str(args.before),
+        after_code=str(ROOT),
     )
 
     def write():
@@ -357,9 +363,11 @@ def main(argv=None):
         for row in tail["per_epoch"]:
             if base is not None:
                 row["share_of_epoch"] = row["extra_flops"] / (base + row["batched_flops"])
-        shares = [r["share_of_epoch"] for r in tail["per_epoch"] if "share_of_epoch" in r]
-        tail["mean_share_of_epoch"] = sum(shares) / len(shares) if shares else None
-        tail["max_share_of_epoch"] = max(shares) if shares else None
+                row["share_of_epoch_together_1"] = row["extra_flops_together_1"] / (base + row["batched_flops"])
+        for key in ("share_of_epoch", "share_of_epoch_together_1"):
+            shares = [r[key] for r in tail["per_epoch"] if key in r]
+            tail[f"mean_{key}"] = sum(shares) / len(shares) if shares else None
+            tail[f"max_{key}"] = max(shares) if shares else None
         record["model_tail"] = tail
         write()
     if "epoch" in args.parts:
@@ -374,6 +382,7 @@ def main(argv=None):
             epoch_speedup=mean(before) / mean(after),
             evaluate_s_before=mean_eval(before),
             evaluate_s_after=mean_eval(after),
+            epoch_with_evaluation_speedup=(mean(before) + mean_eval(before)) / (mean(after) + mean_eval(after)),
             reduced_comparison=" ".join(REDUCED + extra) + f" and on every run {SIZES}",
             epoch={"before": before, "after": after},
             load_average=os.getloadavg(),
