@@ -77,13 +77,16 @@ class StopSignals:
         self.last_words: Callable[[int], str] | None = None
         self.answered = False
         self._answering = threading.Lock()
+        self.watching = False  # whether a watcher thread answers (set_wakeup_fd was free)
 
     # ----------------------------------------------------------------------- the main thread
     def __call__(self, signum, frame):
         self.calls += 1
         if self.pending is None and not self.stopping:
             self.pending = signum
-        if not self.holding and (self.cutting or (self.calls > 1 and self.last_words is None and not self.stopping)):
+        # a second one stops now: the watcher ends the process where the run said how, else it is raised
+        now = self.calls > 1 and not self.stopping and (self.last_words is None or not self.watching)
+        if not self.holding and (self.cutting or now):
             raise stop_error(signum)
 
     def check(self) -> None:
@@ -228,6 +231,7 @@ def stop_signals():
         old_fd = None
     watcher = None
     if old_fd is not None:
+        stops.watching = True
         watcher = threading.Thread(target=stops.watch, args=(read,), name="stop-signals", daemon=True)
         watcher.start()
     try:
