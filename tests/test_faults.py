@@ -433,7 +433,9 @@ def test_a_second_process_is_refused_naming_the_holder(tmp_path):
     finally:
         proc.kill()
         proc.wait()
-    RunDir(run).lock().unlock()  # the dead holder's lock went with it: no stale lock
+    assert (run / ".lock").exists()  # a kill leaves the file (naming a process that is gone) ...
+    RunDir(run).lock().unlock()  # ... but the dead holder's lock went with it: taken over
+    assert not (run / ".lock").exists()  # and released, the file goes
 
 
 def test_the_lock_is_held_until_released_or_collected(tmp_path):
@@ -449,6 +451,7 @@ def test_the_lock_is_held_until_released_or_collected(tmp_path):
     second = RunDir(tmp_path).lock()
     del second
     gc.collect()
+    assert not (tmp_path / ".lock").exists()  # collected: released, and its file removed
     with RunDir(tmp_path):
         pass
 
