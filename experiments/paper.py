@@ -710,7 +710,8 @@ class ComparisonSink:
         self.last = metrics
         for p in self.programs:
             for i, log in enumerate(self.loggers[p.name]):
-                log.log(host_scalars(jax.tree.map(lambda x: x[i], metrics[p.name])))
+                # a run's own columns: no actor_/prior_ evaluations where its own run has none
+                log.log(host_scalars(p.reported(i, jax.tree.map(lambda x: x[i], metrics[p.name]))))
             for i, log, prefix in self.derived[p.name]:
                 row = host_scalars(jax.tree.map(lambda x: x[i], metrics[p.name]))
                 log.log(
