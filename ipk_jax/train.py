@@ -10,9 +10,12 @@
 
 Every component has its own config dataclass; `--help` on a subcommand lists every field.
 Errors in what was asked (a bad setting, an unknown env id, a run that cannot be resumed) stop
-with one line on stderr and exit status 2 before anything is written; a diverged run exits 3,
-Ctrl-C 130, SIGTERM 143 and SIGHUP 129 (each keeps the last finished epoch and prints the command
-that continues the run). `--verbose` also shows the checkpoint library's (orbax's) own logs.
+with one line on stderr and exit status 2 before anything is written (a misspelt command or option
+gets the closest one); a diverged run exits 3, Ctrl-C 130, SIGTERM 143 and SIGHUP 129 (each keeps
+the last finished epoch and prints the command that continues the run). Ctrl-C is answered at once
+with what will happen (`stopping: the epoch under way ends in about N s and is dropped`), a
+simulator run stops within seconds (its epoch runs in parts), and a second Ctrl-C stops at once.
+`--verbose` also shows the checkpoint library's (orbax's) own logs.
 """
 
 from __future__ import annotations
