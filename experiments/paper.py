@@ -395,9 +395,15 @@ def main(argv=None):
 
     if args.distributed:  # before JAX starts its backends
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    import warnings
+
+    from ipk_jax.agents.registry import SettingsWarning
+
     table = read_prior(args.prior)
     members = members_of(args, ACTION_SIZE)  # bad settings stop here, before anything is built or written
-    done = run(args, share(members), toy_env() if args.toy else env_of(members), table, t_start)
+    with warnings.catch_warnings():  # the settings' warnings were given above: not again as the programs are built
+        warnings.simplefilter("ignore", SettingsWarning)
+        done = run(args, share(members), toy_env() if args.toy else env_of(members), table, t_start)
     if jax.process_count() > 1:  # the report reads every process's runs
         from jax.experimental import multihost_utils
 
