@@ -1102,12 +1102,14 @@ def test_ctrl_c_in_the_first_epoch_resumes_from_the_fresh_state(tmp_path, capsys
     assert [r["epoch"] for r in read_csv_rows(path / "metrics.csv")] == [1, 2]
 
 
-def real_run(path: pathlib.Path, episodes_done: int = 2, episodes: int = 2) -> pathlib.Path:
-    """A real-robot run directory as the loop leaves it (config, prior, checkpoint, episodes.csv)."""
+def real_run(path: pathlib.Path, episodes_done: int = 2, episodes: int = 2, motion: str = "clock") -> pathlib.Path:
+    """A real-robot run directory as the loop leaves it (config, prior, checkpoint, episodes.csv), its
+    target moving as `motion` says (a clock run may go on on hardware)."""
+    from ipk_jax.envs import EnvConfig
     from ipk_jax.robot.command import RealCommand
 
     run = RunDir(path)
-    run.write_json("config.json", RealCommand(episodes=episodes))
+    run.write_json("config.json", RealCommand(episodes=episodes, env=EnvConfig(target_motion=motion)))
     run.write_json("prior.json", {"table": [[0.0, 1.0], [-1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]]})
     ckpt.save(path / CHECKPOINTS, episodes_done, small_state(), {"episodes": episodes_done, "env_steps": 30})
     run.write_csv("episodes.csv", [{"episode": i, "env_steps": 15 * (i + 1)} for i in range(episodes_done)])
@@ -1130,6 +1132,12 @@ def test_real_resume_keeps_the_saved_episode_count_and_refuses_other_flags(tmp_p
     argv = ["--resume", str(path), "--episodes", "3", "--camera", "0", "--port", "/dev/ttyUSB0"]
     merged = resumed_command(RealCommand(resume=path, episodes=3, camera="0", port="/dev/ttyUSB0"), argv)
     assert (merged.episodes, merged.camera, merged.port, merged.resume) == (3, "0", "/dev/ttyUSB0", path)
+    # a run whose target the simulated rig moved on ('advance') cannot go on on hardware
+    advance = real_run(tmp_path / "advance", motion="advance")
+    code, _, err = main_exit(
+        capsys, "real", "--resume", advance, "--episodes", "3", "--camera", "0", "--port", "/dev/null"
+    )
+    assert code == 2 and "--env.target-motion advance: a hardware target" in err, err
     (path / "episodes.csv").unlink()
     code, _, err = main_exit(capsys, "real", "--resume", path, "--episodes", "3")
     assert code == 2 and "episodes.csv is missing" in err

@@ -23,7 +23,9 @@ class StaticRig:
         pass
 
     def advance_target(self) -> None:
-        raise RuntimeError("a hardware rig moves its target on its own clock: use --env.target-motion clock")
+        pass  # its mover's own business (hardware runs are `clock`: `RealCommand.check_target_motion`)
+
+    route = None  # which route the target follows: unknown to the host
 
 
 class SimRig:
@@ -41,6 +43,11 @@ class SimRig:
 
     def advance_target(self) -> None:
         self.world.advance_target()
+
+    @property
+    def route(self) -> int:
+        """Which of the world's routes the target follows (`SimWorld.routes`, `sim_world.route_key`)."""
+        return self.world.routes
 
 
 @dataclasses.dataclass

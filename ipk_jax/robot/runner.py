@@ -297,10 +297,8 @@ class HostLoop:
             "waypoints": 0,
             "outcome": "aborted",
         }
-        if (
-            self.backends.world is not None
-        ):  # the simulated rig: which of its routes (`SimWorld.routes`) the target follows
-            row["route"] = self.backends.world.routes
+        if self.backends.rig.route is not None:  # the simulated rig's: the simulator can run the same routes
+            row["route"] = self.backends.rig.route
         self.pending = row
         t_start = time.perf_counter()
         found = find_target(camera, self.detector, cmd.safety)
