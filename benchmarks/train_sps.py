@@ -219,7 +219,10 @@ def main():
                     d0=jnp.linspace(-3.0, -1.0, layout.rows)
                 )
             )
-            steps = f", its training step in chunks of {swept.env.chunk}" if swept is not trainer else ""
+            steps = ""
+            if swept is not trainer:  # ChunkedSteps' equal chunks
+                chunks = -(-layout.width // limit)
+                steps = f", its training step in {chunks} chunks of {-(-layout.width // chunks)}"
             print(
                 f"sweep of {n}: {layout.chunks} chunk(s) of {layout.width} ({layout.rows - n} padding){steps}",
                 flush=True,
