@@ -10,8 +10,9 @@ For every run directory under --runs (each a `train real --camera sim --port sim
 - basic-controller runs: the simulator's basic controller (`ContinuumEnv.step`, the same mode and
   target motion) on the same routes (`episodes.csv`'s `route`, drawn as the run's simulated rig
   drew them: `sim_world.route_key`), `--sim-keys` episodes a route (the rule picks its motors at
-  random); per route the loop's return minus the simulator's mean, with a percentile bootstrap
-  95% CI over routes, and the ratio of the means;
+  random), kept in <out>/<name>/simulator.csv (read back on a later call); per route the loop's
+  return minus the simulator's mean, with a percentile bootstrap 95% CI over routes, and the
+  ratio of the means;
 - learning runs (`--algo ipk` etc.): episode return against env steps, beside the training return
   of the same algorithm in the record (`train sim`'s program, Mode I, 5 seeds, one epoch = 1,000
   env steps) at the same steps: each run's mean over the last 2,000 steps, and per 1,000 steps.
@@ -120,6 +121,22 @@ def rates_table(mode: str, rates: list[float], routes: int) -> str:
     return "\n".join(lines)
 
 
+def simulator_side(path: pathlib.Path, env: dict, seed: int, routes: list[int], keys: int) -> np.ndarray:
+    """(routes, keys) simulator returns on a run's routes: read back from `path` (route, key,
+    return) when it holds these routes and keys, else computed (`simulator_basic`) and written."""
+    if path.is_file():
+        rows = read_rows(path)
+        table = {(int(r["route"]), int(r["key"])): r["return"] for r in rows}
+        if set(table) == {(r, k) for r in routes for k in range(keys)}:
+            return np.array([[table[r, k] for k in range(keys)] for r in routes])
+    sim = simulator_basic(env, seed, routes, keys, int(env["task_length"]))
+    with open(path, "w", newline="") as f:
+        out = csv.writer(f)
+        out.writerow(["route", "key", "return"])
+        out.writerows([r, k, f"{sim[i, k]:.4f}"] for i, r in enumerate(routes) for k in range(keys))
+    return sim
+
+
 def record_train_return(record: pathlib.Path, mode: str, algo: str) -> np.ndarray | None:
     """(seeds, epochs) training return of `algo` in the record, or None."""
     folder = record / mode / algo
@@ -147,7 +164,7 @@ def summarise(runs: pathlib.Path, out: pathlib.Path, keys: int, record: pathlib.
         if config["algo"] == "basic":
             loop = np.array([r["episode_return"] for r in rows])
             routes = [int(r["route"]) for r in rows]
-            sim = simulator_basic(env, int(config["run"]["seed"]), routes, keys, int(env["task_length"]))
+            sim = simulator_side(dest / "simulator.csv", env, int(config["run"]["seed"]), routes, keys)
             d = paired_difference(loop[:, None], sim.mean(axis=1, keepdims=True), rng_for(0, run.name))
             summary["basic"][run.name] = {
                 "task": key,
@@ -157,7 +174,7 @@ def summarise(runs: pathlib.Path, out: pathlib.Path, keys: int, record: pathlib.
                 "loop_mean": float(loop.mean()),
                 "sim_mean_per_route": [round(float(v), 1) for v in sim.mean(axis=1)],
                 "sim_mean": float(sim.mean()),
-                "ratio": float(loop.mean() / sim.mean()),
+                "ratio": float(loop.mean() / sim.mean()) if sim.mean() > 0 else None,  # of positive means only
                 "loop_minus_sim": {k: d[k] for k in ("mean", "low", "high", "ahead", "n")},
                 "loop_waypoints_mean": float(np.mean([r["waypoints"] for r in rows])),
                 "period_p99_max_s": _max(rows, "period_p99_s"),
@@ -227,7 +244,7 @@ def markdown(summary: dict) -> str:
             d = b["loop_minus_sim"]
             lines.append(
                 f"| {name} | {b['task']}{' real time' if b['realtime'] else ''} | {b['episodes']} | "
-                f"{b['loop_mean']:.1f} | {b['sim_mean']:.1f} | {b['ratio']:.2f} | "
+                f"{b['loop_mean']:.1f} | {b['sim_mean']:.1f} | {_fmt(b['ratio'], 2)} | "
                 f"{d['mean']:+.1f} [{d['low']:+.1f}, {d['high']:+.1f}] |"
             )
         lines.append("")
