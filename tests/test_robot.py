@@ -970,10 +970,10 @@ def run_with_a_checkpoint(path, cmd):
     [("sim", "missing"), ("sim", "damaged"), ("gym", "damaged"), ("real", "missing"), ("real", "damaged")],
 )
 def test_resume_refuses_a_missing_or_damaged_prior_before_anything_runs(tmp_path, capsys, monkeypatch, name, prior):
-    from ipk_jax import train
+    from ipk_jax import runs, train
     from ipk_jax.runs import COMMANDS
 
-    monkeypatch.setattr(train, "execute", lambda *a: pytest.fail("the run went on to be built"))
+    monkeypatch.setattr(runs, "execute", lambda *a: pytest.fail("the run went on to be built"))
     path = run_with_a_checkpoint(tmp_path / "run", COMMANDS[name](**({"env": "Pendulum-v1"} if name == "gym" else {})))
     if prior == "damaged":
         (path / "prior.json").write_text('{"table": [[0, 1]]}')
