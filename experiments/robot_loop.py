@@ -203,7 +203,8 @@ def summarise(runs: pathlib.Path, out: pathlib.Path, keys: int, record: pathlib.
                 "updates_per_step_mean": _mean(rows, "updates_per_step"),
             }
             summary["learning"][run.name] = entry
-            learning.setdefault(f"{config['algo']} {key}", []).append((run.name, steps, ret, config))
+            if config.get("init_from") is None:  # a run from another's learned state is not a curve from step 0
+                learning.setdefault(f"{config['algo']} {key}", []).append((run.name, steps, ret, config))
     summary["record"] = {}
     for label, items in learning.items():
         algo, key = label.split(" ")
@@ -217,7 +218,8 @@ def summarise(runs: pathlib.Path, out: pathlib.Path, keys: int, record: pathlib.
             }
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     (out / "summary.md").write_text(markdown(summary))
-    figure(learning, record, out / "learning.png")
+    basic = [b["loop_mean"] for b in summary["basic"].values() if b["task"] == "tracking/advance"]
+    figure(learning, record, out / "learning.png", basic)
     return summary
 
 
@@ -276,7 +278,7 @@ def _fmt(value, digits=3):
     return "–" if value is None else f"{value:.{digits}f}"
 
 
-def figure(learning: dict, record: pathlib.Path, path: pathlib.Path) -> None:
+def figure(learning: dict, record: pathlib.Path, path: pathlib.Path, basic: list[float]) -> None:
     if not learning:
         return
     import matplotlib
@@ -288,9 +290,14 @@ def figure(learning: dict, record: pathlib.Path, path: pathlib.Path) -> None:
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for i, (label, items) in enumerate(sorted(learning.items())):
         c = colours[i % len(colours)]
-        for j, (name, steps, ret, config) in enumerate(items):
-            rt = " (real time)" if config.get("realtime") else ""
-            ax.plot(steps, ret, "-", color=c, alpha=0.55, lw=1, label=f"loop: {label}{rt}" if j == 0 or rt else None)
+        labelled = set()
+        for name, steps, ret, config in items:
+            rt = " (real time)" if config.get("realtime") else " (lock-step)"
+            style = ":" if config.get("realtime") else "-"
+            ax.plot(
+                steps, ret, style, color=c, alpha=0.6, lw=1.2, label=None if rt in labelled else f"loop: {label}{rt}"
+            )
+            labelled.add(rt)
         algo, key = label.split(" ")
         rec = (
             record_train_return(record, key.split("/")[0], RECORD_ALGO.get(algo, algo))
@@ -302,9 +309,17 @@ def figure(learning: dict, record: pathlib.Path, path: pathlib.Path) -> None:
             x = 1000 * np.arange(1, len(mean) + 1)
             ax.plot(x, mean, "o-", color=c, lw=2, label=f"train sim: {label} (record, {rec.shape[0]} seeds)")
             ax.fill_between(x, low, high, color=c, alpha=0.15)
+    if basic:
+        ax.axhline(
+            np.mean(basic),
+            color="grey",
+            ls="--",
+            lw=1.2,
+            label=f"basic controller on the loop ({len(basic)} runs x 8 episodes)",
+        )
     ax.set_xlabel("env steps")
     ax.set_ylabel("episode return (higher is better)")
-    ax.set_title("The robot's loop (lock-step unless marked) beside train sim's training return", fontsize=9)
+    ax.set_title("IPK-MBPO on the robot's sim-backed loop beside train sim's training return (Mode I)", fontsize=9)
     ax.legend(fontsize=7, loc="lower right")
     ax.grid(alpha=0.3)
     fig.tight_layout()
