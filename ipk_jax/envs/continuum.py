@@ -212,10 +212,10 @@ class ContinuumEnv:
             cfg, state.obs[0], state.obs[1], seen, state.waypoint, moved.t, num_waypoints, state.distance_weight
         )
         moved = moved.replace(waypoint=waypoint, reached=state.reached + outcome.advance)
+        after = seen  # 'clock': the target moved within the step, the scored observation is the next
         if cfg.target_motion == "advance":
             moved = moved.replace(data=self._place_target(moved.data, self.target_position(moved)))
-        new_target = self.target_position(moved)
-        after = self._observe(moved.data, new_target, state.ref_distance)
+            after = self._observe(moved.data, self.target_position(moved), state.ref_distance)
         obs = self._obs_vector(after.w, after.l, after.h, moved.setpoint)
 
         reward = jnp.where(finite, outcome.reward, -cfg.reward.failure_penalty)
@@ -238,8 +238,7 @@ class ContinuumEnv:
     def move_robot(self, state: EnvState, action: jax.Array) -> tuple[EnvState, jax.Array]:
         """The physics of one control step: the motors' set-points moved by `action`, the MJX
         substeps, `t` counted; with 'clock' the target goes on along its route meanwhile. No reward,
-        no waypoint logic (the robot's simulated world steps this, and its loop the rest).
-        Returns (state, whether the physics stayed finite)."""
+        no waypoint logic (`step` adds them). Returns (state, whether the physics stayed finite)."""
         cfg = self.config
         setpoint, ctrl = self.control(state.setpoint, action)
         data = state.data.replace(ctrl=ctrl.astype(state.data.ctrl.dtype))
@@ -260,10 +259,6 @@ class ContinuumEnv:
         rest = self._place_target(self._rest_data, self.target_position(state))
         data = jax.tree.map(lambda bad, good: jnp.where(finite, bad, good), state.data, rest)
         return state.replace(data=data, setpoint=jnp.where(finite, state.setpoint, 0.0))
-
-    def target_index(self, state: EnvState) -> jax.Array:
-        """The waypoint the target is on."""
-        return target_waypoint(self.config, state.waypoint, state.t, state.route.shape[0])
 
     def target_position(self, state: EnvState) -> jax.Array:
         """Where the target is: 'advance', its waypoint; 'clock', between the two waypoints its

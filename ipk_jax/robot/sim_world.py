@@ -149,12 +149,6 @@ class SimWorld:
                 self.state = self._advance(self.state)
                 self.version += 1
 
-    @property
-    def waypoint(self) -> int:
-        """The route's waypoint the target is on."""
-        with self.lock:
-            return int(jax.device_get(self.env.target_index(self.state)))
-
     def move_target(self, waypoint: int) -> None:
         """Put the target at waypoint `waypoint` of its route."""
         with self.lock:
